@@ -1,0 +1,24 @@
+"""Service settings: one pydantic-settings class read from ``PROCAB_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Where procab keeps its data and how it runs. Every field can be set as ``PROCAB_<FIELD>``."""
+
+    model_config = SettingsConfigDict(env_prefix="PROCAB_", env_file=".env", extra="ignore")
+
+    data_dir: Path = Field(default=Path("var"), description="network artifacts and the embedded database")
+    demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
+    demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")
+    demo_seed: int = Field(default=7, description="seed of the demo city")
+
+
+def get_settings(**overrides: object) -> Settings:
+    """Build settings from the environment (never at import time), with explicit overrides on top."""
+    return Settings(**overrides)  # type: ignore[arg-type]

@@ -1,0 +1,50 @@
+"""Vectorised spherical geometry on [lon, lat] degrees (WGS 84 treated as a sphere).
+
+Distances are great-circle metres on a sphere of radius ``EARTH_RADIUS_M``; bearings are
+degrees clockwise from north in [0, 360).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+EARTH_RADIUS_M = 6_371_008.8  # mean Earth radius (IUGG)
+
+
+def haversine_m(lon1: ArrayLike, lat1: ArrayLike, lon2: ArrayLike, lat2: ArrayLike) -> NDArray[np.float64]:
+    """Great-circle distance in metres between broadcastable arrays of points."""
+    lon1r, lat1r, lon2r, lat2r = (np.radians(np.asarray(a, dtype=np.float64)) for a in (lon1, lat1, lon2, lat2))
+    dlat = lat2r - lat1r
+    dlon = lon2r - lon1r
+    h = np.sin(dlat / 2.0) ** 2 + np.cos(lat1r) * np.cos(lat2r) * np.sin(dlon / 2.0) ** 2
+    return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(np.clip(h, 0.0, 1.0)))
+
+
+def initial_bearing_deg(
+    lon1: ArrayLike, lat1: ArrayLike, lon2: ArrayLike, lat2: ArrayLike
+) -> NDArray[np.float64]:
+    """Initial bearing from point 1 towards point 2, degrees clockwise from north in [0, 360)."""
+    lon1r, lat1r, lon2r, lat2r = (np.radians(np.asarray(a, dtype=np.float64)) for a in (lon1, lat1, lon2, lat2))
+    dlon = lon2r - lon1r
+    x = np.sin(dlon) * np.cos(lat2r)
+    y = np.cos(lat1r) * np.sin(lat2r) - np.sin(lat1r) * np.cos(lat2r) * np.cos(dlon)
+    return np.mod(np.degrees(np.arctan2(x, y)), 360.0)
+
+
+def signed_turn_deg(bearing_in: ArrayLike, bearing_out: ArrayLike) -> NDArray[np.float64]:
+    """Signed change of heading in (-180, 180]: positive turns left (counter-clockwise), negative right."""
+    delta = np.mod(np.asarray(bearing_in, dtype=np.float64) - np.asarray(bearing_out, dtype=np.float64), 360.0)
+    # delta in [0, 360): a left turn decreases the clockwise bearing.
+    return np.where(delta > 180.0, delta - 360.0, delta)
+
+
+def offset_lonlat(
+    lon0: float, lat0: float, east_m: ArrayLike, north_m: ArrayLike
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Points at local east/north offsets (metres) from (lon0, lat0), equirectangular (fine within ~50 km)."""
+    east = np.asarray(east_m, dtype=np.float64)
+    north = np.asarray(north_m, dtype=np.float64)
+    lat = lat0 + np.degrees(north / EARTH_RADIUS_M)
+    lon = lon0 + np.degrees(east / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
+    return lon, lat
