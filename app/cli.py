@@ -56,18 +56,26 @@ def _print_summary(metadata: dict[str, Any], as_json: bool) -> None:
         return
     lon0, lat0, lon1, lat1 = metadata["bbox"]
     typer.echo(f"network   {metadata['name']}  version {metadata['version']}")
-    typer.echo(f"counts    {metadata['nodes']:,} nodes · {metadata['segments']:,} segments · "
-               f"{metadata['turns']:,} turns · {metadata['km']:,.1f} km")
+    typer.echo(
+        f"counts    {metadata['nodes']:,} nodes · {metadata['segments']:,} segments · "
+        f"{metadata['turns']:,} turns · {metadata['km']:,.1f} km"
+    )
     typer.echo(f"bbox      lon {lon0:.5f} … {lon1:.5f}, lat {lat0:.5f} … {lat1:.5f}")
     typer.echo(f"driving   {metadata['driving_side']}-hand traffic · one-way share {metadata['oneway_share']:.1%}")
-    typer.echo("classes   " + ", ".join(f"{name} {km:,.1f} km" for name, km in
-                                         sorted(metadata["class_km"].items(), key=lambda kv: -kv[1])))
-    typer.echo(f"features  {len(metadata['feature_names'])} (set v{metadata['feature_set_version']}): "
-               + ", ".join(metadata["feature_names"]))
+    typer.echo(
+        "classes   "
+        + ", ".join(f"{name} {km:,.1f} km" for name, km in sorted(metadata["class_km"].items(), key=lambda kv: -kv[1]))
+    )
+    typer.echo(
+        f"features  {len(metadata['feature_names'])} (set v{metadata['feature_set_version']}): "
+        + ", ".join(metadata["feature_names"])
+    )
     component = (metadata.get("source") or {}).get("component")
     if component:
-        typer.echo(f"dropped   {component['segments_dropped']:,} segments ({component['km_dropped']:,.1f} km) "
-                   f"outside the largest strongly connected component of {component['components']:,}")
+        typer.echo(
+            f"dropped   {component['segments_dropped']:,} segments ({component['km_dropped']:,.1f} km) "
+            f"outside the largest strongly connected component of {component['components']:,}"
+        )
 
 
 @network_cli.command("import")
@@ -83,7 +91,9 @@ def network_import(
     validate_name(name)
     stages = _Stages()
     network, report = read_osm(
-        file, u_turns=_choice(u_turns, UTurnPolicy), driving_side=_choice(driving_side, DrivingSide),
+        file,
+        u_turns=_choice(u_turns, UTurnPolicy),
+        driving_side=_choice(driving_side, DrivingSide),
         progress=stages,
     )
     stages("computing turn features and writing the artifact")
@@ -114,8 +124,14 @@ def _synthesise(
     stages(f"drawing a synthetic city of about {segments:,} segments (seed {seed})")
     network, layout = synthetic_city(segments, np.random.default_rng(seed), centre=centre)
     stages("computing turn features and writing the artifact")
-    source = {"kind": "synthetic", "seed": seed, "requested_segments": segments, "centre": list(centre),
-              "grid_size": layout.grid_size, "component": vars(layout.component)}
+    source = {
+        "kind": "synthetic",
+        "seed": seed,
+        "requested_segments": segments,
+        "centre": list(centre),
+        "grid_size": layout.grid_size,
+        "component": vars(layout.component),
+    }
     metadata = save_network(settings.data_dir, name, network, source=source)
     stages("done")
     return metadata
@@ -158,13 +174,13 @@ def demo(ctx: typer.Context) -> None:
     """Build the embedded demo: a synthetic city stored as the demo network, then report it."""
     settings = _settings(ctx)
     stages = _Stages()
-    metadata = _synthesise(settings, settings.demo_network, settings.demo_segments, settings.demo_seed,
-                           (-8.611, 41.1496), stages)
+    metadata = _synthesise(
+        settings, settings.demo_network, settings.demo_segments, settings.demo_seed, (-8.611, 41.1496), stages
+    )
     _print_summary(metadata, as_json=False)
     typer.echo("")
     typer.echo(f"The demo network is stored under {settings.data_dir / 'networks' / settings.demo_network}.")
-    typer.echo(f"Inspect it with: .venv/bin/procab --data-dir {settings.data_dir} network info "
-               f"{settings.demo_network}")
+    typer.echo(f"Inspect it with: .venv/bin/procab --data-dir {settings.data_dir} network info {settings.demo_network}")
     typer.echo("Learning, prediction and the HTTP API arrive with the MaxEnt core, database and API work.")
 
 

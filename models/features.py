@@ -115,8 +115,13 @@ _ZONE_SPEEDS: dict[str, float] = {
     "school": 30.0,
 }
 _COUNTRY_ZONE_SPEEDS: dict[str, dict[str, float]] = {
-    "GB": {"urban": 30 * _MPH, "rural": 60 * _MPH, "nsl_single": 60 * _MPH, "nsl_dual": 70 * _MPH,
-           "motorway": 70 * _MPH},
+    "GB": {
+        "urban": 30 * _MPH,
+        "rural": 60 * _MPH,
+        "nsl_single": 60 * _MPH,
+        "nsl_dual": 70 * _MPH,
+        "motorway": 70 * _MPH,
+    },
     "DE": {"rural": 100.0, "motorway": 130.0},
     "FR": {"rural": 80.0, "motorway": 130.0},
     "IT": {"motorway": 130.0},

@@ -166,8 +166,9 @@ class RoadNetwork:
         toff = self.turn_offsets
         if toff[0] != 0 or toff[-1] != self.turn_targets.shape[0] or np.any(np.diff(toff) < 0):
             raise NetworkError("turn_offsets must be non-decreasing from 0 to the number of turns")
-        if m and (self.segment_start_node.min() < 0 or max(self.segment_start_node.max(),
-                                                           self.segment_end_node.max()) >= n):
+        if m and (
+            self.segment_start_node.min() < 0 or max(self.segment_start_node.max(), self.segment_end_node.max()) >= n
+        ):
             raise NetworkError("segment nodes must index node_lonlat")
         if self.turn_targets.size:
             if self.turn_targets.min() < 0 or self.turn_targets.max() >= m:
@@ -236,8 +237,12 @@ class RoadNetwork:
     def turn_is_u(self) -> NDArray[np.bool_]:
         """(k,) which turns are U-turns (see ``u_turn_mask``)."""
         mask = u_turn_mask(
-            self.turn_sources, self.turn_targets, self.segment_start_node, self.segment_end_node,
-            self.way_id, self.turn_angles,
+            self.turn_sources,
+            self.turn_targets,
+            self.segment_start_node,
+            self.segment_end_node,
+            self.way_id,
+            self.turn_angles,
         )
         return _readonly(mask)
 
@@ -377,9 +382,9 @@ def build_road_network(
         raise NetworkError("networks are limited to 2**31 - 1 segments and nodes")
     if m == 0:
         raise EmptyNetworkError("no drivable segments")
-    geometry_offsets = np.asarray(geometry_offsets, dtype=np.int64)
-    geometry_lonlat = np.asarray(geometry_lonlat, dtype=np.float64)
-    if geometry_offsets.shape != (m + 1,) or np.any(np.diff(geometry_offsets) < 2):
+    offsets = np.asarray(geometry_offsets, dtype=np.int64)
+    points = np.asarray(geometry_lonlat, dtype=np.float64)
+    if offsets.shape != (m + 1,) or np.any(np.diff(offsets) < 2):
         raise NetworkError("each segment needs a geometry of at least two points")
 
     # All candidate turns: for segment s, every segment leaving the node where s ends.
@@ -390,7 +395,7 @@ def build_road_network(
     first_of_source = np.repeat(np.cumsum(counts) - counts, counts)
     targets = by_start[out_offsets[end[sources]] + (np.arange(sources.shape[0]) - first_of_source)]
 
-    starts_b, ends_b = _end_bearings(geometry_offsets, geometry_lonlat)
+    starts_b, ends_b = _end_bearings(offsets, points)
     angle = signed_turn_deg(ends_b[sources], starts_b[targets])
     way = np.asarray(way_id, dtype=np.int64)
     is_u = u_turn_mask(sources, targets, start, end, way, angle)
@@ -432,9 +437,9 @@ def build_road_network(
         node_ids=np.asarray(node_ids, dtype=np.int64),
         segment_start_node=start.astype(np.int32),
         segment_end_node=end.astype(np.int32),
-        geometry_offsets=geometry_offsets,
-        geometry_lonlat=geometry_lonlat,
-        length_m=polyline_lengths_m(geometry_offsets, geometry_lonlat),
+        geometry_offsets=offsets,
+        geometry_lonlat=points,
+        length_m=polyline_lengths_m(offsets, points),
         road_class=np.asarray(road_class, dtype=np.int8),
         maxspeed_kmh=np.asarray(maxspeed_kmh, dtype=np.float64),
         lanes=np.asarray(lanes, dtype=np.int8),

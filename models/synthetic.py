@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from models.geo import offset_lonlat
 from models.network import (
@@ -61,11 +61,27 @@ class _Streets:
         self.lanes: list[NDArray[np.int64]] = []
         self.rank: list[NDArray[np.int64]] = []
 
-    def add(self, a, b, cls, way, direction, speed, lanes, rank) -> None:  # type: ignore[no-untyped-def]
+    def add(
+        self,
+        a: ArrayLike,
+        b: ArrayLike,
+        cls: ArrayLike,
+        way: ArrayLike,
+        direction: ArrayLike,
+        speed: ArrayLike,
+        lanes: ArrayLike,
+        rank: ArrayLike,
+    ) -> None:
         size = np.broadcast(a, b).size
         for store, value in (
-            (self.a, a), (self.b, b), (self.cls, cls), (self.way, way), (self.direction, direction),
-            (self.speed, speed), (self.lanes, lanes), (self.rank, rank),
+            (self.a, a),
+            (self.b, b),
+            (self.cls, cls),
+            (self.way, way),
+            (self.direction, direction),
+            (self.speed, speed),
+            (self.lanes, lanes),
+            (self.rank, rank),
         ):
             store.append(np.broadcast_to(np.asarray(value), (size,)).copy())
 
@@ -107,8 +123,7 @@ def synthetic_city(
     tried: set[int] = set()
     while grid not in tried:
         tried.add(grid)
-        city = _draw_city(grid, np.random.default_rng(seed), centre, block_m, oneway_share, u_turns,
-                          driving_side)
+        city = _draw_city(grid, np.random.default_rng(seed), centre, block_m, oneway_share, u_turns, driving_side)
         error = city[0].n_segments / n_segments - 1.0
         if best is None or abs(error) < abs(best[0].n_segments / n_segments - 1.0):
             best = city
@@ -146,18 +161,24 @@ def _draw_city(
     primary = arterial & ((line // arterial_every) % 2 == 0)
     line_class[arterial] = ROAD_CLASS_INDEX["secondary"]
     line_class[primary] = ROAD_CLASS_INDEX["primary"]
+    # Posted speeds and lanes vary street by street within a class, as they do in real cities.
     line_speed = np.select(
-        [primary, arterial, line_rank == _COLLECTOR], [60.0, 50.0, 50.0], default=np.nan
+        [primary, arterial, line_rank == _COLLECTOR],
+        [
+            rng.choice([50.0, 60.0, 70.0], grid),
+            rng.choice([40.0, 50.0, 60.0], grid),
+            rng.choice([40.0, 50.0, np.nan], grid),
+        ],
+        default=rng.choice([30.0, np.nan, 20.0], grid, p=[0.5, 0.4, 0.1]),
     )
-    line_speed[(line_rank == _LOCAL) & (rng.random(grid) < 0.5)] = 30.0
-    line_lanes = np.where(arterial, 2, 1)
+    line_lanes = np.where(primary, 2, np.where(arterial, rng.choice([1, 2], grid), 1))
     line_oneway = (line_rank == _LOCAL) & (rng.random(grid) < oneway_share)
     line_direction = np.where(line_oneway, np.where(line % 2 == 0, 1, -1), 0)
 
     streets = _Streets()
     for axis in (0, 1):  # 0: east-west streets (rows), 1: north-south streets (columns)
-        street, step = np.meshgrid(line, np.arange(grid - 1), indexing="ij")
-        street, step = street.ravel(), step.ravel()
+        street_grid, step_grid = np.meshgrid(line, np.arange(grid - 1), indexing="ij")
+        street, step = street_grid.ravel(), step_grid.ravel()
         if axis == 0:
             a, b = street * grid + step, street * grid + step + 1
         else:
@@ -169,8 +190,14 @@ def _draw_city(
         cls[local & (draw >= 0.03) & (draw < 0.07)] = ROAD_CLASS_INDEX["service"]
         keep = ~(local & (draw >= 0.07) & (draw < 0.10))  # a few missing links make the grid irregular
         streets.add(
-            a[keep], b[keep], cls[keep], (1 + axis * grid + street)[keep], line_direction[street][keep],
-            line_speed[street][keep], line_lanes[street][keep], line_rank[street][keep],
+            a[keep],
+            b[keep],
+            cls[keep],
+            (1 + axis * grid + street)[keep],
+            line_direction[street][keep],
+            line_speed[street][keep],
+            line_lanes[street][keep],
+            line_rank[street][keep],
         )
 
     # Motorway ring: an octagon around the grid, two one-way carriageways, spurs to each arterial's ends.
@@ -179,11 +206,18 @@ def _draw_city(
     side = (grid - 1) * block_m
     ring_half = side / 2.0 + max(400.0, 3 * block_m)
     corner = 0.3 * ring_half
-    octagon = np.array([
-        (ring_half - corner, -ring_half), (ring_half, -ring_half + corner), (ring_half, ring_half - corner),
-        (ring_half - corner, ring_half), (-ring_half + corner, ring_half), (-ring_half, ring_half - corner),
-        (-ring_half, -ring_half + corner), (-ring_half + corner, -ring_half),
-    ])  # counter-clockwise
+    octagon = np.array(
+        [
+            (ring_half - corner, -ring_half),
+            (ring_half, -ring_half + corner),
+            (ring_half, ring_half - corner),
+            (ring_half - corner, ring_half),
+            (-ring_half + corner, ring_half),
+            (-ring_half, ring_half - corner),
+            (-ring_half, -ring_half + corner),
+            (-ring_half + corner, -ring_half),
+        ]
+    )  # counter-clockwise
     perimeter = np.linalg.norm(np.roll(octagon, -1, axis=0) - octagon, axis=1)
     ring_count = max(16, int(perimeter.sum() / 600.0))
     along = np.linspace(0.0, perimeter.sum(), ring_count, endpoint=False)
@@ -198,34 +232,60 @@ def _draw_city(
         ids = next_node + np.arange(ring_count)
         next_node += ring_count
         node_xy.append(centreline + offset * outward)
-        streets.add(ids, np.roll(ids, -1), ROAD_CLASS_INDEX["motorway"], next_way, direction, 120.0,
-                    motorway_lanes, _ARTERIAL)
+        streets.add(
+            ids,
+            np.roll(ids, -1),
+            ROAD_CLASS_INDEX["motorway"],
+            next_way,
+            direction,
+            rng.choice([100.0, 120.0], ring_count),
+            motorway_lanes,
+            _ARTERIAL,
+        )
         next_way += 1
         ring_ids.append(ids)
 
     ends = []
     for index in np.nonzero(arterial)[0]:
-        ends += [(index * grid, (-1.0, 0.0)), (index * grid + grid - 1, (1.0, 0.0)),
-                 (index, (0.0, -1.0)), ((grid - 1) * grid + index, (0.0, 1.0))]
+        ends += [
+            (index * grid, (-1.0, 0.0)),
+            (index * grid + grid - 1, (1.0, 0.0)),
+            (index, (0.0, -1.0)),
+            ((grid - 1) * grid + index, (0.0, 1.0)),
+        ]
     all_xy = np.concatenate(node_xy)
     for boundary, (dx, dy) in ends:
         interchange = next_node
         next_node += 1
         position = all_xy[boundary] + np.array([dx, dy]) * (ring_half - side / 2.0 - 100.0)
         node_xy.append(position[None, :])
-        streets.add(boundary, interchange, ROAD_CLASS_INDEX["trunk"], next_way, 0, 80.0, 2, _ARTERIAL)
+        streets.add(
+            boundary,
+            interchange,
+            ROAD_CLASS_INDEX["trunk"],
+            next_way,
+            0,
+            rng.choice([70.0, 80.0, 90.0, 100.0]),
+            2,
+            _ARTERIAL,
+        )
         next_way += 1
         for ring in ring_ids:
             nearest = ring[np.argmin(np.linalg.norm(all_xy[ring] - position, axis=1))]
-            streets.add(interchange, nearest, ROAD_CLASS_INDEX["motorway_link"], next_way, 1, 60.0, 1,
-                        _ARTERIAL)
-            streets.add(nearest, interchange, ROAD_CLASS_INDEX["motorway_link"], next_way + 1, 1, 60.0, 1,
-                        _ARTERIAL)
-            next_way += 2
+            for ramp_start, ramp_end in ((interchange, nearest), (nearest, interchange)):
+                streets.add(
+                    ramp_start,
+                    ramp_end,
+                    ROAD_CLASS_INDEX["motorway_link"],
+                    next_way,
+                    1,
+                    rng.choice([40.0, 60.0]),
+                    1,
+                    _ARTERIAL,
+                )
+                next_way += 1
 
-    network, layout_component = _assemble(
-        streets.arrays(), np.concatenate(node_xy), centre, rng, u_turns, driving_side
-    )
+    network, layout_component = _assemble(streets.arrays(), np.concatenate(node_xy), centre, rng, u_turns, driving_side)
     layout = CityLayout(
         grid_size=grid,
         block_m=block_m,
@@ -273,9 +333,9 @@ def _assemble(
     # Geometry: start, a bent midpoint shared by both directions of a link, end.
     n_links = a.shape[0]
     chord = node_xy[b] - node_xy[a]
-    length = np.maximum(np.linalg.norm(chord, axis=1), 1e-6)
+    length = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-6)
     normal = np.stack([-chord[:, 1], chord[:, 0]], axis=1) / length[:, None]
-    bend = rng.normal(0.0, 0.03, n_links)[:, None] * length[:, None] * normal
+    bend = rng.normal(0.0, 0.03, size=(n_links, 1)) * length[:, None] * normal
     midpoint = (node_xy[a] + node_xy[b]) / 2.0 + bend
     points = np.stack([node_xy[start], midpoint[link_of], node_xy[end]], axis=1).reshape(-1, 2)
     lon, lat = offset_lonlat(centre[0], centre[1], points[:, 0], points[:, 1])

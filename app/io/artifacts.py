@@ -49,7 +49,8 @@ class NetworkArtifact:
 def validate_name(name: str) -> str:
     if not _NAME.match(name):
         raise ArtifactError(
-            f"network name {name!r} is invalid: use 1–64 letters, digits, '_', '.', '-', starting with a letter or digit"
+            f"network name {name!r} is invalid: use 1–64 letters, digits, '_', '.', '-', "
+            "starting with a letter or digit"
         )
     return name
 
@@ -108,7 +109,7 @@ def save_network(
         "source": dict(source or {}),
     }
     arrays = {**network.arrays(), "features": features.values}
-    _write_atomically(directory / f"{version}.npz", lambda handle: np.savez_compressed(handle, **arrays))
+    _write_atomically(directory / f"{version}.npz", lambda handle: np.savez_compressed(handle, **arrays))  # type: ignore[arg-type]
     _write_atomically(
         directory / f"{version}.json", lambda handle: handle.write(json.dumps(metadata, indent=2).encode())
     )

@@ -15,6 +15,7 @@ approach them within ``CONTROL_REACH_M`` (respecting ``direction`` / ``traffic_s
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import Counter
 from collections.abc import Callable
@@ -162,7 +163,7 @@ def _maxspeed(tags: osmium.osm.TagList) -> tuple[float, float]:
 
 
 def _control_of(tags: osmium.osm.TagList) -> _Control | None:
-    bits = _CONTROLS.get(tags.get("highway", ""))
+    bits = _CONTROLS.get(tags.get("highway") or "")
     if bits is None:
         return None
     direction = tags.get("traffic_signals:direction") or tags.get("direction") or "both"
@@ -172,7 +173,7 @@ def _control_of(tags: osmium.osm.TagList) -> _Control | None:
 
 
 def _restriction_kind(tags: osmium.osm.TagList) -> str | None:
-    if "motorcar" in tags.get("except", ""):
+    if "motorcar" in (tags.get("except") or ""):
         return None
     value = tags.get("restriction:motorcar") or tags.get("restriction:motor_vehicle") or tags.get("restriction")
     if value is None:
@@ -212,6 +213,16 @@ def read_osm(
     return network, report
 
 
+def road_file_processor(path: Path) -> osmium.FileProcessor:
+    """A pyosmium pass that yields highway nodes and ways (with node locations) and restriction relations;
+    libosmium skips everything else before Python sees it."""
+    highways = osmium.filter.KeyFilter("highway")
+    highways.enable_for(NODE | WAY)
+    restrictions = osmium.filter.TagFilter(("type", "restriction"))
+    restrictions.enable_for(RELATION)
+    return osmium.FileProcessor(str(path)).with_locations().with_filter(highways).with_filter(restrictions)
+
+
 def _read(
     path: Path, report: OsmImportReport, say: Callable[[str], None]
 ) -> tuple[list[_Way], dict[int, _Control], list[tuple[int, int, int, str]]]:
@@ -219,26 +230,20 @@ def _read(
     controls: dict[int, _Control] = {}
     restrictions: list[tuple[int, int, int, str]] = []
     try:
-        processor = (
-            osmium.FileProcessor(str(path))
-            .with_locations()
-            .with_filter(osmium.filter.KeyFilter("highway").enable_for(NODE | WAY))
-            .with_filter(osmium.filter.TagFilter(("type", "restriction")).enable_for(RELATION))
-        )
         say(f"reading {path.name}")
-        for obj in processor:
-            if obj.is_node():
+        for obj in road_file_processor(path):
+            if isinstance(obj, osmium.osm.Node):
                 control = _control_of(obj.tags)
                 if control is not None:
                     controls[obj.id] = control
-            elif obj.is_way():
+            elif isinstance(obj, osmium.osm.Way):
                 report.ways_read += 1
                 why = _exclusion(obj.tags)
                 if why is not None:
                     report.ways_excluded[why] += 1
                     continue
                 _add_way(obj, ways, report)
-            elif obj.is_relation():
+            elif isinstance(obj, osmium.osm.Relation):
                 _add_restriction(obj, restrictions, report)
     except RuntimeError as exc:  # libosmium reports unreadable input this way
         raise OsmImportError(f"{path}: cannot read OSM data ({exc})") from None
@@ -318,8 +323,9 @@ def _build(
 
     node_index: dict[int, int] = {}
     node_lonlat: list[tuple[float, float]] = []
-    columns: dict[str, list] = {key: [] for key in (
-        "start", "end", "road_class", "maxspeed", "lanes", "way", "oneway", "roundabout", "control")}
+    columns: dict[str, list] = {
+        key: [] for key in ("start", "end", "road_class", "maxspeed", "lanes", "way", "oneway", "roundabout", "control")
+    }
     geometry: list[tuple[float, float]] = []
     offsets = [0]
 
@@ -349,7 +355,7 @@ def _build(
 
     for way in ways:
         cut = [i for i, ref in enumerate(way.refs) if uses[ref] >= 2]
-        for a, b in zip(cut[:-1], cut[1:], strict=True):
+        for a, b in itertools.pairwise(cut):
             chain = slice(a, b + 1)
             if way.forward:
                 add_segment(way, chain, reverse=False)
@@ -385,9 +391,7 @@ def _build(
     )
 
 
-def _end_control(
-    refs: list[int], points: list[tuple[float, float]], controls: dict[int, _Control], travel: str
-) -> int:
+def _end_control(refs: list[int], points: list[tuple[float, float]], controls: dict[int, _Control], travel: str) -> int:
     """CONTROL_* bits for traffic reaching the end of this chain (``travel`` is its direction on the way)."""
     bits = 0
     end_control = controls.get(refs[-1])

@@ -1,0 +1,1 @@
+"""Benchmarks: each prints its figures (medians over repeats) and the ratio to a baseline run alongside."""

@@ -1,0 +1,29 @@
+# One image for both roles: the API (`procab serve`) and the training worker (`procab worker`).
+FROM python:3.11-slim AS base
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PROCAB_DATA_DIR=/var/lib/procab
+
+# libexpat/zlib/bz2 come with the osmium wheel; build tools are only needed if a wheel is missing.
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends build-essential \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /srv/procab
+COPY pyproject.toml README.md ./
+COPY app ./app
+COPY models ./models
+COPY migrations ./migrations
+RUN pip install . \
+    && apt-get purge -y build-essential && apt-get autoremove -y \
+    && useradd --system --home-dir /var/lib/procab --create-home procab
+
+USER procab
+VOLUME ["/var/lib/procab"]
+EXPOSE 8000
+
+# The demo network is built on first start when the data directory is empty.
+ENTRYPOINT ["procab"]
+CMD ["demo"]

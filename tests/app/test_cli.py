@@ -1,0 +1,88 @@
+import json
+import subprocess
+import sys
+
+from typer.testing import CliRunner
+
+from app.cli import cli
+
+runner = CliRunner()
+
+
+def invoke(*args, data_dir):
+    return runner.invoke(cli, ["--data-dir", str(data_dir), *args])
+
+
+def test_synth_then_info_and_list(tmp_path):
+    result = invoke("network", "synth", "--segments", "600", "--seed", "3", "--name", "small", data_dir=tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "segments" in result.output and "version" in result.output
+    info = invoke("network", "info", "small", "--json", data_dir=tmp_path)
+    assert info.exit_code == 0, info.output
+    metadata = json.loads(info.stdout)
+    assert metadata["name"] == "small" and metadata["source"]["seed"] == 3
+    assert 500 < metadata["segments"] < 700
+    listing = invoke("network", "list", data_dir=tmp_path)
+    assert "small" in listing.output
+    verified = invoke("network", "info", "small", "--verify", data_dir=tmp_path)
+    assert verified.exit_code == 0 and "content hash matches" in verified.output
+
+
+def test_import_osm_reports_counts_and_class_mix(tmp_path, osm_fixture):
+    result = invoke("network", "import", str(osm_fixture("crossroads.osm")), "--name", "cross", data_dir=tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "secondary" in result.output and "turns" in result.output
+
+
+def test_errors_exit_with_a_message(tmp_path):
+    # Run the real console entry point, as a user would.
+    script = "from app.cli import main; main()"
+    missing = subprocess.run(
+        [sys.executable, "-c", script, "--data-dir", str(tmp_path), "network", "info", "nope"],
+        capture_output=True,
+        text=True,
+    )
+    assert missing.returncode == 2
+    assert "no network named 'nope'" in missing.stderr
+    bad = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            script,
+            "--data-dir",
+            str(tmp_path),
+            "network",
+            "import",
+            "/nonexistent.osm",
+            "--name",
+            "x",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode == 2 and "no such file" in bad.stderr
+    policy = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            script,
+            "--data-dir",
+            str(tmp_path),
+            "network",
+            "import",
+            "/nonexistent.osm",
+            "--name",
+            "x",
+            "--u-turns",
+            "sometimes",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert policy.returncode == 2 and "'sometimes' is not one of" in policy.stderr
+
+
+def test_demo_builds_the_demo_network(tmp_path):
+    result = invoke("demo", data_dir=tmp_path)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()

@@ -1,0 +1,32 @@
+"""The numerical core stays pure: models/ imports only numpy, scipy, networkx, the standard library and itself."""
+
+import ast
+import sys
+from pathlib import Path
+
+MODELS = Path(__file__).resolve().parents[1] / "models"
+ALLOWED = {"numpy", "scipy", "networkx", "models"} | set(sys.stdlib_module_names)
+
+
+def imported_roots(path: Path) -> set[str]:
+    roots = set()
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            roots |= {alias.name.split(".")[0] for alias in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            roots.add(node.module.split(".")[0])
+    return roots
+
+
+def test_models_imports_nothing_but_the_numerical_stack():
+    files = sorted(MODELS.rglob("*.py"))
+    assert files, "models/ has no modules"
+    offenders = {str(path.relative_to(MODELS.parent)): sorted(imported_roots(path) - ALLOWED) for path in files}
+    offenders = {path: names for path, names in offenders.items() if names}
+    assert offenders == {}, f"models/ must not import these: {offenders}"
+
+
+def test_the_check_catches_a_forbidden_import(tmp_path):
+    sample = tmp_path / "sample.py"
+    sample.write_text("import numpy\nfrom fastapi import FastAPI\nimport osmium.io\nfrom app.cli import main\n")
+    assert imported_roots(sample) - ALLOWED == {"fastapi", "osmium", "app"}
