@@ -11,3 +11,7 @@ class NetworkError(ProcabError):
 
 class EmptyNetworkError(NetworkError):
     """No drivable, strongly connected road network is left after filtering."""
+
+
+class DivergentRewardError(ProcabError):
+    """The rewards make the partition function infinite: some cycle of turns is not costly enough."""

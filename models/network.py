@@ -247,6 +247,35 @@ class RoadNetwork:
         return _readonly(mask)
 
     @cached_property
+    def _turn_keys(self) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        keys = self.turn_sources.astype(np.int64) * self.n_segments + self.turn_targets
+        order = np.argsort(keys, kind="stable")
+        return keys[order], order
+
+    def turn_ids(self, sources: NDArray[np.integer], targets: NDArray[np.integer]) -> NDArray[np.int64]:
+        """(n,) the id of the turn from each ``sources[i]`` into ``targets[i]``; an error names the first pair
+        that is not a turn (a segment path that jumps)."""
+        sources = np.asarray(sources, dtype=np.int64)
+        targets = np.asarray(targets, dtype=np.int64)
+        keys, order = self._turn_keys
+        wanted = sources * self.n_segments + targets
+        at = np.minimum(np.searchsorted(keys, wanted), max(keys.shape[0] - 1, 0))
+        found = keys.shape[0] > 0 and keys[at] == wanted
+        if not np.all(found):
+            bad = int(np.argmin(found)) if np.ndim(found) else 0
+            raise NetworkError(f"no turn from segment {int(sources[bad])} into segment {int(targets[bad])}")
+        return order[at]
+
+    def path_turns(self, segment_path: NDArray[np.integer]) -> NDArray[np.int64]:
+        """(n - 1,) turn ids along a path of n segments."""
+        path = np.asarray(segment_path, dtype=np.int64)
+        if path.ndim != 1 or path.shape[0] == 0:
+            raise NetworkError("a segment path needs at least one segment")
+        if path.min() < 0 or path.max() >= self.n_segments:
+            raise NetworkError(f"segment ids must lie in 0..{self.n_segments - 1}")
+        return self.turn_ids(path[:-1], path[1:])
+
+    @cached_property
     def version(self) -> str:
         """Content hash of every array and the driving side: the network's version."""
         digest = hashlib.blake2b(digest_size=16)

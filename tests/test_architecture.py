@@ -1,11 +1,12 @@
-"""The numerical core stays pure: models/ imports only numpy, scipy, networkx, the standard library and itself."""
+"""The numerical core stays pure: models/ imports only numpy, scipy, networkx, numba (compiled inner loops),
+the standard library and itself."""
 
 import ast
 import sys
 from pathlib import Path
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-ALLOWED = {"numpy", "scipy", "networkx", "models"} | set(sys.stdlib_module_names)
+ALLOWED = {"numpy", "scipy", "networkx", "numba", "models"} | set(sys.stdlib_module_names)
 
 
 def imported_roots(path: Path) -> set[str]:

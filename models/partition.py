@@ -1,0 +1,250 @@
+"""Partition functions Z of the MaxEnt path model on the turn graph (seed Eq. 13), by sparse factorisation.
+
+Path semantics (as in PROCAB's backward pass, where the goal adds 1 and may still be left):
+a path from ``o`` to ``g`` is any sequence of segments ``o = s_0, s_1, …, s_n = g`` joined by turns,
+``n ≥ 0``; it may pass ``g`` before it ends there, and the empty path (``o == g``) counts with reward 0.
+Its reward is the sum of the rewards ``r = θ·f`` of its turns, and
+
+    Z(o→g) = Σ_paths exp(reward) = [(I − A)⁻¹]_{o,g},   A_{s,t} = exp(r_{s→t}) on the turns.
+
+So Z(·→g) solves (I − A) z = e_g and Z(o→·) solves (I − A)ᵀ y = e_o. The series converges exactly when the
+spectral radius of A is below 1, which is when I − A is a non-singular M-matrix; that in turn holds exactly
+when Gaussian elimination without pivoting meets only positive pivots. The factorisation is therefore also
+the divergence test: a non-positive pivot raises ``DivergentRewardError``, never a NaN.
+
+Cost: the fill-reducing ordering depends only on the network and is computed once (``TurnGraphOrdering``);
+each θ needs one numeric factorisation (``PartitionSolver``), after which every Z(o→·) or Z(·→g) is a pair
+of sparse triangular solves. M-matrix factors have non-positive off-diagonals, so the solves add only
+non-negative terms; when a solution leaves the range of doubles (very long paths, e^-700), the same solve
+runs in log space, exactly, instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from models import kernels
+from models.errors import DivergentRewardError, NetworkError
+
+#: Linear-domain solutions outside [TINY, HUGE] are recomputed in log space.
+TINY = 1e-280
+HUGE = 1e280
+MAX_REWARD = 700.0  # exp(r) must stay finite
+
+
+@dataclass(frozen=True, eq=False)
+class TurnGraphOrdering:
+    """A fill-reducing symmetric ordering of I − A for one network, and where each value goes.
+
+    ``order[i]`` is the segment at position i, ``position`` its inverse. The permuted matrix P (I − A) Pᵀ is
+    stored as CSC ``(indptr, indices)``; ``diagonal_slot[s]`` and ``turn_slot[j]`` give the data index that the
+    diagonal of segment s and turn j add into (a self-loop turn shares its slot with the diagonal).
+    """
+
+    n_segments: int
+    order: NDArray[np.int64]
+    position: NDArray[np.int64]
+    indptr: NDArray[np.int64]
+    indices: NDArray[np.int32]
+    diagonal_slot: NDArray[np.int64]
+    turn_slot: NDArray[np.int64]
+
+    @classmethod
+    def for_turns(cls, turn_offsets: NDArray[np.int64], turn_targets: NDArray[np.int32]) -> TurnGraphOrdering:
+        """Order the turn graph given as CSR successor lists (m + 1,) and (k,)."""
+        m = turn_offsets.shape[0] - 1
+        k = turn_targets.shape[0]
+        if m == 0:
+            raise NetworkError("a partition function needs at least one segment")
+        sources = np.repeat(np.arange(m), np.diff(turn_offsets))
+        # Any weights with row sums below 1 give a non-singular M-matrix with the same pattern.
+        out_degree = np.diff(turn_offsets)
+        weight = 0.5 / max(int(out_degree.max()), 1)
+        reference = sp.csc_matrix(
+            (
+                np.concatenate([np.ones(m), np.full(k, -weight)]),
+                (np.concatenate([np.arange(m), sources]), np.concatenate([np.arange(m), turn_targets])),
+            ),
+            shape=(m, m),
+        )
+        reference.sum_duplicates()
+        factor = spla.splu(reference, permc_spec="COLAMD", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        order = np.argsort(factor.perm_c).astype(np.int64)
+        position = np.empty(m, dtype=np.int64)
+        position[order] = np.arange(m)
+
+        rows = np.concatenate([position, position[sources]])
+        cols = np.concatenate([position, position[turn_targets]])
+        key = cols * m + rows  # CSC order: by column, then row
+        unique_keys, slot = np.unique(key, return_inverse=True)
+        indices = (unique_keys % m).astype(np.int32)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(unique_keys // m, minlength=m))]).astype(np.int64)
+        return cls(
+            n_segments=m,
+            order=order,
+            position=position,
+            indptr=indptr,
+            indices=indices,
+            diagonal_slot=slot[:m].astype(np.int64),
+            turn_slot=slot[m:].astype(np.int64),
+        )
+
+
+_Factor = tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]
+
+
+def _strict_weights(factor: sp.csc_matrix, lower: bool) -> tuple[_Factor, _Factor, NDArray[np.float64]]:
+    """A triangular CSC factor split into its strict part as weights = −entry, stored by columns and by
+    rows, and its diagonal. Order within a column or row does not matter to the kernels."""
+    n = factor.shape[0]
+    indptr, indices, data = factor.indptr, factor.indices, factor.data
+    columns = np.repeat(np.arange(n), np.diff(indptr))
+    diagonal = np.zeros(n)
+    on_diagonal = indices == columns
+    diagonal[columns[on_diagonal]] = data[on_diagonal]
+    keep = indices > columns if lower else indices < columns
+    counts = np.bincount(columns[keep], minlength=n)
+    by_col = sp.csc_matrix((-data[keep], indices[keep], np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))
+    by_row = by_col.tocsr()
+    return _arrays(by_col), _arrays(by_row), diagonal
+
+
+class PartitionSolver:
+    """Z(o→·) and Z(·→g) for one reward vector on one network, from a single factorisation.
+
+    ``rewards`` (k,) is θ·f per turn. Raises ``DivergentRewardError`` when the partition function is
+    infinite. Vectors are indexed by segment; results are natural logs unless a method says otherwise.
+    """
+
+    def __init__(self, ordering: TurnGraphOrdering, rewards: NDArray[np.float64]) -> None:
+        rewards = np.asarray(rewards, dtype=np.float64)
+        if rewards.shape != ordering.turn_slot.shape:
+            raise ValueError(f"rewards must have shape ({ordering.turn_slot.shape[0]},), got {rewards.shape}")
+        if not np.all(np.isfinite(rewards)):
+            raise ValueError("rewards must be finite")
+        if rewards.size and rewards.max() > MAX_REWARD:
+            raise DivergentRewardError(f"a turn reward of {rewards.max():.1f} makes Z overflow")
+        self.ordering = ordering
+        m = ordering.n_segments
+        values = np.concatenate([np.ones(m), -np.exp(rewards)])
+        slots = np.concatenate([ordering.diagonal_slot, ordering.turn_slot])
+        data = np.bincount(slots, weights=values, minlength=ordering.indices.shape[0])
+        matrix = sp.csc_matrix((data, ordering.indices, ordering.indptr), shape=(m, m))
+        try:
+            factor = spla.splu(matrix, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        except RuntimeError as exc:  # an exactly singular pivot
+            raise DivergentRewardError(f"I − A is singular ({exc}): the partition function is infinite") from None
+        if not np.array_equal(factor.perm_r, np.arange(m)):
+            raise DivergentRewardError("a zero pivot in I − A: the partition function is infinite")
+        self._upper_by_col, self._upper_by_row, diagonal = _strict_weights(factor.U, lower=False)
+        if not np.all(diagonal > 0.0) or not np.all(np.isfinite(diagonal)):
+            raise DivergentRewardError(
+                "the rewards make some cycle of turns cheap enough that Z is infinite "
+                "(spectral radius of exp(θ·f) ≥ 1); increase the costs"
+            )
+        self._lower_by_col, self._lower_by_row, _ = _strict_weights(factor.L, lower=True)
+        self._inv_diag = 1.0 / diagonal
+        self._ones = np.ones(m)
+        self.factor_nnz = int(self._lower_by_col[1].shape[0] + self._upper_by_col[1].shape[0] + m)
+
+    @property
+    def n_segments(self) -> int:
+        return self.ordering.n_segments
+
+    # -- linear domain -------------------------------------------------------------------------------------
+    def solve(self, rhs: NDArray[np.float64], *, transpose: bool = False) -> NDArray[np.float64]:
+        """x with (I − A) x = rhs, or (I − A)ᵀ x = rhs; ``rhs`` (m,) or (m, r). Linear domain: entries may
+        underflow to 0 for very long paths (see ``log_solve``)."""
+        order = self.ordering.order
+        x = np.ascontiguousarray(rhs[order], dtype=np.float64)
+        self._solve_in_place(x, transpose)
+        out = np.empty_like(x)
+        out[order] = x
+        return out
+
+    def _solve_in_place(self, x: NDArray[np.float64], transpose: bool) -> None:
+        """Solve in the permuted space: (L U) x = b, or (Uᵀ Lᵀ) x = b. The first triangle is applied by
+        columns for one sparse right-hand side (zeros are skipped), by rows otherwise."""
+        if x.ndim == 1:
+            if transpose:
+                kernels.forward_scatter(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
+                kernels.backward_gather(*self._lower_by_col, self._ones, x)  # rows of Lᵀ
+            else:
+                kernels.forward_scatter(*self._lower_by_col, self._ones, x)
+                kernels.backward_gather(*self._upper_by_row, self._inv_diag, x)
+        elif transpose:
+            kernels.forward_gather_many(*self._upper_by_col, self._inv_diag, x)  # rows of Uᵀ
+            kernels.backward_gather_many(*self._lower_by_col, self._ones, x)
+        else:
+            kernels.forward_gather_many(*self._lower_by_row, self._ones, x)
+            kernels.backward_gather_many(*self._upper_by_row, self._inv_diag, x)
+
+    # -- log domain ----------------------------------------------------------------------------------------
+    @cached_property
+    def _log_factors(self) -> tuple[tuple, tuple, tuple, tuple, NDArray[np.float64]]:
+        def logs(arrays: tuple) -> tuple:
+            indptr, indices, weight = arrays
+            with np.errstate(divide="ignore"):
+                return indptr, indices, np.log(weight)
+
+        return (
+            logs(self._lower_by_col),
+            logs(self._upper_by_col),
+            logs(self._lower_by_row),
+            logs(self._upper_by_row),
+            np.log(self._inv_diag),
+        )
+
+    def log_solve(self, log_rhs: NDArray[np.float64], *, transpose: bool = False) -> NDArray[np.float64]:
+        """log x for a non-negative rhs given as log rhs (m,), exact over any range of magnitudes."""
+        lower_by_col, upper_by_col, lower_by_row, upper_by_row, log_inv_diag = self._log_factors
+        order = self.ordering.order
+        log_x = np.ascontiguousarray(log_rhs[order], dtype=np.float64)
+        zeros = np.zeros_like(log_inv_diag)
+        if transpose:  # rows of Uᵀ are columns of U; rows of Lᵀ are columns of L
+            kernels.forward_gather_log(*upper_by_col, log_inv_diag, log_x)
+            kernels.backward_gather_log(*lower_by_col, zeros, log_x)
+        else:
+            kernels.forward_gather_log(*lower_by_row, zeros, log_x)
+            kernels.backward_gather_log(*upper_by_row, log_inv_diag, log_x)
+        out = np.empty_like(log_x)
+        out[order] = log_x
+        return out
+
+    def _log_of_unit(self, segment: int, transpose: bool) -> NDArray[np.float64]:
+        m = self.n_segments
+        if not 0 <= segment < m:
+            raise IndexError(f"segment {segment} is not in 0..{m - 1}")
+        x = np.zeros(m)
+        x[self.ordering.position[segment]] = 1.0
+        self._solve_in_place(x, transpose)
+        if x.min() >= TINY and x.max() <= HUGE:
+            out = np.empty(m)
+            kernels.gather_log(x, self.ordering.order, out)
+            return out
+        log_rhs = np.full(m, -np.inf)
+        log_rhs[segment] = 0.0
+        return self.log_solve(log_rhs, transpose=transpose)
+
+    def log_z_to(self, goal: int) -> NDArray[np.float64]:
+        """(m,) log Z(s→goal) for every segment s."""
+        return self._log_of_unit(goal, transpose=False)
+
+    def log_z_from(self, origin: int) -> NDArray[np.float64]:
+        """(m,) log Z(origin→g) for every segment g."""
+        return self._log_of_unit(origin, transpose=True)
+
+
+def _arrays(matrix: sp.csc_matrix) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]:
+    matrix.sort_indices()
+    return (
+        np.ascontiguousarray(matrix.indptr, dtype=np.int64),
+        np.ascontiguousarray(matrix.indices, dtype=np.int32),
+        np.ascontiguousarray(matrix.data, dtype=np.float64),
+    )

@@ -1,0 +1,192 @@
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from models.errors import DivergentRewardError
+from models.features import turn_features
+from models.inference import (
+    destination_log_posterior,
+    expected_features,
+    path_log_probability,
+    segment_visits,
+    stop_log_probability,
+    turn_log_probabilities,
+    turn_visits,
+)
+from models.partition import PartitionSolver, TurnGraphOrdering
+from models.synthetic import synthetic_city
+from tests.models.brute import enumerate_paths
+from tests.models.tiny import network_from_links, two_way
+
+# A square A-B-C-D with a one-way side C→D and a one-way diagonal B→D: 8 segments, out-degree 1 to 3.
+SQUARE = {"A": (0.0, 0.0), "B": (100.0, 0.0), "C": (100.0, 100.0), "D": (0.0, 100.0)}
+LINKS = [
+    *two_way("A", "B", way=1),
+    *two_way("B", "C", way=2),
+    ("C", "D", {"way": 3, "oneway": True}),
+    *two_way("D", "A", way=4),
+    ("B", "D", {"way": 5, "oneway": True}),
+]
+
+
+@pytest.fixture(scope="module")
+def square():
+    network, _, _ = network_from_links(SQUARE, LINKS)
+    assert network.n_segments == 8
+    rng = np.random.default_rng(4)
+    rewards = np.log(rng.uniform(0.01, 0.08, network.n_turns))
+    solver = PartitionSolver(TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets), rewards)
+    brute = {o: enumerate_paths(network, rewards, o, floor=1e-22) for o in range(network.n_segments)}
+    return network, rewards, solver, brute
+
+
+def brute_z(enumerated, goal):
+    ends = np.array([p[-1] == goal for p in enumerated.paths])
+    return enumerated.weights[ends].sum()
+
+
+def test_partition_function_matches_enumeration(square):
+    network, _, solver, brute = square
+    m = network.n_segments
+    for origin in range(m):
+        expected = np.array([brute_z(brute[origin], g) for g in range(m)])
+        assert brute[origin].omitted_bound < 1e-11 * expected.min()  # truncation is far below the tolerance
+        np.testing.assert_allclose(np.exp(solver.log_z_from(origin)), expected, rtol=1e-9)
+    for goal in range(m):
+        expected = np.array([brute_z(brute[o], goal) for o in range(m)])
+        np.testing.assert_allclose(np.exp(solver.log_z_to(goal)), expected, rtol=1e-9)
+
+
+def test_turn_probabilities_match_enumeration_and_sum_to_one(square):
+    network, rewards, solver, brute = square
+    for goal in range(network.n_segments):
+        log_z_to = solver.log_z_to(goal)
+        probability = np.exp(turn_log_probabilities(rewards, network.turn_sources, network.turn_targets, log_z_to))
+        for s in range(network.n_segments):
+            span = slice(network.turn_offsets[s], network.turn_offsets[s + 1])
+            total = probability[span].sum()
+            stop = np.exp(stop_log_probability(log_z_to, goal)) if s == goal else 0.0
+            assert total + stop == pytest.approx(1.0, abs=1e-12)
+            # Brute force: share of the weight of paths s→goal whose first turn is j.
+            enumerated = brute[s]
+            z = brute_z(enumerated, goal)
+            for j in range(span.start, span.stop):
+                first = sum(
+                    w
+                    for p, t, w in zip(enumerated.paths, enumerated.turns, enumerated.weights, strict=True)
+                    if p[-1] == goal and t and t[0] == j
+                )
+                assert probability[j] == pytest.approx(first / z, rel=1e-9, abs=1e-15)
+
+
+def test_path_probability_densities_and_expected_features(square):
+    network, rewards, solver, brute = square
+    features = turn_features(network).values
+    for origin, goal in [(0, 5), (2, 2), (7, 1)]:
+        log_z_to = solver.log_z_to(goal)
+        log_z_from = solver.log_z_from(origin)
+        enumerated = brute[origin]
+        ends = [i for i, p in enumerate(enumerated.paths) if p[-1] == goal]
+        z = enumerated.weights[ends].sum()
+        assert log_z_to[origin] == pytest.approx(np.log(z), abs=1e-9)
+        # Every enumerated path's probability.
+        for i in ends[:50]:
+            log_p = path_log_probability(rewards, np.array(enumerated.turns[i], dtype=np.int64), log_z_to[origin])
+            assert np.exp(log_p) == pytest.approx(enumerated.weights[i] / z, rel=1e-9)
+        # Expected visits of segments and turns, and expected features.
+        visits = np.zeros(network.n_segments)
+        turn_counts = np.zeros(network.n_turns)
+        for i in ends:
+            np.add.at(visits, list(enumerated.paths[i]), enumerated.weights[i] / z)
+            np.add.at(turn_counts, list(enumerated.turns[i]), enumerated.weights[i] / z)
+        np.testing.assert_allclose(segment_visits(log_z_from, log_z_to, origin), visits, rtol=1e-9, atol=1e-15)
+        counts = turn_visits(rewards, network.turn_sources, network.turn_targets, log_z_from, log_z_to, origin)
+        np.testing.assert_allclose(counts, turn_counts, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(expected_features(counts, features), turn_counts @ features, rtol=1e-9)
+        assert visits[origin] >= 1.0 and visits[goal] >= 1.0
+
+
+def test_destination_posterior_matches_enumeration(square):
+    network, rewards, solver, brute = square
+    rng = np.random.default_rng(9)
+    prior = rng.dirichlet(np.ones(network.n_segments))
+    origin = 0
+    enumerated = brute[origin]
+    prefix = next(p for p in enumerated.paths if len(p) == 3)  # a trip seen for two turns
+    current = prefix[-1]
+    posterior = np.exp(destination_log_posterior(np.log(prior), solver.log_z_from(origin), solver.log_z_from(current)))
+    expected = np.zeros(network.n_segments)
+    for g in range(network.n_segments):
+        z_og = brute_z(enumerated, g)
+        with_prefix = sum(
+            w for p, w in zip(enumerated.paths, enumerated.weights, strict=True) if p[:3] == prefix and p[-1] == g
+        )
+        expected[g] = prior[g] * with_prefix / z_og
+    expected /= expected.sum()
+    np.testing.assert_allclose(posterior, expected, rtol=1e-9)
+    assert posterior.sum() == pytest.approx(1.0, abs=1e-12)
+
+
+def spectral_radius(network, rewards):
+    a = sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(network.n_segments,) * 2)
+    return float(np.max(np.abs(np.linalg.eigvals(a.toarray()))))
+
+
+def test_divergence_is_detected_exactly_at_spectral_radius_one(square):
+    network, rewards, _, _ = square
+    ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)
+    rho = spectral_radius(network, rewards)
+    below = rewards + np.log(0.99 / rho)
+    PartitionSolver(ordering, below)  # converges
+    for factor in (1.01, 1.5, 40.0):
+        with pytest.raises(DivergentRewardError, match="infinite|overflow"):
+            PartitionSolver(ordering, rewards + np.log(factor / rho))
+    with pytest.raises(DivergentRewardError):
+        PartitionSolver(ordering, np.full(network.n_turns, 800.0))
+    with pytest.raises(ValueError, match="finite"):
+        PartitionSolver(ordering, np.full(network.n_turns, np.nan))
+
+
+def test_long_paths_stay_exact_in_log_space():
+    # A one-way ring of n segments, reward -c per turn: Z(s→t) = exp(-c d) / (1 - exp(-c n)), d = hops s→t.
+    n, c = 1500, 1.0
+    angle = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+    radius = 1500 * 30.0 / (2 * np.pi)
+    nodes = {f"n{i}": (radius * np.cos(a), radius * np.sin(a)) for i, a in enumerate(angle)}
+    links = [(f"n{i}", f"n{(i + 1) % n}", {"way": 1, "oneway": True}) for i in range(n)]
+    network, _, _ = network_from_links(nodes, links)
+    solver = PartitionSolver(
+        TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets), np.full(network.n_turns, -c)
+    )
+    goal = 0
+    hops = (goal - np.arange(n)) % n
+    expected = -c * hops - np.log1p(-np.exp(-c * n))
+    log_z = solver.log_z_to(goal)
+    assert np.all(np.isfinite(log_z)) and log_z.min() < -1400  # far beyond the range of doubles
+    np.testing.assert_allclose(log_z, expected, rtol=1e-12, atol=1e-9)
+    hops_from = (np.arange(n) - 7) % n
+    np.testing.assert_allclose(solver.log_z_from(7), -c * hops_from - np.log1p(-np.exp(-c * n)), atol=1e-9)
+
+
+def test_agrees_with_a_direct_sparse_solve_on_a_city():
+    network, _ = synthetic_city(600, np.random.default_rng(2))
+    features = turn_features(network)
+    theta = np.zeros(len(features.names))
+    theta[features.names.index("constant")] = -1.2
+    theta[features.names.index("time_min")] = -1.0
+    theta[features.names.index("turn_u")] = -2.0
+    rewards = features.values @ theta
+    solver = PartitionSolver(TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets), rewards)
+    m = network.n_segments
+    a = sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(m, m))
+    direct = spla.splu((sp.identity(m) - a).tocsc())
+    for segment in (0, m // 2, m - 1):
+        unit = np.zeros(m)
+        unit[segment] = 1.0
+        np.testing.assert_allclose(solver.log_z_to(segment), np.log(direct.solve(unit)), atol=1e-10)
+        np.testing.assert_allclose(solver.log_z_from(segment), np.log(direct.solve(unit, trans="T")), atol=1e-10)
+    many = np.zeros((m, 5))
+    many[np.arange(5) * 7, np.arange(5)] = 1.0
+    np.testing.assert_allclose(solver.solve(many, transpose=True), direct.solve(many, trans="T"), rtol=1e-10)
+    np.testing.assert_allclose(solver.solve(many), direct.solve(many), rtol=1e-10)
