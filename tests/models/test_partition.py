@@ -108,7 +108,7 @@ def test_path_probability_densities_and_expected_features(square):
 
 
 def test_destination_posterior_matches_enumeration(square):
-    network, rewards, solver, brute = square
+    network, _rewards, solver, brute = square
     rng = np.random.default_rng(9)
     prior = rng.dirichlet(np.ones(network.n_segments))
     origin = 0
@@ -140,7 +140,7 @@ def test_divergence_is_detected_exactly_at_spectral_radius_one(square):
     below = rewards + np.log(0.99 / rho)
     PartitionSolver(ordering, below)  # converges
     for factor in (1.01, 1.5, 40.0):
-        with pytest.raises(DivergentRewardError, match="infinite|overflow"):
+        with pytest.raises(DivergentRewardError, match=r"infinite|overflow"):
             PartitionSolver(ordering, rewards + np.log(factor / rho))
     with pytest.raises(DivergentRewardError):
         PartitionSolver(ordering, np.full(network.n_turns, 800.0))
