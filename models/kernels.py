@@ -227,3 +227,124 @@ def turn_flow(
             total += forward[s, c] * backward[t, c] * scale[c]
         out[j] = total
     return out
+
+
+# ---- shortest paths ------------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def _heap_push(keys: NDArray[np.float64], items: NDArray[np.int64], size: int, key: float, item: int) -> int:
+    i = size
+    keys[i] = key
+    items[i] = item
+    while i > 0:
+        parent = (i - 1) >> 1
+        if keys[parent] <= keys[i]:
+            break
+        keys[parent], keys[i] = keys[i], keys[parent]
+        items[parent], items[i] = items[i], items[parent]
+        i = parent
+    return size + 1
+
+
+@njit(cache=True, nogil=True)
+def _heap_pop(keys: NDArray[np.float64], items: NDArray[np.int64], size: int) -> int:
+    size -= 1
+    keys[0] = keys[size]
+    items[0] = items[size]
+    i = 0
+    while True:
+        left = 2 * i + 1
+        if left >= size:
+            break
+        child = left
+        if left + 1 < size and keys[left + 1] < keys[left]:
+            child = left + 1
+        if keys[i] <= keys[child]:
+            break
+        keys[child], keys[i] = keys[i], keys[child]
+        items[child], items[i] = items[i], items[child]
+        i = child
+    return size
+
+
+@njit(cache=True, nogil=True)
+def _haversine_rad(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
+    h = np.sin((lat2 - lat1) / 2.0) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2.0) ** 2
+    return 2.0 * 6_371_008.8 * np.arcsin(np.sqrt(min(h, 1.0)))
+
+
+@njit(cache=True, nogil=True)
+def _lower_bound(
+    s: int,
+    goal: int,
+    end_lon_rad: NDArray[np.float64],
+    end_lat_rad: NDArray[np.float64],
+    cost_per_metre: float,
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+) -> float:
+    """An admissible, consistent bound on the cost s→goal: the larger of the great-circle bound and the ALT
+    landmark bounds max(d(L, g) − d(L, s), d(s, L) − d(g, L)) (triangle inequality)."""
+    bound = 0.0
+    if cost_per_metre > 0.0:
+        bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
+    for landmark in range(from_landmark.shape[1]):
+        ahead = from_landmark[goal, landmark] - from_landmark[s, landmark]
+        if ahead > bound:
+            bound = ahead
+        behind = to_landmark[s, landmark] - to_landmark[goal, landmark]
+        if behind > bound:
+            bound = behind
+    return bound
+
+
+@njit(cache=True, nogil=True)
+def astar(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    end_lon_rad: NDArray[np.float64],
+    end_lat_rad: NDArray[np.float64],
+    cost_per_metre: float,
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    origin: int,
+    goal: int,
+    distance: NDArray[np.float64],
+    predecessor_turn: NDArray[np.int64],
+) -> int:
+    """A* over the turn graph from ``origin`` to ``goal`` with non-negative ``turn_cost`` (k,).
+
+    Bounds (see ``_lower_bound``): cost_per_metre × great-circle distance between segment ends, admissible
+    when no turn costs less per metre of the segment it enters (0 disables it), and landmark distances
+    ``from_landmark``/``to_landmark`` (m, L) under the same costs (L may be 0). ``distance`` (m,) must arrive
+    filled with +inf and ``predecessor_turn`` (m,) with -1; on return they hold the search tree. Returns the
+    number of segments settled, or -1 when the goal cannot be reached.
+    """
+    k = turn_targets.shape[0]
+    keys = np.empty(k + 1)
+    items = np.empty(k + 1, dtype=np.int64)
+    settled_flag = np.zeros(distance.shape[0], dtype=np.bool_)
+    distance[origin] = 0.0
+    size = _heap_push(keys, items, 0, 0.0, origin)
+    settled = 0
+    while size > 0:
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue  # a stale heap entry
+        settled_flag[s] = True
+        settled += 1
+        if s == goal:
+            return settled
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            candidate = d + turn_cost[j]
+            if candidate < distance[t] and not settled_flag[t]:
+                distance[t] = candidate
+                predecessor_turn[t] = j
+                h = _lower_bound(t, goal, end_lon_rad, end_lat_rad, cost_per_metre, from_landmark, to_landmark)
+                size = _heap_push(keys, items, size, candidate + h, t)
+    return -1

@@ -1,0 +1,185 @@
+"""Route planning on the turn graph: the MAP route (most probable path = cheapest under cost −θ·f), fastest
+and shortest routes through the same search, and alternatives that differ meaningfully.
+
+A route from segment o to segment g pays the cost of every turn it makes, i.e. of every segment it enters;
+the origin segment is common to all routes from o and costs nothing. Costs must be non-negative for A*;
+a cost vector with negative entries is reweighted once by a potential (Johnson), which keeps every
+shortest path and makes all costs non-negative — if a negative cycle exists, the MaxEnt model diverges too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.sparse.csgraph import NegativeCycleError, bellman_ford, dijkstra
+
+from models import kernels
+from models.errors import DivergentRewardError, ProcabError
+from models.network import RoadNetwork
+
+
+class NoRouteError(ProcabError):
+    """No path joins the two segments."""
+
+
+@dataclass(frozen=True)
+class Route:
+    """A path of segments from an origin to a goal, with the turns it makes and its total cost."""
+
+    segments: NDArray[np.int64]  # (n,) segment ids, origin first, goal last
+    turns: NDArray[np.int64]  # (n - 1,) turn ids
+    cost: float
+
+
+class RoutePlanner:
+    """Cheapest routes for one cost vector (k,) on one network: A* with landmark (ALT) and great-circle bounds.
+
+    Build one per cost vector (e.g. per weights row) and reuse it: the landmark distances (2 × ``landmarks``
+    one-to-all searches) and any reweighting are computed once.
+    """
+
+    def __init__(self, network: RoadNetwork, turn_cost: NDArray[np.float64], *, landmarks: int = 12) -> None:
+        turn_cost = np.asarray(turn_cost, dtype=np.float64)
+        if turn_cost.shape != (network.n_turns,):
+            raise ValueError(f"turn_cost must have shape ({network.n_turns},), got {turn_cost.shape}")
+        if not np.all(np.isfinite(turn_cost)):
+            raise ValueError("turn costs must be finite")
+        self.network = network
+        self.turn_cost = turn_cost
+        self._potential = np.zeros(network.n_segments)
+        if turn_cost.size and turn_cost.min() < 0.0:
+            self._potential = _johnson_potential(network, turn_cost)
+        self._search_cost = np.ascontiguousarray(
+            turn_cost + self._potential[network.turn_sources] - self._potential[network.turn_targets]
+        )
+        self._search_cost = np.maximum(self._search_cost, 0.0)  # rounding of the reweighting
+        end = network.node_lonlat[network.segment_end_node]
+        self._end_lon = np.radians(end[:, 0])
+        self._end_lat = np.radians(end[:, 1])
+        # A* bound: no turn costs less per metre of the segment it enters (only without reweighting).
+        per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
+        self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.min() >= 0.0 else 0.0
+        self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
+
+    def route(self, origin: int, goal: int, *, turn_cost: NDArray[np.float64] | None = None) -> Route:
+        """The cheapest route from ``origin`` to ``goal`` (``turn_cost`` overrides the costs for one search,
+        e.g. with penalties; it must be ≥ the planner's costs for the bound to stay admissible)."""
+        m = self.network.n_segments
+        for name, segment in (("origin", origin), ("goal", goal)):
+            if not 0 <= segment < m:
+                raise ValueError(f"{name} segment {segment} is not in 0..{m - 1}")
+        cost = self._search_cost if turn_cost is None else np.ascontiguousarray(turn_cost, dtype=np.float64)
+        distance = np.full(m, np.inf)
+        predecessor = np.full(m, -1, dtype=np.int64)
+        settled = kernels.astar(
+            self.network.turn_offsets,
+            self.network.turn_targets,
+            cost,
+            self._end_lon,
+            self._end_lat,
+            self.cost_per_metre,
+            self._from_landmark,
+            self._to_landmark,
+            origin,
+            goal,
+            distance,
+            predecessor,
+        )
+        if settled < 0:
+            raise NoRouteError(f"no route from segment {origin} to segment {goal}")
+        turns = []
+        at = goal
+        while at != origin:
+            j = int(predecessor[at])
+            turns.append(j)
+            at = int(self.network.turn_sources[j])
+        turn_ids = np.array(turns[::-1], dtype=np.int64)
+        segments = np.concatenate([[origin], self.network.turn_targets[turn_ids]]).astype(np.int64)
+        return Route(segments=segments, turns=turn_ids, cost=float(self.turn_cost[turn_ids].sum()))
+
+    def alternatives(
+        self, origin: int, goal: int, k: int, *, max_overlap: float = 0.7, penalty: float = 0.6
+    ) -> list[Route]:
+        """Up to ``k`` routes, the cheapest first, each sharing at most ``max_overlap`` of its length with
+        every route before it. Found by penalising the segments of accepted routes (×(1 + penalty)) and
+        searching again, as routing engines do; costs reported are the true, unpenalised ones."""
+        if k < 1:
+            raise ValueError("k must be at least 1")
+        best = self.route(origin, goal)
+        routes = [best]
+        length = self.network.length_m
+        penalised = self._search_cost.copy()
+        for _ in range(3 * k):
+            if len(routes) >= k:
+                break
+            on_route = np.zeros(self.network.n_segments, dtype=bool)
+            on_route[routes[-1].segments] = True
+            penalised = np.where(on_route[self.network.turn_targets], penalised * (1.0 + penalty), penalised)
+            candidate = self.route(origin, goal, turn_cost=penalised)
+            candidate = Route(candidate.segments, candidate.turns, float(self.turn_cost[candidate.turns].sum()))
+            own = length[candidate.segments].sum()
+            if own <= 0.0:
+                continue
+            overlaps = [length[np.intersect1d(candidate.segments, other.segments)].sum() / own for other in routes]
+            if max(overlaps) <= max_overlap:
+                routes.append(candidate)
+        return sorted(routes, key=lambda r: r.cost)
+
+
+def _landmark_distances(
+    network: RoadNetwork, turn_cost: NDArray[np.float64], count: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(m, L) costs from and to L landmarks, chosen greedily far apart (each the segment farthest from those
+    already chosen), for the ALT bound. Landmarks that do not reach every segment both ways are dropped."""
+    m = network.n_segments
+    count = min(count, m)
+    if count == 0:
+        empty = np.zeros((m, 0))
+        return empty, empty
+    graph = sp.csr_matrix((np.maximum(turn_cost, 1e-300), network.turn_targets, network.turn_offsets), shape=(m, m))
+    reverse = graph.T.tocsr()
+    chosen = [int(np.argmax(network.length_m))]
+    from_rows, to_rows = [], []
+    nearest = np.full(m, np.inf)
+    for _ in range(count):
+        landmark = chosen[-1]
+        from_rows.append(dijkstra(graph, directed=True, indices=landmark))
+        to_rows.append(dijkstra(reverse, directed=True, indices=landmark))
+        nearest = np.minimum(nearest, np.where(np.isfinite(from_rows[-1]), from_rows[-1], 0.0))
+        if len(chosen) < count:
+            chosen.append(int(np.argmax(nearest)))
+    from_landmark = np.stack(from_rows, axis=1)
+    to_landmark = np.stack(to_rows, axis=1)
+    # A landmark bound is only valid where the landmark reaches, and is reached from, everything.
+    usable = np.isfinite(from_landmark).all(axis=0) & np.isfinite(to_landmark).all(axis=0)
+    return np.ascontiguousarray(from_landmark[:, usable]), np.ascontiguousarray(to_landmark[:, usable])
+
+
+def _johnson_potential(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
+    """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (Bellman–Ford from a virtual source joined to all)."""
+    m = network.n_segments
+    virtual = m
+    rows = np.concatenate([network.turn_sources, np.full(m, virtual)])
+    cols = np.concatenate([network.turn_targets, np.arange(m)])
+    # csgraph treats explicit zeros as edges only in dense input; shift zero weights by a tiny epsilon.
+    weights = np.concatenate([turn_cost, np.zeros(m)])
+    weights = np.where(weights == 0.0, 1e-300, weights)
+    graph = sp.csr_matrix((weights, (rows, cols)), shape=(m + 1, m + 1))
+    try:
+        potential = bellman_ford(graph, directed=True, indices=virtual)
+    except NegativeCycleError:
+        raise DivergentRewardError("a cycle of turns has negative cost: the route and Z are unbounded") from None
+    return np.asarray(potential[:m], dtype=np.float64)
+
+
+def profile_turn_costs(network: RoadNetwork, profile: str, travel_time_s: NDArray[np.float64]) -> NDArray:
+    """(k,) turn costs for the fixed profiles: ``fastest`` (seconds) or ``shortest`` (metres) of the
+    entered segment."""
+    if profile == "fastest":
+        return np.asarray(travel_time_s[network.turn_targets], dtype=np.float64)
+    if profile == "shortest":
+        return np.asarray(network.length_m[network.turn_targets], dtype=np.float64)
+    raise ValueError(f"unknown profile {profile!r}: use 'fastest' or 'shortest'")

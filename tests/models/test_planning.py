@@ -1,0 +1,114 @@
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from scipy.sparse.csgraph import bellman_ford, dijkstra
+
+from models.errors import DivergentRewardError
+from models.features import travel_time_s, turn_features
+from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
+from models.synthetic import synthetic_city
+from tests.models.brute import enumerate_paths
+from tests.models.tiny import network_from_links, two_way
+
+
+@pytest.fixture(scope="module")
+def city():
+    network, _ = synthetic_city(2500, np.random.default_rng(8))
+    features = turn_features(network)
+    theta = np.zeros(len(features.names))
+    for name, value in {"constant": -0.8, "time_min": -1.5, "turn_left": -0.6, "turn_u": -3.0, "signals": -0.4}.items():
+        theta[features.names.index(name)] = value
+    return network, -(features.values @ theta)
+
+
+def graph(network, cost):
+    return sp.csr_matrix((cost, network.turn_targets, network.turn_offsets), shape=(network.n_segments,) * 2)
+
+
+def test_routes_are_cheapest_paths(city):
+    network, cost = city
+    planner = RoutePlanner(network, cost)
+    rng = np.random.default_rng(0)
+    for origin, goal in rng.integers(0, network.n_segments, (40, 2)):
+        route = planner.route(int(origin), int(goal))
+        expected = dijkstra(graph(network, cost), indices=int(origin))[goal]
+        assert route.cost == pytest.approx(expected, rel=1e-12, abs=1e-9)
+        assert route.segments[0] == origin and route.segments[-1] == goal
+        # The route is a connected path whose turns are the ones named.
+        np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
+        assert route.cost == pytest.approx(cost[route.turns].sum())
+
+
+def test_route_to_itself_is_empty(city):
+    network, cost = city
+    route = RoutePlanner(network, cost).route(5, 5)
+    assert route.segments.tolist() == [5] and route.cost == 0.0
+
+
+def test_map_route_is_the_most_probable_enumerated_path():
+    nodes = {"A": (0, 0), "B": (100, 0), "C": (100, 100), "D": (0, 100)}
+    links = [
+        *two_way("A", "B", way=1),
+        *two_way("B", "C", way=2),
+        *two_way("C", "D", way=3),
+        *two_way("D", "A", way=4),
+        ("B", "D", {"way": 5, "oneway": True}),
+    ]
+    network, _, seg = network_from_links(nodes, links)
+    rewards = np.log(np.random.default_rng(1).uniform(0.02, 0.2, network.n_turns))
+    planner = RoutePlanner(network, -rewards)
+    enumerated = enumerate_paths(network, rewards, seg["A", "B"], floor=1e-12)
+    for goal in range(network.n_segments):
+        candidates = [(w, p) for p, w in zip(enumerated.paths, enumerated.weights, strict=True) if p[-1] == goal]
+        best_weight, best_path = max(candidates)
+        route = planner.route(seg["A", "B"], goal)
+        assert tuple(route.segments.tolist()) == best_path
+        assert np.exp(-route.cost) == pytest.approx(best_weight, rel=1e-12)
+
+
+def test_alternatives_differ_and_come_cheapest_first(city):
+    network, cost = city
+    planner = RoutePlanner(network, cost)
+    origin, goal = 3, network.n_segments - 10
+    routes = planner.alternatives(origin, goal, 3)
+    assert 1 <= len(routes) <= 3
+    assert routes[0].cost == pytest.approx(planner.route(origin, goal).cost)
+    assert [r.cost for r in routes] == sorted(r.cost for r in routes)
+    length = network.length_m
+    for i, a in enumerate(routes):
+        for b in routes[:i]:
+            shared = length[np.intersect1d(a.segments, b.segments)].sum()
+            assert shared <= 0.7 * length[a.segments].sum() + 1e-6
+    assert len(routes) >= 2  # a city grid always has a meaningfully different way
+
+
+def test_negative_costs_are_reweighted_not_refused(city):
+    network, cost = city
+    shifted = cost - 0.9  # some turns now pay the driver, yet no cycle does
+    assert shifted.min() < 0
+    planner = RoutePlanner(network, shifted)
+    expected = bellman_ford(graph(network, shifted), indices=0)
+    for goal in (10, 500, 2000):
+        assert planner.route(0, goal).cost == pytest.approx(expected[goal], rel=1e-9, abs=1e-9)
+    with pytest.raises(DivergentRewardError):
+        RoutePlanner(network, cost - 10.0)
+
+
+def test_profiles_use_the_same_search(city):
+    network, _ = city
+    for profile, unit in (("fastest", travel_time_s(network)), ("shortest", network.length_m)):
+        cost = profile_turn_costs(network, profile, travel_time_s(network))
+        route = RoutePlanner(network, cost).route(0, 1000)
+        assert route.cost == pytest.approx(dijkstra(graph(network, cost), indices=0)[1000])
+        assert route.cost == pytest.approx(unit[route.segments[1:]].sum())
+    with pytest.raises(ValueError, match="unknown profile"):
+        profile_turn_costs(network, "scenic", travel_time_s(network))
+
+
+def test_unreachable_goal_raises():
+    nodes = {"A": (0, 0), "B": (100, 0), "C": (200, 0)}
+    network, _, seg = network_from_links(nodes, [("A", "B", {"oneway": True}), ("B", "C", {"oneway": True})])
+    planner = RoutePlanner(network, np.ones(network.n_turns))
+    assert planner.route(seg["A", "B"], seg["B", "C"]).segments.tolist() == [0, 1]
+    with pytest.raises(NoRouteError):
+        planner.route(seg["B", "C"], seg["A", "B"])
