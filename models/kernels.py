@@ -204,28 +204,39 @@ def backward_gather_log(
 
 
 @njit(cache=True, nogil=True)
-def turn_flow(
+def trip_expected_features(
     sources: NDArray[np.int32],
     targets: NDArray[np.int32],
     forward: NDArray[np.float64],
     backward: NDArray[np.float64],
     scale: NDArray[np.float64],
+    turn_weight: NDArray[np.float64],
+    feature_indptr: NDArray[np.int64],
+    feature_indices: NDArray[np.int32],
+    feature_values: NDArray[np.float64],
+    n_features: int,
 ) -> NDArray[np.float64]:
-    """(k,) sum over columns c of forward[source, c] * backward[target, c] * scale[c].
+    """(d, r) expected feature counts of r trips at once.
 
-    ``forward`` and ``backward`` are (m, r); with Z(o_c→·) and Z(·→g_c) and scale 1/Z(o_c→g_c), times the
-    turn weight, this is the expected number of times each turn is taken, summed over r trips.
+    Column c: Σ_turns forward[s, c] · turn_weight · backward[t, c] · scale[c] · f_turn — with Z(o_c→·),
+    exp(r), Z(·→g_c) and 1/Z(o_c→g_c), the expected number of times each turn is taken times its features.
+    Features arrive as a sparse CSR (k rows), since most turns have only a few non-zero features.
     """
     k = sources.shape[0]
     r = forward.shape[1]
-    out = np.zeros(k)
+    out = np.zeros((n_features, r))
+    coefficient = np.empty(r)
     for j in range(k):
         s = sources[j]
         t = targets[j]
-        total = 0.0
+        w = turn_weight[j]
         for c in range(r):
-            total += forward[s, c] * backward[t, c] * scale[c]
-        out[j] = total
+            coefficient[c] = forward[s, c] * backward[t, c] * scale[c] * w
+        for p in range(feature_indptr[j], feature_indptr[j + 1]):
+            column = feature_indices[p]
+            value = feature_values[p]
+            for c in range(r):
+                out[column, c] += coefficient[c] * value
     return out
 
 

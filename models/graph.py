@@ -1,0 +1,69 @@
+"""The turn graph a model reasons over: a road network, its turn features, and the solver ordering."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+
+from models.features import TurnFeatures
+from models.network import RoadNetwork
+from models.partition import PartitionSolver, TurnGraphOrdering
+
+
+@dataclass(frozen=True, eq=False)
+class TurnGraph:
+    """A network with its (k, d) turn features. Rewards are θ·f per turn; ``solver(θ)`` factorises once."""
+
+    network: RoadNetwork
+    features: TurnFeatures
+
+    def __post_init__(self) -> None:
+        if self.features.values.shape[0] != self.network.n_turns:
+            raise ValueError("features must have one row per turn of the network")
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return self.features.names
+
+    @property
+    def n_features(self) -> int:
+        return len(self.features.names)
+
+    @cached_property
+    def ordering(self) -> TurnGraphOrdering:
+        """The fill-reducing ordering, computed once per network."""
+        return TurnGraphOrdering.for_turns(self.network.turn_offsets, self.network.turn_targets)
+
+    @cached_property
+    def sparse_features(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]:
+        """The feature matrix as CSR arrays (indptr, indices, values): most turns have few non-zeros."""
+        matrix = sp.csr_matrix(self.features.values)
+        return (
+            matrix.indptr.astype(np.int64),
+            matrix.indices.astype(np.int32),
+            matrix.data.astype(np.float64),
+        )
+
+    def rewards(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(k,) θ·f for every turn."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.shape != (self.n_features,):
+            raise ValueError(f"theta must have shape ({self.n_features},), got {theta.shape}")
+        return self.features.values @ theta
+
+    def solver(self, theta: NDArray[np.float64]) -> PartitionSolver:
+        """Partition functions for weights θ (raises ``DivergentRewardError`` if Z is infinite)."""
+        return PartitionSolver(self.ordering, self.rewards(theta))
+
+    def theta_from(self, weights: dict[str, float]) -> NDArray[np.float64]:
+        """(d,) a weight vector from feature names (others 0); an unknown name is an error."""
+        theta = np.zeros(self.n_features)
+        for name, value in weights.items():
+            if name not in self.feature_names:
+                raise ValueError(f"unknown feature {name!r}")
+            theta[self.feature_names.index(name)] = value
+        return theta

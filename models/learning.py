@@ -1,0 +1,487 @@
+"""Learning reward weights θ from observed trips: maximum likelihood in the MaxEnt path model.
+
+For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i − log Z(o_i→g_i)], concave in θ, with
+gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it by
+Fisher scoring (Newton steps with the empirical Fisher information) under a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of
+evidence), optional L1 (toward 0) and an optional cost-sign constraint; weights whose Z is infinite are
+treated as +∞ loss, so no iterate is ever accepted in the divergent region. ``fit_hierarchical`` learns a
+population θ, group θs shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths
+chosen by held-out likelihood.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Hashable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models import kernels
+from models.errors import DivergentRewardError, ProcabError
+from models.graph import TurnGraph
+from models.optimize import MinimizeResult
+from models.partition import HUGE, TINY, PartitionSolver
+
+#: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
+BATCH = 32
+
+
+class NotFittedError(ProcabError):
+    """The estimator has not been fitted."""
+
+
+@dataclass(frozen=True, eq=False)
+class TripData:
+    """Trips reduced to what the likelihood needs: (n,) origins and goals, (n, d) feature counts f̃,
+    (n,) sample weights."""
+
+    origins: NDArray[np.int64]
+    goals: NDArray[np.int64]
+    feature_counts: NDArray[np.float64]
+    weights: NDArray[np.float64]
+
+    @property
+    def n_trips(self) -> int:
+        return int(self.origins.shape[0])
+
+    def subset(self, index: NDArray[np.integer]) -> TripData:
+        return TripData(self.origins[index], self.goals[index], self.feature_counts[index], self.weights[index])
+
+
+def trip_data(
+    graph: TurnGraph, paths: Sequence[NDArray[np.integer]], sample_weight: NDArray[np.float64] | None = None
+) -> TripData:
+    """Reduce segment paths (each ≥ 1 segment, consecutive segments joined by turns) to ``TripData``."""
+    if len(paths) == 0:
+        raise ValueError("no trips to learn from")
+    origins = np.empty(len(paths), dtype=np.int64)
+    goals = np.empty(len(paths), dtype=np.int64)
+    counts = np.zeros((len(paths), graph.n_features))
+    values = graph.features.values
+    for i, path in enumerate(paths):
+        path = np.asarray(path, dtype=np.int64)
+        try:
+            turns = graph.network.path_turns(path)
+        except ProcabError as exc:
+            raise ValueError(f"trip {i}: {exc}") from None
+        origins[i] = path[0]
+        goals[i] = path[-1]
+        counts[i] = values[turns].sum(axis=0)
+    weights = np.ones(len(paths)) if sample_weight is None else np.asarray(sample_weight, dtype=np.float64)
+    if weights.shape != (len(paths),) or np.any(weights < 0) or not np.isfinite(weights).all():
+        raise ValueError("sample_weight must be one finite, non-negative number per trip")
+    return TripData(origins, goals, counts, weights)
+
+
+def trip_statistics(
+    graph: TurnGraph, solver: PartitionSolver, rewards: NDArray[np.float64], trips: TripData
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(n,) log Z(o_i→g_i) and (n, d) expected feature counts E_i[f] of every trip (seed Eq. 13–14).
+
+    Per batch of trips, Z(o→·) comes from one transposed and Z(·→g) from one plain solve (many right-hand
+    sides at once); the expected counts Σ_turns Z(o→s) e^r Z(t→g) f / Z(o→g) are summed in a compiled loop.
+    Trips whose vectors leave the range of doubles are redone in log space.
+    """
+    network = graph.network
+    m = network.n_segments
+    sources, targets = network.turn_sources, network.turn_targets
+    turn_weight = np.exp(rewards)
+    sparse = graph.sparse_features
+    log_z = np.empty(trips.n_trips)
+    expected = np.empty((trips.n_trips, graph.n_features))
+    for start in range(0, trips.n_trips, BATCH):
+        batch = slice(start, min(start + BATCH, trips.n_trips))
+        origins, goals = trips.origins[batch], trips.goals[batch]
+        width = origins.shape[0]
+        columns = np.arange(width)
+        unit = np.zeros((m, width))
+        unit[origins, columns] = 1.0
+        forward = solver.solve(unit, transpose=True)  # column c: Z(o_c→·)
+        unit[:] = 0.0
+        unit[goals, columns] = 1.0
+        backward = solver.solve(unit)  # column c: Z(·→g_c)
+        z = forward[goals, columns]
+        fine = (z >= TINY) & (forward.max(axis=0) <= HUGE) & (backward.max(axis=0) <= HUGE)
+        if fine.any():
+            counts = kernels.trip_expected_features(
+                sources, targets, np.ascontiguousarray(forward[:, fine]), np.ascontiguousarray(backward[:, fine]),
+                1.0 / z[fine], turn_weight, *sparse, graph.n_features,
+            )
+            expected[batch][fine] = counts.T
+            log_z[batch][fine] = np.log(z[fine])
+        for c in np.nonzero(~fine)[0]:
+            origin, goal = int(origins[c]), int(goals[c])
+            log_from = solver.log_z_from(origin)
+            log_to = solver.log_z_to(goal)
+            log_z[start + c] = log_from[goal]
+            flow = np.exp(log_from[sources] + rewards + log_to[targets] - log_from[goal])
+            expected[start + c] = flow @ graph.features.values
+    return log_z, expected
+
+
+def mean_log_likelihood(
+    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData
+) -> tuple[float, NDArray[np.float64]]:
+    """Weighted mean log-likelihood of the trips under θ and its gradient (d,) = mean (f̃ − E[f]).
+    −∞ (with a zero gradient) when θ makes Z infinite."""
+    value, residuals = _likelihood_terms(graph, theta, trips)
+    if residuals is None:
+        return value, np.zeros(graph.n_features)
+    return value, trips.weights @ residuals / trips.weights.sum()
+
+
+def _likelihood_terms(
+    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData
+) -> tuple[float, NDArray[np.float64] | None]:
+    """Mean log-likelihood and the (n, d) per-trip score vectors f̃_i − E_i[f] (None when Z diverges)."""
+    rewards = graph.rewards(theta)
+    try:
+        solver = PartitionSolver(graph.ordering, rewards)
+    except DivergentRewardError:
+        return -math.inf, None
+    log_z, expected = trip_statistics(graph, solver, rewards, trips)
+    value = float((trips.weights * (trips.feature_counts @ theta - log_z)).sum() / trips.weights.sum())
+    return value, trips.feature_counts - expected
+
+
+def trip_log_likelihoods(graph: TurnGraph, theta: NDArray[np.float64], trips: TripData) -> NDArray[np.float64]:
+    """(n,) log P(ζ_i | o_i, g_i, θ) of each trip."""
+    rewards = graph.rewards(theta)
+    solver = PartitionSolver(graph.ordering, rewards)
+    log_z, _ = trip_statistics(graph, solver, rewards, trips)
+    return trips.feature_counts @ theta - log_z
+
+
+def feasible_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """θ moved along −constant (or −1 on every feature) until Z is finite: a safe starting point."""
+    direction = np.zeros(graph.n_features)
+    if "constant" in graph.feature_names:
+        direction[graph.feature_names.index("constant")] = -1.0
+    else:
+        direction[:] = -1.0
+    step = 0.0
+    for _ in range(60):
+        candidate = theta + step * direction
+        try:
+            graph.solver(candidate)
+            return candidate
+        except DivergentRewardError:
+            step = max(1.0, 2.0 * step)
+    raise DivergentRewardError("no finite partition function found near the starting weights")
+
+
+def default_start(graph: TurnGraph) -> NDArray[np.float64]:
+    """Weights under which every row of exp(θ·f) sums below e⁻¹, so Z is finite whatever the network."""
+    theta = np.zeros(graph.n_features)
+    out_degree = int(np.diff(graph.network.turn_offsets).max())
+    if "constant" in graph.feature_names:
+        theta[graph.feature_names.index("constant")] = -(math.log(max(out_degree, 1)) + 1.0)
+    return feasible_start(graph, theta)
+
+
+class MaxEntIRL:
+    """Maximum-entropy inverse optimal control on a turn graph (scikit-learn style).
+
+    Hyperparameters:
+      ``l2``: strength of the Gaussian prior N(prior, I/l2), in trips (0 disables it);
+      ``prior``: (d,) its mean (default 0) — the group's θ when fitting a user, and so on;
+      ``l1``: L1 penalty on θ per trip (toward 0, for sparse weights);
+      ``nonpositive``: constrain θ_k ≤ 0 for features that are never negative, i.e. every feature is a cost;
+      ``max_iter``, ``tol``: iteration budget and tolerance on the (per-trip) gradient;
+      ``warm_start``: start from the previous ``theta_``.
+    Learned: ``theta_``, ``n_iter_``, ``converged_``, ``log_likelihood_`` (training mean), ``feature_names_``.
+    """
+
+    def __init__(
+        self,
+        *,
+        l2: float = 1.0,
+        prior: NDArray[np.float64] | None = None,
+        l1: float = 0.0,
+        nonpositive: bool = False,
+        max_iter: int = 200,
+        tol: float = 1e-6,
+        warm_start: bool = False,
+    ) -> None:
+        self.l2 = l2
+        self.prior = prior
+        self.l1 = l1
+        self.nonpositive = nonpositive
+        self.max_iter = max_iter
+        self.tol = tol
+        self.warm_start = warm_start
+
+    def fit(
+        self,
+        graph: TurnGraph,
+        paths: Sequence[NDArray[np.integer]] | TripData,
+        sample_weight: NDArray[np.float64] | None = None,
+        *,
+        progress: Callable[[int, float], None] | None = None,
+    ) -> MaxEntIRL:
+        """Fit θ to trips (segment paths, or prepared ``TripData``). ``progress(iteration, log_likelihood)``
+        is called after each iteration with the penalised mean log-likelihood."""
+        if self.l2 < 0 or self.l1 < 0:
+            raise ValueError("l2 and l1 must be non-negative")
+        trips = paths if isinstance(paths, TripData) else trip_data(graph, paths, sample_weight)
+        d = graph.n_features
+        prior = np.zeros(d) if self.prior is None else np.asarray(self.prior, dtype=np.float64)
+        if prior.shape != (d,):
+            raise ValueError(f"prior must have shape ({d},)")
+        n = float(trips.weights.sum())
+        if n <= 0:
+            raise ValueError("the trips carry no weight")
+
+        if self.warm_start and hasattr(self, "theta_"):
+            start = self.theta_
+        elif self.prior is not None:
+            start = prior
+        else:
+            start = default_start(graph)
+        start = feasible_start(graph, start)
+        nonnegative_feature = graph.features.values.min(axis=0) >= 0.0
+        upper = np.where(self.nonpositive & nonnegative_feature, 0.0, np.inf)
+        result = _fisher_scoring(
+            graph, trips, np.minimum(start, upper), prior, self.l2 / n, self.l1 / n, upper,
+            self.max_iter, self.tol, progress,
+        )
+        self.theta_ = result.x
+        self.n_iter_ = result.n_iter
+        self.converged_ = result.converged
+        self.log_likelihood_ = mean_log_likelihood(graph, self.theta_, trips)[0]
+        self.feature_names_ = graph.feature_names
+        return self
+
+    def _check_fitted(self) -> NDArray[np.float64]:
+        if not hasattr(self, "theta_"):
+            raise NotFittedError("this MaxEntIRL is not fitted yet: call fit() first")
+        return self.theta_
+
+    def score(self, graph: TurnGraph, paths: Sequence[NDArray[np.integer]] | TripData) -> float:
+        """Mean log-likelihood of trips under the fitted weights."""
+        theta = self._check_fitted()
+        trips = paths if isinstance(paths, TripData) else trip_data(graph, paths)
+        return mean_log_likelihood(graph, theta, trips)[0]
+
+
+L1_SMOOTHING = 1e-6  # |θ| is taken as sqrt(θ² + ε²): smooth, so Newton-type steps apply
+
+
+def _penalised(
+    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, prior: NDArray[np.float64], l2: float, l1: float
+) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """Penalised mean log-likelihood J(θ), its gradient, and the per-trip scores (None if Z diverges)."""
+    value, residuals = _likelihood_terms(graph, theta, trips)
+    if residuals is None or not math.isfinite(value):
+        return -math.inf, None, None
+    smooth_abs = np.sqrt(theta**2 + L1_SMOOTHING**2)
+    value -= 0.5 * l2 * float(np.sum((theta - prior) ** 2)) + l1 * float(np.sum(smooth_abs))
+    gradient = trips.weights @ residuals / trips.weights.sum() - l2 * (theta - prior) - l1 * theta / smooth_abs
+    return value, gradient, residuals
+
+
+def _fisher_scoring(
+    graph: TurnGraph,
+    trips: TripData,
+    theta: NDArray[np.float64],
+    prior: NDArray[np.float64],
+    l2: float,
+    l1: float,
+    upper: NDArray[np.float64],
+    max_iter: int,
+    tol: float,
+    progress: Callable[[int, float], None] | None,
+) -> MinimizeResult:
+    """Maximise J(θ) by Newton steps with the empirical Fisher information (BHHH) as curvature:
+    H = mean_i s_i s_iᵀ + l2 I + L1 curvature, s_i = f̃_i − E_i[f]. With d ≈ 25 features the d×d solve is
+    free, and the steps are far better scaled than L-BFGS's on these ill-conditioned likelihoods (about 15
+    iterations instead of hundreds). A backtracking line search treats a divergent θ as "too far"; variables
+    held at their upper bound by the gradient stay there."""
+    d = theta.shape[0]
+    weights = trips.weights / trips.weights.sum()
+    value, gradient, residuals = _penalised(graph, theta, trips, prior, l2, l1)
+    evaluations = 1
+    if gradient is None or residuals is None:
+        raise DivergentRewardError("the starting weights give an infinite partition function")
+    for iteration in range(1, max_iter + 1):
+        at_bound = (theta >= upper) & (gradient > 0)
+        free = ~at_bound
+        if np.max(np.abs(gradient[free]), initial=0.0) <= tol:
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "gradient below tol")
+        curvature = (residuals * weights[:, None]).T @ residuals + l2 * np.eye(d)
+        if l1 > 0:
+            curvature += np.diag(l1 * L1_SMOOTHING**2 / (theta**2 + L1_SMOOTHING**2) ** 1.5)
+        step = np.zeros(d)
+        sub = curvature[np.ix_(free, free)] + 1e-12 * np.eye(int(free.sum()))
+        step[free] = np.linalg.solve(sub, gradient[free])
+        predicted = 0.5 * float(gradient @ step)
+        accepted = None
+        length = 1.0
+        for _ in range(40):
+            candidate = np.minimum(theta + length * step, upper)
+            trial = _penalised(graph, candidate, trips, prior, l2, l1)
+            evaluations += 1
+            if math.isfinite(trial[0]) and trial[0] >= value + 1e-4 * length * float(gradient @ step):
+                accepted = (candidate, *trial)
+                break
+            length *= 0.5
+        if accepted is None:
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, False, "line search found no ascent")
+        # Far from the optimum BHHH is cautious: when the model predicted the gain well, try a longer step.
+        if length == 1.0 and accepted[1] - value >= 0.9 * predicted:
+            candidate = np.minimum(theta + 2.0 * step, upper)
+            trial = _penalised(graph, candidate, trips, prior, l2, l1)
+            evaluations += 1
+            if math.isfinite(trial[0]) and trial[0] > accepted[1]:
+                accepted = (candidate, *trial)
+        improvement = accepted[1] - value
+        theta, value, gradient, residuals = accepted  # type: ignore[assignment]
+        if progress is not None:
+            progress(iteration, value)
+        if improvement <= 1e-13 * max(abs(value), 1.0):
+            return MinimizeResult(theta, -value, iteration, evaluations, True, "objective stopped improving")
+    return MinimizeResult(theta, -value, max_iter, evaluations, False, "iteration budget spent")
+
+
+# ---- hierarchical fit ---------------------------------------------------------------------------------
+
+
+@dataclass
+class HierarchicalWeights:
+    """Population, group and user weights with the shrinkage strengths chosen for them."""
+
+    population: NDArray[np.float64]
+    groups: dict[Hashable, NDArray[np.float64]] = field(default_factory=dict)
+    users: dict[Hashable, NDArray[np.float64]] = field(default_factory=dict)
+    group_strength: float = 0.0
+    user_strength: float = 0.0
+    held_out: dict[str, dict[float, float]] = field(default_factory=dict)  # level -> strength -> mean loglik
+
+    def theta_for(self, user: Hashable | None = None, group: Hashable | None = None) -> NDArray[np.float64]:
+        """A user's weights; a user without trips gets the group's, an unknown group the population's."""
+        if user is not None and user in self.users:
+            return self.users[user]
+        if group is not None and group in self.groups:
+            return self.groups[group]
+        return self.population
+
+    def scope_of(self, user: Hashable | None = None, group: Hashable | None = None) -> str:
+        """Which level ``theta_for`` answers from: 'user', 'group' or 'population'."""
+        if user is not None and user in self.users:
+            return "user"
+        if group is not None and group in self.groups:
+            return "group"
+        return "population"
+
+
+def _split(index: NDArray[np.int64], holdout: float, rng: np.random.Generator) -> tuple[NDArray, NDArray]:
+    """Train/held-out split of one member's trips; members with one trip keep it for training."""
+    if index.shape[0] < 2:
+        return index, index[:0]
+    shuffled = rng.permutation(index)
+    n_out = max(1, round(holdout * index.shape[0]))
+    return shuffled[n_out:], shuffled[:n_out]
+
+
+def _fit_members(
+    graph: TurnGraph,
+    trips: TripData,
+    members: Mapping[Hashable, NDArray[np.int64]],
+    priors: Mapping[Hashable, NDArray[np.float64]],
+    strength: float,
+    max_iter: int,
+    nonpositive: bool,
+) -> dict[Hashable, NDArray[np.float64]]:
+    fitted = {}
+    for key, index in members.items():
+        if index.shape[0] == 0:
+            continue
+        model = MaxEntIRL(l2=strength, prior=priors[key], nonpositive=nonpositive, max_iter=max_iter)
+        fitted[key] = model.fit(graph, trips.subset(index)).theta_
+    return fitted
+
+
+def _choose_strength(
+    graph: TurnGraph,
+    trips: TripData,
+    members: Mapping[Hashable, NDArray[np.int64]],
+    priors: Mapping[Hashable, NDArray[np.float64]],
+    strengths: Sequence[float],
+    holdout: float,
+    rng: np.random.Generator,
+    max_iter: int,
+    nonpositive: bool,
+) -> tuple[float, dict[float, float]]:
+    """The strength with the best held-out mean log-likelihood over members with ≥ 2 trips."""
+    splits = {key: _split(index, holdout, rng) for key, index in members.items()}
+    scores: dict[float, float] = {}
+    held_out_all = np.concatenate([out for _, out in splits.values()]) if splits else np.zeros(0, np.int64)
+    if held_out_all.shape[0] == 0:
+        return float(strengths[len(strengths) // 2]), scores
+    for strength in strengths:
+        total, count = 0.0, 0
+        train_members = {key: train for key, (train, out) in splits.items() if out.shape[0]}
+        fitted = _fit_members(graph, trips, train_members, priors, strength, max_iter, nonpositive)
+        for key, (_, out) in splits.items():
+            if out.shape[0] == 0:
+                continue
+            loglik = trip_log_likelihoods(graph, fitted[key], trips.subset(out))
+            total += float(loglik.sum())
+            count += out.shape[0]
+        scores[float(strength)] = total / count
+    best = max(scores, key=lambda s: scores[s])
+    return best, scores
+
+
+def fit_hierarchical(
+    graph: TurnGraph,
+    trips: TripData,
+    users: Sequence[Hashable],
+    groups: Sequence[Hashable],
+    *,
+    strengths: Sequence[float] = (1.0, 4.0, 16.0, 64.0),
+    holdout: float = 0.25,
+    population_l2: float = 1.0,
+    nonpositive: bool = False,
+    max_iter: int = 100,
+    rng: np.random.Generator,
+    progress: Callable[[str], None] | None = None,
+) -> HierarchicalWeights:
+    """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,
+    shrunk toward its group. Each level's strength (prior precision, in trips) is the one in ``strengths``
+    with the best held-out likelihood on a ``holdout`` share of each member's trips; the final weights are
+    then refitted on all trips. ``users[i]`` and ``groups[i]`` label trip i."""
+    say = progress or (lambda message: None)
+    users_arr = np.asarray(users, dtype=object)
+    groups_arr = np.asarray(groups, dtype=object)
+    if users_arr.shape != (trips.n_trips,) or groups_arr.shape != (trips.n_trips,):
+        raise ValueError("users and groups need one label per trip")
+    say(f"population: {trips.n_trips} trips")
+    population = MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter).fit(graph, trips).theta_
+
+    group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
+    group_priors = {g: population for g in group_members}
+    say(f"groups: choosing shrinkage over {len(group_members)} groups")
+    group_strength, group_scores = _choose_strength(
+        graph, trips, group_members, group_priors, strengths, holdout, rng, max_iter, nonpositive
+    )
+    groups_theta = _fit_members(graph, trips, group_members, group_priors, group_strength, max_iter, nonpositive)
+
+    user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
+    user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
+    user_priors = {u: groups_theta[user_group[u]] for u in user_members}
+    say(f"users: choosing shrinkage over {len(user_members)} users")
+    user_strength, user_scores = _choose_strength(
+        graph, trips, user_members, user_priors, strengths, holdout, rng, max_iter, nonpositive
+    )
+    users_theta = _fit_members(graph, trips, user_members, user_priors, user_strength, max_iter, nonpositive)
+    return HierarchicalWeights(
+        population=population,
+        groups=groups_theta,
+        users=users_theta,
+        group_strength=group_strength,
+        user_strength=user_strength,
+        held_out={"group": group_scores, "user": user_scores},
+    )
