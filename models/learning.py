@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
 from models.graph import TurnGraph
-from models.optimize import MinimizeResult
+from models.optimize import MinimizeResult, minimize_lbfgs
 from models.partition import HUGE, TINY, PartitionSolver
 
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
@@ -106,8 +106,14 @@ def trip_statistics(
         fine = (z >= TINY) & (forward.max(axis=0) <= HUGE) & (backward.max(axis=0) <= HUGE)
         if fine.any():
             counts = kernels.trip_expected_features(
-                sources, targets, np.ascontiguousarray(forward[:, fine]), np.ascontiguousarray(backward[:, fine]),
-                1.0 / z[fine], turn_weight, *sparse, graph.n_features,
+                sources,
+                targets,
+                np.ascontiguousarray(forward[:, fine]),
+                np.ascontiguousarray(backward[:, fine]),
+                1.0 / z[fine],
+                turn_weight,
+                *sparse,
+                graph.n_features,
             )
             expected[batch][fine] = counts.T
             log_z[batch][fine] = np.log(z[fine])
@@ -190,7 +196,10 @@ class MaxEntIRL:
       ``l1``: L1 penalty on θ per trip (toward 0, for sparse weights);
       ``nonpositive``: constrain θ_k ≤ 0 for features that are never negative, i.e. every feature is a cost;
       ``max_iter``, ``tol``: iteration budget and tolerance on the (per-trip) gradient;
-      ``warm_start``: start from the previous ``theta_``.
+      ``warm_start``: start from the previous ``theta_``;
+      ``method``: ``"fisher"`` (Newton steps with the empirical Fisher information: few iterations when
+      trips far outnumber features), ``"lbfgs"`` (better with few trips, where the prior dominates), or
+      ``"auto"`` (Fisher from 4 trips per feature up, and whenever L1 is on).
     Learned: ``theta_``, ``n_iter_``, ``converged_``, ``log_likelihood_`` (training mean), ``feature_names_``.
     """
 
@@ -204,6 +213,7 @@ class MaxEntIRL:
         max_iter: int = 200,
         tol: float = 1e-6,
         warm_start: bool = False,
+        method: str = "auto",
     ) -> None:
         self.l2 = l2
         self.prior = prior
@@ -212,6 +222,7 @@ class MaxEntIRL:
         self.max_iter = max_iter
         self.tol = tol
         self.warm_start = warm_start
+        self.method = method
 
     def fit(
         self,
@@ -243,10 +254,35 @@ class MaxEntIRL:
         start = feasible_start(graph, start)
         nonnegative_feature = graph.features.values.min(axis=0) >= 0.0
         upper = np.where(self.nonpositive & nonnegative_feature, 0.0, np.inf)
-        result = _fisher_scoring(
-            graph, trips, np.minimum(start, upper), prior, self.l2 / n, self.l1 / n, upper,
-            self.max_iter, self.tol, progress,
-        )
+        method = self.method
+        if method == "auto":  # the empirical Fisher needs many more trips than features to be a good Hessian
+            method = "fisher" if trips.n_trips >= 4 * d or self.l1 > 0 else "lbfgs"
+        start = np.minimum(start, upper)
+        if method == "fisher":
+            result = _fisher_scoring(
+                graph, trips, start, prior, self.l2 / n, self.l1 / n, upper, self.max_iter, self.tol, progress
+            )
+        elif method == "lbfgs":
+            if self.l1 > 0:
+                raise ValueError("L1 needs method='fisher' (proximal Newton)")
+            l2 = self.l2 / n
+
+            def loss(theta: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+                value, gradient, _ = _penalised(graph, theta, trips, prior, l2)
+                if gradient is None:
+                    return math.inf, np.zeros(d)
+                return -value, -gradient
+
+            result = minimize_lbfgs(
+                loss,
+                start,
+                upper=upper,
+                max_iter=self.max_iter,
+                gtol=self.tol,
+                callback=None if progress is None else (lambda i, theta, f: progress(i, -f)),
+            )
+        else:
+            raise ValueError(f"method must be 'auto', 'fisher' or 'lbfgs', not {self.method!r}")
         self.theta_ = result.x
         self.n_iter_ = result.n_iter
         self.converged_ = result.converged
@@ -266,20 +302,48 @@ class MaxEntIRL:
         return mean_log_likelihood(graph, theta, trips)[0]
 
 
-L1_SMOOTHING = 1e-6  # |θ| is taken as sqrt(θ² + ε²): smooth, so Newton-type steps apply
-
-
 def _penalised(
-    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, prior: NDArray[np.float64], l2: float, l1: float
+    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, prior: NDArray[np.float64], l2: float
 ) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None]:
-    """Penalised mean log-likelihood J(θ), its gradient, and the per-trip scores (None if Z diverges)."""
+    """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖², its gradient and the
+    per-trip scores (None when Z diverges)."""
     value, residuals = _likelihood_terms(graph, theta, trips)
     if residuals is None or not math.isfinite(value):
         return -math.inf, None, None
-    smooth_abs = np.sqrt(theta**2 + L1_SMOOTHING**2)
-    value -= 0.5 * l2 * float(np.sum((theta - prior) ** 2)) + l1 * float(np.sum(smooth_abs))
-    gradient = trips.weights @ residuals / trips.weights.sum() - l2 * (theta - prior) - l1 * theta / smooth_abs
+    value -= 0.5 * l2 * float(np.sum((theta - prior) ** 2))
+    gradient = trips.weights @ residuals / trips.weights.sum() - l2 * (theta - prior)
     return value, gradient, residuals
+
+
+def _newton_step(
+    gradient: NDArray[np.float64],
+    curvature: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    l1: float,
+    upper: NDArray[np.float64],
+    sweeps: int = 200,
+) -> NDArray[np.float64]:
+    """Δ minimising −gᵀΔ + ½ ΔᵀHΔ + l1 ‖θ + Δ‖₁ subject to θ + Δ ≤ upper, by coordinate descent with
+    soft-thresholding (the proximal Newton subproblem; d is small, so this costs nothing)."""
+    bounded = np.isfinite(upper).any()
+    if l1 == 0.0 and not bounded:
+        return np.linalg.solve(curvature, gradient)
+    d = theta.shape[0]
+    step = np.zeros(d)
+    diagonal = np.diag(curvature)
+    for _ in range(sweeps):
+        largest = 0.0
+        for k in range(d):
+            c = -gradient[k] + curvature[k] @ step - diagonal[k] * step[k]
+            x = theta[k] - c / diagonal[k]
+            x = np.sign(x) * max(abs(x) - l1 / diagonal[k], 0.0)
+            x = min(x, upper[k])
+            change = x - theta[k] - step[k]
+            step[k] = x - theta[k]
+            largest = max(largest, abs(change))
+        if largest <= 1e-12 * (1.0 + float(np.max(np.abs(theta)))):
+            break
+    return step
 
 
 def _fisher_scoring(
@@ -294,48 +358,47 @@ def _fisher_scoring(
     tol: float,
     progress: Callable[[int, float], None] | None,
 ) -> MinimizeResult:
-    """Maximise J(θ) by Newton steps with the empirical Fisher information (BHHH) as curvature:
-    H = mean_i s_i s_iᵀ + l2 I + L1 curvature, s_i = f̃_i − E_i[f]. With d ≈ 25 features the d×d solve is
+    """Maximise J(θ) − l1 ‖θ‖₁ by (proximal) Newton steps with the empirical Fisher information (BHHH) as
+    curvature: H = mean_i s_i s_iᵀ + l2 I, s_i = f̃_i − E_i[f]. With d ≈ 25 features the d×d subproblem is
     free, and the steps are far better scaled than L-BFGS's on these ill-conditioned likelihoods (about 15
-    iterations instead of hundreds). A backtracking line search treats a divergent θ as "too far"; variables
-    held at their upper bound by the gradient stay there."""
+    iterations instead of hundreds, once trips outnumber features). A backtracking line search treats a
+    divergent θ as "too far"; ``upper`` bounds are kept exactly, L1 zeros are exact zeros."""
     d = theta.shape[0]
     weights = trips.weights / trips.weights.sum()
-    value, gradient, residuals = _penalised(graph, theta, trips, prior, l2, l1)
+    smooth, gradient, residuals = _penalised(graph, theta, trips, prior, l2)
     evaluations = 1
     if gradient is None or residuals is None:
         raise DivergentRewardError("the starting weights give an infinite partition function")
+    value = smooth - l1 * float(np.sum(np.abs(theta)))
     for iteration in range(1, max_iter + 1):
-        at_bound = (theta >= upper) & (gradient > 0)
-        free = ~at_bound
-        if np.max(np.abs(gradient[free]), initial=0.0) <= tol:
-            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "gradient below tol")
-        curvature = (residuals * weights[:, None]).T @ residuals + l2 * np.eye(d)
-        if l1 > 0:
-            curvature += np.diag(l1 * L1_SMOOTHING**2 / (theta**2 + L1_SMOOTHING**2) ** 1.5)
-        step = np.zeros(d)
-        sub = curvature[np.ix_(free, free)] + 1e-12 * np.eye(int(free.sum()))
-        step[free] = np.linalg.solve(sub, gradient[free])
-        predicted = 0.5 * float(gradient @ step)
+        curvature = (residuals * weights[:, None]).T @ residuals + (l2 + 1e-10) * np.eye(d)
+        step = _newton_step(gradient, curvature, theta, l1, upper)
+        # Model decrease of the full objective: the line search asks for a share of it.
+        decrease = float(gradient @ step) - l1 * (float(np.sum(np.abs(theta + step))) - float(np.sum(np.abs(theta))))
+        if decrease <= tol * max(1.0, float(np.max(np.abs(theta)))) * 1e-3 and np.max(np.abs(step)) <= tol * 1e3:
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "Newton decrement below tol")
         accepted = None
         length = 1.0
         for _ in range(40):
             candidate = np.minimum(theta + length * step, upper)
-            trial = _penalised(graph, candidate, trips, prior, l2, l1)
+            trial = _penalised(graph, candidate, trips, prior, l2)
             evaluations += 1
-            if math.isfinite(trial[0]) and trial[0] >= value + 1e-4 * length * float(gradient @ step):
-                accepted = (candidate, *trial)
+            trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
+            if math.isfinite(trial_value) and trial_value >= value + 1e-4 * length * decrease:
+                accepted = (candidate, trial_value, trial[1], trial[2])
                 break
             length *= 0.5
         if accepted is None:
-            return MinimizeResult(theta, -value, iteration - 1, evaluations, False, "line search found no ascent")
+            converged = decrease <= 1e-9 * max(abs(value), 1.0)
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, converged, "line search found no ascent")
         # Far from the optimum BHHH is cautious: when the model predicted the gain well, try a longer step.
-        if length == 1.0 and accepted[1] - value >= 0.9 * predicted:
+        if length == 1.0 and accepted[1] - value >= 0.45 * decrease:
             candidate = np.minimum(theta + 2.0 * step, upper)
-            trial = _penalised(graph, candidate, trips, prior, l2, l1)
+            trial = _penalised(graph, candidate, trips, prior, l2)
             evaluations += 1
-            if math.isfinite(trial[0]) and trial[0] > accepted[1]:
-                accepted = (candidate, *trial)
+            trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
+            if math.isfinite(trial_value) and trial_value > accepted[1]:
+                accepted = (candidate, trial_value, trial[1], trial[2])
         improvement = accepted[1] - value
         theta, value, gradient, residuals = accepted  # type: ignore[assignment]
         if progress is not None:

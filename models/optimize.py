@@ -61,7 +61,7 @@ def _wolfe_step(
     step = 1.0
     for _ in range(40):
         point, value, gradient, slope = at(step)
-        if not sufficient(point, value) or value >= low_value and step > 0 and low > 0:
+        if not sufficient(point, value) or (value >= low_value and step > 0 and low > 0):
             high = step
         elif abs(slope) <= -c2 * slope0:
             return point, value, gradient, evaluations

@@ -1,0 +1,158 @@
+import numpy as np
+import pytest
+
+from models.drivers import Driver, planted_drivers, simulate_trips
+from models.errors import DivergentRewardError
+from models.features import turn_features
+from models.graph import TurnGraph
+from models.learning import (
+    MaxEntIRL,
+    NotFittedError,
+    default_start,
+    fit_hierarchical,
+    mean_log_likelihood,
+    trip_data,
+    trip_log_likelihoods,
+)
+from models.synthetic import synthetic_city
+from tests.models.brute import enumerate_paths
+from tests.models.tiny import network_from_links, two_way
+
+
+def cosine(a, b):
+    return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+
+@pytest.fixture(scope="module")
+def city_graph():
+    network, _ = synthetic_city(2500, np.random.default_rng(30))
+    return TurnGraph(network, turn_features(network))
+
+
+@pytest.fixture(scope="module")
+def planted(city_graph):
+    rng = np.random.default_rng(31)
+    population, _, _ = planted_drivers(city_graph, 1, 1, rng)
+    trips = simulate_trips(city_graph, [Driver("u", "g", population)], 2000, rng)
+    return population, trip_data(city_graph, [t.segments for t in trips])
+
+
+def test_likelihood_matches_enumeration_on_a_tiny_graph():
+    nodes = {"A": (0, 0), "B": (100, 0), "C": (100, 100), "D": (0, 100)}
+    links = [
+        *two_way("A", "B", way=1),
+        *two_way("B", "C", way=2),
+        ("C", "D", {"way": 3, "oneway": True}),
+        *two_way("D", "A", way=4),
+    ]
+    network, _, seg = network_from_links(nodes, links)
+    graph = TurnGraph(network, turn_features(network))
+    theta = graph.theta_from({"constant": -2.5, "length_km": -3.0, "turn_u": -1.0})
+    rewards = graph.rewards(theta)
+    enumerated = enumerate_paths(network, rewards, seg["A", "B"], floor=1e-22)
+    goal = seg["C", "D"]
+    ends = [i for i, p in enumerate(enumerated.paths) if p[-1] == goal]
+    z = enumerated.weights[ends].sum()
+    chosen = [np.array(enumerated.paths[i]) for i in ends[:5]]
+    loglik = trip_log_likelihoods(graph, theta, trip_data(graph, chosen))
+    expected = np.log([enumerated.weights[i] / z for i in ends[:5]])
+    np.testing.assert_allclose(loglik, expected, rtol=1e-9)
+
+
+def test_gradient_is_observed_minus_expected_features(city_graph, planted):
+    population, trips = planted
+    subset = trips.subset(np.arange(60))
+    theta = population * 0.8
+    value, gradient = mean_log_likelihood(city_graph, theta, subset)
+    eps = 1e-6
+    for k in range(city_graph.n_features):
+        step = np.zeros_like(theta)
+        step[k] = eps
+        numeric = (
+            mean_log_likelihood(city_graph, theta + step, subset)[0]
+            - mean_log_likelihood(city_graph, theta - step, subset)[0]
+        ) / (2 * eps)
+        assert gradient[k] == pytest.approx(numeric, rel=1e-5, abs=1e-7), city_graph.feature_names[k]
+    assert np.isfinite(value)
+
+
+def test_planted_weights_are_recovered(city_graph, planted):
+    population, trips = planted
+    model = MaxEntIRL(l2=20.0).fit(city_graph, trips)
+    assert model.converged_
+    assert cosine(model.theta_, population) >= 0.95
+    # At the optimum the fitted weights explain the data at least as well as the truth.
+    assert model.log_likelihood_ >= mean_log_likelihood(city_graph, population, trips)[0] - 1e-3
+    assert model.score(city_graph, trips) == pytest.approx(model.log_likelihood_)
+
+
+def test_the_optimum_matches_feature_counts(city_graph, planted):
+    # Without a prior, maximum likelihood is feature matching: observed = expected feature counts.
+    _, trips = planted
+    subset = trips.subset(np.arange(400))
+    model = MaxEntIRL(l2=0.0, tol=1e-8, max_iter=200).fit(city_graph, subset)
+    _, gradient = mean_log_likelihood(city_graph, model.theta_, subset)
+    used = np.abs(subset.feature_counts).sum(axis=0) > 0
+    assert np.max(np.abs(gradient[used])) < 1e-5
+
+
+def test_cost_sign_constraint_and_l1(city_graph, planted):
+    _, trips = planted
+    subset = trips.subset(np.arange(300))
+    constrained = MaxEntIRL(l2=5.0, nonpositive=True).fit(city_graph, subset)
+    assert np.all(constrained.theta_ <= 1e-12)
+    free = MaxEntIRL(l2=5.0).fit(city_graph, subset)
+    assert np.any(free.theta_ > 0.05)  # the planted motorway preference is a reward
+    sparse = MaxEntIRL(l2=1.0, l1=200.0).fit(city_graph, subset)
+    assert (np.abs(sparse.theta_) < 1e-3).sum() > (np.abs(free.theta_) < 1e-3).sum()
+
+
+def test_fit_never_accepts_divergent_weights(city_graph, planted):
+    _, trips = planted
+    subset = trips.subset(np.arange(100))
+    start = default_start(city_graph)
+    model = MaxEntIRL(l2=0.1, prior=start * 0.05, max_iter=30).fit(city_graph, subset)  # prior near divergence
+    city_graph.solver(model.theta_)  # finite
+    assert np.isfinite(model.log_likelihood_)
+    with pytest.raises(DivergentRewardError):
+        city_graph.solver(np.full(city_graph.n_features, 5.0))
+
+
+def test_warm_start_and_unfitted_errors(city_graph, planted):
+    _, trips = planted
+    subset = trips.subset(np.arange(200))
+    with pytest.raises(NotFittedError):
+        MaxEntIRL().score(city_graph, subset)
+    model = MaxEntIRL(l2=5.0, warm_start=True).fit(city_graph, subset)
+    first = model.n_iter_
+    model.fit(city_graph, subset)
+    assert model.n_iter_ < first
+    with pytest.raises(ValueError, match="trip 0"):
+        trip_data(city_graph, [np.array([0, city_graph.network.n_segments - 1])])
+
+
+def test_hierarchical_shrinkage_beats_separate_fits(city_graph):
+    rng = np.random.default_rng(40)
+    population, groups, drivers = planted_drivers(city_graph, 2, 3, rng, group_spread=0.5, user_spread=0.25)
+    trips = simulate_trips(city_graph, drivers, 30, rng)
+    data = trip_data(city_graph, [t.segments for t in trips])
+    users = [t.user for t in trips]
+    group_of = [t.group for t in trips]
+    weights = fit_hierarchical(city_graph, data, users, group_of, rng=np.random.default_rng(1))
+    assert set(weights.users) == {d.user for d in drivers}
+    assert weights.user_strength in (1.0, 4.0, 16.0, 64.0)
+    # Shrinkage toward the group is closer to each driver's truth than a fit on the driver's trips alone.
+    errors_shrunk, errors_alone = [], []
+    for driver in drivers:
+        index = np.array([i for i, u in enumerate(users) if u == driver.user])
+        alone = MaxEntIRL(l2=1.0).fit(city_graph, data.subset(index)).theta_
+        errors_shrunk.append(np.linalg.norm(weights.users[driver.user] - driver.theta))
+        errors_alone.append(np.linalg.norm(alone - driver.theta))
+    assert np.mean(errors_shrunk) < np.mean(errors_alone)
+    # Held-out likelihood picked the strength: the weakest one was not best on these small samples.
+    user_scores = weights.held_out["user"]
+    assert user_scores[weights.user_strength] == max(user_scores.values())
+    # Lookup falls back user -> group -> population.
+    assert weights.theta_for("nobody", "g0") is weights.groups["g0"]
+    assert weights.theta_for("nobody", "nowhere") is weights.population
+    assert weights.scope_of(drivers[0].user) == "user" and weights.scope_of("x", "g1") == "group"
