@@ -1,14 +1,14 @@
 """Learning reward weights θ from observed trips: maximum likelihood in the MaxEnt path model.
 
 For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i − log Z(o_i→g_i)], concave in θ, with
-gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it by
-Fisher scoring (Newton steps with the empirical Fisher information) under a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of
-evidence), optional L1 (toward 0) and an optional cost-sign constraint; weights whose Z is infinite are
-treated as +∞ loss, so no iterate is ever accepted in the divergent region. ``fit_hierarchical`` learns a
-population θ, group θs shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths
-chosen by held-out likelihood.
+gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it under
+a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of evidence),
+optional L1 (toward 0) and an optional cost-sign constraint, by proximal Newton steps with the empirical
+Fisher information (or L-BFGS for small samples). Weights whose Z is infinite are treated as +∞ loss, so no
+iterate is ever accepted in the divergent region. ``fit_hierarchical`` learns a population θ, group θs
+shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths chosen by held-out
+likelihood.
 """
-
 from __future__ import annotations
 
 import math

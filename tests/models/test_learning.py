@@ -133,7 +133,7 @@ def test_warm_start_and_unfitted_errors(city_graph, planted):
 
 def test_hierarchical_shrinkage_beats_separate_fits(city_graph):
     rng = np.random.default_rng(40)
-    population, groups, drivers = planted_drivers(city_graph, 2, 3, rng, group_spread=0.5, user_spread=0.25)
+    _, _, drivers = planted_drivers(city_graph, 2, 3, rng, group_spread=0.5, user_spread=0.25)
     trips = simulate_trips(city_graph, drivers, 30, rng)
     data = trip_data(city_graph, [t.segments for t in trips])
     users = [t.user for t in trips]
