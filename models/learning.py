@@ -9,6 +9,7 @@ iterate is ever accepted in the divergent region. ``fit_hierarchical`` learns a 
 shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths chosen by held-out
 likelihood.
 """
+
 from __future__ import annotations
 
 import math

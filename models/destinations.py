@@ -1,0 +1,143 @@
+"""Where is the driver going? Destination priors and the posterior from a partial trip (seed Eq. 15).
+
+Prior (Predestination style, Krumm & Horvitz 2006): a mixture of the user's past trip ends and the
+population's, each smoothed by a Gaussian kernel over segment positions, plus an open-world share spread
+over all road length (people also go to places never seen before). The user's share grows with their
+number of trips: n / (n + ``USER_TRUST_TRIPS``).
+
+Posterior: P(g | o→…→x) ∝ P(g) Z(x→g) / Z(o→g). ``DestinationTracker`` computes Z(o→·) once per trip and
+one Z(x→·) per new current segment x. ``places`` merges nearby segments into places with probabilities.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from models.geo import EARTH_RADIUS_M
+from models.inference import destination_log_posterior
+from models.network import RoadNetwork
+from models.partition import PartitionSolver
+
+USER_TRUST_TRIPS = 5.0
+OPEN_WORLD = 0.05
+KERNEL_M = 250.0
+
+
+class SegmentIndex:
+    """Segment midpoints in local metres (equirectangular about the network's centre) with a k-d tree."""
+
+    def __init__(self, network: RoadNetwork) -> None:
+        offsets = network.geometry_offsets
+        points = network.geometry_lonlat
+        # Midpoint by vertex count is enough for a kernel; the exact middle of long bends does not matter.
+        middle = (offsets[:-1] + offsets[1:] - 1) // 2
+        lonlat = (points[middle] + points[np.minimum(middle + 1, offsets[1:] - 1)]) / 2.0
+        self.lonlat = lonlat
+        self.centre = lonlat.mean(axis=0)
+        self.xy = self.to_xy(lonlat)
+        self.tree = cKDTree(self.xy)
+
+    def to_xy(self, lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
+        lon0, lat0 = self.centre
+        x = np.radians(lonlat[:, 0] - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
+        y = np.radians(lonlat[:, 1] - lat0) * EARTH_RADIUS_M
+        return np.stack([x, y], axis=1)
+
+
+def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
+    """(m,) probabilities: past trip-end segments smoothed by a Gaussian kernel of ``bandwidth_m`` over
+    segment midpoints (cut at 3 bandwidths), normalised. Uniform when there are no ends."""
+    m = index.xy.shape[0]
+    if ends.shape[0] == 0:
+        return np.full(m, 1.0 / m)
+    density = np.zeros(m)
+    neighbours = index.tree.query_ball_point(index.xy[ends], r=3.0 * bandwidth_m)
+    for end, near in zip(ends, neighbours, strict=True):
+        near = np.asarray(near, dtype=np.int64)
+        squared = np.sum((index.xy[near] - index.xy[end]) ** 2, axis=1)
+        density[near] += np.exp(-0.5 * squared / bandwidth_m**2)
+    return density / density.sum()
+
+
+def destination_prior(
+    network: RoadNetwork,
+    index: SegmentIndex,
+    user_ends: NDArray[np.int64],
+    population_ends: NDArray[np.int64],
+    *,
+    bandwidth_m: float = KERNEL_M,
+    open_world: float = OPEN_WORLD,
+) -> NDArray[np.float64]:
+    """(m,) P(g): (1 − open_world)·[w·K(user ends) + (1 − w)·K(population ends)] + open_world·length share,
+    with w = n_user / (n_user + USER_TRUST_TRIPS)."""
+    if not 0.0 <= open_world <= 1.0:
+        raise ValueError("open_world must lie in [0, 1]")
+    n_user = float(user_ends.shape[0])
+    trust = n_user / (n_user + USER_TRUST_TRIPS)
+    seen = trust * kernel_density(index, user_ends, bandwidth_m)
+    seen += (1.0 - trust) * kernel_density(index, population_ends, bandwidth_m)
+    anywhere = network.length_m / network.length_m.sum()
+    return (1.0 - open_world) * seen + open_world * anywhere
+
+
+class DestinationTracker:
+    """The destination posterior of one trip in progress: Z(o→·) once, Z(x→·) per new current segment."""
+
+    def __init__(self, solver: PartitionSolver, prior: NDArray[np.float64], origin: int) -> None:
+        if prior.shape != (solver.n_segments,) or np.any(prior < 0) or not np.isclose(prior.sum(), 1.0):
+            raise ValueError("prior must be a probability vector over segments")
+        self.solver = solver
+        with np.errstate(divide="ignore"):
+            self.log_prior = np.log(prior)
+        self.origin = origin
+        self.log_z_from_origin = solver.log_z_from(origin)
+        self.current = origin
+        self._log_posterior = destination_log_posterior(self.log_prior, self.log_z_from_origin, self.log_z_from_origin)
+
+    def update(self, current: int) -> NDArray[np.float64]:
+        """(m,) log P(g | trip so far) after reaching segment ``current`` (cached while it stays the same)."""
+        if current != self.current:
+            self.current = current
+            self._log_posterior = destination_log_posterior(
+                self.log_prior, self.log_z_from_origin, self.solver.log_z_from(current)
+            )
+        return self._log_posterior
+
+
+@dataclass(frozen=True)
+class Place:
+    """Nearby destination segments merged: where, how likely, and its most likely segment."""
+
+    lon: float
+    lat: float
+    probability: float
+    segment: int
+    segments: NDArray[np.int64]
+
+
+def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, radius_m: float = KERNEL_M) -> list[Place]:
+    """The ``k`` most likely places: greedily, the most probable unclaimed segment claims every unclaimed
+    segment within ``radius_m``; a place's probability is the sum over its segments, its location their
+    probability-weighted mean."""
+    if k < 1:
+        raise ValueError("k must be at least 1")
+    claimed = np.zeros(probability.shape[0], dtype=bool)
+    order = np.argsort(-probability)
+    found: list[Place] = []
+    for top in order:
+        if len(found) >= k:
+            break
+        if claimed[top]:
+            continue
+        near = np.asarray(index.tree.query_ball_point(index.xy[top], r=radius_m), dtype=np.int64)
+        near = near[~claimed[near]]
+        claimed[near] = True
+        weight = probability[near]
+        total = float(weight.sum())
+        location = (weight @ index.lonlat[near]) / total if total > 0 else index.lonlat[top]
+        found.append(Place(float(location[0]), float(location[1]), total, int(top), near))
+    return sorted(found, key=lambda place: -place.probability)

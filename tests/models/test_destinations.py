@@ -1,0 +1,107 @@
+import numpy as np
+import pytest
+
+from models.destinations import (
+    DestinationTracker,
+    SegmentIndex,
+    destination_prior,
+    kernel_density,
+    places,
+)
+from models.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
+from models.features import turn_features
+from models.graph import TurnGraph
+from models.inference import destination_log_posterior
+from models.synthetic import synthetic_city
+
+
+@pytest.fixture(scope="module")
+def world():
+    network, _ = synthetic_city(3000, np.random.default_rng(50))
+    graph = TurnGraph(network, turn_features(network))
+    population, _, _ = planted_drivers(graph, 1, 1, np.random.default_rng(51))
+    return graph, population, SegmentIndex(network)
+
+
+def test_prior_mixes_user_population_and_open_world(world):
+    graph, _, index = world
+    network = graph.network
+    user_ends = np.array([10, 10, 10, 200])
+    population_ends = np.arange(0, network.n_segments, 37)
+    prior = destination_prior(network, index, user_ends, population_ends, open_world=0.05)
+    assert prior.shape == (network.n_segments,)
+    assert np.all(prior > 0) and prior.sum() == pytest.approx(1.0)
+    # The user's favourite end is far likelier than an average segment.
+    assert prior[10] > 20 * np.median(prior)
+    # The open world keeps at least its share everywhere.
+    np.testing.assert_array_less(0.05 * network.length_m / network.length_m.sum() * (1 - 1e-9), prior)
+    # A new user (no trips) gets the population's smoothed ends.
+    newcomer = destination_prior(network, index, np.array([], dtype=np.int64), population_ends, open_world=0.0)
+    np.testing.assert_allclose(newcomer, kernel_density(index, population_ends))
+
+
+def test_tracker_caches_origin_and_solves_once_per_new_segment(world):
+    graph, population, index = world
+    solver = graph.solver(population)
+    calls = []
+    original = solver.log_z_from
+
+    def counting(segment):
+        calls.append(segment)
+        return original(segment)
+
+    solver.log_z_from = counting
+    prior = np.full(graph.network.n_segments, 1.0 / graph.network.n_segments)
+    tracker = DestinationTracker(solver, prior, origin=5)
+    assert calls == [5]
+    first = tracker.update(9)
+    tracker.update(9)
+    assert calls == [5, 9]
+    np.testing.assert_allclose(first, destination_log_posterior(np.log(prior), original(5), original(9)))
+    assert np.exp(first).sum() == pytest.approx(1.0)
+
+
+def test_posterior_converges_to_the_true_destination(world):
+    graph, population, index = world
+    network = graph.network
+    solver = graph.solver(population)
+    rewards = graph.rewards(population)
+    rng = np.random.default_rng(52)
+    prior = np.full(network.n_segments, 1.0 / network.n_segments)
+    early, late, hits = [], [], 0
+    pairs = sample_od_pairs(network, 30, rng, min_distance_m=1500.0)
+    for origin, goal in pairs:
+        path = sample_maxent_path(graph, solver, rewards, int(origin), int(goal), rng)
+        tracker = DestinationTracker(solver, prior, int(origin))
+
+        def mass_near_goal(fraction):
+            current = int(path[int(fraction * (len(path) - 1))])
+            posterior = np.exp(tracker.update(current))
+            near = index.tree.query_ball_point(index.xy[goal], r=300.0)
+            return posterior[near].sum(), posterior
+
+        early.append(mass_near_goal(0.1)[0])
+        mass, posterior = mass_near_goal(0.9)
+        late.append(mass)
+        top3 = places(index, posterior, 3)
+        hits += int(any(goal in place.segments for place in top3))
+    assert np.mean(late) > 3 * np.mean(early)
+    assert hits >= 0.7 * len(pairs), hits
+
+
+def test_places_merge_nearby_segments(world):
+    _, _, index = world
+    m = index.xy.shape[0]
+    probability = np.random.default_rng(3).dirichlet(np.ones(m))
+    found = places(index, probability, 5)
+    assert len(found) == 5
+    assert [p.probability for p in found] == sorted((p.probability for p in found), reverse=True)
+    union = np.concatenate([p.segments for p in found])
+    assert len(np.unique(union)) == len(union)  # disjoint
+    for place in found:
+        assert place.probability == pytest.approx(probability[place.segments].sum())
+        assert place.segment in place.segments
+        radius = np.linalg.norm(index.xy[place.segments] - index.xy[place.segment], axis=1)
+        assert radius.max() <= 250.0 + 1e-6
+    with pytest.raises(ValueError):
+        places(index, probability, 0)
