@@ -41,7 +41,7 @@ def test_prior_mixes_user_population_and_open_world(world):
 
 
 def test_tracker_caches_origin_and_solves_once_per_new_segment(world):
-    graph, population, index = world
+    graph, population, _ = world
     solver = graph.solver(population)
     calls = []
     original = solver.log_z_from
@@ -73,17 +73,14 @@ def test_posterior_converges_to_the_true_destination(world):
     for origin, goal in pairs:
         path = sample_maxent_path(graph, solver, rewards, int(origin), int(goal), rng)
         tracker = DestinationTracker(solver, prior, int(origin))
-
-        def mass_near_goal(fraction):
+        near_goal = index.tree.query_ball_point(index.xy[goal], r=300.0)
+        posteriors = {}
+        for fraction in (0.1, 0.9):
             current = int(path[int(fraction * (len(path) - 1))])
-            posterior = np.exp(tracker.update(current))
-            near = index.tree.query_ball_point(index.xy[goal], r=300.0)
-            return posterior[near].sum(), posterior
-
-        early.append(mass_near_goal(0.1)[0])
-        mass, posterior = mass_near_goal(0.9)
-        late.append(mass)
-        top3 = places(index, posterior, 3)
+            posteriors[fraction] = np.exp(tracker.update(current))
+        early.append(posteriors[0.1][near_goal].sum())
+        late.append(posteriors[0.9][near_goal].sum())
+        top3 = places(index, posteriors[0.9], 3)
         hits += int(any(goal in place.segments for place in top3))
     assert np.mean(late) > 3 * np.mean(early)
     assert hits >= 0.7 * len(pairs), hits
