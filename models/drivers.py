@@ -81,7 +81,7 @@ def planted_drivers(
                 continue
         raise DivergentRewardError("could not draw convergent weights; lower the spread")
 
-    groups = {f"g{i}": draw(population, group_spread) for i in range(n_groups)}
+    groups: dict[Hashable, NDArray[np.float64]] = {f"g{i}": draw(population, group_spread) for i in range(n_groups)}
     drivers = [
         Driver(user=f"{group}-u{j}", group=group, theta=draw(theta, user_spread))
         for group, theta in groups.items()

@@ -204,6 +204,12 @@ class MaxEntIRL:
     Learned: ``theta_``, ``n_iter_``, ``converged_``, ``log_likelihood_`` (training mean), ``feature_names_``.
     """
 
+    theta_: NDArray[np.float64]
+    n_iter_: int
+    converged_: bool
+    log_likelihood_: float
+    feature_names_: tuple[str, ...]
+
     def __init__(
         self,
         *,
@@ -328,7 +334,7 @@ def _newton_step(
     soft-thresholding (the proximal Newton subproblem; d is small, so this costs nothing)."""
     bounded = np.isfinite(upper).any()
     if l1 == 0.0 and not bounded:
-        return np.linalg.solve(curvature, gradient)
+        return np.asarray(np.linalg.solve(curvature, gradient), dtype=np.float64)
     d = theta.shape[0]
     step = np.zeros(d)
     diagonal = np.diag(curvature)
@@ -401,7 +407,9 @@ def _fisher_scoring(
             if math.isfinite(trial_value) and trial_value > accepted[1]:
                 accepted = (candidate, trial_value, trial[1], trial[2])
         improvement = accepted[1] - value
-        theta, value, gradient, residuals = accepted  # type: ignore[assignment]
+        theta, value = accepted[0], accepted[1]
+        assert accepted[2] is not None and accepted[3] is not None  # a finite trial has both
+        gradient, residuals = accepted[2], accepted[3]
         if progress is not None:
             progress(iteration, value)
         if improvement <= 1e-13 * max(abs(value), 1.0):

@@ -187,8 +187,8 @@ class PartitionSolver:
 
     # -- log domain ----------------------------------------------------------------------------------------
     @cached_property
-    def _log_factors(self) -> tuple[tuple, tuple, tuple, tuple, NDArray[np.float64]]:
-        def logs(arrays: tuple) -> tuple:
+    def _log_factors(self) -> tuple[_Factor, _Factor, _Factor, _Factor, NDArray[np.float64]]:
+        def logs(arrays: _Factor) -> _Factor:
             indptr, indices, weight = arrays
             with np.errstate(divide="ignore"):
                 return indptr, indices, np.log(weight)
