@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
+import pymetis
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
@@ -48,6 +49,7 @@ class TurnGraphOrdering:
     """
 
     n_segments: int
+    method: str  # which ordering won: "colamd" or "nested_dissection"
     order: NDArray[np.int64]
     position: NDArray[np.int64]
     indptr: NDArray[np.int64]
@@ -74,8 +76,23 @@ class TurnGraphOrdering:
             shape=(m, m),
         )
         reference.sum_duplicates()
+        # Two fill-reducing orderings, and the one whose factor is smaller wins: COLAMD suits tree-like
+        # street networks (Porto), nested dissection (METIS) grid-like ones (half the fill on a 300k city).
         factor = spla.splu(reference, permc_spec="COLAMD", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        order = np.argsort(factor.perm_c).astype(np.int64)
+        candidates = {"colamd": (np.argsort(factor.perm_c).astype(np.int64), factor.L.nnz + factor.U.nnz)}
+        symmetric = (abs(reference) + abs(reference).T).tocsr()
+        symmetric.setdiag(0)
+        symmetric.eliminate_zeros()
+        adjacency = pymetis.CSRAdjacency(
+            adj_starts=symmetric.indptr.astype(np.int64), adjacent=symmetric.indices.astype(np.int64)
+        )
+        dissection = np.asarray(pymetis.nested_dissection(adjacency)[0], dtype=np.int64)  # (perm, inverse)
+        if dissection.shape == (m,) and np.array_equal(np.sort(dissection), np.arange(m)):
+            permuted = reference.tocsr()[dissection][:, dissection].tocsc()
+            trial = spla.splu(permuted, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+            candidates["nested_dissection"] = (dissection, trial.L.nnz + trial.U.nnz)
+        method = min(candidates, key=lambda name: candidates[name][1])
+        order = candidates[method][0]
         position = np.empty(m, dtype=np.int64)
         position[order] = np.arange(m)
 
@@ -87,6 +104,7 @@ class TurnGraphOrdering:
         indptr = np.concatenate([[0], np.cumsum(np.bincount(unique_keys // m, minlength=m))]).astype(np.int64)
         return cls(
             n_segments=m,
+            method=method,
             order=order,
             position=position,
             indptr=indptr,

@@ -1,4 +1,4 @@
-"""The numerical core stays pure: models/ imports only numpy, scipy, networkx, numba (compiled inner loops),
+"""The numerical core stays pure: models/ imports only numpy, scipy, networkx, numba (compiled loops), pymetis,
 the standard library and itself."""
 
 import ast
@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
-ALLOWED = {"numpy", "scipy", "networkx", "numba", "models"} | set(sys.stdlib_module_names)
+ALLOWED = {"numpy", "scipy", "networkx", "numba", "pymetis", "models"} | set(sys.stdlib_module_names)
 
 
 def imported_roots(path: Path) -> set[str]:
