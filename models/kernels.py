@@ -91,6 +91,44 @@ def backward_gather(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
+def backward_gather_rows(
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.int32],
+    weight: NDArray[np.float64],
+    inv_diag: NDArray[np.float64],
+    x: NDArray[np.float64],
+    rows: NDArray[np.int64],
+) -> None:
+    """``backward_gather`` over the given rows only, in the given (descending) order: the rows of disjoint
+    elimination subtrees can be solved on different threads."""
+    for r in range(rows.shape[0]):
+        i = rows[r]
+        total = x[i]
+        for k in range(indptr[i], indptr[i + 1]):
+            total += weight[k] * x[indices[k]]
+        x[i] = total * inv_diag[i]
+
+
+@njit(cache=True, nogil=True)
+def subtree_sizes(parent: NDArray[np.int64]) -> NDArray[np.int64]:
+    """(n + 1,) sizes of elimination subtrees; parent[j] > j, n marks a root (its entry collects all)."""
+    n = parent.shape[0]
+    size = np.ones(n + 1, dtype=np.int64)
+    for j in range(n):
+        size[parent[j]] += size[j]
+    return size
+
+
+@njit(cache=True, nogil=True)
+def inherit_labels(parent: NDArray[np.int64], label: NDArray[np.int64]) -> None:
+    """In place: every unlabelled (−2) node takes its parent's label, parents first (descending order)."""
+    n = parent.shape[0]
+    for j in range(n - 1, -1, -1):
+        if label[j] == -2:
+            label[j] = label[parent[j]] if parent[j] < n else -1
+
+
+@njit(cache=True, nogil=True, fastmath=True)
 def _gather_row_many(
     indptr: NDArray[np.int64],
     indices: NDArray[np.int32],
@@ -139,6 +177,21 @@ def backward_gather_many(
     total = np.empty(x.shape[1])
     for i in range(x.shape[0] - 1, -1, -1):
         _gather_row_many(indptr, indices, weight, inv_diag, x, i, total)
+
+
+@njit(cache=True, nogil=True)
+def backward_gather_many_rows(
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.int32],
+    weight: NDArray[np.float64],
+    inv_diag: NDArray[np.float64],
+    x: NDArray[np.float64],
+    rows: NDArray[np.int64],
+) -> None:
+    """``backward_gather_many`` over the given rows only, in the given order."""
+    total = np.empty(x.shape[1])
+    for r in range(rows.shape[0]):
+        _gather_row_many(indptr, indices, weight, inv_diag, x, rows[r], total)
 
 
 @njit(cache=True, nogil=True)

@@ -21,6 +21,7 @@ runs in log space, exactly, instead.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -117,6 +118,64 @@ class TurnGraphOrdering:
 _Factor = tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]
 
 
+#: Below this many segments a solve is too short to be worth a second thread.
+PARALLEL_MIN_SEGMENTS = 50_000
+_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-solve")
+
+
+def two_thread_rows(
+    lower_by_col: _Factor, upper_by_row: _Factor, n: int, balance: float = 0.55
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None:
+    """Rows for a two-thread backward solve: (rows first, thread 1's rows, thread 2's rows), each in
+    descending order, or None when the factor gives no balanced split.
+
+    In the elimination tree (parent of j = first later row coupled to j in L or U) a row depends only on
+    its ancestors. Starting from the root, the largest subtree is opened (its root joins the rows solved
+    first) until no subtree holds more than ``balance`` of what is left; the subtrees are then dealt to two
+    threads by size. Nested dissection orderings split evenly after their top separators.
+    """
+    parent = np.full(n, n, dtype=np.int64)
+    for indptr, indices, _ in (lower_by_col, upper_by_row):
+        has = np.diff(indptr) > 0
+        if has.any():
+            first = np.minimum.reduceat(indices.astype(np.int64), indptr[:-1][has])
+            parent[has] = np.minimum(parent[has], first)
+    size = kernels.subtree_sizes(parent)
+    children_order = np.argsort(parent, kind="stable")
+    child_start = np.searchsorted(parent[children_order], np.arange(n + 1))
+    child_stop = np.searchsorted(parent[children_order], np.arange(n + 1), side="right")
+
+    def children(node: int) -> list[int]:
+        return children_order[child_start[node] : child_stop[node]].tolist()
+
+    frontier = children(n)  # the roots
+    first_rows: list[int] = []
+    for _ in range(10_000):
+        remaining = sum(int(size[f]) for f in frontier)
+        largest = max(frontier, key=lambda f: size[f]) if frontier else None
+        if largest is None or size[largest] <= balance * remaining:
+            break
+        frontier.remove(largest)
+        first_rows.append(largest)
+        frontier += children(largest)
+    if len(frontier) < 2:
+        return None
+    label = np.full(n + 1, -2, dtype=np.int64)
+    label[n] = -1
+    label[np.array(first_rows, dtype=np.int64)] = -1
+    load = [0, 0]
+    for root in sorted(frontier, key=lambda f: -size[f]):
+        side = 0 if load[0] <= load[1] else 1
+        label[root] = side
+        load[side] += int(size[root])
+    if min(load) < 0.25 * (load[0] + load[1]):
+        return None
+    kernels.inherit_labels(parent, label[:n])
+    descending = np.arange(n - 1, -1, -1)
+    lab = label[:n][descending]
+    return descending[lab == -1], descending[lab == 0], descending[lab == 1]
+
+
 def _strict_weights(factor: sp.csc_matrix, lower: bool) -> tuple[_Factor, _Factor, NDArray[np.float64]]:
     """A triangular CSC factor split into its strict part as weights = −entry, stored by columns and by
     rows, and its diagonal. Order within a column or row does not matter to the kernels."""
@@ -160,6 +219,8 @@ class PartitionSolver:
             raise DivergentRewardError(f"I − A is singular ({exc}): the partition function is infinite") from None
         if not np.array_equal(factor.perm_r, np.arange(m)):
             raise DivergentRewardError("a zero pivot in I − A: the partition function is infinite")
+        if not np.array_equal(factor.perm_c, np.arange(m)):
+            raise NetworkError("the factorisation reordered columns; the solver's ordering assumption broke")
         self._upper_by_col, self._upper_by_row, diagonal = _strict_weights(factor.U, lower=False)
         if not np.all(diagonal > 0.0) or not np.all(np.isfinite(diagonal)):
             raise DivergentRewardError(
@@ -169,6 +230,9 @@ class PartitionSolver:
         self._lower_by_col, self._lower_by_row, _ = _strict_weights(factor.L, lower=True)
         self._inv_diag = 1.0 / diagonal
         self._ones = np.ones(m)
+        self._split = (
+            two_thread_rows(self._lower_by_col, self._upper_by_row, m) if m >= PARALLEL_MIN_SEGMENTS else None
+        )
         self.factor_nnz = int(self._lower_by_col[1].shape[0] + self._upper_by_col[1].shape[0] + m)
 
     @property
@@ -192,16 +256,30 @@ class PartitionSolver:
         if x.ndim == 1:
             if transpose:
                 kernels.forward_scatter(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
-                kernels.backward_gather(*self._lower_by_col, self._ones, x)  # rows of Lᵀ
+                self._backward(self._lower_by_col, self._ones, x)  # rows of Lᵀ
             else:
                 kernels.forward_scatter(*self._lower_by_col, self._ones, x)
-                kernels.backward_gather(*self._upper_by_row, self._inv_diag, x)
+                self._backward(self._upper_by_row, self._inv_diag, x)
         elif transpose:
             kernels.forward_gather_many(*self._upper_by_col, self._inv_diag, x)  # rows of Uᵀ
-            kernels.backward_gather_many(*self._lower_by_col, self._ones, x)
+            self._backward(self._lower_by_col, self._ones, x)
         else:
             kernels.forward_gather_many(*self._lower_by_row, self._ones, x)
-            kernels.backward_gather_many(*self._upper_by_row, self._inv_diag, x)
+            self._backward(self._upper_by_row, self._inv_diag, x)
+
+    def _backward(self, factor: _Factor, inv_diag: NDArray[np.float64], x: NDArray[np.float64]) -> None:
+        """The dense backward triangle: on large networks the top of the elimination tree first, then its
+        two halves on two threads (numba releases the GIL); otherwise one pass."""
+        if self._split is None:
+            kernel = kernels.backward_gather if x.ndim == 1 else kernels.backward_gather_many
+            kernel(*factor, inv_diag, x)
+            return
+        rows_kernel = kernels.backward_gather_rows if x.ndim == 1 else kernels.backward_gather_many_rows
+        top, left, right = self._split
+        rows_kernel(*factor, inv_diag, x, top)
+        other = _POOL.submit(rows_kernel, *factor, inv_diag, x, right)
+        rows_kernel(*factor, inv_diag, x, left)
+        other.result()
 
     # -- log domain ----------------------------------------------------------------------------------------
     @cached_property
