@@ -60,8 +60,10 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
         fallbacks += int(values.min() < np.log(1e-280))
     ours = float(np.median(per_origin))
 
-    matrix = (sp.identity(m, format="csc") - sp.csr_matrix((np.exp(rewards), network.turn_targets,
-                                                             network.turn_offsets), shape=(m, m))).tocsc()
+    matrix = (
+        sp.identity(m, format="csc")
+        - sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(m, m))
+    ).tocsc()
     splu_setup, factor = median_seconds(lambda: spla.splu(matrix), 3)
     unit = np.zeros(m)
     times = []
@@ -80,16 +82,19 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
         spla.spsolve(matrix.T.tocsc(), unit)
         spsolve_times.append(time.perf_counter() - t0)
     spsolve = float(np.median(spsolve_times))
-    report(f"{name}: partition functions ({m:,} segments, {network.n_turns:,} turns)", [
-        ("ordering (once per network)", ms(ordering_s)),
-        ("per-θ setup (factorisation), median of 5", ms(setup)),
-        ("baseline: splu factorisation", f"{ms(splu_setup)}  (ratio {splu_setup / setup:.1f}x)"),
-        ("factor nnz (L+U)", f"{solver.factor_nnz:,}"),
-        (f"Z(o→·) per origin, median of {queries}", ms(ours)),
-        ("   of which needed the log-space path", f"{fallbacks} of {queries}"),
-        ("baseline: splu solve per origin", f"{ms(splu_solve)}  (ratio {splu_solve / ours:.1f}x)"),
-        ("baseline: spsolve per query", f"{ms(spsolve)}  (ratio {spsolve / ours:.0f}x)"),
-    ])
+    report(
+        f"{name}: partition functions ({m:,} segments, {network.n_turns:,} turns)",
+        [
+            ("ordering (once per network)", ms(ordering_s)),
+            ("per-θ setup (factorisation), median of 5", ms(setup)),
+            ("baseline: splu factorisation", f"{ms(splu_setup)}  (ratio {splu_setup / setup:.1f}x)"),
+            ("factor nnz (L+U)", f"{solver.factor_nnz:,}"),
+            (f"Z(o→·) per origin, median of {queries}", ms(ours)),
+            ("   of which needed the log-space path", f"{fallbacks} of {queries}"),
+            ("baseline: splu solve per origin", f"{ms(splu_solve)}  (ratio {splu_solve / ours:.1f}x)"),
+            ("baseline: spsolve per query", f"{ms(spsolve)}  (ratio {spsolve / ours:.0f}x)"),
+        ],
+    )
 
 
 def routing_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: int, rng: np.random.Generator) -> None:
@@ -103,16 +108,20 @@ def routing_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: int
         t0 = time.perf_counter()
         planner.route(int(origin), int(goal))
         times.append(time.perf_counter() - t0)
-    graph_matrix = sp.csr_matrix((np.maximum(cost, 1e-300), network.turn_targets, network.turn_offsets),
-                                 shape=(network.n_segments,) * 2)
+    graph_matrix = sp.csr_matrix(
+        (np.maximum(cost, 1e-300), network.turn_targets, network.turn_offsets), shape=(network.n_segments,) * 2
+    )
     baseline, _ = median_seconds(lambda: dijkstra(graph_matrix, indices=int(pairs[1, 0])), 5)
     ours = float(np.median(times))
-    report(f"{name}: MAP route (A* with 12 landmarks)", [
-        ("planner setup (landmarks), per θ", ms(setup)),
-        (f"route, median of {queries} random pairs", ms(ours)),
-        ("   90th percentile", ms(float(np.percentile(times, 90)))),
-        ("baseline: csgraph.dijkstra one-to-all", f"{ms(baseline)}  (ratio {baseline / ours:.1f}x)"),
-    ])
+    report(
+        f"{name}: MAP route (A* with 12 landmarks)",
+        [
+            ("planner setup (landmarks), per θ", ms(setup)),
+            (f"route, median of {queries} random pairs", ms(ours)),
+            ("   90th percentile", ms(float(np.percentile(times, 90)))),
+            ("baseline: csgraph.dijkstra one-to-all", f"{ms(baseline)}  (ratio {baseline / ours:.1f}x)"),
+        ],
+    )
 
 
 def learning_figures(graph: TurnGraph, theta: np.ndarray, n_trips: int, rng: np.random.Generator) -> None:
@@ -127,12 +136,15 @@ def learning_figures(graph: TurnGraph, theta: np.ndarray, n_trips: int, rng: np.
     lbfgs = time.perf_counter() - started
     cosine = float(model.theta_ @ theta / np.linalg.norm(model.theta_) / np.linalg.norm(theta))
     truth = mean_log_likelihood(graph, theta, data)[0]
-    report(f"Porto: full fit on {n_trips:,} simulated trips (median {np.median(lengths):.0f} segments)", [
-        ("Fisher scoring", f"{ours:,.1f} s, {model.n_iter_} iterations, mean log-lik {model.log_likelihood_:.4f}"),
-        ("baseline: L-BFGS, 60 iterations", f"{lbfgs:,.1f} s, mean log-lik {baseline.log_likelihood_:.4f}"),
-        ("log-lik of the planted weights", f"{truth:.4f}"),
-        ("cosine(fitted, planted)", f"{cosine:.4f}"),
-    ])
+    report(
+        f"Porto: full fit on {n_trips:,} simulated trips (median {np.median(lengths):.0f} segments)",
+        [
+            ("Fisher scoring", f"{ours:,.1f} s, {model.n_iter_} iterations, mean log-lik {model.log_likelihood_:.4f}"),
+            ("baseline: L-BFGS, 60 iterations", f"{lbfgs:,.1f} s, mean log-lik {baseline.log_likelihood_:.4f}"),
+            ("log-lik of the planted weights", f"{truth:.4f}"),
+            ("cosine(fitted, planted)", f"{cosine:.4f}"),
+        ],
+    )
 
 
 def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: np.random.Generator) -> None:
@@ -150,8 +162,10 @@ def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: 
         times.append(time.perf_counter() - t0)
     ours = float(np.median(times))
     rewards = graph.rewards(theta)
-    matrix = (sp.identity(m, format="csc") - sp.csr_matrix((np.exp(rewards), network.turn_targets,
-                                                             network.turn_offsets), shape=(m, m))).tocsc()
+    matrix = (
+        sp.identity(m, format="csc")
+        - sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(m, m))
+    ).tocsc()
     factor = spla.splu(matrix)
     unit = np.zeros(m)
     unit[0] = 1.0
@@ -164,10 +178,13 @@ def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: 
         destination_log_posterior(np.log(prior), log_origin, np.log(factor.solve(unit, trans="T")))
         base.append(time.perf_counter() - t0)
     baseline = float(np.median(base))
-    report("Porto: destination posterior update (new current segment)", [
-        (f"update, median of {queries - 1}", ms(ours)),
-        ("baseline: same with splu solve", f"{ms(baseline)}  (ratio {baseline / ours:.1f}x)"),
-    ])
+    report(
+        "Porto: destination posterior update (new current segment)",
+        [
+            (f"update, median of {queries - 1}", ms(ours)),
+            ("baseline: same with splu solve", f"{ms(baseline)}  (ratio {baseline / ours:.1f}x)"),
+        ],
+    )
 
 
 def main(argv: list[str] | None = None) -> None:

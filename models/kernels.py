@@ -56,24 +56,6 @@ def backward_scatter(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def forward_gather(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-) -> None:
-    """In place: solve T y = x for lower-triangular T given by rows (CSR), entries left of the diagonal.
-    Faster than scatter when x is dense."""
-    n = x.shape[0]
-    for i in range(n):
-        total = x[i]
-        for k in range(indptr[i], indptr[i + 1]):
-            total += weight[k] * x[indices[k]]
-        x[i] = total * inv_diag[i]
-
-
-@njit(cache=True, nogil=True, fastmath=True)
 def backward_gather(
     indptr: NDArray[np.int64],
     indices: NDArray[np.int32],
@@ -152,17 +134,30 @@ def _gather_row_many(
 
 
 @njit(cache=True, nogil=True)
-def forward_gather_many(
+def forward_scatter_many(
     indptr: NDArray[np.int64],
     indices: NDArray[np.int32],
     weight: NDArray[np.float64],
     inv_diag: NDArray[np.float64],
     x: NDArray[np.float64],
 ) -> None:
-    """``forward_gather`` for ``x`` of shape (n, r): r right-hand sides at once (C order)."""
-    total = np.empty(x.shape[1])
-    for i in range(x.shape[0]):
-        _gather_row_many(indptr, indices, weight, inv_diag, x, i, total)
+    """``forward_scatter`` for ``x`` of shape (n, r), skipping rows that are zero in every column — the
+    first triangle of a solve from unit vectors touches only their elimination-tree paths."""
+    n, r = x.shape
+    for j in range(n):
+        d = inv_diag[j]
+        nonzero = False
+        for c in range(r):
+            x[j, c] *= d
+            if x[j, c] != 0.0:
+                nonzero = True
+        if not nonzero:
+            continue
+        for k in range(indptr[j], indptr[j + 1]):
+            i = indices[k]
+            w = weight[k]
+            for c in range(r):
+                x[i, c] += w * x[j, c]
 
 
 @njit(cache=True, nogil=True)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Hashable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -27,6 +28,7 @@ from models.partition import HUGE, TINY, PartitionSolver
 
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
 BATCH = 32
+_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
 
 
 class NotFittedError(ProcabError):
@@ -92,7 +94,8 @@ def trip_statistics(
     sparse = graph.sparse_features
     log_z = np.empty(trips.n_trips)
     expected = np.empty((trips.n_trips, graph.n_features))
-    for start in range(0, trips.n_trips, BATCH):
+
+    def process(start: int) -> None:  # fills its own rows of log_z and expected: batches run concurrently
         batch = slice(start, min(start + BATCH, trips.n_trips))
         origins, goals = trips.origins[batch], trips.goals[batch]
         width = origins.shape[0]
@@ -125,6 +128,13 @@ def trip_statistics(
             log_z[start + c] = log_from[goal]
             flow = np.exp(log_from[sources] + rewards + log_to[targets] - log_from[goal])
             expected[start + c] = flow @ graph.features.values
+
+    starts = range(0, trips.n_trips, BATCH)
+    if trips.n_trips > BATCH:
+        list(_POOL.map(process, starts))  # numba kernels release the GIL: two cores work
+    else:
+        for start in starts:
+            process(start)
     return log_z, expected
 
 

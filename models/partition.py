@@ -230,9 +230,7 @@ class PartitionSolver:
         self._lower_by_col, self._lower_by_row, _ = _strict_weights(factor.L, lower=True)
         self._inv_diag = 1.0 / diagonal
         self._ones = np.ones(m)
-        self._split = (
-            two_thread_rows(self._lower_by_col, self._upper_by_row, m) if m >= PARALLEL_MIN_SEGMENTS else None
-        )
+        self._split = two_thread_rows(self._lower_by_col, self._upper_by_row, m) if m >= PARALLEL_MIN_SEGMENTS else None
         self.factor_nnz = int(self._lower_by_col[1].shape[0] + self._upper_by_col[1].shape[0] + m)
 
     @property
@@ -252,7 +250,8 @@ class PartitionSolver:
 
     def _solve_in_place(self, x: NDArray[np.float64], transpose: bool) -> None:
         """Solve in the permuted space: (L U) x = b, or (Uᵀ Lᵀ) x = b. The first triangle is applied by
-        columns for one sparse right-hand side (zeros are skipped), by rows otherwise."""
+        columns (rows that are zero everywhere are skipped, so unit right-hand sides cost little), the
+        second, dense one by rows."""
         if x.ndim == 1:
             if transpose:
                 kernels.forward_scatter(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
@@ -261,10 +260,10 @@ class PartitionSolver:
                 kernels.forward_scatter(*self._lower_by_col, self._ones, x)
                 self._backward(self._upper_by_row, self._inv_diag, x)
         elif transpose:
-            kernels.forward_gather_many(*self._upper_by_col, self._inv_diag, x)  # rows of Uᵀ
+            kernels.forward_scatter_many(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
             self._backward(self._lower_by_col, self._ones, x)
         else:
-            kernels.forward_gather_many(*self._lower_by_row, self._ones, x)
+            kernels.forward_scatter_many(*self._lower_by_col, self._ones, x)
             self._backward(self._upper_by_row, self._inv_diag, x)
 
     def _backward(self, factor: _Factor, inv_diag: NDArray[np.float64], x: NDArray[np.float64]) -> None:
