@@ -11,6 +11,7 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
+from app.demo import run_offline_demo
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
 from app.settings import Settings, get_settings
@@ -171,17 +172,33 @@ def network_list(ctx: typer.Context) -> None:
 
 @cli.command("demo")
 def demo(ctx: typer.Context) -> None:
-    """Build the embedded demo: a synthetic city stored as the demo network, then report it."""
+    """Build the embedded demo: a synthetic city, simulated drivers, learned weights and predictions."""
     settings = _settings(ctx)
     stages = _Stages()
     metadata = _synthesise(
         settings, settings.demo_network, settings.demo_segments, settings.demo_seed, (-8.611, 41.1496), stages
     )
     _print_summary(metadata, as_json=False)
+    network = load_network(settings.data_dir, settings.demo_network).network
+    result = run_offline_demo(network, settings.demo_seed, stages)
+    stages("done")
+    typer.echo("")
+    typer.echo(f"learned    from {result.trips} simulated trips of {result.users} drivers in 2 groups")
+    typer.echo(
+        f"recovery   cosine(population θ, planted) = {result.population_cosine:.3f}; "
+        f"median per-driver cosine {result.user_cosine_median:.3f} (shrinkage {result.user_strength:g} trips)"
+    )
+    typer.echo(
+        f"new trip   personalised MAP route covers {result.map_route_match:.0%} of the true route "
+        f"(fastest route: {result.fastest_route_match:.0%})"
+    )
+    typer.echo(
+        f"halfway    true destination {'is' if result.destination_found else 'is not'} in the top-3 predicted places"
+    )
     typer.echo("")
     typer.echo(f"The demo network is stored under {settings.data_dir / 'networks' / settings.demo_network}.")
     typer.echo(f"Inspect it with: .venv/bin/procab --data-dir {settings.data_dir} network info {settings.demo_network}")
-    typer.echo("Learning, prediction and the HTTP API arrive with the MaxEnt core, database and API work.")
+    typer.echo("The database, training jobs and the HTTP API arrive with their issues; then this serves the demo.")
 
 
 def _choice(value: str, allowed: Any) -> Any:

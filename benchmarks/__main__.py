@@ -1,6 +1,7 @@
 """Run every benchmark: ``python -m benchmarks`` (``make bench``)."""
 
-from benchmarks import network
+from benchmarks import core, network
 
 if __name__ == "__main__":
-    network.main()
+    network.main([])
+    core.main([])

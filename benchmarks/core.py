@@ -27,7 +27,7 @@ from models.features import turn_features
 from models.graph import TurnGraph
 from models.inference import destination_log_posterior
 from models.learning import MaxEntIRL, mean_log_likelihood, trip_data
-from models.partition import PartitionSolver
+from models.partition import PartitionSolver, TurnGraphOrdering
 from models.planning import RoutePlanner
 from models.synthetic import synthetic_city
 
@@ -46,7 +46,7 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
     m = network.n_segments
     rewards = graph.rewards(theta)
     started = time.perf_counter()
-    _ = graph.ordering
+    ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)  # fresh, to time it
     ordering_s = time.perf_counter() - started
     setup, solver = median_seconds(lambda: PartitionSolver(graph.ordering, rewards), 5)
     origins = rng.integers(0, m, queries)
@@ -85,7 +85,7 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
     report(
         f"{name}: partition functions ({m:,} segments, {network.n_turns:,} turns)",
         [
-            ("ordering (once per network)", ms(ordering_s)),
+            (f"ordering, once per network ({ordering.method})", ms(ordering_s)),
             ("per-θ setup (factorisation), median of 5", ms(setup)),
             ("baseline: splu factorisation", f"{ms(splu_setup)}  (ratio {splu_setup / setup:.1f}x)"),
             ("factor nnz (L+U)", f"{solver.factor_nnz:,}"),
