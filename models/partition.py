@@ -230,6 +230,7 @@ class PartitionSolver:
         self._lower_by_col, self._lower_by_row, _ = _strict_weights(factor.L, lower=True)
         self._inv_diag = 1.0 / diagonal
         self._ones = np.ones(m)
+        self._descending = np.arange(m - 1, -1, -1, dtype=np.int64)
         self._split = two_thread_rows(self._lower_by_col, self._upper_by_row, m) if m >= PARALLEL_MIN_SEGMENTS else None
         self.factor_nnz = int(self._lower_by_col[1].shape[0] + self._upper_by_col[1].shape[0] + m)
 
@@ -268,16 +269,18 @@ class PartitionSolver:
 
     def _backward(self, factor: _Factor, inv_diag: NDArray[np.float64], x: NDArray[np.float64]) -> None:
         """The dense backward triangle: on large networks the top of the elimination tree first, then its
-        two halves on two threads (numba releases the GIL); otherwise one pass."""
+        two halves on two threads (numba releases the GIL); otherwise every row, last first."""
+        kernel = kernels.backward_gather_rows if x.ndim == 1 else kernels.backward_gather_many_rows
         if self._split is None:
-            kernel = kernels.backward_gather if x.ndim == 1 else kernels.backward_gather_many
-            kernel(*factor, inv_diag, x)
+            if x.ndim == 1:
+                kernels.backward_gather(*factor, inv_diag, x)
+            else:
+                kernel(*factor, inv_diag, x, self._descending)
             return
-        rows_kernel = kernels.backward_gather_rows if x.ndim == 1 else kernels.backward_gather_many_rows
         top, left, right = self._split
-        rows_kernel(*factor, inv_diag, x, top)
-        other = _POOL.submit(rows_kernel, *factor, inv_diag, x, right)
-        rows_kernel(*factor, inv_diag, x, left)
+        kernel(*factor, inv_diag, x, top)
+        other = _POOL.submit(kernel, *factor, inv_diag, x, right)
+        kernel(*factor, inv_diag, x, left)
         other.result()
 
     # -- log domain ----------------------------------------------------------------------------------------

@@ -34,55 +34,28 @@ def test_import_osm_reports_counts_and_class_mix(tmp_path, osm_fixture):
     assert "secondary" in result.output and "turns" in result.output
 
 
-def test_errors_exit_with_a_message(tmp_path):
-    # Run the real console entry point, as a user would.
-    script = "from app.cli import main; main()"
-    missing = subprocess.run(
-        [sys.executable, "-c", script, "--data-dir", str(tmp_path), "network", "info", "nope"],
-        capture_output=True,
-        text=True,
+def run_procab(*args):
+    """The real console entry point, as a user runs it."""
+    return subprocess.run(
+        [sys.executable, "-c", "from app.cli import main; main()", *args], capture_output=True, text=True
     )
+
+
+def test_errors_exit_with_a_message(tmp_path):
+    missing = run_procab("--data-dir", str(tmp_path), "network", "info", "nope")
     assert missing.returncode == 2
     assert "no network named 'nope'" in missing.stderr
-    bad = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            script,
-            "--data-dir",
-            str(tmp_path),
-            "network",
-            "import",
-            "/nonexistent.osm",
-            "--name",
-            "x",
-        ],
-        capture_output=True,
-        text=True,
-    )
+    bad = run_procab("--data-dir", str(tmp_path), "network", "import", "/nonexistent.osm", "--name", "x")
     assert bad.returncode == 2 and "no such file" in bad.stderr
-    policy = subprocess.run(
-        [
-            sys.executable,
-            "-c",
-            script,
-            "--data-dir",
-            str(tmp_path),
-            "network",
-            "import",
-            "/nonexistent.osm",
-            "--name",
-            "x",
-            "--u-turns",
-            "sometimes",
-        ],
-        capture_output=True,
-        text=True,
+    policy = run_procab(
+        "--data-dir", str(tmp_path), "network", "import", "/nonexistent.osm", "--name", "x", "--u-turns", "sometimes"
     )
     assert policy.returncode == 2 and "'sometimes' is not one of" in policy.stderr
 
 
-def test_demo_builds_the_demo_network(tmp_path):
+def test_demo_builds_learns_and_predicts(tmp_path):
     result = invoke("demo", data_dir=tmp_path)
     assert result.exit_code == 0, result.output
     assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()
+    assert "cosine(population θ, planted)" in result.output
+    assert "personalised MAP route covers" in result.output
