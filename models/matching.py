@@ -1,0 +1,560 @@
+"""HMM map matching after Newson & Krumm (2009): GPS points → a connected path of road segments.
+
+States are candidate positions on segments near each point (within ``radius_m``, the ``max_candidates``
+closest, from a k-d tree over the segments' polyline pieces). Emission: Gaussian in the distance from the
+point to the candidate (σ = ``sigma_m``). Transition: exponential in |route distance − great-circle
+distance| between consecutive points (β = ``beta_m``), with route distances from bounded shortest-path
+searches on the turn graph (compiled). Viterbi picks the most likely sequence.
+
+What real traces do is handled: points closer than 2σ to the last kept point are dropped (standing still,
+as Newson & Krumm do); points with no candidate (off the map, outliers beyond the radius) are skipped; a
+point no previous state can reach is first tried as an outlier (the next point must then connect to the
+state before it), and otherwise the trace is split into pieces there; U-turns inside a segment go round
+through the turn graph. ``OnlineMatcher`` runs the same recursion one point at a time (bounded work per
+point) and agrees with the batch result when the trip ends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+from models.geo import EARTH_RADIUS_M
+from models.kernels import _heap_pop, _heap_push
+from models.network import RoadNetwork
+from models.trace import Trace
+
+# Defaults chosen on the Porto taxi trips (15 s sampling, urban canyons): see the issue note.
+SIGMA_M = 10.0
+BETA_M = 50.0
+RADIUS_M = 50.0
+MAX_CANDIDATES = 8
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    sigma_m: float = SIGMA_M
+    beta_m: float = BETA_M
+    radius_m: float = RADIUS_M
+    max_candidates: int = MAX_CANDIDATES
+    #: route distances beyond ``route_factor`` × great-circle + ``route_slack_m`` are not considered
+    route_factor: float = 2.5
+    route_slack_m: float = 400.0
+    #: no route is faster than this between two timed points (m/s): a longer jump is a gap in the trace
+    max_speed_mps: float = 50.0
+    #: log-probability of explaining a point as an outlier instead of by a road (see ``MapMatcher.step``)
+    outlier_log_penalty: float = -13.0
+
+
+class SegmentGeometryIndex:
+    """Every polyline piece of every segment in local metres, with a k-d tree over piece midpoints."""
+
+    def __init__(self, network: RoadNetwork) -> None:
+        self.network = network
+        points = network.geometry_lonlat
+        self.centre = points.mean(axis=0)
+        xy = self.to_xy(points)
+        offsets = network.geometry_offsets
+        counts = np.diff(offsets) - 1
+        self.piece_segment = np.repeat(np.arange(network.n_segments), counts)
+        first = np.ones(points.shape[0], dtype=bool)
+        first[offsets[1:-1] - 1] = False  # a segment's last point starts no piece
+        first[-1] = False
+        starts = np.nonzero(first)[0]
+        self.piece_a = xy[starts]
+        self.piece_b = xy[starts + 1]
+        piece_length = np.linalg.norm(self.piece_b - self.piece_a, axis=1)
+        # Distance along the segment where each piece starts (segment lengths are haversine; these are local
+        # metres, so offsets are rescaled to the segment's length).
+        cumulative = np.cumsum(piece_length) - piece_length
+        seg_first_piece = np.concatenate([[0], np.cumsum(counts)])[:-1]
+        local_length = np.add.reduceat(piece_length, seg_first_piece)
+        self.piece_offset = cumulative - np.repeat(cumulative[seg_first_piece], counts)
+        self.piece_length = piece_length
+        self.scale = np.where(local_length > 0, network.length_m / np.maximum(local_length, 1e-9), 1.0)
+        self.tree = cKDTree((self.piece_a + self.piece_b) / 2.0)
+        self.max_half_piece = float(piece_length.max() / 2.0) if piece_length.size else 0.0
+
+    def to_xy(self, lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
+        lon0, lat0 = self.centre
+        x = np.radians(lonlat[..., 0] - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
+        y = np.radians(lonlat[..., 1] - lat0) * EARTH_RADIUS_M
+        return np.stack([x, y], axis=-1)
+
+    def to_lonlat(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
+        lon0, lat0 = self.centre
+        lon = lon0 + np.degrees(xy[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
+        lat = lat0 + np.degrees(xy[..., 1] / EARTH_RADIUS_M)
+        return np.stack([lon, lat], axis=-1)
+
+    def candidates(
+        self, point_xy: NDArray[np.float64], radius_m: float, limit: int
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """Up to ``limit`` segments within ``radius_m`` of a point, closest first: (segments, offsets along
+        each segment in metres, distances, projected points (c, 2) in local metres)."""
+        near = np.asarray(self.tree.query_ball_point(point_xy, r=radius_m + self.max_half_piece), dtype=np.int64)
+        if near.shape[0] == 0:
+            empty = np.zeros(0)
+            return np.zeros(0, dtype=np.int64), empty, empty, np.zeros((0, 2))
+        a = self.piece_a[near]
+        b = self.piece_b[near]
+        ab = b - a
+        length_sq = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+        fraction = np.clip(np.sum((point_xy - a) * ab, axis=1) / length_sq, 0.0, 1.0)
+        projected = a + fraction[:, None] * ab
+        distance = np.linalg.norm(projected - point_xy, axis=1)
+        keep = distance <= radius_m
+        near, fraction, projected, distance = near[keep], fraction[keep], projected[keep], distance[keep]
+        segments = self.piece_segment[near]
+        # Best piece per segment, then the closest segments.
+        order = np.lexsort((distance, segments))
+        first = np.ones(order.shape[0], dtype=bool)
+        first[1:] = segments[order][1:] != segments[order][:-1]
+        best = order[first]
+        best = best[np.argsort(distance[best], kind="stable")][:limit]
+        seg = segments[best]
+        offset = (self.piece_offset[near[best]] + fraction[best] * self.piece_length[near[best]]) * self.scale[seg]
+        return seg, np.minimum(offset, self.network.length_m[seg]), distance[best], projected[best]
+
+
+@njit(cache=True, nogil=True)
+def _route_distances(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    length_m: NDArray[np.float64],
+    sources: NDArray[np.int64],
+    source_offsets: NDArray[np.float64],
+    targets: NDArray[np.int64],
+    target_offsets: NDArray[np.float64],
+    bound: float,
+    distance: NDArray[np.float64],
+    stamp: NDArray[np.int64],
+    generation: int,
+) -> tuple[NDArray[np.float64], int]:
+    """(len(sources), len(targets)) driving distances from positions (segment, offset) to positions,
+    +inf beyond ``bound``. One bounded Dijkstra per source over segment ends; ``distance``/``stamp`` are a
+    reusable workspace (an entry is valid only when its stamp equals the search's generation)."""
+    k = turn_targets.shape[0]
+    out = np.full((sources.shape[0], targets.shape[0]), np.inf)
+    keys = np.empty(k + 1)
+    items = np.empty(k + 1, dtype=np.int64)
+    for i in range(sources.shape[0]):
+        source = sources[i]
+        generation += 1
+        # Same segment, ahead of the start: no turn needed.
+        for j in range(targets.shape[0]):
+            if targets[j] == source and target_offsets[j] >= source_offsets[i]:
+                out[i, j] = target_offsets[j] - source_offsets[i]
+        remaining = 0
+        for j in range(targets.shape[0]):
+            if not np.isfinite(out[i, j]):
+                remaining += 1
+        if remaining == 0:
+            continue
+        # distance[s] = metres to the *end* of segment s.
+        start = length_m[source] - source_offsets[i]
+        if start > bound:
+            continue
+        distance[source] = start
+        stamp[source] = generation
+        size = _heap_push(keys, items, 0, start, source)
+        while size > 0:
+            d = keys[0]
+            s = items[0]
+            size = _heap_pop(keys, items, size)
+            if d > distance[s] or d > bound:
+                if d > bound:
+                    break
+                continue
+            for j in range(turn_offsets[s], turn_offsets[s + 1]):
+                t = turn_targets[j]
+                # Reaching a target segment: its start plus the target offset.
+                for q in range(targets.shape[0]):
+                    if targets[q] == t:
+                        candidate = d + target_offsets[q]
+                        if candidate < out[i, q]:
+                            out[i, q] = candidate
+                nd = d + length_m[t]
+                if stamp[t] != generation or nd < distance[t]:
+                    stamp[t] = generation
+                    distance[t] = nd
+                    if nd <= bound:
+                        size = _heap_push(keys, items, size, nd, t)
+    return out, generation
+
+
+@njit(cache=True, nogil=True)
+def _route_path(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    length_m: NDArray[np.float64],
+    source: int,
+    target: int,
+    bound: float,
+    distance: NDArray[np.float64],
+    stamp: NDArray[np.int64],
+    predecessor: NDArray[np.int64],
+    generation: int,
+) -> tuple[NDArray[np.int64], int]:
+    """Segments strictly between ``source`` and ``target`` on the shortest way (by entered length), for
+    gluing matched points into a connected path; empty if none within ``bound``."""
+    k = turn_targets.shape[0]
+    keys = np.empty(k + 1)
+    items = np.empty(k + 1, dtype=np.int64)
+    generation += 1
+    distance[source] = 0.0
+    stamp[source] = generation
+    predecessor[source] = -1
+    size = _heap_push(keys, items, 0, 0.0, source)
+    found = False
+    while size > 0:
+        d = keys[0]
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if d > distance[s]:
+            continue
+        if d > bound:
+            break
+        done = False
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            if t == target:
+                predecessor_of_target = s
+                found = True
+                done = True
+                break
+            nd = d + length_m[t]
+            if stamp[t] != generation or nd < distance[t]:
+                stamp[t] = generation
+                distance[t] = nd
+                predecessor[t] = s
+                size = _heap_push(keys, items, size, nd, t)
+        if done:
+            break
+    if not found:
+        return np.zeros(0, dtype=np.int64), generation
+    chain = []
+    at = predecessor_of_target
+    while at != source:
+        chain.append(at)
+        at = predecessor[at]
+    out = np.empty(len(chain), dtype=np.int64)
+    for i in range(len(chain)):
+        out[i] = chain[len(chain) - 1 - i]
+    return out, generation
+
+
+@dataclass
+class MatchedPiece:
+    """A connected stretch of the trace: its segment path and the trace points it explains."""
+
+    segments: NDArray[np.int64]
+    point_indices: NDArray[np.int64]
+
+
+@dataclass
+class MatchResult:
+    """Per point (n,): matched segment (−1 when skipped), offset along it, matched [lon, lat], distance to
+    the GPS point; the pieces (split where no transition was feasible); counts of what was skipped."""
+
+    pieces: list[MatchedPiece]
+    point_segment: NDArray[np.int64]
+    point_offset: NDArray[np.float64]
+    point_lonlat: NDArray[np.float64]
+    point_distance: NDArray[np.float64]
+    stationary: int = 0
+    off_map: int = 0
+    outliers: int = 0
+    breaks: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def matched_share(self) -> float:
+        """Share of the trace's points that lie on the matched path (skipped standing-still points count)."""
+        n = self.point_segment.shape[0]
+        return 1.0 - (self.off_map + self.outliers) / n if n else 0.0
+
+    @property
+    def segments(self) -> NDArray[np.int64]:
+        """The longest piece's segment path."""
+        if not self.pieces:
+            return np.zeros(0, dtype=np.int64)
+        return max(self.pieces, key=lambda p: p.point_indices.shape[0]).segments
+
+
+class _Layer:
+    """Viterbi state for one kept point: candidates, their scores and back-pointers."""
+
+    __slots__ = (
+        "back",
+        "back_skip",
+        "distance",
+        "index",
+        "offsets",
+        "projected",
+        "score",
+        "segments",
+        "suspicious",
+        "time",
+    )
+
+    def __init__(self, index: int, segments, offsets, distance, projected, score, back) -> None:  # type: ignore[no-untyped-def]
+        self.index = index
+        self.segments = segments
+        self.offsets = offsets
+        self.distance = distance
+        self.projected = projected
+        self.score = score
+        self.back = back  # (c,) index into the previous layer's candidates; -1 starts a piece
+        self.back_skip = np.zeros(segments.shape[0], dtype=bool)  # the best way in skipped the previous point
+        self.suspicious = False  # reached only by a poor transition or fit: the next point may skip it
+        self.time = np.nan
+
+
+class MapMatcher:
+    """Batch HMM map matching on one network (reuse it: the geometry index and workspaces are built once)."""
+
+    def __init__(self, network: RoadNetwork, config: MatcherConfig | None = None) -> None:
+        self.network = network
+        self.config = config or MatcherConfig()
+        self.index = SegmentGeometryIndex(network)
+        m = network.n_segments
+        self._distance = np.zeros(m)
+        self._stamp = np.zeros(m, dtype=np.int64)
+        self._predecessor = np.zeros(m, dtype=np.int64)
+        self._generation = 0
+
+    # -- the HMM pieces -------------------------------------------------------------------------------------
+    def _emission(self, distance: NDArray[np.float64]) -> NDArray[np.float64]:
+        sigma = self.config.sigma_m
+        return -0.5 * (distance / sigma) ** 2 - np.log(sigma * np.sqrt(2.0 * np.pi))
+
+    def _transition(self, previous: _Layer, current: _Layer, great_circle: float) -> NDArray[np.float64]:
+        """(p, c) log transition probabilities (−inf where no route within the bound)."""
+        cfg = self.config
+        bound = cfg.route_factor * great_circle + cfg.route_slack_m
+        elapsed = current.time - previous.time
+        if np.isfinite(elapsed):
+            bound = min(bound, cfg.max_speed_mps * max(elapsed, 1.0) + 2.0 * cfg.radius_m)
+        routes, self._generation = _route_distances(
+            self.network.turn_offsets,
+            self.network.turn_targets,
+            self.network.length_m,
+            previous.segments,
+            previous.offsets,
+            current.segments,
+            current.offsets,
+            bound,
+            self._distance,
+            self._stamp,
+            self._generation,
+        )
+        return -np.abs(routes - great_circle) / cfg.beta_m - np.log(cfg.beta_m)
+
+    def _layer(self, index: int, xy: NDArray[np.float64], time: float = np.nan) -> _Layer | None:
+        cfg = self.config
+        segments, offsets, distance, projected = self.index.candidates(xy, cfg.radius_m, cfg.max_candidates)
+        if segments.shape[0] == 0:
+            return None
+        layer = _Layer(
+            index,
+            segments,
+            offsets,
+            distance,
+            projected,
+            self._emission(distance),
+            np.full(segments.shape[0], -1, dtype=np.int64),
+        )
+        layer.time = float(time)
+        return layer
+
+    def step(
+        self,
+        previous: _Layer | None,
+        current: _Layer,
+        great_circle: float,
+        before: _Layer | None = None,
+        great_circle_before: float = 0.0,
+        force_skip: bool = False,
+    ) -> bool:
+        """Extend the Viterbi recursion by one layer; False when no transition is feasible.
+
+        Besides coming from the previous point's candidates, a candidate may come from the point before
+        (``before``), explaining the previous point as an outlier at ``outlier_log_penalty`` — considered
+        when the previous point was suspicious (a poor fit or a poor way in). The penalty stands for the
+        previous point's emission and one transition, so both ways in cost the same number of terms.
+        """
+        if previous is None:
+            return True
+        c = current.segments.shape[0]
+        transition = self._transition(previous, current, great_circle)
+        total = previous.score[:, None] + transition
+        best = np.argmax(total, axis=0)
+        best_score = total[best, np.arange(c)]
+        incoming = float(np.max(transition[best, np.arange(c)]))  # how well the previous point leads here
+        skip = np.zeros(c, dtype=bool)
+        if before is not None and (previous.suspicious or force_skip):
+            skip_total = before.score[:, None] + self._transition(before, current, great_circle_before)
+            skip_best = np.argmax(skip_total, axis=0)
+            skip_score = skip_total[skip_best, np.arange(c)] + self.config.outlier_log_penalty
+            skip = skip_score > best_score
+            best = np.where(skip, skip_best, best)
+            best_score = np.where(skip, skip_score, best_score)
+        if not np.any(np.isfinite(best_score)):
+            return False
+        reachable = np.isfinite(best_score)
+        current.suspicious = bool(
+            incoming < -np.log(self.config.beta_m) - 3.0 or np.min(current.distance) > 2.0 * self.config.sigma_m
+        )
+        current.score = np.where(reachable, current.score + best_score, -np.inf)
+        current.back = np.where(reachable, best, -2)  # -2: unreachable candidate
+        current.back_skip = skip & reachable
+        return True
+
+    # -- batch ----------------------------------------------------------------------------------------------
+    def match(self, trace: Trace) -> MatchResult:
+        """Match a whole trace."""
+        layers: list[list[_Layer]] = []  # one list per piece
+        xy = self.index.to_xy(trace.points[:, :2])
+        times = trace.points[:, 2]
+        n = trace.n_points
+        state = _RunState()
+        for i in range(n):
+            self._feed(i, xy, times, state, layers)
+        return self._finish(trace, xy, layers, state)
+
+    def _feed(
+        self, i: int, xy: NDArray[np.float64], times: NDArray[np.float64], state: _RunState, layers: list[list[_Layer]]
+    ) -> None:
+        """Process point i (shared by batch and online matching)."""
+        cfg = self.config
+        last = state.last
+        if last is not None and np.linalg.norm(xy[i] - xy[last.index]) < 2.0 * cfg.sigma_m:
+            state.stationary += 1
+            return
+        layer = self._layer(i, xy[i], times[i])
+        if layer is None:
+            state.off_map += 1
+            return
+        if last is None:
+            layers.append([layer])
+            state.last = layer
+            return
+        piece = layers[-1]
+        before = piece[-2] if len(piece) >= 2 else None
+        great_circle = float(np.linalg.norm(xy[i] - xy[last.index]))
+        great_circle_before = float(np.linalg.norm(xy[i] - xy[before.index])) if before is not None else 0.0
+        if self.step(last, layer, great_circle, before, great_circle_before) or (
+            before is not None and self.step(last, layer, great_circle, before, great_circle_before, force_skip=True)
+        ):
+            piece.append(layer)
+            state.last = layer
+            state.pending = None
+            return
+        if state.pending is None:
+            # Unreachable from the last points: an outlier unless the next point cannot be reached either.
+            state.pending = layer
+            state.outliers += 1
+            return
+        # Two points in a row out of reach: a gap. A new piece starts at the first of them.
+        state.outliers -= 1
+        state.breaks += 1
+        start = state.pending
+        layers.append([start])
+        state.last = start
+        state.pending = None
+        if self.step(start, layer, float(np.linalg.norm(xy[i] - xy[start.index]))):
+            layers[-1].append(layer)
+            state.last = layer
+        else:
+            state.breaks += 1
+            layers.append([layer])
+            state.last = layer
+
+    def _finish(
+        self, trace: Trace, xy: NDArray[np.float64], layers: list[list[_Layer]], state: _RunState
+    ) -> MatchResult:
+        n = trace.n_points
+        point_segment = np.full(n, -1, dtype=np.int64)
+        point_offset = np.full(n, np.nan)
+        point_xy = np.full((n, 2), np.nan)
+        point_distance = np.full(n, np.nan)
+        pieces = []
+        for piece in layers:
+            # Backtrack from the best final candidate; a skip jumps over the previous layer (an outlier).
+            choice = int(np.argmax(piece[-1].score))
+            kept: list[tuple[int, int]] = []  # (layer position, candidate), last first
+            k = len(piece) - 1
+            while k >= 0:
+                kept.append((k, choice))
+                layer = piece[k]
+                if k == 0:
+                    break
+                step_back = 2 if layer.back_skip[choice] else 1
+                if step_back == 2:
+                    state.outliers += 1
+                choice = int(layer.back[choice])
+                k -= step_back
+            kept.reverse()
+            piece = [piece[k] for k, _ in kept]
+            chosen = [c for _, c in kept]
+            segments: list[int] = []
+            indices = []
+            for k, layer in enumerate(piece):
+                c = chosen[k]
+                segment = int(layer.segments[c])
+                point_segment[layer.index] = segment
+                point_offset[layer.index] = layer.offsets[c]
+                point_xy[layer.index] = layer.projected[c]
+                point_distance[layer.index] = layer.distance[c]
+                indices.append(layer.index)
+                if not segments:
+                    segments.append(segment)
+                    continue
+                previous = piece[k - 1]
+                pc = chosen[k - 1]
+                same_ahead = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc]
+                if same_ahead:
+                    continue
+                gc = float(np.linalg.norm(xy[layer.index] - xy[previous.index]))
+                between, self._generation = _route_path(
+                    self.network.turn_offsets,
+                    self.network.turn_targets,
+                    self.network.length_m,
+                    segments[-1],
+                    segment,
+                    self.config.route_factor * gc + self.config.route_slack_m + 1e4,
+                    self._distance,
+                    self._stamp,
+                    self._predecessor,
+                    self._generation,
+                )
+                segments.extend(int(s) for s in between)
+                segments.append(segment)
+            pieces.append(MatchedPiece(np.array(segments, dtype=np.int64), np.array(indices, dtype=np.int64)))
+        lonlat = self.index.to_lonlat(point_xy)
+        return MatchResult(
+            pieces=pieces,
+            point_segment=point_segment,
+            point_offset=point_offset,
+            point_lonlat=lonlat,
+            point_distance=point_distance,
+            stationary=state.stationary,
+            off_map=state.off_map,
+            outliers=state.outliers,
+            breaks=state.breaks,
+        )
+
+
+@dataclass
+class _RunState:
+    last: _Layer | None = None
+    pending: _Layer | None = None  # a point no state could reach, held until the next point decides
+    stationary: int = 0
+    off_map: int = 0
+    outliers: int = 0
+    breaks: int = 0

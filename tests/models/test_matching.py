@@ -1,0 +1,147 @@
+import numpy as np
+import pytest
+
+from models.drivers import path_polyline, render_gps, sample_od_pairs
+from models.features import travel_time_s
+from models.geo import EARTH_RADIUS_M
+from models.matching import MapMatcher, MatcherConfig, SegmentGeometryIndex
+from models.metrics import route_match
+from models.planning import RoutePlanner
+from models.synthetic import synthetic_city
+from models.trace import Trace
+from tests.conftest import require_shared
+
+
+def planned_traces(network, n, rng, *, interval_s=15.0, sigma_m=10.0):
+    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
+    out = []
+    for origin, goal in sample_od_pairs(network, n, rng, min_distance_m=1500.0):
+        path = planner.route(int(origin), int(goal)).segments
+        out.append((path, render_gps(network, path, rng, sigma_m=sigma_m, interval_s=interval_s)))
+    return out
+
+
+def displace(points, share, rng, low=150.0, high=400.0):
+    out = points.copy()
+    hit = rng.random(points.shape[0]) < share
+    hit[[0, -1]] = False
+    angle = rng.uniform(0, 2 * np.pi, hit.sum())
+    distance = rng.uniform(low, high, hit.sum())
+    lat0 = np.radians(points[0, 1])
+    out[hit, 1] += np.degrees(distance * np.sin(angle) / EARTH_RADIUS_M)
+    out[hit, 0] += np.degrees(distance * np.cos(angle) / (EARTH_RADIUS_M * np.cos(lat0)))
+    return out, int(hit.sum())
+
+
+@pytest.fixture(scope="module")
+def city():
+    network, _ = synthetic_city(4000, np.random.default_rng(70))
+    return network, MapMatcher(network)
+
+
+def distance_to_polyline(index, points_lonlat, line_lonlat):
+    p = index.to_xy(points_lonlat)
+    a = index.to_xy(line_lonlat[:-1])
+    b = index.to_xy(line_lonlat[1:])
+    ab = b - a
+    t = np.clip(np.einsum("pkd,kd->pk", p[:, None, :] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    nearest = a[None] + t[..., None] * ab[None]
+    return np.linalg.norm(nearest - p[:, None, :], axis=2).min(axis=1)
+
+
+def test_candidates_are_projections_onto_nearby_segments(city):
+    network, matcher = city
+    index = SegmentGeometryIndex(network)
+    segment = 123
+    geometry = network.geometry(segment)
+    midpoint_xy = index.to_xy(geometry).mean(axis=0)
+    segments, offsets, distance, _ = index.candidates(midpoint_xy, 50.0, 8)
+    assert segment in segments
+    at = list(segments).index(segment)
+    assert distance[at] < 5.0
+    assert 0.0 <= offsets[at] <= network.length_m[segment]
+    assert np.all(np.diff(distance) >= 0) and np.all(distance <= 50.0)
+
+
+def test_noisy_samples_of_known_paths_are_recovered(city):
+    network, matcher = city
+    traces = planned_traces(network, 25, np.random.default_rng(71))
+    recovered = []
+    for path, points in traces:
+        result = matcher.match(Trace("t", points))
+        assert result.breaks == 0
+        segments = result.segments
+        np.testing.assert_array_equal(network.path_turns(segments).shape, (len(segments) - 1,))  # connected
+        recovered.append(route_match(network.length_m, path, segments))
+    assert np.mean(recovered) >= 0.97
+
+
+def test_outliers_are_skipped(city):
+    network, matcher = city
+    rng = np.random.default_rng(72)
+    recovered, detected, planted = [], 0, 0
+    for path, points in planned_traces(network, 25, rng):
+        noisy, n_out = displace(points, 0.05, rng)
+        result = matcher.match(Trace("t", noisy))
+        recovered.append(route_match(network.length_m, path, result.segments))
+        detected += result.outliers
+        planted += n_out
+    assert np.mean(recovered) >= 0.94
+    assert 0 < detected <= planted  # some displaced points still lie on a plausible street of the grid
+
+
+def test_standing_still_gaps_and_off_map_points(city):
+    network, matcher = city
+    rng = np.random.default_rng(73)
+    ((path, points),) = planned_traces(network, 1, rng)
+    still = np.repeat(points[:3], 4, axis=0)  # waiting at the start
+    far = points[-1:] + np.array([[0.5, 0.5, 1.0]])  # 50 km away: no road
+    trace = np.concatenate([still, points[3:], far])
+    trace[:, 2] = np.arange(trace.shape[0]) * 15.0
+    result = matcher.match(Trace("t", trace))
+    assert result.stationary >= 9
+    assert result.off_map == 1
+    assert result.point_segment[-1] == -1
+    assert route_match(network.length_m, path, result.segments) > 0.9
+    # A jump that no car could make in the time given: the trace splits into two pieces.
+    candidates = planned_traces(network, 12, rng)
+    xy_end = matcher.index.to_xy(points[-1, :2])
+    far = max(candidates, key=lambda c: np.linalg.norm(matcher.index.to_xy(c[1][0, :2]) - xy_end))[1]
+    gap = np.linalg.norm(matcher.index.to_xy(far[0, :2]) - xy_end)
+    assert gap > 2500.0
+    glued = np.concatenate([points, far])
+    glued[: len(points), 2] = np.arange(len(points)) * 15.0
+    glued[len(points) :, 2] = glued[len(points) - 1, 2] + 1.0 + np.arange(len(far)) * 15.0
+    split = matcher.match(Trace("g", glued))
+    assert split.breaks == 1 and len(split.pieces) == 2
+    assert route_match(network.length_m, path, split.pieces[0].segments) > 0.9
+
+
+def test_porto_synthetic_truth():
+    from app.io.osm import read_osm
+
+    network, _ = read_osm(require_shared("porto/porto.osm.pbf"))
+    matcher = MapMatcher(network, MatcherConfig())
+    rng = np.random.default_rng(74)
+    traces = planned_traces(network, 30, rng)
+    clean = [route_match(network.length_m, p, matcher.match(Trace("t", x)).segments) for p, x in traces]
+    noisy = [
+        route_match(network.length_m, p, matcher.match(Trace("t", displace(x, 0.05, rng)[0])).segments)
+        for p, x in traces
+    ]
+    assert np.mean(clean) >= 0.97
+    assert np.mean(noisy) >= 0.94
+
+
+@pytest.mark.parametrize("name", ["issue-70", "issue-13"])
+def test_real_gpx_tracks_match_within_30_m(name):
+    from app.io.osm import read_osm
+    from app.io.traces import read_gpx
+
+    network, _ = read_osm(require_shared(f"gpx/{name}.osm.gz"))
+    trace = read_gpx(require_shared(f"gpx/{name}.gpx")).traces[0]
+    result = MapMatcher(network).match(trace)
+    assert result.breaks == 0 and result.off_map == 0 and result.outliers == 0
+    line = path_polyline(network, result.segments)
+    distance = distance_to_polyline(SegmentGeometryIndex(network), trace.points[:, :2], line)
+    assert distance.max() <= 30.0
