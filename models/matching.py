@@ -302,7 +302,7 @@ class _Layer:
         "time",
     )
 
-    def __init__(self, index: int, segments, offsets, distance, projected, score, back) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, index: int, segments, offsets, distance, projected, score, back) -> None:
         self.index = index
         self.segments = segments
         self.offsets = offsets

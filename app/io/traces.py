@@ -228,7 +228,7 @@ def _features(document: object) -> list[dict] | None:
     return None
 
 
-def _open_text(path: Path):  # type: ignore[no-untyped-def]
+def _open_text(path: Path):
     if not path.is_file():
         raise TraceReadError(f"{path}: no such file")
     return path.open(newline="", encoding="utf-8")

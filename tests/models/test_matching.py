@@ -50,7 +50,7 @@ def distance_to_polyline(index, points_lonlat, line_lonlat):
 
 
 def test_candidates_are_projections_onto_nearby_segments(city):
-    network, matcher = city
+    network, _ = city
     index = SegmentGeometryIndex(network)
     segment = 123
     geometry = network.geometry(segment)
