@@ -295,6 +295,7 @@ class _Layer:
         "distance",
         "index",
         "offsets",
+        "point_xy",
         "projected",
         "score",
         "segments",
@@ -313,6 +314,7 @@ class _Layer:
         self.back_skip = np.zeros(segments.shape[0], dtype=bool)  # the best way in skipped the previous point
         self.suspicious = False  # reached only by a poor transition or fit: the next point may skip it
         self.time = np.nan
+        self.point_xy = np.zeros(2)
 
 
 class MapMatcher:
@@ -370,6 +372,7 @@ class MapMatcher:
             np.full(segments.shape[0], -1, dtype=np.int64),
         )
         layer.time = float(time)
+        layer.point_xy = xy
         return layer
 
     def step(
@@ -420,23 +423,22 @@ class MapMatcher:
         """Match a whole trace."""
         layers: list[list[_Layer]] = []  # one list per piece
         xy = self.index.to_xy(trace.points[:, :2])
-        times = trace.points[:, 2]
-        n = trace.n_points
         state = _RunState()
-        for i in range(n):
-            self._feed(i, xy, times, state, layers)
-        return self._finish(trace, xy, layers, state)
+        for i in range(trace.n_points):
+            self._feed(i, xy[i], float(trace.points[i, 2]), state, layers)
+        return self._finish(trace.n_points, layers, state)
 
     def _feed(
-        self, i: int, xy: NDArray[np.float64], times: NDArray[np.float64], state: _RunState, layers: list[list[_Layer]]
+        self, i: int, point_xy: NDArray[np.float64], time: float, state: _RunState, layers: list[list[_Layer]]
     ) -> None:
-        """Process point i (shared by batch and online matching)."""
+        """Process point i (batch and online matching share this): bounded work — at most
+        2 × max_candidates bounded searches."""
         cfg = self.config
         last = state.last
-        if last is not None and np.linalg.norm(xy[i] - xy[last.index]) < 2.0 * cfg.sigma_m:
+        if last is not None and np.linalg.norm(point_xy - last.point_xy) < 2.0 * cfg.sigma_m:
             state.stationary += 1
             return
-        layer = self._layer(i, xy[i], times[i])
+        layer = self._layer(i, point_xy, time)
         if layer is None:
             state.off_map += 1
             return
@@ -446,8 +448,8 @@ class MapMatcher:
             return
         piece = layers[-1]
         before = piece[-2] if len(piece) >= 2 else None
-        great_circle = float(np.linalg.norm(xy[i] - xy[last.index]))
-        great_circle_before = float(np.linalg.norm(xy[i] - xy[before.index])) if before is not None else 0.0
+        great_circle = float(np.linalg.norm(point_xy - last.point_xy))
+        great_circle_before = float(np.linalg.norm(point_xy - before.point_xy)) if before is not None else 0.0
         if self.step(last, layer, great_circle, before, great_circle_before) or (
             before is not None and self.step(last, layer, great_circle, before, great_circle_before, force_skip=True)
         ):
@@ -467,7 +469,7 @@ class MapMatcher:
         layers.append([start])
         state.last = start
         state.pending = None
-        if self.step(start, layer, float(np.linalg.norm(xy[i] - xy[start.index]))):
+        if self.step(start, layer, float(np.linalg.norm(point_xy - start.point_xy))):
             layers[-1].append(layer)
             state.last = layer
         else:
@@ -475,10 +477,7 @@ class MapMatcher:
             layers.append([layer])
             state.last = layer
 
-    def _finish(
-        self, trace: Trace, xy: NDArray[np.float64], layers: list[list[_Layer]], state: _RunState
-    ) -> MatchResult:
-        n = trace.n_points
+    def _finish(self, n: int, layers: list[list[_Layer]], state: _RunState) -> MatchResult:
         point_segment = np.full(n, -1, dtype=np.int64)
         point_offset = np.full(n, np.nan)
         point_xy = np.full((n, 2), np.nan)
@@ -520,7 +519,7 @@ class MapMatcher:
                 same_ahead = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc]
                 if same_ahead:
                     continue
-                gc = float(np.linalg.norm(xy[layer.index] - xy[previous.index]))
+                gc = float(np.linalg.norm(layer.point_xy - previous.point_xy))
                 between, self._generation = _route_path(
                     self.network.turn_offsets,
                     self.network.turn_targets,
@@ -558,3 +557,45 @@ class _RunState:
     off_map: int = 0
     outliers: int = 0
     breaks: int = 0
+
+
+class OnlineMatcher:
+    """Map matching one point at a time for a live trip: bounded work per point (the batch recursion's
+    step), the current segment after each point, and — when the trip ends — exactly the batch result."""
+
+    def __init__(self, matcher: MapMatcher) -> None:
+        self.matcher = matcher
+        self._layers: list[list[_Layer]] = []
+        self._state = _RunState()
+        self._count = 0
+
+    def push(self, lon: float, lat: float, time: float = np.nan) -> int | None:
+        """Add a point; returns the most likely current segment (None until a point is on the map)."""
+        point_xy = self.matcher.index.to_xy(np.array([lon, lat], dtype=np.float64))
+        self.matcher._feed(self._count, point_xy, float(time), self._state, self._layers)
+        self._count += 1
+        return self.current_segment
+
+    @property
+    def current_segment(self) -> int | None:
+        last = self._state.last
+        if last is None:
+            return None
+        return int(last.segments[int(np.argmax(last.score))])
+
+    def path_so_far(self) -> NDArray[np.int64]:
+        """The most likely segment path of the current piece, given the points so far."""
+        if not self._layers:
+            return np.zeros(0, dtype=np.int64)
+        state = _RunState(stationary=self._state.stationary)
+        return self.matcher._finish(self._count, [list(self._layers[-1])], state).segments
+
+    def finish(self) -> MatchResult:
+        """The match of the whole trip (identical to ``MapMatcher.match`` on the same points)."""
+        state = _RunState(
+            stationary=self._state.stationary,
+            off_map=self._state.off_map,
+            outliers=self._state.outliers,
+            breaks=self._state.breaks,
+        )
+        return self.matcher._finish(self._count, self._layers, state)

@@ -145,3 +145,29 @@ def test_real_gpx_tracks_match_within_30_m(name):
     line = path_polyline(network, result.segments)
     distance = distance_to_polyline(SegmentGeometryIndex(network), trace.points[:, :2], line)
     assert distance.max() <= 30.0
+
+
+def test_online_matching_agrees_with_batch(city):
+    from models.matching import OnlineMatcher
+
+    network, matcher = city
+    rng = np.random.default_rng(75)
+    for path, points in planned_traces(network, 10, rng):
+        noisy, _ = displace(points, 0.05, rng)
+        batch = matcher.match(Trace("t", noisy))
+        online = OnlineMatcher(matcher)
+        currents = [online.push(*p) for p in noisy]
+        assert currents[-1] is not None
+        np.testing.assert_array_equal(online.path_so_far()[:1], batch.segments[:1])
+        result = online.finish()
+        np.testing.assert_array_equal(result.segments, batch.segments)
+        np.testing.assert_array_equal(result.point_segment, batch.point_segment)
+        assert (result.outliers, result.breaks, result.stationary) == (batch.outliers, batch.breaks, batch.stationary)
+        assert len(currents) == len(noisy)
+    # On clean traces the live (filtered, not yet smoothed) current segment is on the true path.
+    shares = []
+    for path, points in planned_traces(network, 10, rng):
+        online = OnlineMatcher(matcher)
+        live = [online.push(*p) for p in points]
+        shares.append(np.isin([c for c in live if c is not None], path).mean())
+    assert np.mean(shares) > 0.8, shares
