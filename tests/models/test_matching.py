@@ -152,7 +152,7 @@ def test_online_matching_agrees_with_batch(city):
 
     network, matcher = city
     rng = np.random.default_rng(75)
-    for path, points in planned_traces(network, 10, rng):
+    for _, points in planned_traces(network, 10, rng):
         noisy, _ = displace(points, 0.05, rng)
         batch = matcher.match(Trace("t", noisy))
         online = OnlineMatcher(matcher)
