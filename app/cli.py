@@ -6,22 +6,28 @@ import json
 import sys
 import time
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import typer
+from tqdm import tqdm
 
 from app.demo import run_offline_demo
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
+from app.io.traces import read_traces, summarise_errors
+from app.io.trip_store import save_trips, trip_record
 from app.settings import Settings, get_settings
 from models.errors import ProcabError
+from models.matching import MapMatcher
 from models.network import DrivingSide, UTurnPolicy
 from models.synthetic import synthetic_city
 
 cli = typer.Typer(no_args_is_help=True, add_completion=False, help="procab: learn how people drive.")
 network_cli = typer.Typer(no_args_is_help=True, help="Road networks: import, synthesise, inspect.")
 cli.add_typer(network_cli, name="network")
+trips_cli = typer.Typer(no_args_is_help=True, help="GPS trips: read, map-match, store.")
+cli.add_typer(trips_cli, name="trips")
 
 
 class _Stages:
@@ -168,6 +174,47 @@ def network_list(ctx: typer.Context) -> None:
     for name in names:
         metadata = read_metadata(settings.data_dir, name)
         typer.echo(f"{name}\t{metadata['version']}\t{metadata['segments']:,} segments\t{metadata['turns']:,} turns")
+
+
+@trips_cli.command("import")
+def trips_import(
+    ctx: typer.Context,
+    file: Annotated[Path, typer.Argument(help="Trace file.")],
+    network: Annotated[str, typer.Option(help="Stored network to match onto.")],
+    fmt: Annotated[str, typer.Option("--format", help="porto, gpx, csv or geojson.")] = "porto",
+    user: Annotated[str | None, typer.Option(help="User id for formats that carry none.")] = None,
+    name: Annotated[str | None, typer.Option(help="Name of the stored trip set (default: the file's stem).")] = None,
+) -> None:
+    """Read GPS traces, map-match them onto a network and store the matched trips."""
+    settings = _settings(ctx)
+    stages = _Stages()
+    artifact = load_network(settings.data_dir, network)
+    stages(f"reading {file.name} as {fmt}")
+    result = read_traces(file, _choice(fmt, Literal["porto", "gpx", "csv", "geojson"]), user)
+    stages(f"matching {len(result.traces):,} traces onto {network} ({artifact.network.n_segments:,} segments)")
+    matcher = MapMatcher(artifact.network)
+    records, unmatched, whole, points = [], 0, 0, 0
+    started = time.perf_counter()
+    for trace in tqdm(result.traces, unit="trip", disable=None):
+        matched = matcher.match(trace)
+        points += trace.n_points
+        if not matched.pieces:
+            unmatched += 1
+            continue
+        whole += matched.breaks == 0
+        records.append(trip_record(trace, matched, artifact.network.version))
+    elapsed = max(time.perf_counter() - started, 1e-9)
+    target = save_trips(settings.data_dir, network, name or validate_name(file.name.split(".")[0]), records)
+    stages("done")
+    typer.echo(
+        f"read       {len(result.traces) + len(result.errors):,} trips: {len(result.traces):,} readable, "
+        f"{len(result.errors):,} rejected"
+    )
+    typer.echo(f"matched    {len(records):,} trips ({whole:,} without a break), {unmatched:,} entirely off the map")
+    typer.echo(f"speed      {points:,} points in {elapsed:.1f} s = {points / elapsed:,.0f} points/s")
+    for line in summarise_errors(result.errors):
+        typer.echo(f"rejected   {line}")
+    typer.echo(f"stored     {target}")
 
 
 @cli.command("demo")

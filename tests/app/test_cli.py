@@ -59,3 +59,42 @@ def test_demo_builds_learns_and_predicts(tmp_path):
     assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()
     assert "cosine(population θ, planted)" in result.output
     assert "personalised MAP route covers" in result.output
+
+
+def test_trips_import_matches_and_stores(tmp_path):
+    from app.io.trip_store import load_trips
+    from tests.conftest import require_shared
+
+    osm = require_shared("gpx/issue-70.osm.gz")
+    gpx = require_shared("gpx/issue-70.gpx")
+    assert invoke("network", "import", str(osm), "--name", "novisad", data_dir=tmp_path).exit_code == 0
+    result = invoke(
+        "trips", "import", str(gpx), "--network", "novisad", "--format", "gpx", "--user", "ana", data_dir=tmp_path
+    )
+    assert result.exit_code == 0, result.output
+    assert "matched    1 trips (1 without a break)" in result.output
+    stored = load_trips(tmp_path, "novisad", "issue-70")
+    assert len(stored) == 1 and stored[0]["user"] == "ana" and len(stored[0]["points"]) == 17
+    assert stored[0]["pieces"] and stored[0]["matched_share"] == 1.0
+
+
+def test_trips_import_reports_rejected_rows(tmp_path):
+    from tests.conftest import FIXTURES
+
+    assert (
+        invoke("network", "synth", "--segments", "800", "--seed", "1", "--name", "town", data_dir=tmp_path).exit_code
+        == 0
+    )
+    result = invoke(
+        "trips",
+        "import",
+        str(FIXTURES / "traces" / "plain.csv"),
+        "--network",
+        "town",
+        "--format",
+        "csv",
+        data_dir=tmp_path,
+    )
+    assert result.exit_code == 0, result.output
+    assert "3 trips: 1 readable, 2 rejected" in result.output
+    assert "times decrease" in result.output
