@@ -1,7 +1,8 @@
 """Run every benchmark: ``python -m benchmarks`` (``make bench``)."""
 
-from benchmarks import core, network
+from benchmarks import core, matching, network
 
 if __name__ == "__main__":
     network.main([])
     core.main([])
+    matching.main([])
