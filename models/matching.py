@@ -133,15 +133,15 @@ def _route_distances(
     bound: float,
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
     generation: int,
 ) -> tuple[NDArray[np.float64], int]:
     """(len(sources), len(targets)) driving distances from positions (segment, offset) to positions,
     +inf beyond ``bound``. One bounded Dijkstra per source over segment ends; ``distance``/``stamp`` are a
-    reusable workspace (an entry is valid only when its stamp equals the search's generation)."""
-    k = turn_targets.shape[0]
+    reusable workspace (an entry is valid only when its stamp equals the search's generation), and so are
+    the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search would cost more than searching."""
     out = np.full((sources.shape[0], targets.shape[0]), np.inf)
-    keys = np.empty(k + 1)
-    items = np.empty(k + 1, dtype=np.int64)
     for i in range(sources.shape[0]):
         source = sources[i]
         generation += 1
@@ -166,10 +166,17 @@ def _route_distances(
             d = keys[0]
             s = items[0]
             size = _heap_pop(keys, items, size)
-            if d > distance[s] or d > bound:
-                if d > bound:
-                    break
+            if d > bound:
+                break
+            if d > distance[s]:
                 continue
+            # Every target found and none can still improve (each is at least d away): done.
+            farthest = 0.0
+            for q in range(targets.shape[0]):
+                if out[i, q] > farthest:
+                    farthest = out[i, q]
+            if d >= farthest:
+                break
             for j in range(turn_offsets[s], turn_offsets[s + 1]):
                 t = turn_targets[j]
                 # Reaching a target segment: its start plus the target offset.
@@ -198,13 +205,12 @@ def _route_path(
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
     predecessor: NDArray[np.int64],
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
     generation: int,
 ) -> tuple[NDArray[np.int64], int]:
     """Segments strictly between ``source`` and ``target`` on the shortest way (by entered length), for
     gluing matched points into a connected path; empty if none within ``bound``."""
-    k = turn_targets.shape[0]
-    keys = np.empty(k + 1)
-    items = np.empty(k + 1, dtype=np.int64)
     generation += 1
     distance[source] = 0.0
     stamp[source] = generation
@@ -328,6 +334,8 @@ class MapMatcher:
         self._distance = np.zeros(m)
         self._stamp = np.zeros(m, dtype=np.int64)
         self._predecessor = np.zeros(m, dtype=np.int64)
+        self._heap_keys = np.empty(network.n_turns + 1)
+        self._heap_items = np.empty(network.n_turns + 1, dtype=np.int64)
         self._generation = 0
 
     # -- the HMM pieces -------------------------------------------------------------------------------------
@@ -353,6 +361,8 @@ class MapMatcher:
             bound,
             self._distance,
             self._stamp,
+            self._heap_keys,
+            self._heap_items,
             self._generation,
         )
         return -np.abs(routes - great_circle) / cfg.beta_m - np.log(cfg.beta_m)
@@ -530,6 +540,8 @@ class MapMatcher:
                     self._distance,
                     self._stamp,
                     self._predecessor,
+                    self._heap_keys,
+                    self._heap_items,
                     self._generation,
                 )
                 segments.extend(int(s) for s in between)
