@@ -171,3 +171,20 @@ def test_online_matching_agrees_with_batch(city):
         live = [online.push(*p) for p in points]
         shares.append(np.isin([c for c in live if c is not None], path).mean())
     assert np.mean(shares) > 0.8, shares
+
+
+def test_online_and_batch_agree_on_porto_trips():
+    from app.io.osm import read_osm
+    from app.io.traces import read_traces
+    from models.matching import OnlineMatcher
+
+    network, _ = read_osm(require_shared("porto/porto.osm.pbf"))
+    traces = read_traces(require_shared("porto/trips_2013-07-01.csv"), "porto").traces[:60]
+    matcher = MapMatcher(network)
+    for trace in traces:
+        batch = matcher.match(trace)
+        online = OnlineMatcher(matcher)
+        for lon, lat, t in trace.points:
+            online.push(lon, lat, t)
+        result = online.finish()
+        assert [p.segments.tolist() for p in result.pieces] == [p.segments.tolist() for p in batch.pieces]
