@@ -78,6 +78,27 @@ class SegmentGeometryIndex:
         self.scale = np.where(local_length > 0, network.length_m / np.maximum(local_length, 1e-9), 1.0)
         self.tree = cKDTree((self.piece_a + self.piece_b) / 2.0)
         self.max_half_piece = float(piece_length.max() / 2.0) if piece_length.size else 0.0
+        self._grid_cell = 0.0
+        self._best = np.full(network.n_segments, np.inf)
+        self._best_piece = np.zeros(network.n_segments, dtype=np.int64)
+
+    def _grid(self, cell_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """A uniform grid over the pieces (built once per cell size): sorted cell keys, CSR offsets, piece ids.
+        A piece is listed in every cell its bounding box touches."""
+        if self._grid_cell != cell_m:
+            lo = np.minimum(self.piece_a, self.piece_b)
+            hi = np.maximum(self.piece_a, self.piece_b)
+            self._origin = lo.min(axis=0) - cell_m
+            first = np.floor((lo - self._origin) / cell_m).astype(np.int64)
+            last = np.floor((hi - self._origin) / cell_m).astype(np.int64)
+            self._columns = int(last[:, 0].max()) + 2
+            keys, pieces = _cell_pairs(first, last, self._columns)
+            order = np.argsort(keys, kind="stable")
+            keys, pieces = keys[order], pieces[order]
+            unique, start = np.unique(keys, return_index=True)
+            self._grid_data = (unique, np.append(start, keys.shape[0]).astype(np.int64), pieces)
+            self._grid_cell = cell_m
+        return self._grid_data
 
     def to_xy(self, lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
         lon0, lat0 = self.centre
@@ -95,30 +116,129 @@ class SegmentGeometryIndex:
         self, point_xy: NDArray[np.float64], radius_m: float, limit: int
     ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         """Up to ``limit`` segments within ``radius_m`` of a point, closest first: (segments, offsets along
-        each segment in metres, distances, projected points (c, 2) in local metres)."""
-        near = np.asarray(self.tree.query_ball_point(point_xy, r=radius_m + self.max_half_piece), dtype=np.int64)
-        if near.shape[0] == 0:
-            empty = np.zeros(0)
-            return np.zeros(0, dtype=np.int64), empty, empty, np.zeros((0, 2))
-        a = self.piece_a[near]
-        b = self.piece_b[near]
-        ab = b - a
-        length_sq = np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-        fraction = np.clip(np.sum((point_xy - a) * ab, axis=1) / length_sq, 0.0, 1.0)
-        projected = a + fraction[:, None] * ab
-        distance = np.linalg.norm(projected - point_xy, axis=1)
-        keep = distance <= radius_m
-        near, fraction, projected, distance = near[keep], fraction[keep], projected[keep], distance[keep]
-        segments = self.piece_segment[near]
-        # Best piece per segment, then the closest segments.
-        order = np.lexsort((distance, segments))
-        first = np.ones(order.shape[0], dtype=bool)
-        first[1:] = segments[order][1:] != segments[order][:-1]
-        best = order[first]
-        best = best[np.argsort(distance[best], kind="stable")][:limit]
-        seg = segments[best]
-        offset = (self.piece_offset[near[best]] + fraction[best] * self.piece_length[near[best]]) * self.scale[seg]
-        return seg, np.minimum(offset, self.network.length_m[seg]), distance[best], projected[best]
+        each segment in metres, distances, projected points (c, 2) in local metres). Compiled, over a grid
+        of ``radius_m`` cells."""
+        keys, offsets, pieces = self._grid(radius_m)
+        return _candidates(
+            float(point_xy[0]),
+            float(point_xy[1]),
+            radius_m,
+            limit,
+            self._origin[0],
+            self._origin[1],
+            self._columns,
+            keys,
+            offsets,
+            pieces,
+            self.piece_a,
+            self.piece_b,
+            self.piece_segment,
+            self.piece_offset,
+            self.piece_length,
+            self.scale,
+            self.network.length_m,
+            self._best,
+            self._best_piece,
+        )
+
+
+@njit(cache=True)
+def _cell_pairs(
+    first: NDArray[np.int64], last: NDArray[np.int64], columns: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(cell key, piece) for every grid cell a piece's bounding box touches."""
+    total = 0
+    for p in range(first.shape[0]):
+        total += (last[p, 0] - first[p, 0] + 1) * (last[p, 1] - first[p, 1] + 1)
+    keys = np.empty(total, dtype=np.int64)
+    pieces = np.empty(total, dtype=np.int64)
+    k = 0
+    for p in range(first.shape[0]):
+        for cx in range(first[p, 0], last[p, 0] + 1):
+            for cy in range(first[p, 1], last[p, 1] + 1):
+                keys[k] = cy * columns + cx
+                pieces[k] = p
+                k += 1
+    return keys, pieces
+
+
+@njit(cache=True, nogil=True)
+def _candidates(
+    x: float,
+    y: float,
+    radius: float,
+    limit: int,
+    origin_x: float,
+    origin_y: float,
+    columns: int,
+    cell_keys: NDArray[np.int64],
+    cell_offsets: NDArray[np.int64],
+    cell_pieces: NDArray[np.int64],
+    piece_a: NDArray[np.float64],
+    piece_b: NDArray[np.float64],
+    piece_segment: NDArray[np.int64],
+    piece_offset: NDArray[np.float64],
+    piece_length: NDArray[np.float64],
+    scale: NDArray[np.float64],
+    length_m: NDArray[np.float64],
+    best: NDArray[np.float64],
+    best_piece: NDArray[np.int64],
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The candidate search of ``SegmentGeometryIndex.candidates`` over the 3×3 cells around the point.
+    ``best``/``best_piece`` (m,) are scratch space, left as found (+inf)."""
+    cx = int(np.floor((x - origin_x) / radius))
+    cy = int(np.floor((y - origin_y) / radius))
+    touched = [np.int64(0)][:0]  # an empty, typed list
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            key = (cy + dy) * columns + (cx + dx)
+            at = np.searchsorted(cell_keys, key)
+            if at >= cell_keys.shape[0] or cell_keys[at] != key:
+                continue
+            for q in range(cell_offsets[at], cell_offsets[at + 1]):
+                p = cell_pieces[q]
+                ax, ay = piece_a[p, 0], piece_a[p, 1]
+                bx, by = piece_b[p, 0], piece_b[p, 1]
+                ux, uy = bx - ax, by - ay
+                length_sq = max(ux * ux + uy * uy, 1e-12)
+                t = min(max(((x - ax) * ux + (y - ay) * uy) / length_sq, 0.0), 1.0)
+                px, py = ax + t * ux, ay + t * uy
+                d = np.sqrt((px - x) ** 2 + (py - y) ** 2)
+                if d > radius:
+                    continue
+                s = piece_segment[p]
+                if d < best[s]:
+                    if best[s] == np.inf:
+                        touched.append(s)
+                    best[s] = d
+                    best_piece[s] = p
+    n = len(touched)
+    order_keys = np.empty(n)
+    segs = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        segs[i] = touched[i]
+        order_keys[i] = best[touched[i]]
+    order = np.argsort(order_keys, kind="mergesort")
+    count = min(n, limit)
+    out_seg = np.empty(count, dtype=np.int64)
+    out_offset = np.empty(count)
+    out_distance = np.empty(count)
+    out_projected = np.empty((count, 2))
+    for i in range(count):
+        s = segs[order[i]]
+        p = best_piece[s]
+        ax, ay = piece_a[p, 0], piece_a[p, 1]
+        ux, uy = piece_b[p, 0] - ax, piece_b[p, 1] - ay
+        length_sq = max(ux * ux + uy * uy, 1e-12)
+        t = min(max(((x - ax) * ux + (y - ay) * uy) / length_sq, 0.0), 1.0)
+        out_seg[i] = s
+        out_distance[i] = best[s]
+        out_projected[i, 0] = ax + t * ux
+        out_projected[i, 1] = ay + t * uy
+        out_offset[i] = min((piece_offset[p] + t * piece_length[p]) * scale[s], length_m[s])
+    for i in range(n):
+        best[segs[i]] = np.inf
+    return out_seg, out_offset, out_distance, out_projected
 
 
 @njit(cache=True, nogil=True)
