@@ -242,14 +242,28 @@ def _candidates(
 
 
 @njit(cache=True, nogil=True)
+def _lower_bound_to_targets(s: int, end_xy: NDArray[np.float64], target_xy: NDArray[np.float64]) -> float:
+    """0.99 × straight-line metres from the end of segment s to the nearest target point: no drive is
+    shorter (the 1 % absorbs the local projection's error against haversine lengths)."""
+    best = np.inf
+    for q in range(target_xy.shape[0]):
+        d = np.sqrt((end_xy[s, 0] - target_xy[q, 0]) ** 2 + (end_xy[s, 1] - target_xy[q, 1]) ** 2)
+        if d < best:
+            best = d
+    return 0.99 * best
+
+
+@njit(cache=True, nogil=True)
 def _route_distances(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
     length_m: NDArray[np.float64],
+    end_xy: NDArray[np.float64],
     sources: NDArray[np.int64],
     source_offsets: NDArray[np.float64],
     targets: NDArray[np.int64],
     target_offsets: NDArray[np.float64],
+    target_xy: NDArray[np.float64],
     bound: float,
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
@@ -258,10 +272,14 @@ def _route_distances(
     generation: int,
 ) -> tuple[NDArray[np.float64], int]:
     """(len(sources), len(targets)) driving distances from positions (segment, offset) to positions,
-    +inf beyond ``bound``. One bounded Dijkstra per source over segment ends; ``distance``/``stamp`` are a
-    reusable workspace (an entry is valid only when its stamp equals the search's generation), and so are
-    the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search would cost more than searching."""
+    +inf where no route ends within ``bound`` of a target segment's start. One A* per source over segment ends, aimed at the nearest target point and
+    stopped once every target is settled; ``distance``/``stamp`` are a reusable workspace (an entry is valid
+    only when its stamp equals the search's generation), and so are the heap arrays ``keys``/``items``
+    (k + 1,) — allocating them per search would cost more than searching."""
     out = np.full((sources.shape[0], targets.shape[0]), np.inf)
+    # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
+    # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
+    horizon = bound + (np.max(target_offsets) if target_offsets.shape[0] else 0.0)
     for i in range(sources.shape[0]):
         source = sources[i]
         generation += 1
@@ -269,34 +287,30 @@ def _route_distances(
         for j in range(targets.shape[0]):
             if targets[j] == source and target_offsets[j] >= source_offsets[i]:
                 out[i, j] = target_offsets[j] - source_offsets[i]
-        remaining = 0
-        for j in range(targets.shape[0]):
-            if not np.isfinite(out[i, j]):
-                remaining += 1
-        if remaining == 0:
-            continue
         # distance[s] = metres to the *end* of segment s.
         start = length_m[source] - source_offsets[i]
         if start > bound:
             continue
         distance[source] = start
         stamp[source] = generation
-        size = _heap_push(keys, items, 0, start, source)
+        size = _heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
         while size > 0:
-            d = keys[0]
+            f = keys[0]
             s = items[0]
             size = _heap_pop(keys, items, size)
-            if d > bound:
+            if f > horizon:
                 break
-            if d > distance[s]:
-                continue
-            # Every target found and none can still improve (each is at least d away): done.
+            # Every target settled: no later way in can be shorter than the smallest key left.
             farthest = 0.0
             for q in range(targets.shape[0]):
                 if out[i, q] > farthest:
                     farthest = out[i, q]
-            if d >= farthest:
+            if f >= farthest:
                 break
+            d = f - _lower_bound_to_targets(s, end_xy, target_xy)
+            if d > distance[s] + 1e-9:
+                continue  # a stale entry
+            d = distance[s]
             for j in range(turn_offsets[s], turn_offsets[s + 1]):
                 t = turn_targets[j]
                 # Reaching a target segment: its start plus the target offset.
@@ -310,7 +324,7 @@ def _route_distances(
                     stamp[t] = generation
                     distance[t] = nd
                     if nd <= bound:
-                        size = _heap_push(keys, items, size, nd, t)
+                        size = _heap_push(keys, items, size, nd + _lower_bound_to_targets(t, end_xy, target_xy), t)
     return out, generation
 
 
@@ -454,6 +468,7 @@ class MapMatcher:
         self._distance = np.zeros(m)
         self._stamp = np.zeros(m, dtype=np.int64)
         self._predecessor = np.zeros(m, dtype=np.int64)
+        self._end_xy = np.ascontiguousarray(self.index.to_xy(network.node_lonlat[network.segment_end_node]))
         self._heap_keys = np.empty(network.n_turns + 1)
         self._heap_items = np.empty(network.n_turns + 1, dtype=np.int64)
         self._generation = 0
@@ -474,10 +489,12 @@ class MapMatcher:
             self.network.turn_offsets,
             self.network.turn_targets,
             self.network.length_m,
+            self._end_xy,
             previous.segments,
             previous.offsets,
             current.segments,
             current.offsets,
+            np.ascontiguousarray(current.projected),
             bound,
             self._distance,
             self._stamp,
