@@ -272,10 +272,10 @@ def _route_distances(
     generation: int,
 ) -> tuple[NDArray[np.float64], int]:
     """(len(sources), len(targets)) driving distances from positions (segment, offset) to positions,
-    +inf where no route ends within ``bound`` of a target segment's start. One A* per source over segment ends, aimed at the nearest target point and
-    stopped once every target is settled; ``distance``/``stamp`` are a reusable workspace (an entry is valid
-    only when its stamp equals the search's generation), and so are the heap arrays ``keys``/``items``
-    (k + 1,) — allocating them per search would cost more than searching."""
+    +inf where no route ends within ``bound`` of a target segment's start. One A* per source over segment
+    ends, aimed at the nearest target point and stopped once every target is settled; ``distance``/``stamp``
+    are a reusable workspace (an entry is valid only when its stamp equals the search's generation), and so
+    are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search costs more than searching."""
     out = np.full((sources.shape[0], targets.shape[0]), np.inf)
     # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
     # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
