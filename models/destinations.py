@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from models.geo import EARTH_RADIUS_M
+from models.geo import LocalProjection
 from models.inference import destination_log_posterior
 from models.network import RoadNetwork
 from models.partition import PartitionSolver
@@ -38,14 +38,9 @@ class SegmentIndex:
         lonlat = (points[middle] + points[np.minimum(middle + 1, offsets[1:] - 1)]) / 2.0
         self.lonlat = lonlat
         self.centre = lonlat.mean(axis=0)
+        self.to_xy = LocalProjection(float(self.centre[0]), float(self.centre[1])).to_xy
         self.xy = self.to_xy(lonlat)
         self.tree = cKDTree(self.xy)
-
-    def to_xy(self, lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
-        lon0, lat0 = self.centre
-        x = np.radians(lonlat[:, 0] - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
-        y = np.radians(lonlat[:, 1] - lat0) * EARTH_RADIUS_M
-        return np.stack([x, y], axis=1)
 
 
 def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:

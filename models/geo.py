@@ -6,6 +6,8 @@ degrees clockwise from north in [0, 360).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -37,12 +39,32 @@ def signed_turn_deg(bearing_in: ArrayLike, bearing_out: ArrayLike) -> NDArray[np
     return np.where(delta > 180.0, delta - 360.0, delta)
 
 
+@dataclass(frozen=True)
+class LocalProjection:
+    """Equirectangular projection about (lon0, lat0): [lon, lat] degrees ↔ [east, north] metres. Accurate to
+    well under 1 % within ~50 km of the centre — a city."""
+
+    lon0: float
+    lat0: float
+
+    def to_xy(self, lonlat: ArrayLike) -> NDArray[np.float64]:
+        """(..., 2) [lon, lat] → (..., 2) [east, north] metres."""
+        points = np.asarray(lonlat, dtype=np.float64)
+        x = np.radians(points[..., 0] - self.lon0) * EARTH_RADIUS_M * np.cos(np.radians(self.lat0))
+        y = np.radians(points[..., 1] - self.lat0) * EARTH_RADIUS_M
+        return np.stack([x, y], axis=-1)
+
+    def to_lonlat(self, xy: ArrayLike) -> NDArray[np.float64]:
+        """(..., 2) [east, north] metres → (..., 2) [lon, lat]."""
+        points = np.asarray(xy, dtype=np.float64)
+        lon = self.lon0 + np.degrees(points[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(self.lat0))))
+        lat = self.lat0 + np.degrees(points[..., 1] / EARTH_RADIUS_M)
+        return np.stack([lon, lat], axis=-1)
+
+
 def offset_lonlat(
     lon0: float, lat0: float, east_m: ArrayLike, north_m: ArrayLike
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Points at local east/north offsets (metres) from (lon0, lat0), equirectangular (fine within ~50 km)."""
-    east = np.asarray(east_m, dtype=np.float64)
-    north = np.asarray(north_m, dtype=np.float64)
-    lat = lat0 + np.degrees(north / EARTH_RADIUS_M)
-    lon = lon0 + np.degrees(east / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
-    return lon, lat
+    """Points at local east/north offsets (metres) from (lon0, lat0) (see ``LocalProjection``)."""
+    lonlat = LocalProjection(lon0, lat0).to_lonlat(np.stack(np.broadcast_arrays(east_m, north_m), axis=-1))
+    return lonlat[..., 0], lonlat[..., 1]

@@ -16,14 +16,14 @@ point) and agrees with the batch result when the trip ends.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from models.geo import EARTH_RADIUS_M
+from models.geo import LocalProjection
 from models.kernels import _heap_pop, _heap_push
 from models.network import RoadNetwork
 from models.trace import Trace
@@ -57,6 +57,9 @@ class SegmentGeometryIndex:
         self.network = network
         points = network.geometry_lonlat
         self.centre = points.mean(axis=0)
+        projection = LocalProjection(float(self.centre[0]), float(self.centre[1]))
+        self.to_xy = projection.to_xy
+        self.to_lonlat = projection.to_lonlat
         xy = self.to_xy(points)
         offsets = network.geometry_offsets
         counts = np.diff(offsets) - 1
@@ -99,18 +102,6 @@ class SegmentGeometryIndex:
             self._grid_data = (unique, np.append(start, keys.shape[0]).astype(np.int64), pieces)
             self._grid_cell = cell_m
         return self._grid_data
-
-    def to_xy(self, lonlat: NDArray[np.float64]) -> NDArray[np.float64]:
-        lon0, lat0 = self.centre
-        x = np.radians(lonlat[..., 0] - lon0) * EARTH_RADIUS_M * np.cos(np.radians(lat0))
-        y = np.radians(lonlat[..., 1] - lat0) * EARTH_RADIUS_M
-        return np.stack([x, y], axis=-1)
-
-    def to_lonlat(self, xy: NDArray[np.float64]) -> NDArray[np.float64]:
-        lon0, lat0 = self.centre
-        lon = lon0 + np.degrees(xy[..., 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat0))))
-        lat = lat0 + np.degrees(xy[..., 1] / EARTH_RADIUS_M)
-        return np.stack([lon, lat], axis=-1)
 
     def candidates(
         self, point_xy: NDArray[np.float64], radius_m: float, limit: int
@@ -410,7 +401,6 @@ class MatchResult:
     off_map: int = 0
     outliers: int = 0
     breaks: int = 0
-    notes: list[str] = field(default_factory=list)
 
     @property
     def matched_share(self) -> float:

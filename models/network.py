@@ -12,7 +12,7 @@ of all arrays and the driving side) identifies it wherever trips or weights refe
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, fields
 from functools import cached_property
 from typing import Literal
@@ -508,11 +508,3 @@ def largest_strong_component(network: RoadNetwork) -> tuple[RoadNetwork, Compone
         turns_dropped=network.n_turns - sub.n_turns,
     )
     return sub, report
-
-
-def road_class_codes(names: Sequence[str]) -> NDArray[np.int8]:
-    """Indices into ``ROAD_CLASSES`` for class names; an unknown name is an error."""
-    try:
-        return np.array([ROAD_CLASS_INDEX[name] for name in names], dtype=np.int8)
-    except KeyError as exc:
-        raise NetworkError(f"unknown road class {exc.args[0]!r}") from None

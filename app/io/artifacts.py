@@ -71,7 +71,9 @@ def network_summary(network: RoadNetwork) -> dict[str, Any]:
     }
 
 
-def _write_atomically(path: Path, write: Any) -> None:
+def write_atomically(path: Path, write: Any) -> None:
+    """Write through ``write(handle)`` to a temporary file beside ``path``, then rename: readers never see
+    half a file."""
     descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(descriptor, "wb") as handle:
@@ -109,11 +111,11 @@ def save_network(
         "source": dict(source or {}),
     }
     arrays = {**network.arrays(), "features": features.values}
-    _write_atomically(directory / f"{version}.npz", lambda handle: np.savez_compressed(handle, **arrays))  # type: ignore[arg-type]
-    _write_atomically(
+    write_atomically(directory / f"{version}.npz", lambda handle: np.savez_compressed(handle, **arrays))  # type: ignore[arg-type]
+    write_atomically(
         directory / f"{version}.json", lambda handle: handle.write(json.dumps(metadata, indent=2).encode())
     )
-    _write_atomically(directory / "CURRENT", lambda handle: handle.write(f"{version}\n".encode()))
+    write_atomically(directory / "CURRENT", lambda handle: handle.write(f"{version}\n".encode()))
     return metadata
 
 

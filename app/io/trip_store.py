@@ -3,13 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from app.io.artifacts import validate_name
+from app.io.artifacts import validate_name, write_atomically
 
 
 def trip_record(trace: Any, result: Any, network_version: str) -> dict[str, Any]:
@@ -37,16 +35,12 @@ def save_trips(data_dir: Path, network: str, name: str, records: Iterable[dict[s
     directory = Path(data_dir) / "trips" / network
     directory.mkdir(parents=True, exist_ok=True)
     target = directory / f"{name}.jsonl"
-    descriptor, temporary = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as handle:
-            for record in records:
-                handle.write(json.dumps(record, separators=(",", ":")) + "\n")
-        os.chmod(temporary, 0o644)
-        os.replace(temporary, target)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+
+    def write(handle: Any) -> None:
+        for record in records:
+            handle.write((json.dumps(record, separators=(",", ":")) + "\n").encode())
+
+    write_atomically(target, write)
     return target
 
 
