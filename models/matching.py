@@ -16,6 +16,7 @@ point) and agrees with the batch result when the trip ends.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -245,78 +246,229 @@ def _lower_bound_to_targets(s: int, end_xy: NDArray[np.float64], target_xy: NDAr
 
 
 @njit(cache=True, nogil=True)
-def _route_distances(
+def _route_row(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    length_m: NDArray[np.float64],
+    end_xy: NDArray[np.float64],
+    source: int,
+    source_offset: float,
+    targets: NDArray[np.int64],
+    target_offsets: NDArray[np.float64],
+    target_xy: NDArray[np.float64],
+    bound: float,
+    out: NDArray[np.float64],
+    distance: NDArray[np.float64],
+    stamp: NDArray[np.int64],
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
+    generation: int,
+) -> None:
+    """Driving distances (into ``out`` (t,), +inf where none) from a position (segment, offset) to target
+    positions: exact for every route that ends within ``bound`` of a target segment's start. One A* over
+    segment ends, aimed at the nearest target point and stopped once every target is settled.
+    ``distance``/``stamp`` are a reusable workspace (an entry is valid only when its stamp equals
+    ``generation``), and so are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search
+    costs more than searching."""
+    for j in range(targets.shape[0]):
+        out[j] = np.inf
+        # Same segment, ahead of the start: no turn needed.
+        if targets[j] == source and target_offsets[j] >= source_offset:
+            out[j] = target_offsets[j] - source_offset
+    # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
+    # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
+    horizon = bound + (np.max(target_offsets) if target_offsets.shape[0] else 0.0)
+    # distance[s] = metres to the *end* of segment s.
+    start = length_m[source] - source_offset
+    if start > bound:
+        return
+    distance[source] = start
+    stamp[source] = generation
+    size = _heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
+    while size > 0:
+        f = keys[0]
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if f > horizon:
+            break
+        # Every target settled: no later way in can be shorter than the smallest key left.
+        farthest = 0.0
+        for q in range(targets.shape[0]):
+            if out[q] > farthest:
+                farthest = out[q]
+        if f >= farthest:
+            break
+        d = f - _lower_bound_to_targets(s, end_xy, target_xy)
+        if d > distance[s] + 1e-9:
+            continue  # a stale entry
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            # Reaching a target segment: its start plus the target offset.
+            for q in range(targets.shape[0]):
+                if targets[q] == t:
+                    candidate = d + target_offsets[q]
+                    if candidate < out[q]:
+                        out[q] = candidate
+            nd = d + length_m[t]
+            if stamp[t] != generation or nd < distance[t]:
+                stamp[t] = generation
+                distance[t] = nd
+                if nd <= bound:
+                    size = _heap_push(keys, items, size, nd + _lower_bound_to_targets(t, end_xy, target_xy), t)
+
+
+@njit(cache=True, nogil=True)
+def _viterbi_step(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
     length_m: NDArray[np.float64],
     end_xy: NDArray[np.float64],
     sources: NDArray[np.int64],
     source_offsets: NDArray[np.float64],
+    source_score: NDArray[np.float64],
     targets: NDArray[np.int64],
     target_offsets: NDArray[np.float64],
     target_xy: NDArray[np.float64],
+    great_circle: float,
     bound: float,
+    beta: float,
+    floor: NDArray[np.float64],
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
     keys: NDArray[np.float64],
     items: NDArray[np.int64],
     generation: int,
-) -> tuple[NDArray[np.float64], int]:
-    """(len(sources), len(targets)) driving distances from positions (segment, offset) to positions,
-    +inf where no route ends within ``bound`` of a target segment's start. One A* per source over segment
-    ends, aimed at the nearest target point and stopped once every target is settled; ``distance``/``stamp``
-    are a reusable workspace (an entry is valid only when its stamp equals the search's generation), and so
-    are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search costs more than searching."""
-    out = np.full((sources.shape[0], targets.shape[0]), np.inf)
-    # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
-    # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
-    horizon = bound + (np.max(target_offsets) if target_offsets.shape[0] else 0.0)
-    for i in range(sources.shape[0]):
-        source = sources[i]
-        generation += 1
-        # Same segment, ahead of the start: no turn needed.
-        for j in range(targets.shape[0]):
-            if targets[j] == source and target_offsets[j] >= source_offsets[i]:
-                out[i, j] = target_offsets[j] - source_offsets[i]
-        # distance[s] = metres to the *end* of segment s.
-        start = length_m[source] - source_offsets[i]
-        if start > bound:
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], int]:
+    """One Viterbi step: for each target candidate j (t,), the best source i (p,) by
+    score[i] + log P(route i→j), with log P = −|route − great_circle| / β − log β (Newson & Krumm).
+
+    Returns (best source (t,), its total, its log transition, generation); a total that does not beat
+    ``floor[j]`` counts as none (−inf, source 0). Exact, but most searches are cut short: sources go best
+    score first, and a source can only win target j with a route shorter than
+    great_circle + β (score[i] − log β − best_j), so its search is bounded by the largest of these (and
+    skipped when none is positive) — usually far below ``bound``."""
+    p, t = sources.shape[0], targets.shape[0]
+    log_beta = np.log(beta)
+    best = np.zeros(t, dtype=np.int64)
+    best_total = floor.copy()
+    best_transition = np.full(t, -np.inf)
+    won = np.zeros(t, dtype=np.bool_)
+    row = np.empty(t)
+    order = np.argsort(-source_score, kind="mergesort")
+    for k in range(p):
+        i = order[k]
+        score = source_score[i]
+        if score == -np.inf:
+            break
+        limit = -np.inf
+        for j in range(t):
+            slack = great_circle + beta * (score - log_beta - best_total[j])
+            if slack > limit:
+                limit = slack
+        if limit < 0.0:
             continue
-        distance[source] = start
-        stamp[source] = generation
-        size = _heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
-        while size > 0:
-            f = keys[0]
-            s = items[0]
-            size = _heap_pop(keys, items, size)
-            if f > horizon:
-                break
-            # Every target settled: no later way in can be shorter than the smallest key left.
-            farthest = 0.0
-            for q in range(targets.shape[0]):
-                if out[i, q] > farthest:
-                    farthest = out[i, q]
-            if f >= farthest:
-                break
-            d = f - _lower_bound_to_targets(s, end_xy, target_xy)
-            if d > distance[s] + 1e-9:
-                continue  # a stale entry
-            d = distance[s]
-            for j in range(turn_offsets[s], turn_offsets[s + 1]):
-                t = turn_targets[j]
-                # Reaching a target segment: its start plus the target offset.
-                for q in range(targets.shape[0]):
-                    if targets[q] == t:
-                        candidate = d + target_offsets[q]
-                        if candidate < out[i, q]:
-                            out[i, q] = candidate
-                nd = d + length_m[t]
-                if stamp[t] != generation or nd < distance[t]:
-                    stamp[t] = generation
-                    distance[t] = nd
-                    if nd <= bound:
-                        size = _heap_push(keys, items, size, nd + _lower_bound_to_targets(t, end_xy, target_xy), t)
-    return out, generation
+        generation += 1
+        _route_row(
+            turn_offsets,
+            turn_targets,
+            length_m,
+            end_xy,
+            sources[i],
+            source_offsets[i],
+            targets,
+            target_offsets,
+            target_xy,
+            min(bound, limit),
+            row,
+            distance,
+            stamp,
+            keys,
+            items,
+            generation,
+        )
+        for j in range(t):
+            if row[j] == np.inf:
+                continue
+            transition = -abs(row[j] - great_circle) / beta - log_beta
+            total = score + transition
+            # Ties go to the lower source index, as an argmax over sources would.
+            if total > best_total[j] or (total == best_total[j] and won[j] and i < best[j]):
+                best_total[j] = total
+                best[j] = i
+                best_transition[j] = transition
+                won[j] = True
+    for j in range(t):
+        if not won[j]:
+            best_total[j] = -np.inf
+    return best, best_total, best_transition, generation
+
+
+@njit(cache=True, nogil=True)
+def _extend(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    length_m: NDArray[np.float64],
+    end_xy: NDArray[np.float64],
+    previous_segments: NDArray[np.int64],
+    previous_offsets: NDArray[np.float64],
+    previous_score: NDArray[np.float64],
+    before_segments: NDArray[np.int64],
+    before_offsets: NDArray[np.float64],
+    before_score: NDArray[np.float64],
+    segments: NDArray[np.int64],
+    offsets: NDArray[np.float64],
+    projected: NDArray[np.float64],
+    emission: NDArray[np.float64],
+    great_circle: float,
+    bound: float,
+    great_circle_before: float,
+    bound_before: float,
+    beta: float,
+    outlier_log_penalty: float,
+    distance: NDArray[np.float64],
+    stamp: NDArray[np.int64],
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
+    generation: int,
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], float, bool, int]:
+    """``MapMatcher.step`` compiled: the new layer's (c,) scores, back-pointers (−2: unreachable) and
+    skip flags, the best log transition into it, and whether any candidate is reachable. The way in that
+    skips the previous point comes from the ``before_*`` layer (empty: not considered)."""
+    best, best_score, transition, generation = _viterbi_step(
+        turn_offsets, turn_targets, length_m, end_xy,
+        previous_segments, previous_offsets, previous_score,
+        segments, offsets, projected, great_circle, bound, beta,
+        np.full(segments.shape[0], -np.inf), distance, stamp, keys, items, generation,
+    )  # fmt: skip
+    incoming = -np.inf
+    for j in range(segments.shape[0]):
+        if transition[j] > incoming:
+            incoming = transition[j]
+    skip = np.zeros(segments.shape[0], dtype=np.bool_)
+    if before_segments.shape[0] > 0:
+        skip_best, skip_score, _, generation = _viterbi_step(
+            turn_offsets, turn_targets, length_m, end_xy,
+            before_segments, before_offsets, before_score,
+            segments, offsets, projected, great_circle_before, bound_before, beta,
+            best_score - outlier_log_penalty, distance, stamp, keys, items, generation,
+        )  # fmt: skip
+        for j in range(segments.shape[0]):
+            if skip_score[j] + outlier_log_penalty > best_score[j]:
+                skip[j] = True
+                best[j] = skip_best[j]
+                best_score[j] = skip_score[j] + outlier_log_penalty
+    feasible = False
+    score = np.empty(segments.shape[0])
+    for j in range(segments.shape[0]):
+        if best_score[j] == -np.inf:
+            score[j] = -np.inf
+            best[j] = -2
+            skip[j] = False
+        else:
+            feasible = True
+            score[j] = emission[j] + best_score[j]
+    return score, best, skip, incoming, feasible, generation
 
 
 @njit(cache=True, nogil=True)
@@ -447,6 +599,17 @@ class _Layer:
         self.point_xy = np.zeros(2)
 
 
+_NO_LAYER = _Layer(
+    -1,
+    np.zeros(0, dtype=np.int64),
+    np.zeros(0),
+    np.zeros(0),
+    np.zeros((0, 2)),
+    np.zeros(0),
+    np.zeros(0, dtype=np.int64),
+)
+
+
 class MapMatcher:
     """Batch HMM map matching on one network (reuse it: the geometry index and workspaces are built once)."""
 
@@ -468,31 +631,15 @@ class MapMatcher:
         sigma = self.config.sigma_m
         return -0.5 * (distance / sigma) ** 2 - np.log(sigma * np.sqrt(2.0 * np.pi))
 
-    def _transition(self, previous: _Layer, current: _Layer, great_circle: float) -> NDArray[np.float64]:
-        """(p, c) log transition probabilities (−inf where no route within the bound)."""
+    def _bound(self, previous: _Layer, current: _Layer, great_circle: float) -> float:
+        """Longest route (m) considered between two layers: a factor of the great-circle distance, and for
+        timed points what a top speed covers."""
         cfg = self.config
         bound = cfg.route_factor * great_circle + cfg.route_slack_m
         elapsed = current.time - previous.time
-        if np.isfinite(elapsed):
+        if elapsed == elapsed:  # not NaN
             bound = min(bound, cfg.max_speed_mps * max(elapsed, 1.0) + 2.0 * cfg.radius_m)
-        routes, self._generation = _route_distances(
-            self.network.turn_offsets,
-            self.network.turn_targets,
-            self.network.length_m,
-            self._end_xy,
-            previous.segments,
-            previous.offsets,
-            current.segments,
-            current.offsets,
-            np.ascontiguousarray(current.projected),
-            bound,
-            self._distance,
-            self._stamp,
-            self._heap_keys,
-            self._heap_items,
-            self._generation,
-        )
-        return -np.abs(routes - great_circle) / cfg.beta_m - np.log(cfg.beta_m)
+        return bound
 
     def _layer(self, index: int, xy: NDArray[np.float64], time: float = np.nan) -> _Layer | None:
         cfg = self.config
@@ -530,29 +677,43 @@ class MapMatcher:
         """
         if previous is None:
             return True
-        c = current.segments.shape[0]
-        transition = self._transition(previous, current, great_circle)
-        total = previous.score[:, None] + transition
-        best = np.argmax(total, axis=0)
-        best_score = total[best, np.arange(c)]
-        incoming = float(np.max(transition[best, np.arange(c)]))  # how well the previous point leads here
-        skip = np.zeros(c, dtype=bool)
-        if before is not None and (previous.suspicious or force_skip):
-            skip_total = before.score[:, None] + self._transition(before, current, great_circle_before)
-            skip_best = np.argmax(skip_total, axis=0)
-            skip_score = skip_total[skip_best, np.arange(c)] + self.config.outlier_log_penalty
-            skip = skip_score > best_score
-            best = np.where(skip, skip_best, best)
-            best_score = np.where(skip, skip_score, best_score)
-        if not np.any(np.isfinite(best_score)):
+        use_before = before is not None and (previous.suspicious or force_skip)
+        skipped = before if use_before and before is not None else _NO_LAYER
+        score, back, back_skip, incoming, feasible, self._generation = _extend(
+            self.network.turn_offsets,
+            self.network.turn_targets,
+            self.network.length_m,
+            self._end_xy,
+            previous.segments,
+            previous.offsets,
+            previous.score,
+            skipped.segments,
+            skipped.offsets,
+            skipped.score,
+            current.segments,
+            current.offsets,
+            current.projected,
+            current.score,
+            great_circle,
+            self._bound(previous, current, great_circle),
+            great_circle_before,
+            self._bound(skipped, current, great_circle_before) if use_before else 0.0,
+            self.config.beta_m,
+            self.config.outlier_log_penalty,
+            self._distance,
+            self._stamp,
+            self._heap_keys,
+            self._heap_items,
+            self._generation,
+        )
+        if not feasible:
             return False
-        reachable = np.isfinite(best_score)
         current.suspicious = bool(
             incoming < -np.log(self.config.beta_m) - 3.0 or np.min(current.distance) > 2.0 * self.config.sigma_m
         )
-        current.score = np.where(reachable, current.score + best_score, -np.inf)
-        current.back = np.where(reachable, best, -2)  # -2: unreachable candidate
-        current.back_skip = skip & reachable
+        current.score = score
+        current.back = back
+        current.back_skip = back_skip
         return True
 
     # -- batch ----------------------------------------------------------------------------------------------
@@ -572,7 +733,7 @@ class MapMatcher:
         2 × max_candidates bounded searches."""
         cfg = self.config
         last = state.last
-        if last is not None and np.linalg.norm(point_xy - last.point_xy) < 2.0 * cfg.sigma_m:
+        if last is not None and _distance_xy(point_xy, last.point_xy) < 2.0 * cfg.sigma_m:
             state.stationary += 1
             return
         layer = self._layer(i, point_xy, time)
@@ -585,8 +746,8 @@ class MapMatcher:
             return
         piece = layers[-1]
         before = piece[-2] if len(piece) >= 2 else None
-        great_circle = float(np.linalg.norm(point_xy - last.point_xy))
-        great_circle_before = float(np.linalg.norm(point_xy - before.point_xy)) if before is not None else 0.0
+        great_circle = _distance_xy(point_xy, last.point_xy)
+        great_circle_before = _distance_xy(point_xy, before.point_xy) if before is not None else 0.0
         if self.step(last, layer, great_circle, before, great_circle_before) or (
             before is not None and self.step(last, layer, great_circle, before, great_circle_before, force_skip=True)
         ):
@@ -606,7 +767,7 @@ class MapMatcher:
         layers.append([start])
         state.last = start
         state.pending = None
-        if self.step(start, layer, float(np.linalg.norm(point_xy - start.point_xy))):
+        if self.step(start, layer, _distance_xy(point_xy, start.point_xy)):
             layers[-1].append(layer)
             state.last = layer
         else:
@@ -656,7 +817,7 @@ class MapMatcher:
                 same_ahead = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc]
                 if same_ahead:
                     continue
-                gc = float(np.linalg.norm(layer.point_xy - previous.point_xy))
+                gc = _distance_xy(layer.point_xy, previous.point_xy)
                 between, self._generation = _route_path(
                     self.network.turn_offsets,
                     self.network.turn_targets,
@@ -686,6 +847,11 @@ class MapMatcher:
             outliers=state.outliers,
             breaks=state.breaks,
         )
+
+
+def _distance_xy(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
+    """Metres between two local points (2,)."""
+    return math.hypot(float(a[0] - b[0]), float(a[1] - b[1]))
 
 
 @dataclass
