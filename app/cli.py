@@ -17,9 +17,9 @@ from app.io.artifacts import list_networks, load_network, read_metadata, save_ne
 from app.io.osm import read_osm
 from app.io.traces import read_traces, summarise_errors
 from app.io.trip_store import save_trips, trip_record
+from app.matching import match_traces
 from app.settings import Settings, get_settings
 from models.errors import ProcabError
-from models.matching import MapMatcher
 from models.network import DrivingSide, UTurnPolicy
 from models.synthetic import synthetic_city
 
@@ -184,6 +184,7 @@ def trips_import(
     fmt: Annotated[str, typer.Option("--format", help="porto, gpx, csv or geojson.")] = "porto",
     user: Annotated[str | None, typer.Option(help="User id for formats that carry none.")] = None,
     name: Annotated[str | None, typer.Option(help="Name of the stored trip set (default: the file's stem).")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Matching processes (default: one per core).")] = None,
 ) -> None:
     """Read GPS traces, map-match them onto a network and store the matched trips."""
     settings = _settings(ctx)
@@ -192,11 +193,15 @@ def trips_import(
     stages(f"reading {file.name} as {fmt}")
     result = read_traces(file, _choice(fmt, Literal["porto", "gpx", "csv", "geojson"]), user)
     stages(f"matching {len(result.traces):,} traces onto {network} ({artifact.network.n_segments:,} segments)")
-    matcher = MapMatcher(artifact.network)
     records, unmatched, whole, points = [], 0, 0, 0
     started = time.perf_counter()
-    for trace in tqdm(result.traces, unit="trip", disable=None):
-        matched = matcher.match(trace)
+    matches = tqdm(
+        match_traces(artifact.network, result.traces, workers=workers),
+        total=len(result.traces),
+        unit="trip",
+        disable=None,
+    )
+    for trace, matched in zip(result.traces, matches, strict=True):
         points += trace.n_points
         if not matched.pieces:
             unmatched += 1

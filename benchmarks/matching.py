@@ -13,6 +13,7 @@ import numpy as np
 
 from app.io.osm import read_osm
 from app.io.traces import read_traces
+from app.matching import default_workers, match_traces
 from benchmarks.common import report, shared_data
 from models.matching import MapMatcher
 
@@ -39,11 +40,22 @@ def main(argv: list[str] | None = None) -> None:
         for t in traces:
             matcher.index.tree.query(matcher.index.to_xy(t.points[:, :2]))
         snap.append(time.perf_counter() - started)
-    median, floor = float(np.median(ours)), float(np.median(snap))
+    workers = default_workers()
+    parallel = []
+    for _ in range(args.repeats):
+        started = time.perf_counter()
+        for _result in match_traces(network, traces, workers=workers):
+            pass
+        parallel.append(time.perf_counter() - started)
+    median, floor, spread = float(np.median(ours)), float(np.median(snap)), float(np.median(parallel))
     report(
         f"Map matching: {len(traces):,} Porto trips, {points:,} points (median of {args.repeats})",
         [
-            ("HMM matching", f"{points / median:,.0f} points/s ({median:.1f} s)"),
+            ("HMM matching, one process", f"{points / median:,.0f} points/s ({median:.1f} s)"),
+            (
+                f"HMM matching, {workers} processes (procab trips import)",
+                f"{points / spread:,.0f} points/s ({spread:.1f} s, incl. starting the workers)",
+            ),
             ("trips matched without a break", f"{unbroken:,}"),
             (
                 "baseline: nearest-piece snapping",
