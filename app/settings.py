@@ -14,6 +14,10 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="PROCAB_", env_file=".env", extra="ignore")
 
     data_dir: Path = Field(default=Path("var"), description="network artifacts and the embedded database")
+    database_url: str | None = Field(
+        default=None,
+        description="SQLAlchemy URL; default: SQLite at DATA_DIR/procab.db (postgresql://… uses psycopg 3)",
+    )
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")
     demo_seed: int = Field(default=7, description="seed of the demo city")

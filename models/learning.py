@@ -13,6 +13,7 @@ likelihood.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -29,6 +30,15 @@ from models.partition import HUGE, TINY, PartitionSolver
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
 BATCH = 32
 _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
+
+
+def _fresh_pool() -> None:
+    """A forked child inherits the pool object but not its threads: give it a new one."""
+    global _POOL
+    _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
+
+
+os.register_at_fork(after_in_child=_fresh_pool)
 
 
 class NotFittedError(ProcabError):
@@ -458,6 +468,32 @@ class HierarchicalWeights:
         return "population"
 
 
+@dataclass(frozen=True, eq=False)
+class FitTask:
+    """One penalised fit: trips, the prior mean (d,) and its strength in trips."""
+
+    trips: TripData
+    prior: NDArray[np.float64]
+    l2: float
+    nonpositive: bool = False
+    max_iter: int = 100
+
+
+#: Runs fit tasks, anywhere (this process, a process pool, a Dask cluster), returning θs in task order.
+FitMany = Callable[[Sequence[FitTask]], list[NDArray[np.float64]]]
+
+
+def run_fit_task(graph: TurnGraph, task: FitTask) -> NDArray[np.float64]:
+    """(d,) θ of one fit task."""
+    model = MaxEntIRL(l2=task.l2, prior=task.prior, nonpositive=task.nonpositive, max_iter=task.max_iter)
+    return model.fit(graph, task.trips).theta_
+
+
+def serial_fits(graph: TurnGraph) -> FitMany:
+    """Fit tasks one after another in this process."""
+    return lambda tasks: [run_fit_task(graph, task) for task in tasks]
+
+
 def _split(index: NDArray[np.int64], holdout: float, rng: np.random.Generator) -> tuple[NDArray, NDArray]:
     """Train/held-out split of one member's trips; members with one trip keep it for training."""
     if index.shape[0] < 2:
@@ -468,7 +504,7 @@ def _split(index: NDArray[np.int64], holdout: float, rng: np.random.Generator) -
 
 
 def _fit_members(
-    graph: TurnGraph,
+    fit_many: FitMany,
     trips: TripData,
     members: Mapping[Hashable, NDArray[np.int64]],
     priors: Mapping[Hashable, NDArray[np.float64]],
@@ -476,17 +512,14 @@ def _fit_members(
     max_iter: int,
     nonpositive: bool,
 ) -> dict[Hashable, NDArray[np.float64]]:
-    fitted = {}
-    for key, index in members.items():
-        if index.shape[0] == 0:
-            continue
-        model = MaxEntIRL(l2=strength, prior=priors[key], nonpositive=nonpositive, max_iter=max_iter)
-        fitted[key] = model.fit(graph, trips.subset(index)).theta_
-    return fitted
+    keys = [key for key, index in members.items() if index.shape[0]]
+    tasks = [FitTask(trips.subset(members[key]), priors[key], strength, nonpositive, max_iter) for key in keys]
+    return dict(zip(keys, fit_many(tasks), strict=True))
 
 
 def _choose_strength(
     graph: TurnGraph,
+    fit_many: FitMany,
     trips: TripData,
     members: Mapping[Hashable, NDArray[np.int64]],
     priors: Mapping[Hashable, NDArray[np.float64]],
@@ -495,23 +528,33 @@ def _choose_strength(
     rng: np.random.Generator,
     max_iter: int,
     nonpositive: bool,
+    sample: int | None,
 ) -> tuple[float, dict[float, float]]:
-    """The strength with the best held-out mean log-likelihood over members with ≥ 2 trips."""
+    """The strength with the best held-out mean log-likelihood over members with ≥ 2 trips (at most
+    ``sample`` of them, drawn at random: the choice is one number, and every candidate costs a fit per
+    member)."""
     splits = {key: _split(index, holdout, rng) for key, index in members.items()}
+    splits = {key: split for key, split in splits.items() if split[1].shape[0]}
+    if sample is not None and len(splits) > sample:
+        keys = list(splits)
+        chosen = rng.choice(len(keys), size=sample, replace=False)
+        splits = {keys[i]: splits[keys[i]] for i in sorted(chosen)}
     scores: dict[float, float] = {}
-    held_out_all = np.concatenate([out for _, out in splits.values()]) if splits else np.zeros(0, np.int64)
-    if held_out_all.shape[0] == 0:
+    if not splits:
         return float(strengths[len(strengths) // 2]), scores
-    for strength in strengths:
-        total, count = 0.0, 0
-        train_members = {key: train for key, (train, out) in splits.items() if out.shape[0]}
-        fitted = _fit_members(graph, trips, train_members, priors, strength, max_iter, nonpositive)
-        for key, (_, out) in splits.items():
-            if out.shape[0] == 0:
-                continue
-            loglik = trip_log_likelihoods(graph, fitted[key], trips.subset(out))
-            total += float(loglik.sum())
-            count += out.shape[0]
+    keys = list(splits)
+    tasks = [
+        FitTask(trips.subset(splits[key][0]), priors[key], float(strength), nonpositive, max_iter)
+        for strength in strengths
+        for key in keys
+    ]
+    thetas = fit_many(tasks)
+    count = sum(splits[key][1].shape[0] for key in keys)
+    for k, strength in enumerate(strengths):
+        total = 0.0
+        for j, key in enumerate(keys):
+            theta = thetas[k * len(keys) + j]
+            total += float(trip_log_likelihoods(graph, theta, trips.subset(splits[key][1])).sum())
         scores[float(strength)] = total / count
     best = max(scores, key=lambda s: scores[s])
     return best, scores
@@ -528,37 +571,47 @@ def fit_hierarchical(
     population_l2: float = 1.0,
     nonpositive: bool = False,
     max_iter: int = 100,
+    strength_sample: int | None = None,
     rng: np.random.Generator,
-    progress: Callable[[str], None] | None = None,
+    fit_many: FitMany | None = None,
+    progress: Callable[[str, float], None] | None = None,
 ) -> HierarchicalWeights:
     """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,
     shrunk toward its group. Each level's strength (prior precision, in trips) is the one in ``strengths``
-    with the best held-out likelihood on a ``holdout`` share of each member's trips; the final weights are
-    then refitted on all trips. ``users[i]`` and ``groups[i]`` label trip i."""
-    say = progress or (lambda message: None)
+    with the best held-out likelihood on a ``holdout`` share of each member's trips (over at most
+    ``strength_sample`` members); the final weights are then refitted on all trips. ``users[i]`` and
+    ``groups[i]`` label trip i. Member fits go through ``fit_many`` (default: in this process);
+    ``progress(stage, fraction done)`` is told as each level starts."""
+    say = progress or (lambda message, fraction: None)
+    fits = fit_many or serial_fits(graph)
     users_arr = np.asarray(users, dtype=object)
     groups_arr = np.asarray(groups, dtype=object)
     if users_arr.shape != (trips.n_trips,) or groups_arr.shape != (trips.n_trips,):
         raise ValueError("users and groups need one label per trip")
-    say(f"population: {trips.n_trips} trips")
+    say(f"population: {trips.n_trips} trips", 0.0)
     population = MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter).fit(graph, trips).theta_
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}
-    say(f"groups: choosing shrinkage over {len(group_members)} groups")
+    say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
     group_strength, group_scores = _choose_strength(
-        graph, trips, group_members, group_priors, strengths, holdout, rng, max_iter, nonpositive
-    )
-    groups_theta = _fit_members(graph, trips, group_members, group_priors, group_strength, max_iter, nonpositive)
+        graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter, nonpositive,
+        strength_sample,
+    )  # fmt: skip
+    say(f"groups: fitting {len(group_members)} groups", 0.3)
+    groups_theta = _fit_members(fits, trips, group_members, group_priors, group_strength, max_iter, nonpositive)
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
     user_priors = {u: groups_theta[user_group[u]] for u in user_members}
-    say(f"users: choosing shrinkage over {len(user_members)} users")
+    say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
     user_strength, user_scores = _choose_strength(
-        graph, trips, user_members, user_priors, strengths, holdout, rng, max_iter, nonpositive
-    )
-    users_theta = _fit_members(graph, trips, user_members, user_priors, user_strength, max_iter, nonpositive)
+        graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter, nonpositive,
+        strength_sample,
+    )  # fmt: skip
+    say(f"users: fitting {len(user_members)} users", 0.6)
+    users_theta = _fit_members(fits, trips, user_members, user_priors, user_strength, max_iter, nonpositive)
+    say("fitted", 1.0)
     return HierarchicalWeights(
         population=population,
         groups=groups_theta,

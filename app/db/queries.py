@@ -1,0 +1,369 @@
+"""Query functions over the tables (keyword-only arguments; the caller owns the transaction)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.db.base import utc_now
+from app.db.tables import ActiveWeights, Network, TrainingJob, Trip, User, Weights
+from models.errors import ProcabError
+
+
+class NotFoundError(ProcabError):
+    """A row the caller named does not exist."""
+
+
+class ScopeBusyError(ProcabError):
+    """Another training job on the same network and scope is queued or running."""
+
+
+# -- networks ---------------------------------------------------------------------------------------------
+def register_network(
+    session: Session,
+    *,
+    name: str,
+    version: str,
+    artifact: str,
+    feature_names: Sequence[str],
+    feature_set_version: int,
+    n_segments: int,
+    n_turns: int,
+) -> Network:
+    """The row for (name, version), created if new."""
+    row = session.scalar(select(Network).where(Network.name == name, Network.version == version))
+    if row is None:
+        row = Network(
+            name=name,
+            version=version,
+            artifact=artifact,
+            feature_names=list(feature_names),
+            feature_set_version=feature_set_version,
+            n_segments=n_segments,
+            n_turns=n_turns,
+        )
+        session.add(row)
+        session.flush()
+    return row
+
+
+def get_network(session: Session, *, name: str, version: str | None = None) -> Network:
+    """The row for (name, version); without a version, the newest registered one."""
+    query = select(Network).where(Network.name == name)
+    if version is not None:
+        query = query.where(Network.version == version)
+    row = session.scalar(query.order_by(Network.id.desc()).limit(1))
+    if row is None:
+        raise NotFoundError(f"network {name!r}" + (f" version {version}" if version else "") + " is not registered")
+    return row
+
+
+# -- users --------------------------------------------------------------------------------------------------
+def ensure_user(session: Session, *, external_id: str) -> User:
+    """The user with this external id, created (in the default group) if new."""
+    row = session.scalar(select(User).where(User.external_id == external_id))
+    if row is None:
+        row = User(external_id=external_id, group_key="default", attributes={})
+        session.add(row)
+        session.flush()
+    return row
+
+
+def upsert_users(session: Session, *, rows: Iterable[tuple[str, str, dict[str, Any]]]) -> tuple[int, int]:
+    """(external id, group key, attributes) per user: created or updated. Returns (created, updated)."""
+    created = updated = 0
+    for external_id, group_key, attributes in rows:
+        row = session.scalar(select(User).where(User.external_id == external_id))
+        if row is None:
+            session.add(User(external_id=external_id, group_key=group_key, attributes=attributes))
+            created += 1
+        else:
+            row.group_key = group_key
+            row.attributes = attributes
+            updated += 1
+    session.flush()
+    return created, updated
+
+
+def user_groups(session: Session, *, users: Sequence[str]) -> list[tuple[str, str]]:
+    """(external id, group key) of the named users that exist."""
+    if not users:
+        return []
+    query = select(User.external_id, User.group_key).where(User.external_id.in_(list(users)))
+    return [(external_id, group) for external_id, group in session.execute(query)]
+
+
+# -- trips ----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class NewTrip:
+    """A matched trip to store: raw points [[lon, lat, t|None]], the matched segment path and its quality."""
+
+    user: str
+    external_id: str
+    source: str
+    points: list[list[float | None]]
+    segment_path: list[int]
+    matched_share: float
+    breaks: int
+
+
+def add_trips(session: Session, *, network: Network, trips: Iterable[NewTrip]) -> tuple[int, int]:
+    """Store trips; a trip already stored (same network, user and external id) is left as it is, so an
+    import can be rerun. Returns (added, already present)."""
+    added = present = 0
+    users: dict[str, User] = {}
+    for trip in trips:
+        user = users.get(trip.user) or ensure_user(session, external_id=trip.user)
+        users[trip.user] = user
+        exists = session.scalar(
+            select(Trip.id).where(
+                Trip.network_id == network.id, Trip.user_id == user.id, Trip.external_id == trip.external_id
+            )
+        )
+        if exists is not None:
+            present += 1
+            continue
+        first_time = trip.points[0][2] if trip.points else None
+        started = (
+            datetime.fromtimestamp(first_time, UTC) if first_time is not None and math.isfinite(first_time) else None
+        )
+        session.add(
+            Trip(
+                network_id=network.id,
+                user_id=user.id,
+                external_id=trip.external_id,
+                source=trip.source,
+                started_at=started,
+                points=trip.points,
+                segment_path=trip.segment_path,
+                matched_share=trip.matched_share,
+                breaks=trip.breaks,
+            )
+        )
+        added += 1
+    session.flush()
+    return added, present
+
+
+@dataclass(frozen=True)
+class TrainingTrip:
+    trip_id: int
+    user: str
+    group: str
+    started_at: datetime | None
+    segment_path: list[int]
+
+
+def training_trips(session: Session, *, network_id: int, users: Sequence[str] | None = None) -> list[TrainingTrip]:
+    """Every stored trip on the network with at least two matched segments, oldest first."""
+    query = (
+        select(Trip.id, User.external_id, User.group_key, Trip.started_at, Trip.segment_path)
+        .join(User, User.id == Trip.user_id)
+        .where(Trip.network_id == network_id)
+        .order_by(Trip.started_at, Trip.id)
+    )
+    if users is not None:
+        query = query.where(User.external_id.in_(list(users)))
+    return [
+        TrainingTrip(trip_id, user, group, started, list(path))
+        for trip_id, user, group, started, path in session.execute(query)
+        if len(path) >= 2
+    ]
+
+
+# -- training jobs --------------------------------------------------------------------------------------------
+def enqueue_job(
+    session: Session, *, network_id: int, scope: str = "all", parameters: dict[str, Any] | None = None
+) -> TrainingJob:
+    """Queue a training job; refused (``ScopeBusyError``) while another job on the scope is queued or
+    running — the database's partial unique index decides, so two processes cannot both get in."""
+    job = TrainingJob(network_id=network_id, scope=scope, status="queued", parameters=parameters or {})
+    try:
+        with session.begin_nested():
+            session.add(job)
+            session.flush()
+    except IntegrityError:
+        busy = session.scalar(
+            select(TrainingJob.id).where(
+                TrainingJob.network_id == network_id,
+                TrainingJob.scope == scope,
+                TrainingJob.status.in_(("queued", "running")),
+            )
+        )
+        raise ScopeBusyError(f"job {busy} on scope {scope!r} is still queued or running") from None
+    return job
+
+
+def get_job(session: Session, *, job_id: int) -> TrainingJob:
+    job = session.get(TrainingJob, job_id)
+    if job is None:
+        raise NotFoundError(f"job {job_id} does not exist")
+    return job
+
+
+def claim_job(session: Session, *, worker: str, job_id: int | None = None) -> int | None:
+    """Mark the oldest queued job (or ``job_id``) running for ``worker``; None if there is none or another
+    worker got it first. The conditional UPDATE is atomic on both backends, so a job is claimed once."""
+    candidates = select(TrainingJob.id).where(TrainingJob.status == "queued").order_by(TrainingJob.id)
+    if job_id is not None:
+        candidates = candidates.where(TrainingJob.id == job_id)
+    now = utc_now()
+    for candidate in session.scalars(candidates.limit(5)).all():
+        claimed = session.execute(
+            update(TrainingJob)
+            .where(TrainingJob.id == candidate, TrainingJob.status == "queued")
+            .values(
+                status="running",
+                worker=worker,
+                started_at=now,
+                heartbeat_at=now,
+                attempts=TrainingJob.attempts + 1,
+                stage="starting",
+            )
+        )
+        if claimed.rowcount == 1:  # type: ignore[attr-defined]
+            return candidate
+    return None
+
+
+def report_progress(session: Session, *, job_id: int, worker: str, progress: float, stage: str) -> bool:
+    """Store progress (and a heartbeat); False when the job is no longer this worker's to run."""
+    result = session.execute(
+        update(TrainingJob)
+        .where(TrainingJob.id == job_id, TrainingJob.status == "running", TrainingJob.worker == worker)
+        .values(progress=min(max(progress, 0.0), 1.0), stage=stage[:200], heartbeat_at=utc_now())
+    )
+    return result.rowcount == 1  # type: ignore[attr-defined]
+
+
+def fail_job(session: Session, *, job_id: int, error: str) -> None:
+    session.execute(
+        update(TrainingJob)
+        .where(TrainingJob.id == job_id)
+        .values(status="failed", error=error[:10_000], finished_at=utc_now())
+    )
+
+
+def reap_stale_jobs(session: Session, *, older_than: timedelta, max_attempts: int = 2) -> list[tuple[int, str]]:
+    """Running jobs whose heartbeat is older than ``older_than`` (their worker died): requeued while they
+    have attempts left, else failed. Returns (job id, what was done)."""
+    cutoff = utc_now() - older_than
+    stale = session.scalars(
+        select(TrainingJob).where(TrainingJob.status == "running", TrainingJob.heartbeat_at < cutoff)
+    ).all()
+    done = []
+    for job in stale:
+        if job.attempts < max_attempts:
+            job.status, job.worker, job.stage = "queued", None, f"requeued: worker {job.worker} stopped beating"
+            done.append((job.id, "requeued"))
+        else:
+            job.status, job.finished_at = "failed", utc_now()
+            job.error = f"worker {job.worker} stopped (no heartbeat since {job.heartbeat_at:%Y-%m-%d %H:%M:%S} UTC)"
+            done.append((job.id, "failed"))
+    session.flush()
+    return done
+
+
+# -- weights ----------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class NewWeights:
+    scope: str
+    scope_key: str
+    theta: list[float]
+    metrics: dict[str, Any]
+
+
+def store_and_activate(
+    session: Session,
+    *,
+    network: Network,
+    job_id: int | None,
+    feature_names: Sequence[str],
+    feature_set_version: int,
+    weights: Sequence[NewWeights],
+) -> list[Weights]:
+    """Insert a training run's weights rows and make them the active ones, in the caller's transaction (so
+    either all of them serve or none do)."""
+    rows = [
+        Weights(
+            network_id=network.id,
+            scope=w.scope,
+            scope_key=w.scope_key,
+            feature_set_version=feature_set_version,
+            feature_names=list(feature_names),
+            theta=[float(x) for x in w.theta],
+            metrics=w.metrics,
+            job_id=job_id,
+        )
+        for w in weights
+    ]
+    session.add_all(rows)
+    session.flush()
+    for row in rows:
+        _point_at(session, row)
+    session.flush()
+    return rows
+
+
+def _point_at(session: Session, row: Weights) -> None:
+    pointer = session.get(ActiveWeights, (row.network_id, row.scope, row.scope_key))
+    if pointer is None:
+        session.add(
+            ActiveWeights(network_id=row.network_id, scope=row.scope, scope_key=row.scope_key, weights_id=row.id)
+        )
+    else:
+        pointer.weights_id = row.id
+        pointer.activated_at = utc_now()
+
+
+def activate_weights(session: Session, *, weights_id: int) -> Weights:
+    """Make one stored weights row the active one for its scope (a rollback to an earlier training)."""
+    row = session.get(Weights, weights_id)
+    if row is None:
+        raise NotFoundError(f"weights {weights_id} do not exist")
+    _point_at(session, row)
+    session.flush()
+    return row
+
+
+def active_weights(session: Session, *, network_id: int) -> dict[tuple[str, str], Weights]:
+    """(scope, key) → the active row, for one network."""
+    query = (
+        select(ActiveWeights.scope, ActiveWeights.scope_key, Weights)
+        .join(Weights, Weights.id == ActiveWeights.weights_id)
+        .where(ActiveWeights.network_id == network_id)
+    )
+    return {(scope, key): row for scope, key, row in session.execute(query)}
+
+
+def list_weights(session: Session, *, network_id: int | None = None, limit: int = 100) -> list[tuple[Weights, bool]]:
+    """Newest weights rows first, each with whether it is active."""
+    query = select(Weights).order_by(Weights.id.desc()).limit(limit)
+    if network_id is not None:
+        query = query.where(Weights.network_id == network_id)
+    active_ids = set(session.scalars(select(ActiveWeights.weights_id)))
+    return [(row, row.id in active_ids) for row in session.scalars(query)]
+
+
+def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:
+    """The active weights that serve a user: theirs, else their group's, else the population's; with the
+    scope used. A user unknown to the database is served from the default group, then the population."""
+    active = active_weights(session, network_id=network_id)
+    group = "default"
+    if user is not None:
+        if ("user", user) in active:
+            return active[("user", user)], "user"
+        row = session.scalar(select(User.group_key).where(User.external_id == user))
+        group = row or group
+    if ("group", group) in active:
+        return active[("group", group)], "group"
+    if ("population", "") in active:
+        return active[("population", "")], "population"
+    raise NotFoundError("no trained weights for this network yet (run `procab train`)")

@@ -1,0 +1,1 @@
+"""Offline training jobs and the executors they fan out over."""

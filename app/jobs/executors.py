@@ -1,0 +1,149 @@
+"""Where a training job's per-member fits run: a local process pool (default) or a Dask cluster.
+
+Either way the turn graph travels once, not per task: local workers are forked after the graph (and its
+solver ordering) is built and share it copy-on-write; on Dask it is scattered to every worker once and the
+tasks receive a reference to it.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.matching import default_workers
+from models.errors import ProcabError
+from models.graph import TurnGraph
+from models.learning import FitMany, FitTask, run_fit_task
+
+#: told the number of tasks finished so far, and how many there are, after each one finishes
+OnDone = Callable[[int, int], None]
+
+
+class ExecutorError(ProcabError):
+    """The executor cannot be reached or is misconfigured."""
+
+
+class Executor(Protocol):
+    name: str
+
+    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Any:
+        """A context manager yielding a ``FitMany`` that runs tasks on ``graph``."""
+
+
+_graph: TurnGraph | None = None  # the graph forked workers inherit
+
+
+def _fit_on_inherited_graph(task: FitTask) -> NDArray[np.float64]:
+    assert _graph is not None, "the worker was not forked from a bound executor"
+    return run_fit_task(_graph, task)
+
+
+def _collect(futures: Sequence[Future[NDArray[np.float64]]], on_done: OnDone | None) -> list[NDArray[np.float64]]:
+    """Results in task order; ``on_done`` hears of each as it finishes; the first failure is raised."""
+    total, finished, lock = len(futures), 0, threading.Lock()
+
+    def count(_future: Future[NDArray[np.float64]]) -> None:  # runs on the executor's threads
+        nonlocal finished
+        with lock:
+            finished += 1
+            done = finished
+        if on_done is not None:
+            on_done(done, total)
+
+    for future in futures:
+        future.add_done_callback(count)
+    return [future.result() for future in futures]
+
+
+class LocalExecutor:
+    """Fits on ``workers`` forked processes (default: one per core); 1 runs them in this process."""
+
+    def __init__(self, workers: int | None = None) -> None:
+        self.workers = default_workers() if workers is None else workers
+        if self.workers < 1:
+            raise ExecutorError(f"workers must be at least 1, got {self.workers}")
+        self.name = f"local:{self.workers}"
+
+    @contextmanager
+    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[FitMany]:
+        graph.ordering  # noqa: B018  (built once here, inherited by every worker)
+        if self.workers == 1 or "fork" not in multiprocessing.get_all_start_methods():
+
+            def serial(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+                out = []
+                for i, task in enumerate(tasks):
+                    out.append(run_fit_task(graph, task))
+                    if on_done is not None:
+                        on_done(i + 1, len(tasks))
+                return out
+
+            yield serial
+            return
+        global _graph
+        _graph = graph
+        try:
+            with ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork")) as pool:
+
+                def fan_out(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+                    return _collect([pool.submit(_fit_on_inherited_graph, task) for task in tasks], on_done)
+
+                yield fan_out
+        finally:
+            _graph = None
+
+
+def _fit_on_scattered_graph(graph: TurnGraph, task: FitTask) -> NDArray[np.float64]:
+    return run_fit_task(graph, task)
+
+
+class DaskExecutor:
+    """Fits on a Dask distributed cluster at ``address`` (``tcp://HOST:PORT``, or a ``distributed.Client``)."""
+
+    def __init__(self, address: Any) -> None:
+        self.address = address
+        self.name = f"dask:{address}" if isinstance(address, str) else "dask"
+
+    @contextmanager
+    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[FitMany]:
+        from distributed import Client
+
+        owned = isinstance(self.address, str)
+        try:
+            client = Client(self.address, timeout="10s") if owned else self.address
+        except OSError as exc:
+            raise ExecutorError(f"cannot reach the Dask scheduler at {self.address}: {exc}") from None
+        try:
+            graph.ordering  # noqa: B018  (computed once, shipped with the graph)
+            shared = client.scatter(graph, broadcast=True, hash=False)
+
+            def fan_out(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+                futures = [client.submit(_fit_on_scattered_graph, shared, task, pure=False) for task in tasks]
+                return _collect(futures, on_done)
+
+            yield fan_out
+        finally:
+            if owned:
+                client.close()
+
+
+def executor_from(spec: str | None) -> Executor:
+    """``None``/``local``/``local:N`` → a local pool; ``dask://HOST:PORT`` → that Dask scheduler."""
+    if spec is None or spec == "local":
+        return LocalExecutor()
+    if spec.startswith("local:"):
+        try:
+            return LocalExecutor(int(spec.split(":", 1)[1]))
+        except ValueError:
+            raise ExecutorError(f"executor {spec!r}: expected local:N with N a number of processes") from None
+    if spec.startswith("dask://"):
+        return DaskExecutor("tcp://" + spec[len("dask://") :])
+    if spec.startswith("tcp://"):
+        return DaskExecutor(spec)
+    raise ExecutorError(f"unknown executor {spec!r}: use local, local:N or dask://HOST:PORT")

@@ -1,0 +1,387 @@
+"""The training job: stored trips → population, group and user weights with held-out metrics → new active
+weights rows, all activated in one transaction at the end.
+
+A job runs on the worker that claimed it. While it runs, a heartbeat thread stores its progress every few
+seconds; if the job stops being this worker's (a reaper decided the worker was dead), the job gives up.
+A failing job is marked failed with the reason and leaves the previously active weights active; a killed
+one is noticed by its stale heartbeat (``queries.reap_stale_jobs``). Rerunning is safe: every run inserts
+new rows.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import traceback
+from collections import defaultdict
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db import queries
+from app.db.base import utc_now
+from app.db.engine import transaction
+from app.db.tables import Network, TrainingJob
+from app.io.artifacts import load_network
+from app.jobs.executors import Executor, LocalExecutor
+from models.errors import ProcabError
+from models.features import FEATURE_SET_VERSION, travel_time_s
+from models.graph import TurnGraph
+from models.learning import FitTask, TripData, fit_hierarchical, trip_data, trip_log_likelihoods
+from models.metrics import route_match
+from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
+
+SCOPES = ("all", "users")
+
+
+class JobLostError(ProcabError):
+    """The job is no longer this worker's to run (it was reaped or cancelled)."""
+
+
+class TrainingError(ProcabError):
+    """The job cannot train: no trips, a missing network artifact, bad parameters."""
+
+
+@dataclass(frozen=True)
+class TrainingParameters:
+    """What a training job may be told (stored with the job)."""
+
+    #: users whose latest share of trips is held out for the metrics need at least this many trips
+    min_trips_for_holdout: int = 5
+    holdout_share: float = 0.2
+    strengths: tuple[float, ...] = (4.0, 16.0, 64.0)
+    #: at most this many members choose each level's shrinkage strength
+    strength_sample: int = 40
+    population_l2: float = 1.0
+    max_iter: int = 100
+    seed: int = 0
+    #: for scope "users": whom to refit (toward their group's active weights)
+    users: list[str] = field(default_factory=list)
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> TrainingParameters:
+        known = {name for name in cls.__dataclass_fields__}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise TrainingError(f"unknown training parameters: {', '.join(unknown)}")
+        values = dict(data)
+        if "strengths" in values:
+            values["strengths"] = tuple(float(s) for s in values["strengths"])
+        parameters = cls(**values)
+        if not 0.0 < parameters.holdout_share < 1.0:
+            raise TrainingError("holdout_share must lie strictly between 0 and 1")
+        if not parameters.strengths or min(parameters.strengths) <= 0:
+            raise TrainingError("strengths must be positive numbers")
+        return parameters
+
+    def to_json(self) -> dict[str, Any]:
+        data = asdict(self)
+        data["strengths"] = list(self.strengths)
+        return data
+
+
+class _Heartbeat:
+    """Stores the job's progress every ``interval_s`` from a background thread (and on demand)."""
+
+    def __init__(self, factory: sessionmaker[Session], job_id: int, worker: str, interval_s: float) -> None:
+        self.factory, self.job_id, self.worker, self.interval_s = factory, job_id, worker, interval_s
+        self.progress, self.stage = 0.0, "starting"
+        self.lost = False
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name=f"procab-heartbeat-{job_id}", daemon=True)
+
+    def __enter__(self) -> _Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def set(self, progress: float, stage: str | None = None) -> None:
+        with self._lock:
+            self.progress = progress
+            if stage is not None:
+                self.stage = stage
+
+    def beat(self) -> None:
+        with self._lock:
+            progress, stage = self.progress, self.stage
+        with transaction(self.factory) as session:
+            if not queries.report_progress(
+                session, job_id=self.job_id, worker=self.worker, progress=progress, stage=stage
+            ):
+                self.lost = True
+
+    def check(self) -> None:
+        if self.lost:
+            raise JobLostError(f"job {self.job_id} is no longer run by {self.worker}")
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.interval_s):
+            try:
+                self.beat()
+            except Exception:  # a busy database must not kill the job; the next beat retries
+                continue
+
+
+@dataclass
+class _Split:
+    train: list[queries.TrainingTrip]
+    held_out: list[queries.TrainingTrip]
+
+
+def split_by_time(trips: list[queries.TrainingTrip], parameters: TrainingParameters) -> _Split:
+    """Per user, the latest ``holdout_share`` of trips (at least one) is held out when the user has
+    ``min_trips_for_holdout`` trips or more; everything else trains."""
+    by_user: dict[str, list[queries.TrainingTrip]] = defaultdict(list)
+    for trip in trips:
+        by_user[trip.user].append(trip)
+    train, held_out = [], []
+    for user_trips in by_user.values():
+        user_trips.sort(key=lambda t: (t.started_at is None, t.started_at or 0, t.trip_id))
+        n_out = 0
+        if len(user_trips) >= parameters.min_trips_for_holdout:
+            n_out = max(1, math.floor(parameters.holdout_share * len(user_trips)))
+        train.extend(user_trips[: len(user_trips) - n_out])
+        held_out.extend(user_trips[len(user_trips) - n_out :])
+    return _Split(train, held_out)
+
+
+def _held_out_metrics(
+    graph: TurnGraph,
+    theta: np.ndarray,
+    trips: list[queries.TrainingTrip],
+    fastest_planner: RoutePlanner,
+    fastest_match: dict[int, float],
+) -> dict[str, Any]:
+    """Mean held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
+    if not trips:
+        return {"held_out_trips": 0}
+    data = trip_data(graph, [np.asarray(t.segment_path) for t in trips])
+    log_likelihood = trip_log_likelihoods(graph, theta, data)
+    planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
+    ours, fastest = [], []
+    for trip in trips:
+        path = np.asarray(trip.segment_path, dtype=np.int64)
+        try:
+            route = planner.route(int(path[0]), int(path[-1])).segments
+        except NoRouteError:
+            route = np.zeros(0, dtype=np.int64)
+        ours.append(route_match(graph.network.length_m, path, route))
+        if trip.trip_id not in fastest_match:
+            try:
+                quick = fastest_planner.route(int(path[0]), int(path[-1])).segments
+            except NoRouteError:
+                quick = np.zeros(0, dtype=np.int64)
+            fastest_match[trip.trip_id] = route_match(graph.network.length_m, path, quick)
+        fastest.append(fastest_match[trip.trip_id])
+    return {
+        "held_out_trips": len(trips),
+        "held_out_log_likelihood": float(np.mean(log_likelihood)),
+        "route_match": float(np.mean(ours)),
+        "fastest_route_match": float(np.mean(fastest)),
+        "share_route_match_90": float(np.mean(np.asarray(ours) >= 0.9)),
+    }
+
+
+def _load_graph(data_dir: Path, network: Network) -> TurnGraph:
+    try:
+        artifact = load_network(data_dir, network.name, network.version)
+    except ProcabError as exc:
+        raise TrainingError(f"network {network.name} version {network.version}: {exc}") from None
+    return TurnGraph(artifact.network, artifact.features)
+
+
+def run_job(
+    factory: sessionmaker[Session],
+    *,
+    data_dir: Path,
+    job_id: int,
+    worker: str,
+    executor: Executor | None = None,
+    heartbeat_s: float = 5.0,
+    on_progress: Callable[[float, str], None] | None = None,
+) -> dict[str, Any]:
+    """Run a claimed job to the end: succeeded with its result, or failed with the reason (then raised)."""
+    executor = executor or LocalExecutor()
+    with transaction(factory) as session:
+        job = queries.get_job(session, job_id=job_id)
+        if job.status != "running" or job.worker != worker:
+            raise JobLostError(f"job {job_id} is {job.status}, not running on {worker}")
+        network = session.get(Network, job.network_id)
+        assert network is not None
+        scope, raw_parameters = job.scope, dict(job.parameters)
+    heartbeat = _Heartbeat(factory, job_id, worker, heartbeat_s)
+
+    def progress(fraction: float, stage: str | None = None) -> None:
+        heartbeat.set(fraction, stage)
+        if on_progress is not None:
+            on_progress(fraction, stage or heartbeat.stage)
+
+    try:
+        with heartbeat:
+            parameters = TrainingParameters.from_json(raw_parameters)
+            result = _train(factory, data_dir, network, job_id, scope, parameters, executor, progress, heartbeat)
+    except Exception as exc:
+        reason = f"{type(exc).__name__}: {exc}"
+        detail = "".join(traceback.format_exception(exc)[-6:])
+        with transaction(factory) as session:
+            queries.fail_job(session, job_id=job_id, error=f"{reason}\n\n{detail}")
+        raise
+    return result
+
+
+def _train(
+    factory: sessionmaker[Session],
+    data_dir: Path,
+    network: Network,
+    job_id: int,
+    scope: str,
+    parameters: TrainingParameters,
+    executor: Executor,
+    progress: Callable[[float, str | None], None],
+    heartbeat: _Heartbeat,
+) -> dict[str, Any]:
+    if scope not in SCOPES:
+        raise TrainingError(f"unknown scope {scope!r}: use one of {', '.join(SCOPES)}")
+    progress(0.01, f"loading network {network.name}")
+    graph = _load_graph(data_dir, network)
+    if list(graph.feature_names) != list(network.feature_names):
+        raise TrainingError("the network artifact's features differ from the registered ones")
+    with factory() as session:
+        trips = queries.training_trips(
+            session, network_id=network.id, users=parameters.users if scope == "users" else None
+        )
+        active = queries.active_weights(session, network_id=network.id)
+        user_groups = dict(queries.user_groups(session, users=sorted({t.user for t in trips})))
+    if not trips:
+        raise TrainingError(f"no matched trips with two or more segments on network {network.name}")
+    split = split_by_time(trips, parameters)
+    if not split.train:
+        raise TrainingError("every trip was held out; nothing left to train on")
+    data = trip_data(graph, [np.asarray(t.segment_path, dtype=np.int64) for t in split.train])
+    rng = np.random.default_rng(parameters.seed)
+
+    def fitting_progress(stage: str, fraction: float) -> None:
+        heartbeat.check()
+        progress(0.05 + 0.8 * fraction, stage)
+
+    new: list[queries.NewWeights] = []
+    thetas: dict[tuple[str, str], np.ndarray] = {}
+    strengths: dict[str, float] = {}
+    with executor.bind(graph) as fit_many:
+        if scope == "all":
+            fitted = fit_hierarchical(
+                graph,
+                data,
+                [t.user for t in split.train],
+                [t.group for t in split.train],
+                strengths=parameters.strengths,
+                population_l2=parameters.population_l2,
+                max_iter=parameters.max_iter,
+                strength_sample=parameters.strength_sample,
+                rng=rng,
+                fit_many=fit_many,
+                progress=fitting_progress,
+            )
+            thetas[("population", "")] = fitted.population
+            thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})
+            thetas.update({("user", str(k)): v for k, v in fitted.users.items()})
+            strengths = {"group": fitted.group_strength, "user": fitted.user_strength}
+        else:
+            thetas.update(_refit_users(graph, data, split.train, user_groups, active, fit_many, fitting_progress))
+            strengths = {"user": _active_user_strength(active)}
+    heartbeat.check()
+
+    progress(0.86, "scoring held-out trips")
+    fastest = RoutePlanner(graph.network, profile_turn_costs(graph.network, "fastest", travel_time_s(graph.network)))
+    fastest_cache: dict[int, float] = {}
+    held_by_user: dict[str, list[queries.TrainingTrip]] = defaultdict(list)
+    for trip in split.held_out:
+        held_by_user[trip.user].append(trip)
+    train_counts: dict[tuple[str, str], int] = defaultdict(int)
+    for trip in split.train:
+        train_counts[("population", "")] += 1
+        train_counts[("group", trip.group)] += 1
+        train_counts[("user", trip.user)] += 1
+    for (level, key), theta in thetas.items():
+        if level == "population":
+            held = split.held_out
+        elif level == "group":
+            held = [t for t in split.held_out if t.group == key]
+        else:
+            held = held_by_user.get(key, [])
+        metrics = _held_out_metrics(graph, theta, held, fastest, fastest_cache)
+        metrics["train_trips"] = train_counts[(level, key)]
+        if level in strengths:
+            metrics["shrinkage_strength"] = strengths[level]
+        new.append(queries.NewWeights(level, key, [float(x) for x in theta], metrics))
+        heartbeat.check()
+
+    progress(0.98, "storing and activating weights")
+    population_metrics = next((w.metrics for w in new if w.scope == "population"), None)
+    summary = {
+        "weights": len(new),
+        "users": sum(w.scope == "user" for w in new),
+        "groups": sum(w.scope == "group" for w in new),
+        "train_trips": len(split.train),
+        "held_out_trips": len(split.held_out),
+        "executor": executor.name,
+        "population": population_metrics,
+    }
+    with transaction(factory) as session:
+        job = session.get(TrainingJob, job_id, with_for_update=True)
+        if job is None or job.status != "running" or job.worker != heartbeat.worker:
+            raise JobLostError(f"job {job_id} was taken from {heartbeat.worker} before it finished")
+        rows = queries.store_and_activate(
+            session,
+            network=session.merge(network),
+            job_id=job_id,
+            feature_names=graph.feature_names,
+            feature_set_version=FEATURE_SET_VERSION,
+            weights=new,
+        )
+        summary["weights_ids"] = [rows[0].id, rows[-1].id]
+        job.status, job.progress, job.stage = "succeeded", 1.0, "done"
+        job.result, job.finished_at = summary, utc_now()
+    progress(1.0, "done")
+    return summary
+
+
+def _active_user_strength(active: dict[tuple[str, str], Any]) -> float:
+    """The user shrinkage strength the last full training chose (16 trips if there was none)."""
+    for (level, _), row in active.items():
+        if level == "user" and "shrinkage_strength" in row.metrics:
+            return float(row.metrics["shrinkage_strength"])
+    return 16.0
+
+
+def _refit_users(
+    graph: TurnGraph,
+    data: TripData,
+    train: list[queries.TrainingTrip],
+    user_groups: dict[str, str],
+    active: dict[tuple[str, str], Any],
+    fit_many: Any,
+    progress: Callable[[str, float], None],
+) -> dict[tuple[str, str], np.ndarray]:
+    """Scope "users": each listed user refitted toward their group's active weights (else the population's)."""
+    members: dict[str, list[int]] = defaultdict(list)
+    for i, trip in enumerate(train):
+        members[trip.user].append(i)
+    strength = _active_user_strength(active)
+    tasks, keys = [], []
+    for user, index in members.items():
+        prior_row = active.get(("group", user_groups.get(user, "default"))) or active.get(("population", ""))
+        if prior_row is None:
+            raise TrainingError("scope 'users' needs trained group or population weights: train scope 'all' first")
+        tasks.append(FitTask(data.subset(np.asarray(index)), np.asarray(prior_row.theta), strength))
+        keys.append(("user", user))
+    progress(f"users: fitting {len(tasks)} users toward their groups", 0.1)
+    return dict(zip(keys, fit_many(tasks), strict=True))

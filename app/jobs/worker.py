@@ -1,0 +1,90 @@
+"""Running queued training jobs: ``procab worker`` (a loop), ``procab train`` (one job, now)."""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db import queries
+from app.db.engine import transaction
+from app.jobs.executors import Executor
+from app.jobs.train import TrainingParameters, run_job
+
+#: a running job whose heartbeat is older than this has lost its worker
+STALE_AFTER = timedelta(seconds=60)
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def run_worker(
+    factory: sessionmaker[Session],
+    *,
+    data_dir: Path,
+    executor: Executor | None = None,
+    once: bool = False,
+    poll_s: float = 2.0,
+    stale_after: timedelta = STALE_AFTER,
+    heartbeat_s: float = 5.0,
+    say: Callable[[str], None] = print,
+    should_stop: Callable[[], bool] = lambda: False,
+) -> int:
+    """Claim and run queued jobs until stopped (``once``: until the queue is empty). Before each claim,
+    running jobs with a stale heartbeat are requeued or failed. Returns the number of jobs run."""
+    worker = worker_name()
+    ran = 0
+    while not should_stop():
+        with transaction(factory) as session:
+            for job_id, action in queries.reap_stale_jobs(session, older_than=stale_after):
+                say(f"job {job_id}: {action} (its worker stopped sending heartbeats)")
+            job_id = queries.claim_job(session, worker=worker)
+        if job_id is None:
+            if once:
+                break
+            time.sleep(poll_s)
+            continue
+        say(f"job {job_id}: claimed by {worker}")
+        try:
+            result = run_job(
+                factory, data_dir=data_dir, job_id=job_id, worker=worker, executor=executor, heartbeat_s=heartbeat_s
+            )
+            say(f"job {job_id}: succeeded, {result['weights']} weights rows active")
+        except Exception as exc:  # the job is marked failed with the reason; the worker carries on
+            say(f"job {job_id}: failed: {type(exc).__name__}: {exc}")
+        ran += 1
+    return ran
+
+
+def train_now(
+    factory: sessionmaker[Session],
+    *,
+    data_dir: Path,
+    network_id: int,
+    scope: str = "all",
+    parameters: TrainingParameters | None = None,
+    executor: Executor | None = None,
+    on_progress: Callable[[float, str], None] | None = None,
+) -> tuple[int, dict[str, Any]]:
+    """Queue a job and run it in this process (it still holds the scope lock and beats like any other)."""
+    worker = worker_name()
+    with transaction(factory) as session:
+        job = queries.enqueue_job(
+            session, network_id=network_id, scope=scope, parameters=(parameters or TrainingParameters()).to_json()
+        )
+        job_id = job.id
+    with transaction(factory) as session:
+        claimed = queries.claim_job(session, worker=worker, job_id=job_id)
+    if claimed is None:  # a worker was quicker; it runs the job
+        return job_id, {"claimed_by_another_worker": True}
+    result = run_job(
+        factory, data_dir=data_dir, job_id=job_id, worker=worker, executor=executor, on_progress=on_progress
+    )
+    return job_id, result
