@@ -34,3 +34,59 @@ def osm_fixture():
         return FIXTURES / "osm" / name
 
     return path
+
+
+# -- databases ---------------------------------------------------------------------------------------------
+BACKENDS = ["sqlite", "postgresql"]
+
+
+def _fresh_postgres(base_url: str) -> tuple[str, object]:
+    """A new, empty PostgreSQL database on the server of ``base_url``: (its URL, a function dropping it)."""
+    import uuid
+
+    from sqlalchemy import create_engine, text
+    from sqlalchemy.engine import make_url
+
+    name = f"procab_test_{uuid.uuid4().hex[:12]}"
+    admin = create_engine(base_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.execute(text(f'CREATE DATABASE "{name}"'))
+    url = make_url(base_url).set(database=name).render_as_string(hide_password=False)
+
+    def drop() -> None:
+        with admin.connect() as connection:
+            connection.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return url, drop
+
+
+@pytest.fixture(params=BACKENDS)
+def database_url(request, tmp_path):
+    """An empty database of each backend, its own for this test: a SQLite file, and — when
+    ``PROCAB_TEST_PG_URL`` is set (CI sets it) — a fresh PostgreSQL database dropped afterwards."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'procab.db'}"
+        return
+    base = os.environ.get("PROCAB_TEST_PG_URL")
+    if not base:
+        pytest.skip("PostgreSQL tests need PROCAB_TEST_PG_URL (e.g. postgresql+psycopg://postgres@127.0.0.1/test)")
+    url, drop = _fresh_postgres(base)
+    try:
+        yield url
+    finally:
+        drop()
+
+
+@pytest.fixture
+def database(database_url):
+    """A migrated database: (url, session factory)."""
+    from app.db.engine import make_engine, session_factory
+    from app.db.migrate import upgrade
+
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    try:
+        yield database_url, session_factory(engine)
+    finally:
+        engine.dispose()

@@ -162,12 +162,12 @@ class TrainingTrip:
 
 
 def training_trips(session: Session, *, network_id: int, users: Sequence[str] | None = None) -> list[TrainingTrip]:
-    """Every stored trip on the network with at least two matched segments, oldest first."""
+    """Every stored trip on the network with at least two matched segments, oldest first (untimed last)."""
     query = (
         select(Trip.id, User.external_id, User.group_key, Trip.started_at, Trip.segment_path)
         .join(User, User.id == Trip.user_id)
         .where(Trip.network_id == network_id)
-        .order_by(Trip.started_at, Trip.id)
+        .order_by(Trip.started_at.is_(None), Trip.started_at, Trip.id)  # untimed trips last, on both backends
     )
     if users is not None:
         query = query.where(User.external_id.in_(list(users)))

@@ -53,16 +53,32 @@ def test_errors_exit_with_a_message(tmp_path):
     assert policy.returncode == 2 and "'sometimes' is not one of" in policy.stderr
 
 
-def test_demo_builds_learns_and_predicts(tmp_path):
+def test_demo_builds_stores_trains_and_predicts(tmp_path):
+    from sqlalchemy import create_engine, func, select
+
+    from app.db.tables import ActiveWeights, TrainingJob, Trip
+
     result = invoke("demo", data_dir=tmp_path)
     assert result.exit_code == 0, result.output
     assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()
-    assert "cosine(population θ, planted)" in result.output
-    assert "personalised MAP route covers" in result.output
+    assert "9 rows active: population, 2 groups, 6 users" in result.output
+    assert "cosine(population θ, planted)" in result.output and "personalised MAP route (user weights)" in result.output
+    engine = create_engine(f"sqlite:///{tmp_path / 'procab.db'}")
+    with engine.connect() as connection:
+        assert connection.scalar(select(func.count()).select_from(Trip)) == 150
+        assert connection.scalar(select(func.count()).select_from(ActiveWeights)) == 9
+        assert connection.scalar(select(TrainingJob.status)) == "succeeded"
+    engine.dispose()
+    again = invoke("demo", data_dir=tmp_path)  # rerunning is safe: no duplicate trips, a new training
+    assert again.exit_code == 0, again.output
+    assert "job 2 on" in again.output
 
 
 def test_trips_import_matches_and_stores(tmp_path):
-    from app.io.trip_store import load_trips
+    from sqlalchemy import create_engine, select
+    from sqlalchemy.orm import Session
+
+    from app.db.tables import Trip, User
     from tests.conftest import require_shared
 
     osm = require_shared("gpx/issue-70.osm.gz")
@@ -73,9 +89,16 @@ def test_trips_import_matches_and_stores(tmp_path):
     )
     assert result.exit_code == 0, result.output
     assert "matched    1 trips (1 without a break)" in result.output
-    stored = load_trips(tmp_path, "novisad", "issue-70")
-    assert len(stored) == 1 and stored[0]["user"] == "ana" and len(stored[0]["points"]) == 17
-    assert stored[0]["pieces"] and stored[0]["matched_share"] == 1.0
+    assert "stored     1 new trips in the database (0 were already there)" in result.output
+    engine = create_engine(f"sqlite:///{tmp_path / 'procab.db'}")
+    with Session(engine) as session:
+        trip, user = session.execute(select(Trip, User.external_id).join(User, User.id == Trip.user_id)).one()
+    engine.dispose()
+    assert user == "ana" and len(trip.points) == 17 and len(trip.segment_path) > 3 and trip.matched_share == 1.0
+    again = invoke(
+        "trips", "import", str(gpx), "--network", "novisad", "--format", "gpx", "--user", "ana", data_dir=tmp_path
+    )
+    assert "stored     0 new trips in the database (1 were already there)" in again.output
 
 
 def test_trips_import_reports_rejected_rows(tmp_path):

@@ -1,0 +1,92 @@
+"""What every ``procab`` command shares: the root app, settings, progress lines, the database."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.db.engine import database_url, make_engine, session_factory
+from app.db.migrate import is_current, upgrade
+from app.settings import Settings, get_settings
+from models.errors import ProcabError
+
+cli = typer.Typer(no_args_is_help=True, add_completion=False, help="procab: learn how people drive.")
+
+
+class Stages:
+    """Prints each stage of a long command with the time elapsed, so the user sees progress."""
+
+    def __init__(self) -> None:
+        self.started = time.perf_counter()
+
+    def __call__(self, message: str) -> None:
+        typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {message}", err=True)
+
+
+def _settings(ctx: typer.Context) -> Settings:
+    settings = ctx.obj
+    assert isinstance(settings, Settings)
+    return settings
+
+
+@cli.callback()
+def _root(
+    ctx: typer.Context,
+    data_dir: Annotated[
+        Path | None, typer.Option("--data-dir", help="Data directory (default: $PROCAB_DATA_DIR or ./var).")
+    ] = None,
+) -> None:
+    overrides: dict[str, Any] = {"data_dir": data_dir} if data_dir is not None else {}
+    ctx.obj = get_settings(**overrides)
+
+
+def settings_of(ctx: typer.Context) -> Settings:
+    settings = ctx.obj
+    assert isinstance(settings, Settings)
+    return settings
+
+
+@cli.callback()
+def _root(
+    ctx: typer.Context,
+    data_dir: Annotated[
+        Path | None, typer.Option("--data-dir", help="Data directory (default: $PROCAB_DATA_DIR or ./var).")
+    ] = None,
+    database: Annotated[
+        str | None, typer.Option("--database", help="Database URL (default: $PROCAB_DATABASE_URL or SQLite).")
+    ] = None,
+) -> None:
+    overrides: dict[str, Any] = {}
+    if data_dir is not None:
+        overrides["data_dir"] = data_dir
+    if database is not None:
+        overrides["database_url"] = database
+    ctx.obj = get_settings(**overrides)
+
+
+def open_database(settings: Settings) -> sessionmaker[Session]:
+    """Sessions on the configured database. The embedded SQLite file is migrated on first use; any other
+    database must have been migrated (``procab db upgrade``)."""
+    url = database_url(settings)
+    if url.startswith("sqlite"):
+        upgrade(url)
+    elif not is_current(url):
+        raise ProcabError(f"the database at {_redact(url)} is not migrated: run `procab db upgrade`")
+    return session_factory(make_engine(url))
+
+
+def _redact(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def choice(value: str, allowed: Any) -> Any:
+    options = allowed.__args__
+    if value not in options:
+        raise ProcabError(f"{value!r} is not one of: {', '.join(options)}")
+    return value

@@ -1,0 +1,139 @@
+"""``procab network``: import, synthesise and inspect road networks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import typer
+
+from app.cli.common import Stages, choice, cli, settings_of
+from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
+from app.io.osm import read_osm
+from app.settings import Settings
+from models.network import DrivingSide, UTurnPolicy
+from models.synthetic import synthetic_city
+
+network_cli = typer.Typer(no_args_is_help=True, help="Road networks: import, synthesise, inspect.")
+cli.add_typer(network_cli, name="network")
+
+
+def print_summary(metadata: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(metadata, indent=2))
+        return
+    lon0, lat0, lon1, lat1 = metadata["bbox"]
+    typer.echo(f"network   {metadata['name']}  version {metadata['version']}")
+    typer.echo(
+        f"counts    {metadata['nodes']:,} nodes · {metadata['segments']:,} segments · "
+        f"{metadata['turns']:,} turns · {metadata['km']:,.1f} km"
+    )
+    typer.echo(f"bbox      lon {lon0:.5f} … {lon1:.5f}, lat {lat0:.5f} … {lat1:.5f}")
+    typer.echo(f"driving   {metadata['driving_side']}-hand traffic · one-way share {metadata['oneway_share']:.1%}")
+    typer.echo(
+        "classes   "
+        + ", ".join(f"{name} {km:,.1f} km" for name, km in sorted(metadata["class_km"].items(), key=lambda kv: -kv[1]))
+    )
+    typer.echo(
+        f"features  {len(metadata['feature_names'])} (set v{metadata['feature_set_version']}): "
+        + ", ".join(metadata["feature_names"])
+    )
+    component = (metadata.get("source") or {}).get("component")
+    if component:
+        typer.echo(
+            f"dropped   {component['segments_dropped']:,} segments ({component['km_dropped']:,.1f} km) "
+            f"outside the largest strongly connected component of {component['components']:,}"
+        )
+
+
+@network_cli.command("import")
+def network_import(
+    ctx: typer.Context,
+    file: Annotated[Path, typer.Argument(help="OSM file: .osm.pbf, .osm, .osm.gz or .osm.bz2")],
+    name: Annotated[str, typer.Option(help="Name to store the network under.")],
+    u_turns: Annotated[str, typer.Option(help="U-turns: all, dead_ends or none.")] = "all",
+    driving_side: Annotated[str, typer.Option(help="right or left")] = "right",
+) -> None:
+    """Import an OpenStreetMap extract as a road network with its turn features."""
+    settings = settings_of(ctx)
+    validate_name(name)
+    stages = Stages()
+    network, report = read_osm(
+        file,
+        u_turns=choice(u_turns, UTurnPolicy),
+        driving_side=choice(driving_side, DrivingSide),
+        progress=stages,
+    )
+    stages("computing turn features and writing the artifact")
+    metadata = save_network(settings.data_dir, name, network, source={"kind": "osm", **report.as_dict()})
+    stages("done")
+    print_summary(metadata, as_json=False)
+
+
+@network_cli.command("synth")
+def network_synth(
+    ctx: typer.Context,
+    name: Annotated[str, typer.Option(help="Name to store the network under.")],
+    segments: Annotated[int, typer.Option(min=100, help="Approximate number of directed segments.")] = 4000,
+    seed: Annotated[int, typer.Option(help="Random seed; the same seed gives the same city.")] = 0,
+    lon: Annotated[float, typer.Option(min=-180, max=180, help="Centre longitude.")] = -8.611,
+    lat: Annotated[float, typer.Option(min=-80, max=80, help="Centre latitude.")] = 41.1496,
+) -> None:
+    """Generate a seeded synthetic city (grid, arterials, ring motorway) and store it."""
+    settings = settings_of(ctx)
+    validate_name(name)
+    synthesise(settings, name, segments, seed, (lon, lat), Stages())
+    print_summary(read_metadata(settings.data_dir, name), as_json=False)
+
+
+def synthesise(
+    settings: Settings, name: str, segments: int, seed: int, centre: tuple[float, float], stages: Stages
+) -> dict[str, Any]:
+    stages(f"drawing a synthetic city of about {segments:,} segments (seed {seed})")
+    network, layout = synthetic_city(segments, np.random.default_rng(seed), centre=centre)
+    stages("computing turn features and writing the artifact")
+    source = {
+        "kind": "synthetic",
+        "seed": seed,
+        "requested_segments": segments,
+        "centre": list(centre),
+        "grid_size": layout.grid_size,
+        "component": vars(layout.component),
+    }
+    metadata = save_network(settings.data_dir, name, network, source=source)
+    stages("done")
+    return metadata
+
+
+@network_cli.command("info")
+def network_info(
+    ctx: typer.Context,
+    name: Annotated[str, typer.Argument(help="Stored network name.")],
+    version: Annotated[str | None, typer.Option(help="A specific version (default: current).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the metadata as JSON.")] = False,
+    verify: Annotated[bool, typer.Option(help="Load the arrays and check the content hash.")] = False,
+) -> None:
+    """Show counts, bounding box and class mix of a stored network."""
+    settings = settings_of(ctx)
+    if verify:
+        artifact = load_network(settings.data_dir, name, version)
+        metadata = artifact.metadata
+    else:
+        metadata = read_metadata(settings.data_dir, name, version)
+    print_summary(metadata, as_json)
+    if verify and not as_json:
+        typer.echo(f"verified  content hash matches ({metadata['version']})")
+
+
+@network_cli.command("list")
+def network_list(ctx: typer.Context) -> None:
+    """List stored networks."""
+    settings = settings_of(ctx)
+    names = list_networks(settings.data_dir)
+    if not names:
+        typer.echo(f"no networks in {settings.data_dir}")
+    for name in names:
+        metadata = read_metadata(settings.data_dir, name)
+        typer.echo(f"{name}\t{metadata['version']}\t{metadata['segments']:,} segments\t{metadata['turns']:,} turns")

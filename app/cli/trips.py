@@ -1,0 +1,86 @@
+"""``procab trips``: read GPS traces, map-match them, store the matched trips in the database."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Literal
+
+import typer
+from tqdm import tqdm
+
+from app.catalog import register_current_network
+from app.cli.common import Stages, choice, cli, open_database, settings_of
+from app.db import queries
+from app.db.engine import transaction
+from app.io.artifacts import load_network
+from app.io.traces import read_traces, summarise_errors
+from app.matching import match_traces
+
+trips_cli = typer.Typer(no_args_is_help=True, help="GPS trips: read, map-match, store.")
+cli.add_typer(trips_cli, name="trips")
+
+
+@trips_cli.command("import")
+def trips_import(
+    ctx: typer.Context,
+    file: Annotated[Path, typer.Argument(help="Trace file.")],
+    network: Annotated[str, typer.Option(help="Stored network to match onto.")],
+    fmt: Annotated[str, typer.Option("--format", help="porto, gpx, csv or geojson.")] = "porto",
+    user: Annotated[str | None, typer.Option(help="User id for formats that carry none.")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Matching processes (default: one per core).")] = None,
+) -> None:
+    """Read GPS traces, map-match them onto a network and store the matched trips (rerunning is safe:
+    trips already stored are skipped)."""
+    settings = settings_of(ctx)
+    stages = Stages()
+    factory = open_database(settings)
+    artifact = load_network(settings.data_dir, network)
+    stages(f"reading {file.name} as {fmt}")
+    result = read_traces(file, choice(fmt, Literal["porto", "gpx", "csv", "geojson"]), user)
+    stages(f"matching {len(result.traces):,} traces onto {network} ({artifact.network.n_segments:,} segments)")
+    new_trips, unmatched, unowned, whole, points = [], 0, 0, 0, 0
+    started = time.perf_counter()
+    matches = tqdm(
+        match_traces(artifact.network, result.traces, workers=workers),
+        total=len(result.traces),
+        unit="trip",
+        disable=None,
+    )
+    for trace, matched in zip(result.traces, matches, strict=True):
+        points += trace.n_points
+        if not matched.pieces:
+            unmatched += 1
+            continue
+        if trace.user is None:
+            unowned += 1
+            continue
+        whole += matched.breaks == 0
+        new_trips.append(
+            queries.NewTrip(
+                user=trace.user,
+                external_id=trace.trip,
+                source=fmt,
+                points=[[float(x), float(y), None if t != t else float(t)] for x, y, t in trace.points],
+                segment_path=[int(s) for s in matched.segments],
+                matched_share=round(float(matched.matched_share), 4),
+                breaks=matched.breaks,
+            )
+        )
+    elapsed = max(time.perf_counter() - started, 1e-9)
+    stages("storing")
+    with transaction(factory) as session:
+        row = register_current_network(session, settings.data_dir, network)
+        added, present = queries.add_trips(session, network=row, trips=new_trips)
+    stages("done")
+    typer.echo(
+        f"read       {len(result.traces) + len(result.errors):,} trips: {len(result.traces):,} readable, "
+        f"{len(result.errors):,} rejected"
+    )
+    typer.echo(f"matched    {len(new_trips):,} trips ({whole:,} without a break), {unmatched:,} entirely off the map")
+    if unowned:
+        typer.echo(f"skipped    {unowned:,} trips without a user (give --user)")
+    typer.echo(f"speed      {points:,} points in {elapsed:.1f} s = {points / elapsed:,.0f} points/s")
+    for line in summarise_errors(result.errors):
+        typer.echo(f"rejected   {line}")
+    typer.echo(f"stored     {added:,} new trips in the database ({present:,} were already there)")
