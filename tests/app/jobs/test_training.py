@@ -1,0 +1,177 @@
+import os
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from datetime import timedelta
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from app.db import queries
+from app.db.engine import transaction
+from app.db.tables import TrainingJob, Weights
+from app.jobs.executors import DaskExecutor, LocalExecutor
+from app.jobs.train import TrainingParameters
+from app.jobs.worker import run_worker, train_now
+from tests.conftest import REPO
+
+FAST = TrainingParameters(strengths=(4.0, 32.0), max_iter=40)
+
+
+def active_ids(setup):
+    with setup.factory() as session:
+        return {k: v.id for k, v in queries.active_weights(session, network_id=setup.network_id).items()}
+
+
+def test_a_training_run_stores_new_rows_and_activates_them_together(training_setup):
+    setup = training_setup
+    job_id, result = train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+        executor=LocalExecutor(1),
+    )  # fmt: skip
+    assert result["weights"] == 7 and result["groups"] == 2 and result["users"] == 4
+    assert result["train_trips"] == 32 and result["held_out_trips"] == 8  # the latest 2 of each driver's 10
+    first = active_ids(setup)
+    assert len(first) == 7
+    with setup.factory() as session:
+        job = session.get(TrainingJob, job_id)
+        assert job.status == "succeeded" and job.progress == 1.0 and job.finished_at is not None
+        population = session.get(Weights, first[("population", "")])
+        user = session.get(Weights, first[("user", "g0-u0")])
+    theta = np.asarray(population.theta)
+    assert theta @ setup.population / np.linalg.norm(theta) / np.linalg.norm(setup.population) > 0.8
+    assert user.metrics["held_out_trips"] == 2 and np.isfinite(user.metrics["held_out_log_likelihood"])
+    assert 0.0 <= user.metrics["route_match"] <= 1.0 and "fastest_route_match" in user.metrics
+    assert population.metrics["held_out_trips"] == 8 and population.metrics["train_trips"] == 32
+
+    train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+        executor=LocalExecutor(2),
+    )  # fmt: skip
+    second = active_ids(setup)
+    assert second.keys() == first.keys() and all(second[k] > first[k] for k in first)
+    with setup.factory() as session:  # the old rows are kept, unchanged, for rollback
+        assert session.scalar(select(func.count()).select_from(Weights)) == 14
+        assert session.get(Weights, first[("population", "")]).theta == population.theta
+
+
+class _FailingExecutor:
+    """Fails after the population fit, while the per-member fits are under way."""
+
+    name = "failing"
+
+    @contextmanager
+    def bind(self, graph, on_done=None):
+        def fan_out(tasks):
+            raise RuntimeError("the cluster went away")
+
+        yield fan_out
+
+
+def test_a_failing_job_is_marked_failed_and_the_old_weights_stay_active(training_setup):
+    setup = training_setup
+    train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    before = active_ids(setup)
+    with pytest.raises(RuntimeError, match="went away"):
+        train_now(
+            setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+            executor=_FailingExecutor(),
+        )  # fmt: skip
+    assert active_ids(setup) == before
+    with setup.factory() as session:
+        job = session.scalars(select(TrainingJob).order_by(TrainingJob.id.desc())).first()
+        assert job.status == "failed" and "RuntimeError: the cluster went away" in job.error
+    # The scope is free again, and rerunning works.
+    train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    assert all(active_ids(setup)[k] > before[k] for k in before)
+
+
+def test_a_killed_worker_leaves_the_old_weights_active_and_its_job_is_noticed(training_setup):
+    setup = training_setup
+    train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    before = active_ids(setup)
+    slow = TrainingParameters(strengths=(2.0, 8.0, 32.0, 128.0), max_iter=100)
+    with transaction(setup.factory) as session:
+        job_id = queries.enqueue_job(session, network_id=setup.network_id, parameters=slow.to_json()).id
+    script = (
+        "from pathlib import Path; from app.db.engine import make_engine, session_factory;"
+        "from app.jobs.executors import LocalExecutor; from app.jobs.worker import run_worker;"
+        f"run_worker(session_factory(make_engine({setup.url!r})), data_dir=Path({str(setup.data_dir)!r}),"
+        " executor=LocalExecutor(1), once=True, heartbeat_s=0.1)"
+    )
+    worker = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # wait until the job is well into its fits
+            with setup.factory() as session:
+                job = session.get(TrainingJob, job_id)
+                if job.status == "running" and job.progress >= 0.1:
+                    break
+                assert job.status in ("queued", "running"), job.error
+            assert time.monotonic() < deadline and worker.poll() is None, "the worker never got going"
+            time.sleep(0.05)
+        os.killpg(worker.pid, signal.SIGKILL)
+        worker.wait()
+    finally:
+        if worker.poll() is None:
+            os.killpg(worker.pid, signal.SIGKILL)
+    assert active_ids(setup) == before
+    with transaction(setup.factory) as session:
+        assert session.get(TrainingJob, job_id).status == "running"
+        assert queries.reap_stale_jobs(session, older_than=timedelta(0), max_attempts=1) == [(job_id, "failed")]
+    assert active_ids(setup) == before
+
+
+def test_a_worker_runs_queued_jobs_and_refuses_a_second_on_the_same_scope(training_setup):
+    setup = training_setup
+    with transaction(setup.factory) as session:
+        queries.enqueue_job(session, network_id=setup.network_id, parameters=FAST.to_json())
+    with pytest.raises(queries.ScopeBusyError):
+        train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    said = []
+    assert run_worker(setup.factory, data_dir=setup.data_dir, once=True, say=said.append) == 1
+    assert any("succeeded, 7 weights rows active" in line for line in said)
+    assert len(active_ids(setup)) == 7
+
+
+def test_refitting_some_users_keeps_everyone_else(training_setup):
+    setup = training_setup
+    train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    before = active_ids(setup)
+    only = TrainingParameters(strengths=FAST.strengths, max_iter=40, users=["g0-u1"])
+    _, result = train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, scope="users", parameters=only
+    )
+    assert result["weights"] == 1 and result["users"] == 1
+    after = active_ids(setup)
+    assert after[("user", "g0-u1")] > before[("user", "g0-u1")]
+    assert {k: v for k, v in after.items() if k != ("user", "g0-u1")} == {
+        k: v for k, v in before.items() if k != ("user", "g0-u1")
+    }
+
+
+@pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
+def test_a_dask_local_cluster_fits_what_the_local_pool_fits(training_setup):
+    from distributed import Client, LocalCluster
+
+    setup = training_setup
+    train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+        executor=LocalExecutor(2),
+    )  # fmt: skip
+    local = active_ids(setup)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with Client(cluster) as client:
+            _, result = train_now(
+                setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+                executor=DaskExecutor(client),
+            )  # fmt: skip
+    assert result["executor"] == "dask"
+    dask = active_ids(setup)
+    with setup.factory() as session:
+        for key in local:
+            a, b = session.get(Weights, local[key]).theta, session.get(Weights, dask[key]).theta
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-8)
