@@ -18,6 +18,11 @@ class Settings(BaseSettings):
         default=None,
         description="SQLAlchemy URL; default: SQLite at DATA_DIR/procab.db (postgresql://… uses psycopg 3)",
     )
+    require_auth: bool = Field(default=True, description="API calls need a key (Authorization: Bearer KEY)")
+    embedded_worker: bool = Field(
+        default=True, description="the API starts a background worker for jobs it queues (off when workers run)"
+    )
+    preload_networks: bool = Field(default=True, description="load every registered network when the API starts")
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")
     demo_seed: int = Field(default=7, description="seed of the demo city")

@@ -16,7 +16,8 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY models ./models
 COPY migrations ./migrations
-RUN pip install . \
+COPY alembic.ini ./
+RUN pip install -e . \
     && apt-get purge -y build-essential && apt-get autoremove -y \
     && useradd --system --home-dir /var/lib/procab --create-home procab
 
@@ -24,6 +25,6 @@ USER procab
 VOLUME ["/var/lib/procab"]
 EXPOSE 8000
 
-# The demo network is built on first start when the data directory is empty.
+# An editable install keeps app/, models/ and migrations/ side by side, as procab expects.
 ENTRYPOINT ["procab"]
 CMD ["demo"]

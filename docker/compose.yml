@@ -1,6 +1,6 @@
-# PostgreSQL + the API + a training worker, all from one image.
-# The `serve` and `worker` commands arrive with the HTTP API and database work; until then use
-# `docker compose run --rm api demo` to build the demo network into the data volume.
+# PostgreSQL + migrations + the API + a training worker, all from one image.
+# `serve` arrives with the HTTP API work; `docker compose run --rm worker demo` builds the demo (network,
+# simulated trips, a training job) into the shared volume and database.
 name: procab
 
 x-procab: &procab
@@ -32,8 +32,18 @@ services:
       timeout: 3s
       retries: 10
 
+  migrate:
+    <<: *procab
+    command: ["db", "upgrade"]
+    restart: "no"
+
   api:
     <<: *procab
+    depends_on: &after-migrations
+      db:
+        condition: service_healthy
+      migrate:
+        condition: service_completed_successfully
     command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
     ports:
       - "8000:8000"
@@ -41,6 +51,7 @@ services:
   worker:
     <<: *procab
     command: ["worker"]
+    depends_on: *after-migrations
 
 volumes:
   procab-data:

@@ -589,7 +589,18 @@ def fit_hierarchical(
     if users_arr.shape != (trips.n_trips,) or groups_arr.shape != (trips.n_trips,):
         raise ValueError("users and groups need one label per trip")
     say(f"population: {trips.n_trips} trips", 0.0)
-    population = MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter).fit(graph, trips).theta_
+    population = (
+        MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter)
+        .fit(
+            graph,
+            trips,
+            progress=lambda i, loglik: say(
+                f"population: {trips.n_trips} trips, iteration {i}, mean log-likelihood {loglik:.2f}",
+                0.2 * min(i / max_iter, 1.0),
+            ),
+        )
+        .theta_
+    )
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from sqlalchemy.orm import Session, sessionmaker
+from tqdm import tqdm
 
 from app.db.engine import database_url, make_engine, session_factory
 from app.db.migrate import is_current, upgrade
@@ -42,6 +44,33 @@ def _root(
 ) -> None:
     overrides: dict[str, Any] = {"data_dir": data_dir} if data_dir is not None else {}
     ctx.obj = get_settings(**overrides)
+
+
+class Progress:
+    """Progress of a long job: a bar on a terminal, else one line per stage (for logs and CI)."""
+
+    def __init__(self, label: str) -> None:
+        self.started = time.perf_counter()
+        self.label = label
+        self.stage = ""
+        self.bar = (
+            tqdm(total=100, bar_format=f"{label} {{bar}}| {{n:.0f}}% {{postfix}}", leave=False)
+            if sys.stderr.isatty()
+            else None
+        )
+
+    def __call__(self, fraction: float, stage: str) -> None:
+        if self.bar is not None:
+            self.bar.n = round(100 * fraction)
+            self.bar.set_postfix_str(stage[:60])
+            return
+        if stage != self.stage:
+            self.stage = stage
+            typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {self.label} {fraction:4.0%} {stage}", err=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def settings_of(ctx: typer.Context) -> Settings:

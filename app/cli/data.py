@@ -9,10 +9,9 @@ from typing import Annotated, Any
 
 import typer
 from sqlalchemy import select
-from tqdm import tqdm
 
 from app.catalog import register_current_network
-from app.cli.common import cli, open_database, settings_of
+from app.cli.common import Progress, cli, open_database, settings_of
 from app.db import queries
 from app.db.engine import database_url, make_engine, transaction
 from app.db.migrate import current_revision, downgrade, head_revision, upgrade
@@ -134,12 +133,7 @@ def train(
             job = queries.enqueue_job(session, network_id=network_id, scope=scope, parameters=parameters.to_json())
         typer.echo(f"queued job {job.id} ({scope}); `procab worker` runs it")
         return
-    bar = tqdm(total=100, unit="%", bar_format="{l_bar}{bar}| {n:.0f}% [{elapsed}] {postfix}", disable=None)
-
-    def show(fraction: float, stage: str) -> None:
-        bar.n = round(100 * fraction)
-        bar.set_postfix_str(stage[:60])
-
+    show = Progress("training")
     try:
         job_id, result = train_now(
             factory,
@@ -151,7 +145,7 @@ def train(
             on_progress=show,
         )
     finally:
-        bar.close()
+        show.close()
     typer.echo(f"job        {job_id} succeeded on {result.get('executor')}")
     print_training_result(result)
 

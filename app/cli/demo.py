@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import typer
-from tqdm import tqdm
 
-from app.cli.common import Stages, cli, open_database, settings_of
+from app.cli.common import Progress, Stages, cli, open_database, settings_of
 from app.cli.data import print_training_result
 from app.cli.network import print_summary, synthesise
 from app.db.engine import database_url
@@ -25,18 +24,13 @@ def demo(ctx: typer.Context) -> None:
     print_summary(metadata, as_json=False)
     stages(f"opening the database ({database_url(settings)}) and migrating it")
     factory = open_database(settings)
-    bar = tqdm(total=100, unit="%", bar_format="training {bar}| {n:.0f}% {postfix}", disable=None, leave=False)
-
-    def show(fraction: float, stage: str) -> None:
-        bar.n = round(100 * fraction)
-        bar.set_postfix_str(stage[:50])
-
+    show = Progress("training")
     try:
         result = run_demo(
             factory, settings.data_dir, settings.demo_network, settings.demo_seed, LocalExecutor(), stages, show
         )
     finally:
-        bar.close()
+        show.close()
     stages("done")
     typer.echo("")
     typer.echo(f"trained    job {result.job_id} on {result.users} simulated drivers in 2 groups")

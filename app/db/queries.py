@@ -13,8 +13,11 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.db.base import utc_now
-from app.db.tables import ActiveWeights, Network, TrainingJob, Trip, User, Weights
+from app.db.tables import ActiveWeights, ApiKey, LivePoint, LiveTrip, Network, TrainingJob, Trip, User, Weights
 from models.errors import ProcabError
+
+#: a running job whose heartbeat is older than this has lost its worker
+STALE_AFTER = timedelta(seconds=60)
 
 
 class NotFoundError(ProcabError):
@@ -152,6 +155,15 @@ def add_trips(session: Session, *, network: Network, trips: Iterable[NewTrip]) -
     return added, present
 
 
+def trip_id_of(session: Session, *, network_id: int, user: str, external_id: str) -> int | None:
+    query = (
+        select(Trip.id)
+        .join(User, User.id == Trip.user_id)
+        .where(Trip.network_id == network_id, User.external_id == user, Trip.external_id == external_id)
+    )
+    return session.scalar(query)
+
+
 @dataclass(frozen=True)
 class TrainingTrip:
     trip_id: int
@@ -197,7 +209,9 @@ def enqueue_job(
                 TrainingJob.status.in_(("queued", "running")),
             )
         )
-        raise ScopeBusyError(f"job {busy} on scope {scope!r} is still queued or running") from None
+        raise ScopeBusyError(
+            f"job {busy} on scope {scope!r} is still queued or running (queued jobs run when `procab worker` does)"
+        ) from None
     return job
 
 
@@ -367,3 +381,72 @@ def weights_for_user(session: Session, *, network_id: int, user: str | None) -> 
     if ("population", "") in active:
         return active[("population", "")], "population"
     raise NotFoundError("no trained weights for this network yet (run `procab train`)")
+
+
+# -- API keys ----------------------------------------------------------------------------------------------------
+def create_api_key(session: Session, *, digest: str, prefix: str, role: str, user: str | None, name: str) -> ApiKey:
+    """Store a key's digest; a key bound to a user may act only for that user."""
+    user_id = ensure_user(session, external_id=user).id if user is not None else None
+    row = ApiKey(digest=digest, prefix=prefix, role=role, user_id=user_id, name=name)
+    session.add(row)
+    session.flush()
+    return row
+
+
+def find_api_key(session: Session, *, digest: str) -> tuple[ApiKey, str | None] | None:
+    """The live key with this digest and the external id of the user it is bound to."""
+    found = session.execute(
+        select(ApiKey, User.external_id)
+        .outerjoin(User, User.id == ApiKey.user_id)
+        .where(ApiKey.digest == digest, ApiKey.revoked_at.is_(None))
+    ).first()
+    return None if found is None else (found[0], found[1])
+
+
+def revoke_api_key(session: Session, *, key_id: int) -> None:
+    row = session.get(ApiKey, key_id)
+    if row is None:
+        raise NotFoundError(f"key {key_id} does not exist")
+    row.revoked_at = utc_now()
+
+
+# -- live trips --------------------------------------------------------------------------------------------------
+def create_live_trip(session: Session, *, trip_id: str, network_id: int, user: str) -> LiveTrip:
+    row = LiveTrip(id=trip_id, network_id=network_id, user_id=ensure_user(session, external_id=user).id)
+    session.add(row)
+    session.flush()
+    return row
+
+
+def get_live_trip(session: Session, *, trip_id: str) -> tuple[LiveTrip, str]:
+    """The live trip and its user's external id."""
+    found = session.execute(
+        select(LiveTrip, User.external_id).join(User, User.id == LiveTrip.user_id).where(LiveTrip.id == trip_id)
+    ).first()
+    if found is None:
+        raise NotFoundError(f"trip {trip_id} does not exist")
+    return found[0], found[1]
+
+
+def live_points(session: Session, *, trip_id: str) -> list[tuple[int, float, float, float]]:
+    """(seq, lon, lat, t) of a live trip, by seq."""
+    query = select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t).where(LivePoint.trip_id == trip_id)
+    return [tuple(row) for row in session.execute(query.order_by(LivePoint.seq))]  # type: ignore[misc]
+
+
+def add_live_points(
+    session: Session, *, trip_id: str, points: Sequence[tuple[int, float, float, float]]
+) -> tuple[int, int]:
+    """Store points whose seq is new (a repeated seq is a client's retry: ignored). Returns (added, ignored)."""
+    seqs = [p[0] for p in points]
+    known = set(session.scalars(select(LivePoint.seq).where(LivePoint.trip_id == trip_id, LivePoint.seq.in_(seqs))))
+    added = 0
+    seen: set[int] = set()
+    for seq, lon, lat, t in points:
+        if seq in known or seq in seen:
+            continue
+        seen.add(seq)
+        session.add(LivePoint(trip_id=trip_id, seq=seq, lon=lon, lat=lat, t=t))
+        added += 1
+    session.flush()
+    return added, len(points) - added

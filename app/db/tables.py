@@ -152,3 +152,33 @@ class ApiKey(Base):
     name: Mapped[str] = mapped_column(String(200), default="")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
     revoked_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+
+
+class LiveTrip(Base):
+    """A trip in progress whose GPS points stream in (``POST /v1/trips``); any API process can continue it,
+    because its points live here and in-process state is only a cache."""
+
+    __tablename__ = "live_trips"
+    __table_args__ = (CheckConstraint("status IN ('active', 'ended')", name="status"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)  # a UUID
+    network_id: Mapped[int] = mapped_column(ForeignKey("networks.id", ondelete="CASCADE"))
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    status: Mapped[str] = mapped_column(String(20), default="active")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime, nullable=True)
+    #: the stored trip it became when it ended with ``keep``
+    trip_id: Mapped[int | None] = mapped_column(ForeignKey("trips.id", ondelete="SET NULL"), nullable=True)
+
+
+class LivePoint(Base):
+    """One GPS point of a live trip; (trip, seq) is the key, so a retried point is stored once."""
+
+    __tablename__ = "live_points"
+
+    trip_id: Mapped[str] = mapped_column(ForeignKey("live_trips.id", ondelete="CASCADE"), primary_key=True)
+    seq: Mapped[int] = mapped_column(Integer, primary_key=True)
+    lon: Mapped[float] = mapped_column(Float)
+    lat: Mapped[float] = mapped_column(Float)
+    t: Mapped[float] = mapped_column(Float)
+    received_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)

@@ -14,11 +14,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import queries
 from app.db.engine import transaction
+from app.db.queries import STALE_AFTER
 from app.jobs.executors import Executor
 from app.jobs.train import TrainingParameters, run_job
-
-#: a running job whose heartbeat is older than this has lost its worker
-STALE_AFTER = timedelta(seconds=60)
 
 
 def worker_name() -> str:
@@ -75,6 +73,8 @@ def train_now(
 ) -> tuple[int, dict[str, Any]]:
     """Queue a job and run it in this process (it still holds the scope lock and beats like any other)."""
     worker = worker_name()
+    with transaction(factory) as session:
+        queries.reap_stale_jobs(session, older_than=STALE_AFTER)
     with transaction(factory) as session:
         job = queries.enqueue_job(
             session, network_id=network_id, scope=scope, parameters=(parameters or TrainingParameters()).to_json()

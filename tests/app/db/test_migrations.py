@@ -6,7 +6,17 @@ from app.db.base import Base
 from app.db.engine import make_engine
 from app.db.migrate import current_revision, downgrade, head_revision, upgrade
 
-TABLES = {"networks", "users", "trips", "training_jobs", "weights", "active_weights", "api_keys"}
+TABLES = {
+    "networks",
+    "users",
+    "trips",
+    "training_jobs",
+    "weights",
+    "active_weights",
+    "api_keys",
+    "live_trips",
+    "live_points",
+}
 
 
 def test_migrations_go_up_and_down_and_match_the_tables(database_url):

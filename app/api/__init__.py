@@ -1,0 +1,51 @@
+"""The HTTP API: ``create_app()`` builds it (uvicorn: ``procab serve``, or ``app.api:create_app`` as a factory)."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+from sqlalchemy import select
+
+from app.api import errors
+from app.api.deps import AppState
+from app.api.metrics import Metrics
+from app.api.routers import admin, destinations, health, routes, trips
+from app.db.engine import database_url, make_engine, session_factory
+from app.db.tables import Network
+from app.services.predictor import Predictor
+from app.settings import Settings, get_settings
+
+API_VERSION = "1.0.0"
+DESCRIPTION = """procab learns how people drive (maximum-entropy inverse optimal control) and predicts their
+routes and destinations. Coordinates are [lon, lat]; distances metres; durations seconds; times epoch
+seconds. Errors are RFC 9457 problem+json with a `code` (NoRoute, NoSegment, InvalidValue, NotFound,
+Unauthorized, Forbidden, Conflict). Send `Authorization: Bearer KEY` (keys: `procab keys create`)."""
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API over the configured database and data directory (the database must be migrated)."""
+    settings = settings or get_settings()
+    url = database_url(settings)
+    engine = make_engine(url)
+    metrics = Metrics()
+    predictor = Predictor(settings.data_dir, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
+    state = AppState(settings, session_factory(engine), predictor, metrics, url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if settings.preload_networks:
+            with state.factory() as db:
+                for row in db.scalars(select(Network)).all():
+                    predictor.network(row)
+        yield
+        engine.dispose()
+
+    app = FastAPI(title="procab", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan)
+    app.state.procab = state
+    errors.install(app)
+    metrics.install(app)
+    for module in (routes, destinations, trips, admin, health):
+        app.include_router(module.router)
+    return app

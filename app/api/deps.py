@@ -1,0 +1,83 @@
+"""Dependencies of the handlers: the app state, a request-scoped session, the caller's key."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.api.errors import forbidden, unauthorized
+from app.api.metrics import Metrics
+from app.auth import digest_of
+from app.db import queries
+from app.services.predictor import Predictor
+from app.settings import Settings
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    factory: sessionmaker[Session]
+    predictor: Predictor
+    metrics: Metrics
+    database_url: str
+
+
+def app_state(request: Request) -> AppState:
+    state = request.app.state.procab
+    assert isinstance(state, AppState)
+    return state
+
+
+StateDep = Annotated[AppState, Depends(app_state)]
+
+
+def session(state: StateDep) -> Iterator[Session]:
+    """One session per request; handlers commit what they store, everything else is rolled back."""
+    with state.factory() as db:
+        yield db
+
+
+SessionDep = Annotated[Session, Depends(session)]
+
+
+@dataclass(frozen=True)
+class Caller:
+    key_id: int | None
+    role: str  # "admin" or "client"
+    user: str | None  # the user a client key is bound to
+
+    def act_for(self, user: str) -> None:
+        """A key bound to a user may only act for that user."""
+        if self.role != "admin" and self.user is not None and self.user != user:
+            raise forbidden(f"this key acts for user {self.user!r}, not {user!r}")
+
+
+def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None, Header()] = None) -> Caller:
+    if not state.settings.require_auth:
+        return Caller(None, "admin", None)
+    if not authorization:
+        raise unauthorized("send an API key: Authorization: Bearer KEY (create one with `procab keys create`)")
+    scheme, _, key = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not key.strip():
+        raise unauthorized("the Authorization header must be 'Bearer KEY'")
+    found = queries.find_api_key(db, digest=digest_of(key.strip()))
+    if found is None:
+        raise unauthorized("unknown or revoked API key")
+    row, user = found
+    return Caller(row.id, row.role, user)
+
+
+CallerDep = Annotated[Caller, Depends(caller)]
+
+
+def admin(who: CallerDep) -> Caller:
+    if who.role != "admin":
+        raise forbidden("this endpoint needs an admin key")
+    return who
+
+
+AdminDep = Annotated[Caller, Depends(admin)]

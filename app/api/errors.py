@@ -1,0 +1,118 @@
+"""The one place where errors become HTTP responses: RFC 9457 problem+json with an OSRM-like ``code``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.db.queries import NotFoundError, ScopeBusyError
+from app.io.artifacts import ArtifactError
+from app.services.predictor import NoSegmentError
+from models.errors import DivergentRewardError, ProcabError
+from models.planning import NoRouteError
+
+PROBLEM = "application/problem+json"
+
+
+class ApiError(Exception):
+    """An error with its HTTP status and code; ``field`` names the offending input when there is one."""
+
+    def __init__(self, status: int, code: str, detail: str, *, field: str | None = None) -> None:
+        super().__init__(detail)
+        self.status, self.code, self.detail, self.field = status, code, detail, field
+
+
+def unauthorized(detail: str) -> ApiError:
+    return ApiError(401, "Unauthorized", detail)
+
+
+def forbidden(detail: str) -> ApiError:
+    return ApiError(403, "Forbidden", detail)
+
+
+def invalid(field: str, detail: str) -> ApiError:
+    return ApiError(400, "InvalidValue", f"{field}: {detail}", field=field)
+
+
+def not_found(detail: str) -> ApiError:
+    return ApiError(404, "NotFound", detail)
+
+
+_TITLES = {
+    400: "Bad Request",
+    401: "Unauthorized",
+    403: "Forbidden",
+    404: "Not Found",
+    405: "Method Not Allowed",
+    409: "Conflict",
+    413: "Content Too Large",
+    422: "Unprocessable Content",
+    500: "Internal Server Error",
+    503: "Service Unavailable",
+}
+
+
+def problem(
+    status: int, code: str, detail: str, *, instance: str | None = None, errors: list[dict[str, Any]] | None = None
+) -> JSONResponse:
+    body: dict[str, Any] = {
+        "type": f"https://procab.dev/problems/{code}",
+        "title": _TITLES.get(status, "Error"),
+        "status": status,
+        "code": code,
+        "detail": detail,
+    }
+    if instance:
+        body["instance"] = instance
+    if errors:
+        body["errors"] = errors
+    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+    return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
+
+
+def _domain(exc: ProcabError) -> tuple[int, str]:
+    if isinstance(exc, NoRouteError):
+        return 400, "NoRoute"
+    if isinstance(exc, NoSegmentError):
+        return 400, "NoSegment"
+    if isinstance(exc, NotFoundError | ArtifactError):
+        return 404, "NotFound"
+    if isinstance(exc, ScopeBusyError):
+        return 409, "Conflict"
+    if isinstance(exc, DivergentRewardError):
+        return 503, "InvalidWeights"
+    return 400, "InvalidValue"
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(ApiError)
+    async def api_error(request: Request, exc: ApiError) -> JSONResponse:
+        errors = [{"field": exc.field, "message": exc.detail}] if exc.field else None
+        return problem(exc.status, exc.code, exc.detail, instance=request.url.path, errors=errors)
+
+    @app.exception_handler(ProcabError)
+    async def domain_error(request: Request, exc: ProcabError) -> JSONResponse:
+        status, code = _domain(exc)
+        field = getattr(exc, "field", None)
+        errors = [{"field": field, "message": str(exc)}] if field else None
+        return problem(status, code, str(exc), instance=request.url.path, errors=errors)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = []
+        for error in exc.errors():
+            location = [str(part) for part in error.get("loc", ()) if part not in ("body", "query", "path")]
+            errors.append({"field": ".".join(location) or "request", "message": error.get("msg", "invalid")})
+        detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
+        return problem(400, "InvalidValue", detail, instance=request.url.path, errors=errors)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "NotFound", 405: "MethodNotAllowed", 401: "Unauthorized", 403: "Forbidden"}.get(
+            exc.status_code, "Error"
+        )
+        return problem(exc.status_code, code, str(exc.detail), instance=request.url.path)

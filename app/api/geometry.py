@@ -1,0 +1,51 @@
+"""Geometry in the formats clients know: GeoJSON LineStrings ([lon, lat]) and polyline6 strings."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+import numpy as np
+import polyline
+from numpy.typing import NDArray
+
+from app.api.errors import invalid
+from models.drivers import path_polyline
+from models.network import RoadNetwork
+
+GeometryFormat = Literal["geojson", "polyline6"]
+
+
+def parse_lonlat(field: str, text: str) -> tuple[float, float]:
+    """'LON,LAT' → (lon, lat), checked."""
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise invalid(field, f"expected LON,LAT, got {text!r}")
+    try:
+        lon, lat = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise invalid(field, f"expected two numbers LON,LAT, got {text!r}") from None
+    if not (np.isfinite(lon) and np.isfinite(lat)):
+        raise invalid(field, "coordinates must be finite")
+    if not (-180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0):
+        raise invalid(field, f"[{lon}, {lat}] is outside lon −180…180, lat −90…90")
+    return lon, lat
+
+
+def path_geometry(network: RoadNetwork, segments: NDArray[np.int64], fmt: GeometryFormat) -> Any:
+    if segments.shape[0] == 0:
+        line = np.zeros((0, 2))
+    else:
+        line = path_polyline(network, segments)
+    coordinates = [[round(float(x), 6), round(float(y), 6)] for x, y in line]
+    if fmt == "polyline6":
+        return polyline.encode([(lat, lon) for lon, lat in coordinates], 6)
+    return {"type": "LineString", "coordinates": coordinates}
+
+
+def segment_feature(network: RoadNetwork, segment: int, properties: dict[str, Any]) -> dict[str, Any]:
+    line = network.geometry(segment)
+    return {
+        "type": "Feature",
+        "geometry": {"type": "LineString", "coordinates": [[round(float(x), 6), round(float(y), 6)] for x, y in line]},
+        "properties": {"segment_id": segment, **properties},
+    }

@@ -1,0 +1,95 @@
+"""Admin (admin key): retraining, jobs, weights and rollback."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, status
+from sqlalchemy import select
+
+from app.api.deps import AdminDep, SessionDep, StateDep
+from app.api.errors import not_found
+from app.api.schemas import JobCreated, JobOut, RetrainIn, WeightsOut
+from app.db import queries
+from app.db.tables import Network, TrainingJob, Weights
+from app.jobs.background import ensure_worker
+from app.jobs.train import TrainingParameters
+
+router = APIRouter(prefix="/v1/admin", tags=["admin"])
+
+
+def _job_out(job: TrainingJob, network: str) -> JobOut:
+    return JobOut(
+        id=job.id,
+        network=network,
+        scope=job.scope,
+        status=job.status,
+        progress=job.progress,
+        stage=job.stage,
+        error=job.error,
+        result=job.result,
+        created_at=job.created_at.timestamp(),
+        started_at=job.started_at.timestamp() if job.started_at else None,
+        finished_at=job.finished_at.timestamp() if job.finished_at else None,
+    )
+
+
+@router.post("/retrain", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated)
+def retrain(body: RetrainIn, state: StateDep, db: SessionDep, _: AdminDep) -> JobCreated:
+    """Queue a training job (409 while another runs on the scope). A worker runs it; without one (the
+    embedded default) this process starts one in the background."""
+    network = state.predictor.network_row(db, body.network)
+    queries.reap_stale_jobs(db, older_than=queries.STALE_AFTER)
+    parameters = TrainingParameters(users=list(body.users))
+    job = queries.enqueue_job(db, network_id=network.id, scope=body.scope, parameters=parameters.to_json())
+    db.commit()
+    if state.settings.embedded_worker:
+        ensure_worker(state.settings, state.database_url)
+    return JobCreated(job_id=job.id, status=job.status)
+
+
+@router.get("/jobs/{job_id}", response_model=JobOut)
+def get_job(job_id: int, db: SessionDep, _: AdminDep) -> JobOut:
+    job = queries.get_job(db, job_id=job_id)
+    network = db.scalar(select(Network.name).where(Network.id == job.network_id)) or "?"
+    return _job_out(job, network)
+
+
+@router.get("/weights", response_model=list[WeightsOut])
+def list_weights(db: SessionDep, _: AdminDep, network: str | None = None, limit: int = 100) -> list[WeightsOut]:
+    """Stored weights, newest first, with which are active."""
+    network_id = queries.get_network(db, name=network).id if network else None
+    names = dict(db.execute(select(Network.id, Network.name)).all())
+    return [
+        WeightsOut(
+            id=row.id,
+            network=names.get(row.network_id, "?"),
+            scope=row.scope,
+            key=row.scope_key,
+            active=active,
+            job_id=row.job_id,
+            created_at=row.created_at.timestamp(),
+            metrics=row.metrics,
+            theta=dict(zip(row.feature_names, row.theta, strict=True)),
+        )
+        for row, active in queries.list_weights(db, network_id=network_id, limit=min(max(limit, 1), 1000))
+    ]
+
+
+@router.post("/weights/{weights_id}/activate", response_model=WeightsOut)
+def activate(weights_id: int, db: SessionDep, _: AdminDep) -> WeightsOut:
+    """Serve this weights row for its scope again (rollback); picked up by every API process at once."""
+    if db.get(Weights, weights_id) is None:
+        raise not_found(f"weights {weights_id} do not exist")
+    row = queries.activate_weights(db, weights_id=weights_id)
+    db.commit()
+    name = db.scalar(select(Network.name).where(Network.id == row.network_id)) or "?"
+    return WeightsOut(
+        id=row.id,
+        network=name,
+        scope=row.scope,
+        key=row.scope_key,
+        active=True,
+        job_id=row.job_id,
+        created_at=row.created_at.timestamp(),
+        metrics=row.metrics,
+        theta=dict(zip(row.feature_names, row.theta, strict=True)),
+    )

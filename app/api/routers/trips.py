@@ -1,0 +1,142 @@
+"""Live trips: POST /v1/trips, POST /v1/trips/{id}/points, GET /v1/trips/{id}, POST /v1/trips/{id}/end.
+
+Points are committed before the answer is computed, so a client that lost an answer can retry: a repeated
+``seq`` is ignored. Trip state lives in the database; the predictor's per-trip cache only saves work.
+"""
+
+from __future__ import annotations
+
+import uuid
+from itertools import pairwise
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, status
+
+from app.api.deps import CallerDep, SessionDep, StateDep
+from app.api.errors import ApiError, invalid
+from app.api.geometry import path_geometry
+from app.api.routers.common import weights_used
+from app.api.routers.destinations import destinations_out
+from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreated, TripEndIn, TripIn, TripState
+from app.db import queries
+from app.db.base import utc_now
+from app.db.tables import LiveTrip, Network
+from app.services.predictor import Resolved
+from models.trace import Trace
+
+router = APIRouter(prefix="/v1/trips", tags=["live trips"])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=TripCreated)
+def start_trip(body: TripIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripCreated:
+    """Start a live trip for a user; stream its points to ``/v1/trips/{trip_id}/points``."""
+    who.act_for(body.user_id)
+    network = state.predictor.network_row(db, body.network)
+    trip_id = str(uuid.uuid4())
+    queries.create_live_trip(db, trip_id=trip_id, network_id=network.id, user=body.user_id)
+    db.commit()
+    return TripCreated(trip_id=trip_id)
+
+
+def _trip(db: Any, who: Any, trip_id: str) -> tuple[LiveTrip, str, Network]:
+    trip, user = queries.get_live_trip(db, trip_id=trip_id)
+    who.act_for(user)
+    network = db.get(Network, trip.network_id)
+    return trip, user, network
+
+
+def _state(
+    state: Any, db: Any, trip: LiveTrip, user: str, network: Network, k: int, accepted: int = 0, ignored: int = 0
+) -> TripState:
+    resolved: Resolved = state.predictor.resolve(db, network.name, user)
+    points = queries.live_points(db, trip_id=trip.id)
+    update: dict[str, Any] = {"current_segment": None, "destinations": [], "route": None, "path": []}
+    if points and trip.status == "active":
+        with state.predictor.live_lock(trip.id):
+            update = state.predictor.live_update(db, resolved, user, trip.id, points, k)
+    route = update["route"]
+    served = resolved.network
+    remaining = None
+    if route is not None:
+        remaining = RemainingRoute(
+            segments=[int(s) for s in route.segments],
+            geometry=path_geometry(served.network, route.segments, "geojson"),
+            distance_m=float(served.network.length_m[route.segments].sum()),
+            duration_s=float(served.travel_time_s[route.segments].sum()),
+        )
+    return TripState(
+        trip_id=trip.id,
+        user_id=user,
+        network=network.name,
+        status=trip.status,  # type: ignore[arg-type]
+        points=len(points),
+        accepted=accepted,
+        ignored=ignored,
+        matched=MatchedOut(segments=update["path"], current_segment=update["current_segment"]),
+        destinations=destinations_out(update["destinations"]),
+        route=remaining,
+        weights=weights_used(resolved),
+        stored_trip_id=trip.trip_id,
+    )
+
+
+@router.post("/{trip_id}/points", response_model=TripState)
+def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
+    """Add points (any order, by ``seq``); answers with the top-k destinations and the most likely remaining
+    route. Points are stored before the answer is computed; a repeated ``seq`` is ignored."""
+    trip, user, network = _trip(db, who, trip_id)
+    if trip.status != "active":
+        raise ApiError(409, "TripEnded", f"trip {trip_id} has ended; start a new one")
+    stored = {seq: (seq, lon, lat, t) for seq, lon, lat, t in queries.live_points(db, trip_id=trip_id)}
+    incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
+    merged = dict(stored)
+    for point in incoming:
+        merged.setdefault(point[0], point)
+    ordered = [merged[seq] for seq in sorted(merged)]
+    for before, after in pairwise(ordered):
+        if after[3] < before[3]:
+            raise invalid("points", f"point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}")
+    accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
+    db.commit()  # stored before the answer: a retry after a lost answer changes nothing
+    return _state(state, db, trip, user, network, body.k, accepted, ignored)
+
+
+@router.get("/{trip_id}", response_model=TripState)
+def get_trip(trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, k: int = 5) -> TripState:
+    """The trip's points so far, its current predictions and status."""
+    if not 1 <= k <= 50:
+        raise invalid("k", "must be between 1 and 50")
+    trip, user, network = _trip(db, who, trip_id)
+    return _state(state, db, trip, user, network, k)
+
+
+@router.post("/{trip_id}/end", response_model=TripState)
+def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
+    """End the trip; with ``keep`` (default) it is map-matched as a whole and stored for training."""
+    trip, user, network = _trip(db, who, trip_id)
+    if trip.status == "ended":
+        return _state(state, db, trip, user, network, 5)
+    points = queries.live_points(db, trip_id=trip_id)
+    if body.keep and len(points) >= 2:
+        served = state.predictor.network(network)
+        trace = Trace(trip_id, np.asarray([[lon, lat, t] for _, lon, lat, t in points], dtype=np.float64), user)
+        with served.matcher() as matcher:
+            matched = matcher.match(trace)
+        if matched.segments.shape[0] >= 2:
+            stored = queries.NewTrip(
+                user=user,
+                external_id=f"live-{trip_id}",
+                source="live",
+                points=[[float(x), float(y), float(t)] for x, y, t in trace.points],
+                segment_path=[int(s) for s in matched.segments],
+                matched_share=round(float(matched.matched_share), 4),
+                breaks=matched.breaks,
+            )
+            queries.add_trips(db, network=network, trips=[stored])
+            trip.trip_id = queries.trip_id_of(db, network_id=network.id, user=user, external_id=f"live-{trip_id}")
+    trip.status = "ended"
+    trip.ended_at = utc_now()
+    db.commit()
+    state.predictor.forget_trip(trip_id)
+    return _state(state, db, trip, user, network, 5)

@@ -1,0 +1,203 @@
+"""Request and response bodies of the v1 API ([lon, lat], metres, seconds, epoch-second times)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
+EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False)]
+UserId = Annotated[str, Field(min_length=1, max_length=200)]
+NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
+
+#: the most points one request may carry
+MAX_POINTS = 10_000
+MAX_LIVE_POINTS = 1_000
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _times_do_not_decrease(times: list[float]) -> None:
+    for i in range(1, len(times)):
+        if times[i] < times[i - 1]:
+            raise ValueError(f"times must not decrease (point {i} is earlier than point {i - 1})")
+
+
+class WeightsUsed(BaseModel):
+    id: int
+    scope: Literal["user", "group", "population"]
+    key: str
+
+
+class Waypoint(BaseModel):
+    location: tuple[float, float]
+    segment_id: int
+
+
+class RouteOut(BaseModel):
+    geometry: Any = Field(description="GeoJSON LineString, or a polyline6 string")
+    distance_m: float
+    duration_s: float
+    probability: float = Field(description="P(route | origin, destination) under the served weights")
+    segments: list[int]
+
+
+class RoutesOut(BaseModel):
+    routes: list[RouteOut]
+    waypoints: list[Waypoint]
+    weights: WeightsUsed
+
+
+class PredictIn(Strict):
+    user_id: UserId
+    network: NetworkName | None = None
+    points: list[tuple[Longitude, Latitude, EpochSeconds]] = Field(min_length=2, max_length=MAX_POINTS)
+    k: int = Field(default=5, ge=1, le=50)
+
+    @field_validator("points")
+    @classmethod
+    def _ordered(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        _times_do_not_decrease([p[2] for p in points])
+        return points
+
+
+class DestinationOut(BaseModel):
+    location: tuple[float, float]
+    probability: float
+    segment_id: int
+
+
+class MatchedOut(BaseModel):
+    segments: list[int]
+    current_segment: int | None
+
+
+class PredictOut(BaseModel):
+    destinations: list[DestinationOut]
+    matched: MatchedOut
+    weights: WeightsUsed
+
+
+class TripIn(Strict):
+    user_id: UserId
+    network: NetworkName | None = None
+
+
+class TripCreated(BaseModel):
+    trip_id: str
+
+
+class LivePointIn(Strict):
+    seq: int = Field(ge=0, le=10_000_000)
+    lon: Longitude
+    lat: Latitude
+    t: EpochSeconds
+
+
+class LivePointsIn(Strict):
+    points: list[LivePointIn] = Field(min_length=1, max_length=MAX_LIVE_POINTS)
+    k: int = Field(default=5, ge=1, le=50)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> LivePointsIn:
+        ordered = sorted(self.points, key=lambda p: p.seq)
+        _times_do_not_decrease([p.t for p in ordered])
+        return self
+
+
+class RemainingRoute(BaseModel):
+    segments: list[int]
+    geometry: Any
+    distance_m: float
+    duration_s: float
+
+
+class TripState(BaseModel):
+    trip_id: str
+    user_id: str
+    network: str
+    status: Literal["active", "ended"]
+    points: int
+    accepted: int = 0
+    ignored: int = Field(default=0, description="points whose seq was already stored (retries)")
+    matched: MatchedOut
+    destinations: list[DestinationOut]
+    route: RemainingRoute | None = Field(description="the most likely remaining route to the top destination")
+    weights: WeightsUsed
+    stored_trip_id: int | None = None
+
+
+class TripEndIn(Strict):
+    keep: bool = Field(default=True, description="store the trip for training")
+
+
+class MatchIn(Strict):
+    network: NetworkName | None = None
+    points: list[tuple[Longitude, Latitude, EpochSeconds]] = Field(min_length=1, max_length=MAX_POINTS)
+
+    @field_validator("points")
+    @classmethod
+    def _ordered(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        _times_do_not_decrease([p[2] for p in points])
+        return points
+
+
+class MatchedPoint(BaseModel):
+    location: tuple[float, float]
+    segment_id: int
+    distance_m: float
+
+
+class MatchOut(BaseModel):
+    segments: list[int]
+    geometry: Any
+    points: list[MatchedPoint | None] = Field(description="per input point; null where it was skipped")
+    matched_share: float
+    breaks: int
+
+
+class RetrainIn(Strict):
+    scope: Literal["all", "users"] = "all"
+    network: NetworkName | None = None
+    users: list[UserId] = Field(default_factory=list, max_length=10_000)
+
+    @model_validator(mode="after")
+    def _users_for_users_scope(self) -> RetrainIn:
+        if self.scope == "users" and not self.users:
+            raise ValueError("scope 'users' needs a non-empty users list")
+        return self
+
+
+class JobCreated(BaseModel):
+    job_id: int
+    status: str
+
+
+class JobOut(BaseModel):
+    id: int
+    network: str
+    scope: str
+    status: str
+    progress: float
+    stage: str
+    error: str | None
+    result: dict[str, Any]
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+
+
+class WeightsOut(BaseModel):
+    id: int
+    network: str
+    scope: str
+    key: str
+    active: bool
+    job_id: int | None
+    created_at: float
+    metrics: dict[str, Any]
+    theta: dict[str, float]

@@ -1,0 +1,1 @@
+"""Serving-side services: the predictor facade over cached solver state."""

@@ -1,0 +1,372 @@
+"""The serving facade: active weights → cached solver state → ``models`` calls.
+
+Caches (all in-process and bounded; a miss recomputes, so any API worker can answer any request):
+- per network version: the turn graph, matchers, spatial indices, fastest/shortest planners;
+- per weights row (rows never change, so the id is the key and nothing needs invalidating): the
+  factorised partition solver and the MAP-route planner;
+- per live trip: its online matcher and destination tracker (Z(o→·) once per trip, one Z(x→·) per new
+  segment), rebuilt from the stored points after a miss.
+Which weights row serves a user is looked up in the database on every request (one indexed query), so
+newly activated weights are picked up without a restart.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.db import queries
+from app.db.tables import Network, Trip, User, Weights
+from app.io.artifacts import load_network
+from models.destinations import DestinationTracker, Place, SegmentIndex, destination_prior, places
+from models.errors import ProcabError
+from models.features import travel_time_s
+from models.graph import TurnGraph
+from models.inference import segment_visits
+from models.matching import MapMatcher, MatchResult, OnlineMatcher
+from models.partition import PartitionSolver
+from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
+from models.trace import Trace
+
+K = TypeVar("K")
+V = TypeVar("V")
+
+#: how far (m) a requested origin or destination may lie from the nearest road
+SNAP_RADIUS_M = 200.0
+MATCHERS_PER_NETWORK = 4
+
+
+class NoSegmentError(ProcabError):
+    """A coordinate is too far from any road of the network."""
+
+    def __init__(self, field: str, lon: float, lat: float, radius_m: float) -> None:
+        super().__init__(f"{field} [{lon}, {lat}] is more than {radius_m:g} m from any road")
+        self.field = field
+
+
+class LRU(Generic[K, V]):
+    """A small thread-safe least-recently-used cache that counts hits and misses."""
+
+    def __init__(self, capacity: int, name: str, on_lookup: Callable[[str, bool], None] | None = None) -> None:
+        self.capacity, self.name = capacity, name
+        self._items: OrderedDict[K, V] = OrderedDict()
+        self._lock = threading.Lock()
+        self._on_lookup = on_lookup
+
+    def get_or_create(self, key: K, create: Callable[[], V]) -> V:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                if self._on_lookup:
+                    self._on_lookup(self.name, True)
+                return self._items[key]
+        if self._on_lookup:
+            self._on_lookup(self.name, False)
+        value = create()  # outside the lock: a slow build must not block other keys
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+        return value
+
+    def get(self, key: K) -> V | None:
+        with self._lock:
+            return self._items.get(key)
+
+    def put(self, key: K, value: V) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self.capacity:
+                self._items.popitem(last=False)
+
+    def pop(self, key: K) -> None:
+        with self._lock:
+            self._items.pop(key, None)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+@dataclass
+class ServedNetwork:
+    """Everything per network version that does not depend on weights."""
+
+    row_id: int
+    name: str
+    version: str
+    graph: TurnGraph
+    segments: SegmentIndex
+    fastest: RoutePlanner
+    shortest: RoutePlanner
+    travel_time_s: NDArray[np.float64]
+    matchers: queue.Queue[MapMatcher] = field(repr=False)
+
+    @property
+    def network(self):  # type: ignore[no-untyped-def]
+        return self.graph.network
+
+    @contextmanager
+    def matcher(self) -> Iterator[MapMatcher]:
+        """A matcher of its own for the caller (matchers keep search workspaces: one per thread)."""
+        matcher = self.matchers.get()
+        try:
+            yield matcher
+        finally:
+            self.matchers.put(matcher)
+
+    def snap(self, field: str, lon: float, lat: float, radius_m: float = SNAP_RADIUS_M) -> int:
+        """The segment nearest to a coordinate (raises ``NoSegmentError`` beyond ``radius_m``)."""
+        with self.matcher() as matcher:
+            xy = matcher.index.to_xy(np.array([lon, lat], dtype=np.float64))
+            segments, _, _, _ = matcher.index.candidates(xy, radius_m, 1)
+        if segments.shape[0] == 0:
+            raise NoSegmentError(field, lon, lat, radius_m)
+        return int(segments[0])
+
+
+@dataclass
+class ServedWeights:
+    """Solver state for one weights row."""
+
+    weights_id: int
+    scope: str
+    scope_key: str
+    theta: NDArray[np.float64]
+    rewards: NDArray[np.float64]
+    solver: PartitionSolver
+    planner: RoutePlanner
+
+
+@dataclass
+class LiveState:
+    """A live trip's cached state: how many stored points it has seen, its matcher and tracker."""
+
+    weights_id: int
+    points_seen: int
+    matcher: OnlineMatcher
+    tracker: DestinationTracker | None = None
+    last_seq: int = -1
+
+
+@dataclass(frozen=True)
+class Resolved:
+    network: ServedNetwork
+    weights: ServedWeights
+    served_from: str  # "user", "group" or "population"
+
+
+class Predictor:
+    """One per API process. Thread-safe: FastAPI runs the sync handlers on a thread pool."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        *,
+        weights_capacity: int = 64,
+        trips_capacity: int = 4096,
+        on_cache_lookup: Callable[[str, bool], None] | None = None,
+        on_solve: Callable[[str, float], None] | None = None,
+    ) -> None:
+        self.data_dir = data_dir
+        self._networks: LRU[int, ServedNetwork] = LRU(8, "network", on_cache_lookup)
+        self._weights: LRU[int, ServedWeights] = LRU(weights_capacity, "weights", on_cache_lookup)
+        self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
+        self._ends: LRU[tuple[int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
+        self._on_solve = on_solve or (lambda kind, seconds: None)
+
+    # -- resolving what serves a request ---------------------------------------------------------------------
+    def network_row(self, session: Session, name: str | None) -> Network:
+        """The network a request names, or the only one served when it names none."""
+        if name is not None:
+            return queries.get_network(session, name=name)
+        names = session.scalars(select(Network.name).distinct()).all()
+        if len(names) != 1:
+            known = ", ".join(sorted(names)) or "none"
+            raise queries.NotFoundError(f"say which network: this deployment serves {known}")
+        return queries.get_network(session, name=names[0])
+
+    def network(self, row: Network) -> ServedNetwork:
+        return self._networks.get_or_create(row.id, lambda: self._load_network(row))
+
+    def _load_network(self, row: Network) -> ServedNetwork:
+        artifact = load_network(self.data_dir, row.name, row.version)
+        network = artifact.network
+        seconds = travel_time_s(network)
+        matchers: queue.Queue[MapMatcher] = queue.Queue()
+        first = MapMatcher(network)
+        matchers.put(first)
+        for _ in range(MATCHERS_PER_NETWORK - 1):
+            matchers.put(MapMatcher(network))
+        return ServedNetwork(
+            row_id=row.id,
+            name=row.name,
+            version=row.version,
+            graph=TurnGraph(network, artifact.features),
+            segments=SegmentIndex(network),
+            fastest=RoutePlanner(network, profile_turn_costs(network, "fastest", seconds)),
+            shortest=RoutePlanner(network, profile_turn_costs(network, "shortest", seconds)),
+            travel_time_s=seconds,
+            matchers=matchers,
+        )
+
+    def weights(self, served: ServedNetwork, row: Weights) -> ServedWeights:
+        def build() -> ServedWeights:
+            theta = np.asarray(row.theta, dtype=np.float64)
+            if list(row.feature_names) != list(served.graph.feature_names):
+                raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
+            started = time.perf_counter()
+            solver = served.graph.solver(theta)
+            self._on_solve("factorise", time.perf_counter() - started)
+            rewards = served.graph.rewards(theta)
+            planner = RoutePlanner(served.network, -rewards)
+            return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner)
+
+        return self._weights.get_or_create(row.id, build)
+
+    def resolve(self, session: Session, network: str | None, user: str | None) -> Resolved:
+        row = self.network_row(session, network)
+        served = self.network(row)
+        weights_row, served_from = queries.weights_for_user(session, network_id=row.id, user=user)
+        return Resolved(served, self.weights(served, weights_row), served_from)
+
+    # -- routes and densities --------------------------------------------------------------------------------
+    def routes(
+        self, resolved: Resolved, origin: int, goal: int, profile: str, alternatives: int
+    ) -> list[tuple[Route, float]]:
+        """Routes with their model probability P(route | origin, goal), most probable first."""
+        served, weights = resolved.network, resolved.weights
+        planner = {"personalized": weights.planner, "fastest": served.fastest, "shortest": served.shortest}[profile]
+        started = time.perf_counter()
+        found = planner.alternatives(origin, goal, alternatives) if alternatives > 1 else [planner.route(origin, goal)]
+        self._on_solve("route", time.perf_counter() - started)
+        log_z = float(self._log_z_to(weights, goal)[origin])
+        scored = [(route, float(np.exp(weights.rewards[route.turns].sum() - log_z))) for route in found]
+        return sorted(scored, key=lambda pair: -pair[1])
+
+    def _log_z_to(self, weights: ServedWeights, goal: int) -> NDArray[np.float64]:
+        started = time.perf_counter()
+        out = weights.solver.log_z_to(goal)
+        self._on_solve("partition", time.perf_counter() - started)
+        return out
+
+    def path_density(self, resolved: Resolved, origin: int, goal: int) -> NDArray[np.float64]:
+        """(m,) expected visits of each segment on a trip origin → goal (seed Eq. 13)."""
+        solver = resolved.weights.solver
+        started = time.perf_counter()
+        log_from, log_to = solver.log_z_from(origin), solver.log_z_to(goal)
+        self._on_solve("partition", time.perf_counter() - started)
+        if not np.isfinite(log_to[origin]):
+            raise NoRouteError(f"no route from segment {origin} to segment {goal}")
+        return segment_visits(log_from, log_to, origin)
+
+    # -- destinations --------------------------------------------------------------------------------------------
+    def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
+        """Last segments of the stored trips of a user (None: everyone's), cached per trip count."""
+        query = select(Trip.segment_path).where(Trip.network_id == network_id)
+        count_query = select(Trip.id).where(Trip.network_id == network_id)
+        if user is not None:
+            user_id = session.scalar(select(User.id).where(User.external_id == user))
+            if user_id is None:
+                return np.zeros(0, dtype=np.int64)
+            query = query.where(Trip.user_id == user_id)
+            count_query = count_query.where(Trip.user_id == user_id)
+        key_user = -1 if user is None else hash(user) & 0x7FFFFFFF
+        newest = session.scalar(count_query.order_by(Trip.id.desc()).limit(1)) or 0
+
+        def load() -> NDArray[np.int64]:
+            return np.array([path[-1] for path in session.scalars(query) if path], dtype=np.int64)
+
+        return self._ends.get_or_create((network_id * 1_000_003 + key_user, newest), load)
+
+    def prior(self, session: Session, served: ServedNetwork, user: str | None) -> NDArray[np.float64]:
+        return destination_prior(
+            served.network,
+            served.segments,
+            self.trip_ends(session, served.row_id, user),
+            self.trip_ends(session, served.row_id, None),
+        )
+
+    def predict_destinations(
+        self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
+    ) -> tuple[list[Place], MatchResult]:
+        """Top-k destination places for a partial trip (stateless: matched and solved from scratch)."""
+        served = resolved.network
+        with served.matcher() as matcher:
+            matched = matcher.match(trace)
+        path = matched.segments
+        if path.shape[0] == 0:
+            raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
+        started = time.perf_counter()
+        tracker = DestinationTracker(resolved.weights.solver, self.prior(session, served, user), int(path[0]))
+        posterior = tracker.update(int(path[-1]))
+        self._on_solve("destination", time.perf_counter() - started)
+        return places(served.segments, np.exp(posterior), k), matched
+
+    # -- live trips ------------------------------------------------------------------------------------------------
+    @contextmanager
+    def live_lock(self, trip_id: str) -> Iterator[None]:
+        """Serialises updates of one live trip inside this process."""
+        lock = self._live_locks.get_or_create(trip_id, threading.Lock)
+        with lock:
+            yield
+
+    def live_update(
+        self,
+        session: Session,
+        resolved: Resolved,
+        user: str | None,
+        trip_id: str,
+        points: Sequence[tuple[int, float, float, float]],
+        k: int,
+    ) -> dict[str, Any]:
+        """Advance a live trip to all its stored ``points`` (seq, lon, lat, t), sorted by seq: only the new
+        ones are matched when the cache holds the trip, otherwise it is rebuilt from all of them."""
+        served, weights = resolved.network, resolved.weights
+        state = self._live.get(trip_id)
+        with served.matcher() as matcher:
+            if state is None or state.weights_id != weights.weights_id or state.points_seen > len(points):
+                state = LiveState(weights.weights_id, 0, OnlineMatcher(matcher))
+                self._live.put(trip_id, state)
+            # The trip's Viterbi state is its own; the search workspaces are borrowed for this update.
+            state.matcher.matcher = matcher
+            for _seq, lon, lat, t in points[state.points_seen :]:
+                state.matcher.push(lon, lat, t)
+            state.points_seen = len(points)
+            current = state.matcher.current_segment
+            path = state.matcher.path_so_far()
+        result: dict[str, Any] = {"current_segment": current, "destinations": [], "route": None, "path": []}
+        if current is None:
+            return result
+        result["path"] = [int(s) for s in path]
+        if state.tracker is None:
+            origin = int(path[0]) if path.shape[0] else current
+            state.tracker = DestinationTracker(weights.solver, self.prior(session, served, user), origin)
+        started = time.perf_counter()
+        posterior = np.exp(state.tracker.update(current))
+        self._on_solve("destination", time.perf_counter() - started)
+        top = places(served.segments, posterior, k)
+        result["destinations"] = top
+        if top and top[0].segment != current:
+            try:
+                result["route"] = weights.planner.route(current, top[0].segment)
+            except NoRouteError:
+                result["route"] = None
+        return result
+
+    def forget_trip(self, trip_id: str) -> None:
+        self._live.pop(trip_id)
