@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed-stamp
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
-.PHONY: install run test bench lint clean
+.PHONY: install run test bench lint openapi clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,9 +16,10 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-## run: install, build the embedded demo (synthetic city) and report what it did
+## run: install, build the embedded demo (synthetic city, database, training job), then serve the API
 run: $(STAMP)
 	$(BIN)/procab demo
+	$(BIN)/procab serve --host $(HOST) --port $(PORT)
 
 ## test: install and run the whole test suite
 test: $(STAMP)
@@ -27,6 +28,10 @@ test: $(STAMP)
 ## bench: speed figures, each with its in-run baseline ratio
 bench: $(STAMP)
 	$(BIN)/python -m benchmarks
+
+## openapi: regenerate openapi/openapi.json from the app (a test fails when it drifts)
+openapi: $(STAMP)
+	$(BIN)/python -m app.api.openapi > openapi/openapi.json
 
 lint: $(STAMP)
 	$(BIN)/ruff check app models tests benchmarks

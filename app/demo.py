@@ -40,6 +40,9 @@ class DemoReport:
     fastest_route_match: float
     destination_found: bool
     served_from: str
+    example_user: str
+    example_origin: tuple[float, float]
+    example_destination: tuple[float, float]
 
 
 def _cosine(a: np.ndarray, b: np.ndarray) -> float:
@@ -119,4 +122,7 @@ def run_demo(
         fastest_route_match=route_match(network.length_m, new_trip, fastest.segments),
         destination_found=any(goal in place.segments for place in top),
         served_from=served_from,
+        example_user=f"driver-{driver.user}",
+        example_origin=tuple(float(v) for v in network.geometry(origin)[0]),  # type: ignore[arg-type]
+        example_destination=tuple(float(v) for v in network.geometry(goal)[-1]),  # type: ignore[arg-type]
     )

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import typer
 
+from app.auth import new_key
 from app.cli.common import Progress, Stages, cli, open_database, settings_of
 from app.cli.data import print_training_result
 from app.cli.network import print_summary, synthesise
-from app.db.engine import database_url
+from app.db.engine import database_url, transaction
 from app.demo import run_demo
 from app.jobs.executors import LocalExecutor
 
@@ -46,6 +47,19 @@ def demo(ctx: typer.Context) -> None:
     typer.echo(
         f"halfway    true destination {'is' if result.destination_found else 'is not'} in the top-3 predicted places"
     )
+    with transaction(factory) as session:
+        client_key, _ = new_key(session, role="client", user=result.example_user, name="demo client")
+        admin_key, _ = new_key(session, role="admin", name="demo admin")
+    origin, destination = result.example_origin, result.example_destination
     typer.echo("")
     typer.echo(f"Data under {settings.data_dir}; database {database_url(settings)}.")
-    typer.echo(f"Look around: .venv/bin/procab --data-dir {settings.data_dir} weights list")
+    typer.echo(f"A client key for {result.example_user}: {client_key}")
+    typer.echo(f"An admin key:                    {admin_key}")
+    typer.echo("Once the API serves (make run starts it on 127.0.0.1:8000), try:")
+    typer.echo(
+        f"  curl -H 'Authorization: Bearer {client_key}' "
+        f"'http://127.0.0.1:8000/v1/routes?origin={origin[0]:.6f},{origin[1]:.6f}"
+        f"&destination={destination[0]:.6f},{destination[1]:.6f}&user_id={result.example_user}&alternatives=2'"
+    )
+    typer.echo(f"  curl -X POST -H 'Authorization: Bearer {admin_key}' http://127.0.0.1:8000/v1/admin/retrain")
+    typer.echo("  open http://127.0.0.1:8000/docs for the whole API")

@@ -1,0 +1,74 @@
+"""``procab serve`` (the HTTP API under uvicorn) and ``procab keys`` (API keys)."""
+
+from __future__ import annotations
+
+import os
+from typing import Annotated
+
+import typer
+import uvicorn
+from sqlalchemy import select
+
+from app.auth import new_key
+from app.cli.common import cli, open_database, settings_of
+from app.db import queries
+from app.db.engine import database_url, transaction
+from app.db.tables import ApiKey, User
+
+keys_cli = typer.Typer(no_args_is_help=True, help="API keys: create, list, revoke.")
+cli.add_typer(keys_cli, name="keys")
+
+
+@cli.command("serve")
+def serve(
+    ctx: typer.Context,
+    host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
+    workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
+) -> None:
+    """Serve the HTTP API (see /docs). Any worker process answers any request: trip state lives in the
+    database."""
+    settings = settings_of(ctx)
+    open_database(settings)  # migrates the embedded SQLite file, or checks the server's revision
+    # Worker processes build the app from the environment: hand them this command's settings.
+    os.environ["PROCAB_DATA_DIR"] = str(settings.data_dir)
+    os.environ["PROCAB_DATABASE_URL"] = database_url(settings)
+    uvicorn.run("app.api:create_app", factory=True, host=host, port=port, workers=workers, log_level="info")
+
+
+@keys_cli.command("create")
+def keys_create(
+    ctx: typer.Context,
+    role: Annotated[str, typer.Option(help="admin or client.")] = "client",
+    user: Annotated[str | None, typer.Option(help="Bind a client key to this user (it may act only for them).")] = None,
+    name: Annotated[str, typer.Option(help="A note to recognise the key by.")] = "",
+) -> None:
+    """Create an API key; it is printed once and stored only as a digest."""
+    if role not in ("admin", "client"):
+        raise typer.BadParameter("role must be admin or client")
+    factory = open_database(settings_of(ctx))
+    with transaction(factory) as session:
+        key, key_id = new_key(session, role=role, user=user, name=name)
+    typer.echo(key)
+    typer.echo(
+        f"key {key_id}: {role}" + (f" for user {user}" if user else "") + " (store it now: it is not kept)", err=True
+    )
+
+
+@keys_cli.command("list")
+def keys_list(ctx: typer.Context) -> None:
+    """Keys by id, with role, user and whether revoked (never the keys themselves)."""
+    factory = open_database(settings_of(ctx))
+    with factory() as session:
+        rows = session.execute(select(ApiKey, User.external_id).outerjoin(User, User.id == ApiKey.user_id)).all()
+    for row, user in rows:
+        state = f"revoked {row.revoked_at:%Y-%m-%d}" if row.revoked_at else "active"
+        typer.echo(f"{row.id}\t{row.prefix}…\t{row.role}\t{user or '-'}\t{state}\t{row.name}")
+
+
+@keys_cli.command("revoke")
+def keys_revoke(ctx: typer.Context, key_id: Annotated[int, typer.Argument()]) -> None:
+    factory = open_database(settings_of(ctx))
+    with transaction(factory) as session:
+        queries.revoke_api_key(session, key_id=key_id)
+    typer.echo(f"key {key_id} revoked")

@@ -1,0 +1,114 @@
+"""A served world for the API tests: a small synthetic city, simulated drivers, trained weights, keys."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api import create_app
+from app.auth import new_key
+from app.catalog import register_current_network
+from app.db import queries
+from app.db.engine import make_engine, session_factory, transaction
+from app.db.migrate import upgrade
+from app.io.artifacts import save_network
+from app.jobs.executors import LocalExecutor
+from app.jobs.train import TrainingParameters
+from app.jobs.worker import train_now
+from app.settings import get_settings
+from models.drivers import path_polyline, planted_drivers, simulate_trips
+from models.features import turn_features
+from models.graph import TurnGraph
+from models.synthetic import synthetic_city
+from tests.conftest import _fresh_postgres
+
+FAST = TrainingParameters(strengths=(4.0, 32.0), max_iter=40)
+
+
+@dataclass
+class World:
+    url: str
+    data_dir: Path
+    factory: object
+    network: object
+    graph: TurnGraph
+    network_id: int
+    drivers: list
+    admin_key: str
+    client_key: str  # bound to `user`
+    open_key: str  # a client key bound to no user
+    user: str
+    fresh_trips: list = field(default_factory=list)  # simulated, not stored: for live tests
+
+    def settings(self, **overrides):
+        return get_settings(data_dir=self.data_dir, database_url=self.url, embedded_worker=False, **overrides)
+
+    def headers(self, key=None):
+        return {"Authorization": f"Bearer {key or self.admin_key}"}
+
+    def timed_points(self, segments, start=1.8e9, spacing_s=5.0):
+        line = path_polyline(self.network, np.asarray(segments))
+        return [[float(x), float(y), start + spacing_s * i] for i, (x, y) in enumerate(line)]
+
+
+def build_world(url: str, data_dir: Path) -> World:
+    upgrade(url)
+    factory = session_factory(make_engine(url))
+    rng = np.random.default_rng(21)
+    network, _ = synthetic_city(2000, rng)
+    save_network(data_dir, "town", network)
+    graph = TurnGraph(network, turn_features(network))
+    _, _, drivers = planted_drivers(graph, 2, 2, rng)
+    trips = simulate_trips(graph, drivers, 12, rng, min_distance_m=1200.0)
+    with transaction(factory) as session:
+        row = register_current_network(session, data_dir, "town")
+        queries.upsert_users(session, rows=[(str(d.user), str(d.group), {}) for d in drivers])
+        queries.add_trips(
+            session,
+            network=row,
+            trips=[
+                queries.NewTrip(
+                    str(t.user), f"t{i}", "simulated", [[0.0, 0.0, 1.7e9 + 60 * i]], t.segments.tolist(), 1, 0
+                )
+                for i, t in enumerate(trips)
+            ],
+        )
+        network_id = row.id
+    train_now(factory, data_dir=data_dir, network_id=network_id, parameters=FAST, executor=LocalExecutor(1))
+    user = str(drivers[0].user)
+    with transaction(factory) as session:
+        admin_key, _ = new_key(session, role="admin")
+        client_key, _ = new_key(session, role="client", user=user)
+        open_key, _ = new_key(session, role="client")
+    fresh = simulate_trips(graph, [drivers[0]], 3, rng, min_distance_m=1500.0)
+    return World(
+        url, data_dir, factory, network, graph, network_id, drivers, admin_key, client_key, open_key, user,
+        [t.segments for t in fresh],
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def world(request, tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("world")
+    if request.param == "sqlite":
+        yield build_world(f"sqlite:///{data_dir / 'procab.db'}", data_dir)
+        return
+    base = os.environ.get("PROCAB_TEST_PG_URL")
+    if not base:
+        pytest.skip("PostgreSQL tests need PROCAB_TEST_PG_URL")
+    url, drop = _fresh_postgres(base)
+    try:
+        yield build_world(url, data_dir)
+    finally:
+        drop()
+
+
+@pytest.fixture(scope="module")
+def client(world):
+    with TestClient(create_app(world.settings())) as test_client:
+        yield test_client

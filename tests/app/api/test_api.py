@@ -1,0 +1,282 @@
+import math
+
+import numpy as np
+import polyline
+from sqlalchemy import func, select
+
+from app.db.tables import LivePoint, LiveTrip, Trip
+from app.jobs.worker import run_worker
+from models.metrics import route_match
+
+
+def lonlat(world, segment, end=False):
+    point = world.network.geometry(int(segment))[-1 if end else 0]
+    return f"{point[0]:.7f},{point[1]:.7f}"
+
+
+def od(world, k=0):
+    trip = world.fresh_trips[k]
+    return trip, lonlat(world, trip[0]), lonlat(world, trip[-1], end=True)
+
+
+def test_routes_are_connected_most_probable_first_and_personalised(world, client):
+    _, origin, destination = od(world)
+    response = client.get(
+        "/v1/routes",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "alternatives": 3},
+        headers=world.headers(world.client_key),
+    )
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["weights"]["scope"] == "user" and body["weights"]["key"] == world.user
+    routes = body["routes"]
+    probabilities = [r["probability"] for r in routes]
+    assert probabilities == sorted(probabilities, reverse=True)
+    assert all(0.0 < p <= 1.0 for p in probabilities) and sum(probabilities) <= 1.0 + 1e-9
+    first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
+    for route in routes:
+        segments = np.asarray(route["segments"])
+        assert segments[0] == first and segments[-1] == last
+        world.network.path_turns(segments)  # raises unless consecutive segments are joined by turns
+        assert math.isclose(route["distance_m"], float(world.network.length_m[segments].sum()), rel_tol=1e-9)
+        assert route["geometry"]["type"] == "LineString"
+    encoded = client.get(
+        "/v1/routes",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "geometry": "polyline6"},
+        headers=world.headers(),
+    ).json()["routes"][0]
+    decoded = polyline.decode(encoded["geometry"], 6)
+    assert np.allclose([(lon, lat) for lat, lon in decoded], routes[0]["geometry"]["coordinates"], atol=2e-6)
+    fastest = client.get(
+        "/v1/routes",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "profile": "fastest"},
+        headers=world.headers(),
+    ).json()["routes"][0]
+    assert fastest["duration_s"] <= routes[0]["duration_s"] + 1e-6
+
+
+def test_unknown_users_get_group_or_population_weights_and_say_so(world, client):
+    _, origin, destination = od(world)
+    stranger = client.get(
+        "/v1/routes", params={"origin": origin, "destination": destination, "user_id": "stranger"},
+        headers=world.headers(world.open_key),
+    )  # fmt: skip
+    assert stranger.status_code == 200 and stranger.json()["weights"]["scope"] == "population"
+
+
+def test_path_density_visits_the_origin_and_destination_at_least_once(world, client):
+    _, origin, destination = od(world, 1)
+    response = client.get(
+        "/v1/path-density",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "min_probability": 0.001},
+        headers=world.headers(world.client_key),
+    )
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["type"] == "FeatureCollection" and body["features"]
+    visits = {f["properties"]["segment_id"]: f["properties"]["expected_visits"] for f in body["features"]}
+    # Every path starts at the origin and ends at the destination; loops may come back to either.
+    assert 1.0 - 1e-6 <= visits[body["properties"]["origin_segment"]] < 1.5
+    assert 1.0 - 1e-6 <= visits[body["properties"]["destination_segment"]] < 1.5
+    assert min(visits.values()) >= 0.001
+
+
+def test_destination_prediction_returns_a_distribution_over_places(world, client):
+    trip = world.fresh_trips[2]
+    points = world.timed_points(trip[: len(trip) * 2 // 3])
+    response = client.post(
+        "/v1/destinations/predict", json={"user_id": world.user, "points": points, "k": 4},
+        headers=world.headers(world.client_key),
+    )  # fmt: skip
+    assert response.status_code == 200, response.text
+    body = response.json()
+    probabilities = [d["probability"] for d in body["destinations"]]
+    assert 1 <= len(probabilities) <= 4 and probabilities == sorted(probabilities, reverse=True)
+    assert 0.0 < sum(probabilities) <= 1.0 + 1e-9
+    seen = trip[: len(trip) * 2 // 3]
+    assert route_match(world.network.length_m, seen, np.asarray(body["matched"]["segments"])) > 0.9
+    assert body["matched"]["current_segment"] is not None
+
+
+def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client):
+    trip = world.fresh_trips[0]
+    points = world.timed_points(trip)
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers(world.client_key)).json()[
+        "trip_id"
+    ]
+    goal = world.network.geometry(int(trip[-1]))[-1]
+    tops = []
+    for seq, (lon, lat, t) in enumerate(points):
+        response = client.post(
+            f"/v1/trips/{trip_id}/points",
+            json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": 3},
+            headers=world.headers(world.client_key),
+        )
+        assert response.status_code == 200, response.text
+        top = response.json()["destinations"]
+        if top:
+            tops.append(
+                float(np.hypot(*(np.radians(np.subtract(top[0]["location"], goal)) * [np.cos(np.radians(goal[1])), 1])))
+                * 6.371e6
+            )
+    # Converges: at the end the most likely place is at the true destination; earlier it was farther.
+    assert tops[-1] < 300.0, tops[-5:]
+    assert np.median(tops[: len(tops) // 3]) > tops[-1]
+    # A retried point is ignored, the state is unchanged.
+    lon, lat, t = points[0]
+    retry = client.post(
+        f"/v1/trips/{trip_id}/points", json={"points": [{"seq": 0, "lon": lon, "lat": lat, "t": t}]},
+        headers=world.headers(world.client_key),
+    ).json()  # fmt: skip
+    assert retry["accepted"] == 0 and retry["ignored"] == 1 and retry["points"] == len(points)
+    ended = client.post(f"/v1/trips/{trip_id}/end", json={"keep": True}, headers=world.headers(world.client_key))
+    assert ended.status_code == 200 and ended.json()["status"] == "ended"
+    stored_id = ended.json()["stored_trip_id"]
+    with world.factory() as session:
+        stored = session.get(Trip, stored_id)
+        assert stored.source == "live"
+        assert route_match(world.network.length_m, trip, np.asarray(stored.segment_path)) > 0.95
+    late = client.post(
+        f"/v1/trips/{trip_id}/points", json={"points": [{"seq": 999, "lon": lon, "lat": lat, "t": t + 1e4}]},
+        headers=world.headers(world.client_key),
+    )  # fmt: skip
+    assert late.status_code == 409 and late.json()["code"] == "TripEnded"
+
+
+def test_bad_live_points_are_refused_and_nothing_is_stored(world, client):
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    lon, lat, t = world.timed_points(world.fresh_trips[1])[0]
+    good = {"seq": 5, "lon": lon, "lat": lat, "t": t}
+    assert (
+        client.post(f"/v1/trips/{trip_id}/points", json={"points": [good]}, headers=world.headers()).status_code == 200
+    )
+    earlier = {"seq": 6, "lon": lon, "lat": lat, "t": t - 10}  # later seq, earlier time
+    response = client.post(
+        f"/v1/trips/{trip_id}/points", json={"points": [{**good, "seq": 7, "t": t + 5}, earlier]},
+        headers=world.headers(),
+    )  # fmt: skip
+    assert response.status_code == 400 and response.json()["code"] == "InvalidValue"
+    assert "seq 6" in response.json()["detail"]
+    for bad, field in (({**good, "lat": 95.0}, "lat"), ({**good, "lon": "nan"}, "lon"), ({**good, "seq": -1}, "seq")):
+        response = client.post(f"/v1/trips/{trip_id}/points", json={"points": [bad]}, headers=world.headers())
+        assert response.status_code == 400, response.text
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert any(field in e["field"] for e in response.json()["errors"])
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == trip_id)) == 1
+    missing = client.get("/v1/trips/no-such-trip", headers=world.headers())
+    assert missing.status_code == 404 and missing.json()["code"] == "NotFound"
+
+
+def test_map_matching_as_a_service(world, client):
+    trip = world.fresh_trips[1]
+    points = world.timed_points(trip, spacing_s=3.0)
+    response = client.post("/v1/match", json={"points": points}, headers=world.headers(world.open_key))
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert route_match(world.network.length_m, trip, np.asarray(body["segments"])) > 0.95
+    assert body["matched_share"] > 0.95 and len(body["points"]) == len(points)
+    assert all(p is None or p["distance_m"] < 5.0 for p in body["points"])
+
+
+def test_bad_requests_name_the_field(world, client):
+    _, origin, destination = od(world)
+    cases = [
+        ({"origin": "1,2,3", "destination": destination, "user_id": "u"}, "origin", "InvalidValue"),
+        ({"origin": origin, "destination": "-8.6,95", "user_id": "u"}, "destination", "InvalidValue"),
+        ({"origin": "0,0", "destination": destination, "user_id": "u"}, "origin", "NoSegment"),
+        ({"origin": origin, "destination": destination, "user_id": "u", "alternatives": 9}, "alternatives", None),
+        ({"origin": origin, "destination": destination, "user_id": "u", "network": "atlantis"}, None, "NotFound"),
+    ]
+    for params, field, code in cases:
+        response = client.get("/v1/routes", params=params, headers=world.headers())
+        assert response.status_code in (400, 404), (params, response.text)
+        body = response.json()
+        if code:
+            assert body["code"] == code, body
+        if field:
+            assert field in body["detail"], body
+    many = [[-8.6, 41.1, float(i)] for i in range(10_001)]
+    response = client.post("/v1/destinations/predict", json={"user_id": "u", "points": many}, headers=world.headers())
+    assert response.status_code == 400 and "points" in response.json()["detail"]
+
+
+def test_authentication_and_authorisation(world, client):
+    _, origin, destination = od(world)
+    params = {"origin": origin, "destination": destination, "user_id": world.user}
+    none = client.get("/v1/routes", params=params)
+    assert none.status_code == 401 and none.json()["code"] == "Unauthorized"
+    assert none.headers["www-authenticate"] == "Bearer"
+    assert client.get("/v1/routes", params=params, headers={"Authorization": "Bearer pk_wrong"}).status_code == 401
+    assert client.get("/v1/routes", params=params, headers={"Authorization": "Basic abc"}).status_code == 401
+    other = client.get(
+        "/v1/routes", params={**params, "user_id": "someone-else"}, headers=world.headers(world.client_key)
+    )
+    assert other.status_code == 403 and other.json()["code"] == "Forbidden"
+    assert client.get("/v1/admin/weights", headers=world.headers(world.client_key)).status_code == 403
+    assert client.get("/v1/admin/weights", headers=world.headers(world.open_key)).status_code == 403
+    assert client.get("/v1/admin/weights", headers=world.headers()).status_code == 200
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    stranger_key_view = client.get(f"/v1/trips/{trip_id}", headers=world.headers(world.client_key))
+    assert stranger_key_view.status_code == 200  # the trip is this key's user's
+    assert client.get("/healthz").status_code == 200
+
+
+def test_retraining_activates_new_weights_that_are_served_at_once_and_rollback(world, client):
+    _, origin, destination = od(world)
+    params = {"origin": origin, "destination": destination, "user_id": world.user}
+
+    def served():
+        return client.get("/v1/routes", params=params, headers=world.headers()).json()["weights"]["id"]
+
+    before = served()
+    response = client.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers())
+    assert response.status_code == 202, response.text
+    job_id = response.json()["job_id"]
+    busy = client.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers())
+    assert busy.status_code == 409 and busy.json()["code"] == "Conflict"
+    assert run_worker(world.factory, data_dir=world.data_dir, once=True, say=lambda m: None) == 1
+    job = client.get(f"/v1/admin/jobs/{job_id}", headers=world.headers()).json()
+    assert job["status"] == "succeeded" and job["progress"] == 1.0
+    after = served()
+    assert after > before  # picked up without a restart
+    assert client.post(f"/v1/admin/weights/{before}/activate", headers=world.headers()).status_code == 200
+    assert served() == before
+    listed = client.get("/v1/admin/weights", headers=world.headers()).json()
+    assert {w["id"] for w in listed if w["active"]} >= {before}
+    assert client.post("/v1/admin/weights/999999/activate", headers=world.headers()).status_code == 404
+    bad = client.post("/v1/admin/retrain", json={"scope": "users"}, headers=world.headers())
+    assert bad.status_code == 400
+
+
+def test_metrics_and_readiness(world, client):
+    assert client.get("/readyz").json()["status"] == "ready"
+    text = client.get("/metrics").text
+    assert 'procab_request_seconds_bucket{le="0.01",method="GET",route="/v1/routes"' in text
+    assert "procab_cache_lookups_total" in text and "procab_solve_seconds" in text
+
+
+def test_live_trips_are_not_in_memory_only(world):
+    """Another API process (a fresh app: empty caches) continues a trip that this one started."""
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+
+    trip = world.fresh_trips[2]
+    points = world.timed_points(trip)
+    half = len(points) // 2
+    with TestClient(create_app(world.settings())) as first:
+        trip_id = first.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(points[:half])]
+        first.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers())
+    with TestClient(create_app(world.settings())) as second:
+        payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(points) if i >= half]
+        response = second.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers())
+        assert response.status_code == 200 and response.json()["points"] == len(points)
+        continued = response.json()
+    with TestClient(create_app(world.settings())) as third:  # the same answer from scratch
+        again = third.get(f"/v1/trips/{trip_id}", headers=world.headers()).json()
+    assert continued["matched"] == again["matched"]
+    assert [d["segment_id"] for d in continued["destinations"]] == [d["segment_id"] for d in again["destinations"]]
+    with world.factory() as session:
+        assert session.get(LiveTrip, trip_id).status == "active"

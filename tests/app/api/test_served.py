@@ -1,0 +1,73 @@
+"""The API as users meet it: a real `procab serve --workers 2` process over HTTP, and the published
+OpenAPI document."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+import numpy as np
+
+from app.api.openapi import render
+from tests.app.api.conftest import build_world
+from tests.conftest import REPO
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_openapi_document_is_up_to_date():
+    published = (REPO / "openapi" / "openapi.json").read_text()
+    assert published == render(), "openapi/openapi.json is stale: run `make openapi`"
+
+
+def test_two_uvicorn_workers_serve_a_live_trip_point_by_point(tmp_path):
+    world = build_world(f"sqlite:///{tmp_path / 'procab.db'}", tmp_path)
+    port = free_port()
+    server = subprocess.Popen(
+        [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(tmp_path),
+         "--database", world.url, "serve", "--port", str(port), "--workers", "2"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    try:
+        with httpx.Client(base_url=base, headers=world.headers(world.client_key), timeout=30) as http:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if http.get("/readyz").status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                assert server.poll() is None and time.monotonic() < deadline, "the server did not come up"
+                time.sleep(0.2)
+            trip = world.fresh_trips[0]
+            points = world.timed_points(trip)
+            trip_id = http.post("/v1/trips", json={"user_id": world.user}).json()["trip_id"]
+            goal = world.network.geometry(int(trip[-1]))[-1]
+            last = None
+            for seq, (lon, lat, t) in enumerate(points):
+                # Each request may land on either worker: the trip lives in the database.
+                response = http.post(
+                    f"/v1/trips/{trip_id}/points", json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}]}
+                )
+                assert response.status_code == 200, response.text
+                last = response.json()
+            assert last["points"] == len(points)
+            top = np.asarray(last["destinations"][0]["location"])
+            metres = np.hypot((top[0] - goal[0]) * np.cos(np.radians(goal[1])), top[1] - goal[1]) * 111_195.0
+            assert metres < 300.0
+            assert http.post(f"/v1/trips/{trip_id}/end", json={"keep": False}).json()["status"] == "ended"
+            assert http.get("/v1/routes").status_code == 400  # missing parameters: problem+json, not a crash
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            os.killpg(server.pid, signal.SIGKILL)
