@@ -1,0 +1,258 @@
+"""Load on the running API over Porto: live trips streaming real GPS, plus route and predict requests.
+
+Sets up its own world in a temporary directory (the Porto network; population and per-taxi weights from
+the planted generator, activated as a training would — this measures serving, not training), starts
+``procab serve --workers 2``, and drives it from this process with asyncio + httpx:
+1. steady load — 32 live trips each posting one point per second (real Porto taxi traces, 15 s apart
+   in the data, replayed at 1 s), 4 routes/s and 2 predictions/s; p50/p99 per endpoint;
+2. a ramp — ever more live trips — up to the rate at which the point updates' p99 passes 100 ms.
+Baseline in the same run: GET /healthz (the HTTP floor) and the predictor's live update called in-process.
+The load generator shares the machine's 2 cores with the server: the figures include that contention.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from benchmarks.common import REPO, report, shared_data
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
+    """Network, weights and keys; returns (admin key, client key, the users with weights)."""
+    from app.auth import new_key
+    from app.catalog import register_current_network
+    from app.db import queries
+    from app.db.engine import make_engine, session_factory, transaction
+    from app.db.migrate import upgrade
+    from app.io.artifacts import save_network
+    from app.io.osm import read_osm
+    from models.drivers import planted_drivers
+    from models.features import FEATURE_SET_VERSION, turn_features
+    from models.graph import TurnGraph
+
+    osm = shared_data("porto/porto.osm.pbf")
+    assert osm is not None
+    network, _ = read_osm(osm)
+    features = turn_features(network)
+    save_network(data_dir, "porto", network, features=features)
+    upgrade(url)
+    factory = session_factory(make_engine(url))
+    graph = TurnGraph(network, features)
+    population, _, drivers = planted_drivers(graph, 2, 4, np.random.default_rng(3))
+    users = sorted({t.user for t in traces})[:8]
+    with transaction(factory) as session:
+        row = register_current_network(session, data_dir, "porto")
+        rows = [queries.NewWeights("population", "", population.tolist(), {})]
+        rows += [
+            queries.NewWeights("user", user, d.theta.tolist(), {}) for user, d in zip(users, drivers, strict=False)
+        ]
+        queries.store_and_activate(
+            session,
+            network=row,
+            job_id=None,
+            feature_names=graph.feature_names,
+            feature_set_version=FEATURE_SET_VERSION,
+            weights=rows,
+        )
+        admin, _ = new_key(session, role="admin")
+        client, _ = new_key(session, role="client")
+    return admin, client, users
+
+
+class Recorder:
+    def __init__(self) -> None:
+        self.latency: dict[str, list[float]] = defaultdict(list)
+        self.errors: dict[str, int] = defaultdict(int)
+
+    async def call(self, name: str, request) -> httpx.Response | None:  # type: ignore[no-untyped-def]
+        started = time.perf_counter()
+        try:
+            response = await request
+        except httpx.HTTPError:
+            self.errors[name] += 1
+            return None
+        self.latency[name].append(time.perf_counter() - started)
+        if response.status_code >= 400:
+            self.errors[name] += 1
+        return response
+
+    def row(self, name: str) -> str:
+        values = np.asarray(self.latency[name]) * 1000
+        if values.size == 0:
+            return "no responses"
+        return (
+            f"p50 {np.percentile(values, 50):6.1f} ms · p99 {np.percentile(values, 99):6.1f} ms · "
+            f"{values.size:,} requests, {self.errors[name]} errors"
+        )
+
+
+async def live_trip(http: httpx.AsyncClient, rec: Recorder, trace, user: str, interval: float, stop: float) -> None:  # type: ignore[no-untyped-def]
+    created = await rec.call("POST /v1/trips", http.post("/v1/trips", json={"user_id": user}))
+    if created is None or created.status_code != 201:
+        return
+    trip_id = created.json()["trip_id"]
+    start = time.perf_counter()
+    for seq, (lon, lat, t) in enumerate(trace.points):
+        if time.perf_counter() >= stop:
+            break
+        point = {"seq": seq, "lon": float(lon), "lat": float(lat), "t": float(t)}
+        await rec.call("POST /v1/trips/{id}/points", http.post(f"/v1/trips/{trip_id}/points", json={"points": [point]}))
+        await asyncio.sleep(max(0.0, start + (seq + 1) * interval - time.perf_counter()))
+
+
+async def routes_and_predictions(
+    http, rec: Recorder, traces, users, stop: float, rate_routes: float, rate_predict: float
+):  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(0)
+
+    async def routes() -> None:
+        while time.perf_counter() < stop:
+            trace = traces[int(rng.integers(len(traces)))]
+            (lon0, lat0), (lon1, lat1) = trace.points[0, :2], trace.points[-1, :2]
+            params = {"origin": f"{lon0},{lat0}", "destination": f"{lon1},{lat1}", "user_id": users[0]}
+            await rec.call("GET /v1/routes", http.get("/v1/routes", params=params))
+            await asyncio.sleep(1.0 / rate_routes)
+
+    async def predictions() -> None:
+        while time.perf_counter() < stop:
+            trace = traces[int(rng.integers(len(traces)))]
+            half = trace.points[: max(2, trace.n_points // 2)].tolist()
+            body = {"user_id": users[1], "points": half, "k": 5}
+            await rec.call("POST /v1/destinations/predict", http.post("/v1/destinations/predict", json=body))
+            await asyncio.sleep(1.0 / rate_predict)
+
+    await asyncio.gather(routes(), predictions())
+
+
+async def run_load(base: str, key: str, traces, users, trips: int, seconds: float, with_others: bool) -> Recorder:  # type: ignore[no-untyped-def]
+    rec = Recorder()
+    limits = httpx.Limits(max_connections=trips + 8, max_keepalive_connections=trips + 8)
+    async with httpx.AsyncClient(
+        base_url=base, headers={"Authorization": f"Bearer {key}"}, limits=limits, timeout=30
+    ) as http:
+        stop = time.perf_counter() + seconds
+        tasks = [live_trip(http, rec, traces[i % len(traces)], users[i % len(users)], 1.0, stop) for i in range(trips)]
+        if with_others:
+            tasks.append(routes_and_predictions(http, rec, traces, users, stop, 4.0, 2.0))
+
+        async def floor() -> None:
+            while time.perf_counter() < stop:
+                await rec.call("GET /healthz", http.get("/healthz"))
+                await asyncio.sleep(0.25)
+
+        tasks.append(floor())
+        await asyncio.gather(*tasks)
+    return rec
+
+
+def in_process_update(data_dir: Path, url: str, traces, user: str) -> float:  # type: ignore[no-untyped-def]
+    """Median seconds of one live-trip update called directly on the predictor (no HTTP, no DB write)."""
+    from app.db.engine import make_engine, session_factory
+    from app.services.predictor import Predictor
+
+    factory = session_factory(make_engine(url))
+    predictor = Predictor(data_dir)
+    times = []
+    with factory() as session:
+        resolved = predictor.resolve(session, "porto", user)
+        for k, trace in enumerate(traces[:8]):
+            points = [(i, float(x), float(y), float(t)) for i, (x, y, t) in enumerate(trace.points)]
+            for n in range(2, len(points) + 1):
+                started = time.perf_counter()
+                predictor.live_update(session, resolved, user, f"bench-{k}", points[:n], 5)
+                times.append(time.perf_counter() - started)
+    return float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seconds", type=float, default=40.0, help="length of the steady-load phase")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--database", default=None, help="database URL (default: SQLite in the temp directory)")
+    args = parser.parse_args(argv)
+    trips_file = shared_data("porto/trips_2013-07-01.csv")
+    if trips_file is None or shared_data("porto/porto.osm.pbf") is None:
+        print("\n## API load: skipped (Porto shared data not present)")
+        return
+    from app.io.traces import read_traces
+
+    traces = [t for t in read_traces(trips_file, "porto").traces if t.n_points >= 40]
+    with tempfile.TemporaryDirectory() as directory:
+        data_dir = Path(directory)
+        url = args.database or f"sqlite:///{data_dir / 'procab.db'}"
+        _, client, users = build(data_dir, url, traces)
+        floor_update = in_process_update(data_dir, url, traces, users[0])
+        port = _free_port()
+        env = {**os.environ, "PROCAB_EMBEDDED_WORKER": "false"}
+        server = subprocess.Popen(
+            [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(data_dir), "--database", url,
+             "serve", "--port", str(port), "--workers", str(args.workers)],
+            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        )  # fmt: skip
+        base = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    if httpx.get(f"{base}/readyz", timeout=5).status_code == 200:
+                        break
+                except httpx.HTTPError:
+                    pass
+                if time.monotonic() > deadline or server.poll() is not None:
+                    raise SystemExit("the server did not come up")
+                time.sleep(0.5)
+            asyncio.run(run_load(base, client, traces, users, 8, 8.0, True))  # warm every worker's caches
+            steady = asyncio.run(run_load(base, client, traces, users, 32, args.seconds, True))
+            names = ["POST /v1/trips/{id}/points", "GET /v1/routes", "POST /v1/destinations/predict", "GET /healthz"]
+            rows = [(name, steady.row(name)) for name in names]
+            update_p50 = float(np.median(steady.latency[names[0]])) if steady.latency[names[0]] else float("nan")
+            rows.append(
+                (
+                    "baseline: live update in-process",
+                    f"{floor_update * 1000:.2f} ms (HTTP p50 is {update_p50 / floor_update:.1f}x)",
+                )
+            )
+            report(
+                f"API load on Porto: 32 live trips at 1 point/s + 4 routes/s + 2 predictions/s, {args.workers} workers",
+                rows,
+            )
+            ramp_rows = []
+            for trips in (64, 128, 192, 256, 384, 512):
+                rec = asyncio.run(run_load(base, client, traces, users, trips, 15.0, False))
+                values = np.asarray(rec.latency[names[0]])
+                rate = values.size / 15.0
+                p99 = float(np.percentile(values, 99)) * 1000 if values.size else float("inf")
+                ramp_rows.append((f"{trips} live trips", f"{rate:6.0f} updates/s · p99 {p99:7.1f} ms"))
+                if p99 > 100.0:
+                    ramp_rows.append(("p99 passes 100 ms at", f"about {rate:.0f} point updates/s"))
+                    break
+            report("API ramp: live trips at 1 point/s each", ramp_rows)
+        finally:
+            os.killpg(server.pid, signal.SIGTERM)
+            try:
+                server.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(server.pid, signal.SIGKILL)
+
+
+if __name__ == "__main__":
+    main()
