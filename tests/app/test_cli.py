@@ -121,3 +121,38 @@ def test_trips_import_reports_rejected_rows(tmp_path):
     assert result.exit_code == 0, result.output
     assert "3 trips: 1 readable, 2 rejected" in result.output
     assert "times decrease" in result.output
+
+
+def test_users_train_jobs_and_weights_commands(tmp_path, monkeypatch):
+    """The offline loop from the command line: demographics, a training job, listing, rollback."""
+    monkeypatch.setenv("PROCAB_DEMO_SEGMENTS", "1500")
+    assert invoke("demo", data_dir=tmp_path).exit_code == 0
+    users = tmp_path / "users.csv"
+    users.write_text("user_id,age,sex\ndriver-g0-u0,30-39,f\ndriver-g0-u1,30-39,m\nnewcomer,60+,f\n")
+    imported = invoke("users", "import", str(users), "--group-by", "age", data_dir=tmp_path)
+    assert imported.exit_code == 0, imported.output
+    assert "1 created, 2 updated; 2 groups: 30-39, 60+" in imported.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("id,age\nx,1\n")
+    refused = run_procab("--data-dir", str(tmp_path), "users", "import", str(bad))
+    assert refused.returncode == 2 and "needs a user_id column" in refused.stderr
+    trained = invoke("train", "--network", "demo", "--max-iter", "30", data_dir=tmp_path)
+    assert trained.exit_code == 0, trained.output
+    assert "succeeded on local" in trained.output and "groups" in trained.output
+    jobs = invoke("jobs", "list", data_dir=tmp_path)
+    assert jobs.output.splitlines()[0].split("\t")[:2] == ["2", "succeeded"]
+    shown = json.loads(invoke("jobs", "show", "2", data_dir=tmp_path).stdout)
+    # Groups with trips: 30-39 (two regrouped drivers), g0 (its third driver) and g1; 60+ has no trips yet.
+    assert shown["status"] == "succeeded" and shown["result"]["groups"] == 3
+    listing = invoke("weights", "list", "--network", "demo", data_dir=tmp_path).output.splitlines()
+    first_population = [line for line in listing if "\tpopulation\t" in line][-1]
+    weights_id = first_population.split("\t")[0].strip(" *")
+    assert not first_population.startswith("*")  # the newer training's row is active
+    rolled = invoke("weights", "activate", weights_id, data_dir=tmp_path)
+    assert rolled.exit_code == 0 and f"weights {weights_id} for population" in rolled.output
+    listing = invoke("weights", "list", "--network", "demo", data_dir=tmp_path).output.splitlines()
+    assert any(line.startswith(f"* {weights_id}\t") for line in listing)
+    queued = invoke("train", "--network", "demo", "--queue", data_dir=tmp_path)
+    assert "queued job 3" in queued.output
+    worker = invoke("worker", "--once", data_dir=tmp_path)
+    assert worker.exit_code == 0 and "worker ran 1 jobs" in worker.output
