@@ -29,23 +29,6 @@ class Stages:
         typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {message}", err=True)
 
 
-def _settings(ctx: typer.Context) -> Settings:
-    settings = ctx.obj
-    assert isinstance(settings, Settings)
-    return settings
-
-
-@cli.callback()
-def _root(
-    ctx: typer.Context,
-    data_dir: Annotated[
-        Path | None, typer.Option("--data-dir", help="Data directory (default: $PROCAB_DATA_DIR or ./var).")
-    ] = None,
-) -> None:
-    overrides: dict[str, Any] = {"data_dir": data_dir} if data_dir is not None else {}
-    ctx.obj = get_settings(**overrides)
-
-
 class Progress:
     """Progress of a long job: a bar on a terminal, else one line per stage (for logs and CI)."""
 

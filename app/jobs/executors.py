@@ -10,7 +10,7 @@ from __future__ import annotations
 import multiprocessing
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any, Protocol
 
@@ -45,11 +45,12 @@ def _fit_on_inherited_graph(task: FitTask) -> NDArray[np.float64]:
     return run_fit_task(_graph, task)
 
 
-def _collect(futures: Sequence[Future[NDArray[np.float64]]], on_done: OnDone | None) -> list[NDArray[np.float64]]:
-    """Results in task order; ``on_done`` hears of each as it finishes; the first failure is raised."""
+def _collect(futures: Sequence[Any], on_done: OnDone | None) -> list[NDArray[np.float64]]:
+    """Results in task order (local or Dask futures); ``on_done`` hears of each as it finishes; the first
+    failure is raised."""
     total, finished, lock = len(futures), 0, threading.Lock()
 
-    def count(_future: Future[NDArray[np.float64]]) -> None:  # runs on the executor's threads
+    def count(_future: Any) -> None:  # runs on the executor's threads
         nonlocal finished
         with lock:
             finished += 1

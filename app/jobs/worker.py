@@ -43,12 +43,13 @@ def run_worker(
         with transaction(factory) as session:
             for job_id, action in queries.reap_stale_jobs(session, older_than=stale_after):
                 say(f"job {job_id}: {action} (its worker stopped sending heartbeats)")
-            job_id = queries.claim_job(session, worker=worker)
-        if job_id is None:
+            claimed = queries.claim_job(session, worker=worker)
+        if claimed is None:
             if once:
                 break
             time.sleep(poll_s)
             continue
+        job_id = claimed
         say(f"job {job_id}: claimed by {worker}")
         try:
             result = run_job(

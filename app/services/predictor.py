@@ -36,6 +36,7 @@ from models.features import travel_time_s
 from models.graph import TurnGraph
 from models.inference import segment_visits
 from models.matching import MapMatcher, MatchResult, OnlineMatcher
+from models.network import RoadNetwork
 from models.partition import PartitionSolver
 from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
 from models.trace import Trace
@@ -116,7 +117,7 @@ class ServedNetwork:
     matchers: queue.Queue[MapMatcher] = field(repr=False)
 
     @property
-    def network(self):  # type: ignore[no-untyped-def]
+    def network(self) -> RoadNetwork:
         return self.graph.network
 
     @contextmanager
