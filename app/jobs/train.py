@@ -36,6 +36,8 @@ from models.metrics import route_match
 from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
 
 SCOPES = ("all", "users")
+#: where fit_hierarchical's levels start, as fractions of the fitting
+LEVEL_STARTS = (0.2, 0.3, 0.4, 0.6, 1.0)
 
 
 class JobLostError(ProcabError):
@@ -268,14 +270,26 @@ def _train(
     data = trip_data(graph, [np.asarray(t.segment_path, dtype=np.int64) for t in split.train])
     rng = np.random.default_rng(parameters.seed)
 
+    # fit_hierarchical announces each level with the fraction it starts at; fits finishing in between
+    # move the bar through that level's window.
+    announced: dict[str, Any] = {"stage": "fitting", "start": 0.0}
+
     def fitting_progress(stage: str, fraction: float) -> None:
         heartbeat.check()
+        announced["stage"], announced["start"] = stage, fraction
         progress(0.05 + 0.8 * fraction, stage)
+
+    def fits_done(finished: int, total: int) -> None:
+        start = float(announced["start"])
+        end = min((b for b in LEVEL_STARTS if b > start), default=1.0)
+        progress(
+            0.05 + 0.8 * (start + (end - start) * finished / total), f"{announced['stage']} ({finished}/{total} fits)"
+        )
 
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
     strengths: dict[str, float] = {}
-    with executor.bind(graph) as fit_many:
+    with executor.bind(graph, on_done=fits_done) as fit_many:
         if scope == "all":
             fitted = fit_hierarchical(
                 graph,
