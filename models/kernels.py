@@ -375,3 +375,38 @@ def astar(
                 h = _lower_bound(t, goal, end_lon_rad, end_lat_rad, cost_per_metre, from_landmark, to_landmark)
                 size = _heap_push(keys, items, size, candidate + h, t)
     return -1
+
+
+@njit(cache=True, nogil=True)
+def feasible_potential(
+    turn_offsets: NDArray[np.int64], turn_targets: NDArray[np.int32], turn_cost: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], bool]:
+    """(m,) π with c(s→t) + π_s − π_t ≥ 0 on every turn: shortest distances from a virtual source joined to
+    every segment at cost 0, by queue-based label correction (Bellman–Ford that only rescans segments whose
+    distance fell; on road networks with few negative costs this is a few passes, not m). Returns
+    (π, False) if a cycle of negative cost exists (a segment corrected more than m times)."""
+    m = turn_offsets.shape[0] - 1
+    distance = np.zeros(m)
+    queue = np.arange(m, dtype=np.int64)  # a ring buffer holding each segment at most once
+    queued = np.ones(m, dtype=np.bool_)
+    corrections = np.zeros(m, dtype=np.int64)
+    head, size = 0, m
+    while size > 0:
+        s = queue[head]
+        head = (head + 1) % m
+        size -= 1
+        queued[s] = False
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            nd = d + turn_cost[j]
+            if nd < distance[t] - 1e-12 * (1.0 + abs(nd)):
+                distance[t] = nd
+                corrections[t] += 1
+                if corrections[t] > m:
+                    return distance, False
+                if not queued[t]:
+                    queue[(head + size) % m] = t
+                    size += 1
+                    queued[t] = True
+    return distance, True

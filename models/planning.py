@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.sparse.csgraph import NegativeCycleError, bellman_ford, dijkstra
+from scipy.sparse.csgraph import dijkstra
 
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
@@ -159,20 +159,14 @@ def _landmark_distances(
 
 
 def _johnson_potential(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
-    """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (Bellman–Ford from a virtual source joined to all)."""
-    m = network.n_segments
-    virtual = m
-    rows = np.concatenate([network.turn_sources, np.full(m, virtual)])
-    cols = np.concatenate([network.turn_targets, np.arange(m)])
-    # csgraph treats explicit zeros as edges only in dense input; shift zero weights by a tiny epsilon.
-    weights = np.concatenate([turn_cost, np.zeros(m)])
-    weights = np.where(weights == 0.0, 1e-300, weights)
-    graph = sp.csr_matrix((weights, (rows, cols)), shape=(m + 1, m + 1))
-    try:
-        potential = bellman_ford(graph, directed=True, indices=virtual)
-    except NegativeCycleError:
-        raise DivergentRewardError("a cycle of turns has negative cost: the route and Z are unbounded") from None
-    return np.asarray(potential[:m], dtype=np.float64)
+    """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (distances from a virtual source joined to all; compiled
+    label correction — SciPy's Bellman–Ford took 14 s on Porto even without a negative cost)."""
+    potential, feasible = kernels.feasible_potential(
+        network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64)
+    )
+    if not feasible:
+        raise DivergentRewardError("a cycle of turns has negative cost: the route and Z are unbounded")
+    return np.asarray(potential, dtype=np.float64)
 
 
 def profile_turn_costs(network: RoadNetwork, profile: str, travel_time_s: NDArray[np.float64]) -> NDArray:

@@ -112,3 +112,30 @@ def test_unreachable_goal_raises():
     assert planner.route(seg["A", "B"], seg["B", "C"]).segments.tolist() == [0, 1]
     with pytest.raises(NoRouteError):
         planner.route(seg["B", "C"], seg["A", "B"])
+
+
+def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cost_non_negative():
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import bellman_ford
+
+    from models.kernels import feasible_potential
+    from models.synthetic import synthetic_city
+
+    rng = np.random.default_rng(4)
+    network, _ = synthetic_city(1500, rng)
+    base = network.length_m[network.turn_targets]
+    shift = rng.normal(0, 300.0, network.n_segments)  # same cycle costs, many negative turns
+    cost = base + shift[network.turn_sources] - shift[network.turn_targets]
+    assert (cost < 0).mean() > 0.2
+    potential, feasible = feasible_potential(network.turn_offsets, network.turn_targets, cost)
+    assert feasible
+    reduced = cost + potential[network.turn_sources] - potential[network.turn_targets]
+    assert reduced.min() > -1e-6
+    m = network.n_segments
+    rows = np.concatenate([network.turn_sources, np.full(m, m)])
+    cols = np.concatenate([network.turn_targets, np.arange(m)])
+    weights = np.concatenate([cost, np.full(m, 1e-300)])
+    expected = bellman_ford(sp.csr_matrix((weights, (rows, cols)), shape=(m + 1, m + 1)), indices=m)[:m]
+    np.testing.assert_allclose(potential, np.minimum(expected, 0.0), atol=1e-6)
+    cost[network.turn_offsets[0]] = -1e9  # a negative cycle through the first turn's segments
+    assert not feasible_potential(network.turn_offsets, network.turn_targets, cost)[1]
