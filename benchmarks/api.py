@@ -105,7 +105,11 @@ class Recorder:
         )
 
 
-async def live_trip(http: httpx.AsyncClient, rec: Recorder, trace, user: str, interval: float, stop: float) -> None:  # type: ignore[no-untyped-def]
+async def live_trip(
+    http: httpx.AsyncClient, rec: Recorder, trace, user: str, interval: float, phase: float, stop: float
+) -> None:  # type: ignore[no-untyped-def]
+    """One car: a point every ``interval`` seconds, starting ``phase`` seconds in (cars are not in step)."""
+    await asyncio.sleep(phase)
     created = await rec.call("POST /v1/trips", http.post("/v1/trips", json={"user_id": user}))
     if created is None or created.status_code != 201:
         return
@@ -150,7 +154,10 @@ async def run_load(base: str, key: str, traces, users, trips: int, seconds: floa
         base_url=base, headers={"Authorization": f"Bearer {key}"}, limits=limits, timeout=30
     ) as http:
         stop = time.perf_counter() + seconds
-        tasks = [live_trip(http, rec, traces[i % len(traces)], users[i % len(users)], 1.0, stop) for i in range(trips)]
+        tasks = [
+            live_trip(http, rec, traces[i % len(traces)], users[i % len(users)], 1.0, i / trips, stop)
+            for i in range(trips)
+        ]
         if with_others:
             tasks.append(routes_and_predictions(http, rec, traces, users, stop, 4.0, 2.0))
 

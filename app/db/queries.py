@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -366,21 +366,38 @@ def list_weights(session: Session, *, network_id: int | None = None, limit: int 
     return [(row, row.id in active_ids) for row in session.scalars(query)]
 
 
-def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:
-    """The active weights that serve a user: theirs, else their group's, else the population's; with the
-    scope used. A user unknown to the database is served from the default group, then the population."""
-    active = active_weights(session, network_id=network_id)
-    group = "default"
+def active_weights_id_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[int, str, str]:
+    """(weights id, scope, key) of the active weights that serve a user: theirs, else their group's, else the
+    population's — one indexed query, so serving can check it on every request. A user unknown to the
+    database is served from the default group, then the population."""
+    group = select(
+        func.coalesce(select(User.group_key).where(User.external_id == user).scalar_subquery(), "default")
+    ).scalar_subquery()
+    wanted = [ActiveWeights.scope == "population"]
     if user is not None:
-        if ("user", user) in active:
-            return active[("user", user)], "user"
-        row = session.scalar(select(User.group_key).where(User.external_id == user))
-        group = row or group
-    if ("group", group) in active:
-        return active[("group", group)], "group"
-    if ("population", "") in active:
-        return active[("population", "")], "population"
+        wanted.append(and_(ActiveWeights.scope == "user", ActiveWeights.scope_key == user))
+        wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == group))
+    else:
+        wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == "default"))
+    rows = session.execute(
+        select(ActiveWeights.scope, ActiveWeights.scope_key, ActiveWeights.weights_id).where(
+            ActiveWeights.network_id == network_id, or_(*wanted)
+        )
+    ).all()
+    found = {scope: (weights_id, scope, key) for scope, key, weights_id in rows}
+    for scope in ("user", "group", "population"):
+        if scope in found:
+            return found[scope]
     raise NotFoundError("no trained weights for this network yet (run `procab train`)")
+
+
+def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:
+    """The active weights row that serves a user, and the scope it comes from (see
+    ``active_weights_id_for_user``)."""
+    weights_id, scope, _ = active_weights_id_for_user(session, network_id=network_id, user=user)
+    row = session.get(Weights, weights_id)
+    assert row is not None
+    return row, scope
 
 
 # -- API keys ----------------------------------------------------------------------------------------------------

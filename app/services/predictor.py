@@ -225,8 +225,13 @@ class Predictor:
             matchers=matchers,
         )
 
-    def weights(self, served: ServedNetwork, row: Weights) -> ServedWeights:
+    def weights(self, served: ServedNetwork, weights_id: int, session: Session) -> ServedWeights:
+        """Solver state of a weights row, loaded from the database only on a cache miss."""
+
         def build() -> ServedWeights:
+            row = session.get(Weights, weights_id)
+            if row is None:
+                raise queries.NotFoundError(f"weights {weights_id} do not exist")
             theta = np.asarray(row.theta, dtype=np.float64)
             if list(row.feature_names) != list(served.graph.feature_names):
                 raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
@@ -237,13 +242,13 @@ class Predictor:
             planner = RoutePlanner(served.network, -rewards)
             return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner)
 
-        return self._weights.get_or_create(row.id, build)
+        return self._weights.get_or_create(weights_id, build)
 
     def resolve(self, session: Session, network: str | None, user: str | None) -> Resolved:
         row = self.network_row(session, network)
         served = self.network(row)
-        weights_row, served_from = queries.weights_for_user(session, network_id=row.id, user=user)
-        return Resolved(served, self.weights(served, weights_row), served_from)
+        weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
+        return Resolved(served, self.weights(served, weights_id, session), served_from)
 
     # -- routes and densities --------------------------------------------------------------------------------
     def routes(

@@ -47,10 +47,18 @@ def _trip(db: Any, who: Any, trip_id: str) -> tuple[LiveTrip, str, Network]:
 
 
 def _state(
-    state: Any, db: Any, trip: LiveTrip, user: str, network: Network, k: int, accepted: int = 0, ignored: int = 0
+    state: Any,
+    db: Any,
+    trip: LiveTrip,
+    user: str,
+    network: Network,
+    k: int,
+    accepted: int = 0,
+    ignored: int = 0,
+    points: list[tuple[int, float, float, float]] | None = None,
 ) -> TripState:
     resolved: Resolved = state.predictor.resolve(db, network.name, user)
-    points = queries.live_points(db, trip_id=trip.id)
+    points = queries.live_points(db, trip_id=trip.id) if points is None else points
     update: dict[str, Any] = {"current_segment": None, "destinations": [], "route": None, "path": []}
     if points and trip.status == "active":
         with state.predictor.live_lock(trip.id):
@@ -99,7 +107,7 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
             raise invalid("points", f"point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}")
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
-    return _state(state, db, trip, user, network, body.k, accepted, ignored)
+    return _state(state, db, trip, user, network, body.k, accepted, ignored, ordered)
 
 
 @router.get("/{trip_id}", response_model=TripState)
