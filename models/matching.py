@@ -82,27 +82,30 @@ class SegmentGeometryIndex:
         self.scale = np.where(local_length > 0, network.length_m / np.maximum(local_length, 1e-9), 1.0)
         self.tree = cKDTree((self.piece_a + self.piece_b) / 2.0)
         self.max_half_piece = float(piece_length.max() / 2.0) if piece_length.size else 0.0
-        self._grid_cell = 0.0
+        self._grids: dict[float, tuple[float, float, int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]] = {}
         self._best = np.full(network.n_segments, np.inf)
         self._best_piece = np.zeros(network.n_segments, dtype=np.int64)
 
-    def _grid(self, cell_m: float) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
-        """A uniform grid over the pieces (built once per cell size): sorted cell keys, CSR offsets, piece ids.
-        A piece is listed in every cell its bounding box touches."""
-        if self._grid_cell != cell_m:
+    def _grid(self, cell_m: float) -> tuple[float, float, int, NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """A uniform grid over the pieces, built once per cell size (matching and snapping use different
+        radii): origin x, y, columns, sorted cell keys, CSR offsets, piece ids. A piece is listed in every
+        cell its bounding box touches."""
+        grid = self._grids.get(cell_m)
+        if grid is None:
             lo = np.minimum(self.piece_a, self.piece_b)
             hi = np.maximum(self.piece_a, self.piece_b)
-            self._origin = lo.min(axis=0) - cell_m
-            first = np.floor((lo - self._origin) / cell_m).astype(np.int64)
-            last = np.floor((hi - self._origin) / cell_m).astype(np.int64)
-            self._columns = int(last[:, 0].max()) + 2
-            keys, pieces = _cell_pairs(first, last, self._columns)
+            origin = lo.min(axis=0) - cell_m
+            first = np.floor((lo - origin) / cell_m).astype(np.int64)
+            last = np.floor((hi - origin) / cell_m).astype(np.int64)
+            columns = int(last[:, 0].max()) + 2
+            keys, pieces = _cell_pairs(first, last, columns)
             order = np.argsort(keys, kind="stable")
             keys, pieces = keys[order], pieces[order]
             unique, start = np.unique(keys, return_index=True)
-            self._grid_data = (unique, np.append(start, keys.shape[0]).astype(np.int64), pieces)
-            self._grid_cell = cell_m
-        return self._grid_data
+            offsets = np.append(start, keys.shape[0]).astype(np.int64)
+            grid = (float(origin[0]), float(origin[1]), columns, unique, offsets, pieces)
+            self._grids[cell_m] = grid
+        return grid
 
     def candidates(
         self, point_xy: NDArray[np.float64], radius_m: float, limit: int
@@ -110,15 +113,15 @@ class SegmentGeometryIndex:
         """Up to ``limit`` segments within ``radius_m`` of a point, closest first: (segments, offsets along
         each segment in metres, distances, projected points (c, 2) in local metres). Compiled, over a grid
         of ``radius_m`` cells."""
-        keys, offsets, pieces = self._grid(radius_m)
+        origin_x, origin_y, columns, keys, offsets, pieces = self._grid(radius_m)
         return _candidates(
             float(point_xy[0]),
             float(point_xy[1]),
             radius_m,
             limit,
-            self._origin[0],
-            self._origin[1],
-            self._columns,
+            origin_x,
+            origin_y,
+            columns,
             keys,
             offsets,
             pieces,
