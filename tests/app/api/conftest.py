@@ -46,7 +46,9 @@ class World:
     fresh_trips: list = field(default_factory=list)  # simulated, not stored: for live tests
 
     def settings(self, **overrides):
-        return get_settings(data_dir=self.data_dir, database_url=self.url, embedded_worker=False, **overrides)
+        return get_settings(
+            **{"data_dir": self.data_dir, "database_url": self.url, "embedded_worker": False, **overrides}
+        )
 
     def headers(self, key=None):
         return {"Authorization": f"Bearer {key or self.admin_key}"}

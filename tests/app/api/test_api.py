@@ -280,3 +280,25 @@ def test_live_trips_are_not_in_memory_only(world):
     assert [d["segment_id"] for d in continued["destinations"]] == [d["segment_id"] for d in again["destinations"]]
     with world.factory() as session:
         assert session.get(LiveTrip, trip_id).status == "active"
+
+
+def test_without_a_worker_the_api_runs_retraining_in_a_background_process(world):
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from app.jobs.background import stop_worker
+
+    with TestClient(create_app(world.settings(embedded_worker=True))) as embedded:
+        job_id = embedded.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers()).json()["job_id"]
+        deadline = time.monotonic() + 180
+        while True:
+            job = embedded.get(f"/v1/admin/jobs/{job_id}", headers=world.headers()).json()
+            if job["status"] in ("succeeded", "failed"):
+                break
+            assert time.monotonic() < deadline, job
+            time.sleep(0.5)
+        stop_worker()
+    assert job["status"] == "succeeded", job["error"]
+    assert job["result"]["weights"] == 7
