@@ -33,9 +33,10 @@ def _job_out(job: TrainingJob, network: str) -> JobOut:
 
 
 @router.post("/retrain", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated)
-def retrain(body: RetrainIn, state: StateDep, db: SessionDep, _: AdminDep) -> JobCreated:
-    """Queue a training job (409 while another runs on the scope). A worker runs it; without one (the
-    embedded default) this process starts one in the background."""
+def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None = None) -> JobCreated:
+    """Queue a training job (no body: retrain everything; 409 while another runs on the scope). A worker
+    runs it; without one (the embedded default) this process starts one in the background."""
+    body = body or RetrainIn()
     network = state.predictor.network_row(db, body.network)
     queries.reap_stale_jobs(db, older_than=queries.STALE_AFTER)
     parameters = TrainingParameters(users=list(body.users))

@@ -302,3 +302,11 @@ def test_without_a_worker_the_api_runs_retraining_in_a_background_process(world)
         stop_worker()
     assert job["status"] == "succeeded", job["error"]
     assert job["result"]["weights"] == 7
+
+
+def test_retrain_without_a_body_means_everything(world, client):
+    response = client.post("/v1/admin/retrain", headers=world.headers())
+    assert response.status_code == 202, response.text
+    assert run_worker(world.factory, data_dir=world.data_dir, once=True, say=lambda m: None) == 1
+    job = client.get(f"/v1/admin/jobs/{response.json()['job_id']}", headers=world.headers()).json()
+    assert job["status"] == "succeeded" and job["scope"] == "all"
