@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
 Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
 Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
@@ -25,6 +25,15 @@ def _times_do_not_decrease(times: list[float]) -> None:
     for i in range(1, len(times)):
         if times[i] < times[i - 1]:
             raise ValueError(f"times must not decrease (point {i} is earlier than point {i - 1})")
+
+
+def _ordered_points(points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+    _times_do_not_decrease([p[2] for p in points])
+    return points
+
+
+#: [[lon, lat, t], …] with times that do not decrease
+TimedPoints = Annotated[list[tuple[Longitude, Latitude, EpochSeconds]], AfterValidator(_ordered_points)]
 
 
 class WeightsUsed(BaseModel):
@@ -55,14 +64,8 @@ class RoutesOut(BaseModel):
 class PredictIn(Strict):
     user_id: UserId
     network: NetworkName | None = None
-    points: list[tuple[Longitude, Latitude, EpochSeconds]] = Field(min_length=2, max_length=MAX_POINTS)
+    points: TimedPoints = Field(min_length=2, max_length=MAX_POINTS)
     k: int = Field(default=5, ge=1, le=50)
-
-    @field_validator("points")
-    @classmethod
-    def _ordered(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
-        _times_do_not_decrease([p[2] for p in points])
-        return points
 
 
 class DestinationOut(BaseModel):
@@ -137,13 +140,7 @@ class TripEndIn(Strict):
 
 class MatchIn(Strict):
     network: NetworkName | None = None
-    points: list[tuple[Longitude, Latitude, EpochSeconds]] = Field(min_length=1, max_length=MAX_POINTS)
-
-    @field_validator("points")
-    @classmethod
-    def _ordered(cls, points: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
-        _times_do_not_decrease([p[2] for p in points])
-        return points
+    points: TimedPoints = Field(min_length=1, max_length=MAX_POINTS)
 
 
 class MatchedPoint(BaseModel):

@@ -32,6 +32,20 @@ def _job_out(job: TrainingJob, network: str) -> JobOut:
     )
 
 
+def _weights_out(row: Weights, network: str, active: bool) -> WeightsOut:
+    return WeightsOut(
+        id=row.id,
+        network=network,
+        scope=row.scope,
+        key=row.scope_key,
+        active=active,
+        job_id=row.job_id,
+        created_at=row.created_at.timestamp(),
+        metrics=row.metrics,
+        theta=dict(zip(row.feature_names, row.theta, strict=True)),
+    )
+
+
 @router.post("/retrain", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated)
 def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None = None) -> JobCreated:
     """Queue a training job (no body: retrain everything; 409 while another runs on the scope). A worker
@@ -60,17 +74,7 @@ def list_weights(db: SessionDep, _: AdminDep, network: str | None = None, limit:
     network_id = queries.get_network(db, name=network).id if network else None
     names = dict(db.execute(select(Network.id, Network.name)).all())
     return [
-        WeightsOut(
-            id=row.id,
-            network=names.get(row.network_id, "?"),
-            scope=row.scope,
-            key=row.scope_key,
-            active=active,
-            job_id=row.job_id,
-            created_at=row.created_at.timestamp(),
-            metrics=row.metrics,
-            theta=dict(zip(row.feature_names, row.theta, strict=True)),
-        )
+        _weights_out(row, names.get(row.network_id, "?"), active)
         for row, active in queries.list_weights(db, network_id=network_id, limit=min(max(limit, 1), 1000))
     ]
 
@@ -83,14 +87,4 @@ def activate(weights_id: int, db: SessionDep, _: AdminDep) -> WeightsOut:
     row = queries.activate_weights(db, weights_id=weights_id)
     db.commit()
     name = db.scalar(select(Network.name).where(Network.id == row.network_id)) or "?"
-    return WeightsOut(
-        id=row.id,
-        network=name,
-        scope=row.scope,
-        key=row.scope_key,
-        active=True,
-        job_id=row.job_id,
-        created_at=row.created_at.timestamp(),
-        metrics=row.metrics,
-        theta=dict(zip(row.feature_names, row.theta, strict=True)),
-    )
+    return _weights_out(row, name, True)

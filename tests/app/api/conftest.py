@@ -12,19 +12,15 @@ from fastapi.testclient import TestClient
 
 from app.api import create_app
 from app.auth import new_key
-from app.catalog import register_current_network
-from app.db import queries
 from app.db.engine import make_engine, session_factory, transaction
 from app.db.migrate import upgrade
-from app.io.artifacts import save_network
 from app.jobs.executors import LocalExecutor
 from app.jobs.train import TrainingParameters
 from app.jobs.worker import train_now
 from app.settings import get_settings
-from models.drivers import path_polyline, planted_drivers, simulate_trips
-from models.features import turn_features
+from models.drivers import path_polyline, simulate_trips
 from models.graph import TurnGraph
-from models.synthetic import synthetic_city
+from tests.app.seed import seed_drivers
 from tests.conftest import _fresh_postgres
 
 FAST = TrainingParameters(strengths=(4.0, 32.0), max_iter=40)
@@ -62,25 +58,9 @@ def build_world(url: str, data_dir: Path) -> World:
     upgrade(url)
     factory = session_factory(make_engine(url))
     rng = np.random.default_rng(21)
-    network, _ = synthetic_city(2000, rng)
-    save_network(data_dir, "town", network)
-    graph = TurnGraph(network, turn_features(network))
-    _, _, drivers = planted_drivers(graph, 2, 2, rng)
-    trips = simulate_trips(graph, drivers, 12, rng, min_distance_m=1200.0)
-    with transaction(factory) as session:
-        row = register_current_network(session, data_dir, "town")
-        queries.upsert_users(session, rows=[(str(d.user), str(d.group), {}) for d in drivers])
-        queries.add_trips(
-            session,
-            network=row,
-            trips=[
-                queries.NewTrip(
-                    str(t.user), f"t{i}", "simulated", [[0.0, 0.0, 1.7e9 + 60 * i]], t.segments.tolist(), 1, 0
-                )
-                for i, t in enumerate(trips)
-            ],
-        )
-        network_id = row.id
+    network, graph, _, drivers, network_id = seed_drivers(
+        factory, data_dir, rng, segments=2000, trips_per_user=12, min_distance_m=1200.0
+    )
     train_now(factory, data_dir=data_dir, network_id=network_id, parameters=FAST, executor=LocalExecutor(1))
     user = str(drivers[0].user)
     with transaction(factory) as session:
