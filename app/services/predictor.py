@@ -186,7 +186,7 @@ class Predictor:
         self._networks: LRU[int, ServedNetwork] = LRU(8, "network", on_cache_lookup)
         self._weights: LRU[int, ServedWeights] = LRU(weights_capacity, "weights", on_cache_lookup)
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
-        self._ends: LRU[tuple[int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
 
@@ -209,9 +209,7 @@ class Predictor:
         network = artifact.network
         seconds = travel_time_s(network)
         matchers: queue.Queue[MapMatcher] = queue.Queue()
-        first = MapMatcher(network)
-        matchers.put(first)
-        for _ in range(MATCHERS_PER_NETWORK - 1):
+        for _ in range(MATCHERS_PER_NETWORK):
             matchers.put(MapMatcher(network))
         return ServedNetwork(
             row_id=row.id,
@@ -244,8 +242,9 @@ class Predictor:
 
         return self._weights.get_or_create(weights_id, build)
 
-    def resolve(self, session: Session, network: str | None, user: str | None) -> Resolved:
-        row = self.network_row(session, network)
+    def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
+        """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""
+        row = network if isinstance(network, Network) else self.network_row(session, network)
         served = self.network(row)
         weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
         return Resolved(served, self.weights(served, weights_id, session), served_from)
@@ -282,22 +281,23 @@ class Predictor:
 
     # -- destinations --------------------------------------------------------------------------------------------
     def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
-        """Last segments of the stored trips of a user (None: everyone's), cached per trip count."""
+        """Last segments of the stored trips of a user (None: everyone's), cached until a newer trip arrives."""
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
-        count_query = select(Trip.id).where(Trip.network_id == network_id)
+        newest_query = select(Trip.id).where(Trip.network_id == network_id)
+        user_id = -1  # everyone
         if user is not None:
-            user_id = session.scalar(select(User.id).where(User.external_id == user))
-            if user_id is None:
+            found = session.scalar(select(User.id).where(User.external_id == user))
+            if found is None:
                 return np.zeros(0, dtype=np.int64)
+            user_id = found
             query = query.where(Trip.user_id == user_id)
-            count_query = count_query.where(Trip.user_id == user_id)
-        key_user = -1 if user is None else hash(user) & 0x7FFFFFFF
-        newest = session.scalar(count_query.order_by(Trip.id.desc()).limit(1)) or 0
+            newest_query = newest_query.where(Trip.user_id == user_id)
+        newest = session.scalar(newest_query.order_by(Trip.id.desc()).limit(1)) or 0
 
         def load() -> NDArray[np.int64]:
             return np.array([path[-1] for path in session.scalars(query) if path], dtype=np.int64)
 
-        return self._ends.get_or_create((network_id * 1_000_003 + key_user, newest), load)
+        return self._ends.get_or_create((network_id, user_id, newest), load)
 
     def prior(self, session: Session, served: ServedNetwork, user: str | None) -> NDArray[np.float64]:
         return destination_prior(

@@ -6,17 +6,30 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query
+from sqlalchemy.orm import Session
 
-from app.api.deps import CallerDep, SessionDep, StateDep
+from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, parse_lonlat, path_geometry, segment_feature
 from app.api.routers.common import weights_used
 from app.api.schemas import RouteOut, RoutesOut, Waypoint
+from app.services.predictor import Resolved
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 
 Coordinate = Annotated[str, Query(description="LON,LAT", examples=["-8.6105,41.1496"])]
 User = Annotated[str, Query(min_length=1, max_length=200, description="the user to personalise for")]
 NetworkQuery = Annotated[str | None, Query(max_length=100, description="optional while one network is served")]
+
+
+def _trip_ends(
+    state: AppState, db: Session, who: Caller, origin: str, destination: str, user_id: str, network: str | None
+) -> tuple[Resolved, int, int]:
+    """What serves the user, and the segments nearest to the origin and destination."""
+    who.act_for(user_id)
+    start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
+    resolved = state.predictor.resolve(db, network, user_id)
+    served = resolved.network
+    return resolved, served.snap("origin", *start), served.snap("destination", *end)
 
 
 @router.get("/routes", response_model=RoutesOut)
@@ -34,11 +47,8 @@ def routes(
 ) -> RoutesOut:
     """The most probable routes first, under the user's weights (or the group's or population's, as
     ``weights.scope`` says), each with its probability P(route | origin, destination)."""
-    who.act_for(user_id)
-    start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
-    resolved = state.predictor.resolve(db, network, user_id)
+    resolved, o, g = _trip_ends(state, db, who, origin, destination, user_id, network)
     served = resolved.network
-    o, g = served.snap("origin", *start), served.snap("destination", *end)
     found = state.predictor.routes(resolved, o, g, profile, alternatives)
     net = served.network
     out = [
@@ -71,11 +81,8 @@ def path_density(
 ) -> dict[str, Any]:
     """A GeoJSON FeatureCollection of the segments a trip origin → destination is expected to visit
     (``expected_visits`` per segment, seed Eq. 13)."""
-    who.act_for(user_id)
-    start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
-    resolved = state.predictor.resolve(db, network, user_id)
+    resolved, o, g = _trip_ends(state, db, who, origin, destination, user_id, network)
     served = resolved.network
-    o, g = served.snap("origin", *start), served.snap("destination", *end)
     visits = state.predictor.path_density(resolved, o, g)
     chosen = np.nonzero(visits >= max(min_probability, 1e-12))[0]
     chosen = chosen[np.argsort(-visits[chosen])]

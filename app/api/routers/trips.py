@@ -57,7 +57,7 @@ def _state(
     ignored: int = 0,
     points: list[tuple[int, float, float, float]] | None = None,
 ) -> TripState:
-    resolved: Resolved = state.predictor.resolve(db, network.name, user)
+    resolved: Resolved = state.predictor.resolve(db, network, user)
     points = queries.live_points(db, trip_id=trip.id) if points is None else points
     update: dict[str, Any] = {"current_segment": None, "destinations": [], "route": None, "path": []}
     if points and trip.status == "active":

@@ -310,3 +310,30 @@ def test_retrain_without_a_body_means_everything(world, client):
     assert run_worker(world.factory, data_dir=world.data_dir, once=True, say=lambda m: None) == 1
     job = client.get(f"/v1/admin/jobs/{response.json()['job_id']}", headers=world.headers()).json()
     assert job["status"] == "succeeded" and job["scope"] == "all"
+
+
+def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
+    from app.db import queries
+    from app.db.engine import transaction
+    from app.db.tables import Network
+    from app.services.predictor import Predictor
+
+    predictor = Predictor(world.data_dir)
+    other = str(world.drivers[1].user)
+    with world.factory() as session:
+        mine = predictor.trip_ends(session, world.network_id, world.user)
+        theirs = predictor.trip_ends(session, world.network_id, other)
+        everyone = predictor.trip_ends(session, world.network_id, None)
+        assert predictor.trip_ends(session, world.network_id, "nobody").size == 0
+    assert mine.size and theirs.size and everyone.size >= mine.size + theirs.size
+    assert not np.array_equal(mine, theirs)
+    path = world.fresh_trips[0].tolist()
+    with transaction(world.factory) as session:
+        network = session.get(Network, world.network_id)
+        queries.add_trips(
+            session, network=network, trips=[queries.NewTrip(world.user, "ends-test", "simulated", [], path, 1.0, 0)]
+        )
+    with world.factory() as session:
+        refreshed = predictor.trip_ends(session, world.network_id, world.user)
+        assert np.array_equal(predictor.trip_ends(session, world.network_id, other), theirs)
+    assert refreshed.size == mine.size + 1 and sorted(refreshed.tolist()) == sorted([*mine.tolist(), path[-1]])
