@@ -410,3 +410,32 @@ def feasible_potential(
                     size += 1
                     queued[t] = True
     return distance, True
+
+
+# ---- best-path trees -----------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def tree_feature_sums(
+    order: NDArray[np.int64],
+    next_turn: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    feature_indptr: NDArray[np.int64],
+    feature_indices: NDArray[np.int32],
+    feature_values: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """In place: ``out[s]`` (m, d) = the summed features of the best path from s to the goal of a
+    shortest-path tree, where ``next_turn[s]`` is s's turn on that path (−1 at the goal and where the goal
+    is out of reach: those rows stay as given, normally 0). ``order`` lists segments by increasing distance
+    to the goal, so every turn's target is finished before its source."""
+    for i in range(order.shape[0]):
+        s = order[i]
+        j = next_turn[s]
+        if j < 0:
+            continue
+        t = turn_targets[j]
+        for c in range(out.shape[1]):
+            out[s, c] = out[t, c]
+        for p in range(feature_indptr[j], feature_indptr[j + 1]):
+            out[s, feature_indices[p]] += feature_values[p]

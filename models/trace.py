@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -10,11 +11,13 @@ from numpy.typing import NDArray
 
 @dataclass(frozen=True, eq=False)
 class Trace:
-    """``points`` (n, 3): [lon, lat, t] with t in epoch seconds (NaN when the source has no times)."""
+    """``points`` (n, 3): [lon, lat, t] with t in epoch seconds (NaN when the source has no times);
+    ``tags``: what the source says about the trip besides (e.g. the Porto data's CALL_TYPE)."""
 
     trip: str
     points: NDArray[np.float64]
     user: str | None = None
+    tags: Mapping[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.points.ndim != 2 or self.points.shape[1] != 3:

@@ -6,7 +6,7 @@ import sys
 
 import typer
 
-from app.cli import data, demo, network, serve, trips  # noqa: F401  (each registers its commands)
+from app.cli import data, demo, evaluate, network, serve, trips  # noqa: F401  (each registers its commands)
 from app.cli.common import cli
 from models.errors import ProcabError
 

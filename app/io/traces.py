@@ -23,6 +23,7 @@ from models.errors import ProcabError
 from models.trace import Trace
 
 PORTO_INTERVAL_S = 15.0
+PORTO_TAGS = ("CALL_TYPE", "ORIGIN_STAND", "DAY_TYPE")
 FORMATS = ("porto", "gpx", "csv", "geojson")
 
 
@@ -64,17 +65,25 @@ def validate_points(points: np.ndarray) -> str | None:
     return None
 
 
-def _add(result: ReadResult, file: str, line: int | None, trip: str, points: np.ndarray, user: str | None) -> None:
+def _add(
+    result: ReadResult,
+    file: str,
+    line: int | None,
+    trip: str,
+    points: np.ndarray,
+    user: str | None,
+    tags: dict[str, str] | None = None,
+) -> None:
     problem = validate_points(points)
     if problem is not None:
         result.errors.append(ReadError(file, line, f"trip {trip}: {problem}"))
     else:
-        result.traces.append(Trace(trip=trip, points=points, user=user))
+        result.traces.append(Trace(trip=trip, points=points, user=user, tags=tags or {}))
 
 
 def read_porto(path: Path) -> ReadResult:
     """The ECML/PKDD 2015 taxi CSV: POLYLINE is a JSON list of [lon, lat] every 15 s from TIMESTAMP;
-    TAXI_ID is the user, TRIP_ID the trip."""
+    TAXI_ID is the user, TRIP_ID the trip; CALL_TYPE, ORIGIN_STAND, DAY_TYPE are kept as tags."""
     result = ReadResult()
     with _open_text(path) as handle:
         reader = csv.DictReader(handle)
@@ -96,7 +105,8 @@ def read_porto(path: Path) -> ReadResult:
                 continue
             times = start + PORTO_INTERVAL_S * np.arange(points.shape[0])
             points3 = np.column_stack([points.reshape(-1, 2), times]) if points.size else np.zeros((0, 3))
-            _add(result, str(path), line, trip, points3, (row.get("TAXI_ID") or "").strip() or None)
+            tags = {key: (row.get(key) or "").strip() for key in PORTO_TAGS if row.get(key)}
+            _add(result, str(path), line, trip, points3, (row.get("TAXI_ID") or "").strip() or None, tags)
     return result
 
 

@@ -1,0 +1,110 @@
+"""``procab evaluate``: every model against the others on held-out trips, as the seed's tables."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import typer
+
+from app.cli.common import Stages, choice, cli, settings_of
+from app.evaluation import (
+    GENERATORS,
+    SPLITS,
+    EvaluationConfig,
+    evaluate,
+    planted_trips,
+    trips_from_traces,
+    write_report,
+)
+from app.io.artifacts import load_network
+from app.io.traces import FORMATS, read_traces, summarise_errors
+from app.jobs.executors import LocalExecutor
+from models.errors import ProcabError
+from models.graph import TurnGraph
+
+
+def _grids(text: str) -> tuple[int, ...]:
+    try:
+        grids = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise ProcabError(f"--markov-grids must be comma-separated whole numbers, not {text!r}") from None
+    if not grids or min(grids) < 1:
+        raise ProcabError("--markov-grids needs at least one grid of 1 or more cells a side")
+    return grids
+
+
+@cli.command("evaluate")
+def evaluate_command(
+    ctx: typer.Context,
+    network: Annotated[str, typer.Option(help="Stored network the trips drive on.")],
+    out: Annotated[Path, typer.Option(help="Directory for report.md, metrics.json and the plots.")],
+    trips: Annotated[Path | None, typer.Option(help="GPS trace file to map-match and evaluate on.")] = None,
+    fmt: Annotated[str, typer.Option("--format", help=f"Trace file format: {', '.join(FORMATS)}.")] = "porto",
+    group_by: Annotated[
+        str | None, typer.Option(help="Trace tag whose most frequent value per driver is the group (e.g. CALL_TYPE).")
+    ] = None,
+    planted: Annotated[
+        str | None,
+        typer.Option(help=f"Instead of --trips: simulated drivers with known weights ({', '.join(GENERATORS)})."),
+    ] = None,
+    groups: Annotated[int, typer.Option(min=1, help="Planted: groups of drivers.")] = 3,
+    drivers_per_group: Annotated[int, typer.Option(min=1, help="Planted: drivers per group.")] = 6,
+    trips_per_driver: Annotated[int, typer.Option(min=2, help="Planted: trips per driver.")] = 40,
+    split: Annotated[str, typer.Option(help=f"How to split train/test: {', '.join(SPLITS)}.")] = "time",
+    seed: Annotated[int, typer.Option(help="Seed of the split, the simulation and every fit.")] = 0,
+    test_share: Annotated[float, typer.Option(help="Share of trips tested.")] = 0.2,
+    markov_grids: Annotated[
+        str, typer.Option(help="Destination grids of the Markov models (cells a side).")
+    ] = "1,3,5,10,30",
+    baseline_trips: Annotated[
+        int, typer.Option(min=1, help="Training trips the Boltzmann and max-margin baselines fit on.")
+    ] = 150,
+    workers: Annotated[int | None, typer.Option(min=1, help="Processes for matching and per-user fits.")] = None,
+) -> None:
+    """Map-match (or simulate) trips, split them, train every model on the training part and score the test
+    part: route match, ≥ 90 % share, log-probability, turn accuracy, destination error by trip fraction.
+    The same seed gives the same numbers."""
+    settings = settings_of(ctx)
+    stages = Stages()
+    if (trips is None) == (planted is None):
+        raise ProcabError("give exactly one of --trips FILE or --planted GENERATOR")
+    config = EvaluationConfig(
+        split=choice(split, Literal["time", "user", "random"]),
+        seed=seed,
+        test_share=test_share,
+        markov_grids=_grids(markov_grids),
+        baseline_trips=baseline_trips,
+    )
+    artifact = load_network(settings.data_dir, network)
+    graph = TurnGraph(artifact.network, artifact.features)
+    meta: dict[str, Any] = {
+        "network_name": network,
+        "command": "procab " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+    }
+    truth = None
+    if trips is not None:
+        stages(f"reading {trips.name} as {fmt}")
+        read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson"]))
+        for line in summarise_errors(read.errors):
+            typer.echo(f"skipped    {line}", err=True)
+        evaluation_trips, stats = trips_from_traces(
+            graph.network, read.traces, group_by=group_by, workers=workers, say=stages
+        )
+        meta |= {"source": trips.name, "matching": stats, "rejected_rows": len(read.errors)}
+    else:
+        generator = choice(planted or "", Literal["maxent", "noisy_cost"])
+        stages(f"simulating {groups * drivers_per_group} drivers × {trips_per_driver} trips ({generator})")
+        evaluation_trips, truth = planted_trips(
+            graph, generator, seed, groups=groups, users_per_group=drivers_per_group, trips_per_user=trips_per_driver
+        )
+        meta |= {"source": f"planted drivers ({generator} generator)", "generator": generator}
+    result = evaluate(
+        graph, evaluation_trips, config, truth=truth, executor=LocalExecutor(workers), meta=meta, say=stages
+    )
+    files = write_report(result, out)
+    stages("done")
+    for path in files:
+        typer.echo(f"wrote      {path}")

@@ -1,0 +1,496 @@
+"""``procab evaluate``: train every model on one part of the trips, score them on the rest, write a report.
+
+Trips come from a GPS file (map-matched here) or from planted drivers with known weights (either generator
+of ``models.drivers``). The split is by time (the earliest share trains), by user, or at random, all
+seeded. The report has the seed's tables — route prediction (Table 2), Markov models by destination grid
+against travel time and MaxEnt (Table 3), destination error against the share of the trip seen (Fig. 4) —
+as ``report.md``, every number in ``metrics.json``, and PNG plots.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import Counter
+from collections.abc import Callable, Hashable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from app.jobs.executors import Executor, LocalExecutor
+from app.matching import match_traces
+from models.baselines import (
+    BoltzmannActions,
+    FixedCostRoutes,
+    MarkovDestinations,
+    MarkovRoutes,
+    MaxMarginPlanning,
+    Predestination,
+)
+from models.destinations import SegmentIndex
+from models.drivers import planted_drivers, simulate_trips
+from models.errors import ProcabError
+from models.evaluation import DestinationScores, RouteScores, score_destinations, score_routes
+from models.graph import TurnGraph
+from models.metrics import TRIP_FRACTIONS
+from models.network import RoadNetwork
+from models.predictors import (
+    DestinationPredictor,
+    LabelledTrips,
+    MaxEntDestinations,
+    MaxEntPerUser,
+    MaxEntPopulation,
+    RoutePredictor,
+    WeightsPredictor,
+)
+from models.trace import Trace
+
+SPLITS = ("time", "user", "random")
+GENERATORS = ("maxent", "noisy_cost")
+Say = Callable[[str], None]
+
+
+class EvaluationError(ProcabError):
+    """The evaluation cannot run as asked (too few trips, no times for a time split, …)."""
+
+
+@dataclass(frozen=True)
+class EvaluationTrip:
+    """One trip to train or test on: its segment path, driver, group and start time (epoch s; NaN if none)."""
+
+    trip: str
+    path: NDArray[np.int64]
+    user: Hashable
+    group: Hashable
+    start: float
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What the evaluation trains and how it scores."""
+
+    split: str = "time"
+    seed: int = 0
+    test_share: float = 0.2
+    #: destination grids (cells a side) of the Markov route models, as the seed's Table 3
+    markov_grids: tuple[int, ...] = (1, 3, 5, 10, 30)
+    predestination_cell_m: float = 1000.0
+    #: training trips the two learned-cost baselines see (each costs a tree search per trip and step)
+    baseline_trips: int = 150
+    #: users with at least this many training trips are summarised apart (per-user against population)
+    frequent_user_trips: int = 20
+    fractions: tuple[float, ...] = TRIP_FRACTIONS
+
+
+# ---- trips -------------------------------------------------------------------------------------------------
+
+
+def trips_from_traces(
+    network: RoadNetwork,
+    traces: Sequence[Trace],
+    *,
+    group_by: str | None = None,
+    workers: int | None = None,
+    say: Say | None = None,
+) -> tuple[list[EvaluationTrip], dict[str, int]]:
+    """Map-match traces and keep the longest matched piece of each (≥ 2 segments). A driver's group is their
+    most frequent value of the trace tag ``group_by`` (e.g. Porto's CALL_TYPE), else everyone is in 'all'."""
+    say = say or (lambda message: None)
+    if group_by is not None and traces and not any(group_by in trace.tags for trace in traces):
+        known = sorted({key for trace in traces for key in trace.tags})
+        raise EvaluationError(f"no trace has the tag {group_by!r} (tags: {', '.join(known) or 'none'})")
+    say(f"matching {len(traces):,} traces onto {network.n_segments:,} segments")
+    kept: list[tuple[Trace, NDArray[np.int64]]] = []
+    unmatched = short = 0
+    for trace, matched in zip(traces, match_traces(network, traces, workers=workers), strict=True):
+        if not matched.pieces:
+            unmatched += 1
+        elif matched.segments.shape[0] < 2:
+            short += 1
+        else:
+            kept.append((trace, matched.segments))
+    votes: dict[str, Counter[str]] = {}
+    for trace, _ in kept:
+        user = trace.user or f"trip:{trace.trip}"
+        votes.setdefault(user, Counter())[trace.tags.get(group_by or "", "")] += 1
+    group_of = {user: (count.most_common(1)[0][0] or "none") if group_by else "all" for user, count in votes.items()}
+    trips = []
+    for trace, path in kept:
+        user = trace.user or f"trip:{trace.trip}"
+        start = float(trace.points[0, 2]) if trace.n_points else math.nan
+        trips.append(EvaluationTrip(trace.trip, path, user, group_of[user], start))
+    stats = {"traces": len(traces), "matched": len(trips), "off_map": unmatched, "one_segment": short}
+    say(f"matched {len(trips):,} trips ({unmatched:,} off the map, {short:,} on one segment)")
+    return trips, stats
+
+
+def planted_trips(
+    graph: TurnGraph,
+    generator: str,
+    seed: int,
+    *,
+    groups: int = 3,
+    users_per_group: int = 6,
+    trips_per_user: int = 40,
+    group_spread: float = 0.35,
+    user_spread: float = 0.35,
+) -> tuple[list[EvaluationTrip], dict[Hashable, NDArray[np.float64]]]:
+    """Trips of simulated drivers with known weights (``models.drivers``): the trips and each driver's θ.
+    Start times are the simulation order, one trip per driver per "day"."""
+    if generator not in GENERATORS:
+        raise EvaluationError(f"unknown generator {generator!r}: use one of {', '.join(GENERATORS)}")
+    rng = np.random.default_rng(seed)
+    _, _, drivers = planted_drivers(
+        graph, groups, users_per_group, rng, group_spread=group_spread, user_spread=user_spread
+    )
+    simulated = simulate_trips(graph, drivers, trips_per_user, rng, generator=generator)
+    trips = [
+        EvaluationTrip(f"sim-{i}", t.segments, t.user, t.group, float(i % trips_per_user) * 86400.0 + i)
+        for i, t in enumerate(simulated)
+        if t.segments.shape[0] >= 2
+    ]
+    return trips, {driver.user: driver.theta for driver in drivers}
+
+
+def split_trips(
+    trips: Sequence[EvaluationTrip], how: str, seed: int, test_share: float = 0.2
+) -> tuple[NDArray, NDArray]:
+    """(train, test) trip indices: ``time`` — the earliest (1 − test_share) by start time train;
+    ``user`` — whole drivers, drawn at random, are tested until test_share of the trips is reached;
+    ``random`` — a seeded shuffle."""
+    n = len(trips)
+    if n < 5:
+        raise EvaluationError(f"{n} usable trips are too few to evaluate (need at least 5)")
+    if not 0.0 < test_share < 1.0:
+        raise EvaluationError("the test share must lie strictly between 0 and 1")
+    n_test = max(1, round(test_share * n))
+    rng = np.random.default_rng(seed)
+    if how == "time":
+        starts = np.array([t.start for t in trips])
+        if np.isnan(starts).any():
+            raise EvaluationError("a time split needs every trip's start time; use --split user or random")
+        order = np.lexsort((np.arange(n), starts))
+        return np.sort(order[: n - n_test]), np.sort(order[n - n_test :])
+    if how == "random":
+        order = rng.permutation(n)
+        return np.sort(order[n_test:]), np.sort(order[:n_test])
+    if how == "user":
+        users = list(dict.fromkeys(t.user for t in trips))
+        if len(users) < 2:
+            raise EvaluationError("a user split needs at least 2 drivers")
+        test_users: set[Hashable] = set()
+        count = 0
+        per_user = Counter(t.user for t in trips)
+        for i in rng.permutation(len(users)):
+            if count >= n_test or len(test_users) == len(users) - 1:
+                break
+            test_users.add(users[i])
+            count += per_user[users[i]]
+        test = np.array([i for i, t in enumerate(trips) if t.user in test_users], dtype=np.int64)
+        train = np.array([i for i, t in enumerate(trips) if t.user not in test_users], dtype=np.int64)
+        return train, test
+    raise EvaluationError(f"unknown split {how!r}: use one of {', '.join(SPLITS)}")
+
+
+def labelled(trips: Sequence[EvaluationTrip], index: Iterable[int]) -> LabelledTrips:
+    chosen = [trips[i] for i in index]
+    return LabelledTrips([t.path for t in chosen], [t.user for t in chosen], [t.group for t in chosen])
+
+
+# ---- models and scoring ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Evaluation:
+    """Everything the report shows: per model, per-trip scores; how long each model took."""
+
+    meta: dict[str, Any]
+    routes: list[RouteScores] = field(default_factory=list)
+    destinations: list[DestinationScores] = field(default_factory=list)
+    seconds: dict[str, float] = field(default_factory=dict)
+    frequent: NDArray[np.bool_] | None = None  # test trips of users with many training trips
+    fitted: dict[str, Any] = field(default_factory=dict)
+
+
+def evaluate(
+    graph: TurnGraph,
+    trips: Sequence[EvaluationTrip],
+    config: EvaluationConfig,
+    *,
+    truth: dict[Hashable, NDArray[np.float64]] | None = None,
+    executor: Executor | None = None,
+    meta: dict[str, Any] | None = None,
+    say: Say | None = None,
+) -> Evaluation:
+    """Split, fit every model on the training trips, score the test trips. ``truth`` (planted drivers' θ)
+    adds the oracle rows."""
+    say = say or (lambda message: None)
+    train_index, test_index = split_trips(trips, config.split, config.seed, config.test_share)
+    train, test = labelled(trips, train_index), labelled(trips, test_index)
+    per_user = Counter(train.users)
+    frequent = np.array([per_user[u] >= config.frequent_user_trips for u in test.users], dtype=bool)
+    result = Evaluation(
+        meta={
+            **(meta or {}),
+            "config": asdict(config),
+            "network": {"segments": graph.network.n_segments, "turns": graph.network.n_turns},
+            "train_trips": len(train),
+            "test_trips": len(test),
+            "train_users": len(per_user),
+            "test_users": len(set(test.users)),
+            "frequent_user_test_trips": int(frequent.sum()),
+        },
+        frequent=frequent,
+    )
+    say(f"split by {config.split}: {len(train):,} training trips, {len(test):,} test trips")
+    executor = executor or LocalExecutor(1)
+
+    def timed(name: str, work: Callable[[], Any]) -> Any:
+        started = time.perf_counter()
+        value = work()
+        result.seconds[name] = result.seconds.get(name, 0.0) + time.perf_counter() - started
+        return value
+
+    def throttled(label: str) -> Callable[[str], None]:
+        """Progress lines of one fit, a new stage at once and iterations at most every 5 s."""
+        last: dict[str, Any] = {"at": 0.0, "level": ""}
+
+        def tell(stage: str) -> None:
+            now, level = time.perf_counter(), stage.split(":")[0]
+            if level != last["level"] or now - last["at"] >= 5.0:
+                last.update(at=now, level=level)
+                say(f"  {label}: {stage}")
+
+        return tell
+
+    per_user_say = throttled("MaxEnt (per user)")
+
+    def per_user_progress(stage: str, fraction: float) -> None:
+        per_user_say(stage)
+
+    with executor.bind(graph) as fit_many:
+        population = MaxEntPopulation()
+        per_user_model = MaxEntPerUser(seed=config.seed, fit_many=lambda g: fit_many, progress=per_user_progress)
+        routes: list[RoutePredictor] = [
+            FixedCostRoutes.fastest(),
+            FixedCostRoutes.shortest(),
+            *(MarkovRoutes(order, grid) for order in (1, 2) for grid in config.markov_grids),
+            BoltzmannActions(max_trips=config.baseline_trips, seed=config.seed, progress=throttled("Boltzmann")),
+            MaxMarginPlanning(max_trips=config.baseline_trips, seed=config.seed, progress=throttled("max-margin")),
+            population,
+            per_user_model,
+        ]
+        oracle = None
+        if truth is not None:
+            oracle = WeightsPredictor("Oracle (true weights)", lambda user, group: truth[user])
+            routes.append(oracle)
+        for model in routes:
+            say(f"fitting {model.name}")
+            timed(model.name, partial(model.fit, graph, train))
+            say(f"scoring {model.name} on {len(test):,} trips")
+            result.routes.append(timed(model.name, partial(score_routes, graph, model, test)))
+    result.fitted["population_theta"] = dict(
+        zip(graph.feature_names, map(float, population.theta_ if population.theta_ is not None else []), strict=False)
+    )
+    if per_user_model.weights_ is not None:
+        result.fitted["user_strength"] = per_user_model.weights_.user_strength
+        result.fitted["group_strength"] = per_user_model.weights_.group_strength
+
+    index = SegmentIndex(graph.network)
+    destinations: list[DestinationPredictor] = [
+        MarkovDestinations(1),
+        MarkovDestinations(2),
+        Predestination(cell_m=config.predestination_cell_m),
+        MaxEntDestinations(population),
+        MaxEntDestinations(per_user_model),
+    ]
+    if oracle is not None:
+        destinations.append(MaxEntDestinations(oracle))
+    for destination_model in destinations:
+        name = f"{destination_model.name} (destinations)"
+        say(f"fitting and scoring {name}")
+        timed(name, partial(destination_model.fit, graph, train))
+        scoring = partial(score_destinations, graph, index, destination_model, test, fractions=config.fractions)
+        result.destinations.append(timed(name, scoring))
+    return result
+
+
+# ---- the report ------------------------------------------------------------------------------------------
+
+
+def _clean(value: Any) -> Any:
+    """JSON without NaN: NaN and ±inf become null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_clean(v) for v in value]
+    return value
+
+
+def metrics_of(evaluation: Evaluation) -> dict[str, Any]:
+    """The numbers of the report, JSON-ready."""
+    frequent = evaluation.frequent
+    data: dict[str, Any] = {
+        "meta": evaluation.meta,
+        "routes": {s.name: {**s.summary(), "no_route": s.no_route} for s in evaluation.routes},
+        "destinations": {s.name: s.summary() for s in evaluation.destinations},
+        "seconds": {name: round(v, 2) for name, v in evaluation.seconds.items()},
+        "fitted": evaluation.fitted,
+    }
+    if frequent is not None and frequent.any():
+        data["routes_frequent_users"] = {s.name: s.summary(frequent) for s in evaluation.routes}
+    return _clean(data)
+
+
+def _percent(value: float | None) -> str:
+    return "–" if value is None else f"{100 * value:.2f}%"
+
+
+def _number(value: float | None, digits: int = 2) -> str:
+    return "N/A" if value is None else f"{value:.{digits}f}"
+
+
+def _route_table(rows: dict[str, dict[str, Any]], names: Iterable[str], first: str) -> list[str]:
+    lines = [f"| {first} | Matching | 90% Match | Log Prob | Turn accuracy |", "|---|---:|---:|---:|---:|"]
+    for name in names:
+        row = rows[name]
+        lines.append(
+            f"| {name} | {_percent(row['matching'])} | {_percent(row['match_90'])} | "
+            f"{_number(row['log_probability'])} | {_percent(row['turn_accuracy'])} |"
+        )
+    return lines
+
+
+def report_markdown(data: dict[str, Any]) -> str:
+    """``report.md``: the seed's tables, filled in."""
+    meta = data["meta"]
+    routes = data["routes"]
+    markov = [name for name in routes if name.startswith("Markov-")]
+    others = [name for name in routes if name not in markov]
+    maxent = [name for name in others if name.startswith("MaxEnt") or name.startswith("Oracle")]
+    lines = [
+        f"# procab evaluation — {meta.get('source', 'trips')}",
+        "",
+        f"- Network: {meta['network']['segments']:,} segments, {meta['network']['turns']:,} turns"
+        + (f" ({meta['network_name']})" if meta.get("network_name") else ""),
+        f"- Split: **{meta['config']['split']}**, seed {meta['config']['seed']}: {meta['train_trips']:,} training "
+        f"trips ({meta['train_users']:,} drivers), {meta['test_trips']:,} test trips ({meta['test_users']:,} drivers)",
+        f"- Written by `{meta.get('command', 'procab evaluate')}`",
+        "",
+        "## Table 2 — route prediction",
+        "",
+        "Matching: the share of the true path's length the predicted route covers (mean over test trips). "
+        "90% Match: the share of test trips matched at least 90 %. Log Prob: mean log-probability of the true "
+        "path (probabilistic models). Turn accuracy: the most likely next segment at every junction of the true "
+        "path with a choice, given the path so far and the destination.",
+        "",
+        *_route_table(routes, others, "Model"),
+        "",
+        "## Table 3 — Markov models by destination grid, travel time and MaxEnt",
+        "",
+        "Markov-k (N×N): next segment given the last k segments and the destination's cell in an N×N grid over "
+        "the map (1×1 = no destination).",
+        "",
+        *_route_table(routes, [*markov, others[0], *maxent], "Model"),
+        "",
+    ]
+    if "routes_frequent_users" in data:
+        frequent = data["routes_frequent_users"]
+        chosen = [name for name in frequent if name.startswith(("MaxEnt", "Oracle", "Fastest"))]
+        count = next(iter(frequent.values()))["trips"]
+        lines += [
+            f"## Drivers with ≥ {meta['config']['frequent_user_trips']} training trips ({count:,} test trips)",
+            "",
+            *_route_table(frequent, chosen, "Model"),
+            "",
+        ]
+    destinations = data["destinations"]
+    fractions = meta["config"]["fractions"]
+    header = "| Model | " + " | ".join(f"{round(100 * f)}%" for f in fractions) + " |"
+    rule = "|---|" + "---:|" * len(fractions)
+    for key, title in (("top1_km", "top-1 place"), ("expected_km", "probability-weighted")):
+        lines += [
+            f"## Destination prediction error (km, {title}) against the share of the trip seen",
+            "",
+            header,
+            rule,
+            *(f"| {name} | " + " | ".join(_number(v) for v in row[key]) + " |" for name, row in destinations.items()),
+            "",
+        ]
+    lines += [
+        "![destination error](destination_error.png)",
+        "",
+        "![route match](route_match.png)",
+        "",
+        "## Time per model (fit and score, seconds)",
+        "",
+        "| Model | Seconds |",
+        "|---|---:|",
+        *(f"| {name} | {seconds:.1f} |" for name, seconds in data["seconds"].items()),
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def write_plots(evaluation: Evaluation, out: Path) -> list[Path]:
+    """``destination_error.png`` (error against trip fraction, per model) and ``route_match.png`` (the
+    distribution of route match per model, as the share of trips matched at least x)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for destination in evaluation.destinations:
+        fractions = 100 * np.array(destination.fractions)
+        axes[0].plot(fractions, destination.top1_km.mean(axis=0), marker="o", label=destination.name)
+        axes[1].plot(fractions, destination.expected_km.mean(axis=0), marker="o", label=destination.name)
+    for axis, title in zip(axes, ("top-1 place", "probability-weighted"), strict=True):
+        axis.set_title(f"Destination error ({title})")
+        axis.set_xlabel("share of the trip seen (%)")
+        axis.grid(alpha=0.3)
+    axes[0].set_ylabel("error (km)")
+    axes[1].legend(fontsize=8)
+    figure.tight_layout()
+    path = out / "destination_error.png"
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    written.append(path)
+
+    figure, axis = plt.subplots(figsize=(7.5, 4.5))
+    thresholds = np.linspace(0.0, 1.0, 101)
+    for scores in evaluation.routes:
+        if scores.name.startswith("Markov-") and not scores.name.endswith(("(1x1)", "(10x10)")):
+            continue  # one unconditioned and one conditioned Markov curve per order keep the plot readable
+        share = [(scores.match >= x - 1e-12).mean() for x in thresholds]
+        axis.plot(100 * thresholds, 100 * np.array(share), label=scores.name)
+    axis.set_xlabel("route match at least (%)")
+    axis.set_ylabel("test trips (%)")
+    axis.set_title("Route match distribution")
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=7)
+    figure.tight_layout()
+    path = out / "route_match.png"
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    written.append(path)
+    return written
+
+
+def write_report(evaluation: Evaluation, out: Path) -> list[Path]:
+    """Write ``metrics.json``, ``report.md`` and the plots into ``out`` (created); returns the files."""
+    out.mkdir(parents=True, exist_ok=True)
+    data = metrics_of(evaluation)
+    metrics = out / "metrics.json"
+    metrics.write_text(json.dumps(data, indent=2, sort_keys=False) + "\n", encoding="utf-8")
+    report = out / "report.md"
+    report.write_text(report_markdown(data), encoding="utf-8")
+    return [report, metrics, *write_plots(evaluation, out)]

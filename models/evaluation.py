@@ -1,0 +1,141 @@
+"""Scoring route and destination predictors on test trips (the numbers behind seed Tables 2–3 and Fig. 4).
+
+Per test trip, a route predictor is asked for the trip's route (scored by ``route_match``), the
+log-probability of the true path (probabilistic models only) and, at every decision point of the true path,
+its most likely next segment given the path so far and the goal (turn accuracy). A destination predictor is
+shown the first 10 %, 20 %, …, 90 % of the trip (by length) and scored by the distance from its top place,
+and its probability-weighted distance, to the true end. Per-trip numbers are kept so that any subset (e.g.
+users with many trips) can be summarised.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.destinations import SegmentIndex, places
+from models.graph import TurnGraph
+from models.metrics import (
+    TRIP_FRACTIONS,
+    decision_steps,
+    destination_errors_km,
+    mean_log_probability,
+    prefix_end,
+    route_match,
+    share_at_least,
+)
+from models.planning import NoRouteError
+from models.predictors import DestinationPredictor, LabelledTrips, RoutePredictor
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class RouteScores:
+    """Per test trip (n,): route match, log P(true path) (NaN if not probabilistic), decisions and how many
+    of them the model's most likely next segment got right."""
+
+    name: str
+    probabilistic: bool
+    match: NDArray[np.float64]
+    log_probability: NDArray[np.float64]
+    decisions: NDArray[np.int64]
+    correct_turns: NDArray[np.int64]
+    no_route: int = 0
+
+    def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, float]:
+        """Mean route match, share ≥ 90 %, mean log-probability (NaN if none) and turn accuracy (pooled over
+        decisions) over all trips or a boolean ``subset``."""
+        keep = np.ones(self.match.shape[0], dtype=bool) if subset is None else subset
+        decisions = int(self.decisions[keep].sum())
+        return {
+            "trips": int(keep.sum()),
+            "matching": float(self.match[keep].mean()) if keep.any() else float("nan"),
+            "match_90": share_at_least(self.match[keep], 0.9),
+            "log_probability": mean_log_probability(self.log_probability[keep]) if self.probabilistic else float("nan"),
+            "turn_accuracy": float(self.correct_turns[keep].sum()) / decisions if decisions else float("nan"),
+        }
+
+
+def score_routes(
+    graph: TurnGraph, predictor: RoutePredictor, trips: LabelledTrips, *, progress: Progress | None = None
+) -> RouteScores:
+    """Score a fitted route predictor on test trips (each of ≥ 2 segments). A trip the model finds no route
+    for scores a match of 0 (counted in ``no_route``)."""
+    network = graph.network
+    n = len(trips)
+    match = np.zeros(n)
+    log_probability = np.full(n, np.nan)
+    decisions = np.zeros(n, dtype=np.int64)
+    correct = np.zeros(n, dtype=np.int64)
+    no_route = 0
+    for i, (path, user, group) in enumerate(zip(trips.paths, trips.users, trips.groups, strict=True)):
+        path = np.asarray(path, dtype=np.int64)
+        view = predictor.for_trip(int(path[0]), int(path[-1]), user, group)
+        try:
+            match[i] = route_match(network.length_m, path, view.route())
+        except NoRouteError:
+            no_route += 1
+        if predictor.probabilistic:
+            log_probability[i] = view.log_probability(path)
+        steps = decision_steps(network.turn_offsets, path)
+        decisions[i] = steps.shape[0]
+        for step in steps:
+            start = int(network.turn_offsets[path[step]])
+            best = int(np.argmax(view.turn_scores(path, int(step))))
+            correct[i] += int(network.turn_targets[start + best] == path[step + 1])
+        if progress is not None:
+            progress(i + 1, n)
+    return RouteScores(predictor.name, predictor.probabilistic, match, log_probability, decisions, correct, no_route)
+
+
+@dataclass(frozen=True)
+class DestinationScores:
+    """(n, F) destination errors in km at each trip fraction: from the top place and probability-weighted."""
+
+    name: str
+    fractions: tuple[float, ...]
+    top1_km: NDArray[np.float64]
+    expected_km: NDArray[np.float64]
+
+    def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, list[float]]:
+        """Mean errors per fraction over all trips or a boolean ``subset``."""
+        keep = np.ones(self.top1_km.shape[0], dtype=bool) if subset is None else subset
+        return {
+            "fractions": list(self.fractions),
+            "top1_km": [float(v) for v in self.top1_km[keep].mean(axis=0)],
+            "expected_km": [float(v) for v in self.expected_km[keep].mean(axis=0)],
+        }
+
+
+def score_destinations(
+    graph: TurnGraph,
+    index: SegmentIndex,
+    predictor: DestinationPredictor,
+    trips: LabelledTrips,
+    *,
+    fractions: tuple[float, ...] = TRIP_FRACTIONS,
+    progress: Progress | None = None,
+) -> DestinationScores:
+    """Score a fitted destination predictor: at each fraction f of every test trip, the posterior given the
+    path up to the segment reached after f of its length; top-1 is the most probable place (``places``)."""
+    length = graph.network.length_m
+    n = len(trips)
+    top1 = np.zeros((n, len(fractions)))
+    expected = np.zeros((n, len(fractions)))
+    for i, (path, user, group) in enumerate(zip(trips.paths, trips.users, trips.groups, strict=True)):
+        path = np.asarray(path, dtype=np.int64)
+        view = predictor.for_trip(int(path[0]), user, group)
+        true_xy = index.xy[path[-1]]
+        for c, fraction in enumerate(fractions):
+            seen = path[: prefix_end(length, path, fraction) + 1]
+            posterior = view.posterior(seen)
+            top = places(index, posterior, 1)[0]
+            top_xy = index.to_xy(np.array([[top.lon, top.lat]]))[0]
+            top1[i, c], expected[i, c] = destination_errors_km(index.xy, posterior, top_xy, true_xy)
+        if progress is not None:
+            progress(i + 1, n)
+    return DestinationScores(predictor.name, tuple(fractions), top1, expected)

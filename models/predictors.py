@@ -1,0 +1,275 @@
+"""The predict interface that procab's MaxEnt model and every baseline (``models.baselines``) share, and the
+MaxEnt predictors themselves (population weights, per-user shrinkage weights, fixed "oracle" weights).
+
+A **route predictor** is fitted on labelled trips and then asked, per trip with a known origin and goal, for
+a ``TripRoutes``: the predicted route, the log-probability of any path (NaN for models that are not
+probabilistic), and scores of the turns out of a segment given the path so far (the highest is the predicted
+turn). A **destination predictor** gives, per trip with a known origin, a ``TripDestinations`` that turns the
+path so far into (m,) destination probabilities over segments. Fitting sees training trips only; the
+evaluation (``models.evaluation``) asks for test trips.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.destinations import DestinationTracker, SegmentIndex, destination_prior
+from models.graph import TurnGraph
+from models.inference import path_log_probability, turn_log_probabilities
+from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, fit_hierarchical, trip_data
+from models.partition import PartitionSolver
+from models.planning import RoutePlanner
+
+
+@dataclass(frozen=True, eq=False)
+class LabelledTrips:
+    """Trips to learn from: (n_i,) segment paths with each trip's user and group."""
+
+    paths: Sequence[NDArray[np.int64]]
+    users: Sequence[Hashable]
+    groups: Sequence[Hashable]
+
+    def __post_init__(self) -> None:
+        if not len(self.paths) == len(self.users) == len(self.groups):
+            raise ValueError("one user and one group per trip")
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def ends(self) -> NDArray[np.int64]:
+        """(n,) every trip's last segment."""
+        return np.array([path[-1] for path in self.paths], dtype=np.int64)
+
+    def ends_of(self, user: Hashable) -> NDArray[np.int64]:
+        """The last segments of one user's trips."""
+        return np.array([p[-1] for p, u in zip(self.paths, self.users, strict=True) if u == user], dtype=np.int64)
+
+
+class TripRoutes(Protocol):
+    """One trip's route predictions (origin and goal fixed)."""
+
+    def route(self) -> NDArray[np.int64]:
+        """(n,) the predicted path, origin first and goal last."""
+        ...
+
+    def log_probability(self, path: NDArray[np.int64]) -> float:
+        """log P(path | origin, goal); NaN when the model is not probabilistic."""
+        ...
+
+    def turn_scores(self, path: NDArray[np.int64], step: int) -> NDArray[np.float64]:
+        """(j,) scores of the j turns out of ``path[step]`` (in the network's turn order) given
+        ``path[: step + 1]``: higher is more likely."""
+        ...
+
+
+class RoutePredictor(Protocol):
+    name: str
+    #: whether ``log_probability`` means anything
+    probabilistic: bool
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None: ...
+
+    def for_trip(self, origin: int, goal: int, user: Hashable, group: Hashable) -> TripRoutes: ...
+
+
+class TripDestinations(Protocol):
+    def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(m,) P(destination segment | the trip so far ``path``, which starts at the trip's origin)."""
+        ...
+
+
+class DestinationPredictor(Protocol):
+    name: str
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None: ...
+
+    def for_trip(self, origin: int, user: Hashable, group: Hashable) -> TripDestinations: ...
+
+
+# ---- MaxEnt ---------------------------------------------------------------------------------------------
+
+
+class _SolverCache:
+    """Partition solvers and MAP planners per weight vector (bounded: each holds a factorisation)."""
+
+    def __init__(self, graph: TurnGraph, size: int = 8) -> None:
+        self.graph = graph
+        self.size = size
+        self._entries: OrderedDict[bytes, tuple[NDArray[np.float64], PartitionSolver, RoutePlanner]] = OrderedDict()
+
+    def get(self, theta: NDArray[np.float64]) -> tuple[NDArray[np.float64], PartitionSolver, RoutePlanner]:
+        key = np.asarray(theta, dtype=np.float64).tobytes()
+        if key in self._entries:
+            self._entries.move_to_end(key)
+            return self._entries[key]
+        rewards = self.graph.rewards(theta)
+        # No landmarks: one search per trip does not repay 2 × 12 one-to-all searches per weight vector.
+        entry = (
+            rewards,
+            PartitionSolver(self.graph.ordering, rewards),
+            RoutePlanner(self.graph.network, -rewards, landmarks=0),
+        )
+        self._entries[key] = entry
+        if len(self._entries) > self.size:
+            self._entries.popitem(last=False)
+        return entry
+
+
+class MaxEntTripRoutes:
+    """MAP route (cheapest under −θ·f), path probability (seed Eq. 6) and turn probabilities (Eq. 8)."""
+
+    def __init__(
+        self, graph: TurnGraph, rewards: NDArray, solver: PartitionSolver, planner: RoutePlanner, origin: int, goal: int
+    ) -> None:
+        self.graph, self.rewards, self.planner = graph, rewards, planner
+        self.origin, self.goal = origin, goal
+        self.log_z_to = solver.log_z_to(goal)
+
+    def route(self) -> NDArray[np.int64]:
+        return self.planner.route(self.origin, self.goal).segments
+
+    def log_probability(self, path: NDArray[np.int64]) -> float:
+        turns = self.graph.network.path_turns(path)
+        return path_log_probability(self.rewards, turns, float(self.log_z_to[path[0]]))
+
+    def turn_scores(self, path: NDArray[np.int64], step: int) -> NDArray[np.float64]:
+        network = self.graph.network
+        span = slice(network.turn_offsets[path[step]], network.turn_offsets[path[step] + 1])
+        return turn_log_probabilities(
+            self.rewards[span], network.turn_sources[span], network.turn_targets[span], self.log_z_to
+        )
+
+
+class MaxEntTripDestinations:
+    """P(g | o→…→x) ∝ P(g) Z(x→g) / Z(o→g) (seed Eq. 15), with Z(o→·) once per trip."""
+
+    def __init__(self, solver: PartitionSolver, prior: NDArray[np.float64], origin: int) -> None:
+        self.tracker = DestinationTracker(solver, prior, origin)
+
+    def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
+        return np.exp(self.tracker.update(int(path[-1])))
+
+
+class WeightsPredictor:
+    """Routes and destinations from MaxEnt weights chosen per trip by ``theta_for(user, group)``; the
+    destination prior mixes the user's training trip ends with everyone's (``destination_prior``).
+
+    Subclasses decide where the weights come from (``fit``). Used as it is, with fixed weights, it is the
+    oracle: the true weights of simulated drivers.
+    """
+
+    probabilistic = True
+
+    def __init__(self, name: str, theta_for: Callable[[Hashable, Hashable], NDArray[np.float64]] | None = None) -> None:
+        self.name = name
+        self._theta_for = theta_for
+        self._graph: TurnGraph | None = None
+        self._cache: _SolverCache | None = None
+        self._trips: LabelledTrips | None = None
+        self._index: SegmentIndex | None = None
+        self._population_ends: NDArray[np.int64] | None = None
+
+    def theta_for(self, user: Hashable, group: Hashable) -> NDArray[np.float64]:
+        if self._theta_for is None:
+            raise RuntimeError(f"{self.name} is not fitted")
+        return self._theta_for(user, group)
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        self._attach(graph, trips)
+
+    def _attach(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        self._graph = graph
+        self._cache = _SolverCache(graph)
+        self._trips = trips
+        self._index = SegmentIndex(graph.network)
+        self._population_ends = trips.ends()
+
+    def _entry(self, user: Hashable, group: Hashable) -> tuple[NDArray, PartitionSolver, RoutePlanner]:
+        if self._cache is None:
+            raise RuntimeError(f"{self.name} is not fitted")
+        return self._cache.get(self.theta_for(user, group))
+
+    def for_trip(self, origin: int, goal: int, user: Hashable, group: Hashable) -> MaxEntTripRoutes:
+        assert self._graph is not None
+        rewards, solver, planner = self._entry(user, group)
+        return MaxEntTripRoutes(self._graph, rewards, solver, planner, origin, goal)
+
+    def destinations_for_trip(self, origin: int, user: Hashable, group: Hashable) -> MaxEntTripDestinations:
+        assert self._graph is not None and self._trips is not None and self._index is not None
+        assert self._population_ends is not None
+        _, solver, _ = self._entry(user, group)
+        prior = destination_prior(self._graph.network, self._index, self._trips.ends_of(user), self._population_ends)
+        return MaxEntTripDestinations(solver, prior, origin)
+
+
+class MaxEntPopulation(WeightsPredictor):
+    """One θ for everyone: penalised maximum likelihood on all training trips."""
+
+    def __init__(self, name: str = "MaxEnt (population)", *, l2: float = 1.0, max_iter: int = 100) -> None:
+        super().__init__(name)
+        self.l2, self.max_iter = l2, max_iter
+        self.theta_: NDArray[np.float64] | None = None
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        theta = MaxEntIRL(l2=self.l2, max_iter=self.max_iter).fit(graph, trip_data(graph, trips.paths)).theta_
+        self.theta_ = theta
+        self._theta_for = lambda user, group: theta
+        self._attach(graph, trips)
+
+
+class MaxEntPerUser(WeightsPredictor):
+    """θ per user shrunk toward the group's, the group's toward the population's (``fit_hierarchical``);
+    a user unseen in training gets the group's weights."""
+
+    def __init__(
+        self,
+        name: str = "MaxEnt (per user)",
+        *,
+        strengths: Sequence[float] = (4.0, 16.0, 64.0),
+        strength_sample: int | None = 40,
+        max_iter: int = 100,
+        seed: int = 0,
+        fit_many: Callable[[TurnGraph], FitMany] | None = None,
+        progress: Callable[[str, float], None] | None = None,
+    ) -> None:
+        super().__init__(name)
+        self.strengths, self.strength_sample, self.max_iter, self.seed = strengths, strength_sample, max_iter, seed
+        self._fit_many, self._progress = fit_many, progress
+        self.weights_: HierarchicalWeights | None = None
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        weights = fit_hierarchical(
+            graph,
+            trip_data(graph, trips.paths),
+            list(trips.users),
+            list(trips.groups),
+            strengths=self.strengths,
+            strength_sample=self.strength_sample,
+            max_iter=self.max_iter,
+            rng=np.random.default_rng(self.seed),
+            fit_many=None if self._fit_many is None else self._fit_many(graph),
+            progress=self._progress,
+        )
+        self.weights_ = weights
+        self._theta_for = lambda user, group: weights.theta_for(user, group)
+        self._attach(graph, trips)
+
+
+class MaxEntDestinations:
+    """The destination side of a ``WeightsPredictor`` (same weights, same fit), as a destination predictor."""
+
+    def __init__(self, routes: WeightsPredictor) -> None:
+        self.routes = routes
+        self.name = routes.name
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        """Nothing to do: the route predictor it wraps is fitted (once) for both."""
+
+    def for_trip(self, origin: int, user: Hashable, group: Hashable) -> MaxEntTripDestinations:
+        return self.routes.destinations_for_trip(origin, user, group)

@@ -1,0 +1,152 @@
+"""``procab evaluate``: planted drivers and real trips, its files, its determinism and its errors."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from app.cli import cli
+from app.evaluation import EvaluationError, EvaluationTrip, split_trips
+from tests.conftest import require_shared
+
+runner = CliRunner()
+
+SMALL = ["--markov-grids", "1,4", "--baseline-trips", "30"]
+
+
+def invoke(*args, data_dir):
+    return runner.invoke(cli, ["--data-dir", str(data_dir), *args])
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    data_dir = tmp_path_factory.mktemp("evaluate")
+    made = invoke("network", "synth", "--segments", "900", "--seed", "2", "--name", "city", data_dir=data_dir)
+    assert made.exit_code == 0, made.output
+    return data_dir
+
+
+def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(city, tmp_path):
+    args = ["evaluate", "--network", "city", "--planted", "maxent", "--groups", "2", "--drivers-per-group", "2"]
+    args += ["--trips-per-driver", "28", "--split", "random", "--seed", "5", *SMALL]
+    first = invoke(*args, "--out", str(tmp_path / "a"), data_dir=city)
+    assert first.exit_code == 0, first.output
+    for name in ("report.md", "metrics.json", "destination_error.png", "route_match.png"):
+        assert (tmp_path / "a" / name).stat().st_size > 0
+    assert (tmp_path / "a" / "destination_error.png").read_bytes()[:4] == b"\x89PNG"
+    metrics = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    routes = metrics["routes"]
+    expected = {"Fastest (free-flow time)", "Shortest (distance)", "Markov-1 (1x1)", "Markov-2 (4x4)"}
+    expected |= {"Boltzmann actions", "Max-margin planning", "MaxEnt (population)", "MaxEnt (per user)"}
+    assert expected | {"Oracle (true weights)"} <= set(routes)
+    for row in routes.values():
+        # A trip matched ≥ 90 % adds at least 0.9 to the mean's sum.
+        assert 0.0 <= row["matching"] <= 1.0 and 0.9 * row["match_90"] <= row["matching"] + 1e-9
+    assert routes["Fastest (free-flow time)"]["log_probability"] is None
+    assert routes["MaxEnt (population)"]["log_probability"] < 0
+    # The model that generated the trips explains them at least as well as the fitted ones do.
+    assert routes["Oracle (true weights)"]["log_probability"] >= routes["MaxEnt (population)"]["log_probability"] - 1.0
+    destinations = metrics["destinations"]
+    assert {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"} <= set(destinations)
+    assert len(destinations["Predestination"]["top1_km"]) == 9
+    # All 4 drivers have ≥ 20 training trips, so the per-user table is there.
+    assert "routes_frequent_users" in metrics
+    report = (tmp_path / "a" / "report.md").read_text()
+    assert "## Table 2" in report and "## Table 3" in report and "| Oracle (true weights) |" in report
+    second = invoke(*args, "--out", str(tmp_path / "b"), data_dir=city)
+    assert second.exit_code == 0, second.output
+    again = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert again["routes"] == metrics["routes"] and again["destinations"] == metrics["destinations"]
+
+
+def test_bad_requests_name_the_problem(city, tmp_path):
+    both = invoke(
+        "evaluate",
+        "--network",
+        "city",
+        "--out",
+        str(tmp_path),
+        "--planted",
+        "maxent",
+        "--trips",
+        "x.csv",
+        data_dir=city,
+    )
+    assert both.exit_code != 0 and "exactly one of --trips FILE or --planted" in str(both.exception)
+    split = invoke(
+        "evaluate", "--network", "city", "--out", str(tmp_path), "--planted", "maxent", "--split", "day", data_dir=city
+    )
+    assert "'day' is not one of" in str(split.exception)
+    generator = invoke("evaluate", "--network", "city", "--out", str(tmp_path), "--planted", "wild", data_dir=city)
+    assert "'wild' is not one of" in str(generator.exception)
+    grids = invoke(
+        "evaluate",
+        "--network",
+        "city",
+        "--out",
+        str(tmp_path),
+        "--planted",
+        "maxent",
+        "--markov-grids",
+        "a",
+        data_dir=city,
+    )
+    assert "--markov-grids" in str(grids.exception)
+    assert not (tmp_path / "report.md").exists()
+
+
+def trips(starts, users):
+    return [
+        EvaluationTrip(f"t{i}", np.array([0, 1]), u, "g", s)
+        for i, (s, u) in enumerate(zip(starts, users, strict=False))
+    ]
+
+
+def test_splits_by_time_user_and_random():
+    items = trips([50.0, 10.0, 40.0, 30.0, 20.0, 60.0, 0.0, 70.0, 80.0, 90.0], list("aabbccddee"))
+    train, test = split_trips(items, "time", 0)
+    assert sorted(items[i].start for i in test) == [80.0, 90.0]  # the latest 20 %
+    assert max(items[i].start for i in train) < min(items[i].start for i in test)
+    train, test = split_trips(items, "user", 3)
+    assert not {items[i].user for i in train} & {items[i].user for i in test} and len(test) >= 2
+    a = split_trips(items, "random", 7)
+    b = split_trips(items, "random", 7)
+    assert [x.tolist() for x in a] == [x.tolist() for x in b] and len(a[1]) == 2
+    with pytest.raises(EvaluationError, match="start time"):
+        split_trips(trips([1.0, np.nan, 2.0, 3.0, 4.0], list("abcde")), "time", 0)
+    with pytest.raises(EvaluationError, match="too few"):
+        split_trips(items[:3], "random", 0)
+
+
+@pytest.mark.shared_data
+def test_porto_trips_evaluate_end_to_end(tmp_path):
+    """Real taxi trips, cut to the first 80 so that CI stays quick: matched, split by time, all models."""
+    source = require_shared("porto/trips_2013-07-01.csv")
+    osm = require_shared("porto/porto.osm.pbf")
+    short = tmp_path / "porto80.csv"
+    with source.open(newline="") as handle, short.open("w", newline="") as out:
+        reader = csv.DictReader(handle)
+        writer = csv.DictWriter(out, fieldnames=reader.fieldnames)
+        writer.writeheader()
+        for i, row in enumerate(reader):
+            if i == 80:
+                break
+            writer.writerow(row)
+    made = invoke("network", "import", str(osm), "--name", "porto", data_dir=tmp_path)
+    assert made.exit_code == 0, made.output
+    result = invoke(
+        "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "CALL_TYPE",
+        "--out", str(tmp_path / "r"), *SMALL, data_dir=tmp_path,
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    assert metrics["meta"]["matching"]["traces"] == 80 and metrics["meta"]["test_trips"] >= 14
+    assert metrics["routes"]["Fastest (free-flow time)"]["matching"] > 0.3
+    assert metrics["routes"]["MaxEnt (population)"]["turn_accuracy"] > 0.5
+    unknown = invoke(
+        "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "COLOUR", "--out", str(tmp_path / "x"),
+        data_dir=tmp_path,
+    )  # fmt: skip
+    assert "no trace has the tag 'COLOUR'" in str(unknown.exception)
