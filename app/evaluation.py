@@ -51,6 +51,8 @@ from models.predictors import (
 from models.trace import Trace
 
 SPLITS = ("time", "user", "random")
+#: the models ``evaluate`` can run ("markov" is the route and the destination models; planted runs add the oracle)
+MODELS = ("fastest", "shortest", "markov", "boltzmann", "max-margin", "maxent", "maxent-user", "predestination")
 GENERATORS = ("maxent", "noisy_cost")
 Say = Callable[[str], None]
 
@@ -85,6 +87,14 @@ class EvaluationConfig:
     #: users with at least this many training trips are summarised apart (per-user against population)
     frequent_user_trips: int = 20
     fractions: tuple[float, ...] = TRIP_FRACTIONS
+    models: tuple[str, ...] = MODELS
+
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.models) - set(MODELS))
+        if unknown:
+            raise EvaluationError(f"unknown models {', '.join(unknown)}: choose from {', '.join(MODELS)}")
+        if not self.models:
+            raise EvaluationError("name at least one model to evaluate")
 
 
 # ---- trips -------------------------------------------------------------------------------------------------
@@ -275,16 +285,21 @@ def evaluate(
 
     with executor.bind(graph) as fit_many:
         population = MaxEntPopulation()
-        per_user_model = MaxEntPerUser(seed=config.seed, fit_many=lambda g: fit_many, progress=per_user_progress)
-        routes: list[RoutePredictor] = [
-            FixedCostRoutes.fastest(),
-            FixedCostRoutes.shortest(),
-            *(MarkovRoutes(order, grid) for order in (1, 2) for grid in config.markov_grids),
-            BoltzmannActions(max_trips=config.baseline_trips, seed=config.seed, progress=throttled("Boltzmann")),
-            MaxMarginPlanning(max_trips=config.baseline_trips, seed=config.seed, progress=throttled("max-margin")),
-            population,
-            per_user_model,
+        per_user_model = MaxEntPerUser(
+            seed=config.seed, fit_many=lambda g: fit_many, progress=per_user_progress, population=population
+        )
+        chosen = set(config.models)
+        sample, seed = config.baseline_trips, config.seed
+        candidates: list[tuple[str, RoutePredictor]] = [
+            ("fastest", FixedCostRoutes.fastest()),
+            ("shortest", FixedCostRoutes.shortest()),
+            *(("markov", MarkovRoutes(order, grid)) for order in (1, 2) for grid in config.markov_grids),
+            ("boltzmann", BoltzmannActions(max_trips=sample, seed=seed, progress=throttled("Boltzmann"))),
+            ("max-margin", MaxMarginPlanning(max_trips=sample, seed=seed, progress=throttled("max-margin"))),
+            ("maxent", population),
+            ("maxent-user", per_user_model),
         ]
+        routes = [model for key, model in candidates if key in chosen]
         oracle = None
         if truth is not None:
             oracle = WeightsPredictor("Oracle (true weights)", lambda user, group: truth[user])
@@ -302,13 +317,14 @@ def evaluate(
         result.fitted["group_strength"] = per_user_model.weights_.group_strength
 
     index = SegmentIndex(graph.network)
-    destinations: list[DestinationPredictor] = [
-        MarkovDestinations(1),
-        MarkovDestinations(2),
-        Predestination(cell_m=config.predestination_cell_m),
-        MaxEntDestinations(population),
-        MaxEntDestinations(per_user_model),
+    destination_candidates: list[tuple[str, DestinationPredictor]] = [
+        ("markov", MarkovDestinations(1)),
+        ("markov", MarkovDestinations(2)),
+        ("predestination", Predestination(cell_m=config.predestination_cell_m)),
+        ("maxent", MaxEntDestinations(population)),
+        ("maxent-user", MaxEntDestinations(per_user_model)),
     ]
+    destinations = [model for key, model in destination_candidates if key in chosen]
     if oracle is not None:
         destinations.append(MaxEntDestinations(oracle))
     for destination_model in destinations:

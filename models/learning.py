@@ -575,13 +575,15 @@ def fit_hierarchical(
     rng: np.random.Generator,
     fit_many: FitMany | None = None,
     progress: Callable[[str, float], None] | None = None,
+    population: NDArray[np.float64] | None = None,
 ) -> HierarchicalWeights:
     """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,
     shrunk toward its group. Each level's strength (prior precision, in trips) is the one in ``strengths``
     with the best held-out likelihood on a ``holdout`` share of each member's trips (over at most
     ``strength_sample`` members); the final weights are then refitted on all trips. ``users[i]`` and
     ``groups[i]`` label trip i. Member fits go through ``fit_many`` (default: in this process);
-    ``progress(stage, fraction done)`` is told as each level starts."""
+    ``progress(stage, fraction done)`` is told as each level starts. ``population`` skips the population
+    fit with θ already fitted on these trips."""
     say = progress or (lambda message, fraction: None)
     fits = fit_many or serial_fits(graph)
     users_arr = np.asarray(users, dtype=object)
@@ -589,18 +591,23 @@ def fit_hierarchical(
     if users_arr.shape != (trips.n_trips,) or groups_arr.shape != (trips.n_trips,):
         raise ValueError("users and groups need one label per trip")
     say(f"population: {trips.n_trips} trips", 0.0)
-    population = (
-        MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter)
-        .fit(
-            graph,
-            trips,
-            progress=lambda i, loglik: say(
-                f"population: {trips.n_trips} trips, iteration {i}, mean log-likelihood {loglik:.2f}",
-                0.2 * min(i / max_iter, 1.0),
-            ),
+    if population is not None:
+        population = np.asarray(population, dtype=np.float64)
+        if population.shape != (graph.n_features,):
+            raise ValueError(f"population must have shape ({graph.n_features},)")
+    else:
+        population = (
+            MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter)
+            .fit(
+                graph,
+                trips,
+                progress=lambda i, loglik: say(
+                    f"population: {trips.n_trips} trips, iteration {i}, mean log-likelihood {loglik:.2f}",
+                    0.2 * min(i / max_iter, 1.0),
+                ),
+            )
+            .theta_
         )
-        .theta_
-    )
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}

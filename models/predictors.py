@@ -225,7 +225,8 @@ class MaxEntPopulation(WeightsPredictor):
 
 class MaxEntPerUser(WeightsPredictor):
     """θ per user shrunk toward the group's, the group's toward the population's (``fit_hierarchical``);
-    a user unseen in training gets the group's weights."""
+    a user unseen in training gets the group's weights. ``population``: a fitted ``MaxEntPopulation`` on
+    the same trips whose θ is reused instead of fitting it again."""
 
     def __init__(
         self,
@@ -237,8 +238,10 @@ class MaxEntPerUser(WeightsPredictor):
         seed: int = 0,
         fit_many: Callable[[TurnGraph], FitMany] | None = None,
         progress: Callable[[str, float], None] | None = None,
+        population: MaxEntPopulation | None = None,
     ) -> None:
         super().__init__(name)
+        self._population = population
         self.strengths, self.strength_sample, self.max_iter, self.seed = strengths, strength_sample, max_iter, seed
         self._fit_many, self._progress = fit_many, progress
         self.weights_: HierarchicalWeights | None = None
@@ -255,6 +258,7 @@ class MaxEntPerUser(WeightsPredictor):
             rng=np.random.default_rng(self.seed),
             fit_many=None if self._fit_many is None else self._fit_many(graph),
             progress=self._progress,
+            population=None if self._population is None else self._population.theta_,
         )
         self.weights_ = weights
         self._theta_for = lambda user, group: weights.theta_for(user, group)

@@ -12,6 +12,7 @@ import typer
 from app.cli.common import Stages, choice, cli, settings_of
 from app.evaluation import (
     GENERATORS,
+    MODELS,
     SPLITS,
     EvaluationConfig,
     evaluate,
@@ -62,6 +63,9 @@ def evaluate_command(
     baseline_trips: Annotated[
         int, typer.Option(min=1, help="Training trips the Boltzmann and max-margin baselines fit on.")
     ] = 150,
+    models: Annotated[str, typer.Option(help=f"Comma-separated models to run: {', '.join(MODELS)}.")] = ",".join(
+        MODELS
+    ),
     workers: Annotated[int | None, typer.Option(min=1, help="Processes for matching and per-user fits.")] = None,
 ) -> None:
     """Map-match (or simulate) trips, split them, train every model on the training part and score the test
@@ -77,6 +81,7 @@ def evaluate_command(
         test_share=test_share,
         markov_grids=_grids(markov_grids),
         baseline_trips=baseline_trips,
+        models=tuple(part.strip() for part in models.split(",") if part.strip()),
     )
     artifact = load_network(settings.data_dir, network)
     graph = TurnGraph(artifact.network, artifact.features)

@@ -138,13 +138,15 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
     assert made.exit_code == 0, made.output
     result = invoke(
         "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "CALL_TYPE",
-        "--out", str(tmp_path / "r"), *SMALL, data_dir=tmp_path,
+        "--out", str(tmp_path / "r"), "--models", "fastest,markov,maxent,predestination", *SMALL,
+        data_dir=tmp_path,
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert metrics["meta"]["matching"]["traces"] == 80 and metrics["meta"]["test_trips"] >= 14
     assert metrics["routes"]["Fastest (free-flow time)"]["matching"] > 0.3
     assert metrics["routes"]["MaxEnt (population)"]["turn_accuracy"] > 0.5
+    assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"}
     unknown = invoke(
         "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "COLOUR", "--out", str(tmp_path / "x"),
         data_dir=tmp_path,
