@@ -38,9 +38,10 @@ from scipy.optimize import minimize
 from scipy.sparse.csgraph import dijkstra
 
 from models import kernels
-from models.destinations import SegmentIndex, destination_prior
+from models.destinations import SegmentIndex, TripLengthPrior, choose_bandwidth, destination_prior
 from models.features import travel_time_s
 from models.graph import TurnGraph
+from models.metrics import route_match
 from models.network import RoadNetwork
 from models.planning import NoRouteError, RoutePlanner
 from models.predictors import LabelledTrips
@@ -297,8 +298,12 @@ class BoltzmannActions(_LearnedCosts):
 
 class MaxMarginPlanning(_LearnedCosts):
     """Maximum-margin planning: minimise λ/2 |θ − θ₀|² + mean_i [c(ζ_i) − min_ζ (c(ζ) − L_i(ζ))] with
-    c = max(−θ·f, floor), L_i(ζ) = ``margin`` × km of ζ off demonstration i and θ₀ the time-based start, by
-    subgradient steps (AdaGrad step sizes, mini-batches, the average of the second half's iterates)."""
+    c = max(−θ·f, floor), L_i(ζ) = margin × km of ζ off demonstration i and θ₀ the time-based start, by
+    subgradient steps (AdaGrad step sizes, mini-batches, the average of the second half's iterates).
+
+    The margin sets how much cheaper than the demonstration the loss makes other roads, so it only means
+    something against the cost scale; it is chosen from ``margins`` by route match on a held-out quarter of
+    the training sample, then θ is refitted on all of it."""
 
     probabilistic = False
 
@@ -307,7 +312,7 @@ class MaxMarginPlanning(_LearnedCosts):
         name: str = "Max-margin planning",
         *,
         l2: float = 0.01,
-        margin: float = 0.5,
+        margins: tuple[float, ...] = (0.03, 0.1, 0.3),
         epochs: int = 12,
         batch: int = 16,
         step: float = 0.1,
@@ -315,12 +320,37 @@ class MaxMarginPlanning(_LearnedCosts):
         seed: int = 0,
         progress: Callable[[str], None] | None = None,
     ) -> None:
-        self.name, self.l2, self.margin, self.epochs, self.batch = name, l2, margin, epochs, batch
+        if not margins or min(margins) < 0:
+            raise ValueError("margins must be non-negative numbers")
+        self.name, self.l2, self.margins, self.epochs, self.batch = name, l2, margins, epochs, batch
         self.step, self.max_trips, self.seed, self.progress = step, max_trips, seed, progress
+        self.margin_: float | None = None
 
     def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
         rng = np.random.default_rng(self.seed)
         paths = _sample(trips, self.max_trips, rng)
+        margin = self.margins[0]
+        if len(self.margins) > 1 and len(paths) >= 8:
+            order = rng.permutation(len(paths))
+            held = [paths[i] for i in order[: len(paths) // 4]]
+            kept = [paths[i] for i in order[len(paths) // 4 :]]
+            search = ReverseSearch(graph.network)
+            scores = []
+            for candidate in self.margins:
+                cost = np.maximum(-graph.rewards(self.solve(graph, kept, candidate, rng)), LEARNED_COST_FLOOR)
+                routes = [CostTripRoutes(search, cost, int(p[0]), int(p[-1]), probabilistic=False) for p in held]
+                length = graph.network.length_m
+                scores.append(
+                    float(np.mean([route_match(length, p, r.route()) for p, r in zip(held, routes, strict=True)]))
+                )
+            margin = self.margins[int(np.argmax(scores))]
+        self.margin_ = margin
+        self._set(graph, self.solve(graph, paths, margin, rng))
+
+    def solve(
+        self, graph: TurnGraph, paths: list[NDArray[np.int64]], margin: float, rng: np.random.Generator
+    ) -> NDArray[np.float64]:
+        """(d,) θ for one margin."""
         network = graph.network
         values = graph.features.values
         counts = np.stack([values[network.path_turns(p)].sum(axis=0) for p in paths])
@@ -332,7 +362,7 @@ class MaxMarginPlanning(_LearnedCosts):
         n_steps = self.epochs * per_epoch
         for step in range(n_steps):
             if self.progress is not None and step % per_epoch == 0:
-                self.progress(f"epoch {step // per_epoch + 1} of {self.epochs} ({len(paths)} trips)")
+                self.progress(f"margin {margin}: epoch {step // per_epoch + 1} of {self.epochs} ({len(paths)} trips)")
             batch = rng.choice(len(paths), size=min(self.batch, len(paths)), replace=False)
             cost = np.maximum(-graph.rewards(theta), LEARNED_COST_FLOOR)
             subgradient = self.l2 * (theta - start)
@@ -340,14 +370,14 @@ class MaxMarginPlanning(_LearnedCosts):
                 path = paths[i]
                 off = np.ones(network.n_segments, dtype=bool)
                 off[path] = False
-                augmented = np.maximum(cost - self.margin * km * off[network.turn_targets], LEARNED_COST_FLOOR)
+                augmented = np.maximum(cost - margin * km * off[network.turn_targets], LEARNED_COST_FLOOR)
                 found = RoutePlanner(network, augmented, landmarks=0).route(int(path[0]), int(path[-1]))
                 subgradient += (values[found.turns].sum(axis=0) - counts[i]) / len(batch)
             squared += subgradient**2
             theta = theta - self.step * subgradient / (np.sqrt(squared) + 1e-8)
             if step >= n_steps // 2:
                 iterates.append(theta)
-        self._set(graph, np.mean(iterates, axis=0))
+        return np.asarray(np.mean(iterates, axis=0), dtype=np.float64)
 
 
 # ---- Markov next-segment models ----------------------------------------------------------------------------
@@ -617,7 +647,8 @@ class MarkovDestinations:
 
 class Predestination:
     """Krumm & Horvitz (2006): square cells of ``cell_m``; prior P(cell) from the same destination prior the
-    MaxEnt model uses (the user's and everyone's past trip ends, plus an open-world share); likelihood
+    MaxEnt model uses (the user's and everyone's past trip ends, plus an open-world share, times the
+    trip-length term); likelihood
     Π over newly entered cells of p if the free-flow time to the candidate cell fell, else 1 − p, with p the
     share of such steps that approached the true destination in training. Cell probabilities are spread
     over the cell's segments in proportion to the prior."""
@@ -641,6 +672,9 @@ class Predestination:
         self.time_to_cell = np.stack([search.to_goal(cost, inside)[0] for inside in members]).astype(np.float32)
         self.trips = trips
         self.population_ends = trips.ends()
+        self.bandwidth = choose_bandwidth(network, self.index, self.population_ends, np.random.default_rng(0))
+        origins = np.array([path[0] for path in trips.paths], dtype=np.int64)
+        self.length = TripLengthPrior(self.index, origins, self.population_ends)
         approached = total = 0
         for path in trips.paths:
             steps = self._entries(np.asarray(path, dtype=np.int64))
@@ -661,8 +695,10 @@ class Predestination:
     def for_trip(self, origin: int, user: Hashable, group: Hashable) -> PredestinationTrip:
         if self.efficiency_ is None:
             raise RuntimeError(f"{self.name} is not fitted")
-        prior = destination_prior(self.network, self.index, self.trips.ends_of(user), self.population_ends)
-        return PredestinationTrip(self, prior)
+        prior = destination_prior(
+            self.network, self.index, self.trips.ends_of(user), self.population_ends, bandwidth_m=self.bandwidth
+        )
+        return PredestinationTrip(self, self.length.apply(prior, origin))
 
 
 class PredestinationTrip:

@@ -136,3 +136,55 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
         location = (weight @ index.lonlat[near]) / total if total > 0 else index.lonlat[top]
         found.append(Place(float(location[0]), float(location[1]), total, int(top), near))
     return sorted(found, key=lambda place: -place.probability)
+
+
+class TripLengthPrior:
+    """How far trips go: a smoothed histogram of the straight-line distance between training trips' origin
+    and destination segments, so that P(g | o) ∝ P(g) · h(|o − g|) (the trip-length term of Krumm &
+    Horvitz's Predestination). Bins of ``bin_m`` up to the farthest pair of segments, add-one smoothed, so
+    every distance keeps some probability."""
+
+    def __init__(
+        self, index: SegmentIndex, origins: NDArray[np.int64], ends: NDArray[np.int64], *, bin_m: float = 250.0
+    ) -> None:
+        self.index, self.bin_m = index, bin_m
+        span = float(np.hypot(*(index.xy.max(axis=0) - index.xy.min(axis=0))))
+        self.n_bins = max(1, int(np.ceil(span / bin_m)) + 1)
+        distance = np.hypot(*(index.xy[origins] - index.xy[ends]).T) if origins.size else np.zeros(0)
+        counts = np.bincount(np.minimum((distance / bin_m).astype(np.int64), self.n_bins - 1), minlength=self.n_bins)
+        # Per unit of area: a ring of radius r holds ~r of the segments, so divide the counts by the ring's size.
+        ring = np.maximum(np.arange(self.n_bins) + 0.5, 0.5)
+        self.density = (counts + 1.0) / ring
+
+    def weights(self, origin: int) -> NDArray[np.float64]:
+        """(m,) h(|origin − g|) for every segment g (unnormalised)."""
+        distance = np.hypot(*(self.index.xy - self.index.xy[origin]).T)
+        return self.density[np.minimum((distance / self.bin_m).astype(np.int64), self.n_bins - 1)]
+
+    def apply(self, prior: NDArray[np.float64], origin: int) -> NDArray[np.float64]:
+        """(m,) P(g | o) ∝ P(g) h(|o − g|), normalised."""
+        weighted = prior * self.weights(origin)
+        return weighted / weighted.sum()
+
+
+def choose_bandwidth(
+    network: RoadNetwork,
+    index: SegmentIndex,
+    ends: NDArray[np.int64],
+    rng: np.random.Generator,
+    *,
+    candidates: tuple[float, ...] = (250.0, 500.0, 1000.0),
+    holdout: float = 0.25,
+) -> float:
+    """The kernel bandwidth (of ``candidates``) under which a held-out share of trip ends is likeliest under
+    the prior built from the rest; the smallest candidate when there are too few ends to tell."""
+    if ends.shape[0] < 8:
+        return float(candidates[0])
+    order = rng.permutation(ends.shape[0])
+    n_out = max(1, int(holdout * ends.shape[0]))
+    held, kept = ends[order[:n_out]], ends[order[n_out:]]
+    none = np.zeros(0, dtype=np.int64)
+    scores = [
+        float(np.log(destination_prior(network, index, none, kept, bandwidth_m=b)[held]).mean()) for b in candidates
+    ]
+    return float(candidates[int(np.argmax(scores))])

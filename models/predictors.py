@@ -19,7 +19,14 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.destinations import DestinationTracker, SegmentIndex, destination_prior
+from models.destinations import (
+    KERNEL_M,
+    DestinationTracker,
+    SegmentIndex,
+    TripLengthPrior,
+    choose_bandwidth,
+    destination_prior,
+)
 from models.graph import TurnGraph
 from models.inference import path_log_probability, turn_log_probabilities
 from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, fit_hierarchical, trip_data
@@ -158,7 +165,9 @@ class MaxEntTripDestinations:
 
 class WeightsPredictor:
     """Routes and destinations from MaxEnt weights chosen per trip by ``theta_for(user, group)``; the
-    destination prior mixes the user's training trip ends with everyone's (``destination_prior``).
+    destination prior mixes the user's training trip ends with everyone's (``destination_prior``, kernel
+    bandwidth chosen on held-out ends) times how far training trips went from their origin
+    (``TripLengthPrior``).
 
     Subclasses decide where the weights come from (``fit``). Used as it is, with fixed weights, it is the
     oracle: the true weights of simulated drivers.
@@ -174,6 +183,8 @@ class WeightsPredictor:
         self._trips: LabelledTrips | None = None
         self._index: SegmentIndex | None = None
         self._population_ends: NDArray[np.int64] | None = None
+        self._bandwidth = KERNEL_M
+        self._length: TripLengthPrior | None = None
 
     def theta_for(self, user: Hashable, group: Hashable) -> NDArray[np.float64]:
         if self._theta_for is None:
@@ -189,6 +200,22 @@ class WeightsPredictor:
         self._trips = trips
         self._index = SegmentIndex(graph.network)
         self._population_ends = trips.ends()
+        self._bandwidth = choose_bandwidth(graph.network, self._index, self._population_ends, np.random.default_rng(0))
+        origins = np.array([path[0] for path in trips.paths], dtype=np.int64)
+        self._length = TripLengthPrior(self._index, origins, self._population_ends)
+
+    def destination_prior(self, origin: int, user: Hashable) -> NDArray[np.float64]:
+        """(m,) P(g | origin, user) before the trip is seen."""
+        assert self._graph is not None and self._trips is not None and self._index is not None
+        assert self._population_ends is not None and self._length is not None
+        prior = destination_prior(
+            self._graph.network,
+            self._index,
+            self._trips.ends_of(user),
+            self._population_ends,
+            bandwidth_m=self._bandwidth,
+        )
+        return self._length.apply(prior, origin)
 
     def _entry(self, user: Hashable, group: Hashable) -> tuple[NDArray, PartitionSolver, RoutePlanner]:
         if self._cache is None:
@@ -201,11 +228,8 @@ class WeightsPredictor:
         return MaxEntTripRoutes(self._graph, rewards, solver, planner, origin, goal)
 
     def destinations_for_trip(self, origin: int, user: Hashable, group: Hashable) -> MaxEntTripDestinations:
-        assert self._graph is not None and self._trips is not None and self._index is not None
-        assert self._population_ends is not None
         _, solver, _ = self._entry(user, group)
-        prior = destination_prior(self._graph.network, self._index, self._trips.ends_of(user), self._population_ends)
-        return MaxEntTripDestinations(solver, prior, origin)
+        return MaxEntTripDestinations(solver, self.destination_prior(origin, user), origin)
 
 
 class MaxEntPopulation(WeightsPredictor):

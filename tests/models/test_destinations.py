@@ -4,6 +4,8 @@ import pytest
 from models.destinations import (
     DestinationTracker,
     SegmentIndex,
+    TripLengthPrior,
+    choose_bandwidth,
     destination_prior,
     kernel_density,
     places,
@@ -102,3 +104,32 @@ def test_places_merge_nearby_segments(world):
         assert radius.max() <= 250.0 + 1e-6
     with pytest.raises(ValueError):
         places(index, probability, 0)
+
+
+def test_trip_length_prior_favours_the_distances_trips_went(world):
+    graph, _, index = world
+    network = graph.network
+    rng = np.random.default_rng(4)
+    origins = rng.integers(0, network.n_segments, 400)
+    distance = np.hypot(*(index.xy[:, None, :] - index.xy[None, origins, :]).transpose(2, 0, 1))
+    # Every training trip went to a segment 900–1100 m from its origin.
+    ends = np.array([np.flatnonzero((d > 900) & (d < 1100))[0] for d in distance.T])
+    length = TripLengthPrior(index, origins, ends)
+    origin = int(origins[0])
+    weights = length.weights(origin)
+    away = np.hypot(*(index.xy - index.xy[origin]).T)
+    assert weights[(away > 950) & (away < 1050)].min() > 5 * weights[(away > 2500) & (away < 3000)].max()
+    prior = length.apply(np.full(network.n_segments, 1.0 / network.n_segments), origin)
+    assert prior.sum() == pytest.approx(1.0) and prior.min() > 0.0
+
+
+def test_bandwidth_is_chosen_by_held_out_ends(world):
+    graph, _, index = world
+    network = graph.network
+    rng = np.random.default_rng(5)
+    spread = rng.integers(0, network.n_segments, 300)  # ends all over the map: wide kernels predict better
+    assert choose_bandwidth(network, index, spread, np.random.default_rng(0)) > 250.0
+    hubs = rng.choice(network.n_segments, 4, replace=False)
+    clustered = rng.choice(hubs, 300)  # a few places over and over: narrow kernels do
+    assert choose_bandwidth(network, index, clustered, np.random.default_rng(0)) == 250.0
+    assert choose_bandwidth(network, index, clustered[:5], np.random.default_rng(0)) == 250.0
