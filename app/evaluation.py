@@ -271,7 +271,7 @@ def evaluate(
         last: dict[str, Any] = {"at": 0.0, "level": ""}
 
         def tell(stage: str) -> None:
-            now, level = time.perf_counter(), stage.split(":")[0]
+            now, level = time.perf_counter(), stage.split(":")[0] if ":" in stage else ""
             if level != last["level"] or now - last["at"] >= 5.0:
                 last.update(at=now, level=level)
                 say(f"  {label}: {stage}")

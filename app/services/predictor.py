@@ -30,7 +30,14 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Network, Trip, User, Weights
 from app.io.artifacts import load_network
-from models.destinations import DestinationTracker, Place, SegmentIndex, destination_prior, places
+from models.destinations import (
+    DestinationTracker,
+    Place,
+    SegmentIndex,
+    TripLengthPrior,
+    destination_prior,
+    places,
+)
 from models.errors import ProcabError
 from models.features import travel_time_s
 from models.graph import TurnGraph
@@ -187,6 +194,7 @@ class Predictor:
         self._weights: LRU[int, ServedWeights] = LRU(weights_capacity, "weights", on_cache_lookup)
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
         self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._lengths: LRU[tuple[int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
 
@@ -281,7 +289,8 @@ class Predictor:
 
     # -- destinations --------------------------------------------------------------------------------------------
     def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
-        """Last segments of the stored trips of a user (None: everyone's), cached until a newer trip arrives."""
+        """(n, 2) first and last segments of the stored trips of a user (None: everyone's), cached until a
+        newer trip arrives."""
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
         newest_query = select(Trip.id).where(Trip.network_id == network_id)
         user_id = -1  # everyone
@@ -295,17 +304,24 @@ class Predictor:
         newest = session.scalar(newest_query.order_by(Trip.id.desc()).limit(1)) or 0
 
         def load() -> NDArray[np.int64]:
-            return np.array([path[-1] for path in session.scalars(query) if path], dtype=np.int64)
+            pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
+            return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
         return self._ends.get_or_create((network_id, user_id, newest), load)
 
-    def prior(self, session: Session, served: ServedNetwork, user: str | None) -> NDArray[np.float64]:
-        return destination_prior(
-            served.network,
-            served.segments,
-            self.trip_ends(session, served.row_id, user),
-            self.trip_ends(session, served.row_id, None),
+    def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
+        """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go."""
+        everyone = self.trip_ends(session, served.row_id, None)
+        prior = destination_prior(
+            served.network, served.segments, self.trip_ends(session, served.row_id, user)[:, 1], everyone[:, 1]
         )
+        newest = session.scalar(
+            select(Trip.id).where(Trip.network_id == served.row_id).order_by(Trip.id.desc()).limit(1)
+        )
+        length = self._lengths.get_or_create(
+            (served.row_id, newest or 0), lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
+        )
+        return length.apply(prior, origin)
 
     def predict_destinations(
         self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
@@ -318,7 +334,8 @@ class Predictor:
         if path.shape[0] == 0:
             raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
         started = time.perf_counter()
-        tracker = DestinationTracker(resolved.weights.solver, self.prior(session, served, user), int(path[0]))
+        origin = int(path[0])
+        tracker = DestinationTracker(resolved.weights.solver, self.prior(session, served, user, origin), origin)
         posterior = tracker.update(int(path[-1]))
         self._on_solve("destination", time.perf_counter() - started)
         return places(served.segments, np.exp(posterior), k), matched
@@ -361,7 +378,7 @@ class Predictor:
         result["path"] = [int(s) for s in path]
         if state.tracker is None:
             origin = int(path[0]) if path.shape[0] else current
-            state.tracker = DestinationTracker(weights.solver, self.prior(session, served, user), origin)
+            state.tracker = DestinationTracker(weights.solver, self.prior(session, served, user, origin), origin)
         started = time.perf_counter()
         posterior = np.exp(state.tracker.update(current))
         self._on_solve("destination", time.perf_counter() - started)

@@ -336,4 +336,6 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
     with world.factory() as session:
         refreshed = predictor.trip_ends(session, world.network_id, world.user)
         assert np.array_equal(predictor.trip_ends(session, world.network_id, other), theirs)
-    assert refreshed.size == mine.size + 1 and sorted(refreshed.tolist()) == sorted([*mine.tolist(), path[-1]])
+    # Rows are (first, last) segments of each trip.
+    assert refreshed.shape == (mine.shape[0] + 1, 2)
+    assert sorted(map(tuple, refreshed.tolist())) == sorted([*map(tuple, mine.tolist()), (path[0], path[-1])])
