@@ -232,13 +232,16 @@ class BoltzmannActions(_LearnedCosts):
     ) -> None:
         self.name, self.l2, self.max_trips, self.max_iter, self.seed = name, l2, max_trips, max_iter, seed
         self.progress = progress
+        self._searches: dict[int, ReverseSearch] = {}
 
     def objective(
         self, graph: TurnGraph, paths: list[NDArray[np.int64]], theta: NDArray[np.float64], start: NDArray
     ) -> tuple[float, NDArray[np.float64]]:
         """Negative penalised mean log-likelihood of the demonstrated actions and its gradient."""
         network = graph.network
-        search = ReverseSearch(network)
+        search = self._searches.get(id(network))
+        if search is None or search.network is not network:  # one reversed graph per network, not per call
+            search = self._searches[id(network)] = ReverseSearch(network)
         values = graph.features.values
         indptr, indices, data = graph.sparse_features
         cost = np.maximum(-graph.rewards(theta), LEARNED_COST_FLOOR)

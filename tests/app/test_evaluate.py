@@ -62,38 +62,18 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
 
 
 def test_bad_requests_name_the_problem(city, tmp_path):
-    both = invoke(
-        "evaluate",
-        "--network",
-        "city",
-        "--out",
-        str(tmp_path),
-        "--planted",
-        "maxent",
-        "--trips",
-        "x.csv",
-        data_dir=city,
-    )
-    assert both.exit_code != 0 and "exactly one of --trips FILE or --planted" in str(both.exception)
-    split = invoke(
-        "evaluate", "--network", "city", "--out", str(tmp_path), "--planted", "maxent", "--split", "day", data_dir=city
-    )
-    assert "'day' is not one of" in str(split.exception)
-    generator = invoke("evaluate", "--network", "city", "--out", str(tmp_path), "--planted", "wild", data_dir=city)
-    assert "'wild' is not one of" in str(generator.exception)
-    grids = invoke(
-        "evaluate",
-        "--network",
-        "city",
-        "--out",
-        str(tmp_path),
-        "--planted",
-        "maxent",
-        "--markov-grids",
-        "a",
-        data_dir=city,
-    )
-    assert "--markov-grids" in str(grids.exception)
+    base = ["evaluate", "--network", "city", "--out", str(tmp_path)]
+    cases = {
+        "exactly one of --trips FILE or --planted": ["--planted", "maxent", "--trips", "x.csv"],
+        "'day' is not one of": ["--planted", "maxent", "--split", "day"],
+        "'wild' is not one of": ["--planted", "wild"],
+        "--markov-grids": ["--planted", "maxent", "--markov-grids", "a"],
+        "unknown models astrology": ["--planted", "maxent", "--models", "fastest,astrology"],
+        "no network named 'nowhere'": ["--planted", "maxent", "--network", "nowhere"],
+    }
+    for message, extra in cases.items():
+        result = invoke(*base, *extra, data_dir=city)
+        assert result.exit_code != 0 and message in str(result.exception), (message, result.exception)
     assert not (tmp_path / "report.md").exists()
 
 
