@@ -38,7 +38,7 @@ from scipy.optimize import minimize
 from scipy.sparse.csgraph import dijkstra
 
 from models import kernels
-from models.destinations import SegmentIndex, TripLengthPrior, choose_bandwidth, destination_prior
+from models.destinations import FittedDestinationPrior, SegmentIndex
 from models.features import travel_time_s
 from models.graph import TurnGraph
 from models.metrics import route_match
@@ -673,11 +673,7 @@ class Predestination:
         members = [np.nonzero(self.cell == c)[0] for c in range(self.n_cells)]
         # (C, m) free-flow seconds from every segment to the nearest segment of each cell.
         self.time_to_cell = np.stack([search.to_goal(cost, inside)[0] for inside in members]).astype(np.float32)
-        self.trips = trips
-        self.population_ends = trips.ends()
-        self.bandwidth = choose_bandwidth(network, self.index, self.population_ends, np.random.default_rng(0))
-        origins = np.array([path[0] for path in trips.paths], dtype=np.int64)
-        self.length = TripLengthPrior(self.index, origins, self.population_ends)
+        self.prior = FittedDestinationPrior(network, self.index, trips.paths, trips.users)
         approached = total = 0
         for path in trips.paths:
             steps = self._entries(np.asarray(path, dtype=np.int64))
@@ -698,10 +694,7 @@ class Predestination:
     def for_trip(self, origin: int, user: Hashable, group: Hashable) -> PredestinationTrip:
         if self.efficiency_ is None:
             raise RuntimeError(f"{self.name} is not fitted")
-        prior = destination_prior(
-            self.network, self.index, self.trips.ends_of(user), self.population_ends, bandwidth_m=self.bandwidth
-        )
-        return PredestinationTrip(self, self.length.apply(prior, origin))
+        return PredestinationTrip(self, self.prior.for_trip(origin, user))
 
 
 class PredestinationTrip:

@@ -11,6 +11,7 @@ one Z(x→·) per new current segment x. ``places`` merges nearby segments into 
 
 from __future__ import annotations
 
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -188,3 +189,32 @@ def choose_bandwidth(
         float(np.log(destination_prior(network, index, none, kept, bandwidth_m=b)[held]).mean()) for b in candidates
     ]
     return float(candidates[int(np.argmax(scores))])
+
+
+class FittedDestinationPrior:
+    """The destination prior learned from training trips, as ``evaluate``'s destination models share it:
+    ``destination_prior`` over the trips' ends with the bandwidth ``choose_bandwidth`` picks, times the
+    ``TripLengthPrior`` of their origins and ends. ``paths``: (n_i,) segment paths; ``users[i]`` owns
+    path i."""
+
+    def __init__(
+        self,
+        network: RoadNetwork,
+        index: SegmentIndex,
+        paths: Sequence[NDArray[np.int64]],
+        users: Sequence[Hashable],
+        *,
+        seed: int = 0,
+    ) -> None:
+        self.network, self.index = network, index
+        self.origins = np.array([path[0] for path in paths], dtype=np.int64)
+        self.ends = np.array([path[-1] for path in paths], dtype=np.int64)
+        self.users = np.asarray(users, dtype=object)
+        self.bandwidth_m = choose_bandwidth(network, index, self.ends, np.random.default_rng(seed))
+        self.length = TripLengthPrior(index, self.origins, self.ends)
+
+    def for_trip(self, origin: int, user: Hashable) -> NDArray[np.float64]:
+        """(m,) P(g | origin, user) before any of the trip is seen."""
+        user_ends = self.ends[self.users == user] if self.users.size else self.ends[:0]
+        prior = destination_prior(self.network, self.index, user_ends, self.ends, bandwidth_m=self.bandwidth_m)
+        return self.length.apply(prior, origin)

@@ -19,14 +19,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.destinations import (
-    KERNEL_M,
-    DestinationTracker,
-    SegmentIndex,
-    TripLengthPrior,
-    choose_bandwidth,
-    destination_prior,
-)
+from models.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
 from models.graph import TurnGraph
 from models.inference import path_log_probability, turn_log_probabilities
 from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, fit_hierarchical, trip_data
@@ -48,14 +41,6 @@ class LabelledTrips:
 
     def __len__(self) -> int:
         return len(self.paths)
-
-    def ends(self) -> NDArray[np.int64]:
-        """(n,) every trip's last segment."""
-        return np.array([path[-1] for path in self.paths], dtype=np.int64)
-
-    def ends_of(self, user: Hashable) -> NDArray[np.int64]:
-        """The last segments of one user's trips."""
-        return np.array([p[-1] for p, u in zip(self.paths, self.users, strict=True) if u == user], dtype=np.int64)
 
 
 class TripRoutes(Protocol):
@@ -181,10 +166,7 @@ class WeightsPredictor:
         self._graph: TurnGraph | None = None
         self._cache: _SolverCache | None = None
         self._trips: LabelledTrips | None = None
-        self._index: SegmentIndex | None = None
-        self._population_ends: NDArray[np.int64] | None = None
-        self._bandwidth = KERNEL_M
-        self._length: TripLengthPrior | None = None
+        self._prior: FittedDestinationPrior | None = None
 
     def theta_for(self, user: Hashable, group: Hashable) -> NDArray[np.float64]:
         if self._theta_for is None:
@@ -198,24 +180,12 @@ class WeightsPredictor:
         self._graph = graph
         self._cache = _SolverCache(graph)
         self._trips = trips
-        self._index = SegmentIndex(graph.network)
-        self._population_ends = trips.ends()
-        self._bandwidth = choose_bandwidth(graph.network, self._index, self._population_ends, np.random.default_rng(0))
-        origins = np.array([path[0] for path in trips.paths], dtype=np.int64)
-        self._length = TripLengthPrior(self._index, origins, self._population_ends)
+        self._prior = FittedDestinationPrior(graph.network, SegmentIndex(graph.network), trips.paths, trips.users)
 
     def destination_prior(self, origin: int, user: Hashable) -> NDArray[np.float64]:
         """(m,) P(g | origin, user) before the trip is seen."""
-        assert self._graph is not None and self._trips is not None and self._index is not None
-        assert self._population_ends is not None and self._length is not None
-        prior = destination_prior(
-            self._graph.network,
-            self._index,
-            self._trips.ends_of(user),
-            self._population_ends,
-            bandwidth_m=self._bandwidth,
-        )
-        return self._length.apply(prior, origin)
+        assert self._prior is not None
+        return self._prior.for_trip(origin, user)
 
     def _entry(self, user: Hashable, group: Hashable) -> tuple[NDArray, PartitionSolver, RoutePlanner]:
         if self._cache is None:

@@ -194,7 +194,7 @@ class Predictor:
         self._weights: LRU[int, ServedWeights] = LRU(weights_capacity, "weights", on_cache_lookup)
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
         self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
-        self._lengths: LRU[tuple[int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
+        self._lengths: LRU[tuple[int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
 
@@ -291,13 +291,19 @@ class Predictor:
     def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
         """(n, 2) first and last segments of the stored trips of a user (None: everyone's), cached until a
         newer trip arrives."""
+        return self._trip_ends(session, network_id, user)[1]
+
+    def _trip_ends(
+        self, session: Session, network_id: int, user: str | None
+    ) -> tuple[tuple[int, int, int], NDArray[np.int64]]:
+        """The cache key (network, user id or −1 for everyone, newest trip id) and the (n, 2) trip ends."""
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
         newest_query = select(Trip.id).where(Trip.network_id == network_id)
         user_id = -1  # everyone
         if user is not None:
             found = session.scalar(select(User.id).where(User.external_id == user))
             if found is None:
-                return np.zeros(0, dtype=np.int64)
+                return (network_id, -2, 0), np.zeros((0, 2), dtype=np.int64)
             user_id = found
             query = query.where(Trip.user_id == user_id)
             newest_query = newest_query.where(Trip.user_id == user_id)
@@ -307,19 +313,18 @@ class Predictor:
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
-        return self._ends.get_or_create((network_id, user_id, newest), load)
+        key = (network_id, user_id, newest)
+        return key, self._ends.get_or_create(key, load)
 
     def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
         """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go."""
-        everyone = self.trip_ends(session, served.row_id, None)
+        key, everyone = self._trip_ends(session, served.row_id, None)
         prior = destination_prior(
             served.network, served.segments, self.trip_ends(session, served.row_id, user)[:, 1], everyone[:, 1]
         )
-        newest = session.scalar(
-            select(Trip.id).where(Trip.network_id == served.row_id).order_by(Trip.id.desc()).limit(1)
-        )
+        # Keyed like everyone's trip ends, so it is rebuilt exactly when they change.
         length = self._lengths.get_or_create(
-            (served.row_id, newest or 0), lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
+            key, lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
         )
         return length.apply(prior, origin)
 

@@ -193,10 +193,10 @@ def test_markov_destinations_are_the_chains_absorption(square, order):
             series += state * model.stop1
             state = step.T @ state
     else:
-        line = model_line = MarkovRoutes(2, 1)
-        line.fit(graph, labelled(trips))
-        _, p2 = model_line.tables.for_cell(0)
-        lg = model_line.line
+        pairs = MarkovRoutes(2, 1)  # the same smoothed second-order table, from the route model
+        pairs.fit(graph, labelled(trips))
+        _, p2 = pairs.tables.for_cell(0)
+        lg = pairs.line
         go = (1 - model.stop2)[lg.first] * p2
         step = sp.csr_matrix((go, (lg.first, lg.second)), shape=(network.n_turns,) * 2)
         state = np.zeros(network.n_turns)

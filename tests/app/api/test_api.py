@@ -325,6 +325,8 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
         theirs = predictor.trip_ends(session, world.network_id, other)
         everyone = predictor.trip_ends(session, world.network_id, None)
         assert predictor.trip_ends(session, world.network_id, "nobody").size == 0
+        # An unknown user has no trips, and still gets a prior (everyone's ends).
+        assert predictor.trip_ends(session, world.network_id, "nobody").shape == (0, 2)
     assert mine.size and theirs.size and everyone.size >= mine.size + theirs.size
     assert not np.array_equal(mine, theirs)
     path = world.fresh_trips[0].tolist()
