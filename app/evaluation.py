@@ -49,9 +49,11 @@ from models.predictors import (
     WeightsPredictor,
 )
 from models.trace import Trace
+from models.trivial import CurrentPosition, DeadReckoning
 
 SPLITS = ("time", "user", "random")
-#: the models ``evaluate`` can run ("markov" is the route and the destination models; planted runs add the oracle)
+#: the models ``evaluate`` can run ("markov" is the route and the destination models; planted runs add the oracle).
+#: The trivial answers — fastest route, current position, dead reckoning — are rows of every report.
 MODELS = ("fastest", "shortest", "markov", "boltzmann", "max-margin", "maxent", "maxent-user", "predestination")
 GENERATORS = ("maxent", "noisy_cost")
 Say = Callable[[str], None]
@@ -257,6 +259,7 @@ def evaluate(
         },
         frequent=frequent,
     )
+    result.meta["periods"] = _periods(trips, train_index, test_index)
     say(f"split by {config.split}: {len(train):,} training trips, {len(test):,} test trips")
     executor = executor or LocalExecutor(1)
 
@@ -299,7 +302,7 @@ def evaluate(
             ("maxent", population),
             ("maxent-user", per_user_model),
         ]
-        routes = [model for key, model in candidates if key in chosen]
+        routes = [model for key, model in candidates if key in chosen or key == "fastest"]
         oracle = None
         if truth is not None:
             oracle = WeightsPredictor("Oracle (true weights)", lambda user, group: truth[user])
@@ -318,13 +321,15 @@ def evaluate(
 
     index = SegmentIndex(graph.network)
     destination_candidates: list[tuple[str, DestinationPredictor]] = [
+        ("trivial", CurrentPosition()),
+        ("trivial", DeadReckoning()),
         ("markov", MarkovDestinations(1)),
         ("markov", MarkovDestinations(2)),
         ("predestination", Predestination(cell_m=config.predestination_cell_m)),
         ("maxent", MaxEntDestinations(population)),
         ("maxent-user", MaxEntDestinations(per_user_model)),
     ]
-    destinations = [model for key, model in destination_candidates if key in chosen]
+    destinations = [model for key, model in destination_candidates if key in chosen or key == "trivial"]
     if oracle is not None:
         destinations.append(MaxEntDestinations(oracle))
     for destination_model in destinations:
@@ -334,6 +339,29 @@ def evaluate(
         scoring = partial(score_destinations, graph, index, destination_model, test, fractions=config.fractions)
         result.destinations.append(timed(name, scoring))
     return result
+
+
+def _periods(
+    trips: Sequence[EvaluationTrip], train_index: NDArray[np.int64], test_index: NDArray[np.int64]
+) -> dict[str, float | None]:
+    """First and last start time (epoch s) of the training and the test trips, and the gap between the last
+    training trip and the first test trip (None where trips have no times)."""
+
+    def span(index: NDArray[np.int64]) -> tuple[float | None, float | None]:
+        starts = np.array([trips[i].start for i in index], dtype=np.float64)
+        starts = starts[np.isfinite(starts)]
+        return (float(starts.min()), float(starts.max())) if starts.size else (None, None)
+
+    train_first, train_last = span(train_index)
+    test_first, test_last = span(test_index)
+    gap = None if train_last is None or test_first is None else test_first - train_last
+    return {
+        "train_first": train_first,
+        "train_last": train_last,
+        "test_first": test_first,
+        "test_last": test_last,
+        "gap_s": gap,
+    }
 
 
 # ---- the report ------------------------------------------------------------------------------------------
@@ -373,15 +401,70 @@ def _number(value: float | None, digits: int = 2) -> str:
     return "N/A" if value is None else f"{value:.{digits}f}"
 
 
+TRIVIAL_ROUTES = ("Fastest (free-flow time)",)
+TRIVIAL_DESTINATIONS = ("Current position (trivial)", "Dead reckoning (trivial)")
+
+
+def _bold(text: str, loses: bool) -> str:
+    return f"**{text}**" if loses else text
+
+
 def _route_table(rows: dict[str, dict[str, Any]], names: Iterable[str], first: str) -> list[str]:
+    """Rows of the route tables; a model's match or ≥ 90 % share in bold where the trivial answer (the
+    fastest route) does better."""
+    trivial = [rows[name] for name in TRIVIAL_ROUTES if name in rows]
+    best = {
+        key: max((row[key] for row in trivial if row[key] is not None), default=None)
+        for key in ("matching", "match_90")
+    }
+
+    def loses(name: str, key: str) -> bool:
+        value = rows[name][key]
+        return name not in TRIVIAL_ROUTES and value is not None and best[key] is not None and value < best[key]
+
     lines = [f"| {first} | Matching | 90% Match | Log Prob | Turn accuracy |", "|---|---:|---:|---:|---:|"]
     for name in names:
         row = rows[name]
         lines.append(
-            f"| {name} | {_percent(row['matching'])} | {_percent(row['match_90'])} | "
+            f"| {name} | {_bold(_percent(row['matching']), loses(name, 'matching'))} | "
+            f"{_bold(_percent(row['match_90']), loses(name, 'match_90'))} | "
             f"{_number(row['log_probability'])} | {_percent(row['turn_accuracy'])} |"
         )
     return lines
+
+
+def _destination_table(rows: dict[str, dict[str, Any]], key: str, lower_is_better: bool, digits: int) -> list[str]:
+    """One destination table (a row per model, a column per trip fraction); a model's value in bold where a
+    trivial answer does better at that fraction."""
+    trivial = [rows[name][key] for name in TRIVIAL_DESTINATIONS if name in rows]
+    lines = []
+    for name, row in rows.items():
+        cells = []
+        for c, value in enumerate(row[key]):
+            others = [t[c] for t in trivial if t[c] is not None]
+            if value is None or not others or name in TRIVIAL_DESTINATIONS:
+                loses = False
+            else:
+                loses = value > min(others) if lower_is_better else value < max(others)
+            text = _number(value, digits) if lower_is_better else _percent(value)
+            cells.append(_bold(text, loses))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _period_line(meta: dict[str, Any]) -> str:
+    periods = meta.get("periods") or {}
+    if periods.get("gap_s") is None:
+        return "- Trip times: not known"
+
+    def when(t: float) -> str:
+        return time.strftime("%Y-%m-%d %H:%M", time.gmtime(t))
+
+    return (
+        f"- Training trips start {when(periods['train_first'])} – {when(periods['train_last'])} UTC, test trips "
+        f"{when(periods['test_first'])} – {when(periods['test_last'])} UTC: the first test trip starts "
+        f"{periods['gap_s'] / 60:.1f} min after the last training trip"
+    )
 
 
 def report_markdown(data: dict[str, Any]) -> str:
@@ -398,7 +481,10 @@ def report_markdown(data: dict[str, Any]) -> str:
         + (f" ({meta['network_name']})" if meta.get("network_name") else ""),
         f"- Split: **{meta['config']['split']}**, seed {meta['config']['seed']}: {meta['train_trips']:,} training "
         f"trips ({meta['train_users']:,} drivers), {meta['test_trips']:,} test trips ({meta['test_users']:,} drivers)",
+        _period_line(meta),
         f"- Written by `{meta.get('command', 'procab evaluate')}`",
+        "- **Bold**: a model that does worse than a trivial answer (the fastest route; the current position or "
+        "dead reckoning for destinations) on that measure.",
         "",
         "## Table 2 — route prediction",
         "",
@@ -431,13 +517,19 @@ def report_markdown(data: dict[str, Any]) -> str:
     fractions = meta["config"]["fractions"]
     header = "| Model | " + " | ".join(f"{round(100 * f)}%" for f in fractions) + " |"
     rule = "|---|" + "---:|" * len(fractions)
-    for key, title in (("top1_km", "top-1 place"), ("expected_km", "probability-weighted")):
+    tables = (
+        ("top1_km", "Destination prediction error (km, top-1 place)", True, 2),
+        ("expected_km", "Destination prediction error (km, probability-weighted)", True, 2),
+        ("top1_within_0.5km", "Share of trips whose top-1 place is within 0.5 km of the true end", False, 2),
+        ("top1_within_1km", "Share of trips whose top-1 place is within 1 km of the true end", False, 2),
+    )
+    for key, title, lower_is_better, digits in tables:
         lines += [
-            f"## Destination prediction error (km, {title}) against the share of the trip seen",
+            f"## {title}, against the share of the trip seen",
             "",
             header,
             rule,
-            *(f"| {name} | " + " | ".join(_number(v) for v in row[key]) + " |" for name, row in destinations.items()),
+            *_destination_table(destinations, key, lower_is_better, digits),
             "",
         ]
     lines += [

@@ -19,6 +19,7 @@ from models.errors import DivergentRewardError
 from models.features import free_flow_speed_kmh
 from models.geo import EARTH_RADIUS_M, haversine_m
 from models.graph import TurnGraph
+from models.margin import MARGIN, spectral_radius_bound
 from models.network import RoadNetwork
 from models.partition import PartitionSolver
 from models.planning import RoutePlanner
@@ -66,7 +67,8 @@ def planted_drivers(
     base: dict[str, float] | None = None,
 ) -> tuple[NDArray[np.float64], dict[Hashable, NDArray[np.float64]], list[Driver]]:
     """Population θ, group θs and drivers: group = population + N(0, group_spread·|w|) on ``VARYING``
-    features, driver = group + N(0, user_spread·|w|). Weights whose Z would diverge are redrawn."""
+    features, driver = group + N(0, user_spread·|w|). Weights outside the convergence margin (certified
+    ρ(A) > ``models.margin.MARGIN``, which includes every θ whose Z diverges) are redrawn."""
     population = graph.theta_from(base or {k: v for k, v in POPULATION_WEIGHTS.items() if k in graph.feature_names})
     varying = np.isin(np.array(graph.feature_names), VARYING)
     size = np.abs(population) * varying
@@ -74,11 +76,9 @@ def planted_drivers(
     def draw(mean: NDArray[np.float64], spread: float) -> NDArray[np.float64]:
         for _ in range(100):
             candidate = mean + rng.normal(0.0, 1.0, mean.shape) * spread * size
-            try:
-                graph.solver(candidate)
+            # Only weights in the model's family (ρ(A) within the convergence margin), so fits can recover them.
+            if spectral_radius_bound(graph.network, graph.rewards(candidate)) <= MARGIN:
                 return candidate
-            except DivergentRewardError:
-                continue
         raise DivergentRewardError("could not draw convergent weights; lower the spread")
 
     groups: dict[Hashable, NDArray[np.float64]] = {f"g{i}": draw(population, group_spread) for i in range(n_groups)}

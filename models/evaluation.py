@@ -102,12 +102,16 @@ class DestinationScores:
     expected_km: NDArray[np.float64]
 
     def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, list[float]]:
-        """Mean errors per fraction over all trips or a boolean ``subset``."""
+        """Per fraction, over all trips or a boolean ``subset``: the mean errors, and the shares of trips whose
+        top place lies within 0.5 km and 1 km of the true end."""
         keep = np.ones(self.top1_km.shape[0], dtype=bool) if subset is None else subset
+        top1 = self.top1_km[keep]
         return {
             "fractions": list(self.fractions),
-            "top1_km": [float(v) for v in self.top1_km[keep].mean(axis=0)],
+            "top1_km": [float(v) for v in top1.mean(axis=0)],
             "expected_km": [float(v) for v in self.expected_km[keep].mean(axis=0)],
+            "top1_within_0.5km": [float(v) for v in (top1 <= 0.5).mean(axis=0)],
+            "top1_within_1km": [float(v) for v in (top1 <= 1.0).mean(axis=0)],
         }
 
 

@@ -1,11 +1,12 @@
 """Learning reward weights θ from observed trips: maximum likelihood in the MaxEnt path model.
 
-For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i − log Z(o_i→g_i)], concave in θ, with
-gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it under
-a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of evidence),
-optional L1 (toward 0) and an optional cost-sign constraint, by proximal Newton steps with the empirical
-Fisher information (or L-BFGS for small samples). Weights whose Z is infinite are treated as +∞ loss, so no
-iterate is ever accepted in the divergent region. ``fit_hierarchical`` learns a population θ, group θs
+For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i + b̃_i − log Z(o_i→g_i)] (b̃: the path's
+baseline, seed Eq. 10), concave in θ, with gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature
+counts). ``MaxEntIRL`` maximises it under a Gaussian prior (L2 toward ``prior``, in units of trips: strength
+λ counts as λ trips' worth of evidence) and optional L1, subject to θ ≤ 0 (every weight a price on a
+non-negative feature: ``models.features`` shows that every such θ has ρ(A) ≤ MARGIN, so the fit cannot
+produce a divergent model), by projected proximal Newton steps with the empirical Fisher information (or
+L-BFGS for small samples). ``fit_hierarchical`` learns a population θ, group θs
 shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths chosen by held-out
 likelihood.
 """
@@ -24,6 +25,7 @@ from numpy.typing import NDArray
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
 from models.graph import TurnGraph
+from models.margin import MARGIN, margin_barrier, spectral_radius_bound
 from models.optimize import MinimizeResult, minimize_lbfgs
 from models.partition import HUGE, TINY, PartitionSolver
 
@@ -181,31 +183,32 @@ def trip_log_likelihoods(graph: TurnGraph, theta: NDArray[np.float64], trips: Tr
     return trips.feature_counts @ theta - log_z
 
 
-def feasible_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-    """θ moved along −constant (or −1 on every feature) until Z is finite: a safe starting point."""
-    direction = np.zeros(graph.n_features)
-    if "constant" in graph.feature_names:
-        direction[graph.feature_names.index("constant")] = -1.0
-    else:
-        direction[:] = -1.0
-    step = 0.0
-    for _ in range(60):
-        candidate = theta + step * direction
-        try:
-            graph.solver(candidate)
-            return candidate
-        except DivergentRewardError:
-            step = max(1.0, 2.0 * step)
-    raise DivergentRewardError("no finite partition function found near the starting weights")
+#: How far inside the margin a starting point is put (in log row sum): room for the first Newton steps.
+START_SLACK = 0.5
 
 
-def default_start(graph: TurnGraph) -> NDArray[np.float64]:
-    """Weights under which every row of exp(θ·f) sums below e⁻¹, so Z is finite whatever the network."""
-    theta = np.zeros(graph.n_features)
-    out_degree = int(np.diff(graph.network.turn_offsets).max())
-    if "constant" in graph.feature_names:
-        theta[graph.feature_names.index("constant")] = -(math.log(max(out_degree, 1)) + 1.0)
-    return feasible_start(graph, theta)
+def margin_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(d,) θ itself when its certified ρ(A) is below MARGIN, else θ with its per-decision ``constant``
+    weight lowered until ρ(A) ≤ MARGIN·e^−START_SLACK: a starting point strictly inside the convergence margin
+    (``models.margin``). Adding δ to the constant weight multiplies A, hence ρ(A), by e^δ: one shift does it."""
+    theta = np.array(theta, dtype=np.float64)
+    if "constant" not in graph.feature_names:
+        raise ValueError("a margin start needs the 'constant' feature")
+    bound = spectral_radius_bound(graph.network, graph.rewards(theta))
+    if bound >= MARGIN * (1.0 - 1e-9):  # on or outside the boundary: the barrier needs a strict inside
+        theta[graph.feature_names.index("constant")] -= math.log(bound) - (math.log(MARGIN) - START_SLACK)
+    return theta
+
+
+def check_margin(graph: TurnGraph, theta: NDArray[np.float64]) -> None:
+    """Raise ``DivergentRewardError`` unless θ has a certified ρ(exp(θ·f)) ≤ MARGIN, i.e. unless θ is in the
+    family the fit produces: weights outside it are never served."""
+    bound = spectral_radius_bound(graph.network, graph.rewards(theta))
+    if not bound <= MARGIN * (1.0 + 1e-9):
+        raise DivergentRewardError(
+            f"these weights have a spectral radius bound of {bound:.3g} > {MARGIN}: too close to divergence "
+            "(weights are served only with the convergence margin; retrain them)"
+        )
 
 
 class MaxEntIRL:
@@ -215,7 +218,7 @@ class MaxEntIRL:
       ``l2``: strength of the Gaussian prior N(prior, I/l2), in trips (0 disables it);
       ``prior``: (d,) its mean (default 0) — the group's θ when fitting a user, and so on;
       ``l1``: L1 penalty on θ per trip (toward 0, for sparse weights);
-      ``nonpositive``: constrain θ_k ≤ 0 for features that are never negative, i.e. every feature is a cost;
+      ``prices``: constrain every weight to be a price, θ ≤ 0 (every feature is ≥ 0);
       ``max_iter``, ``tol``: iteration budget and tolerance on the (per-trip) gradient;
       ``warm_start``: start from the previous ``theta_``;
       ``method``: ``"fisher"`` (Newton steps with the empirical Fisher information: few iterations when
@@ -236,16 +239,16 @@ class MaxEntIRL:
         l2: float = 1.0,
         prior: NDArray[np.float64] | None = None,
         l1: float = 0.0,
-        nonpositive: bool = False,
+        prices: bool = False,
         max_iter: int = 200,
-        tol: float = 1e-6,
+        tol: float = 1e-4,
         warm_start: bool = False,
         method: str = "auto",
     ) -> None:
         self.l2 = l2
         self.prior = prior
         self.l1 = l1
-        self.nonpositive = nonpositive
+        self.prices = prices
         self.max_iter = max_iter
         self.tol = tol
         self.warm_start = warm_start
@@ -272,19 +275,14 @@ class MaxEntIRL:
         if n <= 0:
             raise ValueError("the trips carry no weight")
 
-        if self.warm_start and hasattr(self, "theta_"):
-            start = self.theta_
-        elif self.prior is not None:
-            start = prior
-        else:
-            start = default_start(graph)
-        start = feasible_start(graph, start)
-        nonnegative_feature = graph.features.values.min(axis=0) >= 0.0
-        upper = np.where(self.nonpositive & nonnegative_feature, 0.0, np.inf)
+        # With ``prices`` every weight is a price (θ ≤ 0 on features ≥ 0); either way the margin barrier keeps
+        # every iterate inside the convergent family.
+        upper = np.zeros(d) if self.prices else np.full(d, np.inf)
+        start = self.theta_ if self.warm_start and hasattr(self, "theta_") else prior
+        start = margin_start(graph, np.minimum(start, upper))
         method = self.method
         if method == "auto":  # the empirical Fisher needs many more trips than features to be a good Hessian
             method = "fisher" if trips.n_trips >= 4 * d or self.l1 > 0 else "lbfgs"
-        start = np.minimum(start, upper)
         if method == "fisher":
             result = _fisher_scoring(
                 graph, trips, start, prior, self.l2 / n, self.l1 / n, upper, self.max_iter, self.tol, progress
@@ -295,7 +293,7 @@ class MaxEntIRL:
             l2 = self.l2 / n
 
             def loss(theta: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-                value, gradient, _ = _penalised(graph, theta, trips, prior, l2)
+                value, gradient, _, _ = _penalised(graph, theta, trips, prior, l2)
                 if gradient is None:
                     return math.inf, np.zeros(d)
                 return -value, -gradient
@@ -331,15 +329,20 @@ class MaxEntIRL:
 
 def _penalised(
     graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, prior: NDArray[np.float64], l2: float
-) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None]:
-    """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖², its gradient and the
-    per-trip scores (None when Z diverges)."""
+) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖² + the margin barrier
+    (``models.margin.margin_barrier``), its gradient, the per-trip scores and the barrier's curvature (d, d).
+    −∞ and None outside the margin (certified ρ(A) not below ``MARGIN``), so no such θ is ever accepted."""
+    rewards = graph.rewards(theta)
+    barrier = margin_barrier(graph.network, graph.features.values, rewards)
+    if barrier is None:
+        return -math.inf, None, None, None
     value, residuals = _likelihood_terms(graph, theta, trips)
     if residuals is None or not math.isfinite(value):
-        return -math.inf, None, None
-    value -= 0.5 * l2 * float(np.sum((theta - prior) ** 2))
-    gradient = trips.weights @ residuals / trips.weights.sum() - l2 * (theta - prior)
-    return value, gradient, residuals
+        return -math.inf, None, None, None
+    value += barrier[0] - 0.5 * l2 * float(np.sum((theta - prior) ** 2))
+    gradient = trips.weights @ residuals / trips.weights.sum() + barrier[1] - l2 * (theta - prior)
+    return value, gradient, residuals, barrier[2]
 
 
 def _newton_step(
@@ -373,6 +376,13 @@ def _newton_step(
     return step
 
 
+def _projected_gradient(
+    gradient: NDArray[np.float64], theta: NDArray[np.float64], upper: NDArray[np.float64]
+) -> NDArray:
+    """The gradient with the components that push a weight held at its upper bound set to 0."""
+    return np.where((theta >= upper) & (gradient > 0.0), 0.0, gradient)
+
+
 def _fisher_scoring(
     graph: TurnGraph,
     trips: TripData,
@@ -385,25 +395,30 @@ def _fisher_scoring(
     tol: float,
     progress: Callable[[int, float], None] | None,
 ) -> MinimizeResult:
-    """Maximise J(θ) − l1 ‖θ‖₁ by (proximal) Newton steps with the empirical Fisher information (BHHH) as
-    curvature: H = mean_i s_i s_iᵀ + l2 I, s_i = f̃_i − E_i[f]. With d ≈ 25 features the d×d subproblem is
-    free, and the steps are far better scaled than L-BFGS's on these ill-conditioned likelihoods (about 15
-    iterations instead of hundreds, once trips outnumber features). A backtracking line search treats a
-    divergent θ as "too far"; ``upper`` bounds are kept exactly, L1 zeros are exact zeros."""
+    """Maximise J(θ) − l1 ‖θ‖₁ by (proximal) Newton steps with the empirical Fisher information (BHHH) plus
+    the margin barrier's exact curvature: H = mean_i s_i s_iᵀ − ∇²B + l2 I, s_i = f̃_i − E_i[f]. With d ≈ 30
+    features the d×d subproblem is free, and the steps are far better scaled than L-BFGS's on these
+    ill-conditioned likelihoods. A backtracking line search treats a θ outside the margin as "too far";
+    ``upper`` bounds are kept exactly, L1 zeros are exact zeros.
+
+    Converged when the projected gradient's max-norm (per trip) is at most ``tol`` (without L1), or when
+    the Newton decrement falls below round-off or an iteration gains less than 1e-9 of the objective."""
     d = theta.shape[0]
     weights = trips.weights / trips.weights.sum()
-    smooth, gradient, residuals = _penalised(graph, theta, trips, prior, l2)
+    smooth, gradient, residuals, barrier_curvature = _penalised(graph, theta, trips, prior, l2)
     evaluations = 1
-    if gradient is None or residuals is None:
-        raise DivergentRewardError("the starting weights give an infinite partition function")
+    if gradient is None or residuals is None or barrier_curvature is None:
+        raise DivergentRewardError("the starting weights are outside the convergence margin")
     value = smooth - l1 * float(np.sum(np.abs(theta)))
     for iteration in range(1, max_iter + 1):
-        curvature = (residuals * weights[:, None]).T @ residuals + (l2 + 1e-10) * np.eye(d)
+        if l1 == 0.0 and float(np.max(np.abs(_projected_gradient(gradient, theta, upper)))) <= tol:
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "projected gradient below tol")
+        curvature = (residuals * weights[:, None]).T @ residuals + barrier_curvature + (l2 + 1e-10) * np.eye(d)
         step = _newton_step(gradient, curvature, theta, l1, upper)
         # Model decrease of the full objective: the line search asks for a share of it.
         decrease = float(gradient @ step) - l1 * (float(np.sum(np.abs(theta + step))) - float(np.sum(np.abs(theta))))
-        if decrease <= tol * max(1.0, float(np.max(np.abs(theta)))) * 1e-3 and np.max(np.abs(step)) <= tol * 1e3:
-            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "Newton decrement below tol")
+        if decrease <= 1e-12 * max(abs(value), 1.0):
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "Newton decrement below round-off")
         accepted = None
         length = 1.0
         for _ in range(40):
@@ -412,27 +427,31 @@ def _fisher_scoring(
             evaluations += 1
             trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
             if math.isfinite(trial_value) and trial_value >= value + 1e-4 * length * decrease:
-                accepted = (candidate, trial_value, trial[1], trial[2])
+                accepted = (candidate, trial_value, trial)
                 break
             length *= 0.5
         if accepted is None:
             converged = decrease <= 1e-9 * max(abs(value), 1.0)
             return MinimizeResult(theta, -value, iteration - 1, evaluations, converged, "line search found no ascent")
-        # Far from the optimum BHHH is cautious: when the model predicted the gain well, try a longer step.
+        # Far from the optimum BHHH is cautious (the empirical Fisher overstates the curvature, and a start
+        # pushed inside the margin is far): while the model predicted the gain well, try twice the step.
         if length == 1.0 and accepted[1] - value >= 0.45 * decrease:
-            candidate = np.minimum(theta + 2.0 * step, upper)
-            trial = _penalised(graph, candidate, trips, prior, l2)
-            evaluations += 1
-            trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
-            if math.isfinite(trial_value) and trial_value > accepted[1]:
-                accepted = (candidate, trial_value, trial[1], trial[2])
+            for factor in (2.0, 4.0, 8.0, 16.0):
+                candidate = np.minimum(theta + factor * step, upper)
+                trial = _penalised(graph, candidate, trips, prior, l2)
+                evaluations += 1
+                trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
+                if not (math.isfinite(trial_value) and trial_value > accepted[1]):
+                    break
+                accepted = (candidate, trial_value, trial)
         improvement = accepted[1] - value
         theta, value = accepted[0], accepted[1]
-        assert accepted[2] is not None and accepted[3] is not None  # a finite trial has both
-        gradient, residuals = accepted[2], accepted[3]
+        _, found_gradient, found_residuals, found_curvature = accepted[2]
+        assert found_gradient is not None and found_residuals is not None and found_curvature is not None
+        gradient, residuals, barrier_curvature = found_gradient, found_residuals, found_curvature
         if progress is not None:
             progress(iteration, value)
-        if improvement <= 1e-13 * max(abs(value), 1.0):
+        if improvement <= 1e-9 * max(abs(value), 1.0):
             return MinimizeResult(theta, -value, iteration, evaluations, True, "objective stopped improving")
     return MinimizeResult(theta, -value, max_iter, evaluations, False, "iteration budget spent")
 
@@ -475,7 +494,6 @@ class FitTask:
     trips: TripData
     prior: NDArray[np.float64]
     l2: float
-    nonpositive: bool = False
     max_iter: int = 100
 
 
@@ -485,7 +503,7 @@ FitMany = Callable[[Sequence[FitTask]], list[NDArray[np.float64]]]
 
 def run_fit_task(graph: TurnGraph, task: FitTask) -> NDArray[np.float64]:
     """(d,) θ of one fit task."""
-    model = MaxEntIRL(l2=task.l2, prior=task.prior, nonpositive=task.nonpositive, max_iter=task.max_iter)
+    model = MaxEntIRL(l2=task.l2, prior=task.prior, max_iter=task.max_iter)
     return model.fit(graph, task.trips).theta_
 
 
@@ -510,10 +528,9 @@ def _fit_members(
     priors: Mapping[Hashable, NDArray[np.float64]],
     strength: float,
     max_iter: int,
-    nonpositive: bool,
 ) -> dict[Hashable, NDArray[np.float64]]:
     keys = [key for key, index in members.items() if index.shape[0]]
-    tasks = [FitTask(trips.subset(members[key]), priors[key], strength, nonpositive, max_iter) for key in keys]
+    tasks = [FitTask(trips.subset(members[key]), priors[key], strength, max_iter) for key in keys]
     return dict(zip(keys, fit_many(tasks), strict=True))
 
 
@@ -527,7 +544,6 @@ def _choose_strength(
     holdout: float,
     rng: np.random.Generator,
     max_iter: int,
-    nonpositive: bool,
     sample: int | None,
 ) -> tuple[float, dict[float, float]]:
     """The strength with the best held-out mean log-likelihood over members with ≥ 2 trips (at most
@@ -544,7 +560,7 @@ def _choose_strength(
         return float(strengths[len(strengths) // 2]), scores
     keys = list(splits)
     tasks = [
-        FitTask(trips.subset(splits[key][0]), priors[key], float(strength), nonpositive, max_iter)
+        FitTask(trips.subset(splits[key][0]), priors[key], float(strength), max_iter)
         for strength in strengths
         for key in keys
     ]
@@ -569,7 +585,6 @@ def fit_hierarchical(
     strengths: Sequence[float] = (1.0, 4.0, 16.0, 64.0),
     holdout: float = 0.25,
     population_l2: float = 1.0,
-    nonpositive: bool = False,
     max_iter: int = 100,
     strength_sample: int | None = None,
     rng: np.random.Generator,
@@ -597,7 +612,7 @@ def fit_hierarchical(
             raise ValueError(f"population must have shape ({graph.n_features},)")
     else:
         population = (
-            MaxEntIRL(l2=population_l2, nonpositive=nonpositive, max_iter=max_iter)
+            MaxEntIRL(l2=population_l2, max_iter=max_iter)
             .fit(
                 graph,
                 trips,
@@ -613,22 +628,22 @@ def fit_hierarchical(
     group_priors = {g: population for g in group_members}
     say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
     group_strength, group_scores = _choose_strength(
-        graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter, nonpositive,
+        graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
         strength_sample,
     )  # fmt: skip
     say(f"groups: fitting {len(group_members)} groups", 0.3)
-    groups_theta = _fit_members(fits, trips, group_members, group_priors, group_strength, max_iter, nonpositive)
+    groups_theta = _fit_members(fits, trips, group_members, group_priors, group_strength, max_iter)
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
     user_priors = {u: groups_theta[user_group[u]] for u in user_members}
     say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
     user_strength, user_scores = _choose_strength(
-        graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter, nonpositive,
+        graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter,
         strength_sample,
     )  # fmt: skip
     say(f"users: fitting {len(user_members)} users", 0.6)
-    users_theta = _fit_members(fits, trips, user_members, user_priors, user_strength, max_iter, nonpositive)
+    users_theta = _fit_members(fits, trips, user_members, user_priors, user_strength, max_iter)
     say("fitted", 1.0)
     return HierarchicalWeights(
         population=population,

@@ -235,9 +235,11 @@ def weights_list(
             if metrics.get("held_out_trips")
             else f"{metrics.get('train_trips', 0)} train trips"
         )
+        bound = metrics.get("spectral_radius_bound")
+        margin = f"ρ(A) ≤ {bound:.3f}" if bound is not None else "ρ(A) unknown"
         typer.echo(
             f"{'*' if active else ' '} {row.id}\t{row.scope}\t{row.scope_key or '-'}\tjob {row.job_id}\t"
-            f"{row.created_at:%Y-%m-%d %H:%M:%S}\t{score}"
+            f"{row.created_at:%Y-%m-%d %H:%M:%S}\t{score}\t{margin}"
         )
 
 

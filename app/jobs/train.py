@@ -32,6 +32,7 @@ from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.graph import TurnGraph
 from models.learning import FitTask, TripData, fit_hierarchical, trip_data, trip_log_likelihoods
+from models.margin import spectral_radius_bound
 from models.metrics import route_match
 from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
 
@@ -162,9 +163,13 @@ def _held_out_metrics(
     fastest_planner: RoutePlanner,
     fastest_match: dict[int, float],
 ) -> dict[str, Any]:
-    """Mean held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
+    """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes), the mean
+    held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
     if not trips:
-        return {"held_out_trips": 0}
+        return {
+            "spectral_radius_bound": spectral_radius_bound(graph.network, graph.rewards(theta)),
+            "held_out_trips": 0,
+        }
     data = trip_data(graph, [np.asarray(t.segment_path) for t in trips])
     log_likelihood = trip_log_likelihoods(graph, theta, data)
     planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
@@ -184,6 +189,7 @@ def _held_out_metrics(
             fastest_match[trip.trip_id] = route_match(graph.network.length_m, path, quick)
         fastest.append(fastest_match[trip.trip_id])
     return {
+        "spectral_radius_bound": spectral_radius_bound(graph.network, graph.rewards(theta)),
         "held_out_trips": len(trips),
         "held_out_log_likelihood": float(np.mean(log_likelihood)),
         "route_match": float(np.mean(ours)),

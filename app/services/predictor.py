@@ -42,6 +42,8 @@ from models.errors import ProcabError
 from models.features import travel_time_s
 from models.graph import TurnGraph
 from models.inference import segment_visits
+from models.learning import check_margin
+from models.margin import MARGIN
 from models.matching import MapMatcher, MatchResult, OnlineMatcher
 from models.network import RoadNetwork
 from models.partition import PartitionSolver
@@ -241,6 +243,11 @@ class Predictor:
             theta = np.asarray(row.theta, dtype=np.float64)
             if list(row.feature_names) != list(served.graph.feature_names):
                 raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
+            # Served only inside the convergence margin. A fit never writes anything else and stores the bound
+            # it certified; a row without one (written before the margin existed) is checked here.
+            bound = (row.metrics or {}).get("spectral_radius_bound")
+            if bound is None or not bound <= MARGIN:
+                check_margin(served.graph, theta)
             started = time.perf_counter()
             solver = served.graph.solver(theta)
             self._on_solve("factorise", time.perf_counter() - started)

@@ -51,10 +51,23 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
     destinations = metrics["destinations"]
     assert {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"} <= set(destinations)
     assert len(destinations["Predestination"]["top1_km"]) == 9
+    # The trivial answers are rows of every report, with the shares within 0.5 and 1 km.
+    trivial = destinations["Current position (trivial)"]
+    assert {"Dead reckoning (trivial)"} <= set(destinations)
+    # Current position at 90 % of the trip is closer to the end than at 10 %.
+    assert trivial["top1_km"][-1] < trivial["top1_km"][0]
+    assert trivial["top1_km"] == trivial["expected_km"]  # a point mass: both errors agree
+    assert all(a <= b for a, b in zip(trivial["top1_within_0.5km"], trivial["top1_within_1km"], strict=True))
     # All 4 drivers have ≥ 20 training trips, so the per-user table is there.
     assert "routes_frequent_users" in metrics
     report = (tmp_path / "a" / "report.md").read_text()
     assert "## Table 2" in report and "## Table 3" in report and "| Oracle (true weights) |" in report
+    assert "| Current position (trivial) |" in report and "within 1 km" in report
+    # A model worse than the best trivial answer at some fraction is marked in bold there.
+    current = trivial["top1_km"]
+    for name, row in destinations.items():
+        if "trivial" not in name and any(v > c for v, c in zip(row["top1_km"], current, strict=True)):
+            assert any(line.startswith(f"| {name} |") and "**" in line for line in report.splitlines())
     second = invoke(*args, "--out", str(tmp_path / "b"), data_dir=city)
     assert second.exit_code == 0, second.output
     again = json.loads((tmp_path / "b" / "metrics.json").read_text())

@@ -8,12 +8,13 @@ from models.graph import TurnGraph
 from models.learning import (
     MaxEntIRL,
     NotFittedError,
-    default_start,
+    check_margin,
     fit_hierarchical,
     mean_log_likelihood,
     trip_data,
     trip_log_likelihoods,
 )
+from models.margin import MARGIN, margin_barrier, spectral_radius_bound
 from models.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way
@@ -87,19 +88,24 @@ def test_planted_weights_are_recovered(city_graph, planted):
 
 
 def test_the_optimum_matches_feature_counts(city_graph, planted):
-    # Without a prior, maximum likelihood is feature matching: observed = expected feature counts.
+    # Without a prior, maximum likelihood is feature matching: observed = expected feature counts, up to
+    # the pull of the margin barrier (stationarity of likelihood + barrier).
     _, trips = planted
     subset = trips.subset(np.arange(400))
     model = MaxEntIRL(l2=0.0, tol=1e-8, max_iter=200).fit(city_graph, subset)
     _, gradient = mean_log_likelihood(city_graph, model.theta_, subset)
+    barrier = margin_barrier(city_graph.network, city_graph.features.values, city_graph.rewards(model.theta_))
+    assert barrier is not None
     used = np.abs(subset.feature_counts).sum(axis=0) > 0
-    assert np.max(np.abs(gradient[used])) < 1e-5
+    # (The barrier's gradient comes from power-iteration Perron vectors, so stationarity holds to ~1e-4.)
+    assert np.max(np.abs(gradient[used] + barrier[1][used])) < 3e-4
+    assert np.max(np.abs(barrier[1])) < 0.01  # far inside the margin the barrier hardly pulls
 
 
 def test_cost_sign_constraint_and_l1(city_graph, planted):
     _, trips = planted
     subset = trips.subset(np.arange(300))
-    constrained = MaxEntIRL(l2=5.0, nonpositive=True).fit(city_graph, subset)
+    constrained = MaxEntIRL(l2=5.0, prices=True).fit(city_graph, subset)
     assert np.all(constrained.theta_ <= 1e-12)
     free = MaxEntIRL(l2=5.0).fit(city_graph, subset)
     assert np.any(free.theta_ > 0.05)  # the planted motorway preference is a reward
@@ -107,13 +113,20 @@ def test_cost_sign_constraint_and_l1(city_graph, planted):
     assert (np.abs(sparse.theta_) < 1e-3).sum() > (np.abs(free.theta_) < 1e-3).sum()
 
 
-def test_fit_never_accepts_divergent_weights(city_graph, planted):
+def test_fit_never_leaves_the_convergence_margin(city_graph, planted):
     _, trips = planted
     subset = trips.subset(np.arange(100))
-    start = default_start(city_graph)
-    model = MaxEntIRL(l2=0.1, prior=start * 0.05, max_iter=30).fit(city_graph, subset)  # prior near divergence
-    city_graph.solver(model.theta_)  # finite
-    assert np.isfinite(model.log_likelihood_)
+    # A prior far outside the margin (θ = 0: ρ(A) is the branching factor of the network) and one whose
+    # likelihood pulls toward divergence (cheap motorways): the fit starts inside and stays there.
+    pull = city_graph.theta_from({"km_motorway": 3.0, "length_km": 0.5})
+    for prior in (np.zeros(city_graph.n_features), pull):
+        model = MaxEntIRL(l2=0.1, prior=prior, max_iter=30).fit(city_graph, subset)
+        bound = spectral_radius_bound(city_graph.network, city_graph.rewards(model.theta_))
+        assert bound <= MARGIN
+        check_margin(city_graph, model.theta_)  # what the server checks before serving weights
+        assert np.isfinite(model.log_likelihood_)
+    with pytest.raises(DivergentRewardError, match="spectral radius"):
+        check_margin(city_graph, pull)
     with pytest.raises(DivergentRewardError):
         city_graph.solver(np.full(city_graph.n_features, 5.0))
 
@@ -141,13 +154,22 @@ def test_hierarchical_shrinkage_beats_separate_fits(city_graph):
     weights = fit_hierarchical(city_graph, data, users, group_of, rng=np.random.default_rng(1))
     assert set(weights.users) == {d.user for d in drivers}
     assert weights.user_strength in (1.0, 4.0, 16.0, 64.0)
-    # Shrinkage toward the group is closer to each driver's truth than a fit on the driver's trips alone.
+    # Every level's weights are inside the convergence margin.
+    for theta in [weights.population, *weights.groups.values(), *weights.users.values()]:
+        assert spectral_radius_bound(city_graph.network, city_graph.rewards(theta)) <= MARGIN
+
+    # Shrinkage toward the group is closer to each driver's truth than a fit on the driver's trips alone —
+    # measured on the turn rewards θ·f, which is what the data identifies (``constant`` and ``log_choices``
+    # nearly coincide on a grid city, so θ itself can trade one for the other).
+    def reward_error(theta, truth):
+        return float(np.sqrt(np.mean((city_graph.rewards(theta) - city_graph.rewards(truth)) ** 2)))
+
     errors_shrunk, errors_alone = [], []
     for driver in drivers:
         index = np.array([i for i, u in enumerate(users) if u == driver.user])
         alone = MaxEntIRL(l2=1.0).fit(city_graph, data.subset(index)).theta_
-        errors_shrunk.append(np.linalg.norm(weights.users[driver.user] - driver.theta))
-        errors_alone.append(np.linalg.norm(alone - driver.theta))
+        errors_shrunk.append(reward_error(weights.users[driver.user], driver.theta))
+        errors_alone.append(reward_error(alone, driver.theta))
     assert np.mean(errors_shrunk) < np.mean(errors_alone)
     # Held-out likelihood picked the strength: the weakest one was not best on these small samples.
     user_scores = weights.held_out["user"]

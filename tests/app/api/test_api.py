@@ -6,6 +6,8 @@ from sqlalchemy import func, select
 
 from app.db.tables import LivePoint, LiveTrip, Trip
 from app.jobs.worker import run_worker
+from models.features import FEATURE_SET_VERSION
+from models.margin import MARGIN, spectral_radius_bound
 from models.metrics import route_match
 
 
@@ -341,3 +343,29 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
     # Rows are (first, last) segments of each trip.
     assert refreshed.shape == (mine.shape[0] + 1, 2)
     assert sorted(map(tuple, refreshed.tolist())) == sorted([*map(tuple, mine.tolist()), (path[0], path[-1])])
+
+
+def test_only_weights_inside_the_convergence_margin_are_served(world, client):
+    # Every row training wrote certifies ρ(A) ≤ MARGIN; a row without that (e.g. written before the margin
+    # existed) whose weights are too close to divergence is refused by name, never factorised and served.
+    from app.db import queries
+    from app.db.engine import transaction
+    from app.db.tables import Network, Weights
+
+    with transaction(world.factory) as session:
+        rows = session.scalars(select(Weights).where(Weights.network_id == world.network_id)).all()
+        assert rows and all(row.metrics["spectral_radius_bound"] <= MARGIN for row in rows)
+        network = session.get(Network, world.network_id)
+        cheap = world.graph.theta_from({"constant": 0.0, "length_km": -0.1})  # ρ(A) > 1: Z diverges
+        queries.store_and_activate(
+            session, network=network, job_id=None, feature_names=world.graph.feature_names,
+            feature_set_version=FEATURE_SET_VERSION, weights=[queries.NewWeights("user", "wanderer", list(cheap), {})],
+        )  # fmt: skip
+    assert spectral_radius_bound(world.network, world.graph.rewards(cheap)) > 1.0
+    _, origin, destination = od(world)
+    response = client.get(
+        "/v1/routes", params={"origin": origin, "destination": destination, "user_id": "wanderer"},
+        headers=world.headers(),
+    )  # fmt: skip
+    assert response.status_code == 503, response.text
+    assert response.json()["code"] == "InvalidWeights" and "spectral radius" in response.json()["detail"]
