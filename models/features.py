@@ -101,6 +101,11 @@ FEATURE_NAMES: tuple[str, ...] = (
     "constant",
 )
 
+#: The features that grow with the length of the entered segment (the rest belong to the junction).
+PER_LENGTH: tuple[str, ...] = tuple(
+    name for name in FEATURE_NAMES if name in ("length_km", "time_min") or name.startswith("km_")
+)
+
 _MPH = 1.609344
 _KNOT = 1.852
 #: Implicit speed zones (``CC:zone`` values), km/h; per-country entries override the generic ones.

@@ -32,10 +32,13 @@ def parse_lonlat(field: str, text: str) -> tuple[float, float]:
 
 
 def path_geometry(network: RoadNetwork, segments: NDArray[np.int64], fmt: GeometryFormat) -> Any:
-    if segments.shape[0] == 0:
-        line = np.zeros((0, 2))
-    else:
-        line = path_polyline(network, segments)
+    """The whole segments of a path as a line in ``fmt``."""
+    line = np.zeros((0, 2)) if segments.shape[0] == 0 else path_polyline(network, segments)
+    return line_geometry(line, fmt)
+
+
+def line_geometry(line: NDArray[np.float64], fmt: GeometryFormat) -> Any:
+    """(p, 2) [lon, lat] points as a GeoJSON LineString or a polyline6 string (6 decimals: ~0.1 m)."""
     coordinates = [[round(float(x), 6), round(float(y), 6)] for x, y in line]
     if fmt == "polyline6":
         return polyline.encode([(lat, lon) for lon, lat in coordinates], 6)

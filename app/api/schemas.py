@@ -43,8 +43,9 @@ class WeightsUsed(BaseModel):
 
 
 class Waypoint(BaseModel):
-    location: tuple[float, float]
+    location: tuple[float, float] = Field(description="the point on the road the route starts or ends at")
     segment_id: int
+    distance_m: float = Field(description="from the requested coordinate to that point")
 
 
 class RouteOut(BaseModel):

@@ -38,8 +38,9 @@ from models.destinations import (
     destination_prior,
     places,
 )
+from models.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates, segment_costs
 from models.errors import ProcabError
-from models.features import travel_time_s
+from models.features import PER_LENGTH, travel_time_s
 from models.graph import TurnGraph
 from models.inference import segment_visits
 from models.learning import check_margin
@@ -61,8 +62,9 @@ MATCHERS_PER_NETWORK = 4
 class NoSegmentError(ProcabError):
     """A coordinate is too far from any road of the network."""
 
-    def __init__(self, field: str, lon: float, lat: float, radius_m: float) -> None:
-        super().__init__(f"{field} [{lon}, {lat}] is more than {radius_m:g} m from any road")
+    def __init__(self, field: str, lon: float, lat: float, radius_m: float, *, heading: bool = False) -> None:
+        which = "any road heading that way" if heading else "any road"
+        super().__init__(f"{field} [{lon}, {lat}] is more than {radius_m:g} m from {which}")
         self.field = field
 
 
@@ -138,14 +140,24 @@ class ServedNetwork:
         finally:
             self.matchers.put(matcher)
 
-    def snap(self, field: str, lon: float, lat: float, radius_m: float = SNAP_RADIUS_M) -> int:
-        """The segment nearest to a coordinate (raises ``NoSegmentError`` beyond ``radius_m``)."""
+    def endpoints(
+        self,
+        field: str,
+        lon: float,
+        lat: float,
+        *,
+        bearing: float | None = None,
+        bearing_range: float = 45.0,
+        radius_m: float = SNAP_RADIUS_M,
+    ) -> list[Endpoint]:
+        """Where on the road a requested coordinate may be (``models.endpoints.endpoint_candidates``: both
+        directions of a street, parallel carriageways, each the coordinate's projection); raises
+        ``NoSegmentError`` when no segment within ``radius_m`` qualifies."""
         with self.matcher() as matcher:
-            xy = matcher.index.to_xy(np.array([lon, lat], dtype=np.float64))
-            segments, _, _, _ = matcher.index.candidates(xy, radius_m, 1)
-        if segments.shape[0] == 0:
-            raise NoSegmentError(field, lon, lat, radius_m)
-        return int(segments[0])
+            found = endpoint_candidates(matcher.index, lon, lat, radius_m, bearing=bearing, bearing_range=bearing_range)
+        if not found:
+            raise NoSegmentError(field, lon, lat, radius_m, heading=bearing is not None)
+        return found
 
 
 @dataclass
@@ -159,6 +171,7 @@ class ServedWeights:
     rewards: NDArray[np.float64]
     solver: PartitionSolver
     planner: RoutePlanner
+    along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
 
 
 @dataclass
@@ -253,7 +266,9 @@ class Predictor:
             self._on_solve("factorise", time.perf_counter() - started)
             rewards = served.graph.rewards(theta)
             planner = RoutePlanner(served.network, -rewards)
-            return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner)
+            per_length = np.isin(np.array(served.graph.feature_names), PER_LENGTH)
+            along = segment_costs(served.network, -served.graph.rewards(np.where(per_length, theta, 0.0)))
+            return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)
 
         return self._weights.get_or_create(weights_id, build)
 
@@ -266,17 +281,43 @@ class Predictor:
 
     # -- routes and densities --------------------------------------------------------------------------------
     def routes(
-        self, resolved: Resolved, origin: int, goal: int, profile: str, alternatives: int
+        self, resolved: Resolved, chosen: EndpointRoute, profile: str, alternatives: int
     ) -> list[tuple[Route, float]]:
-        """Routes with their model probability P(route | origin, goal), most probable first."""
+        """The chosen route and up to ``alternatives − 1`` others between its segments, each with its model
+        probability P(route | origin, goal), most probable first."""
         served, weights = resolved.network, resolved.weights
         planner = {"personalized": weights.planner, "fastest": served.fastest, "shortest": served.shortest}[profile]
-        started = time.perf_counter()
-        found = planner.alternatives(origin, goal, alternatives) if alternatives > 1 else [planner.route(origin, goal)]
-        self._on_solve("route", time.perf_counter() - started)
+        origin, goal = chosen.origin.segment, chosen.destination.segment
+        found = [chosen.route]
+        if alternatives > 1 and origin != goal:
+            started = time.perf_counter()
+            found = planner.alternatives(origin, goal, alternatives)
+            self._on_solve("route", time.perf_counter() - started)
+        if chosen.route.segments.shape[0] == 1:  # ahead on one segment: no turn, so no other way
+            return [(chosen.route, 1.0)]
         log_z = float(self._log_z_to(weights, goal)[origin])
         scored = [(route, float(np.exp(weights.rewards[route.turns].sum() - log_z))) for route in found]
         return sorted(scored, key=lambda pair: -pair[1])
+
+    def choose_endpoints(
+        self, resolved: Resolved, origins: list[Endpoint], destinations: list[Endpoint], profile: str
+    ) -> EndpointRoute:
+        """The route's first and last points among the candidates (``models.endpoints.best_route``), chosen
+        under the profile's costs: the served weights price each candidate's snap distance too (their costs
+        are negative log-probabilities); fastest and shortest take the cheapest route from the candidates."""
+        served, weights = resolved.network, resolved.weights
+        planner = {"personalized": weights.planner, "fastest": served.fastest, "shortest": served.shortest}[profile]
+        along = {
+            "personalized": weights.along_cost,
+            "fastest": served.travel_time_s,
+            "shortest": served.network.length_m,
+        }
+        started = time.perf_counter()
+        chosen = best_route(
+            planner, origins, destinations, along[profile], snap_weight=1.0 if profile == "personalized" else 0.0
+        )
+        self._on_solve("route", time.perf_counter() - started)
+        return chosen
 
     def _log_z_to(self, weights: ServedWeights, goal: int) -> NDArray[np.float64]:
         started = time.perf_counter()

@@ -9,10 +9,11 @@ from fastapi import APIRouter, Query
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
-from app.api.geometry import GeometryFormat, parse_lonlat, path_geometry, segment_feature
+from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature
 from app.api.routers.common import weights_used
 from app.api.schemas import RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
+from models.endpoints import Endpoint, trimmed_polyline, trimmed_sum
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 
@@ -21,15 +22,43 @@ User = Annotated[str, Query(min_length=1, max_length=200, description="the user 
 NetworkQuery = Annotated[str | None, Query(max_length=100, description="optional while one network is served")]
 
 
+Bearing = Annotated[
+    int | None,
+    Query(ge=0, le=359, description="direction of travel at this end, degrees clockwise from north (optional)"),
+]
+BearingRange = Annotated[int, Query(ge=1, le=180, description="how far a road's heading may differ from a bearing")]
+
+
 def _trip_ends(
-    state: AppState, db: Session, who: Caller, origin: str, destination: str, user_id: str, network: str | None
-) -> tuple[Resolved, int, int]:
-    """What serves the user, and the segments nearest to the origin and destination."""
+    state: AppState,
+    db: Session,
+    who: Caller,
+    origin: str,
+    destination: str,
+    user_id: str,
+    network: str | None,
+    bearings: tuple[int | None, int | None, int],
+) -> tuple[Resolved, list[Endpoint], list[Endpoint]]:
+    """What serves the user, and where on the road the origin and destination may be (each the coordinate's
+    projection onto every segment near it, filtered by the bearing when one is given)."""
     who.act_for(user_id)
     start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
     resolved = state.predictor.resolve(db, network, user_id)
     served = resolved.network
-    return resolved, served.snap("origin", *start), served.snap("destination", *end)
+    origin_bearing, destination_bearing, spread = bearings
+    return (
+        resolved,
+        served.endpoints("origin", *start, bearing=origin_bearing, bearing_range=spread),
+        served.endpoints("destination", *end, bearing=destination_bearing, bearing_range=spread),
+    )
+
+
+def _waypoint(end: Endpoint) -> Waypoint:
+    return Waypoint(
+        location=(round(end.lonlat[0], 7), round(end.lonlat[1], 7)),
+        segment_id=end.segment,
+        distance_m=round(end.distance_m, 2),
+    )
 
 
 @router.get("/routes", response_model=RoutesOut)
@@ -44,28 +73,34 @@ def routes(
     profile: Literal["personalized", "fastest", "shortest"] = "personalized",
     alternatives: Annotated[int, Query(ge=1, le=5)] = 1,
     geometry: GeometryFormat = "geojson",
+    origin_bearing: Bearing = None,
+    destination_bearing: Bearing = None,
+    bearing_range: BearingRange = 45,
 ) -> RoutesOut:
     """The most probable routes first, under the user's weights (or the group's or population's, as
-    ``weights.scope`` says), each with its probability P(route | origin, destination)."""
-    resolved, o, g = _trip_ends(state, db, who, origin, destination, user_id, network)
+    ``weights.scope`` says), each with its probability P(route | origin, destination). The origin and the
+    destination are points on the road: every segment near each coordinate (both directions of a street,
+    parallel carriageways) is a candidate, and the profile's costs choose among them (the served weights
+    also price how far each candidate lies from the coordinate); routes start and end at those points, and
+    the waypoints are the points themselves."""
+    bearings = (origin_bearing, destination_bearing, bearing_range)
+    resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
     served = resolved.network
-    found = state.predictor.routes(resolved, o, g, profile, alternatives)
+    chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile)
+    start, end = chosen.origin, chosen.destination
+    found = state.predictor.routes(resolved, chosen, profile, alternatives)
     net = served.network
     out = [
         RouteOut(
-            geometry=path_geometry(net, route.segments, geometry),
-            distance_m=float(net.length_m[route.segments].sum()),
-            duration_s=float(served.travel_time_s[route.segments].sum()),
+            geometry=line_geometry(trimmed_polyline(net, route.segments, start, end), geometry),
+            distance_m=round(trimmed_sum(net, net.length_m, route.segments, start, end), 1),
+            duration_s=round(trimmed_sum(net, served.travel_time_s, route.segments, start, end), 1),
             probability=probability,
             segments=[int(s) for s in route.segments],
         )
         for route, probability in found
     ]
-    waypoints = [
-        Waypoint(location=tuple(float(v) for v in served.segments.lonlat[s]), segment_id=s)  # type: ignore[arg-type]
-        for s in (o, g)
-    ]
-    return RoutesOut(routes=out, waypoints=waypoints, weights=weights_used(resolved))
+    return RoutesOut(routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used(resolved))
 
 
 @router.get("/path-density")
@@ -78,17 +113,22 @@ def path_density(
     user_id: User,
     network: NetworkQuery = None,
     min_probability: Annotated[float, Query(ge=0.0, le=1.0, description="omit segments visited less")] = 0.01,
+    origin_bearing: Bearing = None,
+    destination_bearing: Bearing = None,
+    bearing_range: BearingRange = 45,
 ) -> dict[str, Any]:
     """A GeoJSON FeatureCollection of the segments a trip origin → destination is expected to visit
-    (``expected_visits`` per segment, seed Eq. 13)."""
-    resolved, o, g = _trip_ends(state, db, who, origin, destination, user_id, network)
+    (``expected_visits`` per segment, seed Eq. 13), between the points on the road that the personalised
+    route takes as its ends (as for ``/v1/routes``)."""
+    bearings = (origin_bearing, destination_bearing, bearing_range)
+    resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
+    ends = state.predictor.choose_endpoints(resolved, origins, destinations, "personalized")
+    o, g = ends.origin.segment, ends.destination.segment
     served = resolved.network
     visits = state.predictor.path_density(resolved, o, g)
-    chosen = np.nonzero(visits >= max(min_probability, 1e-12))[0]
-    chosen = chosen[np.argsort(-visits[chosen])]
-    features = [
-        segment_feature(served.network, int(s), {"expected_visits": round(float(visits[s]), 6)}) for s in chosen
-    ]
+    shown = np.nonzero(visits >= max(min_probability, 1e-12))[0]
+    shown = shown[np.argsort(-visits[shown])]
+    features = [segment_feature(served.network, int(s), {"expected_visits": round(float(visits[s]), 6)}) for s in shown]
     return {
         "type": "FeatureCollection",
         "features": features,

@@ -1,5 +1,3 @@
-import math
-
 import numpy as np
 import polyline
 from sqlalchemy import func, select
@@ -40,8 +38,16 @@ def test_routes_are_connected_most_probable_first_and_personalised(world, client
         segments = np.asarray(route["segments"])
         assert segments[0] == first and segments[-1] == last
         world.network.path_turns(segments)  # raises unless consecutive segments are joined by turns
-        assert math.isclose(route["distance_m"], float(world.network.length_m[segments].sum()), rel_tol=1e-9)
+        # Routes run from the projected origin to the projected destination: whole segments in between, the
+        # driven share of the first and last.
+        whole = float(world.network.length_m[segments].sum())
+        ends = float(world.network.length_m[segments[0]] + world.network.length_m[segments[-1]])
+        assert whole - ends - 0.1 <= route["distance_m"] <= whole + 0.1
         assert route["geometry"]["type"] == "LineString"
+        line = np.asarray(route["geometry"]["coordinates"])
+        assert np.allclose(line[0], body["waypoints"][0]["location"], atol=2e-6)
+        assert np.allclose(line[-1], body["waypoints"][1]["location"], atol=2e-6)
+    assert all(w["distance_m"] < 1.0 for w in body["waypoints"])  # the requested points lie on the road
     encoded = client.get(
         "/v1/routes",
         params={"origin": origin, "destination": destination, "user_id": world.user, "geometry": "polyline6"},

@@ -1,0 +1,256 @@
+"""Route endpoints as a router takes them: a coordinate becomes a point on a segment, not a whole segment.
+
+A requested origin or destination is projected onto every segment near it (``endpoint_candidates``): both
+directions of a two-way street and parallel carriageways lie at almost the same distance, and the nearest is
+the wrong one about as often as not. Like OSRM's phantom nodes on both edge directions, each candidate is a
+point on its segment — an offset from the segment's start — and the route is chosen among all of them
+(``best_route``): each candidate pays for its snap distance (a Gaussian position error, −log N(d; σ), in the
+planner's cost units) and for the part of its segment actually driven — the rest of the origin segment after
+the point, the destination segment only up to the point — so a route never starts with a U-turn to undo a
+wrong direction. ``bearing`` keeps only candidates heading that way (±``bearing_range``), for callers who know
+the direction of travel. Routes then start and end at the projected points (``trimmed_polyline``,
+``trimmed_sum``).
+
+Positions are local metres of the matcher's ``SegmentGeometryIndex``; offsets are metres along the segment
+(the segment's haversine length scale).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.geo import initial_bearing_deg
+from models.matching import SegmentGeometryIndex
+from models.network import RoadNetwork
+from models.planning import NoRouteError, Route, RoutePlanner
+
+#: Candidates are the segments within this many metres of the nearest one (both directions of a street, a
+#: parallel carriageway), at most ``MAX_CANDIDATES`` of them.
+CANDIDATE_TOLERANCE_M = 25.0
+MAX_CANDIDATES = 6
+#: Standard deviation of a requested coordinate's position error (m), for the snap price.
+SNAP_SIGMA_M = 15.0
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A point on a segment: ``offset_m`` from the segment's start, ``distance_m`` from the requested
+    coordinate, at ``lonlat`` (2,), where the segment heads ``bearing_deg`` (clockwise from north)."""
+
+    segment: int
+    offset_m: float
+    distance_m: float
+    lonlat: tuple[float, float]
+    bearing_deg: float
+
+    def share_after(self, network: RoadNetwork) -> float:
+        """Share of the segment's length after the point (what an origin here still drives of it)."""
+        length = float(network.length_m[self.segment])
+        return 1.0 - self.offset_m / length if length > 0 else 0.0
+
+
+def _point_and_bearing(network: RoadNetwork, segment: int, offset_m: float) -> tuple[NDArray[np.float64], float]:
+    """The [lon, lat] at ``offset_m`` along a segment and the segment's bearing there."""
+    line = network.geometry(segment)
+    along = _fractions(line)
+    length = float(network.length_m[segment])
+    target = 0.0 if length <= 0 else min(max(offset_m / length, 0.0), 1.0)
+    piece = max(int(min(np.searchsorted(along, target, side="right") - 1, line.shape[0] - 2)), 0)
+    span = along[piece + 1] - along[piece]
+    t = (target - along[piece]) / span if span > 0 else 0.0
+    point = line[piece] + t * (line[piece + 1] - line[piece])
+    bearing = float(initial_bearing_deg(*line[piece], *line[piece + 1]))
+    return point, bearing
+
+
+def endpoint_candidates(
+    index: SegmentGeometryIndex,
+    lon: float,
+    lat: float,
+    radius_m: float,
+    *,
+    bearing: float | None = None,
+    bearing_range: float = 45.0,
+    tolerance_m: float = CANDIDATE_TOLERANCE_M,
+    limit: int = MAX_CANDIDATES,
+) -> list[Endpoint]:
+    """The points on segments within ``radius_m`` of (lon, lat) that an origin or destination may be:
+    the nearest and every other within ``tolerance_m`` of it (closest first, at most ``limit``), each the
+    coordinate's projection. With ``bearing``, only segments heading within ±``bearing_range`` degrees of
+    it. Empty when no segment qualifies."""
+    network = index.network
+    xy = index.to_xy(np.array([lon, lat], dtype=np.float64))
+    segments, offsets, distances, _ = index.candidates(xy, radius_m, max(4 * limit, 16))
+    found: list[Endpoint] = []
+    for segment, offset, distance in zip(segments, offsets, distances, strict=True):
+        point, heading = _point_and_bearing(network, int(segment), float(offset))
+        if bearing is not None:
+            difference = abs((heading - bearing + 180.0) % 360.0 - 180.0)
+            if difference > bearing_range:
+                continue
+        if found and distance > found[0].distance_m + tolerance_m:
+            break
+        found.append(
+            Endpoint(int(segment), float(offset), float(distance), (float(point[0]), float(point[1])), heading)
+        )
+        if len(found) >= limit:
+            break
+    return found
+
+
+def segment_costs(network: RoadNetwork, per_length_turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(m,) the cost of driving the whole of each segment, from the (k,) per-length part of every turn's cost
+    (e.g. of the per-km and per-minute features: ``models.features.PER_LENGTH``), which is the same for
+    every turn into a segment."""
+    cost = np.zeros(network.n_segments)
+    cost[network.turn_targets] = per_length_turn_cost
+    return cost
+
+
+def snap_cost(distance_m: float, sigma_m: float = SNAP_SIGMA_M) -> float:
+    """−log of a Gaussian position error of ``distance_m`` (up to a constant): d² / 2σ²."""
+    return 0.5 * (distance_m / sigma_m) ** 2
+
+
+@dataclass(frozen=True)
+class EndpointRoute:
+    """The chosen route and where on its first and last segments it starts and ends."""
+
+    route: Route
+    origin: Endpoint
+    destination: Endpoint
+    cost: float
+
+
+def best_route(
+    planner: RoutePlanner,
+    origins: list[Endpoint],
+    destinations: list[Endpoint],
+    along_cost: NDArray[np.float64],
+    *,
+    snap_weight: float = 1.0,
+) -> EndpointRoute:
+    """The cheapest route over every pair of origin and destination candidates, pricing each pair as
+    snap_weight·(snap cost of both) + (share of the origin segment after its point)·along_cost[o] + route
+    cost − (share of the destination segment after its point)·along_cost[g]. ``along_cost`` (m,) is the
+    per-length part of entering each segment (``segment_costs``); ``snap_weight`` converts the snap price
+    into the planner's units (0 for a fixed profile: there the nearest point wins only by its route).
+    On one segment, a destination ahead of the origin needs no turn."""
+    if not origins or not destinations:
+        raise NoRouteError("no candidate segments for the origin or the destination")
+    network = planner.network
+    best: EndpointRoute | None = None
+    for origin, destination in itertools.product(origins, destinations):
+        snap = snap_weight * (snap_cost(origin.distance_m) + snap_cost(destination.distance_m))
+        o, g = origin.segment, destination.segment
+        length_o = float(network.length_m[o])
+        if o == g and destination.offset_m >= origin.offset_m:
+            share = (destination.offset_m - origin.offset_m) / length_o if length_o > 0 else 0.0
+            route = Route(np.array([o], dtype=np.int64), np.zeros(0, dtype=np.int64), 0.0)
+            total = snap + share * float(along_cost[o])
+        else:
+            found = _loop_back(planner, o) if o == g else _route_or_none(planner, o, g)
+            if found is None:
+                continue
+            route = found
+            total = (
+                snap
+                + origin.share_after(network) * float(along_cost[o])
+                + route.cost
+                - destination.share_after(network) * float(along_cost[g])
+            )
+        if best is None or total < best.cost:
+            best = EndpointRoute(route, origin, destination, total)
+    if best is None:
+        raise NoRouteError("no route joins any origin candidate to any destination candidate")
+    return best
+
+
+def _route_or_none(planner: RoutePlanner, origin: int, goal: int) -> Route | None:
+    try:
+        return planner.route(origin, goal)
+    except NoRouteError:
+        return None
+
+
+def _loop_back(planner: RoutePlanner, segment: int) -> Route | None:
+    """The cheapest way around back onto ``segment`` (for a destination behind the origin on it): at least
+    one turn, then the cheapest route from where it leads."""
+    network = planner.network
+    best: Route | None = None
+    for j in range(int(network.turn_offsets[segment]), int(network.turn_offsets[segment + 1])):
+        rest = _route_or_none(planner, int(network.turn_targets[j]), segment)
+        if rest is None:
+            continue
+        cost = float(planner.turn_cost[j]) + rest.cost
+        if best is None or cost < best.cost:
+            best = Route(
+                np.concatenate([[segment], rest.segments]).astype(np.int64),
+                np.concatenate([[j], rest.turns]).astype(np.int64),
+                cost,
+            )
+    return best
+
+
+def trimmed_polyline(network: RoadNetwork, segments: NDArray[np.int64], start: Endpoint, end: Endpoint) -> NDArray:
+    """(p, 2) the route's geometry from the projected origin point to the projected destination point."""
+    if segments.shape[0] == 1:
+        segment = int(segments[0])
+        line = network.geometry(segment)
+        length = float(network.length_m[segment])
+        low, high = (start.offset_m / length, end.offset_m / length) if length > 0 else (0.0, 0.0)
+        fractions = _fractions(line)
+        inside = line[(fractions > low) & (fractions < high)]
+        return np.concatenate([np.array([start.lonlat]), inside, np.array([end.lonlat])])
+    first = network.geometry(int(segments[0]))
+    last = network.geometry(int(segments[-1]))
+    head = _after(network, int(segments[0]), start.offset_m, first)
+    tail = _before(network, int(segments[-1]), end.offset_m, last)
+    middle = [network.geometry(int(s))[1:] for s in segments[1:-1]]
+    return np.concatenate([head, *middle, tail[1:]])
+
+
+def _fractions(line: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(p,) how far along a [lon, lat] polyline each of its points lies, as a share of its length (local
+    scale: only ratios matter)."""
+    step = np.hypot(np.diff(line[:, 0]) * np.cos(np.radians(line[:-1, 1])), np.diff(line[:, 1]))
+    along = np.concatenate([[0.0], np.cumsum(step)])
+    return along / along[-1] if along[-1] > 0 else np.linspace(0.0, 1.0, line.shape[0])
+
+
+def _after(network: RoadNetwork, segment: int, offset_m: float, line: NDArray[np.float64]) -> NDArray:
+    """The segment's polyline from ``offset_m`` on."""
+    length = float(network.length_m[segment])
+    share = offset_m / length if length > 0 else 0.0
+    fractions = _fractions(line)
+    point, _ = _point_and_bearing(network, segment, offset_m)
+    return np.concatenate([point[None, :], line[fractions > share]])
+
+
+def _before(network: RoadNetwork, segment: int, offset_m: float, line: NDArray[np.float64]) -> NDArray:
+    """The segment's polyline up to ``offset_m``."""
+    length = float(network.length_m[segment])
+    share = offset_m / length if length > 0 else 1.0
+    fractions = _fractions(line)
+    point, _ = _point_and_bearing(network, segment, offset_m)
+    return np.concatenate([line[fractions < share], point[None, :]])
+
+
+def trimmed_sum(
+    network: RoadNetwork, per_segment: NDArray[np.float64], segments: NDArray[np.int64], start: Endpoint, end: Endpoint
+) -> float:
+    """Σ of a per-segment quantity (length, travel time) over the route, counting only the driven share of
+    its first and last segments."""
+    first, last = int(segments[0]), int(segments[-1])
+    if segments.shape[0] == 1:
+        length = float(network.length_m[first])
+        share = (end.offset_m - start.offset_m) / length if length > 0 else 0.0
+        return max(share, 0.0) * float(per_segment[first])
+    total = float(per_segment[segments].sum())
+    total -= (1.0 - start.share_after(network)) * float(per_segment[first])
+    total -= end.share_after(network) * float(per_segment[last])
+    return total
