@@ -54,7 +54,17 @@ from models.trivial import CurrentPosition, DeadReckoning
 SPLITS = ("time", "user", "random")
 #: the models ``evaluate`` can run ("markov" is the route and the destination models; planted runs add the oracle).
 #: The trivial answers — fastest route, current position, dead reckoning — are rows of every report.
-MODELS = ("fastest", "shortest", "markov", "boltzmann", "max-margin", "maxent", "maxent-user", "predestination")
+MODELS = (
+    "fastest",
+    "shortest",
+    "markov",
+    "boltzmann",
+    "max-margin",
+    "maxent",
+    "maxent-features",
+    "maxent-user",
+    "predestination",
+)
 GENERATORS = ("maxent", "noisy_cost")
 Say = Callable[[str], None]
 
@@ -287,7 +297,8 @@ def evaluate(
         per_user_say(stage)
 
     with executor.bind(graph) as fit_many:
-        population = MaxEntPopulation()
+        population = MaxEntPopulation(progress=throttled("MaxEnt (population)"))
+        features_only = MaxEntPopulation("MaxEnt (population, features only)", residuals=False)
         per_user_model = MaxEntPerUser(
             seed=config.seed, fit_many=lambda g: fit_many, progress=per_user_progress, population=population
         )
@@ -300,6 +311,7 @@ def evaluate(
             ("boltzmann", BoltzmannActions(max_trips=sample, seed=seed, progress=throttled("Boltzmann"))),
             ("max-margin", MaxMarginPlanning(max_trips=sample, seed=seed, progress=throttled("max-margin"))),
             ("maxent", population),
+            ("maxent-features", features_only),
             ("maxent-user", per_user_model),
         ]
         routes = [model for key, model in candidates if key in chosen or key == "fastest"]
@@ -315,6 +327,13 @@ def evaluate(
     result.fitted["population_theta"] = dict(
         zip(graph.feature_names, map(float, population.theta_ if population.theta_ is not None else []), strict=False)
     )
+    residuals = None if population.graph_ is None else population.graph_.segment_rewards
+    if residuals is not None:
+        result.fitted["segment_residuals"] = {
+            "segments": int(residuals.shape[0]),
+            "above_0.1": int((np.abs(residuals) > 0.1).sum()),
+            "max_abs": float(np.abs(residuals).max()),
+        }
     if per_user_model.weights_ is not None:
         result.fitted["user_strength"] = per_user_model.weights_.user_strength
         result.fitted["group_strength"] = per_user_model.weights_.group_strength
@@ -327,6 +346,7 @@ def evaluate(
         ("markov", MarkovDestinations(2)),
         ("predestination", Predestination(cell_m=config.predestination_cell_m)),
         ("maxent", MaxEntDestinations(population)),
+        ("maxent-features", MaxEntDestinations(features_only)),
         ("maxent-user", MaxEntDestinations(per_user_model)),
     ]
     destinations = [model for key, model in destination_candidates if key in chosen or key == "trivial"]

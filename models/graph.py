@@ -16,14 +16,36 @@ from models.partition import PartitionSolver, TurnGraphOrdering
 
 @dataclass(frozen=True, eq=False)
 class TurnGraph:
-    """A network with its (k, d) turn features. Rewards are θ·f per turn; ``solver(θ)`` factorises once."""
+    """A network with its (k, d) turn features. Rewards are θ·f per turn, plus ``segment_rewards[t]`` (m,)
+    for every turn that enters segment t when the graph carries learned per-segment residuals (the
+    population's, ``models.residuals``); ``solver(θ)`` factorises once."""
 
     network: RoadNetwork
     features: TurnFeatures
+    segment_rewards: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.features.values.shape[0] != self.network.n_turns:
             raise ValueError("features must have one row per turn of the network")
+        if self.segment_rewards is not None:
+            if self.segment_rewards.shape != (self.network.n_segments,) or not np.all(
+                np.isfinite(self.segment_rewards)
+            ):
+                raise ValueError(f"segment_rewards must be {self.network.n_segments} finite numbers")
+            self.segment_rewards.setflags(write=False)
+
+    def with_segment_rewards(self, segment_rewards: NDArray[np.float64] | None) -> TurnGraph:
+        """The same network and features with other per-segment residuals (None: none); the solver ordering
+        and sparse features are shared, not recomputed."""
+        other = TurnGraph(
+            self.network,
+            self.features,
+            None if segment_rewards is None else np.array(segment_rewards, dtype=np.float64),
+        )
+        for name in ("ordering", "sparse_features"):
+            if name in self.__dict__:
+                other.__dict__[name] = self.__dict__[name]
+        return other
 
     @property
     def feature_names(self) -> tuple[str, ...]:
@@ -53,7 +75,10 @@ class TurnGraph:
         theta = np.asarray(theta, dtype=np.float64)
         if theta.shape != (self.n_features,):
             raise ValueError(f"theta must have shape ({self.n_features},), got {theta.shape}")
-        return self.features.values @ theta
+        rewards = self.features.values @ theta
+        if self.segment_rewards is not None:
+            rewards = rewards + self.segment_rewards[self.network.turn_targets]
+        return rewards
 
     def solver(self, theta: NDArray[np.float64]) -> PartitionSolver:
         """Partition functions for weights θ (raises ``DivergentRewardError`` if Z is infinite)."""

@@ -439,3 +439,59 @@ def tree_feature_sums(
             out[s, c] = out[t, c]
         for p in range(feature_indptr[j], feature_indptr[j + 1]):
             out[s, feature_indices[p]] += feature_values[p]
+
+
+@njit(cache=True, nogil=True)
+def power_bound(
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.int32],
+    data: NDArray[np.float64],
+    v: NDArray[np.float64],
+    iterations: int,
+    tol: float,
+    patience: int,
+    floor: float,
+) -> tuple[float, float]:
+    """Power iterations on (A + I) / 2 for a non-negative CSR matrix A, updating the positive start vector
+    ``v`` in place; returns (the least Collatz–Wielandt bound max_s (A v)_s / v_s seen — an upper bound on
+    ρ(A) for every v > 0 — and the Rayleigh estimate vᵀAv / vᵀv at the last v). Stops once the bound has not
+    fallen by a relative ``tol`` for ``patience`` iterations."""
+    n = v.shape[0]
+    product = np.empty(n)
+    best = np.inf
+    estimate = np.nan
+    since = 0
+    for _ in range(iterations):
+        bound = 0.0
+        top = 0.0
+        numerator = 0.0
+        denominator = 0.0
+        for s in range(n):
+            total = 0.0
+            for j in range(indptr[s], indptr[s + 1]):
+                total += data[j] * v[indices[j]]
+            product[s] = total
+            ratio = total / v[s]
+            if ratio > bound:
+                bound = ratio
+            numerator += total * v[s]
+            denominator += v[s] * v[s]
+        estimate = numerator / denominator
+        if bound < best * (1.0 - tol):
+            best = bound
+            since = 0
+        else:
+            if bound < best:
+                best = bound
+            since += 1
+            if since >= patience:
+                break
+        for s in range(n):
+            value = 0.5 * (product[s] + v[s])
+            product[s] = value
+            if value > top:
+                top = value
+        for s in range(n):
+            value = product[s] / top
+            v[s] = value if value > floor else floor
+    return best, min(estimate, best)

@@ -20,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models import kernels
@@ -50,19 +51,29 @@ class NotFittedError(ProcabError):
 @dataclass(frozen=True, eq=False)
 class TripData:
     """Trips reduced to what the likelihood needs: (n,) origins and goals, (n, d) feature counts f̃,
-    (n,) sample weights."""
+    (n,) sample weights, and (n, m) ``entries``: how often each trip enters each segment (sparse; what
+    per-segment residuals are counted on)."""
 
     origins: NDArray[np.int64]
     goals: NDArray[np.int64]
     feature_counts: NDArray[np.float64]
     weights: NDArray[np.float64]
+    entries: sp.csr_matrix
+
+    def residual_counts(self, graph: TurnGraph) -> NDArray[np.float64]:
+        """(n,) the per-segment residual reward each trip collects on ``graph`` (0 without residuals)."""
+        if graph.segment_rewards is None:
+            return np.zeros(self.n_trips)
+        return np.asarray(self.entries @ graph.segment_rewards, dtype=np.float64)
 
     @property
     def n_trips(self) -> int:
         return int(self.origins.shape[0])
 
     def subset(self, index: NDArray[np.integer]) -> TripData:
-        return TripData(self.origins[index], self.goals[index], self.feature_counts[index], self.weights[index])
+        return TripData(
+            self.origins[index], self.goals[index], self.feature_counts[index], self.weights[index], self.entries[index]
+        )
 
 
 def trip_data(
@@ -84,10 +95,15 @@ def trip_data(
         origins[i] = path[0]
         goals[i] = path[-1]
         counts[i] = values[turns].sum(axis=0)
+    rows = np.repeat(np.arange(len(paths)), [max(len(p) - 1, 0) for p in paths])
+    columns = np.concatenate([np.asarray(p[1:], dtype=np.int64) for p in paths])
+    entries = sp.csr_matrix(
+        (np.ones(rows.shape[0]), (rows, columns)), shape=(len(paths), graph.network.n_segments), dtype=np.float64
+    )
     weights = np.ones(len(paths)) if sample_weight is None else np.asarray(sample_weight, dtype=np.float64)
     if weights.shape != (len(paths),) or np.any(weights < 0) or not np.isfinite(weights).all():
         raise ValueError("sample_weight must be one finite, non-negative number per trip")
-    return TripData(origins, goals, counts, weights)
+    return TripData(origins, goals, counts, weights, entries)
 
 
 def trip_statistics(
@@ -171,7 +187,8 @@ def _likelihood_terms(
     except DivergentRewardError:
         return -math.inf, None
     log_z, expected = trip_statistics(graph, solver, rewards, trips)
-    value = float((trips.weights * (trips.feature_counts @ theta - log_z)).sum() / trips.weights.sum())
+    collected = trips.feature_counts @ theta + trips.residual_counts(graph)
+    value = float((trips.weights * (collected - log_z)).sum() / trips.weights.sum())
     return value, trips.feature_counts - expected
 
 
@@ -180,7 +197,7 @@ def trip_log_likelihoods(graph: TurnGraph, theta: NDArray[np.float64], trips: Tr
     rewards = graph.rewards(theta)
     solver = PartitionSolver(graph.ordering, rewards)
     log_z, _ = trip_statistics(graph, solver, rewards, trips)
-    return trips.feature_counts @ theta - log_z
+    return trips.feature_counts @ theta + trips.residual_counts(graph) - log_z
 
 
 #: How far inside the margin a starting point is put (in log row sum): room for the first Newton steps.

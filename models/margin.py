@@ -17,12 +17,14 @@ busiest junction.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from models import kernels
 from models.network import RoadNetwork
 
 #: Every weights row training writes has a certified ρ(A) ≤ MARGIN.
@@ -31,7 +33,8 @@ MARGIN = 0.95
 BARRIER = 1e-3
 #: Power iterations allowed per estimate, and the relative change of the bound that ends them early.
 MAX_ITERATIONS = 1000
-BOUND_TOL = 1e-7
+BOUND_TOL = 1e-6
+PATIENCE = 10
 #: Perron vector entries are floored at this share of the largest, so v > 0 and the bound is valid.
 FLOOR = 1e-300
 
@@ -53,28 +56,40 @@ def turn_matrix(network: RoadNetwork, rewards: NDArray[np.float64]) -> sp.csr_ma
     return sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(m, m))
 
 
-def _power(matrix: sp.csr_matrix, iterations: int) -> tuple[float, float, NDArray[np.float64]]:
+#: The last Perron vector estimate per (network, side): consecutive θ of a fit are close, so starting there
+#: takes a few iterations instead of hundreds. Any v > 0 gives a valid bound, so a stale or racing start is
+#: only slower, never wrong.
+_STARTS: weakref.WeakKeyDictionary[RoadNetwork, dict[str, NDArray[np.float64]]] = weakref.WeakKeyDictionary()
+
+
+def _power(
+    matrix: sp.csr_matrix, iterations: int, start: NDArray[np.float64] | None = None
+) -> tuple[float, float, NDArray[np.float64]]:
     """(Collatz–Wielandt upper bound, estimate, v) from power iterations on (A + I) / 2 (same Perron vector,
-    no trouble with periodic graphs), started at v = 1 (whose bound is the largest row sum)."""
-    v = np.ones(matrix.shape[0])
-    best = math.inf
-    estimate = math.nan
-    since = 0
-    for _ in range(max(iterations, 1)):
-        product = matrix @ v
-        ratio = product / v
-        bound = float(ratio.max())
-        estimate = float(product @ v / (v @ v))
-        if bound < best * (1.0 - BOUND_TOL):
-            best, since = bound, 0
-        else:
-            best = min(best, bound)
-            since += 1
-            if since >= 20:
-                break
-        v = 0.5 * (product + v)
-        v = np.maximum(v / v.max(), FLOOR)
-    return best, min(estimate, best), v
+    no trouble with periodic graphs) from ``start`` (default v = 1, whose bound is the largest row sum);
+    compiled."""
+    n = matrix.shape[0]
+    v = np.ones(n) if start is None or start.shape != (n,) else np.maximum(start, FLOOR)
+    bound, estimate = kernels.power_bound(
+        matrix.indptr.astype(np.int64),
+        matrix.indices.astype(np.int32),
+        matrix.data.astype(np.float64),
+        v,
+        max(iterations, 1),
+        BOUND_TOL,
+        PATIENCE,
+        FLOOR,
+    )
+    return float(bound), float(estimate), v
+
+
+def _warm_power(
+    network: RoadNetwork, matrix: sp.csr_matrix, side: str, iterations: int
+) -> tuple[float, float, NDArray]:
+    starts = _STARTS.setdefault(network, {})
+    bound, estimate, v = _power(matrix, iterations, starts.get(side))
+    starts[side] = v.copy()
+    return bound, estimate, v
 
 
 def perron(network: RoadNetwork, rewards: NDArray[np.float64], *, iterations: int = MAX_ITERATIONS) -> Perron:
@@ -83,8 +98,8 @@ def perron(network: RoadNetwork, rewards: NDArray[np.float64], *, iterations: in
         ones = np.ones(network.n_segments)
         return Perron(0.0, 0.0, ones, ones)
     matrix = turn_matrix(network, rewards)
-    bound, estimate, right = _power(matrix, iterations)
-    _, _, left = _power(matrix.T.tocsr(), iterations)
+    bound, estimate, right = _warm_power(network, matrix, "right", iterations)
+    _, _, left = _warm_power(network, matrix.T.tocsr(), "left", iterations)
     return Perron(bound, estimate, left, right)
 
 
@@ -92,7 +107,7 @@ def spectral_radius_bound(network: RoadNetwork, rewards: NDArray[np.float64]) ->
     """A certified upper bound on ρ(exp(r)): what each weights row stores as its margin."""
     if rewards.size == 0:
         return 0.0
-    return _power(turn_matrix(network, rewards), MAX_ITERATIONS)[0]
+    return _warm_power(network, turn_matrix(network, rewards), "right", MAX_ITERATIONS)[0]
 
 
 def log_rho_gradient(
@@ -123,3 +138,18 @@ def margin_barrier(
     gradient = -mu / slack * gradient_log_rho
     curvature = mu / slack**2 * np.outer(gradient_log_rho, gradient_log_rho)
     return float(mu * math.log(slack)), gradient, curvature, found.bound
+
+
+def segment_margin_barrier(
+    network: RoadNetwork, rewards: NDArray[np.float64], *, mu: float = BARRIER, margin: float = MARGIN
+) -> tuple[float, NDArray[np.float64], float] | None:
+    """The same barrier as a function of per-segment residuals δ (a reward added to every turn into a
+    segment): its value, gradient (m,) — ∂ log ρ / ∂δ_t = Σ_{turns into t} u_s A_{s,t} v_t / (uᵀ A v) — and the
+    certified bound; None when the bound is not below ``margin``."""
+    found = perron(network, rewards)
+    if not found.bound < margin:
+        return None
+    slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
+    flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]
+    gradient_log_rho = np.bincount(network.turn_targets, weights=flow, minlength=network.n_segments) / flow.sum()
+    return float(mu * math.log(slack)), -mu / slack * gradient_log_rho, found.bound

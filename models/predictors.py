@@ -25,6 +25,7 @@ from models.inference import path_log_probability, turn_log_probabilities
 from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, fit_hierarchical, trip_data
 from models.partition import PartitionSolver
 from models.planning import RoutePlanner
+from models.residuals import fit_with_residuals
 
 
 @dataclass(frozen=True, eq=False)
@@ -203,16 +204,31 @@ class WeightsPredictor:
 
 
 class MaxEntPopulation(WeightsPredictor):
-    """One θ for everyone: penalised maximum likelihood on all training trips."""
+    """One θ for everyone: penalised maximum likelihood on all training trips; with ``residuals``, also one
+    learned reward per segment (``models.residuals``), and ``graph_`` is the graph that carries them."""
 
-    def __init__(self, name: str = "MaxEnt (population)", *, l2: float = 1.0, max_iter: int = 100) -> None:
+    def __init__(
+        self,
+        name: str = "MaxEnt (population)",
+        *,
+        l2: float = 1.0,
+        max_iter: int = 100,
+        residuals: bool = True,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
         super().__init__(name)
-        self.l2, self.max_iter = l2, max_iter
+        self.l2, self.max_iter, self.residuals, self._progress = l2, max_iter, residuals, progress
         self.theta_: NDArray[np.float64] | None = None
+        self.graph_: TurnGraph | None = None
 
     def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
-        theta = MaxEntIRL(l2=self.l2, max_iter=self.max_iter).fit(graph, trip_data(graph, trips.paths)).theta_
-        self.theta_ = theta
+        data = trip_data(graph, trips.paths)
+        if self.residuals:
+            theta, delta = fit_with_residuals(graph, data, l2=self.l2, max_iter=self.max_iter, progress=self._progress)
+            graph = graph.with_segment_rewards(delta)
+        else:
+            theta = MaxEntIRL(l2=self.l2, max_iter=self.max_iter).fit(graph, data).theta_
+        self.theta_, self.graph_ = theta, graph
         self._theta_for = lambda user, group: theta
         self._attach(graph, trips)
 
@@ -241,6 +257,8 @@ class MaxEntPerUser(WeightsPredictor):
         self.weights_: HierarchicalWeights | None = None
 
     def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        if self._population is not None and self._population.graph_ is not None:
+            graph = self._population.graph_  # users and groups fit on top of the population's residuals
         weights = fit_hierarchical(
             graph,
             trip_data(graph, trips.paths),

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
 from sqlalchemy import and_, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -292,6 +294,10 @@ class NewWeights:
     scope_key: str
     theta: list[float]
     metrics: dict[str, Any]
+    #: (m,) per-segment residuals this row carries (the population row of a run with residuals)
+    segment_rewards: NDArray[np.float64] | None = None
+    #: the stored row whose residuals θ was fitted on top of: "run" for the row in this run that carries them
+    residuals_from: int | str | None = None
 
 
 def store_and_activate(
@@ -315,15 +321,32 @@ def store_and_activate(
             theta=[float(x) for x in w.theta],
             metrics=w.metrics,
             job_id=job_id,
+            segment_rewards=None if w.segment_rewards is None else np.asarray(w.segment_rewards, "<f8").tobytes(),
+            residuals_from=w.residuals_from if isinstance(w.residuals_from, int) else None,
         )
         for w in weights
     ]
     session.add_all(rows)
     session.flush()
+    carrier = next((row.id for row, w in zip(rows, weights, strict=True) if w.segment_rewards is not None), None)
+    for row, w in zip(rows, weights, strict=True):
+        if w.residuals_from == "run":
+            row.residuals_from = carrier
     for row in rows:
         _point_at(session, row)
     session.flush()
     return rows
+
+
+def segment_rewards_of(session: Session, row: Weights) -> NDArray[np.float64] | None:
+    """(m,) the per-segment residuals a weights row's θ goes with: its own, or those of the row it names;
+    None for a row fitted without residuals."""
+    carrier = row if row.segment_rewards is not None else None
+    if carrier is None and row.residuals_from is not None:
+        carrier = session.get(Weights, row.residuals_from)
+    if carrier is None or carrier.segment_rewards is None:
+        return None
+    return np.frombuffer(carrier.segment_rewards, dtype="<f8").astype(np.float64)
 
 
 def _point_at(session: Session, row: Weights) -> None:

@@ -14,6 +14,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     String,
     Text,
     UniqueConstraint,
@@ -124,6 +125,10 @@ class Weights(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     job_id: Mapped[int | None] = mapped_column(ForeignKey("training_jobs.id", ondelete="SET NULL"), nullable=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    #: per-segment residual rewards (float64 bytes, one per segment), on the population row of a run
+    segment_rewards: Mapped[bytes | None] = mapped_column(LargeBinary, nullable=True)
+    #: the row whose residuals this row's θ was fitted on top of (None: itself, or none)
+    residuals_from: Mapped[int | None] = mapped_column(ForeignKey("weights.id", ondelete="SET NULL"), nullable=True)
 
 
 class ActiveWeights(Base):

@@ -35,6 +35,7 @@ from models.learning import FitTask, TripData, fit_hierarchical, trip_data, trip
 from models.margin import spectral_radius_bound
 from models.metrics import route_match
 from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
+from models.residuals import RESIDUAL_STRENGTH, fit_with_residuals
 
 SCOPES = ("all", "users")
 #: where fit_hierarchical's levels start, as fractions of the fitting
@@ -60,6 +61,9 @@ class TrainingParameters:
     #: at most this many members choose each level's shrinkage strength
     strength_sample: int = 40
     population_l2: float = 1.0
+    #: learn one reward per segment with the population's θ (``models.residuals``), of this prior strength
+    residuals: bool = True
+    residual_strength: float = RESIDUAL_STRENGTH
     max_iter: int = 100
     seed: int = 0
     #: for scope "users": whom to refit (toward their group's active weights)
@@ -79,6 +83,8 @@ class TrainingParameters:
             raise TrainingError("holdout_share must lie strictly between 0 and 1")
         if not parameters.strengths or min(parameters.strengths) <= 0:
             raise TrainingError("strengths must be positive numbers")
+        if parameters.residual_strength <= 0:
+            raise TrainingError("residual_strength must be a positive number")
         return parameters
 
     def to_json(self) -> dict[str, Any]:
@@ -295,6 +301,29 @@ def _train(
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
     strengths: dict[str, float] = {}
+    # Per-segment residuals: a full run learns them with the population's θ, and every level is fitted on
+    # top of them; a users run fits on top of the active population's.
+    population: np.ndarray | None = None
+    residuals: np.ndarray | None = None
+    residuals_from: int | str | None = None
+    if scope == "all" and parameters.residuals:
+        fitting_progress("population: θ and per-segment residuals", 0.0)
+        population, residuals = fit_with_residuals(
+            graph,
+            data,
+            l2=parameters.population_l2,
+            strength=parameters.residual_strength,
+            max_iter=parameters.max_iter,
+            progress=lambda stage: fitting_progress(f"population: {stage}", 0.0),
+        )
+        residuals_from = "run"
+    elif scope != "all":
+        with factory() as session:
+            active_population = queries.active_weights(session, network_id=network.id).get(("population", ""))
+            if active_population is not None:
+                residuals = queries.segment_rewards_of(session, active_population)
+                residuals_from = active_population.id if residuals is not None else None
+    graph = graph.with_segment_rewards(residuals)
     with executor.bind(graph, on_done=fits_done) as fit_many:
         if scope == "all":
             fitted = fit_hierarchical(
@@ -309,6 +338,7 @@ def _train(
                 rng=rng,
                 fit_many=fit_many,
                 progress=fitting_progress,
+                population=population,
             )
             thetas[("population", "")] = fitted.population
             thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})
@@ -341,7 +371,17 @@ def _train(
         metrics["train_trips"] = train_counts[(level, key)]
         if level in strengths:
             metrics["shrinkage_strength"] = strengths[level]
-        new.append(queries.NewWeights(level, key, [float(x) for x in theta], metrics))
+        carries = level == "population" and residuals_from == "run"
+        new.append(
+            queries.NewWeights(
+                level,
+                key,
+                [float(x) for x in theta],
+                metrics,
+                segment_rewards=residuals if carries else None,
+                residuals_from=None if carries else residuals_from,
+            )
+        )
         heartbeat.check()
 
     progress(0.98, "storing and activating weights")

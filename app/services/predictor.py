@@ -256,16 +256,22 @@ class Predictor:
             theta = np.asarray(row.theta, dtype=np.float64)
             if list(row.feature_names) != list(served.graph.feature_names):
                 raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
+            if row.segment_rewards is not None and len(row.segment_rewards) != 8 * served.network.n_segments:
+                raise ProcabError(f"weights {row.id} carry residuals for another network than {served.name}")
+            # θ goes with the per-segment residuals it was fitted on top of (the run's population row's).
+            graph = served.graph.with_segment_rewards(queries.segment_rewards_of(session, row))
             # Served only inside the convergence margin. A fit never writes anything else and stores the bound
             # it certified; a row without one (written before the margin existed) is checked here.
             bound = (row.metrics or {}).get("spectral_radius_bound")
             if bound is None or not bound <= MARGIN:
-                check_margin(served.graph, theta)
+                check_margin(graph, theta)
             started = time.perf_counter()
-            solver = served.graph.solver(theta)
+            solver = graph.solver(theta)
             self._on_solve("factorise", time.perf_counter() - started)
-            rewards = served.graph.rewards(theta)
+            rewards = graph.rewards(theta)
             planner = RoutePlanner(served.network, -rewards)
+            # The part of a turn's cost that grows along the entered segment (features only: a residual is
+            # earned by entering the segment at all), for routes that start or end part-way along one.
             per_length = np.isin(np.array(served.graph.feature_names), PER_LENGTH)
             along = segment_costs(served.network, -served.graph.rewards(np.where(per_length, theta, 0.0)))
             return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)

@@ -139,7 +139,11 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
     assert metrics["meta"]["matching"]["traces"] == 80 and metrics["meta"]["test_trips"] >= 14
     assert metrics["routes"]["Fastest (free-flow time)"]["matching"] > 0.3
     assert metrics["routes"]["MaxEnt (population)"]["turn_accuracy"] > 0.5
-    assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"}
+    trivial = {"Current position (trivial)", "Dead reckoning (trivial)"}
+    assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"} | trivial
+    # The test trips are later than the training trips, and the report says by how much.
+    periods = metrics["meta"]["periods"]
+    assert periods["gap_s"] >= 0 and periods["train_last"] <= periods["test_first"]
     unknown = invoke(
         "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "COLOUR", "--out", str(tmp_path / "x"),
         data_dir=tmp_path,

@@ -375,3 +375,25 @@ def test_only_weights_inside_the_convergence_margin_are_served(world, client):
     )  # fmt: skip
     assert response.status_code == 503, response.text
     assert response.json()["code"] == "InvalidWeights" and "spectral radius" in response.json()["detail"]
+
+
+def test_personalised_routes_use_the_weights_and_their_per_segment_residuals(world, client):
+    from app.db import queries
+    from app.db.tables import Weights
+    from models.planning import RoutePlanner
+
+    for k in range(len(world.fresh_trips)):
+        _, origin, destination = od(world, k)
+        body = client.get(
+            "/v1/routes", params={"origin": origin, "destination": destination, "user_id": world.user},
+            headers=world.headers(),
+        ).json()  # fmt: skip
+        with world.factory() as session:
+            row = session.get(Weights, body["weights"]["id"])
+            residuals = queries.segment_rewards_of(session, row)
+            assert residuals is not None and np.any(residuals != 0.0)
+            graph = world.graph.with_segment_rewards(residuals)
+            cost = -graph.rewards(np.asarray(row.theta))
+        first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
+        expected = RoutePlanner(world.network, cost, landmarks=0).route(first, last).segments
+        assert body["routes"][0]["segments"] == [int(s) for s in expected]

@@ -46,6 +46,15 @@ def test_a_training_run_stores_new_rows_and_activates_them_together(training_set
     assert user.metrics["held_out_trips"] == 2 and np.isfinite(user.metrics["held_out_log_likelihood"])
     assert 0.0 <= user.metrics["route_match"] <= 1.0 and "fastest_route_match" in user.metrics
     assert population.metrics["held_out_trips"] == 8 and population.metrics["train_trips"] == 32
+    # The population row carries the run's per-segment residuals; every other row names it.
+    with setup.factory() as session:
+        rows = [session.get(Weights, i) for i in first.values()]
+        residuals = queries.segment_rewards_of(session, population)
+        assert residuals is not None and residuals.ndim == 1 and residuals.shape[0] > 100
+        assert np.any(residuals != 0.0) and population.residuals_from is None
+        assert all(row.residuals_from == population.id for row in rows if row.id != population.id)
+        np.testing.assert_array_equal(queries.segment_rewards_of(session, user), residuals)
+        assert all(row.metrics["spectral_radius_bound"] <= 0.95 for row in rows)
 
     train_now(
         setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
