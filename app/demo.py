@@ -96,6 +96,7 @@ def run_demo(
     with factory() as session:
         weights, served_from = queries.weights_for_user(session, network_id=network_id, user=f"driver-{driver.user}")
         active = queries.active_weights(session, network_id=network_id)
+        served = graph.with_segment_rewards(queries.segment_rewards_of(session, weights))  # θ with its residuals
     theta = np.asarray(weights.theta)
     user_cosines = [
         _cosine(np.asarray(active[("user", f"driver-{d.user}")].theta), d.theta)
@@ -104,12 +105,12 @@ def run_demo(
     ]
     new_trip = simulate_trips(graph, [driver], 1, rng, min_distance_m=1500.0)[0].segments
     origin, goal = int(new_trip[0]), int(new_trip[-1])
-    personal = RoutePlanner(network, -graph.rewards(theta)).route(origin, goal)
+    personal = RoutePlanner(network, -served.rewards(theta)).route(origin, goal)
     fastest = RoutePlanner(network, profile_turn_costs(network, "fastest", travel_time_s(network))).route(origin, goal)
     index = SegmentIndex(network)
     past_ends = np.array([t.segments[-1] for t in trips if t.user == driver.user], dtype=np.int64)
     all_ends = np.array([t.segments[-1] for t in trips], dtype=np.int64)
-    tracker = DestinationTracker(graph.solver(theta), destination_prior(network, index, past_ends, all_ends), origin)
+    tracker = DestinationTracker(served.solver(theta), destination_prior(network, index, past_ends, all_ends), origin)
     top = places(index, np.exp(tracker.update(int(new_trip[len(new_trip) // 2]))), 3)
     return DemoReport(
         trips_added=added,

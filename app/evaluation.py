@@ -32,6 +32,7 @@ from models.baselines import (
     MaxMarginPlanning,
     Predestination,
 )
+from models.cleaning import clean_path
 from models.destinations import SegmentIndex
 from models.drivers import planted_drivers, simulate_trips
 from models.errors import ProcabError
@@ -100,6 +101,8 @@ class EvaluationConfig:
     frequent_user_trips: int = 20
     fractions: tuple[float, ...] = TRIP_FRACTIONS
     models: tuple[str, ...] = MODELS
+    #: remove one-segment matching spurs from the training paths (``models.cleaning``)
+    clean: bool = True
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.models) - set(MODELS))
@@ -254,6 +257,8 @@ def evaluate(
     say = say or (lambda message: None)
     train_index, test_index = split_trips(trips, config.split, config.seed, config.test_share)
     train, test = labelled(trips, train_index), labelled(trips, test_index)
+    if config.clean:  # every model learns from training paths without matching spurs; test paths stay as matched
+        train = LabelledTrips([clean_path(graph.network, p) for p in train.paths], train.users, train.groups)
     per_user = Counter(train.users)
     frequent = np.array([per_user[u] >= config.frequent_user_trips for u in test.users], dtype=bool)
     result = Evaluation(

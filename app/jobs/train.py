@@ -28,6 +28,7 @@ from app.db.engine import transaction
 from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
+from models.cleaning import clean_path
 from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.graph import TurnGraph
@@ -279,7 +280,10 @@ def _train(
     split = split_by_time(trips, parameters)
     if not split.train:
         raise TrainingError("every trip was held out; nothing left to train on")
-    data = trip_data(graph, [np.asarray(t.segment_path, dtype=np.int64) for t in split.train])
+    # Learn from the paths without matching spurs (a step into a side street and straight back).
+    data = trip_data(
+        graph, [clean_path(graph.network, np.asarray(t.segment_path, dtype=np.int64)) for t in split.train]
+    )
     rng = np.random.default_rng(parameters.seed)
 
     # fit_hierarchical announces each level with the fraction it starts at; fits finishing in between
