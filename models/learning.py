@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
 from models.graph import TurnGraph
-from models.margin import MARGIN, margin_barrier, spectral_radius_bound
+from models.margin import MARGIN, SAFETY, PerronStarts, certify_shift, margin_barrier, spectral_radius_bound
 from models.optimize import MinimizeResult, minimize_lbfgs
 from models.partition import HUGE, TINY, PartitionSolver
 
@@ -212,7 +212,7 @@ def margin_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.flo
     if "constant" not in graph.feature_names:
         raise ValueError("a margin start needs the 'constant' feature")
     bound = spectral_radius_bound(graph.network, graph.rewards(theta))
-    if bound >= MARGIN * (1.0 - 1e-9):  # on or outside the boundary: the barrier needs a strict inside
+    if bound >= MARGIN * (1.0 - 2.0 * SAFETY):  # at or outside the boundary: the barrier needs a strict inside
         theta[graph.feature_names.index("constant")] -= math.log(bound) - (math.log(MARGIN) - START_SLACK)
     return theta
 
@@ -308,9 +308,10 @@ class MaxEntIRL:
             if self.l1 > 0:
                 raise ValueError("L1 needs method='fisher' (proximal Newton)")
             l2 = self.l2 / n
+            starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
 
             def loss(theta: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-                value, gradient, _, _ = _penalised(graph, theta, trips, prior, l2)
+                value, gradient, _, _ = _penalised(graph, theta, trips, prior, l2, starts)
                 if gradient is None:
                     return math.inf, np.zeros(d)
                 return -value, -gradient
@@ -325,7 +326,13 @@ class MaxEntIRL:
             )
         else:
             raise ValueError(f"method must be 'auto', 'fisher' or 'lbfgs', not {self.method!r}")
-        self.theta_ = result.x
+        # Certify what the fit returns: inside the fit the barrier works on an estimate of ρ; should the
+        # certified bound exceed the margin, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
+        theta_out = np.array(result.x, dtype=np.float64)
+        shift = certify_shift(graph.network, graph.rewards(theta_out))
+        if shift < 0.0:
+            theta_out[graph.feature_names.index("constant")] += shift
+        self.theta_ = theta_out
         self.n_iter_ = result.n_iter
         self.converged_ = result.converged
         self.log_likelihood_ = mean_log_likelihood(graph, self.theta_, trips)[0]
@@ -345,13 +352,18 @@ class MaxEntIRL:
 
 
 def _penalised(
-    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, prior: NDArray[np.float64], l2: float
+    graph: TurnGraph,
+    theta: NDArray[np.float64],
+    trips: TripData,
+    prior: NDArray[np.float64],
+    l2: float,
+    starts: PerronStarts | None = None,
 ) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None, NDArray[np.float64] | None]:
     """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖² + the margin barrier
     (``models.margin.margin_barrier``), its gradient, the per-trip scores and the barrier's curvature (d, d).
     −∞ and None outside the margin (certified ρ(A) not below ``MARGIN``), so no such θ is ever accepted."""
     rewards = graph.rewards(theta)
-    barrier = margin_barrier(graph.network, graph.features.values, rewards)
+    barrier = margin_barrier(graph.network, graph.features.values, rewards, starts=starts)
     if barrier is None:
         return -math.inf, None, None, None
     value, residuals = _likelihood_terms(graph, theta, trips)
@@ -422,7 +434,8 @@ def _fisher_scoring(
     the Newton decrement falls below round-off or an iteration gains less than 1e-9 of the objective."""
     d = theta.shape[0]
     weights = trips.weights / trips.weights.sum()
-    smooth, gradient, residuals, barrier_curvature = _penalised(graph, theta, trips, prior, l2)
+    starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
+    smooth, gradient, residuals, barrier_curvature = _penalised(graph, theta, trips, prior, l2, starts)
     evaluations = 1
     if gradient is None or residuals is None or barrier_curvature is None:
         raise DivergentRewardError("the starting weights are outside the convergence margin")
@@ -440,7 +453,7 @@ def _fisher_scoring(
         length = 1.0
         for _ in range(40):
             candidate = np.minimum(theta + length * step, upper)
-            trial = _penalised(graph, candidate, trips, prior, l2)
+            trial = _penalised(graph, candidate, trips, prior, l2, starts)
             evaluations += 1
             trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
             if math.isfinite(trial_value) and trial_value >= value + 1e-4 * length * decrease:
@@ -455,7 +468,7 @@ def _fisher_scoring(
         if length == 1.0 and accepted[1] - value >= 0.45 * decrease:
             for factor in (2.0, 4.0, 8.0, 16.0):
                 candidate = np.minimum(theta + factor * step, upper)
-                trial = _penalised(graph, candidate, trips, prior, l2)
+                trial = _penalised(graph, candidate, trips, prior, l2, starts)
                 evaluations += 1
                 trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
                 if not (math.isfinite(trial_value) and trial_value > accepted[1]):

@@ -17,7 +17,6 @@ busiest junction.
 from __future__ import annotations
 
 import math
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +34,13 @@ BARRIER = 1e-3
 MAX_ITERATIONS = 1000
 BOUND_TOL = 1e-6
 PATIENCE = 10
+#: Power iterations per evaluation inside a fit (warm-started), and how far below the margin the estimate
+#: must stay there.
+FIT_ITERATIONS = 300
+SAFETY = 1e-3
+#: Near the margin, a bound is refined for up to this many more iterations, ending after this many without gain.
+REFINE_ITERATIONS = 20_000
+REFINE_PATIENCE = 200
 #: Perron vector entries are floored at this share of the largest, so v > 0 and the bound is valid.
 FLOOR = 1e-300
 
@@ -56,14 +62,14 @@ def turn_matrix(network: RoadNetwork, rewards: NDArray[np.float64]) -> sp.csr_ma
     return sp.csr_matrix((np.exp(rewards), network.turn_targets, network.turn_offsets), shape=(m, m))
 
 
-#: The last Perron vector estimate per (network, side): consecutive θ of a fit are close, so starting there
-#: takes a few iterations instead of hundreds. Any v > 0 gives a valid bound, so a stale or racing start is
-#: only slower, never wrong.
-_STARTS: weakref.WeakKeyDictionary[RoadNetwork, dict[str, NDArray[np.float64]]] = weakref.WeakKeyDictionary()
+#: Perron vector estimates carried from one evaluation to the next within one fit (by side): consecutive θ
+#: of a fit are close, so starting there takes a few iterations instead of hundreds. A fit owns its cache, so
+#: results do not depend on what ran before; any v > 0 gives a valid bound, so a start is never wrong.
+PerronStarts = dict[str, NDArray[np.float64]]
 
 
 def _power(
-    matrix: sp.csr_matrix, iterations: int, start: NDArray[np.float64] | None = None
+    matrix: sp.csr_matrix, iterations: int, start: NDArray[np.float64] | None = None, *, patience: int | None = None
 ) -> tuple[float, float, NDArray[np.float64]]:
     """(Collatz–Wielandt upper bound, estimate, v) from power iterations on (A + I) / 2 (same Perron vector,
     no trouble with periodic graphs) from ``start`` (default v = 1, whose bound is the largest row sum);
@@ -77,37 +83,61 @@ def _power(
         v,
         max(iterations, 1),
         BOUND_TOL,
-        PATIENCE,
+        PATIENCE if patience is None else patience,
         FLOOR,
     )
     return float(bound), float(estimate), v
 
 
 def _warm_power(
-    network: RoadNetwork, matrix: sp.csr_matrix, side: str, iterations: int
-) -> tuple[float, float, NDArray]:
-    starts = _STARTS.setdefault(network, {})
-    bound, estimate, v = _power(matrix, iterations, starts.get(side))
-    starts[side] = v.copy()
+    matrix: sp.csr_matrix,
+    side: str,
+    iterations: int,
+    starts: PerronStarts | None,
+    margin: float = MARGIN,
+    refine: bool = False,
+) -> tuple[float, float, NDArray[np.float64]]:
+    bound, estimate, v = _power(matrix, iterations, None if starts is None else starts.get(side))
+    if refine and bound >= margin > estimate * (1.0 + 1e-4):
+        # Near the margin a bound that stopped falling slowly may still be loose: refine from here, patiently.
+        refined, estimate, v = _power(matrix, REFINE_ITERATIONS, v, patience=REFINE_PATIENCE)
+        bound = min(bound, refined)
+    if starts is not None:
+        starts[side] = v.copy()
     return bound, estimate, v
 
 
-def perron(network: RoadNetwork, rewards: NDArray[np.float64], *, iterations: int = MAX_ITERATIONS) -> Perron:
-    """The certified bound, an estimate and both Perron vectors of A = exp(r) for rewards r (k,)."""
+def perron(
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    *,
+    iterations: int = MAX_ITERATIONS,
+    starts: PerronStarts | None = None,
+) -> Perron:
+    """The certified bound, an estimate and both Perron vectors of A = exp(r) for rewards r (k,); ``starts``
+    (updated) carries the vectors from the previous call of the same fit."""
     if rewards.size == 0:
         ones = np.ones(network.n_segments)
         return Perron(0.0, 0.0, ones, ones)
     matrix = turn_matrix(network, rewards)
-    bound, estimate, right = _warm_power(network, matrix, "right", iterations)
-    _, _, left = _warm_power(network, matrix.T.tocsr(), "left", iterations)
+    bound, estimate, right = _warm_power(matrix, "right", iterations, starts)
+    _, _, left = _warm_power(matrix.T.tocsr(), "left", iterations, starts)
     return Perron(bound, estimate, left, right)
 
 
+def certify_shift(network: RoadNetwork, rewards: NDArray[np.float64], margin: float = MARGIN) -> float:
+    """The reward shift c ≤ 0 to add to every turn so that the certified bound on ρ(exp(r + c)) = e^c ρ(exp(r))
+    is at most ``margin``: 0 when it already is (the usual case), else −log(bound / margin) − 1e-9."""
+    bound = spectral_radius_bound(network, rewards)
+    return 0.0 if bound <= margin else -math.log(bound / margin) - 1e-9
+
+
 def spectral_radius_bound(network: RoadNetwork, rewards: NDArray[np.float64]) -> float:
-    """A certified upper bound on ρ(exp(r)): what each weights row stores as its margin."""
+    """A certified upper bound on ρ(exp(r)): what each weights row stores as its margin (refined patiently
+    near ``MARGIN``, so a bound just above it is not merely loose)."""
     if rewards.size == 0:
         return 0.0
-    return _warm_power(network, turn_matrix(network, rewards), "right", MAX_ITERATIONS)[0]
+    return _warm_power(turn_matrix(network, rewards), "right", MAX_ITERATIONS, None, refine=True)[0]
 
 
 def log_rho_gradient(
@@ -126,12 +156,15 @@ def margin_barrier(
     *,
     mu: float = BARRIER,
     margin: float = MARGIN,
+    starts: PerronStarts | None = None,
 ) -> tuple[float, NDArray[np.float64], NDArray[np.float64], float] | None:
     """The barrier B(θ) = μ log(log margin − log ρ(θ)) at rewards r = F θ (``features`` F: (k, d)): its value,
     gradient (d,), a positive semi-definite curvature (d, d) for a maximiser (the Gauss–Newton part of −∇²B,
-    μ ∇ℓ ∇ℓᵀ / (c − ℓ)², ℓ = log ρ) and the certified bound on ρ; None when the bound is not below ``margin``."""
-    found = perron(network, rewards)
-    if not found.bound < margin:
+    μ ∇ℓ ∇ℓᵀ / (c − ℓ)², ℓ = log ρ) and the certified bound on ρ; None when the bound is not below ``margin``.
+    ``starts``: the fit's Perron vectors (``perron``). Inside a fit the power-iteration estimate of ρ decides
+    (with ``SAFETY``); the fit certifies what it returns (``certify_shift``)."""
+    found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
+    if not found.estimate < margin * (1.0 - SAFETY):
         return None
     slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
     gradient_log_rho = log_rho_gradient(network, features, rewards, found)
@@ -141,13 +174,18 @@ def margin_barrier(
 
 
 def segment_margin_barrier(
-    network: RoadNetwork, rewards: NDArray[np.float64], *, mu: float = BARRIER, margin: float = MARGIN
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    *,
+    mu: float = BARRIER,
+    margin: float = MARGIN,
+    starts: PerronStarts | None = None,
 ) -> tuple[float, NDArray[np.float64], float] | None:
     """The same barrier as a function of per-segment residuals δ (a reward added to every turn into a
     segment): its value, gradient (m,) — ∂ log ρ / ∂δ_t = Σ_{turns into t} u_s A_{s,t} v_t / (uᵀ A v) — and the
-    certified bound; None when the bound is not below ``margin``."""
-    found = perron(network, rewards)
-    if not found.bound < margin:
+    bound; None when the estimate of ρ is not below ``margin`` (see ``margin_barrier``)."""
+    found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
+    if not found.estimate < margin * (1.0 - SAFETY):
         return None
     slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
     flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]

@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from models.errors import DivergentRewardError
 from models.graph import TurnGraph
 from models.learning import BATCH, MaxEntIRL, TripData
-from models.margin import segment_margin_barrier
+from models.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
 from models.partition import HUGE, TINY, PartitionSolver
 
 #: Prior precision of every residual, in trips (chosen on Porto: 2 beat 8 by 1.5 points of route match).
@@ -71,11 +71,12 @@ def _objective(
     trips: TripData,
     observed: NDArray[np.float64],
     l2: float,
+    starts: PerronStarts,
 ) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
     """Penalised mean log-likelihood in δ (θ fixed), its gradient (m,) and the diagonal curvature (m,); None
     outside the convergence margin."""
     rewards = graph.features.values @ theta + delta[graph.network.turn_targets]
-    barrier = segment_margin_barrier(graph.network, rewards)
+    barrier = segment_margin_barrier(graph.network, rewards, starts=starts)
     if barrier is None:
         return None
     try:
@@ -113,7 +114,11 @@ def fit_segment_rewards(
     total = float(trips.weights.sum())
     observed = np.asarray(trips.weights @ trips.entries, dtype=np.float64).ravel()
     l2 = strength / total
-    current = _objective(graph, theta, delta, trips, observed, l2)
+    starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
+    current = _objective(graph, theta, delta, trips, observed, l2, starts)
+    if current is None:  # on the boundary (θ was fitted up to it): step inside, lowering every δ a little
+        delta = delta + math.log(1.0 - 3.0 * SAFETY)
+        current = _objective(graph, theta, delta, trips, observed, l2, starts)
     if current is None:
         raise DivergentRewardError("the starting residuals are outside the convergence margin")
     value, gradient, curvature = current
@@ -123,7 +128,7 @@ def fit_segment_rewards(
         step = gradient / curvature
         length, accepted = 1.0, None
         for _ in range(20):
-            trial = _objective(graph, theta, delta + length * step, trips, observed, l2)
+            trial = _objective(graph, theta, delta + length * step, trips, observed, l2, starts)
             if trial is not None and trial[0] > value:
                 accepted = trial
                 break
@@ -137,7 +142,9 @@ def fit_segment_rewards(
             progress(iteration, value)
         if gain <= 1e-7 * max(abs(value), 1.0):
             break
-    return delta
+    # Certify the result (the fit works on an estimate of ρ): a δ shifted by c on every segment shifts every
+    # turn's reward by c, so ρ scales by e^c.
+    return delta + certify_shift(graph.network, graph.features.values @ theta + delta[graph.network.turn_targets])
 
 
 def fit_with_residuals(
