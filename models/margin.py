@@ -34,9 +34,9 @@ BARRIER = 1e-3
 MAX_ITERATIONS = 1000
 BOUND_TOL = 1e-6
 PATIENCE = 10
-#: Power iterations per evaluation inside a fit (warm-started), and how far below the margin the estimate
-#: must stay there.
-FIT_ITERATIONS = 300
+#: Power iterations per evaluation inside a fit (warm-started; most end early), and the share by which a fit
+#: steps inside the margin from a start on it.
+FIT_ITERATIONS = 1000
 SAFETY = 1e-3
 #: Near the margin, a bound is refined for up to this many more iterations, ending after this many without gain.
 REFINE_ITERATIONS = 20_000
@@ -161,10 +161,10 @@ def margin_barrier(
     """The barrier B(θ) = μ log(log margin − log ρ(θ)) at rewards r = F θ (``features`` F: (k, d)): its value,
     gradient (d,), a positive semi-definite curvature (d, d) for a maximiser (the Gauss–Newton part of −∇²B,
     μ ∇ℓ ∇ℓᵀ / (c − ℓ)², ℓ = log ρ) and the certified bound on ρ; None when the bound is not below ``margin``.
-    ``starts``: the fit's Perron vectors (``perron``). Inside a fit the power-iteration estimate of ρ decides
-    (with ``SAFETY``); the fit certifies what it returns (``certify_shift``)."""
+    ``starts``: the fit's Perron vectors (``perron``). Feasibility is decided by the certified bound; the
+    barrier's value and gradient use the estimate."""
     found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
-    if not found.estimate < margin * (1.0 - SAFETY):
+    if not found.bound < margin:
         return None
     slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
     gradient_log_rho = log_rho_gradient(network, features, rewards, found)
@@ -183,9 +183,9 @@ def segment_margin_barrier(
 ) -> tuple[float, NDArray[np.float64], float] | None:
     """The same barrier as a function of per-segment residuals δ (a reward added to every turn into a
     segment): its value, gradient (m,) — ∂ log ρ / ∂δ_t = Σ_{turns into t} u_s A_{s,t} v_t / (uᵀ A v) — and the
-    bound; None when the estimate of ρ is not below ``margin`` (see ``margin_barrier``)."""
+    bound; None when the bound is not below ``margin`` (see ``margin_barrier``)."""
     found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
-    if not found.estimate < margin * (1.0 - SAFETY):
+    if not found.bound < margin:
         return None
     slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
     flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]

@@ -131,16 +131,19 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
     assert made.exit_code == 0, made.output
     result = invoke(
         "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "CALL_TYPE",
-        "--out", str(tmp_path / "r"), "--models", "fastest,markov,maxent,predestination", *SMALL,
+        "--out", str(tmp_path / "r"), "--models", "fastest,markov,maxent-features,predestination", *SMALL,
         data_dir=tmp_path,
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
     assert metrics["meta"]["matching"]["traces"] == 80 and metrics["meta"]["test_trips"] >= 14
     assert metrics["routes"]["Fastest (free-flow time)"]["matching"] > 0.3
-    assert metrics["routes"]["MaxEnt (population)"]["turn_accuracy"] > 0.5
+    # (MaxEnt with per-segment residuals is exercised on the synthetic city and the training job; on 62 real
+    # trips the features-only fit keeps CI quick.)
+    assert metrics["routes"]["MaxEnt (population, features only)"]["turn_accuracy"] > 0.5
     trivial = {"Current position (trivial)", "Dead reckoning (trivial)"}
-    assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", "MaxEnt (population)"} | trivial
+    maxent = "MaxEnt (population, features only)"
+    assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", maxent} | trivial
     # The test trips are later than the training trips, and the report says by how much.
     periods = metrics["meta"]["periods"]
     assert periods["gap_s"] >= 0 and periods["train_last"] <= periods["test_first"]
