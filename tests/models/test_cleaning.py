@@ -1,5 +1,7 @@
 """Matching spurs removed from matched paths before learning."""
 
+import itertools
+
 import numpy as np
 
 from models.cleaning import clean_path, spur_count
@@ -11,7 +13,7 @@ LINKS = [*two_way("A", "B"), *two_way("B", "C"), *two_way("C", "D"), *two_way("B
 
 
 def path(segment, *names):
-    return np.array([segment[(a, b)] for a, b in zip(names, names[1:], strict=False)], dtype=np.int64)
+    return np.array([segment[(a, b)] for a, b in itertools.pairwise(names)], dtype=np.int64)
 
 
 def test_spurs_and_back_and_forth_runs_go_and_real_paths_stay():
