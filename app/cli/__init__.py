@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 import typer
+from typer.exceptions import TyperException
 
 from app.cli import data, demo, evaluate, network, serve, trips  # noqa: F401  (each registers its commands)
 from app.cli.common import cli
@@ -14,18 +15,21 @@ __all__ = ["cli", "main"]
 
 
 def main() -> None:
-    """Console entry point: domain errors become a one-line message and exit status 2."""
+    """Console entry point: domain errors and usage mistakes (an unknown command, a bad option) become one
+    ``error: …`` line and exit status 2; nothing the user typed produces a traceback."""
+    import click
+
     try:
-        cli(standalone_mode=False)
+        status = cli(standalone_mode=False)
     except ProcabError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
     except typer.Abort:
         sys.exit(1)
-    except Exception as exc:  # click's usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+    except (TyperException, click.ClickException) as exc:  # typer vendors its own click: both kinds
+        format_message = getattr(exc, "format_message", None)
+        message = format_message() if callable(format_message) else str(exc)
+        typer.echo(f"error: {message} (see procab --help)", err=True)
+        sys.exit(2)
+    if isinstance(status, int) and status:  # typer.Exit(code) inside a command
+        sys.exit(status)

@@ -156,3 +156,21 @@ def test_users_train_jobs_and_weights_commands(tmp_path, monkeypatch):
     assert "queued job 3" in queued.output
     worker = invoke("worker", "--once", data_dir=tmp_path)
     assert worker.exit_code == 0 and "worker ran 1 jobs" in worker.output
+
+
+def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
+    from tests.conftest import REPO
+
+    for args, says in (
+        (["no-such-command"], "No such command 'no-such-command'"),
+        (["evaluate"], "Missing option '--network'"),
+        (["network", "synth", "--segments", "lots"], "Invalid value for '--segments'"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(tmp_path), *args],
+            cwd=REPO, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+        assert done.returncode == 2, (args, done.stderr)
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], done.stderr
+        assert "Traceback" not in done.stdout + done.stderr
