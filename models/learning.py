@@ -1,12 +1,12 @@
 """Learning reward weights θ from observed trips: maximum likelihood in the MaxEnt path model.
 
-For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i + b̃_i − log Z(o_i→g_i)] (b̃: the path's
-baseline, seed Eq. 10), concave in θ, with gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature
-counts). ``MaxEntIRL`` maximises it under a Gaussian prior (L2 toward ``prior``, in units of trips: strength
-λ counts as λ trips' worth of evidence) and optional L1, subject to θ ≤ 0 (every weight a price on a
-non-negative feature: ``models.features`` shows that every such θ has ρ(A) ≤ MARGIN, so the fit cannot
-produce a divergent model), by projected proximal Newton steps with the empirical Fisher information (or
-L-BFGS for small samples). ``fit_hierarchical`` learns a population θ, group θs
+For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i + δ̃_i − log Z(o_i→g_i)] (δ̃: the
+per-segment residuals the path collects when the graph carries them, ``models.residuals``), concave in θ,
+with gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it
+under a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of
+evidence), optional L1 and an optional all-prices constraint, inside the convergence margin (certified
+ρ(A) ≤ ``models.margin.MARGIN``, with a log barrier), by proximal Newton steps with the empirical Fisher
+information (or L-BFGS for small samples). ``fit_hierarchical`` learns a population θ, group θs
 shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths chosen by held-out
 likelihood.
 """
@@ -326,8 +326,8 @@ class MaxEntIRL:
             )
         else:
             raise ValueError(f"method must be 'auto', 'fisher' or 'lbfgs', not {self.method!r}")
-        # Certify what the fit returns: inside the fit the barrier works on an estimate of ρ; should the
-        # certified bound exceed the margin, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
+        # Certify what the fit returns with the patient bound (iterates were checked with the quick one); should
+        # it exceed the margin, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
         theta_out = np.array(result.x, dtype=np.float64)
         shift = certify_shift(graph.network, graph.rewards(theta_out))
         if shift < 0.0:

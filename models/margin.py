@@ -34,9 +34,7 @@ BARRIER = 1e-3
 MAX_ITERATIONS = 1000
 BOUND_TOL = 1e-6
 PATIENCE = 10
-#: Power iterations per evaluation inside a fit (warm-started; most end early), and the share by which a fit
-#: steps inside the margin from a start on it.
-FIT_ITERATIONS = 1000
+#: The share by which a fit steps inside the margin from a start on it.
 SAFETY = 1e-3
 #: Near the margin, a bound is refined for up to this many more iterations, ending after this many without gain.
 REFINE_ITERATIONS = 20_000
@@ -140,13 +138,29 @@ def spectral_radius_bound(network: RoadNetwork, rewards: NDArray[np.float64]) ->
     return _warm_power(turn_matrix(network, rewards), "right", MAX_ITERATIONS, None, refine=True)[0]
 
 
+def _perron_flow(found: Perron, network: RoadNetwork, rewards: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(k,) u_s A_{s,t} v_t / (uᵀ A v) per turn: ∂ log ρ / ∂ r_{s→t} (the Perron sensitivity; sums to 1)."""
+    flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]
+    return np.asarray(flow / flow.sum(), dtype=np.float64)
+
+
 def log_rho_gradient(
     network: RoadNetwork, features: NDArray[np.float64], rewards: NDArray[np.float64], found: Perron
 ) -> NDArray[np.float64]:
     """(d,) ∇_θ log ρ(A) = Σ_turns u_s A_{s,t} v_t f_{s→t} / (uᵀ A v) at rewards r = F θ (F: (k, d)), from the
     Perron vectors of ``perron``."""
-    flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]
-    return np.asarray((flow @ features) / flow.sum(), dtype=np.float64)
+    return np.asarray(_perron_flow(found, network, rewards) @ features, dtype=np.float64)
+
+
+def _barrier_point(
+    network: RoadNetwork, rewards: NDArray[np.float64], margin: float, starts: PerronStarts | None
+) -> tuple[Perron, float] | None:
+    """The Perron state and the slack log margin − log ρ̂ of both barriers; None unless the bound is below
+    ``margin`` (feasibility by the certified bound; value and gradient by the estimate)."""
+    found = perron(network, rewards, starts=starts)
+    if not found.bound < margin:
+        return None
+    return found, math.log(margin) - math.log(max(found.estimate, 1e-300))
 
 
 def margin_barrier(
@@ -161,12 +175,11 @@ def margin_barrier(
     """The barrier B(θ) = μ log(log margin − log ρ(θ)) at rewards r = F θ (``features`` F: (k, d)): its value,
     gradient (d,), a positive semi-definite curvature (d, d) for a maximiser (the Gauss–Newton part of −∇²B,
     μ ∇ℓ ∇ℓᵀ / (c − ℓ)², ℓ = log ρ) and the certified bound on ρ; None when the bound is not below ``margin``.
-    ``starts``: the fit's Perron vectors (``perron``). Feasibility is decided by the certified bound; the
-    barrier's value and gradient use the estimate."""
-    found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
-    if not found.bound < margin:
+    ``starts``: the fit's Perron vectors (``perron``)."""
+    point = _barrier_point(network, rewards, margin, starts)
+    if point is None:
         return None
-    slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
+    found, slack = point
     gradient_log_rho = log_rho_gradient(network, features, rewards, found)
     gradient = -mu / slack * gradient_log_rho
     curvature = mu / slack**2 * np.outer(gradient_log_rho, gradient_log_rho)
@@ -183,11 +196,11 @@ def segment_margin_barrier(
 ) -> tuple[float, NDArray[np.float64], float] | None:
     """The same barrier as a function of per-segment residuals δ (a reward added to every turn into a
     segment): its value, gradient (m,) — ∂ log ρ / ∂δ_t = Σ_{turns into t} u_s A_{s,t} v_t / (uᵀ A v) — and the
-    bound; None when the bound is not below ``margin`` (see ``margin_barrier``)."""
-    found = perron(network, rewards, starts=starts, iterations=FIT_ITERATIONS)
-    if not found.bound < margin:
+    certified bound; None when the bound is not below ``margin``."""
+    point = _barrier_point(network, rewards, margin, starts)
+    if point is None:
         return None
-    slack = math.log(margin) - math.log(max(found.estimate, 1e-300))
-    flow = found.left[network.turn_sources] * np.exp(rewards) * found.right[network.turn_targets]
-    gradient_log_rho = np.bincount(network.turn_targets, weights=flow, minlength=network.n_segments) / flow.sum()
+    found, slack = point
+    flow = _perron_flow(found, network, rewards)
+    gradient_log_rho = np.bincount(network.turn_targets, weights=flow, minlength=network.n_segments).astype(np.float64)
     return float(mu * math.log(slack)), -mu / slack * gradient_log_rho, found.bound

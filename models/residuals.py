@@ -142,8 +142,8 @@ def fit_segment_rewards(
             progress(iteration, value)
         if gain <= 1e-7 * max(abs(value), 1.0):
             break
-    # Certify the result (the fit works on an estimate of ρ): a δ shifted by c on every segment shifts every
-    # turn's reward by c, so ρ scales by e^c.
+    # Certify the result with the patient bound: a δ shifted by c on every segment shifts every turn's reward
+    # by c, so ρ scales by e^c.
     return delta + certify_shift(graph.network, graph.features.values @ theta + delta[graph.network.turn_targets])
 
 
