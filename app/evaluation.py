@@ -544,6 +544,7 @@ def report_markdown(data: dict[str, Any]) -> str:
     rule = "|---|" + "---:|" * len(fractions)
     tables = (
         ("top1_km", "Destination prediction error (km, top-1 place)", True, 2),
+        ("point_km", "Destination prediction error (km, best single point: the posterior's geometric median)", True, 2),
         ("expected_km", "Destination prediction error (km, probability-weighted)", True, 2),
         ("top1_within_0.5km", "Share of trips whose top-1 place is within 0.5 km of the true end", False, 2),
         ("top1_within_1km", "Share of trips whose top-1 place is within 1 km of the true end", False, 2),

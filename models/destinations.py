@@ -6,7 +6,9 @@ over all road length (people also go to places never seen before). The user's sh
 number of trips: n / (n + ``USER_TRUST_TRIPS``).
 
 Posterior: P(g | o→…→x) ∝ P(g) Z(x→g) / Z(o→g). ``DestinationTracker`` computes Z(o→·) once per trip and
-one Z(x→·) per new current segment x. ``places`` merges nearby segments into places with probabilities.
+one Z(x→·) per new current segment x. ``places`` merges nearby segments into places with probabilities;
+``point_estimate`` is the single best guess under distance loss (the posterior's geometric median), which
+hedges between the places where the most probable one is a gamble.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ class SegmentIndex:
         lonlat = (points[middle] + points[np.minimum(middle + 1, offsets[1:] - 1)]) / 2.0
         self.lonlat = lonlat
         self.centre = lonlat.mean(axis=0)
-        self.to_xy = LocalProjection(float(self.centre[0]), float(self.centre[1])).to_xy
+        projection = LocalProjection(float(self.centre[0]), float(self.centre[1]))
+        self.to_xy, self.to_lonlat = projection.to_xy, projection.to_lonlat
         self.xy = self.to_xy(lonlat)
         self.tree = cKDTree(self.xy)
 
@@ -137,6 +140,32 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
         location = (weight @ index.lonlat[near]) / total if total > 0 else index.lonlat[top]
         found.append(Place(float(location[0]), float(location[1]), total, int(top), near))
     return sorted(found, key=lambda place: -place.probability)
+
+
+def point_estimate(
+    xy: NDArray[np.float64], probability: NDArray[np.float64], *, mass: float = 0.999, tol_m: float = 0.5
+) -> NDArray[np.float64]:
+    """(2,) the point y minimising the expected distance Σ_s P(s) |xy_s − y| (the Bayes guess when an answer
+    is scored by its distance to the true end): the geometric median of the (m,) distribution over the (m, 2)
+    points ``xy``, by Weiszfeld's iteration from the mean, over the most probable segments holding ``mass``
+    of the probability. Distances are floored at 1 m so that the iteration never divides by zero."""
+    total = float(probability.sum())
+    if probability.shape != (xy.shape[0],) or not total > 0:
+        raise ValueError("probability must be a non-negative (m,) vector with positive mass")
+    order = np.argsort(-probability)
+    cumulative = np.cumsum(probability[order])
+    keep = order[: int(np.searchsorted(cumulative, mass * total)) + 1]
+    weight = probability[keep] / probability[keep].sum()
+    points = xy[keep]
+    y = weight @ points
+    for _ in range(200):
+        pull = weight / np.maximum(np.hypot(points[:, 0] - y[0], points[:, 1] - y[1]), 1.0)
+        moved = (pull @ points) / pull.sum()
+        step = float(np.hypot(*(moved - y)))
+        y = moved
+        if step < tol_m:
+            break
+    return np.asarray(y, dtype=np.float64)
 
 
 class TripLengthPrior:

@@ -4,7 +4,8 @@ Per test trip, a route predictor is asked for the trip's route (scored by ``rout
 log-probability of the true path (probabilistic models only) and, at every decision point of the true path,
 its most likely next segment given the path so far and the goal (turn accuracy). A destination predictor is
 shown the first 10 %, 20 %, …, 90 % of the trip (by length) and scored by the distance from its top place,
-and its probability-weighted distance, to the true end. Per-trip numbers are kept so that any subset (e.g.
+from its best single point (the posterior's geometric median, ``point_estimate``), and its
+probability-weighted distance, to the true end. Per-trip numbers are kept so that any subset (e.g.
 users with many trips) can be summarised.
 """
 
@@ -16,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.destinations import SegmentIndex, places
+from models.destinations import SegmentIndex, places, point_estimate
 from models.graph import TurnGraph
 from models.metrics import (
     TRIP_FRACTIONS,
@@ -94,12 +95,14 @@ def score_routes(
 
 @dataclass(frozen=True)
 class DestinationScores:
-    """(n, F) destination errors in km at each trip fraction: from the top place and probability-weighted."""
+    """(n, F) destination errors in km at each trip fraction: from the top place, from the best single point
+    (the guess that minimises the expected distance) and probability-weighted."""
 
     name: str
     fractions: tuple[float, ...]
     top1_km: NDArray[np.float64]
     expected_km: NDArray[np.float64]
+    point_km: NDArray[np.float64]
 
     def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, list[float]]:
         """Per fraction, over all trips or a boolean ``subset``: the mean errors, and the shares of trips whose
@@ -110,6 +113,7 @@ class DestinationScores:
             "fractions": list(self.fractions),
             "top1_km": [float(v) for v in top1.mean(axis=0)],
             "expected_km": [float(v) for v in self.expected_km[keep].mean(axis=0)],
+            "point_km": [float(v) for v in self.point_km[keep].mean(axis=0)],
             "top1_within_0.5km": [float(v) for v in (top1 <= 0.5).mean(axis=0)],
             "top1_within_1km": [float(v) for v in (top1 <= 1.0).mean(axis=0)],
         }
@@ -125,11 +129,13 @@ def score_destinations(
     progress: Progress | None = None,
 ) -> DestinationScores:
     """Score a fitted destination predictor: at each fraction f of every test trip, the posterior given the
-    path up to the segment reached after f of its length; top-1 is the most probable place (``places``)."""
+    path up to the segment reached after f of its length; top-1 is the most probable place (``places``), the
+    point the posterior's geometric median."""
     length = graph.network.length_m
     n = len(trips)
     top1 = np.zeros((n, len(fractions)))
     expected = np.zeros((n, len(fractions)))
+    point = np.zeros((n, len(fractions)))
     for i, (path, user, group) in enumerate(zip(trips.paths, trips.users, trips.groups, strict=True)):
         path = np.asarray(path, dtype=np.int64)
         view = predictor.for_trip(int(path[0]), user, group)
@@ -140,6 +146,7 @@ def score_destinations(
             top = places(index, posterior, 1)[0]
             top_xy = index.to_xy(np.array([[top.lon, top.lat]]))[0]
             top1[i, c], expected[i, c] = destination_errors_km(index.xy, posterior, top_xy, true_xy)
+            point[i, c] = float(np.hypot(*(point_estimate(index.xy, posterior) - true_xy))) / 1000.0
         if progress is not None:
             progress(i + 1, n)
-    return DestinationScores(predictor.name, tuple(fractions), top1, expected)
+    return DestinationScores(predictor.name, tuple(fractions), top1, expected, point)

@@ -69,6 +69,15 @@ class PredictIn(Strict):
     k: int = Field(default=5, ge=1, le=50)
 
 
+BEST_GUESS = Field(
+    default=None,
+    description="the single point (lon, lat) that minimises the expected distance to the destination (the"
+    " posterior's geometric median): the answer to give when one point is scored by its distance to where"
+    " the trip ends; it hedges between the places, and early in a trip it is closer on average than the top"
+    " place",
+)
+
+
 class DestinationOut(BaseModel):
     location: tuple[float, float]
     probability: float
@@ -82,6 +91,7 @@ class MatchedOut(BaseModel):
 
 class PredictOut(BaseModel):
     destinations: list[DestinationOut]
+    best_guess: tuple[float, float] | None = BEST_GUESS
     matched: MatchedOut
     weights: WeightsUsed
 
@@ -130,6 +140,7 @@ class TripState(BaseModel):
     ignored: int = Field(default=0, description="points whose seq was already stored (retries)")
     matched: MatchedOut
     destinations: list[DestinationOut]
+    best_guess: tuple[float, float] | None = BEST_GUESS
     route: RemainingRoute | None = Field(description="the most likely remaining route to the top destination")
     weights: WeightsUsed
     stored_trip_id: int | None = None

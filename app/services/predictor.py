@@ -37,6 +37,7 @@ from models.destinations import (
     TripLengthPrior,
     destination_prior,
     places,
+    point_estimate,
 )
 from models.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates, segment_costs
 from models.errors import ProcabError
@@ -111,6 +112,12 @@ class LRU(Generic[K, V]):
 
     def __len__(self) -> int:
         return len(self._items)
+
+
+def best_guess(index: SegmentIndex, probability: NDArray[np.float64]) -> tuple[float, float]:
+    """(lon, lat) of the posterior's geometric median (``point_estimate``), rounded to 6 decimals."""
+    lon, lat = index.to_lonlat(point_estimate(index.xy, probability)[None, :])[0]
+    return round(float(lon), 6), round(float(lat), 6)
 
 
 @dataclass
@@ -384,8 +391,9 @@ class Predictor:
 
     def predict_destinations(
         self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
-    ) -> tuple[list[Place], MatchResult]:
-        """Top-k destination places for a partial trip (stateless: matched and solved from scratch)."""
+    ) -> tuple[list[Place], tuple[float, float], MatchResult]:
+        """Top-k destination places and the best single guess (lon, lat) for a partial trip (stateless:
+        matched and solved from scratch)."""
         served = resolved.network
         with served.matcher() as matcher:
             matched = matcher.match(trace)
@@ -396,8 +404,10 @@ class Predictor:
         origin = int(path[0])
         tracker = DestinationTracker(resolved.weights.solver, self.prior(session, served, user, origin), origin)
         posterior = tracker.update(int(path[-1]))
+        probability = np.exp(posterior)
+        guess = best_guess(served.segments, probability)
         self._on_solve("destination", time.perf_counter() - started)
-        return places(served.segments, np.exp(posterior), k), matched
+        return places(served.segments, probability, k), guess, matched
 
     # -- live trips ------------------------------------------------------------------------------------------------
     @contextmanager
@@ -431,7 +441,13 @@ class Predictor:
             state.points_seen = len(points)
             current = state.matcher.current_segment
             path = state.matcher.path_so_far()
-        result: dict[str, Any] = {"current_segment": current, "destinations": [], "route": None, "path": []}
+        result: dict[str, Any] = {
+            "current_segment": current,
+            "destinations": [],
+            "best_guess": None,
+            "route": None,
+            "path": [],
+        }
         if current is None:
             return result
         result["path"] = [int(s) for s in path]
@@ -440,6 +456,7 @@ class Predictor:
             state.tracker = DestinationTracker(weights.solver, self.prior(session, served, user, origin), origin)
         started = time.perf_counter()
         posterior = np.exp(state.tracker.update(current))
+        result["best_guess"] = best_guess(served.segments, posterior)
         self._on_solve("destination", time.perf_counter() - started)
         top = places(served.segments, posterior, k)
         result["destinations"] = top

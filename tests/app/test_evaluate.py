@@ -56,7 +56,7 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
     assert {"Dead reckoning (trivial)"} <= set(destinations)
     # Current position at 90 % of the trip is closer to the end than at 10 %.
     assert trivial["top1_km"][-1] < trivial["top1_km"][0]
-    assert trivial["top1_km"] == trivial["expected_km"]  # a point mass: both errors agree
+    assert trivial["top1_km"] == trivial["expected_km"] == trivial["point_km"]  # a point mass: all errors agree
     assert all(a <= b for a, b in zip(trivial["top1_within_0.5km"], trivial["top1_within_1km"], strict=True))
     # All 4 drivers have ≥ 20 training trips, so the per-user table is there.
     assert "routes_frequent_users" in metrics

@@ -9,6 +9,7 @@ from models.destinations import (
     destination_prior,
     kernel_density,
     places,
+    point_estimate,
 )
 from models.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
 from models.features import turn_features
@@ -133,3 +134,47 @@ def test_bandwidth_is_chosen_by_held_out_ends(world):
     clustered = rng.choice(hubs, 300)  # a few places over and over: narrow kernels do
     assert choose_bandwidth(network, index, clustered, np.random.default_rng(0)) == 250.0
     assert choose_bandwidth(network, index, clustered[:5], np.random.default_rng(0)) == 250.0
+
+
+def _expected_distance(xy, probability, y):
+    return float(probability @ np.hypot(xy[:, 0] - y[0], xy[:, 1] - y[1]))
+
+
+def test_point_estimate_minimises_the_expected_distance():
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        xy = rng.uniform(0, 1000, size=(40, 2))
+        probability = rng.dirichlet(np.full(40, 0.3))
+        y = point_estimate(xy, probability, mass=1.0)
+        # Brute force: no point of a fine grid around it, nor any of the points, does better.
+        grid = y + np.stack(np.meshgrid(np.linspace(-50, 50, 41), np.linspace(-50, 50, 41)), -1).reshape(-1, 2)
+        best = min(_expected_distance(xy, probability, g) for g in np.vstack([grid, xy]))
+        assert _expected_distance(xy, probability, y) <= best + 1e-3 * best
+    # A point mass is its own answer; a symmetric pair's answer lies between them.
+    xy = np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 500.0]])
+    assert np.allclose(point_estimate(xy, np.array([0.0, 1.0, 0.0])), [100.0, 0.0])
+    between = point_estimate(xy, np.array([0.5, 0.5, 0.0]))
+    assert 0.0 <= between[0] <= 100.0 and abs(between[1]) < 1e-6
+    # The median is robust where the mean is not: a far unlikely end barely moves it.
+    assert np.allclose(point_estimate(xy, np.array([0.45, 0.45, 0.1])), between, atol=30.0)
+    with pytest.raises(ValueError):
+        point_estimate(xy, np.zeros(3))
+
+
+def test_the_best_guess_is_closer_on_average_than_the_top_place(world):
+    graph, population, index = world
+    network = graph.network
+    solver, rewards = graph.solver(population), graph.rewards(population)
+    rng = np.random.default_rng(3)
+    prior = destination_prior(network, index, np.zeros(0, dtype=np.int64), rng.integers(0, network.n_segments, 60))
+    better = 0
+    for origin, goal in sample_od_pairs(network, 10, rng, min_distance_m=1500.0):
+        path = sample_maxent_path(graph, solver, rewards, int(origin), int(goal), rng)
+        posterior = np.exp(DestinationTracker(solver, prior, int(origin)).update(int(path[len(path) // 3])))
+        top = places(index, posterior, 1)[0]
+        top_xy = index.to_xy(np.array([[top.lon, top.lat]]))[0]
+        guess = point_estimate(index.xy, posterior)
+        assert np.allclose(index.to_xy(index.to_lonlat(guess[None, :]))[0], guess, atol=1e-6)
+        top_distance = _expected_distance(index.xy, posterior, top_xy)
+        better += _expected_distance(index.xy, posterior, guess) <= top_distance + 1e-9
+    assert better == 10

@@ -28,10 +28,11 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
     who.act_for(body.user_id)
     resolved = state.predictor.resolve(db, body.network, body.user_id)
     trace = Trace("request", np.asarray(body.points, dtype=np.float64), body.user_id)
-    found, matched = state.predictor.predict_destinations(db, resolved, body.user_id, trace, body.k)
+    found, guess, matched = state.predictor.predict_destinations(db, resolved, body.user_id, trace, body.k)
     path = matched.segments
     return PredictOut(
         destinations=destinations_out(found),
+        best_guess=guess,
         matched=MatchedOut(segments=[int(s) for s in path], current_segment=int(path[-1]) if path.size else None),
         weights=weights_used(resolved),
     )

@@ -59,7 +59,8 @@ def _state(
 ) -> TripState:
     resolved: Resolved = state.predictor.resolve(db, network, user)
     points = queries.live_points(db, trip_id=trip.id) if points is None else points
-    update: dict[str, Any] = {"current_segment": None, "destinations": [], "route": None, "path": []}
+    update: dict[str, Any] = {"current_segment": None, "destinations": [], "best_guess": None, "route": None}
+    update["path"] = []
     if points and trip.status == "active":
         with state.predictor.live_lock(trip.id):
             update = state.predictor.live_update(db, resolved, user, trip.id, points, k)
@@ -83,6 +84,7 @@ def _state(
         ignored=ignored,
         matched=MatchedOut(segments=update["path"], current_segment=update["current_segment"]),
         destinations=destinations_out(update["destinations"]),
+        best_guess=update["best_guess"],
         route=remaining,
         weights=weights_used(resolved),
         stored_trip_id=trip.trip_id,

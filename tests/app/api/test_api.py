@@ -104,6 +104,10 @@ def test_destination_prediction_returns_a_distribution_over_places(world, client
     seen = trip[: len(trip) * 2 // 3]
     assert route_match(world.network.length_m, seen, np.asarray(body["matched"]["segments"])) > 0.9
     assert body["matched"]["current_segment"] is not None
+    # The best single guess is a point of the map.
+    guess = body["best_guess"]
+    network_lon, network_lat = world.network.geometry_lonlat[:, 0], world.network.geometry_lonlat[:, 1]
+    assert network_lon.min() <= guess[0] <= network_lon.max() and network_lat.min() <= guess[1] <= network_lat.max()
 
 
 def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client):
@@ -122,6 +126,7 @@ def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client
         )
         assert response.status_code == 200, response.text
         top = response.json()["destinations"]
+        assert (response.json()["best_guess"] is None) == (not top)
         if top:
             tops.append(
                 float(np.hypot(*(np.radians(np.subtract(top[0]["location"], goal)) * [np.cos(np.radians(goal[1])), 1])))
