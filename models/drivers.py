@@ -77,7 +77,7 @@ def planted_drivers(
         for _ in range(100):
             candidate = mean + rng.normal(0.0, 1.0, mean.shape) * spread * size
             # Only weights in the model's family (ρ(A) within the convergence margin), so fits can recover them.
-            if spectral_radius_bound(graph.network, graph.rewards(candidate)) <= MARGIN:
+            if spectral_radius_bound(graph.network, graph.rewards(candidate), ordering=graph.ordering) <= MARGIN:
                 return candidate
         raise DivergentRewardError("could not draw convergent weights; lower the spread")
 

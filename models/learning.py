@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -26,7 +28,16 @@ from numpy.typing import NDArray
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
 from models.graph import TurnGraph
-from models.margin import MARGIN, SAFETY, PerronStarts, certify_shift, margin_barrier, spectral_radius_bound
+from models.margin import (
+    MARGIN,
+    SAFETY,
+    Barrier,
+    PerronStarts,
+    certify_shift,
+    margin_barrier,
+    spectral_radius_bound,
+    within,
+)
 from models.optimize import MinimizeResult, minimize_lbfgs
 from models.partition import HUGE, TINY, PartitionSolver
 
@@ -211,7 +222,7 @@ def margin_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.flo
     theta = np.array(theta, dtype=np.float64)
     if "constant" not in graph.feature_names:
         raise ValueError("a margin start needs the 'constant' feature")
-    bound = spectral_radius_bound(graph.network, graph.rewards(theta))
+    bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering)
     if bound >= MARGIN * (1.0 - 2.0 * SAFETY):  # at or outside the boundary: the barrier needs a strict inside
         theta[graph.feature_names.index("constant")] -= math.log(bound) - (math.log(MARGIN) - START_SLACK)
     return theta
@@ -220,7 +231,7 @@ def margin_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.flo
 def check_margin(graph: TurnGraph, theta: NDArray[np.float64]) -> None:
     """Raise ``DivergentRewardError`` unless θ has a certified ρ(exp(θ·f)) ≤ MARGIN, i.e. unless θ is in the
     family the fit produces: weights outside it are never served."""
-    bound = spectral_radius_bound(graph.network, graph.rewards(theta))
+    bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering)
     if not bound <= MARGIN * (1.0 + 1e-9):
         raise DivergentRewardError(
             f"these weights have a spectral radius bound of {bound:.3g} > {MARGIN}: too close to divergence "
@@ -308,13 +319,14 @@ class MaxEntIRL:
             if self.l1 > 0:
                 raise ValueError("L1 needs method='fisher' (proximal Newton)")
             l2 = self.l2 / n
-            starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
+            starts: PerronStarts = {}
 
             def loss(theta: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-                value, gradient, _, _ = _penalised(graph, theta, trips, prior, l2, starts)
-                if gradient is None:
+                found = _penalised(graph, theta, trips, prior, l2, starts)
+                if found is None:
                     return math.inf, np.zeros(d)
-                return -value, -gradient
+                starts["right"], starts["left"] = found.barrier.found.right, found.barrier.found.left
+                return -found.value, -found.gradient
 
             result = minimize_lbfgs(
                 loss,
@@ -329,7 +341,7 @@ class MaxEntIRL:
         # Certify what the fit returns with the patient bound (iterates were checked with the quick one); should
         # it exceed the margin, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
         theta_out = np.array(result.x, dtype=np.float64)
-        shift = certify_shift(graph.network, graph.rewards(theta_out))
+        shift = certify_shift(graph.network, graph.rewards(theta_out), ordering=graph.ordering)
         if shift < 0.0:
             theta_out[graph.feature_names.index("constant")] += shift
         self.theta_ = theta_out
@@ -351,6 +363,29 @@ class MaxEntIRL:
         return mean_log_likelihood(graph, theta, trips)[0]
 
 
+#: A fit has converged when a full Newton step is predicted to gain less than this times its gradient
+#: tolerance (in mean log-likelihood per trip; 1e-5 at the default tolerance): the barrier's Perron vectors are
+#: iterated, so its value is not exact to much better.
+NEWTON_GAIN = 0.1
+#: Fraction to the boundary: a step keeps at least this share of the slack left before the margin (as
+#: interior point methods do), so iterates approach the margin geometrically and never stick to it.
+KEEP_ROOM = 0.1
+#: A line search halves the step at most this many times; within this slack of the margin a failed one means
+#: the optimum lies on the margin.
+HALVINGS = 8
+ON_MARGIN = 1e-3
+
+
+class _Penalised(NamedTuple):
+    """J(θ) at one θ with what a Newton step needs: the gradient (d,), per-trip scores (n, d), and the margin
+    barrier (``models.margin.Barrier``: its curvature, ∇ log ρ, slack and Perron vectors)."""
+
+    value: float
+    gradient: NDArray[np.float64]
+    residuals: NDArray[np.float64]
+    barrier: Barrier
+
+
 def _penalised(
     graph: TurnGraph,
     theta: NDArray[np.float64],
@@ -358,20 +393,35 @@ def _penalised(
     prior: NDArray[np.float64],
     l2: float,
     starts: PerronStarts | None = None,
-) -> tuple[float, NDArray[np.float64] | None, NDArray[np.float64] | None, NDArray[np.float64] | None]:
+) -> _Penalised | None:
     """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖² + the margin barrier
-    (``models.margin.margin_barrier``), its gradient, the per-trip scores and the barrier's curvature (d, d).
-    −∞ and None outside the margin (certified ρ(A) not below ``MARGIN``), so no such θ is ever accepted."""
+    (``models.margin.margin_barrier``, its power iterations begun from ``starts``), and what a Newton step
+    needs; None outside the margin (ρ(A) not below ``MARGIN``, exactly), so no such θ is ever accepted."""
     rewards = graph.rewards(theta)
-    barrier = margin_barrier(graph.network, graph.features.values, rewards, starts=starts)
+    barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, rewards, starts=starts)
     if barrier is None:
-        return -math.inf, None, None, None
+        return None
     value, residuals = _likelihood_terms(graph, theta, trips)
     if residuals is None or not math.isfinite(value):
-        return -math.inf, None, None, None
-    value += barrier[0] - 0.5 * l2 * float(np.sum((theta - prior) ** 2))
-    gradient = trips.weights @ residuals / trips.weights.sum() + barrier[1] - l2 * (theta - prior)
-    return value, gradient, residuals, barrier[2]
+        return None
+    value += barrier.value - 0.5 * l2 * float(np.sum((theta - prior) ** 2))
+    gradient = trips.weights @ residuals / trips.weights.sum() + barrier.gradient - l2 * (theta - prior)
+    return _Penalised(value, gradient, residuals, barrier)
+
+
+def _adopt(graph: TurnGraph, theta: NDArray[np.float64], found: _Penalised, starts: PerronStarts) -> _Penalised:
+    """An accepted θ's evaluation with its barrier recomputed from its own Perron vectors, which become the
+    start of every later trial: the iterations that estimate ρ do not converge fully where eigenvalues
+    crowd near ρ, so the barrier is a function of the start as well, and the current value must be the
+    one that trials close to θ reproduce."""
+    starts["right"], starts["left"] = found.barrier.found.right, found.barrier.found.left
+    barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, graph.rewards(theta), starts=starts)
+    if barrier is None:  # cannot happen (feasibility does not depend on the start), but never trust a None
+        return found
+    starts["right"], starts["left"] = barrier.found.right, barrier.found.left
+    value = found.value - found.barrier.value + barrier.value
+    gradient = found.gradient - found.barrier.gradient + barrier.gradient
+    return _Penalised(value, gradient, found.residuals, barrier)
 
 
 def _newton_step(
@@ -424,64 +474,93 @@ def _fisher_scoring(
     tol: float,
     progress: Callable[[int, float], None] | None,
 ) -> MinimizeResult:
-    """Maximise J(θ) − l1 ‖θ‖₁ by (proximal) Newton steps with the empirical Fisher information (BHHH) plus
-    the margin barrier's exact curvature: H = mean_i s_i s_iᵀ − ∇²B + l2 I, s_i = f̃_i − E_i[f]. With d ≈ 30
-    features the d×d subproblem is free, and the steps are far better scaled than L-BFGS's on these
-    ill-conditioned likelihoods. A backtracking line search treats a θ outside the margin as "too far";
-    ``upper`` bounds are kept exactly, L1 zeros are exact zeros.
+    """Maximise J(θ) − l1 ‖θ‖₁ by damped (proximal) Newton steps with the empirical Fisher information plus
+    the margin barrier's curvature: H = Cov_i(s_i) − ∇²B + l2 I + λ I, s_i = f̃_i − E_i[f] (the scores'
+    covariance, not their raw second moment, which far from the optimum is dominated by the mean score and
+    shrinks every step). With d ≈ 30 features the d×d subproblem is free.
+
+    Two safeguards make it converge in tens of iterations from a poor start: Levenberg damping λ (divided by 3
+    after a full step, doubled after a shortened one), which keeps rarely seen features from swinging from
+    one extreme to the other; and the margin as a linearised constraint — a step may use at most half the
+    slack left before the margin (∇ log ρ · Δ ≤ slack / 2 to first order: an SQP correction along H⁻¹∇ log ρ),
+    and a step that keeps less than ``KEEP_ROOM`` of the slack is "too far", so iterates slide along the
+    margin instead of sticking to it. A backtracking line search treats a θ outside the margin
+    as "too far" too; ``upper`` bounds are kept exactly, L1 zeros are exact.
 
     Converged when the projected gradient's max-norm (per trip) is at most ``tol`` (without L1), or when
-    the Newton decrement falls below round-off or an iteration gains less than 1e-9 of the objective."""
+    the model's predicted gain for the (margin-constrained) step is below ``NEWTON_GAIN`` × ``tol`` (round-off with L1),
+    or an iteration gains less than that (or 1e-9 of the objective), or no step keeps inside a margin that is within
+    ``ON_MARGIN`` (the constrained optimum)."""
     d = theta.shape[0]
     weights = trips.weights / trips.weights.sum()
-    starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
-    smooth, gradient, residuals, barrier_curvature = _penalised(graph, theta, trips, prior, l2, starts)
+    starts: PerronStarts = {}  # the Perron vectors of the current iterate: every trial begins from them
+    current = _penalised(graph, theta, trips, prior, l2, starts)
     evaluations = 1
-    if gradient is None or residuals is None or barrier_curvature is None:
+    if current is None:
         raise DivergentRewardError("the starting weights are outside the convergence margin")
-    value = smooth - l1 * float(np.sum(np.abs(theta)))
+    current = _adopt(graph, theta, current, starts)
+    value = current.value - l1 * float(np.sum(np.abs(theta)))
+    damping: float | None = None
     for iteration in range(1, max_iter + 1):
+        gradient = current.gradient
         if l1 == 0.0 and float(np.max(np.abs(_projected_gradient(gradient, theta, upper)))) <= tol:
             return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "projected gradient below tol")
-        curvature = (residuals * weights[:, None]).T @ residuals + barrier_curvature + (l2 + 1e-10) * np.eye(d)
-        step = _newton_step(gradient, curvature, theta, l1, upper)
+        mean_score = weights @ current.residuals
+        curvature = (current.residuals * weights[:, None]).T @ current.residuals - np.outer(mean_score, mean_score)
+        curvature += current.barrier.curvature + (l2 + 1e-10) * np.eye(d)
+        if damping is None:
+            damping = 0.1 * float(np.trace(curvature)) / d
+        damped = curvature + damping * np.eye(d)
+        step = _newton_step(gradient, damped, theta, l1, upper)
+        # The margin, linearised: log ρ(θ + Δ) ≈ log ρ(θ) + ∇ log ρ · Δ may use at most half the slack left.
+        a = current.barrier.log_rho_gradient
+        excess = float(a @ step) - 0.5 * current.barrier.slack
+        if excess > 0.0:
+            toward = np.linalg.solve(damped, a)
+            step = np.minimum(theta + step - toward * excess / float(a @ toward), upper) - theta
         # Model decrease of the full objective: the line search asks for a share of it.
         decrease = float(gradient @ step) - l1 * (float(np.sum(np.abs(theta + step))) - float(np.sum(np.abs(theta))))
-        if decrease <= 1e-12 * max(abs(value), 1.0):
-            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "Newton decrement below round-off")
-        accepted = None
+        if decrease <= (NEWTON_GAIN * tol if l1 == 0.0 else 1e-12 * max(abs(value), 1.0)):
+            return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "predicted gain below tolerance")
+        accepted: tuple[NDArray[np.float64], float, _Penalised] | None = None
         length = 1.0
-        for _ in range(40):
+        for _ in range(HALVINGS):
             candidate = np.minimum(theta + length * step, upper)
             trial = _penalised(graph, candidate, trips, prior, l2, starts)
             evaluations += 1
-            trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
-            if math.isfinite(trial_value) and trial_value >= value + 1e-4 * length * decrease:
-                accepted = (candidate, trial_value, trial)
-                break
+            if trial is not None and trial.barrier.slack >= KEEP_ROOM * current.barrier.slack:
+                trial_value = trial.value - l1 * float(np.sum(np.abs(candidate)))
+                if math.isfinite(trial_value) and trial_value >= value + 1e-4 * length * decrease:
+                    accepted = (candidate, trial_value, trial)
+                    break
             length *= 0.5
         if accepted is None:
+            # Against the margin, ρ is the largest of several nearly uncoupled cycles' roots, a kink the
+            # Newton model does not see: no step along it stays inside. That is the constrained optimum.
+            if current.barrier.slack <= ON_MARGIN:
+                return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "optimum on the margin")
             converged = decrease <= 1e-9 * max(abs(value), 1.0)
             return MinimizeResult(theta, -value, iteration - 1, evaluations, converged, "line search found no ascent")
-        # Far from the optimum BHHH is cautious (the empirical Fisher overstates the curvature, and a start
-        # pushed inside the margin is far): while the model predicted the gain well, try twice the step.
+        # While the model predicted the gain well, try twice the step (a cautious model far from the optimum).
         if length == 1.0 and accepted[1] - value >= 0.45 * decrease:
             for factor in (2.0, 4.0, 8.0, 16.0):
                 candidate = np.minimum(theta + factor * step, upper)
                 trial = _penalised(graph, candidate, trips, prior, l2, starts)
                 evaluations += 1
-                trial_value = trial[0] - l1 * float(np.sum(np.abs(candidate)))
+                if trial is None or trial.barrier.slack < KEEP_ROOM * current.barrier.slack:
+                    break
+                trial_value = trial.value - l1 * float(np.sum(np.abs(candidate)))
                 if not (math.isfinite(trial_value) and trial_value > accepted[1]):
                     break
                 accepted = (candidate, trial_value, trial)
         improvement = accepted[1] - value
-        theta, value = accepted[0], accepted[1]
-        _, found_gradient, found_residuals, found_curvature = accepted[2]
-        assert found_gradient is not None and found_residuals is not None and found_curvature is not None
-        gradient, residuals, barrier_curvature = found_gradient, found_residuals, found_curvature
+        damping = damping / 3.0 if length == 1.0 else damping * 2.0
+        theta, _, current = accepted
+        current = _adopt(graph, theta, current, starts)
+        value = current.value - l1 * float(np.sum(np.abs(theta)))
         if progress is not None:
             progress(iteration, value)
-        if improvement <= 1e-9 * max(abs(value), 1.0):
+        if improvement <= max(1e-9 * max(abs(value), 1.0), NEWTON_GAIN * tol if l1 == 0.0 else 0.0):
             return MinimizeResult(theta, -value, iteration, evaluations, True, "objective stopped improving")
     return MinimizeResult(theta, -value, max_iter, evaluations, False, "iteration budget spent")
 
@@ -519,12 +598,18 @@ class HierarchicalWeights:
 
 @dataclass(frozen=True, eq=False)
 class FitTask:
-    """One penalised fit: trips, the prior mean (d,) and its strength in trips."""
+    """One penalised fit: trips, the prior mean (d,) and its strength in trips. ``newton_steps``: instead of
+    fitting to convergence, take that many Newton steps from the prior mean (``newton_from_prior``; a member
+    of a group or a driver, whose prior is their parent's fitted θ)."""
 
     trips: TripData
     prior: NDArray[np.float64]
     l2: float
     max_iter: int = 100
+    newton_steps: int | None = None
+    #: (d, d) the parent's per-trip Fisher information at its θ (``pooled_fisher``): the curvature of the first
+    #: Newton step, far better conditioned than a few trips' own scores
+    fisher: NDArray[np.float64] | None = None
 
 
 #: Runs fit tasks, anywhere (this process, a process pool, a Dask cluster), returning θs in task order.
@@ -533,8 +618,111 @@ FitMany = Callable[[Sequence[FitTask]], list[NDArray[np.float64]]]
 
 def run_fit_task(graph: TurnGraph, task: FitTask) -> NDArray[np.float64]:
     """(d,) θ of one fit task."""
+    if task.newton_steps is not None:
+        return newton_from_prior(graph, task.trips, task.prior, task.l2, steps=task.newton_steps, fisher=task.fisher)
     model = MaxEntIRL(l2=task.l2, prior=task.prior, max_iter=task.max_iter)
     return model.fit(graph, task.trips).theta_
+
+
+@dataclass(frozen=True, eq=False)
+class _Parent:
+    """What every member of one parent shares: the factorisation at the parent's θ and its margin barrier."""
+
+    rewards: NDArray[np.float64]
+    solver: PartitionSolver
+    barrier: Barrier
+
+
+#: Parents seen by this process (a worker fits many members of a few parents), newest last.
+_PARENTS: dict[tuple[int, bytes], _Parent] = {}
+_PARENTS_KEPT = 8
+_PARENTS_LOCK = threading.Lock()
+
+
+def _parent(graph: TurnGraph, theta: NDArray[np.float64]) -> _Parent:
+    key = (id(graph.ordering), np.asarray(theta, dtype=np.float64).tobytes())
+    with _PARENTS_LOCK:
+        found = _PARENTS.get(key)
+    if found is not None:
+        return found
+    rewards = graph.rewards(theta)
+    barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, rewards)
+    if barrier is None:
+        raise DivergentRewardError("the parent's weights are outside the convergence margin")
+    found = _Parent(rewards, PartitionSolver(graph.ordering, rewards), barrier)
+    with _PARENTS_LOCK:
+        _PARENTS[key] = found
+        while len(_PARENTS) > _PARENTS_KEPT:
+            _PARENTS.pop(next(iter(_PARENTS)))
+    return found
+
+
+def newton_from_prior(
+    graph: TurnGraph,
+    trips: TripData,
+    prior: NDArray[np.float64],
+    l2: float,
+    *,
+    steps: int = 1,
+    tol: float = 1e-4,
+    fisher: NDArray[np.float64] | None = None,
+) -> NDArray[np.float64]:
+    """(d,) θ of a member (a group, a driver) whose prior N(prior, I/l2) is centred on its parent's fitted θ:
+    ``steps`` Newton steps on J(θ) = mean log-likelihood − ½ (l2/n) ‖θ − prior‖² + margin barrier, starting at
+    the prior. The first step needs no factorisation of its own: at θ = prior the scores of the member's
+    trips come from the parent's factorisation, which this process caches (``_parent``) for all its members,
+    so a driver costs two sparse solves per trip plus one factorisation that certifies the margin (a step
+    outside it is halved until it is inside, never accepted outside). Later steps are damped Newton
+    iterations of ``MaxEntIRL``'s solver. The first step's curvature is ``fisher`` (d, d), the parent's
+    per-trip Fisher information (``pooled_fisher``); a driver's own few scores are no estimate of it (a step
+    with them overshoots), so without ``fisher`` every step is a damped, line-searched iteration.
+
+    On planted drivers (6 trips, strength 16) one step gains ~80 % of what the converged fit gains over the
+    prior, three steps ~98 % (``tests/models/test_learning.py``)."""
+    if steps < 1:
+        raise ValueError("take at least one Newton step")
+    d = graph.n_features
+    prior = np.asarray(prior, dtype=np.float64)
+    n = float(trips.weights.sum())
+    if n <= 0:
+        raise ValueError("the trips carry no weight")
+    if fisher is None:  # no curvature worth a step without a line search: damped Newton iterations instead
+        result = _fisher_scoring(graph, trips, prior, prior, l2 / n, 0.0, np.full(d, np.inf), steps, tol, None)
+        return np.array(result.x, dtype=np.float64)
+    parent = _parent(graph, prior)
+    _, expected = trip_statistics(graph, parent.solver, parent.rewards, trips)
+    gradient = (trips.weights / n) @ (trips.feature_counts - expected) + parent.barrier.gradient
+    curvature = np.array(fisher, dtype=np.float64) + parent.barrier.curvature + (l2 / n + 1e-10) * np.eye(d)
+    step = np.linalg.solve(curvature, gradient)
+    # The margin, linearised (as in the fit): use at most half the slack, then certify exactly.
+    a = parent.barrier.log_rho_gradient
+    excess = float(a @ step) - 0.5 * parent.barrier.slack
+    if excess > 0.0:
+        toward = np.linalg.solve(curvature, a)
+        step = step - toward * excess / float(a @ toward)
+    theta = prior
+    for _ in range(HALVINGS + 12):
+        candidate = prior + step
+        if within(graph.ordering, graph.rewards(candidate), MARGIN * (1.0 - SAFETY)):
+            theta = candidate
+            break
+        step = 0.5 * step
+    if steps > 1:
+        result = _fisher_scoring(graph, trips, theta, prior, l2 / n, 0.0, np.full(d, np.inf), steps - 1, tol, None)
+        theta = np.array(result.x, dtype=np.float64)
+    return np.asarray(theta, dtype=np.float64)
+
+
+def pooled_fisher(graph: TurnGraph, trips: TripData, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(d, d) the per-trip Fisher information of the MaxEnt model at θ, estimated from trips: the weighted
+    covariance of their scores f̃_i − E_i[f] (at a fitted θ their mean is ~0, and this is the observed
+    information of BHHH)."""
+    rewards = graph.rewards(theta)
+    _, expected = trip_statistics(graph, PartitionSolver(graph.ordering, rewards), rewards, trips)
+    scores = trips.feature_counts - expected
+    weights = trips.weights / trips.weights.sum()
+    mean = weights @ scores
+    return np.asarray((scores * weights[:, None]).T @ scores - np.outer(mean, mean), dtype=np.float64)
 
 
 def serial_fits(graph: TurnGraph) -> FitMany:
@@ -558,9 +746,13 @@ def _fit_members(
     priors: Mapping[Hashable, NDArray[np.float64]],
     strength: float,
     max_iter: int,
+    steps: int | None,
+    fishers: Mapping[Hashable, NDArray[np.float64] | None],
 ) -> dict[Hashable, NDArray[np.float64]]:
     keys = [key for key, index in members.items() if index.shape[0]]
-    tasks = [FitTask(trips.subset(members[key]), priors[key], strength, max_iter) for key in keys]
+    tasks = [
+        FitTask(trips.subset(members[key]), priors[key], strength, max_iter, steps, fishers.get(key)) for key in keys
+    ]
     return dict(zip(keys, fit_many(tasks), strict=True))
 
 
@@ -575,6 +767,8 @@ def _choose_strength(
     rng: np.random.Generator,
     max_iter: int,
     sample: int | None,
+    steps: int | None,
+    fishers: Mapping[Hashable, NDArray[np.float64] | None],
 ) -> tuple[float, dict[float, float]]:
     """The strength with the best held-out mean log-likelihood over members with ≥ 2 trips (at most
     ``sample`` of them, drawn at random: the choice is one number, and every candidate costs a fit per
@@ -590,7 +784,7 @@ def _choose_strength(
         return float(strengths[len(strengths) // 2]), scores
     keys = list(splits)
     tasks = [
-        FitTask(trips.subset(splits[key][0]), priors[key], float(strength), max_iter)
+        FitTask(trips.subset(splits[key][0]), priors[key], float(strength), max_iter, steps, fishers.get(key))
         for strength in strengths
         for key in keys
     ]
@@ -621,6 +815,8 @@ def fit_hierarchical(
     fit_many: FitMany | None = None,
     progress: Callable[[str, float], None] | None = None,
     population: NDArray[np.float64] | None = None,
+    group_steps: int | None = None,
+    user_steps: int | None = 1,
 ) -> HierarchicalWeights:
     """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,
     shrunk toward its group. Each level's strength (prior precision, in trips) is the one in ``strengths``
@@ -628,7 +824,8 @@ def fit_hierarchical(
     ``strength_sample`` members); the final weights are then refitted on all trips. ``users[i]`` and
     ``groups[i]`` label trip i. Member fits go through ``fit_many`` (default: in this process);
     ``progress(stage, fraction done)`` is told as each level starts. ``population`` skips the population
-    fit with θ already fitted on these trips."""
+    fit with θ already fitted on these trips. ``group_steps``/``user_steps``: member fits as that many Newton
+    steps from the parent's θ (``newton_from_prior``; None: fitted to convergence)."""
     say = progress or (lambda message, fraction: None)
     fits = fit_many or serial_fits(graph)
     users_arr = np.asarray(users, dtype=object)
@@ -656,24 +853,35 @@ def fit_hierarchical(
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}
+    population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
+    group_fishers = {g: population_fisher for g in group_members}
     say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
     group_strength, group_scores = _choose_strength(
         graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
-        strength_sample,
+        strength_sample, group_steps, group_fishers,
     )  # fmt: skip
     say(f"groups: fitting {len(group_members)} groups", 0.3)
-    groups_theta = _fit_members(fits, trips, group_members, group_priors, group_strength, max_iter)
+    groups_theta = _fit_members(
+        fits, trips, group_members, group_priors, group_strength, max_iter, group_steps, group_fishers
+    )
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
     user_priors = {u: groups_theta[user_group[u]] for u in user_members}
+    by_group: dict[Hashable, NDArray[np.float64] | None] = {}
+    if user_steps is not None:
+        say(f"users: the Fisher information of {len(groups_theta)} groups", 0.4)
+        by_group = {g: pooled_fisher(graph, trips.subset(group_members[g]), groups_theta[g]) for g in groups_theta}
+    user_fishers = {u: by_group.get(user_group[u]) for u in user_members}
     say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
     user_strength, user_scores = _choose_strength(
         graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter,
-        strength_sample,
+        strength_sample, user_steps, user_fishers,
     )  # fmt: skip
     say(f"users: fitting {len(user_members)} users", 0.6)
-    users_theta = _fit_members(fits, trips, user_members, user_priors, user_strength, max_iter)
+    users_theta = _fit_members(
+        fits, trips, user_members, user_priors, user_strength, max_iter, user_steps, user_fishers
+    )
     say("fitted", 1.0)
     return HierarchicalWeights(
         population=population,

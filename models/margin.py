@@ -9,6 +9,13 @@ barrier μ log(log MARGIN − log ρ(θ)) (``margin_barrier``). log ρ(exp(θ·f
 the penalised likelihood stays a concave problem on it. Its gradient is the Perron sensitivity
 ∇ log ρ = Σ_turns u_s A_{s,t} v_t f_{s→t} / (uᵀ A v), with u and v the left and right Perron vectors.
 
+Given the network's solver ordering there is an exact certificate as well: ρ(A) < c exactly when c I − A is
+a non-singular M-matrix, which holds exactly when its LU factorisation without pivoting meets only positive
+pivots — one sparse factorisation of I − A/c (``within``). Fits use it for feasibility (the Collatz–Wielandt
+bound at a power-iteration vector converges slowly on road networks, whose Perron gap is small, and a loose
+bound walls a fit off short of the margin), and a row's stored bound is the smallest certified value found:
+ρ̂ (1 + 1e-4) when the factorisation certifies it, the Collatz–Wielandt bound otherwise.
+
 A plain row-sum bound (‖A‖_∞ ≤ MARGIN) would be simpler, but on Porto it forces a per-decision cost that halves
 the spectral radius (0.42) and costs most of the likelihood: ρ is set by a few cheap local cycles, not by the
 busiest junction.
@@ -18,13 +25,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models import kernels
+from models.errors import DivergentRewardError
 from models.network import RoadNetwork
+from models.partition import PartitionSolver, TurnGraphOrdering
 
 #: Every weights row training writes has a certified ρ(A) ≤ MARGIN.
 MARGIN = 0.95
@@ -41,6 +51,11 @@ REFINE_ITERATIONS = 20_000
 REFINE_PATIENCE = 200
 #: Perron vector entries are floored at this share of the largest, so v > 0 and the bound is valid.
 FLOOR = 1e-300
+#: A certificate by factorisation is asked for at the estimate times (1 + TIGHT).
+TIGHT = 1e-4
+#: Shift-and-invert iterations allowed, and the relative change of the estimate that ends them.
+INVERSE_ITERATIONS = 60
+INVERSE_TOL = 1e-9
 
 
 @dataclass(frozen=True)
@@ -123,19 +138,89 @@ def perron(
     return Perron(bound, estimate, left, right)
 
 
-def certify_shift(network: RoadNetwork, rewards: NDArray[np.float64], margin: float = MARGIN) -> float:
+def inverse_perron(
+    ordering: TurnGraphOrdering,
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    c: float,
+    *,
+    starts: PerronStarts | None = None,
+) -> Perron | None:
+    """Both Perron vectors of A = exp(r) by shift-and-invert iteration with (I − A/c)⁻¹, whose dominant
+    eigenvalue 1 / (1 − ρ/c) has the same vectors and converges at the rate (c − ρ) / (c − |λ₂|): fast exactly
+    where the margin is near, where power iterations on A crawl. None when ρ ≥ c (the factorisation meets a
+    non-positive pivot), else ``bound`` = min(c, Collatz–Wielandt at v) (certified: the factorisation proves
+    ρ < c) and ``estimate`` = uᵀ A v / uᵀ v. ``starts`` (updated) carries the vectors between calls."""
+    try:
+        solver = PartitionSolver(ordering, rewards - math.log(c))
+    except DivergentRewardError:
+        return None
+    m = network.n_segments
+    matrix = turn_matrix(network, rewards)
+    vectors = {}
+    for side in ("right", "left"):
+        start = None if starts is None else starts.get(side)
+        vectors[side] = np.ones(m) if start is None or start.shape != (m,) else np.maximum(start, FLOOR)
+    estimate = math.nan
+    for _ in range(INVERSE_ITERATIONS):
+        for side in ("right", "left"):
+            x = solver.solve(vectors[side], transpose=side == "left")
+            vectors[side] = np.maximum(x / x.max(), FLOOR)
+        right, left = vectors["right"], vectors["left"]
+        previous, estimate = estimate, float(left @ (matrix @ right)) / float(left @ right)
+        if abs(estimate - previous) <= INVERSE_TOL * estimate:
+            break
+    right, left = vectors["right"], vectors["left"]
+    bound = min(c, float(np.max((matrix @ right) / right)))
+    if starts is not None:
+        starts["right"], starts["left"] = right.copy(), left.copy()
+    return Perron(bound, min(estimate, bound), left, right)
+
+
+def within(ordering: TurnGraphOrdering, rewards: NDArray[np.float64], c: float) -> bool:
+    """Exactly whether ρ(exp(r)) < c for rewards r (k,): I − exp(r)/c factorises with positive pivots."""
+    try:
+        PartitionSolver(ordering, rewards - math.log(c))
+    except DivergentRewardError:
+        return False
+    return True
+
+
+def certify_shift(
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    margin: float = MARGIN,
+    *,
+    ordering: TurnGraphOrdering | None = None,
+    starts: PerronStarts | None = None,
+) -> float:
     """The reward shift c ≤ 0 to add to every turn so that the certified bound on ρ(exp(r + c)) = e^c ρ(exp(r))
     is at most ``margin``: 0 when it already is (the usual case), else −log(bound / margin) − 1e-9."""
-    bound = spectral_radius_bound(network, rewards)
+    bound = spectral_radius_bound(network, rewards, ordering=ordering, starts=starts)
     return 0.0 if bound <= margin else -math.log(bound / margin) - 1e-9
 
 
-def spectral_radius_bound(network: RoadNetwork, rewards: NDArray[np.float64]) -> float:
-    """A certified upper bound on ρ(exp(r)): what each weights row stores as its margin (refined patiently
-    near ``MARGIN``, so a bound just above it is not merely loose)."""
+def spectral_radius_bound(
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    *,
+    ordering: TurnGraphOrdering | None = None,
+    starts: PerronStarts | None = None,
+) -> float:
+    """A certified upper bound on ρ(exp(r)): what each weights row stores as its margin. With the network's
+    solver ``ordering``, ρ̂ (1 + TIGHT) certified by factorisation when it can be; otherwise (or failing that)
+    the Collatz–Wielandt bound, refined patiently near ``MARGIN`` so a bound just above it is not merely loose.
+    ``starts``: Perron vectors to begin the power iteration from (a fit's)."""
     if rewards.size == 0:
         return 0.0
-    return _warm_power(turn_matrix(network, rewards), "right", MAX_ITERATIONS, None, refine=True)[0]
+    if ordering is not None:
+        for c in (MARGIN, 1.0):
+            found = inverse_perron(ordering, network, rewards, c, starts=None if starts is None else dict(starts))
+            if found is not None:
+                tight = found.estimate * (1.0 + TIGHT)
+                return float(tight) if 0.0 < tight < found.bound and within(ordering, rewards, tight) else found.bound
+    matrix = turn_matrix(network, rewards)
+    return _warm_power(matrix, "right", MAX_ITERATIONS, None if starts is None else dict(starts), refine=True)[0]
 
 
 def _perron_flow(found: Perron, network: RoadNetwork, rewards: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -152,18 +237,36 @@ def log_rho_gradient(
     return np.asarray(_perron_flow(found, network, rewards) @ features, dtype=np.float64)
 
 
+class Barrier(NamedTuple):
+    """The margin barrier at one θ: value, gradient (d,), a positive semi-definite curvature (d, d) for a
+    maximiser, the certified bound on ρ, ∇ log ρ (d,), the slack log margin − log ρ̂ and the Perron state."""
+
+    value: float
+    gradient: NDArray[np.float64]
+    curvature: NDArray[np.float64]
+    bound: float
+    log_rho_gradient: NDArray[np.float64]
+    slack: float
+    found: Perron
+
+
 def _barrier_point(
-    network: RoadNetwork, rewards: NDArray[np.float64], margin: float, starts: PerronStarts | None
+    ordering: TurnGraphOrdering,
+    network: RoadNetwork,
+    rewards: NDArray[np.float64],
+    margin: float,
+    starts: PerronStarts | None,
 ) -> tuple[Perron, float] | None:
-    """The Perron state and the slack log margin − log ρ̂ of both barriers; None unless the bound is below
-    ``margin`` (feasibility by the certified bound; value and gradient by the estimate)."""
-    found = perron(network, rewards, starts=starts)
-    if not found.bound < margin:
+    """The Perron state (``inverse_perron`` at c = ``margin``, from copies of ``starts``) and the slack
+    log margin − log ρ̂ of both barriers; None unless ρ < ``margin``, exactly."""
+    found = inverse_perron(ordering, network, rewards, margin, starts=None if starts is None else dict(starts))
+    if found is None:
         return None
     return found, math.log(margin) - math.log(max(found.estimate, 1e-300))
 
 
 def margin_barrier(
+    ordering: TurnGraphOrdering,
     network: RoadNetwork,
     features: NDArray[np.float64],
     rewards: NDArray[np.float64],
@@ -171,22 +274,24 @@ def margin_barrier(
     mu: float = BARRIER,
     margin: float = MARGIN,
     starts: PerronStarts | None = None,
-) -> tuple[float, NDArray[np.float64], NDArray[np.float64], float] | None:
-    """The barrier B(θ) = μ log(log margin − log ρ(θ)) at rewards r = F θ (``features`` F: (k, d)): its value,
-    gradient (d,), a positive semi-definite curvature (d, d) for a maximiser (the Gauss–Newton part of −∇²B,
-    μ ∇ℓ ∇ℓᵀ / (c − ℓ)², ℓ = log ρ) and the certified bound on ρ; None when the bound is not below ``margin``.
-    ``starts``: the fit's Perron vectors (``perron``)."""
-    point = _barrier_point(network, rewards, margin, starts)
+) -> Barrier | None:
+    """The barrier B(θ) = μ log(log margin − log ρ(θ)) at rewards r = F θ (``features`` F: (k, d)), with the
+    Gauss–Newton part of −∇²B, μ ∇ℓ ∇ℓᵀ / (c − ℓ)² (ℓ = log ρ), as its curvature; None when ρ ≥ ``margin``
+    (feasibility is exact: a factorisation). ``starts``: Perron vectors to begin from (not changed: a fit
+    adopts ``Barrier.found``'s vectors when it accepts a step, so that every trial of one line search starts
+    from the same vectors and the barrier is one smooth function along it)."""
+    point = _barrier_point(ordering, network, rewards, margin, starts)
     if point is None:
         return None
     found, slack = point
     gradient_log_rho = log_rho_gradient(network, features, rewards, found)
     gradient = -mu / slack * gradient_log_rho
     curvature = mu / slack**2 * np.outer(gradient_log_rho, gradient_log_rho)
-    return float(mu * math.log(slack)), gradient, curvature, found.bound
+    return Barrier(float(mu * math.log(slack)), gradient, curvature, found.bound, gradient_log_rho, slack, found)
 
 
 def segment_margin_barrier(
+    ordering: TurnGraphOrdering,
     network: RoadNetwork,
     rewards: NDArray[np.float64],
     *,
@@ -196,11 +301,13 @@ def segment_margin_barrier(
 ) -> tuple[float, NDArray[np.float64], float] | None:
     """The same barrier as a function of per-segment residuals δ (a reward added to every turn into a
     segment): its value, gradient (m,) — ∂ log ρ / ∂δ_t = Σ_{turns into t} u_s A_{s,t} v_t / (uᵀ A v) — and the
-    certified bound; None when the bound is not below ``margin``."""
-    point = _barrier_point(network, rewards, margin, starts)
+    certified bound; None when ρ ≥ ``margin``. ``starts`` is updated with the Perron vectors found."""
+    point = _barrier_point(ordering, network, rewards, margin, starts)
     if point is None:
         return None
     found, slack = point
+    if starts is not None:
+        starts["right"], starts["left"] = found.right, found.left
     flow = _perron_flow(found, network, rewards)
     gradient_log_rho = np.bincount(network.turn_targets, weights=flow, minlength=network.n_segments).astype(np.float64)
     return float(mu * math.log(slack)), -mu / slack * gradient_log_rho, found.bound

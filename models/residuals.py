@@ -76,7 +76,7 @@ def _objective(
     """Penalised mean log-likelihood in δ (θ fixed), its gradient (m,) and the diagonal curvature (m,); None
     outside the convergence margin."""
     rewards = graph.features.values @ theta + delta[graph.network.turn_targets]
-    barrier = segment_margin_barrier(graph.network, rewards, starts=starts)
+    barrier = segment_margin_barrier(graph.ordering, graph.network, rewards, starts=starts)
     if barrier is None:
         return None
     try:
@@ -144,7 +144,8 @@ def fit_segment_rewards(
             break
     # Certify the result with the patient bound: a δ shifted by c on every segment shifts every turn's reward
     # by c, so ρ scales by e^c.
-    return delta + certify_shift(graph.network, graph.features.values @ theta + delta[graph.network.turn_targets])
+    rewards = graph.features.values @ theta + delta[graph.network.turn_targets]
+    return delta + certify_shift(graph.network, rewards, ordering=graph.ordering)
 
 
 def fit_with_residuals(
@@ -168,7 +169,9 @@ def fit_with_residuals(
     model = MaxEntIRL(l2=l2, max_iter=max_iter, warm_start=True)
     if theta is None:
         say("θ without residuals")
-        model.fit(graph, trips)
+        model.fit(
+            graph, trips, progress=lambda i, value: say(f"θ without residuals: iteration {i}, objective {value:.3f}")
+        )
     else:
         model.theta_ = np.asarray(theta, dtype=np.float64)
     delta = np.zeros(graph.network.n_segments)
@@ -188,7 +191,13 @@ def fit_with_residuals(
             progress=tell,
         )
         say(f"round {round_}/{rounds}: θ on top of the residuals")
-        model.fit(graph.with_segment_rewards(delta), trips)
+        model.fit(
+            graph.with_segment_rewards(delta),
+            trips,
+            progress=lambda i, value, round_=round_: say(
+                f"round {round_}/{rounds}: θ iteration {i}, objective {value:.3f}"
+            ),
+        )
     if not math.isfinite(model.log_likelihood_):
         raise DivergentRewardError("the joint fit left the convergence margin")
     return model.theta_, delta

@@ -33,7 +33,7 @@ from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.graph import TurnGraph
 from models.learning import FitTask, TripData, fit_hierarchical, trip_data, trip_log_likelihoods
-from models.margin import spectral_radius_bound
+from models.margin import PerronStarts, inverse_perron, spectral_radius_bound
 from models.metrics import route_match
 from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
 from models.residuals import RESIDUAL_STRENGTH, fit_with_residuals
@@ -66,6 +66,9 @@ class TrainingParameters:
     residuals: bool = True
     residual_strength: float = RESIDUAL_STRENGTH
     max_iter: int = 100
+    #: a driver's weights are this many Newton steps from their group's (``newton_from_prior``); 0: fitted to
+    #: convergence
+    user_steps: int = 1
     seed: int = 0
     #: for scope "users": whom to refit (toward their group's active weights)
     users: list[str] = field(default_factory=list)
@@ -84,6 +87,8 @@ class TrainingParameters:
             raise TrainingError("holdout_share must lie strictly between 0 and 1")
         if not parameters.strengths or min(parameters.strengths) <= 0:
             raise TrainingError("strengths must be positive numbers")
+        if not isinstance(parameters.user_steps, int) or not 0 <= parameters.user_steps <= 100:
+            raise TrainingError("user_steps must be a whole number from 0 (fit to convergence) to 100")
         if parameters.residual_strength <= 0:
             raise TrainingError("residual_strength must be a positive number")
         return parameters
@@ -169,14 +174,14 @@ def _held_out_metrics(
     trips: list[queries.TrainingTrip],
     fastest_planner: RoutePlanner,
     fastest_match: dict[int, float],
+    starts: PerronStarts | None = None,
 ) -> dict[str, Any]:
-    """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes), the mean
-    held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
+    """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes; its
+    iterations begin from ``starts``, the population's Perron vectors), the mean held-out log-likelihood, and
+    the MAP route's match against the fastest route's (seed Table 2)."""
+    bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering, starts=starts)
     if not trips:
-        return {
-            "spectral_radius_bound": spectral_radius_bound(graph.network, graph.rewards(theta)),
-            "held_out_trips": 0,
-        }
+        return {"spectral_radius_bound": bound, "held_out_trips": 0}
     data = trip_data(graph, [np.asarray(t.segment_path) for t in trips])
     log_likelihood = trip_log_likelihoods(graph, theta, data)
     planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
@@ -196,7 +201,7 @@ def _held_out_metrics(
             fastest_match[trip.trip_id] = route_match(graph.network.length_m, path, quick)
         fastest.append(fastest_match[trip.trip_id])
     return {
-        "spectral_radius_bound": spectral_radius_bound(graph.network, graph.rewards(theta)),
+        "spectral_radius_bound": bound,
         "held_out_trips": len(trips),
         "held_out_log_likelihood": float(np.mean(log_likelihood)),
         "route_match": float(np.mean(ours)),
@@ -343,13 +348,25 @@ def _train(
                 fit_many=fit_many,
                 progress=fitting_progress,
                 population=population,
+                user_steps=parameters.user_steps or None,
             )
             thetas[("population", "")] = fitted.population
             thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})
             thetas.update({("user", str(k)): v for k, v in fitted.users.items()})
             strengths = {"group": fitted.group_strength, "user": fitted.user_strength}
         else:
-            thetas.update(_refit_users(graph, data, split.train, user_groups, active, fit_many, fitting_progress))
+            thetas.update(
+                _refit_users(
+                    graph,
+                    data,
+                    split.train,
+                    user_groups,
+                    active,
+                    fit_many,
+                    parameters.user_steps or None,
+                    fitting_progress,
+                )
+            )
             strengths = {"user": _active_user_strength(active)}
     heartbeat.check()
 
@@ -364,6 +381,12 @@ def _train(
         train_counts[("population", "")] += 1
         train_counts[("group", trip.group)] += 1
         train_counts[("user", trip.user)] += 1
+    starts: PerronStarts = {}
+    population_theta = thetas.get(("population", ""))
+    if population_theta is not None:
+        found = inverse_perron(graph.ordering, graph.network, graph.rewards(population_theta), 1.0)
+        if found is not None:
+            starts = {"right": found.right, "left": found.left}
     for (level, key), theta in thetas.items():
         if level == "population":
             held = split.held_out
@@ -371,7 +394,7 @@ def _train(
             held = [t for t in split.held_out if t.group == key]
         else:
             held = held_by_user.get(key, [])
-        metrics = _held_out_metrics(graph, theta, held, fastest, fastest_cache)
+        metrics = _held_out_metrics(graph, theta, held, fastest, fastest_cache, starts or None)
         metrics["train_trips"] = train_counts[(level, key)]
         if level in strengths:
             metrics["shrinkage_strength"] = strengths[level]
@@ -433,6 +456,7 @@ def _refit_users(
     user_groups: dict[str, str],
     active: dict[tuple[str, str], Any],
     fit_many: Any,
+    steps: int | None,
     progress: Callable[[str, float], None],
 ) -> dict[tuple[str, str], np.ndarray]:
     """Scope "users": each listed user refitted toward their group's active weights (else the population's)."""
@@ -445,7 +469,7 @@ def _refit_users(
         prior_row = active.get(("group", user_groups.get(user, "default"))) or active.get(("population", ""))
         if prior_row is None:
             raise TrainingError("scope 'users' needs trained group or population weights: train scope 'all' first")
-        tasks.append(FitTask(data.subset(np.asarray(index)), np.asarray(prior_row.theta), strength))
+        tasks.append(FitTask(data.subset(np.asarray(index)), np.asarray(prior_row.theta), strength, newton_steps=steps))
         keys.append(("user", user))
     progress(f"users: fitting {len(tasks)} users toward their groups", 0.1)
     return dict(zip(keys, fit_many(tasks), strict=True))

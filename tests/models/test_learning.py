@@ -11,6 +11,8 @@ from models.learning import (
     check_margin,
     fit_hierarchical,
     mean_log_likelihood,
+    newton_from_prior,
+    pooled_fisher,
     trip_data,
     trip_log_likelihoods,
 )
@@ -94,7 +96,9 @@ def test_the_optimum_matches_feature_counts(city_graph, planted):
     subset = trips.subset(np.arange(400))
     model = MaxEntIRL(l2=0.0, tol=1e-8, max_iter=200).fit(city_graph, subset)
     _, gradient = mean_log_likelihood(city_graph, model.theta_, subset)
-    barrier = margin_barrier(city_graph.network, city_graph.features.values, city_graph.rewards(model.theta_))
+    barrier = margin_barrier(
+        city_graph.ordering, city_graph.network, city_graph.features.values, city_graph.rewards(model.theta_)
+    )
     assert barrier is not None
     used = np.abs(subset.feature_counts).sum(axis=0) > 0
     # (The barrier's gradient comes from power-iteration Perron vectors, so stationarity holds to ~1e-4.)
@@ -178,3 +182,33 @@ def test_hierarchical_shrinkage_beats_separate_fits(city_graph):
     assert weights.theta_for("nobody", "g0") is weights.groups["g0"]
     assert weights.theta_for("nobody", "nowhere") is weights.population
     assert weights.scope_of(drivers[0].user) == "user" and weights.scope_of("x", "g1") == "group"
+
+
+def test_one_newton_step_from_the_parent_lands_near_the_member_optimum(city_graph):
+    # Drivers with a few trips each, shrunk toward their group's θ: with the group's pooled Fisher information
+    # as the curvature, one Newton step from the prior gets most of the way to the converged fit, a few steps
+    # nearly all of it; a driver's own few scores are no curvature at all (the step overshoots).
+    rng = np.random.default_rng(41)
+    _, _, drivers = planted_drivers(city_graph, 1, 4, rng, user_spread=0.35)
+    pooled = trip_data(city_graph, [t.segments for t in simulate_trips(city_graph, drivers, 60, rng)])
+    group_theta = MaxEntIRL(l2=1.0).fit(city_graph, pooled).theta_
+    fisher = pooled_fisher(city_graph, pooled, group_theta)
+    strength = 16.0
+    shares: dict[int, list[float]] = {1: [], 3: []}
+    for driver in drivers:
+        data = trip_data(city_graph, [t.segments for t in simulate_trips(city_graph, [driver], 6, rng)])
+
+        def objective(theta, data=data):
+            value, _ = mean_log_likelihood(city_graph, theta, data)
+            return value - 0.5 * strength / data.n_trips * float(np.sum((theta - group_theta) ** 2))
+
+        full = MaxEntIRL(l2=strength, prior=group_theta).fit(city_graph, data).theta_
+        at_prior, at_full = objective(group_theta), objective(full)
+        assert at_full > at_prior
+        for steps in shares:
+            theta = newton_from_prior(city_graph, data, group_theta, strength, steps=steps, fisher=fisher)
+            check_margin(city_graph, theta)  # inside the margin, exactly
+            shares[steps].append((objective(theta) - at_prior) / (at_full - at_prior))
+        # Without the pooled curvature the first step is a line-searched iteration: it never loses ground.
+        assert objective(newton_from_prior(city_graph, data, group_theta, strength)) >= at_prior
+    assert np.mean(shares[1]) >= 0.6 and np.mean(shares[3]) >= 0.9, shares

@@ -7,7 +7,16 @@ import pytest
 
 from models.features import turn_features
 from models.graph import TurnGraph
-from models.margin import MARGIN, log_rho_gradient, margin_barrier, perron, spectral_radius_bound, turn_matrix
+from models.margin import (
+    MARGIN,
+    inverse_perron,
+    log_rho_gradient,
+    margin_barrier,
+    perron,
+    spectral_radius_bound,
+    turn_matrix,
+    within,
+)
 from tests.models.test_partition import LINKS, SQUARE
 from tests.models.tiny import network_from_links
 
@@ -35,6 +44,27 @@ def test_the_bound_is_above_the_spectral_radius_and_tight(square_graph):
         assert spectral_radius_bound(network, rewards + 0.5) == pytest.approx(math.e**0.5 * bound, rel=1e-4)
 
 
+def test_the_factorisation_certifies_rho_exactly_and_shift_invert_finds_it(square_graph):
+    graph = square_graph
+    network = graph.network
+    rng = np.random.default_rng(11)
+    for scale in (0.3, 0.9, 2.0):
+        rewards = np.log(rng.uniform(0.05, 1.0, network.n_turns) * scale)
+        exact = dense_rho(network, rewards)
+        # Exactly: ρ < c iff I − A/c factorises with positive pivots, on both sides of ρ.
+        assert within(graph.ordering, rewards, exact * 1.001) and not within(graph.ordering, rewards, exact * 0.999)
+        found = inverse_perron(graph.ordering, network, rewards, max(exact * 1.05, 1e-9))
+        assert found is not None and found.estimate == pytest.approx(exact, rel=1e-7)
+        assert exact <= found.bound + 1e-12
+        matrix = turn_matrix(network, rewards).toarray()
+        assert np.allclose(matrix @ found.right, exact * found.right, rtol=1e-4, atol=1e-6 * found.right.max())
+        assert np.allclose(matrix.T @ found.left, exact * found.left, rtol=1e-4, atol=1e-6 * found.left.max())
+        assert inverse_perron(graph.ordering, network, rewards, exact * 0.99) is None
+        # With the ordering, the stored bound is certified and tight.
+        bound = spectral_radius_bound(network, rewards, ordering=graph.ordering)
+        assert exact <= bound <= exact * (1 + 2e-4)
+
+
 def test_gradient_of_log_rho_matches_finite_differences(square_graph):
     graph = square_graph
     theta = graph.theta_from({"length_km": -2.0, "constant": -1.2, "turn_left": -0.5, "turn_u": -1.0})
@@ -58,11 +88,11 @@ def test_barrier_is_none_outside_and_pulls_inward_near_the_margin(square_graph):
     inside, outside = base.copy(), base.copy()
     inside[constant] = math.log(MARGIN * 0.999 / rho_at_zero)
     outside[constant] = math.log(MARGIN * 1.001 / rho_at_zero)
-    assert margin_barrier(graph.network, graph.features.values, graph.rewards(outside)) is None
-    near = margin_barrier(graph.network, graph.features.values, graph.rewards(inside))
+    assert margin_barrier(graph.ordering, graph.network, graph.features.values, graph.rewards(outside)) is None
+    near = margin_barrier(graph.ordering, graph.network, graph.features.values, graph.rewards(inside))
     far_theta = base.copy()
     far_theta[constant] = math.log(0.3 / rho_at_zero)
-    far = margin_barrier(graph.network, graph.features.values, graph.rewards(far_theta))
+    far = margin_barrier(graph.ordering, graph.network, graph.features.values, graph.rewards(far_theta))
     assert near is not None and far is not None
     assert near[3] < MARGIN and far[3] < 0.31
     # The barrier pushes the per-decision constant down (costlier), hard near the margin, barely far from it.
