@@ -191,13 +191,11 @@ def fit_with_residuals(
             progress=tell,
         )
         say(f"round {round_}/{rounds}: θ on top of the residuals")
-        model.fit(
-            graph.with_segment_rewards(delta),
-            trips,
-            progress=lambda i, value, round_=round_: say(
-                f"round {round_}/{rounds}: θ iteration {i}, objective {value:.3f}"
-            ),
-        )
+
+        def tell_theta(iteration: int, value: float, round_: int = round_) -> None:
+            say(f"round {round_}/{rounds}: θ iteration {iteration}, objective {value:.3f}")
+
+        model.fit(graph.with_segment_rewards(delta), trips, progress=tell_theta)
     if not math.isfinite(model.log_likelihood_):
         raise DivergentRewardError("the joint fit left the convergence margin")
     return model.theta_, delta
