@@ -70,15 +70,19 @@ def destination_prior(
     *,
     bandwidth_m: float = KERNEL_M,
     open_world: float = OPEN_WORLD,
+    population_density: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """(m,) P(g): (1 − open_world)·[w·K(user ends) + (1 − w)·K(population ends)] + open_world·length share,
-    with w = n_user / (n_user + USER_TRUST_TRIPS)."""
+    with w = n_user / (n_user + USER_TRUST_TRIPS). ``population_density``: K(population ends), when the
+    caller keeps it (it is the same for every user)."""
     if not 0.0 <= open_world <= 1.0:
         raise ValueError("open_world must lie in [0, 1]")
     n_user = float(user_ends.shape[0])
     trust = n_user / (n_user + USER_TRUST_TRIPS)
     seen = trust * kernel_density(index, user_ends, bandwidth_m)
-    seen += (1.0 - trust) * kernel_density(index, population_ends, bandwidth_m)
+    if population_density is None:
+        population_density = kernel_density(index, population_ends, bandwidth_m)
+    seen += (1.0 - trust) * population_density
     anywhere = network.length_m / network.length_m.sum()
     return (1.0 - open_world) * seen + open_world * anywhere
 

@@ -815,7 +815,7 @@ def fit_hierarchical(
     fit_many: FitMany | None = None,
     progress: Callable[[str, float], None] | None = None,
     population: NDArray[np.float64] | None = None,
-    group_steps: int | None = None,
+    group_steps: int | None = 2,
     user_steps: int | None = 1,
 ) -> HierarchicalWeights:
     """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,

@@ -55,7 +55,7 @@ FLOOR = 1e-300
 TIGHT = 1e-4
 #: Shift-and-invert iterations allowed, and the relative change of the estimate that ends them.
 INVERSE_ITERATIONS = 60
-INVERSE_TOL = 1e-9
+INVERSE_TOL = 1e-7
 
 
 @dataclass(frozen=True)
@@ -218,7 +218,9 @@ def spectral_radius_bound(
             found = inverse_perron(ordering, network, rewards, c, starts=None if starts is None else dict(starts))
             if found is not None:
                 tight = found.estimate * (1.0 + TIGHT)
-                return float(tight) if 0.0 < tight < found.bound and within(ordering, rewards, tight) else found.bound
+                if found.bound <= tight:  # Collatz–Wielandt at converged vectors is tight already
+                    return float(found.bound)
+                return float(tight) if 0.0 < tight and within(ordering, rewards, tight) else found.bound
     matrix = turn_matrix(network, rewards)
     return _warm_power(matrix, "right", MAX_ITERATIONS, None if starts is None else dict(starts), refine=True)[0]
 

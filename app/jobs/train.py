@@ -66,9 +66,10 @@ class TrainingParameters:
     residuals: bool = True
     residual_strength: float = RESIDUAL_STRENGTH
     max_iter: int = 100
-    #: a driver's weights are this many Newton steps from their group's (``newton_from_prior``); 0: fitted to
-    #: convergence
+    #: a driver's weights are this many Newton steps from their group's, a group's from the population's
+    #: (``newton_from_prior``); 0: fitted to convergence
     user_steps: int = 1
+    group_steps: int = 2
     seed: int = 0
     #: for scope "users": whom to refit (toward their group's active weights)
     users: list[str] = field(default_factory=list)
@@ -87,8 +88,10 @@ class TrainingParameters:
             raise TrainingError("holdout_share must lie strictly between 0 and 1")
         if not parameters.strengths or min(parameters.strengths) <= 0:
             raise TrainingError("strengths must be positive numbers")
-        if not isinstance(parameters.user_steps, int) or not 0 <= parameters.user_steps <= 100:
-            raise TrainingError("user_steps must be a whole number from 0 (fit to convergence) to 100")
+        for name in ("user_steps", "group_steps"):
+            steps = getattr(parameters, name)
+            if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100:
+                raise TrainingError(f"{name} must be a whole number from 0 (fit to convergence) to 100")
         if parameters.residual_strength <= 0:
             raise TrainingError("residual_strength must be a positive number")
         return parameters
@@ -349,6 +352,7 @@ def _train(
                 progress=fitting_progress,
                 population=population,
                 user_steps=parameters.user_steps or None,
+                group_steps=parameters.group_steps or None,
             )
             thetas[("population", "")] = fitted.population
             thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})

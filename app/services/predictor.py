@@ -36,6 +36,7 @@ from models.destinations import (
     SegmentIndex,
     TripLengthPrior,
     destination_prior,
+    kernel_density,
     places,
     point_estimate,
 )
@@ -217,6 +218,7 @@ class Predictor:
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
         self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._lengths: LRU[tuple[int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
+        self._densities: LRU[tuple[int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
 
@@ -380,8 +382,14 @@ class Predictor:
     def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
         """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go."""
         key, everyone = self._trip_ends(session, served.row_id, None)
+        # Everyone's smoothed trip ends are the same for every request: kept, keyed like everyone's trip ends.
+        density = self._densities.get_or_create(key, lambda: kernel_density(served.segments, everyone[:, 1]))
         prior = destination_prior(
-            served.network, served.segments, self.trip_ends(session, served.row_id, user)[:, 1], everyone[:, 1]
+            served.network,
+            served.segments,
+            self.trip_ends(session, served.row_id, user)[:, 1],
+            everyone[:, 1],
+            population_density=density,
         )
         # Keyed like everyone's trip ends, so it is rebuilt exactly when they change.
         length = self._lengths.get_or_create(

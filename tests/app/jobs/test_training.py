@@ -184,3 +184,20 @@ def test_a_dask_local_cluster_fits_what_the_local_pool_fits(training_setup):
         for key in local:
             a, b = session.get(Weights, local[key]).theta, session.get(Weights, dask[key]).theta
             np.testing.assert_allclose(a, b, rtol=0, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        ({"user_steps": -1}, "user_steps"),
+        ({"group_steps": 1.5}, "group_steps"),
+        ({"user_steps": True}, "user_steps"),
+        ({"newton": 2}, "unknown training parameters: newton"),
+    ],
+)
+def test_training_parameters_name_what_is_wrong(bad, message):
+    from app.jobs.train import TrainingError
+
+    with pytest.raises(TrainingError, match=message):
+        TrainingParameters.from_json(bad)
+    assert TrainingParameters.from_json({"user_steps": 0, "group_steps": 3}).user_steps == 0
