@@ -100,8 +100,14 @@ class LocalExecutor:
             _graph = None
 
 
-def _fit_on_scattered_graph(graph: TurnGraph, task: FitTask) -> NDArray[np.float64]:
-    return run_fit_task(graph, task)
+def _fit_batch_on_scattered_graph(graph: TurnGraph, tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+    return [run_fit_task(graph, task) for task in tasks]
+
+
+#: Dask tasks carry batches of fits, at least this many batches per worker thread (for balance) and at
+#: most ``MAX_BATCH`` fits each: a driver's Newton step takes milliseconds, less than a Dask task's overhead.
+BATCHES_PER_THREAD = 8
+MAX_BATCH = 32
 
 
 class DaskExecutor:
@@ -125,8 +131,15 @@ class DaskExecutor:
             shared = client.scatter(graph, broadcast=True, hash=False)
 
             def fan_out(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
-                futures = [client.submit(_fit_on_scattered_graph, shared, task, pure=False) for task in tasks]
-                return _collect(futures, on_done)
+                threads = max(1, sum(client.nthreads().values()))
+                size = max(1, min(MAX_BATCH, len(tasks) // (BATCHES_PER_THREAD * threads)))
+                batches = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
+                futures = [client.submit(_fit_batch_on_scattered_graph, shared, b, pure=False) for b in batches]
+                def done(batches_done: int, _total: int) -> None:  # progress in fits, not batches
+                    if on_done is not None:
+                        on_done(min(len(tasks), batches_done * size), len(tasks))
+
+                return [theta for batch in _collect(futures, done) for theta in batch]
 
             yield fan_out
         finally:

@@ -201,3 +201,37 @@ def test_training_parameters_name_what_is_wrong(bad, message):
     with pytest.raises(TrainingError, match=message):
         TrainingParameters.from_json(bad)
     assert TrainingParameters.from_json({"user_steps": 0, "group_steps": 3}).user_steps == 0
+
+
+def test_dask_batches_many_small_fits_and_keeps_their_order():
+    from distributed import Client, LocalCluster
+
+    from models.drivers import planted_drivers, simulate_trips
+    from models.features import turn_features
+    from models.graph import TurnGraph
+    from models.learning import FitTask, MaxEntIRL, pooled_fisher, run_fit_task, trip_data
+    from models.synthetic import synthetic_city
+
+    network, _ = synthetic_city(800, np.random.default_rng(5))
+    graph = TurnGraph(network, turn_features(network))
+    rng = np.random.default_rng(6)
+    _, _, drivers = planted_drivers(graph, 1, 40, rng)
+    trips = simulate_trips(graph, drivers, 3, rng)
+    data = trip_data(graph, [t.segments for t in trips])
+    group = MaxEntIRL(l2=1.0).fit(graph, data).theta_
+    fisher = pooled_fisher(graph, data, group)
+    users = [t.user for t in trips]
+    tasks = [
+        FitTask(data.subset(np.array([i for i, u in enumerate(users) if u == d.user])), group, 8.0, 100, 1, fisher)
+        for d in drivers
+    ]
+    seen: list[tuple[int, int]] = []
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        with (
+            Client(cluster) as client,
+            DaskExecutor(client).bind(graph, on_done=lambda i, n: seen.append((i, n))) as fits,
+        ):
+            thetas = fits(tasks)  # 40 fits in batches of 5 (8 batches per worker thread)
+    assert len(seen) == 8 and seen[-1] == (40, 40)
+    for task, theta in zip(tasks, thetas, strict=True):
+        np.testing.assert_allclose(theta, run_fit_task(graph, task), rtol=0, atol=1e-10)
