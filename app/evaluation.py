@@ -14,6 +14,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Callable, Hashable, Iterable, Sequence
+from contextlib import ExitStack
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
@@ -38,6 +39,7 @@ from models.drivers import planted_drivers, simulate_trips
 from models.errors import ProcabError
 from models.evaluation import DestinationScores, RouteScores, score_destinations, score_routes
 from models.graph import TurnGraph
+from models.learning import FitMany
 from models.metrics import TRIP_FRACTIONS
 from models.network import RoadNetwork
 from models.predictors import (
@@ -301,11 +303,19 @@ def evaluate(
     def per_user_progress(stage: str, fraction: float) -> None:
         per_user_say(stage)
 
-    with executor.bind(graph) as fit_many:
+    with ExitStack() as stack:
+        bound: dict[int, FitMany] = {}
+
+        def fits_on(fit_graph: TurnGraph) -> FitMany:
+            """The executor bound to the graph member fits run on (the population's, with its residuals)."""
+            if id(fit_graph) not in bound:
+                bound[id(fit_graph)] = stack.enter_context(executor.bind(fit_graph))
+            return bound[id(fit_graph)]
+
         population = MaxEntPopulation(progress=throttled("MaxEnt (population)"))
         features_only = MaxEntPopulation("MaxEnt (population, features only)", residuals=False)
         per_user_model = MaxEntPerUser(
-            seed=config.seed, fit_many=lambda g: fit_many, progress=per_user_progress, population=population
+            seed=config.seed, fit_many=fits_on, progress=per_user_progress, population=population
         )
         chosen = set(config.models)
         sample, seed = config.baseline_trips, config.seed

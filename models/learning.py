@@ -13,6 +13,7 @@ likelihood.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import threading
@@ -640,12 +641,14 @@ _PARENTS_LOCK = threading.Lock()
 
 
 def _parent(graph: TurnGraph, theta: NDArray[np.float64]) -> _Parent:
-    key = (id(graph.ordering), np.asarray(theta, dtype=np.float64).tobytes())
+    """The cached parent state for θ on this graph, keyed by the turn rewards themselves (θ·f plus any
+    per-segment residuals: two graphs may share an ordering and θ but not their residuals)."""
+    rewards = graph.rewards(theta)
+    key = (id(graph.ordering), hashlib.blake2b(rewards.tobytes(), digest_size=16).digest())
     with _PARENTS_LOCK:
         found = _PARENTS.get(key)
     if found is not None:
         return found
-    rewards = graph.rewards(theta)
     barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, rewards)
     if barrier is None:
         raise DivergentRewardError("the parent's weights are outside the convergence margin")

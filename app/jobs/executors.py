@@ -135,6 +135,7 @@ class DaskExecutor:
                 size = max(1, min(MAX_BATCH, len(tasks) // (BATCHES_PER_THREAD * threads)))
                 batches = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
                 futures = [client.submit(_fit_batch_on_scattered_graph, shared, b, pure=False) for b in batches]
+
                 def done(batches_done: int, _total: int) -> None:  # progress in fits, not batches
                     if on_done is not None:
                         on_done(min(len(tasks), batches_done * size), len(tasks))
