@@ -144,7 +144,9 @@ def best_route(
         raise NoRouteError("no candidate segments for the origin or the destination")
     network = planner.network
     best: EndpointRoute | None = None
-    for origin, destination in itertools.product(origins, destinations):
+
+    def consider(origin: Endpoint, destination: Endpoint) -> None:
+        nonlocal best
         snap = snap_weight * (snap_cost(origin.distance_m) + snap_cost(destination.distance_m))
         o, g = origin.segment, destination.segment
         length_o = float(network.length_m[o])
@@ -155,7 +157,7 @@ def best_route(
         else:
             found = _loop_back(planner, o) if o == g else _route_or_none(planner, o, g)
             if found is None:
-                continue
+                return
             route = found
             total = (
                 snap
@@ -165,6 +167,49 @@ def best_route(
             )
         if best is None or total < best.cost:
             best = EndpointRoute(route, origin, destination, total)
+
+    # Pairs on one segment (rare: a trip of a few metres, or one that comes back) are priced one by one. For
+    # the others one search from every origin candidate at once (each starting at its own price) finds the
+    # cheapest pair; only that pair's route is then searched for, as before.
+    origin_segments = {o.segment for o in origins}
+    apart = [d for d in destinations if d.segment not in origin_segments]
+    for origin, destination in itertools.product(origins, destinations):
+        if destination.segment in origin_segments and destination.segment == origin.segment:
+            consider(origin, destination)
+    for destination in destinations:
+        if destination.segment in origin_segments:
+            for origin in origins:
+                if origin.segment != destination.segment:
+                    consider(origin, destination)
+    if apart:
+        starts = np.array([o.segment for o in origins], dtype=np.int64)
+        prices = np.array(
+            [
+                snap_weight * snap_cost(o.distance_m) + o.share_after(network) * float(along_cost[o.segment])
+                for o in origins
+            ]
+        )
+        cost, before = planner.cheapest_from_many(starts, prices)
+        ends = [
+            float(cost[d.segment])
+            + snap_weight * snap_cost(d.distance_m)
+            - d.share_after(network) * float(along_cost[d.segment])
+            for d in apart
+        ]
+        j = int(np.argmin(ends))
+        if np.isfinite(ends[j]):
+            destination = apart[j]
+            segment = destination.segment
+            while before[segment] >= 0:
+                segment = int(before[segment])
+            here = [o for o in origins if o.segment == segment]
+            origin = min(
+                here,
+                key=lambda o: (
+                    snap_weight * snap_cost(o.distance_m) + o.share_after(network) * float(along_cost[o.segment])
+                ),
+            )
+            consider(origin, destination)
     if best is None:
         raise NoRouteError("no route joins any origin candidate to any destination candidate")
     return best

@@ -36,7 +36,8 @@ class TurnGraph:
 
     def with_segment_rewards(self, segment_rewards: NDArray[np.float64] | None) -> TurnGraph:
         """The same network and features with other per-segment residuals (None: none); the solver ordering
-        and sparse features are shared, not recomputed."""
+        (computed here if it was not yet: it depends only on the network) is shared, not recomputed."""
+        self.ordering  # noqa: B018
         other = TurnGraph(
             self.network,
             self.features,

@@ -25,6 +25,10 @@ class NoRouteError(ProcabError):
     """No path joins the two segments."""
 
 
+#: Added to every edge of a SciPy search (a stored zero means no edge there).
+_EPSILON = 1e-12
+
+
 @dataclass(frozen=True)
 class Route:
     """A path of segments from an origin to a goal, with the turns it makes and its total cost."""
@@ -63,6 +67,52 @@ class RoutePlanner:
         per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
         self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.min() >= 0.0 else 0.0
         self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
+
+    def cheapest_from_many(
+        self, sources: NDArray[np.int64], start_costs: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """One search from many starts: (m,) the least ``start_costs[i]`` + route cost from ``sources[i]`` to
+        every segment (inf where unreached; a source itself costs its own start cost), and (m,) the
+        predecessor of each segment on that route (−1 at a start or unreached). A virtual segment joined to
+        every start (by its start cost, shifted by the reweighting potential) makes it one Dijkstra search."""
+        m = self.network.n_segments
+        sources = np.asarray(sources, dtype=np.int64)
+        start_costs = np.asarray(start_costs, dtype=np.float64)
+        unique, where = np.unique(sources, return_inverse=True)
+        best = np.full(unique.shape[0], np.inf)
+        np.minimum.at(best, where, start_costs)
+        shifted = best - self._potential[unique]
+        floor = float(shifted.min())
+        graph = self._search_graph()
+        augmented = sp.csr_matrix(
+            (
+                np.concatenate([graph.data, shifted - floor + _EPSILON]),
+                np.concatenate([graph.indices, unique]),
+                np.concatenate([graph.indptr, [graph.indptr[-1] + unique.shape[0]]]),
+            ),
+            shape=(m + 1, m + 1),
+        )
+        distance, predecessor = dijkstra(augmented, indices=m, return_predecessors=True)
+        cost = distance[:m] + self._potential + floor - _EPSILON
+        before = predecessor[:m].astype(np.int64)
+        before[(before == m) | (before < 0)] = -1
+        return np.asarray(cost, dtype=np.float64), before
+
+    def _search_graph(self) -> sp.csr_matrix:
+        """(m, m) the reweighted turn costs as a CSR matrix, cheapest of parallel turns, zeros made a tiny
+        positive cost (SciPy's graph routines take a stored zero for no edge); built once per planner."""
+        cached = getattr(self, "_graph_csr", None)
+        if cached is None:
+            sources, targets = self.network.turn_sources.astype(np.int64), self.network.turn_targets.astype(np.int64)
+            order = np.lexsort((self._search_cost, targets, sources))
+            sources, targets, costs = sources[order], targets[order], self._search_cost[order]
+            first = np.ones(order.shape[0], dtype=bool)
+            first[1:] = (sources[1:] != sources[:-1]) | (targets[1:] != targets[:-1])
+            m = self.network.n_segments
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(sources[first], minlength=m))])
+            cached = sp.csr_matrix((costs[first] + _EPSILON, targets[first], indptr), shape=(m, m))
+            self._graph_csr = cached
+        return cached
 
     def route(self, origin: int, goal: int, *, turn_cost: NDArray[np.float64] | None = None) -> Route:
         """The cheapest route from ``origin`` to ``goal`` (``turn_cost`` overrides the costs for one search,

@@ -78,3 +78,38 @@ def test_on_one_segment_ahead_needs_no_turn_and_behind_goes_round(street):
     around = best_route(planner, start, behind, along)  # the only way back onto A→B: a U-turn at B, back to A
     assert around.route.segments[0] == ab and around.route.segments[-1] == ab and len(around.route.segments) >= 3
     assert around.cost == pytest.approx(150.0 + 200.0 + 20.0, abs=3.0)
+
+
+def test_one_search_from_every_origin_candidate_finds_the_cheapest_pair():
+    # Brute force: every origin × destination candidate pair priced one by one, as the price is defined.
+    from models.features import travel_time_s
+    from models.synthetic import synthetic_city
+
+    network, _ = synthetic_city(1500, np.random.default_rng(8))
+    index = SegmentGeometryIndex(network)
+    rng = np.random.default_rng(9)
+    along = travel_time_s(network)
+    for costs in (
+        profile_turn_costs(network, "fastest", along),
+        rng.uniform(-0.2, 1.0, network.n_turns) + along[network.turn_targets] / 30,
+    ):
+        try:
+            planner = RoutePlanner(network, costs, landmarks=0)
+        except Exception:  # a negative cycle: not a cost vector a server would have
+            continue
+        tried = 0
+        for _ in range(25):
+            a, b = network.node_lonlat[rng.integers(0, network.node_lonlat.shape[0], 2)]
+            origins = endpoint_candidates(index, *(a + rng.normal(0, 2e-4, 2)), 60.0)
+            destinations = endpoint_candidates(index, *(b + rng.normal(0, 2e-4, 2)), 60.0)
+            if not origins or not destinations:
+                continue
+            tried += 1
+            found = best_route(planner, origins, destinations, along, snap_weight=0.01)
+            brute = np.inf
+            for o in origins:
+                for d in destinations:
+                    single = best_route(planner, [o], [d], along, snap_weight=0.01)
+                    brute = min(brute, single.cost)
+            assert found.cost == pytest.approx(brute, rel=1e-9, abs=1e-9)
+        assert tried >= 10
