@@ -17,7 +17,6 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -222,9 +221,6 @@ class Predictor:
         self._densities: LRU[tuple[int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
-        # A new weights row first routes without landmarks (A* on the reweighted costs, no per-θ set-up);
-        # its landmark set is built here, off the request path, and swapped in when ready.
-        self._landmarks = ThreadPoolExecutor(max_workers=1, thread_name_prefix="procab-landmarks")
 
     # -- resolving what serves a request ---------------------------------------------------------------------
     def network_row(self, session: Session, name: str | None) -> Network:
@@ -282,22 +278,16 @@ class Predictor:
             solver = graph.solver(theta)
             self._on_solve("factorise", time.perf_counter() - started)
             rewards = graph.rewards(theta)
+            # No per-θ landmark set: it cost a new row ~200 ms, and a route's search starts from every origin
+            # candidate at once (Dijkstra), which landmarks do not speed up; the final pair's A* is quick.
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
             per_length = np.isin(np.array(served.graph.feature_names), PER_LENGTH)
             along = segment_costs(served.network, -served.graph.rewards(np.where(per_length, theta, 0.0)))
-            built = ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)
-            self._landmarks.submit(self._with_landmarks, built)
-            return built
+            return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)
 
         return self._weights.get_or_create(weights_id, build)
-
-    def _with_landmarks(self, served: ServedWeights) -> None:
-        """Swap in a planner with the landmark (ALT) bound: the same routes, faster searches."""
-        started = time.perf_counter()
-        served.planner = RoutePlanner(served.planner.network, served.planner.turn_cost)
-        self._on_solve("landmarks", time.perf_counter() - started)
 
     def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
         """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""

@@ -402,18 +402,3 @@ def test_personalised_routes_use_the_weights_and_their_per_segment_residuals(wor
         first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
         expected = RoutePlanner(world.network, cost, landmarks=0).route(first, last).segments
         assert body["routes"][0]["segments"] == [int(s) for s in expected]
-
-
-def test_a_new_weights_row_routes_at_once_and_gets_its_landmarks_off_the_request_path(world, client):
-    predictor = client.app.state.procab.predictor
-    _, origin, destination = od(world, 0)
-    params = {"origin": origin, "destination": destination, "user_id": world.user}
-    first = client.get("/v1/routes", params=params, headers=world.headers()).json()
-    predictor._landmarks.submit(lambda: None).result(timeout=60)  # the landmark set is built by now
-    with world.factory() as session:
-        served = predictor.weights(
-            predictor.network(predictor.network_row(session, None)), first["weights"]["id"], session
-        )
-    assert served.planner._from_landmark.shape[1] > 0  # the ALT planner was swapped in
-    again = client.get("/v1/routes", params=params, headers=world.headers()).json()
-    assert again["routes"][0]["segments"] == first["routes"][0]["segments"]
