@@ -1,9 +1,10 @@
 """The convergence margin of the MaxEnt path model: how far A = exp(θ·f) on the turns is from divergence.
 
 Z = (I − A)⁻¹ = Σ_n Aⁿ is finite exactly when the spectral radius ρ(A) < 1, and it is well-posed — paths do not
-wander — only with a margin. Every θ the fit accepts has a *certified* ρ(A) ≤ ``MARGIN``: the Collatz–Wielandt
-bound ρ(A) ≤ max_s (A v)_s / v_s, which holds for every v > 0, evaluated at the Perron vector estimate v of a
-power iteration (``perron``). The fit treats any θ whose bound exceeds the margin as infeasible and adds the log
+wander — only with a margin. Every θ the fit accepts has a *certified* ρ(A) < ``MARGIN``, by factorisation
+(below); a stored bound is the Collatz–Wielandt bound ρ(A) ≤ max_s (A v)_s / v_s (valid for every v > 0) at
+converged Perron vectors, or ρ̂ (1 + 1e-4) certified by factorisation; without an ordering, at a power
+iteration's vector (``perron``). The fit treats any θ outside the margin as infeasible and adds the log
 barrier μ log(log MARGIN − log ρ(θ)) (``margin_barrier``). log ρ(exp(θ·f)) is a convex function of θ (Kingman
 1961: the spectral radius of a matrix of log-convex entries is log-convex), so the admissible set is convex and
 the penalised likelihood stays a concave problem on it. Its gradient is the Perron sensitivity
