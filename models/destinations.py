@@ -147,20 +147,36 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
 
 
 def point_estimate(
-    xy: NDArray[np.float64], probability: NDArray[np.float64], *, mass: float = 0.999, tol_m: float = 0.5
+    xy: NDArray[np.float64],
+    probability: NDArray[np.float64],
+    *,
+    mass: float = 0.999,
+    tol_m: float = 0.5,
+    cell_m: float = 100.0,
 ) -> NDArray[np.float64]:
     """(2,) the point y minimising the expected distance Σ_s P(s) |xy_s − y| (the Bayes guess when an answer
     is scored by its distance to the true end): the geometric median of the (m,) distribution over the (m, 2)
-    points ``xy``, by Weiszfeld's iteration from the mean, over the most probable segments holding ``mass``
-    of the probability. Distances are floored at 1 m so that the iteration never divides by zero."""
+    points ``xy``, by Weiszfeld's iteration from the mean, over the most probable points holding ``mass`` of
+    the probability. With ``cell_m`` > 0 the probability is first pooled into square cells of that side, each
+    at its probability-weighted centroid (a posterior spreads over tens of thousands of segments; a few
+    thousand cells move the answer by metres, and the live-trip path pays milliseconds less); 0 keeps every
+    point. Distances are floored at 1 m so that the iteration never divides by zero."""
     total = float(probability.sum())
     if probability.shape != (xy.shape[0],) or not total > 0:
         raise ValueError("probability must be a non-negative (m,) vector with positive mass")
-    order = np.argsort(-probability)
-    cumulative = np.cumsum(probability[order])
+    points, weight = xy, probability
+    if cell_m > 0.0:
+        cell = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+        key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+        pooled = np.asarray(np.bincount(key, weights=probability), dtype=np.float64)
+        used = np.nonzero(pooled > 0.0)[0]
+        weight = pooled[used]
+        points = np.column_stack([np.bincount(key, weights=probability * xy[:, k])[used] / weight for k in range(2)])
+    order = np.argsort(-weight)
+    cumulative = np.cumsum(weight[order])
     keep = order[: int(np.searchsorted(cumulative, mass * total)) + 1]
-    weight = probability[keep] / probability[keep].sum()
-    points = xy[keep]
+    points = points[keep]
+    weight = weight[keep] / weight[keep].sum()
     y = weight @ points
     for _ in range(200):
         pull = weight / np.maximum(np.hypot(points[:, 0] - y[0], points[:, 1] - y[1]), 1.0)

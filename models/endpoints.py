@@ -17,7 +17,6 @@ Positions are local metres of the matcher's ``SegmentGeometryIndex``; offsets ar
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,19 +167,15 @@ def best_route(
         if best is None or total < best.cost:
             best = EndpointRoute(route, origin, destination, total)
 
-    # Pairs on one segment (rare: a trip of a few metres, or one that comes back) are priced one by one. For
-    # the others one search from every origin candidate at once (each starting at its own price) finds the
-    # cheapest pair; only that pair's route is then searched for, as before.
+    # A destination on an origin's segment (rare: a trip of a few metres, or one that comes back) is priced
+    # against every origin one by one. For the others one search from every origin candidate at once (each
+    # starting at its own price) finds the cheapest pair; only that pair's route is then searched for.
     origin_segments = {o.segment for o in origins}
-    apart = [d for d in destinations if d.segment not in origin_segments]
-    for origin, destination in itertools.product(origins, destinations):
-        if destination.segment in origin_segments and destination.segment == origin.segment:
-            consider(origin, destination)
     for destination in destinations:
         if destination.segment in origin_segments:
             for origin in origins:
-                if origin.segment != destination.segment:
-                    consider(origin, destination)
+                consider(origin, destination)
+    apart = [d for d in destinations if d.segment not in origin_segments]
     if apart:
         starts = np.array([o.segment for o in origins], dtype=np.int64)
         prices = np.array(
@@ -198,18 +193,11 @@ def best_route(
         ]
         j = int(np.argmin(ends))
         if np.isfinite(ends[j]):
-            destination = apart[j]
-            segment = destination.segment
+            segment = apart[j].segment
             while before[segment] >= 0:
                 segment = int(before[segment])
-            here = [o for o in origins if o.segment == segment]
-            origin = min(
-                here,
-                key=lambda o: (
-                    snap_weight * snap_cost(o.distance_m) + o.share_after(network) * float(along_cost[o.segment])
-                ),
-            )
-            consider(origin, destination)
+            here = np.nonzero(starts == segment)[0]
+            consider(origins[int(here[np.argmin(prices[here])])], apart[j])
     if best is None:
         raise NoRouteError("no route joins any origin candidate to any destination candidate")
     return best

@@ -326,7 +326,7 @@ class MaxEntIRL:
                 found = _penalised(graph, theta, trips, prior, l2, starts)
                 if found is None:
                     return math.inf, np.zeros(d)
-                starts["right"], starts["left"] = found.barrier.found.right, found.barrier.found.left
+                _adopt(starts, found)
                 return -found.value, -found.gradient
 
             result = minimize_lbfgs(
@@ -339,8 +339,8 @@ class MaxEntIRL:
             )
         else:
             raise ValueError(f"method must be 'auto', 'fisher' or 'lbfgs', not {self.method!r}")
-        # Certify what the fit returns with the patient bound (iterates were checked with the quick one); should
-        # it exceed the margin, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
+        # Every iterate was inside the margin (exactly, by factorisation); certify the result all the same, and
+        # should it ever be outside, one shift of the per-decision constant (ρ scales by e^shift) fixes it.
         theta_out = np.array(result.x, dtype=np.float64)
         shift = certify_shift(graph.network, graph.rewards(theta_out), ordering=graph.ordering)
         if shift < 0.0:
@@ -410,19 +410,17 @@ def _penalised(
     return _Penalised(value, gradient, residuals, barrier)
 
 
-def _adopt(graph: TurnGraph, theta: NDArray[np.float64], found: _Penalised, starts: PerronStarts) -> _Penalised:
-    """An accepted θ's evaluation with its barrier recomputed from its own Perron vectors, which become the
-    start of every later trial: the iterations that estimate ρ do not converge fully where eigenvalues
-    crowd near ρ, so the barrier is a function of the start as well, and the current value must be the
-    one that trials close to θ reproduce."""
+def _adopt(starts: PerronStarts, found: _Penalised) -> None:
+    """Begin later evaluations' Perron iterations from an accepted θ's vectors (θ moves little per step)."""
     starts["right"], starts["left"] = found.barrier.found.right, found.barrier.found.left
-    barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, graph.rewards(theta), starts=starts)
-    if barrier is None:  # cannot happen (feasibility does not depend on the start), but never trust a None
-        return found
-    starts["right"], starts["left"] = barrier.found.right, barrier.found.left
-    value = found.value - found.barrier.value + barrier.value
-    gradient = found.gradient - found.barrier.gradient + barrier.gradient
-    return _Penalised(value, gradient, found.residuals, barrier)
+
+
+def _score_covariance(scores: NDArray[np.float64], weights: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(d, d) the weighted covariance of per-trip scores (n, d), weights (n,) summing to 1: the empirical
+    Fisher information, centred (at a fitted θ the mean score is ~0; far from it the raw second moment is
+    dominated by the mean and shrinks every step)."""
+    mean = weights @ scores
+    return np.asarray((scores * weights[:, None]).T @ scores - np.outer(mean, mean), dtype=np.float64)
 
 
 def _newton_step(
@@ -494,21 +492,19 @@ def _fisher_scoring(
     ``ON_MARGIN`` (the constrained optimum)."""
     d = theta.shape[0]
     weights = trips.weights / trips.weights.sum()
-    starts: PerronStarts = {}  # the Perron vectors of the current iterate: every trial begins from them
+    starts: PerronStarts = {}  # the current iterate's Perron vectors: every trial's iterations begin there
     current = _penalised(graph, theta, trips, prior, l2, starts)
     evaluations = 1
     if current is None:
         raise DivergentRewardError("the starting weights are outside the convergence margin")
-    current = _adopt(graph, theta, current, starts)
+    _adopt(starts, current)
     value = current.value - l1 * float(np.sum(np.abs(theta)))
     damping: float | None = None
     for iteration in range(1, max_iter + 1):
         gradient = current.gradient
         if l1 == 0.0 and float(np.max(np.abs(_projected_gradient(gradient, theta, upper)))) <= tol:
             return MinimizeResult(theta, -value, iteration - 1, evaluations, True, "projected gradient below tol")
-        mean_score = weights @ current.residuals
-        curvature = (current.residuals * weights[:, None]).T @ current.residuals - np.outer(mean_score, mean_score)
-        curvature += current.barrier.curvature + (l2 + 1e-10) * np.eye(d)
+        curvature = _score_covariance(current.residuals, weights) + current.barrier.curvature + (l2 + 1e-10) * np.eye(d)
         if damping is None:
             damping = 0.1 * float(np.trace(curvature)) / d
         damped = curvature + damping * np.eye(d)
@@ -556,9 +552,8 @@ def _fisher_scoring(
                 accepted = (candidate, trial_value, trial)
         improvement = accepted[1] - value
         damping = damping / 3.0 if length == 1.0 else damping * 2.0
-        theta, _, current = accepted
-        current = _adopt(graph, theta, current, starts)
-        value = current.value - l1 * float(np.sum(np.abs(theta)))
+        theta, value, current = accepted
+        _adopt(starts, current)
         if progress is not None:
             progress(iteration, value)
         if improvement <= max(1e-9 * max(abs(value), 1.0), NEWTON_GAIN * tol if l1 == 0.0 else 0.0):
@@ -718,14 +713,10 @@ def newton_from_prior(
 
 def pooled_fisher(graph: TurnGraph, trips: TripData, theta: NDArray[np.float64]) -> NDArray[np.float64]:
     """(d, d) the per-trip Fisher information of the MaxEnt model at θ, estimated from trips: the weighted
-    covariance of their scores f̃_i − E_i[f] (at a fitted θ their mean is ~0, and this is the observed
-    information of BHHH)."""
+    covariance of their scores f̃_i − E_i[f] (``_score_covariance``, as the fit's curvature)."""
     rewards = graph.rewards(theta)
     _, expected = trip_statistics(graph, PartitionSolver(graph.ordering, rewards), rewards, trips)
-    scores = trips.feature_counts - expected
-    weights = trips.weights / trips.weights.sum()
-    mean = weights @ scores
-    return np.asarray((scores * weights[:, None]).T @ scores - np.outer(mean, mean), dtype=np.float64)
+    return _score_covariance(trips.feature_counts - expected, trips.weights / trips.weights.sum())
 
 
 def serial_fits(graph: TurnGraph) -> FitMany:

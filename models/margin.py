@@ -14,8 +14,8 @@ Given the network's solver ordering there is an exact certificate as well: ρ(A)
 a non-singular M-matrix, which holds exactly when its LU factorisation without pivoting meets only positive
 pivots — one sparse factorisation of I − A/c (``within``). Fits use it for feasibility (the Collatz–Wielandt
 bound at a power-iteration vector converges slowly on road networks, whose Perron gap is small, and a loose
-bound walls a fit off short of the margin), and a row's stored bound is the smallest certified value found:
-ρ̂ (1 + 1e-4) when the factorisation certifies it, the Collatz–Wielandt bound otherwise.
+bound walls a fit off short of the margin); the same factor gives the Perron vectors by shift-and-invert
+(``inverse_perron``).
 
 A plain row-sum bound (‖A‖_∞ ≤ MARGIN) would be simpler, but on Porto it forces a per-decision cost that halves
 the spectral radius (0.42) and costs most of the likelihood: ρ is set by a few cheap local cycles, not by the
@@ -152,9 +152,8 @@ def inverse_perron(
     where the margin is near, where power iterations on A crawl. None when ρ ≥ c (the factorisation meets a
     non-positive pivot), else ``bound`` = min(c, Collatz–Wielandt at v) (certified: the factorisation proves
     ρ < c) and ``estimate`` = uᵀ A v / uᵀ v. ``starts`` (updated) carries the vectors between calls."""
-    try:
-        solver = PartitionSolver(ordering, rewards - math.log(c))
-    except DivergentRewardError:
+    solver = _shifted_solver(ordering, rewards, c)
+    if solver is None:
         return None
     m = network.n_segments
     matrix = turn_matrix(network, rewards)
@@ -178,13 +177,17 @@ def inverse_perron(
     return Perron(bound, min(estimate, bound), left, right)
 
 
+def _shifted_solver(ordering: TurnGraphOrdering, rewards: NDArray[np.float64], c: float) -> PartitionSolver | None:
+    """The factorisation of I − exp(r)/c, or None when it meets a non-positive pivot (exactly when ρ ≥ c)."""
+    try:
+        return PartitionSolver(ordering, rewards - math.log(c))
+    except DivergentRewardError:
+        return None
+
+
 def within(ordering: TurnGraphOrdering, rewards: NDArray[np.float64], c: float) -> bool:
     """Exactly whether ρ(exp(r)) < c for rewards r (k,): I − exp(r)/c factorises with positive pivots."""
-    try:
-        PartitionSolver(ordering, rewards - math.log(c))
-    except DivergentRewardError:
-        return False
-    return True
+    return _shifted_solver(ordering, rewards, c) is not None
 
 
 def certify_shift(
@@ -196,7 +199,10 @@ def certify_shift(
     starts: PerronStarts | None = None,
 ) -> float:
     """The reward shift c ≤ 0 to add to every turn so that the certified bound on ρ(exp(r + c)) = e^c ρ(exp(r))
-    is at most ``margin``: 0 when it already is (the usual case), else −log(bound / margin) − 1e-9."""
+    is at most ``margin``: 0 when it already is (the usual case: with the ``ordering``, one factorisation says
+    so), else −log(bound / margin) − 1e-9."""
+    if ordering is not None and within(ordering, rewards, margin):
+        return 0.0
     bound = spectral_radius_bound(network, rewards, ordering=ordering, starts=starts)
     return 0.0 if bound <= margin else -math.log(bound / margin) - 1e-9
 

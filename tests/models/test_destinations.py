@@ -145,11 +145,14 @@ def test_point_estimate_minimises_the_expected_distance():
     for _ in range(5):
         xy = rng.uniform(0, 1000, size=(40, 2))
         probability = rng.dirichlet(np.full(40, 0.3))
-        y = point_estimate(xy, probability, mass=1.0)
+        y = point_estimate(xy, probability, mass=1.0, cell_m=0.0)
         # Brute force: no point of a fine grid around it, nor any of the points, does better.
         grid = y + np.stack(np.meshgrid(np.linspace(-50, 50, 41), np.linspace(-50, 50, 41)), -1).reshape(-1, 2)
         best = min(_expected_distance(xy, probability, g) for g in np.vstack([grid, xy]))
         assert _expected_distance(xy, probability, y) <= best + 1e-3 * best
+        # Pooled into 100 m cells (the default) it is nearly as good.
+        pooled = point_estimate(xy, probability, mass=1.0)
+        assert _expected_distance(xy, probability, pooled) <= best * 1.02
     # A point mass is its own answer; a symmetric pair's answer lies between them.
     xy = np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 500.0]])
     assert np.allclose(point_estimate(xy, np.array([0.0, 1.0, 0.0])), [100.0, 0.0])
