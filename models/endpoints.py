@@ -169,7 +169,7 @@ def best_route(
 
     # A destination on an origin's segment (rare: a trip of a few metres, or one that comes back) is priced
     # against every origin one by one. For the others one search from every origin candidate at once (each
-    # starting at its own price) finds the cheapest pair; only that pair's route is then searched for.
+    # starting at its own price) stops as soon as the cheapest pair is certain.
     origin_segments = {o.segment for o in origins}
     for destination in destinations:
         if destination.segment in origin_segments:
@@ -184,20 +184,19 @@ def best_route(
                 for o in origins
             ]
         )
-        cost, before = planner.cheapest_from_many(starts, prices)
-        ends = [
-            float(cost[d.segment])
-            + snap_weight * snap_cost(d.distance_m)
-            - d.share_after(network) * float(along_cost[d.segment])
-            for d in apart
-        ]
-        j = int(np.argmin(ends))
-        if np.isfinite(ends[j]):
-            segment = apart[j].segment
-            while before[segment] >= 0:
-                segment = int(before[segment])
-            here = np.nonzero(starts == segment)[0]
-            consider(origins[int(here[np.argmin(prices[here])])], apart[j])
+        ends = np.array([d.segment for d in apart], dtype=np.int64)
+        end_prices = np.array(
+            [
+                snap_weight * snap_cost(d.distance_m) - d.share_after(network) * float(along_cost[d.segment])
+                for d in apart
+            ]
+        )
+        found = planner.cheapest_between(starts, prices, ends, end_prices)
+        if found is not None:
+            i, j, route = found
+            total = float(prices[i] + route.cost + end_prices[j])
+            if best is None or total < best.cost:
+                best = EndpointRoute(route, origins[i], apart[j], total)
     if best is None:
         raise NoRouteError("no route joins any origin candidate to any destination candidate")
     return best

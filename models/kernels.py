@@ -378,6 +378,74 @@ def astar(
 
 
 @njit(cache=True, nogil=True)
+def cheapest_to_any(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    sources: NDArray[np.int64],
+    start_cost: NDArray[np.float64],
+    targets: NDArray[np.int64],
+    end_cost: NDArray[np.float64],
+    distance: NDArray[np.float64],
+    predecessor_turn: NDArray[np.int64],
+) -> int:
+    """Dijkstra from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
+    ``turn_cost`` (k,), until the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,)
+    is certain: it stops once the smallest key in the heap plus the least end cost of a target not yet
+    settled cannot beat the best total found. ``distance`` (m,) must arrive filled with +inf and
+    ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
+    target, or -1 when none can be reached."""
+    k = turn_targets.shape[0]
+    m = distance.shape[0]
+    keys = np.empty(k + sources.shape[0] + 1)
+    items = np.empty(k + sources.shape[0] + 1, dtype=np.int64)
+    settled_flag = np.zeros(m, dtype=np.bool_)
+    target_of = np.full(m, -1, dtype=np.int64)
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if target_of[t] < 0 or end_cost[i] < end_cost[target_of[t]]:
+            target_of[t] = i
+    size = 0
+    for i in range(sources.shape[0]):
+        s = sources[i]
+        if start_cost[i] < distance[s]:
+            distance[s] = start_cost[i]
+            size = _heap_push(keys, items, size, start_cost[i], s)
+    remaining = 0
+    for t in range(m):
+        if target_of[t] >= 0:
+            remaining += 1
+    best, best_index = np.inf, -1
+    while size > 0 and remaining > 0:
+        key = keys[0]
+        least_end = np.inf  # of a target not yet settled
+        for i in range(targets.shape[0]):
+            if not settled_flag[targets[i]] and end_cost[i] < least_end:
+                least_end = end_cost[i]
+        if key + least_end >= best:
+            break
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue  # a stale heap entry
+        settled_flag[s] = True
+        if target_of[s] >= 0:
+            remaining -= 1
+            total = distance[s] + end_cost[target_of[s]]
+            if total < best:
+                best, best_index = total, target_of[s]
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            candidate = d + turn_cost[j]
+            if candidate < distance[t] and not settled_flag[t]:
+                distance[t] = candidate
+                predecessor_turn[t] = j
+                size = _heap_push(keys, items, size, candidate, t)
+    return best_index
+
+
+@njit(cache=True, nogil=True)
 def feasible_potential(
     turn_offsets: NDArray[np.int64], turn_targets: NDArray[np.int32], turn_cost: NDArray[np.float64]
 ) -> tuple[NDArray[np.float64], bool]:

@@ -607,6 +607,10 @@ class FitTask:
     #: Newton step, far better conditioned than a few trips' own scores
     fisher: NDArray[np.float64] | None = None
 
+    def run(self, graph: TurnGraph) -> NDArray[np.float64]:
+        """(d,) θ of this fit on ``graph`` (what an executor calls)."""
+        return run_fit_task(graph, self)
+
 
 #: Runs fit tasks, anywhere (this process, a process pool, a Dask cluster), returning θs in task order.
 FitMany = Callable[[Sequence[FitTask]], list[NDArray[np.float64]]]

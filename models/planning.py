@@ -25,10 +25,6 @@ class NoRouteError(ProcabError):
     """No path joins the two segments."""
 
 
-#: Added to every edge of a SciPy search (a stored zero means no edge there).
-_EPSILON = 1e-12
-
-
 @dataclass(frozen=True)
 class Route:
     """A path of segments from an origin to a goal, with the turns it makes and its total cost."""
@@ -68,51 +64,51 @@ class RoutePlanner:
         self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.min() >= 0.0 else 0.0
         self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
 
-    def cheapest_from_many(
-        self, sources: NDArray[np.int64], start_costs: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
-        """One search from many starts: (m,) the least ``start_costs[i]`` + route cost from ``sources[i]`` to
-        every segment (inf where unreached; a source itself costs its own start cost), and (m,) the
-        predecessor of each segment on that route (−1 at a start or unreached). A virtual segment joined to
-        every start (by its start cost, shifted by the reweighting potential) makes it one Dijkstra search."""
+    def cheapest_between(
+        self,
+        sources: NDArray[np.int64],
+        start_costs: NDArray[np.float64],
+        targets: NDArray[np.int64],
+        end_costs: NDArray[np.float64],
+    ) -> tuple[int, int, Route] | None:
+        """The cheapest pair over many starts and many ends, each priced ``start_costs[i]`` + route cost +
+        ``end_costs[j]`` (prices of any sign): (i, j, the route from ``sources[i]`` to ``targets[j]``), or None
+        when no target is reachable. One compiled Dijkstra from every start at once that stops as soon as
+        the best pair is certain (``kernels.cheapest_to_any``), on the reweighted costs."""
         m = self.network.n_segments
-        sources = np.asarray(sources, dtype=np.int64)
+        sources = np.ascontiguousarray(sources, dtype=np.int64)
+        targets = np.ascontiguousarray(targets, dtype=np.int64)
         start_costs = np.asarray(start_costs, dtype=np.float64)
-        unique, where = np.unique(sources, return_inverse=True)
-        best = np.full(unique.shape[0], np.inf)
-        np.minimum.at(best, where, start_costs)
-        shifted = best - self._potential[unique]
-        floor = float(shifted.min())
-        graph = self._search_graph()
-        augmented = sp.csr_matrix(
-            (
-                np.concatenate([graph.data, shifted - floor + _EPSILON]),
-                np.concatenate([graph.indices, unique]),
-                np.concatenate([graph.indptr, [graph.indptr[-1] + unique.shape[0]]]),
-            ),
-            shape=(m + 1, m + 1),
+        end_costs = np.asarray(end_costs, dtype=np.float64)
+        for name, segments in (("sources", sources), ("targets", targets)):
+            if segments.size and not (0 <= segments.min() and segments.max() < m):
+                raise ValueError(f"{name} must be segments in 0..{m - 1}")
+        distance = np.full(m, np.inf)
+        predecessor = np.full(m, -1, dtype=np.int64)
+        j = kernels.cheapest_to_any(
+            self.network.turn_offsets,
+            self.network.turn_targets,
+            self._search_cost,
+            sources,
+            np.ascontiguousarray(start_costs - self._potential[sources]),
+            targets,
+            np.ascontiguousarray(end_costs + self._potential[targets]),
+            distance,
+            predecessor,
         )
-        distance, predecessor = dijkstra(augmented, indices=m, return_predecessors=True)
-        cost = distance[:m] + self._potential + floor - _EPSILON
-        before = predecessor[:m].astype(np.int64)
-        before[(before == m) | (before < 0)] = -1
-        return np.asarray(cost, dtype=np.float64), before
-
-    def _search_graph(self) -> sp.csr_matrix:
-        """(m, m) the reweighted turn costs as a CSR matrix, cheapest of parallel turns, zeros made a tiny
-        positive cost (SciPy's graph routines take a stored zero for no edge); built once per planner."""
-        cached = getattr(self, "_graph_csr", None)
-        if cached is None:
-            sources, targets = self.network.turn_sources.astype(np.int64), self.network.turn_targets.astype(np.int64)
-            order = np.lexsort((self._search_cost, targets, sources))
-            sources, targets, costs = sources[order], targets[order], self._search_cost[order]
-            first = np.ones(order.shape[0], dtype=bool)
-            first[1:] = (sources[1:] != sources[:-1]) | (targets[1:] != targets[:-1])
-            m = self.network.n_segments
-            indptr = np.concatenate([[0], np.cumsum(np.bincount(sources[first], minlength=m))])
-            cached = sp.csr_matrix((costs[first] + _EPSILON, targets[first], indptr), shape=(m, m))
-            self._graph_csr = cached
-        return cached
+        if j < 0:
+            return None
+        turns = []
+        at = int(targets[j])
+        while predecessor[at] >= 0:
+            turn = int(predecessor[at])
+            turns.append(turn)
+            at = int(self.network.turn_sources[turn])
+        here = np.nonzero(sources == at)[0]
+        i = int(here[np.argmin(start_costs[here])])
+        turn_ids = np.array(turns[::-1], dtype=np.int64)
+        segments = np.concatenate([[at], self.network.turn_targets[turn_ids]]).astype(np.int64)
+        return i, int(j), Route(segments=segments, turns=turn_ids, cost=float(self.turn_cost[turn_ids].sum()))
 
     def route(self, origin: int, goal: int, *, turn_cost: NDArray[np.float64] | None = None) -> Route:
         """The cheapest route from ``origin`` to ``goal`` (``turn_cost`` overrides the costs for one search,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from pathlib import Path
@@ -29,27 +30,60 @@ class Stages:
         typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {message}", err=True)
 
 
-class Progress:
-    """Progress of a long job: a bar on a terminal, else one line per stage (for logs and CI)."""
+#: A stage's changing tail: "(5/309 fits)" (counted) or ": … iteration 7, objective …" (an iterative fit).
+_COUNTED = re.compile(r"^(?P<stage>.*?) \((?P<done>\d+)/(?P<total>\d+)(?P<unit>[^)]*)\)$")
+_ITERATING = re.compile(r"^(?P<stage>.*?):? (?P<detail>(?:[^:]* )?iteration \d+.*)$")
 
-    def __init__(self, label: str) -> None:
+
+class Progress:
+    """Progress of a long job: a bar on a terminal, else a line when a stage starts and ends and, while one
+    runs, at most one line per ``every_s`` seconds — for counted stages ("(5/309 fits)") with the rate and
+    an ETA, for iterative fits the latest iteration (for logs and CI)."""
+
+    def __init__(self, label: str, *, every_s: float = 15.0) -> None:
         self.started = time.perf_counter()
         self.label = label
+        self.every_s = every_s
         self.stage = ""
+        self.stage_started = self.last_line = self.started
         self.bar = (
             tqdm(total=100, bar_format=f"{label} {{bar}}| {{n:.0f}}% {{postfix}}", leave=False)
             if sys.stderr.isatty()
             else None
         )
 
-    def __call__(self, fraction: float, stage: str) -> None:
+    def __call__(self, fraction: float, message: str) -> None:
+        now = time.perf_counter()
+        counted, iterating = _COUNTED.match(message), _ITERATING.match(message)
+        stage = message
+        if counted is not None:
+            stage = counted.group("stage")
+        elif iterating is not None:  # "round 1/2: residuals iteration 3" belongs to "round 1/2: residuals"
+            stage = self.stage if self.stage.startswith(iterating.group("stage")) else iterating.group("stage")
+        if stage != self.stage:
+            self.stage, self.stage_started = stage, now
+            line = stage
+        elif counted is not None:
+            done, total = int(counted.group("done")), int(counted.group("total"))
+            spent = now - self.stage_started
+            if done >= total:
+                line = f"{stage} ({total}/{total}{counted.group('unit')} in {spent:.1f} s)"
+            elif now - self.last_line >= self.every_s and done > 0:
+                left = spent / done * (total - done)
+                line = f"{stage} ({done}/{total}{counted.group('unit')}, {done / spent:.1f}/s, ETA {left:.0f} s)"
+            else:
+                line = None
+        elif iterating is not None and now - self.last_line >= self.every_s:
+            line = f"{stage}: {iterating.group('detail')}"
+        else:
+            line = None
         if self.bar is not None:
             self.bar.n = round(100 * fraction)
-            self.bar.set_postfix_str(stage[:60])
+            self.bar.set_postfix_str((line or message)[:70])
             return
-        if stage != self.stage:
-            self.stage = stage
-            typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {self.label} {fraction:4.0%} {stage}", err=True)
+        if line is not None:
+            self.last_line = now
+            typer.echo(f"[{now - self.started:6.1f}s] {self.label} {fraction:4.0%} {line}", err=True)
 
     def close(self) -> None:
         if self.bar is not None:

@@ -1,4 +1,7 @@
-"""Where a training job's per-member fits run: a local process pool (default) or a Dask cluster.
+"""Where a training job's per-member work runs: a local process pool (default) or a Dask cluster.
+
+The work is any task with ``run(graph)`` (``GraphTask``): the fits (``models.learning.FitTask``) and the
+held-out scoring of each fitted weights row (``app.jobs.train.ScoreTask``).
 
 Either way the turn graph travels once, not per task: local workers are forked after the graph (and its
 solver ordering) is built and share it copy-on-write; on Dask it is scattered to every worker once and the
@@ -14,13 +17,9 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any, Protocol
 
-import numpy as np
-from numpy.typing import NDArray
-
 from app.matching import default_workers
 from models.errors import ProcabError
 from models.graph import TurnGraph
-from models.learning import FitMany, FitTask, run_fit_task
 
 #: told the number of tasks finished so far, and how many there are, after each one finishes
 OnDone = Callable[[int, int], None]
@@ -30,22 +29,33 @@ class ExecutorError(ProcabError):
     """The executor cannot be reached or is misconfigured."""
 
 
+class GraphTask(Protocol):
+    """A picklable unit of work on the bound graph."""
+
+    def run(self, graph: TurnGraph) -> Any: ...
+
+
+#: Runs tasks on the bound graph, anywhere, returning their results in task order. A ``RunMany`` is a
+#: ``models.learning.FitMany`` when the tasks are fits.
+RunMany = Callable[[Sequence[GraphTask]], list[Any]]
+
+
 class Executor(Protocol):
     name: str
 
     def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Any:
-        """A context manager yielding a ``FitMany`` that runs tasks on ``graph``."""
+        """A context manager yielding a ``RunMany`` that runs tasks on ``graph``."""
 
 
 _graph: TurnGraph | None = None  # the graph forked workers inherit
 
 
-def _fit_on_inherited_graph(task: FitTask) -> NDArray[np.float64]:
+def _run_on_inherited_graph(task: GraphTask) -> Any:
     assert _graph is not None, "the worker was not forked from a bound executor"
-    return run_fit_task(_graph, task)
+    return task.run(_graph)
 
 
-def _collect(futures: Sequence[Any], on_done: OnDone | None) -> list[NDArray[np.float64]]:
+def _collect(futures: Sequence[Any], on_done: OnDone | None) -> list[Any]:
     """Results in task order (local or Dask futures); ``on_done`` hears of each as it finishes; the first
     failure is raised."""
     total, finished, lock = len(futures), 0, threading.Lock()
@@ -64,7 +74,7 @@ def _collect(futures: Sequence[Any], on_done: OnDone | None) -> list[NDArray[np.
 
 
 class LocalExecutor:
-    """Fits on ``workers`` forked processes (default: one per core); 1 runs them in this process."""
+    """Tasks on ``workers`` forked processes (default: one per core); 1 runs them in this process."""
 
     def __init__(self, workers: int | None = None) -> None:
         self.workers = default_workers() if workers is None else workers
@@ -73,14 +83,14 @@ class LocalExecutor:
         self.name = f"local:{self.workers}"
 
     @contextmanager
-    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[FitMany]:
+    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[RunMany]:
         graph.ordering  # noqa: B018  (built once here, inherited by every worker)
         if self.workers == 1 or "fork" not in multiprocessing.get_all_start_methods():
 
-            def serial(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+            def serial(tasks: Sequence[GraphTask]) -> list[Any]:
                 out = []
                 for i, task in enumerate(tasks):
-                    out.append(run_fit_task(graph, task))
+                    out.append(task.run(graph))
                     if on_done is not None:
                         on_done(i + 1, len(tasks))
                 return out
@@ -92,33 +102,33 @@ class LocalExecutor:
         try:
             with ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork")) as pool:
 
-                def fan_out(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
-                    return _collect([pool.submit(_fit_on_inherited_graph, task) for task in tasks], on_done)
+                def fan_out(tasks: Sequence[GraphTask]) -> list[Any]:
+                    return _collect([pool.submit(_run_on_inherited_graph, task) for task in tasks], on_done)
 
                 yield fan_out
         finally:
             _graph = None
 
 
-def _fit_batch_on_scattered_graph(graph: TurnGraph, tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
-    return [run_fit_task(graph, task) for task in tasks]
+def _run_batch_on_scattered_graph(graph: TurnGraph, tasks: Sequence[GraphTask]) -> list[Any]:
+    return [task.run(graph) for task in tasks]
 
 
-#: Dask tasks carry batches of fits, at least this many batches per worker thread (for balance) and at
-#: most ``MAX_BATCH`` fits each: a driver's Newton step takes milliseconds, less than a Dask task's overhead.
+#: Dask tasks carry batches, at least this many batches per worker thread (for balance) and at most
+#: ``MAX_BATCH`` tasks each: a driver's Newton step takes milliseconds, less than a Dask task's overhead.
 BATCHES_PER_THREAD = 8
 MAX_BATCH = 32
 
 
 class DaskExecutor:
-    """Fits on a Dask distributed cluster at ``address`` (``tcp://HOST:PORT``, or a ``distributed.Client``)."""
+    """Tasks on a Dask distributed cluster at ``address`` (``tcp://HOST:PORT``, or a ``distributed.Client``)."""
 
     def __init__(self, address: Any) -> None:
         self.address = address
         self.name = f"dask:{address}" if isinstance(address, str) else "dask"
 
     @contextmanager
-    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[FitMany]:
+    def bind(self, graph: TurnGraph, on_done: OnDone | None = None) -> Iterator[RunMany]:
         from distributed import Client
 
         owned = isinstance(self.address, str)
@@ -130,17 +140,17 @@ class DaskExecutor:
             graph.ordering  # noqa: B018  (computed once, shipped with the graph)
             shared = client.scatter(graph, broadcast=True, hash=False)
 
-            def fan_out(tasks: Sequence[FitTask]) -> list[NDArray[np.float64]]:
+            def fan_out(tasks: Sequence[GraphTask]) -> list[Any]:
                 threads = max(1, sum(client.nthreads().values()))
                 size = max(1, min(MAX_BATCH, len(tasks) // (BATCHES_PER_THREAD * threads)))
                 batches = [list(tasks[i : i + size]) for i in range(0, len(tasks), size)]
-                futures = [client.submit(_fit_batch_on_scattered_graph, shared, b, pure=False) for b in batches]
+                futures = [client.submit(_run_batch_on_scattered_graph, shared, b, pure=False) for b in batches]
 
-                def done(batches_done: int, _total: int) -> None:  # progress in fits, not batches
+                def done(batches_done: int, _total: int) -> None:  # progress in tasks, not batches
                     if on_done is not None:
                         on_done(min(len(tasks), batches_done * size), len(tasks))
 
-                return [theta for batch in _collect(futures, done) for theta in batch]
+                return [result for batch in _collect(futures, done) for result in batch]
 
             yield fan_out
         finally:

@@ -171,46 +171,78 @@ def split_by_time(trips: list[queries.TrainingTrip], parameters: TrainingParamet
     return _Split(train, held_out)
 
 
-def _held_out_metrics(
-    graph: TurnGraph,
-    theta: np.ndarray,
-    trips: list[queries.TrainingTrip],
-    fastest_planner: RoutePlanner,
-    fastest_match: dict[int, float],
-    starts: PerronStarts | None = None,
-) -> dict[str, Any]:
-    """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes; its
-    iterations begin from ``starts``, the population's Perron vectors), the mean held-out log-likelihood, and
-    the MAP route's match against the fastest route's (seed Table 2)."""
-    bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering, starts=starts)
-    if not trips:
-        return {"spectral_radius_bound": bound, "held_out_trips": 0}
-    data = trip_data(graph, [np.asarray(t.segment_path) for t in trips])
-    log_likelihood = trip_log_likelihoods(graph, theta, data)
-    planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
-    ours, fastest = [], []
+#: Perron vectors of the rows whose vectors start each held-out bound's iterations, per process
+_STARTS: dict[bytes, PerronStarts] = {}
+_STARTS_LOCK = threading.Lock()
+
+
+def _perron_starts(graph: TurnGraph, theta: np.ndarray | None) -> PerronStarts | None:
+    """Both Perron vectors at θ (the population's: every row of a run is near it), computed once per process."""
+    if theta is None:
+        return None
+    key = np.asarray(theta, dtype=np.float64).tobytes()
+    with _STARTS_LOCK:
+        if key in _STARTS:
+            return _STARTS[key]
+    found = inverse_perron(graph.ordering, graph.network, graph.rewards(theta), 1.0)
+    starts: PerronStarts | None = None if found is None else {"right": found.right, "left": found.left}
+    if starts is not None:
+        with _STARTS_LOCK:
+            _STARTS.clear()  # one run's population at a time
+            _STARTS[key] = starts
+    return starts
+
+
+@dataclass(frozen=True, eq=False)
+class ScoreTask:
+    """Held-out metrics of one fitted weights row, run wherever the fits ran (``GraphTask``)."""
+
+    theta: np.ndarray
+    paths: tuple[np.ndarray, ...]  # the row's held-out trips' matched segment paths
+    fastest_match: tuple[float, ...]  # the fastest route's match on each, computed once for the run
+    starts_from: np.ndarray | None = None  # θ whose Perron vectors start the bound's iterations
+
+    def run(self, graph: TurnGraph) -> dict[str, Any]:
+        """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes), the
+        mean held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
+        theta = self.theta
+        starts = _perron_starts(graph, self.starts_from)
+        starts = None if starts is None else dict(starts)  # the bound's iterations update their copy
+        bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering, starts=starts)
+        if not self.paths:
+            return {"spectral_radius_bound": bound, "held_out_trips": 0}
+        data = trip_data(graph, list(self.paths))
+        log_likelihood = trip_log_likelihoods(graph, theta, data)
+        planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
+        ours = []
+        for path in self.paths:
+            try:
+                route = planner.route(int(path[0]), int(path[-1])).segments
+            except NoRouteError:
+                route = np.zeros(0, dtype=np.int64)
+            ours.append(route_match(graph.network.length_m, path, route))
+        return {
+            "spectral_radius_bound": bound,
+            "held_out_trips": len(self.paths),
+            "held_out_log_likelihood": float(np.mean(log_likelihood)),
+            "route_match": float(np.mean(ours)),
+            "fastest_route_match": float(np.mean(self.fastest_match)),
+            "share_route_match_90": float(np.mean(np.asarray(ours) >= 0.9)),
+        }
+
+
+def _fastest_matches(graph: TurnGraph, trips: list[queries.TrainingTrip]) -> dict[int, float]:
+    """Each held-out trip's fastest route's match (seed Table 2's baseline), by trip id."""
+    planner = RoutePlanner(graph.network, profile_turn_costs(graph.network, "fastest", travel_time_s(graph.network)))
+    out = {}
     for trip in trips:
         path = np.asarray(trip.segment_path, dtype=np.int64)
         try:
-            route = planner.route(int(path[0]), int(path[-1])).segments
+            quick = planner.route(int(path[0]), int(path[-1])).segments
         except NoRouteError:
-            route = np.zeros(0, dtype=np.int64)
-        ours.append(route_match(graph.network.length_m, path, route))
-        if trip.trip_id not in fastest_match:
-            try:
-                quick = fastest_planner.route(int(path[0]), int(path[-1])).segments
-            except NoRouteError:
-                quick = np.zeros(0, dtype=np.int64)
-            fastest_match[trip.trip_id] = route_match(graph.network.length_m, path, quick)
-        fastest.append(fastest_match[trip.trip_id])
-    return {
-        "spectral_radius_bound": bound,
-        "held_out_trips": len(trips),
-        "held_out_log_likelihood": float(np.mean(log_likelihood)),
-        "route_match": float(np.mean(ours)),
-        "fastest_route_match": float(np.mean(fastest)),
-        "share_route_match_90": float(np.mean(np.asarray(ours) >= 0.9)),
-    }
+            quick = np.zeros(0, dtype=np.int64)
+        out[trip.trip_id] = route_match(graph.network.length_m, path, quick)
+    return out
 
 
 def _load_graph(data_dir: Path, network: Network) -> TurnGraph:
@@ -310,6 +342,11 @@ def _train(
             0.05 + 0.8 * (start + (end - start) * finished / total), f"{announced['stage']} ({finished}/{total} fits)"
         )
 
+    def scores_done(finished: int, total: int) -> None:
+        progress(
+            0.86 + 0.12 * finished / total, f"scoring held-out trips of {total} weights rows ({finished}/{total} rows)"
+        )
+
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
     strengths: dict[str, float] = {}
@@ -374,31 +411,36 @@ def _train(
             strengths = {"user": _active_user_strength(active)}
     heartbeat.check()
 
-    progress(0.86, "scoring held-out trips")
-    fastest = RoutePlanner(graph.network, profile_turn_costs(graph.network, "fastest", travel_time_s(graph.network)))
-    fastest_cache: dict[int, float] = {}
-    held_by_user: dict[str, list[queries.TrainingTrip]] = defaultdict(list)
+    heldout_by_user: dict[str, list[queries.TrainingTrip]] = defaultdict(list)
     for trip in split.held_out:
-        held_by_user[trip.user].append(trip)
+        heldout_by_user[trip.user].append(trip)
     train_counts: dict[tuple[str, str], int] = defaultdict(int)
     for trip in split.train:
         train_counts[("population", "")] += 1
         train_counts[("group", trip.group)] += 1
         train_counts[("user", trip.user)] += 1
-    starts: PerronStarts = {}
-    population_theta = thetas.get(("population", ""))
-    if population_theta is not None:
-        found = inverse_perron(graph.ordering, graph.network, graph.rewards(population_theta), 1.0)
-        if found is not None:
-            starts = {"right": found.right, "left": found.left}
-    for (level, key), theta in thetas.items():
+    fastest = _fastest_matches(graph, split.held_out)
+    levels = list(thetas)
+    tasks = []
+    for level, key in levels:
         if level == "population":
             held = split.held_out
         elif level == "group":
             held = [t for t in split.held_out if t.group == key]
         else:
-            held = held_by_user.get(key, [])
-        metrics = _held_out_metrics(graph, theta, held, fastest, fastest_cache, starts or None)
+            held = heldout_by_user.get(key, [])
+        tasks.append(
+            ScoreTask(
+                thetas[(level, key)],
+                tuple(np.asarray(t.segment_path, dtype=np.int64) for t in held),
+                tuple(fastest[t.trip_id] for t in held),
+                thetas.get(("population", "")),
+            )
+        )
+    progress(0.86, f"scoring held-out trips of {len(tasks)} weights rows")
+    with executor.bind(graph, on_done=scores_done) as run_many:
+        scores = run_many(tasks)
+    for (level, key), metrics in zip(levels, scores, strict=True):
         metrics["train_trips"] = train_counts[(level, key)]
         if level in strengths:
             metrics["shrinkage_strength"] = strengths[level]
@@ -407,13 +449,13 @@ def _train(
             queries.NewWeights(
                 level,
                 key,
-                [float(x) for x in theta],
+                [float(x) for x in thetas[(level, key)]],
                 metrics,
                 segment_rewards=residuals if carries else None,
                 residuals_from=None if carries else residuals_from,
             )
         )
-        heartbeat.check()
+    heartbeat.check()
 
     progress(0.98, "storing and activating weights")
     population_metrics = next((w.metrics for w in new if w.scope == "population"), None)

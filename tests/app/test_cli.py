@@ -174,3 +174,34 @@ def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("error: ") and says in lines[0], done.stderr
         assert "Traceback" not in done.stdout + done.stderr
+
+
+def test_progress_prints_one_line_per_stage_and_counted_stages_with_an_eta(monkeypatch, capsys) -> None:
+    """Without a terminal: a line when a stage starts, iterations and counts at most every ``every_s`` (the
+    counts with a rate and an ETA), and a closing line with the stage's time."""
+    from app.cli import common
+
+    clock = [100.0]
+    monkeypatch.setattr(common.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(common.sys.stderr, "isatty", lambda: False, raising=False)
+    show = common.Progress("training", every_s=10.0)
+    messages = ["population: θ without residuals"]
+    messages += [f"population: θ without residuals: iteration {i}, objective -{30 - i}.000" for i in range(1, 8)]
+    messages += ["users: fitting 100 users"] + [f"users: fitting 100 users ({i}/100 fits)" for i in range(1, 101)]
+    for message in messages:
+        clock[0] += 1.0
+        show(0.5, message)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line]
+    assert lines[0].endswith("population: θ without residuals")
+    iterations = [line for line in lines if "iteration" in line]
+    assert len(iterations) == 0  # 7 s of iterations: under the 10 s between lines
+    counted = [line for line in lines if "users" in line]
+    assert counted[0].endswith("users: fitting 100 users")
+    assert counted[-1].endswith("(100/100 fits in 100.0 s)")
+    middle = counted[1:-1]
+    assert 8 <= len(middle) <= 10  # one per 10 s of a 100 s stage
+    assert "1.0/s, ETA" in middle[0]
+    eta = int(middle[0].rsplit("ETA ", 1)[1].split()[0])
+    done = int(middle[0].split("(", 1)[1].split("/", 1)[0])
+    assert eta == 100 - done  # one fit per second left to do
+    assert len(lines) == 1 + len(counted)

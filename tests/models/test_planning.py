@@ -139,3 +139,31 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     np.testing.assert_allclose(potential, np.minimum(expected, 0.0), atol=1e-6)
     cost[network.turn_offsets[0]] = -1e9  # a negative cycle through the first turn's segments
     assert not feasible_potential(network.turn_offsets, network.turn_targets, cost)[1]
+
+
+@pytest.mark.parametrize("shift", [0.0, -0.3])
+def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city, shift):
+    """Every pair priced start + route + end (prices of both signs), against all-pairs Dijkstra; ``shift``
+    makes some turn costs negative, so the search runs on reweighted costs."""
+    network, cost = city
+    cost = cost + shift * np.random.default_rng(3).random(cost.shape[0]) * (cost > 1.0)
+    planner = RoutePlanner(network, cost, landmarks=0)
+    if cost.min() < 0:
+        distances = bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
+    else:
+        distances = dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
+        totals = starts[:, None] + distances[np.ix_(sources, targets)] + ends[None, :]
+        found = planner.cheapest_between(sources, starts, targets, ends)
+        if not np.isfinite(totals).any():
+            assert found is None
+            continue
+        i, j, route = found
+        assert route.segments[0] == sources[i] and route.segments[-1] == targets[j]
+        np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
+        assert route.cost == pytest.approx(cost[route.turns].sum())
+        assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
