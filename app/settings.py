@@ -22,6 +22,12 @@ class Settings(BaseSettings):
     embedded_worker: bool = Field(
         default=True, description="the API starts a background worker for jobs it queues (off when workers run)"
     )
+    weights_cache_mb: float = Field(
+        default=512.0,
+        gt=0,
+        description="memory for the solver state of weights rows per API process (~5 MB a row on Porto); the "
+        "least recently used rows are dropped beyond it and rebuilt on their next request",
+    )
     preload_networks: bool = Field(default=True, description="load every registered network when the API starts")
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")

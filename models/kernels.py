@@ -378,6 +378,67 @@ def astar(
 
 
 @njit(cache=True, nogil=True)
+def turn_matrix_data(
+    diagonal_slot: NDArray[np.int64],
+    turn_slot: NDArray[np.int64],
+    rewards: NDArray[np.float64],
+    data: NDArray[np.float64],
+) -> None:
+    """Adds I − exp(r) into ``data`` (zeros on entry): 1 at each segment's diagonal slot, −exp(r_j) at turn
+    j's slot (a self-loop shares its slot with the diagonal)."""
+    for s in range(diagonal_slot.shape[0]):
+        data[diagonal_slot[s]] += 1.0
+    for j in range(turn_slot.shape[0]):
+        data[turn_slot[j]] -= np.exp(rewards[j])
+
+
+@njit(cache=True, nogil=True)
+def lu_numeric(
+    a_indptr: NDArray[np.int64],
+    a_indices: NDArray[np.int32],
+    a_data: NDArray[np.float64],
+    l_indptr: NDArray[np.int64],
+    l_indices: NDArray[np.int32],
+    u_indptr: NDArray[np.int64],
+    u_indices: NDArray[np.int32],
+    l_data: NDArray[np.float64],
+    u_data: NDArray[np.float64],
+    diagonal: NDArray[np.float64],
+) -> int:
+    """LU = A without pivoting on a known pattern (left-looking, one column at a time): A (m, m) in CSC,
+    the strict lower pattern of the unit lower factor L and the strict upper pattern of U in CSC (each
+    column's U rows ascending). Fills ``l_data``, ``u_data`` (the strict entries) and ``diagonal`` (U's).
+    Returns −1, or the first column whose pivot is not positive and finite (elimination stops there).
+
+    Column j: scatter A[:, j]; for each k of U[:, j] in ascending order, U[k, j] is final and
+    L[:, k]·U[k, j] is subtracted; what remains is U[j, j] and, divided by it, L[:, j]. The work is
+    Σ_j Σ_{k ∈ U[:, j]} nnz(L[:, k]) multiply-adds, with no symbolic analysis per call."""
+    m = a_indptr.shape[0] - 1
+    work = np.zeros(m)
+    for j in range(m):
+        for p in range(a_indptr[j], a_indptr[j + 1]):
+            work[a_indices[p]] = a_data[p]
+        for q in range(u_indptr[j], u_indptr[j + 1]):
+            k = u_indices[q]
+            ukj = work[k]
+            work[k] = 0.0
+            u_data[q] = ukj
+            if ukj != 0.0:
+                for p in range(l_indptr[k], l_indptr[k + 1]):
+                    work[l_indices[p]] -= l_data[p] * ukj
+        pivot = work[j]
+        work[j] = 0.0
+        if not (pivot > 0.0 and pivot < np.inf):
+            return j
+        diagonal[j] = pivot
+        for p in range(l_indptr[j], l_indptr[j + 1]):
+            i = l_indices[p]
+            l_data[p] = work[i] / pivot
+            work[i] = 0.0
+    return -1
+
+
+@njit(cache=True, nogil=True)
 def cheapest_to_any(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],

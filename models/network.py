@@ -200,6 +200,12 @@ class RoadNetwork:
         counts = np.diff(self.turn_offsets)
         return _readonly(np.repeat(np.arange(self.n_segments, dtype=np.int32), counts))
 
+    @cached_property
+    def segment_end_radians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(m,) longitude and (m,) latitude, in radians, of each segment's end node (for A* bounds)."""
+        end = self.node_lonlat[self.segment_end_node]
+        return _readonly(np.radians(end[:, 0])), _readonly(np.radians(end[:, 1]))
+
     def successors(self, segment: int) -> NDArray[np.int32]:
         """Segments reachable from ``segment`` by one turn."""
         return self.turn_targets[self.turn_offsets[segment] : self.turn_offsets[segment + 1]]

@@ -115,6 +115,82 @@ class TurnGraphOrdering:
             turn_slot=slot[m:].astype(np.int64),
         )
 
+    def matrix_data(self, rewards: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(nnz,) the values of P (I − exp(r)) Pᵀ in this ordering's CSC slots, for turn rewards r (k,)."""
+        data = np.zeros(self.indices.shape[0])
+        kernels.turn_matrix_data(self.diagonal_slot, self.turn_slot, np.asarray(rewards, dtype=np.float64), data)
+        return data
+
+    @cached_property
+    def pattern(self) -> FactorPattern:
+        """Where the LU factors of the permuted I − A have entries (the same for every θ), found once."""
+        return FactorPattern.of(self)
+
+
+@dataclass(frozen=True, eq=False)
+class FactorPattern:
+    """The entries of the LU factors (no pivoting) of P (I − A) Pᵀ, the same for every reward vector.
+
+    Strict lower L and strict upper U, each in CSC ``(indptr, indices)`` (U's rows ascending within a column,
+    as ``kernels.lu_numeric`` needs) and by rows: ``*_by_row`` holds the CSR arrays and ``*_to_row`` the
+    permutation taking CSC-ordered values to CSR order.
+
+    Found from one SuperLU factorisation of a reference M-matrix with the same pattern: the factors of an
+    M-matrix have non-positive off-diagonals, so Gaussian elimination adds only terms of one sign and nothing
+    cancels — the entries it computes as non-zero are exactly the structural ones, for every θ."""
+
+    l_indptr: NDArray[np.int64]
+    l_indices: NDArray[np.int32]
+    u_indptr: NDArray[np.int64]
+    u_indices: NDArray[np.int32]
+    l_by_row: tuple[NDArray[np.int64], NDArray[np.int32]]
+    u_by_row: tuple[NDArray[np.int64], NDArray[np.int32]]
+    l_to_row: NDArray[np.int64]
+    u_to_row: NDArray[np.int64]
+
+    @classmethod
+    def of(cls, ordering: TurnGraphOrdering) -> FactorPattern:
+        m = ordering.n_segments
+        # Row sums of A below 1 make I − A a non-singular M-matrix: entries per row bound each out-degree.
+        weight = 0.5 / max(int(np.bincount(ordering.indices, minlength=m).max()), 1)
+        reference = ordering.matrix_data(np.full(ordering.turn_slot.shape[0], np.log(weight)))
+        matrix = sp.csc_matrix((reference, ordering.indices, ordering.indptr), shape=(m, m))
+        factor = spla.splu(matrix, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+        if not (np.array_equal(factor.perm_r, np.arange(m)) and np.array_equal(factor.perm_c, np.arange(m))):
+            raise NetworkError("the reference factorisation pivoted; the solver's ordering assumption broke")
+        parts = []
+        for triangle, lower in ((factor.L, True), (factor.U, False)):
+            triangle = triangle.tocsc()
+            triangle.sort_indices()
+            columns = np.repeat(np.arange(m), np.diff(triangle.indptr))
+            rows = triangle.indices.astype(np.int64)
+            keep = ((rows > columns) if lower else (rows < columns)) & (triangle.data != 0.0)
+            rows, columns = rows[keep], columns[keep]
+            indptr = np.concatenate([[0], np.cumsum(np.bincount(columns, minlength=m))]).astype(np.int64)
+            to_row = np.lexsort((columns, rows)).astype(np.int64)
+            row_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=m))]).astype(np.int64)
+            parts.append((indptr, rows.astype(np.int32), (row_indptr, columns[to_row].astype(np.int32)), to_row))
+        (l_indptr, l_indices, l_by_row, l_to_row), (u_indptr, u_indices, u_by_row, u_to_row) = parts
+        return cls(l_indptr, l_indices, u_indptr, u_indices, l_by_row, u_by_row, l_to_row, u_to_row)
+
+    @cached_property
+    def ones(self) -> NDArray[np.float64]:
+        """(m,) the unit diagonal of L, shared by every solver."""
+        return np.ones(self.l_indptr.shape[0] - 1)
+
+    @cached_property
+    def descending(self) -> NDArray[np.int64]:
+        """(m,) the rows m − 1, …, 0: the order of a backward solve."""
+        return np.arange(self.l_indptr.shape[0] - 2, -1, -1, dtype=np.int64)
+
+    @cached_property
+    def two_thread_split(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None:
+        """The rows of a two-thread backward solve (``two_thread_rows``): they depend on the pattern only."""
+        unused = np.zeros(0)
+        return two_thread_rows(
+            (self.l_indptr, self.l_indices, unused), (*self.u_by_row, unused), self.l_indptr.shape[0] - 1
+        )
+
 
 _Factor = tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]
 
@@ -186,22 +262,6 @@ def two_thread_rows(
     return descending[lab == -1], descending[lab == 0], descending[lab == 1]
 
 
-def _strict_weights(factor: sp.csc_matrix, lower: bool) -> tuple[_Factor, _Factor, NDArray[np.float64]]:
-    """A triangular CSC factor split into its strict part as weights = −entry, stored by columns and by
-    rows, and its diagonal. Order within a column or row does not matter to the kernels."""
-    n = factor.shape[0]
-    indptr, indices, data = factor.indptr, factor.indices, factor.data
-    columns = np.repeat(np.arange(n), np.diff(indptr))
-    diagonal = np.zeros(n)
-    on_diagonal = indices == columns
-    diagonal[columns[on_diagonal]] = data[on_diagonal]
-    keep = indices > columns if lower else indices < columns
-    counts = np.bincount(columns[keep], minlength=n)
-    by_col = sp.csc_matrix((-data[keep], indices[keep], np.concatenate([[0], np.cumsum(counts)])), shape=(n, n))
-    by_row = by_col.tocsr()
-    return _arrays(by_col), _arrays(by_row), diagonal
-
-
 class PartitionSolver:
     """Z(o→·) and Z(·→g) for one reward vector on one network, from a single factorisation.
 
@@ -219,34 +279,51 @@ class PartitionSolver:
             raise DivergentRewardError(f"a turn reward of {rewards.max():.1f} makes Z overflow")
         self.ordering = ordering
         m = ordering.n_segments
-        values = np.concatenate([np.ones(m), -np.exp(rewards)])
-        slots = np.concatenate([ordering.diagonal_slot, ordering.turn_slot])
-        data = np.bincount(slots, weights=values, minlength=ordering.indices.shape[0])
-        matrix = sp.csc_matrix((data, ordering.indices, ordering.indptr), shape=(m, m))
-        try:
-            factor = spla.splu(matrix, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
-        except RuntimeError as exc:  # an exactly singular pivot
-            raise DivergentRewardError(f"I − A is singular ({exc}): the partition function is infinite") from None
-        if not np.array_equal(factor.perm_r, np.arange(m)):
-            raise DivergentRewardError("a zero pivot in I − A: the partition function is infinite")
-        if not np.array_equal(factor.perm_c, np.arange(m)):
-            raise NetworkError("the factorisation reordered columns; the solver's ordering assumption broke")
-        self._upper_by_col, self._upper_by_row, diagonal = _strict_weights(factor.U, lower=False)
-        if not np.all(diagonal > 0.0) or not np.all(np.isfinite(diagonal)):
+        pattern = ordering.pattern
+        lower = np.empty(pattern.l_indices.shape[0])
+        upper = np.empty(pattern.u_indices.shape[0])
+        diagonal = np.empty(m)
+        failed = kernels.lu_numeric(
+            ordering.indptr,
+            ordering.indices,
+            ordering.matrix_data(rewards),
+            pattern.l_indptr,
+            pattern.l_indices,
+            pattern.u_indptr,
+            pattern.u_indices,
+            lower,
+            upper,
+            diagonal,
+        )
+        if failed >= 0:
             raise DivergentRewardError(
                 "the rewards make some cycle of turns cheap enough that Z is infinite "
-                "(spectral radius of exp(θ·f) ≥ 1); increase the costs"
+                "(spectral radius of exp(θ·f) ≥ 1: a non-positive pivot in I − A); increase the costs"
             )
-        self._lower_by_col, self._lower_by_row, _ = _strict_weights(factor.L, lower=True)
+        # Kernels take the strict factors as weights = −entry ≥ 0: L by columns and U by rows serve every
+        # linear-domain solve (and its transpose); the other two layouts only the log domain (``_log_factors``).
+        np.negative(lower, out=lower)
+        np.negative(upper, out=upper)
+        self._pattern = pattern
+        self._lower_by_col = (pattern.l_indptr, pattern.l_indices, lower)
+        self._upper_by_row = (*pattern.u_by_row, upper[pattern.u_to_row])
         self._inv_diag = 1.0 / diagonal
-        self._ones = np.ones(m)
-        self._descending = np.arange(m - 1, -1, -1, dtype=np.int64)
-        self._split = two_thread_rows(self._lower_by_col, self._upper_by_row, m) if m >= PARALLEL_MIN_SEGMENTS else None
-        self.factor_nnz = int(self._lower_by_col[1].shape[0] + self._upper_by_col[1].shape[0] + m)
+        self._ones = pattern.ones
+        self._descending = pattern.descending
+        self._split = pattern.two_thread_split if m >= PARALLEL_MIN_SEGMENTS else None
+        self.factor_nnz = int(lower.shape[0] + upper.shape[0] + m)
 
     @property
     def n_segments(self) -> int:
         return self.ordering.n_segments
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes this solver holds of its own (the pattern and ordering are the network's, shared)."""
+        own = self._lower_by_col[2].nbytes + self._upper_by_row[2].nbytes + self._inv_diag.nbytes
+        if "_log_factors" in self.__dict__:
+            own += sum(part[2].nbytes for part in self._log_factors[:4]) + self._log_factors[4].nbytes
+        return int(own)
 
     # -- linear domain -------------------------------------------------------------------------------------
     def solve(self, rhs: NDArray[np.float64], *, transpose: bool = False) -> NDArray[np.float64]:
@@ -301,10 +378,16 @@ class PartitionSolver:
             with np.errstate(divide="ignore"):
                 return indptr, indices, np.log(weight)
 
+        pattern = self._pattern
+        lower = self._lower_by_col[2]
+        lower_by_row = (*pattern.l_by_row, lower[pattern.l_to_row])
+        upper = np.empty_like(self._upper_by_row[2])
+        upper[pattern.u_to_row] = self._upper_by_row[2]
+        upper_by_col = (pattern.u_indptr, pattern.u_indices, upper)
         return (
             logs(self._lower_by_col),
-            logs(self._upper_by_col),
-            logs(self._lower_by_row),
+            logs(upper_by_col),
+            logs(lower_by_row),
             logs(self._upper_by_row),
             np.log(self._inv_diag),
         )
@@ -347,12 +430,3 @@ class PartitionSolver:
     def log_z_from(self, origin: int) -> NDArray[np.float64]:
         """(m,) log Z(origin→g) for every segment g."""
         return self._log_of_unit(origin, transpose=True)
-
-
-def _arrays(matrix: sp.csc_matrix) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]:
-    matrix.sort_indices()
-    return (
-        np.ascontiguousarray(matrix.indptr, dtype=np.int64),
-        np.ascontiguousarray(matrix.indices, dtype=np.int32),
-        np.ascontiguousarray(matrix.data, dtype=np.float64),
-    )

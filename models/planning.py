@@ -56,13 +56,17 @@ class RoutePlanner:
             turn_cost + self._potential[network.turn_sources] - self._potential[network.turn_targets]
         )
         self._search_cost = np.maximum(self._search_cost, 0.0)  # rounding of the reweighting
-        end = network.node_lonlat[network.segment_end_node]
-        self._end_lon = np.radians(end[:, 0])
-        self._end_lat = np.radians(end[:, 1])
+        self._end_lon, self._end_lat = network.segment_end_radians
         # A* bound: no turn costs less per metre of the segment it enters (only without reweighting).
         per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
         self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.min() >= 0.0 else 0.0
         self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of this planner's own arrays (costs, reweighting, landmark distances)."""
+        arrays = (self.turn_cost, self._potential, self._search_cost, self._from_landmark, self._to_landmark)
+        return int(sum(a.nbytes for a in arrays))
 
     def cheapest_between(
         self,

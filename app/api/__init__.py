@@ -30,7 +30,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     url = database_url(settings)
     engine = make_engine(url)
     metrics = Metrics()
-    predictor = Predictor(settings.data_dir, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
+    predictor = Predictor(
+        settings.data_dir,
+        weights_memory_mb=settings.weights_cache_mb,
+        on_cache_lookup=metrics.cache_lookup,
+        on_solve=metrics.solve,
+    )
+    metrics.watch_caches(predictor.cache_sizes)
     state = AppState(settings, session_factory(engine), predictor, metrics, url)
 
     @asynccontextmanager

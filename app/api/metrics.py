@@ -10,7 +10,7 @@ import time
 from collections.abc import Awaitable, Callable
 
 from fastapi import FastAPI, Request, Response
-from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
@@ -36,6 +36,23 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+
+        self.cache_entries = Gauge(
+            "procab_cache_entries", "Entries held by the predictor's solver caches", ["cache"], registry=self.registry
+        )
+        self.cache_bytes = Gauge(
+            "procab_cache_bytes", "Memory held by the predictor's weighed caches", ["cache"], registry=self.registry
+        )
+
+    def watch_caches(self, sizes: Callable[[], dict[str, tuple[int, int]]]) -> None:
+        """Report the caches' entries and bytes at every scrape."""
+
+        def reading(name: str, which: int) -> Callable[[], float]:
+            return lambda: float(sizes()[name][which])
+
+        for name in sizes():
+            self.cache_entries.labels(name).set_function(reading(name, 0))
+            self.cache_bytes.labels(name).set_function(reading(name, 1))
 
     def cache_lookup(self, cache: str, hit: bool) -> None:
         self.cache.labels(cache, "hit" if hit else "miss").inc()

@@ -19,6 +19,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -40,7 +41,7 @@ from models.destinations import (
     places,
     point_estimate,
 )
-from models.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates, segment_costs
+from models.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates
 from models.errors import ProcabError
 from models.features import PER_LENGTH, travel_time_s
 from models.graph import TurnGraph
@@ -71,13 +72,26 @@ class NoSegmentError(ProcabError):
 
 
 class LRU(Generic[K, V]):
-    """A small thread-safe least-recently-used cache that counts hits and misses."""
+    """A small thread-safe least-recently-used cache that counts hits and misses. At most ``capacity``
+    entries and, with ``weigh`` (bytes of an entry), at most ``max_bytes`` in all: the least recently used go
+    first, though the entry just added always stays."""
 
-    def __init__(self, capacity: int, name: str, on_lookup: Callable[[str, bool], None] | None = None) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        name: str,
+        on_lookup: Callable[[str, bool], None] | None = None,
+        *,
+        weigh: Callable[[V], int] | None = None,
+        max_bytes: int | None = None,
+    ) -> None:
         self.capacity, self.name = capacity, name
         self._items: OrderedDict[K, V] = OrderedDict()
+        self._sizes: dict[K, int] = {}
         self._lock = threading.Lock()
         self._on_lookup = on_lookup
+        self._weigh, self.max_bytes = weigh, max_bytes
+        self.nbytes = 0
 
     def get_or_create(self, key: K, create: Callable[[], V]) -> V:
         with self._lock:
@@ -89,11 +103,7 @@ class LRU(Generic[K, V]):
         if self._on_lookup:
             self._on_lookup(self.name, False)
         value = create()  # outside the lock: a slow build must not block other keys
-        with self._lock:
-            self._items[key] = value
-            self._items.move_to_end(key)
-            while len(self._items) > self.capacity:
-                self._items.popitem(last=False)
+        self.put(key, value)
         return value
 
     def get(self, key: K) -> V | None:
@@ -101,15 +111,23 @@ class LRU(Generic[K, V]):
             return self._items.get(key)
 
     def put(self, key: K, value: V) -> None:
+        size = self._weigh(value) if self._weigh is not None else 0
         with self._lock:
+            self.nbytes -= self._sizes.pop(key, 0)
             self._items[key] = value
             self._items.move_to_end(key)
-            while len(self._items) > self.capacity:
-                self._items.popitem(last=False)
+            self._sizes[key] = size
+            self.nbytes += size
+            while len(self._items) > 1 and (
+                len(self._items) > self.capacity or (self.max_bytes is not None and self.nbytes > self.max_bytes)
+            ):
+                old, _ = self._items.popitem(last=False)
+                self.nbytes -= self._sizes.pop(old, 0)
 
     def pop(self, key: K) -> None:
         with self._lock:
             self._items.pop(key, None)
+            self.nbytes -= self._sizes.pop(key, 0)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -138,6 +156,17 @@ class ServedNetwork:
     @property
     def network(self) -> RoadNetwork:
         return self.graph.network
+
+    @cached_property
+    def per_length_features(self) -> NDArray[np.float64]:
+        """(m, d) the features that grow along a segment (``PER_LENGTH``; the others 0) of a turn into each
+        segment — the same for every turn into it — so −(this @ θ) is each whole segment's driving cost
+        (``models.endpoints.segment_costs``)."""
+        features = self.graph.features.values
+        per_length = np.isin(np.array(self.graph.feature_names), PER_LENGTH)
+        out = np.zeros((self.network.n_segments, features.shape[1]))
+        out[self.network.turn_targets] = np.where(per_length, features, 0.0)
+        return out
 
     @contextmanager
     def matcher(self) -> Iterator[MapMatcher]:
@@ -181,6 +210,13 @@ class ServedWeights:
     planner: RoutePlanner
     along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
 
+    @property
+    def nbytes(self) -> int:
+        """What this row holds in memory (~5 MB on Porto: the factors, the costs; the network's share of it —
+        ordering, factor pattern, features — is counted once with the network, not here)."""
+        arrays = (self.theta, self.rewards, self.along_cost)
+        return int(sum(a.nbytes for a in arrays) + self.solver.nbytes + self.planner.nbytes)
+
 
 @dataclass
 class LiveState:
@@ -208,13 +244,20 @@ class Predictor:
         data_dir: Path,
         *,
         weights_capacity: int = 64,
+        weights_memory_mb: float = 512.0,
         trips_capacity: int = 4096,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
     ) -> None:
         self.data_dir = data_dir
         self._networks: LRU[int, ServedNetwork] = LRU(8, "network", on_cache_lookup)
-        self._weights: LRU[int, ServedWeights] = LRU(weights_capacity, "weights", on_cache_lookup)
+        self._weights: LRU[int, ServedWeights] = LRU(
+            weights_capacity,
+            "weights",
+            on_cache_lookup,
+            weigh=lambda row: row.nbytes,
+            max_bytes=int(weights_memory_mb * 2**20),
+        )
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
         self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._lengths: LRU[tuple[int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
@@ -243,7 +286,7 @@ class Predictor:
         matchers: queue.Queue[MapMatcher] = queue.Queue()
         for _ in range(MATCHERS_PER_NETWORK):
             matchers.put(MapMatcher(network))
-        return ServedNetwork(
+        served = ServedNetwork(
             row_id=row.id,
             name=row.name,
             version=row.version,
@@ -254,6 +297,8 @@ class Predictor:
             travel_time_s=seconds,
             matchers=matchers,
         )
+        served.per_length_features  # noqa: B018  (computed at load, not on a user's first request)
+        return served
 
     def weights(self, served: ServedNetwork, weights_id: int, session: Session) -> ServedWeights:
         """Solver state of a weights row, loaded from the database only on a cache miss."""
@@ -274,17 +319,16 @@ class Predictor:
             bound = (row.metrics or {}).get("spectral_radius_bound")
             if bound is None or not bound <= MARGIN:
                 check_margin(graph, theta)
-            started = time.perf_counter()
-            solver = graph.solver(theta)
-            self._on_solve("factorise", time.perf_counter() - started)
             rewards = graph.rewards(theta)
+            started = time.perf_counter()
+            solver = PartitionSolver(graph.ordering, rewards)
+            self._on_solve("factorise", time.perf_counter() - started)
             # No per-θ landmark set: it cost a new row ~200 ms, and a route's search starts from every origin
             # candidate at once (Dijkstra), which landmarks do not speed up; the final pair's A* is quick.
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
-            per_length = np.isin(np.array(served.graph.feature_names), PER_LENGTH)
-            along = segment_costs(served.network, -served.graph.rewards(np.where(per_length, theta, 0.0)))
+            along = -(served.per_length_features @ theta)
             return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)
 
         return self._weights.get_or_create(weights_id, build)
@@ -479,3 +523,7 @@ class Predictor:
 
     def forget_trip(self, trip_id: str) -> None:
         self._live.pop(trip_id)
+
+    def cache_sizes(self) -> dict[str, tuple[int, int]]:
+        """(entries, bytes) of the caches that hold solver state (bytes only where they are weighed)."""
+        return {"weights": (len(self._weights), self._weights.nbytes), "live_trip": (len(self._live), 0)}

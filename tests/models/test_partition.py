@@ -190,3 +190,32 @@ def test_agrees_with_a_direct_sparse_solve_on_a_city():
     many[np.arange(5) * 7, np.arange(5)] = 1.0
     np.testing.assert_allclose(solver.solve(many, transpose=True), direct.solve(many, trans="T"), rtol=1e-10)
     np.testing.assert_allclose(solver.solve(many), direct.solve(many), rtol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_numeric_factorisation_on_the_fixed_pattern_equals_superlu(seed):
+    """The factors computed on the pattern found once equal SuperLU's factors of the same permuted matrix,
+    for rewards far from the reference the pattern was found with (and a self-loop-free city of any θ)."""
+    network, _ = synthetic_city(900, np.random.default_rng(seed))
+    ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)
+    rng = np.random.default_rng(seed + 10)
+    rewards = np.log(rng.uniform(0.001, 0.3, network.n_turns))
+    solver = PartitionSolver(ordering, rewards)
+    m = network.n_segments
+    permuted = sp.csc_matrix((ordering.matrix_data(rewards), ordering.indices, ordering.indptr), shape=(m, m))
+    factor = spla.splu(permuted, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    assert np.array_equal(factor.perm_r, np.arange(m))
+    ours_l = sp.csc_matrix((-solver._lower_by_col[2], solver._lower_by_col[1], solver._lower_by_col[0]), (m, m))
+    upper_rows = sp.csr_matrix((-solver._upper_by_row[2], solver._upper_by_row[1], solver._upper_by_row[0]), (m, m))
+    ours_u = upper_rows + sp.diags(1.0 / solver._inv_diag)
+    assert abs(ours_l + sp.identity(m) - factor.L).max() < 1e-12
+    assert abs(ours_u - factor.U).max() < 1e-12
+    # The log domain's copies (by the other orientation) hold the same entries.
+    log_lower_by_col, log_upper_by_col, log_lower_by_row, log_upper_by_row, _ = solver._log_factors
+    for (indptr, indices, log_weight), expected, layout in (
+        (log_lower_by_col, -ours_l, sp.csc_matrix),
+        (log_lower_by_row, -ours_l, sp.csr_matrix),
+        (log_upper_by_col, -upper_rows, sp.csc_matrix),
+        (log_upper_by_row, -upper_rows, sp.csr_matrix),
+    ):
+        assert abs(layout((np.exp(log_weight), indices, indptr), (m, m)) - expected).max() < 1e-15

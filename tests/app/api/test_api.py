@@ -1,7 +1,10 @@
 import numpy as np
 import polyline
+import pytest
+from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 
+from app.api import create_app
 from app.db.tables import LivePoint, LiveTrip, Trip
 from app.jobs.worker import run_worker
 from models.features import FEATURE_SET_VERSION
@@ -402,3 +405,53 @@ def test_personalised_routes_use_the_weights_and_their_per_segment_residuals(wor
         first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
         expected = RoutePlanner(world.network, cost, landmarks=0).route(first, last).segments
         assert body["routes"][0]["segments"] == [int(s) for s in expected]
+
+
+def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_dropped(world):
+    """A cap of about two rows: routes for many users keep at most that much solver state (reported at
+    /metrics), the least recently used rows go first, and a dropped row's next answer is the same."""
+    _, origin, destination = od(world)
+    users = [str(d.user) for d in world.drivers[:6]]
+
+    def route(client, user):
+        response = client.get(
+            "/v1/routes",
+            params={"origin": origin, "destination": destination, "user_id": user},
+            headers=world.headers(),
+        )
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    with TestClient(create_app(world.settings())) as probe:  # how big one row is here
+        route(probe, users[0])
+        row_bytes = probe.app.state.procab.predictor._weights.nbytes
+    assert row_bytes > 0
+    cap_mb = 2.5 * row_bytes / 2**20
+    with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
+        predictor = client.app.state.procab.predictor
+        first = route(client, users[0])
+        for user in users[1:]:
+            route(client, user)
+            assert predictor._weights.nbytes <= cap_mb * 2**20
+        assert len(predictor._weights) == 2  # the two most recent rows
+        metrics = client.get("/metrics", headers=world.headers()).text
+        reported = [line for line in metrics.splitlines() if line.startswith('procab_cache_bytes{cache="weights"}')]
+        assert reported and float(reported[0].split()[-1]) == predictor._weights.nbytes
+        again = route(client, users[0])  # dropped long ago: rebuilt, same answer
+        assert again["routes"][0]["segments"] == first["routes"][0]["segments"]
+        assert again["routes"][0]["probability"] == pytest.approx(first["routes"][0]["probability"], rel=1e-12)
+
+
+def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest():
+    from app.services.predictor import LRU
+
+    cache: LRU[str, bytes] = LRU(10, "test", weigh=len, max_bytes=10)
+    cache.put("a", b"1234")
+    cache.put("b", b"1234")
+    assert cache.get_or_create("a", lambda: b"") == b"1234"  # a is now the most recent
+    cache.put("c", b"1234")  # 12 bytes: b (least recent) goes
+    assert cache.get("b") is None and cache.get("a") is not None and cache.nbytes == 8
+    cache.put("big", b"x" * 50)  # alone over the cap: it stays, alone
+    assert len(cache) == 1 and cache.get("big") is not None and cache.nbytes == 50
+    cache.pop("big")
+    assert cache.nbytes == 0 and len(cache) == 0
