@@ -16,6 +16,7 @@ from app.db.engine import database_url, make_engine, session_factory
 from app.db.tables import Network
 from app.services.predictor import Predictor
 from app.settings import Settings, get_settings
+from app.threads import single_threaded_blas
 
 API_VERSION = "1.0.0"
 DESCRIPTION = """procab learns how people drive (maximum-entropy inverse optimal control) and predicts their
@@ -27,6 +28,7 @@ Unauthorized, Forbidden, Conflict). Send `Authorization: Bearer KEY` (keys: `pro
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The API over the configured database and data directory (the database must be migrated)."""
     settings = settings or get_settings()
+    single_threaded_blas()  # requests run on a thread pool (and ``--workers`` processes): no BLAS threads too
     url = database_url(settings)
     engine = make_engine(url)
     metrics = Metrics()

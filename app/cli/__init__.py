@@ -19,6 +19,9 @@ def main() -> None:
     ``error: …`` line and exit status 2; nothing the user typed produces a traceback."""
     import click
 
+    from app.threads import single_threaded_blas
+
+    single_threaded_blas()
     try:
         status = cli(standalone_mode=False)
     except ProcabError as exc:

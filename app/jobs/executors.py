@@ -17,7 +17,10 @@ from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from typing import Any, Protocol
 
+from threadpoolctl import threadpool_limits
+
 from app.matching import default_workers
+from app.threads import single_threaded_blas
 from models.errors import ProcabError
 from models.graph import TurnGraph
 
@@ -48,6 +51,10 @@ class Executor(Protocol):
 
 
 _graph: TurnGraph | None = None  # the graph forked workers inherit
+
+
+def _worker_start() -> None:
+    single_threaded_blas()  # the pool is the parallelism: BLAS threads in each worker would oversubscribe
 
 
 def _run_on_inherited_graph(task: GraphTask) -> Any:
@@ -100,7 +107,9 @@ class LocalExecutor:
         global _graph
         _graph = graph
         try:
-            with ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("fork")) as pool:
+            with ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("fork"), initializer=_worker_start
+            ) as pool:
 
                 def fan_out(tasks: Sequence[GraphTask]) -> list[Any]:
                     return _collect([pool.submit(_run_on_inherited_graph, task) for task in tasks], on_done)
@@ -111,7 +120,8 @@ class LocalExecutor:
 
 
 def _run_batch_on_scattered_graph(graph: TurnGraph, tasks: Sequence[GraphTask]) -> list[Any]:
-    return [task.run(graph) for task in tasks]
+    with threadpool_limits(1, user_api="blas"):  # a Dask worker's threads are the parallelism
+        return [task.run(graph) for task in tasks]
 
 
 #: Dask tasks carry batches, at least this many batches per worker thread (for balance) and at most
