@@ -73,8 +73,10 @@ def run(data_dir: Path, users: int) -> None:
     app = create_app(Settings(data_dir=data_dir, require_auth=False, embedded_worker=False))
     by_taxi = _trips()
     taxis = sorted(by_taxi)[:users]
-    timed: dict[str, list[float]] = {k: [] for k in ("cold", "cached", "fastest", "predict", "first", "later")}
+    kinds = ("healthz", "cold", "cached", "fastest", "predict", "first", "later")
+    timed: dict[str, list[float]] = {k: [] for k in kinds}
     rows_bytes: list[int] = []
+    answered: list[str] = []
 
     def route_query(taxi: str, profile: str = "personalized") -> dict[str, str]:
         points = by_taxi[taxi][0]
@@ -94,15 +96,19 @@ def run(data_dir: Path, users: int) -> None:
 
     with TestClient(app) as client:
         predictor = app.state.procab.predictor
+        for _ in range(200):
+            timed_call("healthz", client.get, "/healthz")
         warm = route_query(taxis[0])
         client.get("/v1/routes", params={**warm, "user_id": "benchmark-nobody"})  # network, population row
         for taxi in taxis:
             if timed_call("cold", client.get, "/v1/routes", params=route_query(taxi)).status_code != 200:
                 continue  # an end off the map
+            answered.append(taxi)
             timed_call("cached", client.get, "/v1/routes", params=route_query(taxi))
             timed_call("fastest", client.get, "/v1/routes", params=route_query(taxi, "fastest"))
             rows_bytes.append(predictor._weights.nbytes // max(len(predictor._weights), 1))
-        for taxi in taxis:
+        cached = [t for t in reversed(answered) if len(answered) - answered.index(t) < len(predictor._weights)]
+        for taxi in cached:  # the most recent, whose weights rows are still cached
             points = by_taxi[taxi][0]
             half = points[: max(2, len(points) // 2)]
             body = {"user_id": taxi, "points": [[x, y, 1.4e9 + 15.0 * i] for i, (x, y) in enumerate(half)]}
@@ -132,6 +138,7 @@ def run(data_dir: Path, users: int) -> None:
         ),
         ("live trip, first point", f"p50 {_ms(timed['first'], 50):.1f} ms  p99 {_ms(timed['first'], 99):.1f} ms"),
         ("live trip, later points", f"p50 {_ms(timed['later'], 50):.1f} ms  p99 {_ms(timed['later'], 99):.1f} ms"),
+        ("floor: GET /healthz", f"p50 {_ms(timed['healthz'], 50):.1f} ms  p99 {_ms(timed['healthz'], 99):.1f} ms"),
         ("memory per cached weights row", f"{np.median(rows_bytes) / 2**20:.2f} MB"),
     ]
     report("Serving on Porto, in process", rows)

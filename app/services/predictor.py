@@ -17,6 +17,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -50,7 +51,7 @@ from models.learning import check_margin
 from models.margin import MARGIN
 from models.matching import MapMatcher, MatchResult, OnlineMatcher
 from models.network import RoadNetwork
-from models.partition import PartitionSolver
+from models.partition import PartitionSolver, TurnGraphOrdering
 from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
 from models.trace import Trace
 
@@ -206,16 +207,27 @@ class ServedWeights:
     scope_key: str
     theta: NDArray[np.float64]
     rewards: NDArray[np.float64]
-    solver: PartitionSolver
+    factorising: Future[PartitionSolver]  # started as the row is built, finished while its first route is searched
     planner: RoutePlanner
     along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
+    ordering: TurnGraphOrdering
+
+    @property
+    def solver(self) -> PartitionSolver:
+        """The factorised partition functions (waits for the factorisation if it is still running)."""
+        return self.factorising.result()
 
     @property
     def nbytes(self) -> int:
         """What this row holds in memory (~5 MB on Porto: the factors, the costs; the network's share of it —
         ordering, factor pattern, features — is counted once with the network, not here)."""
         arrays = (self.theta, self.rewards, self.along_cost)
-        return int(sum(a.nbytes for a in arrays) + self.solver.nbytes + self.planner.nbytes)
+        if self.factorising.done() and self.factorising.exception() is None:
+            factors = self.factorising.result().nbytes
+        else:  # what the factorisation will hold: L and U entries and U's diagonal
+            pattern = self.ordering.pattern
+            factors = 8 * (pattern.l_indices.shape[0] + pattern.u_indices.shape[0] + self.ordering.n_segments)
+        return int(sum(a.nbytes for a in arrays) + factors + self.planner.nbytes)
 
 
 @dataclass
@@ -243,7 +255,7 @@ class Predictor:
         self,
         data_dir: Path,
         *,
-        weights_capacity: int = 64,
+        weights_capacity: int = 4096,
         weights_memory_mb: float = 512.0,
         trips_capacity: int = 4096,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
@@ -258,12 +270,14 @@ class Predictor:
             weigh=lambda row: row.nbytes,
             max_bytes=int(weights_memory_mb * 2**20),
         )
+        self._residual_graphs: LRU[tuple[int, int], TurnGraph] = LRU(8, "residual_graph", on_cache_lookup)
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
         self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._lengths: LRU[tuple[int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._densities: LRU[tuple[int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
+        self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
 
     # -- resolving what serves a request ---------------------------------------------------------------------
     def network_row(self, session: Session, name: str | None) -> Network:
@@ -312,26 +326,43 @@ class Predictor:
                 raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
             if row.segment_rewards is not None and len(row.segment_rewards) != 8 * served.network.n_segments:
                 raise ProcabError(f"weights {row.id} carry residuals for another network than {served.name}")
-            # θ goes with the per-segment residuals it was fitted on top of (the run's population row's).
-            graph = served.graph.with_segment_rewards(queries.segment_rewards_of(session, row))
+            # θ goes with the per-segment residuals it was fitted on top of (the run's population row's), whose
+            # graph every row of the run shares.
+            carrier = row.id if row.segment_rewards is not None else row.residuals_from
+            graph = (
+                served.graph
+                if carrier is None
+                else self._residual_graphs.get_or_create(
+                    (served.row_id, carrier),
+                    lambda: served.graph.with_segment_rewards(queries.segment_rewards_of(session, row)),
+                )
+            )
             # Served only inside the convergence margin. A fit never writes anything else and stores the bound
             # it certified; a row without one (written before the margin existed) is checked here.
             bound = (row.metrics or {}).get("spectral_radius_bound")
             if bound is None or not bound <= MARGIN:
                 check_margin(graph, theta)
             rewards = graph.rewards(theta)
-            started = time.perf_counter()
-            solver = PartitionSolver(graph.ordering, rewards)
-            self._on_solve("factorise", time.perf_counter() - started)
+            # The factorisation (compiled, without the GIL) runs beside the planner's setup and the first
+            # route's search: only the route's probability waits for it.
+            factorising = self._factorise.submit(self._timed_factorisation, graph.ordering, rewards)
             # No per-θ landmark set: it cost a new row ~200 ms, and a route's search starts from every origin
             # candidate at once (Dijkstra), which landmarks do not speed up; the final pair's A* is quick.
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
             along = -(served.per_length_features @ theta)
-            return ServedWeights(row.id, row.scope, row.scope_key, theta, rewards, solver, planner, along)
+            return ServedWeights(
+                row.id, row.scope, row.scope_key, theta, rewards, factorising, planner, along, graph.ordering
+            )
 
         return self._weights.get_or_create(weights_id, build)
+
+    def _timed_factorisation(self, ordering: TurnGraphOrdering, rewards: NDArray[np.float64]) -> PartitionSolver:
+        started = time.perf_counter()
+        solver = PartitionSolver(ordering, rewards)
+        self._on_solve("factorise", time.perf_counter() - started)
+        return solver
 
     def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
         """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""
