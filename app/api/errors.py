@@ -9,7 +9,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.db.queries import NotFoundError, ScopeBusyError
+from app.db.queries import NotFoundError, PointConflictError, ScopeBusyError
 from app.io.artifacts import ArtifactError
 from app.services.predictor import NoSegmentError
 from models.errors import DivergentRewardError, ProcabError
@@ -83,6 +83,8 @@ def _domain(exc: ProcabError) -> tuple[int, str]:
         return 404, "NotFound"
     if isinstance(exc, ScopeBusyError):
         return 409, "Conflict"
+    if isinstance(exc, PointConflictError):
+        return 409, "PointConflict"
     if isinstance(exc, DivergentRewardError):
         return 503, "InvalidWeights"
     return 400, "InvalidValue"

@@ -474,19 +474,41 @@ def live_points(session: Session, *, trip_id: str) -> list[tuple[int, float, flo
     return [tuple(row) for row in session.execute(query.order_by(LivePoint.seq))]  # type: ignore[misc]
 
 
+class PointConflictError(ProcabError):
+    """A point repeats a stored seq with other coordinates or time: a retry must send the same point."""
+
+
 def add_live_points(
     session: Session, *, trip_id: str, points: Sequence[tuple[int, float, float, float]]
 ) -> tuple[int, int]:
-    """Store points whose seq is new (a repeated seq is a client's retry: ignored). Returns (added, ignored)."""
-    seqs = [p[0] for p in points]
-    known = set(session.scalars(select(LivePoint.seq).where(LivePoint.trip_id == trip_id, LivePoint.seq.in_(seqs))))
-    added = 0
-    seen: set[int] = set()
-    for seq, lon, lat, t in points:
-        if seq in known or seq in seen:
-            continue
-        seen.add(seq)
-        session.add(LivePoint(trip_id=trip_id, seq=seq, lon=lon, lat=lat, t=t))
-        added += 1
-    session.flush()
+    """Store points whose seq is new; a seq already stored with the same (lon, lat, t) is a client's retry,
+    ignored. Safe under concurrent identical retries (an insert that skips existing keys, on both backends).
+    Raises ``PointConflictError`` — the caller rolls back, so nothing is half-stored — when a seq is stored
+    (or repeated within the request) with other values. Returns (added, ignored)."""
+    unique: dict[int, tuple[int, float, float, float]] = {}
+    for point in points:
+        earlier = unique.setdefault(point[0], point)
+        if earlier != point:
+            raise PointConflictError(f"seq {point[0]} is sent twice with different coordinates or times")
+    rows = [{"trip_id": trip_id, "seq": seq, "lon": lon, "lat": lat, "t": t} for seq, lon, lat, t in unique.values()]
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    dialect = session.get_bind().dialect.name
+    insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+    now = utc_now()
+    statement = insert(LivePoint).values([{**row, "received_at": now} for row in rows])
+    result = session.execute(statement.on_conflict_do_nothing(index_elements=["trip_id", "seq"]))
+    added = max(int(result.rowcount or 0), 0)  # type: ignore[attr-defined]
+    if added < len(rows):  # some were stored already: only the very same point is a retry
+        stored = session.execute(
+            select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t).where(
+                LivePoint.trip_id == trip_id, LivePoint.seq.in_(list(unique))
+            )
+        )
+        for seq, lon, lat, t in stored:
+            if (seq, lon, lat, t) != unique[seq]:
+                raise PointConflictError(
+                    f"seq {seq} is stored already with other values ([{lon}, {lat}] at t={t:g}); "
+                    "a retry must repeat the point exactly"
+                )
     return added, len(points) - added

@@ -455,3 +455,46 @@ def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest(
     assert len(cache) == 1 and cache.get("big") is not None and cache.nbytes == 50
     cache.pop("big")
     assert cache.nbytes == 0 and len(cache) == 0
+
+
+def test_identical_concurrent_retries_store_each_point_once_and_all_succeed(world, client):
+    """16 identical requests at once, for 10 points: every answer is 200 and each (trip, seq) is one row."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    points = world.timed_points(world.fresh_trips[2])[:10]
+
+    def send(seq: int) -> int:
+        lon, lat, t = points[seq]
+        body = {"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}]}
+        return client.post(f"/v1/trips/{trip_id}/points", json=body, headers=world.headers()).status_code
+
+    with ThreadPoolExecutor(16) as pool:
+        for seq in range(len(points)):
+            statuses = list(pool.map(send, [seq] * 16))
+            assert statuses == [200] * 16, statuses
+    with world.factory() as session:
+        rows = session.execute(
+            select(LivePoint.seq, func.count()).where(LivePoint.trip_id == trip_id).group_by(LivePoint.seq)
+        )
+        assert dict(rows.all()) == {seq: 1 for seq in range(len(points))}
+
+
+def test_a_repeated_seq_with_other_coordinates_is_a_conflict_and_stores_nothing(world, client):
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    (lon, lat, t), (lon2, lat2, t2) = world.timed_points(world.fresh_trips[1])[:2]
+    first = {"seq": 0, "lon": lon, "lat": lat, "t": t}
+    assert (
+        client.post(f"/v1/trips/{trip_id}/points", json={"points": [first]}, headers=world.headers()).status_code == 200
+    )
+    moved = {**first, "lon": lon + 0.001}
+    fresh = {"seq": 1, "lon": lon2, "lat": lat2, "t": t2}
+    response = client.post(f"/v1/trips/{trip_id}/points", json={"points": [fresh, moved]}, headers=world.headers())
+    assert response.status_code == 409 and response.json()["code"] == "PointConflict"
+    assert "seq 0" in response.json()["detail"]
+    twice = client.post(
+        f"/v1/trips/{trip_id}/points", json={"points": [fresh, {**fresh, "lat": lat2 + 0.001}]}, headers=world.headers()
+    )
+    assert twice.status_code == 409 and "seq 1" in twice.json()["detail"]
+    with world.factory() as session:  # seq 1 was in both refused requests: not stored
+        assert session.scalars(select(LivePoint.seq).where(LivePoint.trip_id == trip_id)).all() == [0]
