@@ -28,6 +28,23 @@ class Settings(BaseSettings):
         description="memory for the solver state of weights rows per API process (~5 MB a row on Porto); the "
         "least recently used rows are dropped beyond it and rebuilt on their next request",
     )
+    max_body_bytes: int = Field(
+        default=1_048_576,
+        ge=1024,
+        description="largest request body accepted (413 beyond it); ~0.5 MB is a 10,000-point prediction",
+    )
+    body_timeout_s: float = Field(
+        default=30.0, gt=0, description="a request body must arrive within this many seconds (408 after)"
+    )
+    max_connections: int = Field(
+        default=512, ge=1, description="connections and tasks one `procab serve` process holds at once (503 after)"
+    )
+    raw_points_retention_days: float | None = Field(
+        default=None,
+        ge=0,
+        description="drop raw GPS points of trips that ended this many days ago (`procab worker` does it hourly, "
+        "`procab trips purge` at once); unset: keep them",
+    )
     preload_networks: bool = Field(default=True, description="load every registered network when the API starts")
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 from sqlalchemy import select
 
 from app.api import errors
 from app.api.deps import AppState
+from app.api.limits import RequestLimits
 from app.api.metrics import Metrics
-from app.api.routers import admin, destinations, health, routes, trips
+from app.api.routers import admin, destinations, health, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
 from app.db.tables import Network
 from app.services.predictor import Predictor
@@ -54,6 +57,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.procab = state
     errors.install(app)
     metrics.install(app)
-    for module in (routes, destinations, trips, admin, health):
+    app.add_middleware(
+        RequestLimits, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s
+    )  # outermost: before any parsing
+    for module in (routes, destinations, trips, users, admin, health):
         app.include_router(module.router)
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            generated = get_openapi(
+                title=app.title, version=app.version, description=app.description, routes=app.routes
+            )
+            app.openapi_schema = errors.document_problems(generated)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
     return app

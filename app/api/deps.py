@@ -52,8 +52,11 @@ class Caller:
 
     def act_for(self, user: str) -> None:
         """A key bound to a user may only act for that user."""
-        if self.role != "admin" and self.user is not None and self.user != user:
+        if not self.may_act_for(user):
             raise forbidden(f"this key acts for user {self.user!r}, not {user!r}")
+
+    def may_act_for(self, user: str) -> bool:
+        return self.role == "admin" or self.user is None or self.user == user
 
 
 def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None, Header()] = None) -> Caller:

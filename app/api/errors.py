@@ -48,6 +48,8 @@ _TITLES = {
     403: "Forbidden",
     404: "Not Found",
     405: "Method Not Allowed",
+    408: "Request Timeout",
+    415: "Unsupported Media Type",
     409: "Conflict",
     413: "Content Too Large",
     422: "Unprocessable Content",
@@ -117,4 +119,72 @@ def install(app: FastAPI) -> None:
         code = {404: "NotFound", 405: "MethodNotAllowed", 401: "Unauthorized", 403: "Forbidden"}.get(
             exc.status_code, "Error"
         )
-        return problem(exc.status_code, code, str(exc.detail), instance=request.url.path)
+        response = problem(exc.status_code, code, str(exc.detail), instance=request.url.path)
+        for name, value in (exc.headers or {}).items():  # e.g. Allow on a 405
+            response.headers[name] = value
+        return response
+
+
+#: statuses an operation may answer besides its success, and when (used for the OpenAPI document)
+_PROBLEM_STATUSES = {
+    400: "a bad input: the field is named in `errors`",
+    401: "no API key, or an unknown one",
+    403: "the key may not do this (another user's data, or an admin route)",
+    404: "what the request names does not exist (a network, a trip, a job, weights)",
+    409: "the request conflicts with the stored state (see `code`)",
+    413: "the body is larger than the server accepts",
+    415: "the body is not JSON",
+    503: "the weights serving this user are outside the convergence margin",
+}
+_CONFLICTS = {("post", "/v1/admin/retrain"), ("post", "/v1/trips/{trip_id}/points")}
+_MODEL_ROUTES = ("/v1/routes", "/v1/path-density", "/v1/destinations/predict", "/v1/trips")
+_OPEN = {"/healthz", "/readyz", "/metrics"}
+
+
+def document_problems(schema: dict[str, Any]) -> dict[str, Any]:
+    """The OpenAPI document as the server behaves: every error is problem+json with the statuses above
+    (FastAPI lists a 422 the server never sends: validation errors are 400s)."""
+    components = schema.setdefault("components", {}).setdefault("schemas", {})
+    components["Problem"] = {
+        "type": "object",
+        "required": ["type", "title", "status", "code", "detail"],
+        "properties": {
+            "type": {"type": "string"},
+            "title": {"type": "string"},
+            "status": {"type": "integer"},
+            "code": {"type": "string", "description": "machine-readable, e.g. InvalidValue, NoRoute, NotFound"},
+            "detail": {"type": "string"},
+            "instance": {"type": "string"},
+            "errors": {
+                "type": "array",
+                "items": {
+                    "type": "object",
+                    "properties": {"field": {"type": "string"}, "message": {"type": "string"}},
+                },
+            },
+        },
+    }
+    for component in ("HTTPValidationError", "ValidationError"):
+        components.pop(component, None)
+    for path, operations in schema.get("paths", {}).items():
+        for method, operation in operations.items():
+            responses = operation.setdefault("responses", {})
+            responses.pop("422", None)
+            if path in _OPEN:
+                continue
+            statuses = [400, 401, 403, 404]
+            if (method, path) in _CONFLICTS:
+                statuses.append(409)
+            if "requestBody" in operation or method in ("post", "put", "patch"):
+                statuses += [413, 415]
+            if path.startswith(_MODEL_ROUTES):
+                statuses.append(503)
+            for status in statuses:
+                responses.setdefault(
+                    str(status),
+                    {
+                        "description": _PROBLEM_STATUSES[status],
+                        "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+                    },
+                )
+    return schema

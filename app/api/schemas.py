@@ -6,9 +6,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False)]
-Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False)]
-EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False)]
+# Numbers and flags are strict: JSON false is no time and 0 no flag (pydantic would otherwise coerce them).
+Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False, strict=True)]
+Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False, strict=True)]
+EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False, strict=True)]
 UserId = Annotated[str, Field(min_length=1, max_length=200)]
 NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
 
@@ -66,7 +67,7 @@ class PredictIn(Strict):
     user_id: UserId
     network: NetworkName | None = None
     points: TimedPoints = Field(min_length=2, max_length=MAX_POINTS)
-    k: int = Field(default=5, ge=1, le=50)
+    k: int = Field(default=5, ge=1, le=50, strict=True)
 
 
 BEST_GUESS = Field(
@@ -106,7 +107,7 @@ class TripCreated(BaseModel):
 
 
 class LivePointIn(Strict):
-    seq: int = Field(ge=0, le=10_000_000)
+    seq: int = Field(ge=0, le=10_000_000, strict=True)
     lon: Longitude
     lat: Latitude
     t: EpochSeconds
@@ -114,7 +115,7 @@ class LivePointIn(Strict):
 
 class LivePointsIn(Strict):
     points: list[LivePointIn] = Field(min_length=1, max_length=MAX_LIVE_POINTS)
-    k: int = Field(default=5, ge=1, le=50)
+    k: int = Field(default=5, ge=1, le=50, strict=True)
 
     @model_validator(mode="after")
     def _ordered(self) -> LivePointsIn:
@@ -147,7 +148,7 @@ class TripState(BaseModel):
 
 
 class TripEndIn(Strict):
-    keep: bool = Field(default=True, description="store the trip for training")
+    keep: bool = Field(default=True, description="store the trip for training", strict=True)
 
 
 class MatchIn(Strict):

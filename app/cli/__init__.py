@@ -18,6 +18,7 @@ def main() -> None:
     """Console entry point: domain errors and usage mistakes (an unknown command, a bad option) become one
     ``error: …`` line and exit status 2; nothing the user typed produces a traceback."""
     import click
+    import sqlalchemy.exc
 
     from app.threads import single_threaded_blas
 
@@ -26,6 +27,10 @@ def main() -> None:
         status = cli(standalone_mode=False)
     except ProcabError as exc:
         typer.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except sqlalchemy.exc.OperationalError as exc:  # the database is down, unreachable or refuses us
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig is not None else str(exc).splitlines()[0]
+        typer.echo(f"error: cannot use the database: {reason}", err=True)
         sys.exit(2)
     except typer.Abort:
         sys.exit(1)

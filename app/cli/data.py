@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -19,6 +20,7 @@ from app.db.tables import Network, TrainingJob
 from app.jobs.executors import executor_from
 from app.jobs.train import TrainingParameters
 from app.jobs.worker import run_worker, train_now
+from app.settings import Settings
 from models.errors import ProcabError
 
 db_cli = typer.Typer(no_args_is_help=True, help="The database: migrations.")
@@ -54,6 +56,17 @@ def db_current(ctx: typer.Context) -> None:
     """Show the database's revision and the newest one."""
     url = database_url(settings_of(ctx))
     typer.echo(f"database {current_revision(make_engine(url)) or 'base'} · newest {head_revision()}")
+
+
+@users_cli.command("delete")
+def users_delete(ctx: typer.Context, user: Annotated[str, typer.Argument(help="The user's id.")]) -> None:
+    """Delete a user and everything stored about them (trips, live trips and points, user weights, bound API
+    keys), in one transaction. Running API processes stop serving them at once."""
+    factory = open_database(settings_of(ctx))
+    with transaction(factory) as session:
+        removed = queries.delete_user(session, user=user)
+    counts = ", ".join(f"{count:,} {what.replace('_', ' ')}" for what, count in removed["deleted"].items())
+    typer.echo(f"deleted    user {user}: {counts}")
 
 
 @users_cli.command("import")
@@ -180,8 +193,14 @@ def worker(
         once=once,
         poll_s=poll,
         say=lambda message: typer.echo(message, err=True),
+        retention=_retention(settings),
     )
     typer.echo(f"worker ran {ran} jobs")
+
+
+def _retention(settings: Settings) -> timedelta | None:
+    days = settings.raw_points_retention_days
+    return None if days is None else timedelta(days=days)
 
 
 @jobs_cli.command("list")

@@ -33,7 +33,19 @@ def serve(
     # Worker processes build the app from the environment: hand them this command's settings.
     os.environ["PROCAB_DATA_DIR"] = str(settings.data_dir)
     os.environ["PROCAB_DATABASE_URL"] = database_url(settings)
-    uvicorn.run("app.api:create_app", factory=True, host=host, port=port, workers=workers, log_level="info")
+    uvicorn.run(
+        "app.api:create_app",
+        factory=True,
+        host=host,
+        port=port,
+        workers=workers,
+        log_level="info",
+        # A worker loads the networks before it answers: on a busy machine that takes longer than uvicorn's
+        # default health check allows, and the supervisor would kill it as dead at every start.
+        timeout_worker_healthcheck=120,
+        timeout_keep_alive=5,  # idle keep-alive connections are closed after 5 s
+        limit_concurrency=settings.max_connections,  # beyond it, 503 at once
+    )
 
 
 @keys_cli.command("create")

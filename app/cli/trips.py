@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -16,6 +17,7 @@ from app.db.engine import transaction
 from app.io.artifacts import load_network
 from app.io.traces import read_traces, summarise_errors
 from app.matching import match_traces
+from models.errors import ProcabError
 
 trips_cli = typer.Typer(no_args_is_help=True, help="GPS trips: read, map-match, store.")
 cli.add_typer(trips_cli, name="trips")
@@ -84,3 +86,22 @@ def trips_import(
     for line in summarise_errors(result.errors):
         typer.echo(f"rejected   {line}")
     typer.echo(f"stored     {added:,} new trips in the database ({present:,} were already there)")
+
+
+@trips_cli.command("purge")
+def trips_purge(
+    ctx: typer.Context,
+    older_than_days: Annotated[
+        float | None,
+        typer.Option(min=0.0, help="Age in days (default: the PROCAB_RAW_POINTS_RETENTION_DAYS setting)."),
+    ] = None,
+) -> None:
+    """Drop the raw GPS points of trips that ended longer ago (matched segment paths stay for training)."""
+    settings = settings_of(ctx)
+    days = older_than_days if older_than_days is not None else settings.raw_points_retention_days
+    if days is None:
+        raise ProcabError("say how old: --older-than-days N, or set PROCAB_RAW_POINTS_RETENTION_DAYS")
+    factory = open_database(settings)
+    with transaction(factory) as session:
+        purged = queries.purge_raw_points(session, older_than=timedelta(days=days))
+    typer.echo(f"purged     points of {purged['trips']:,} stored trips and {purged['live_points']:,} live points")

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import and_, func, or_, select, update
+from sqlalchemy import and_, delete, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -278,6 +278,7 @@ def reap_stale_jobs(session: Session, *, older_than: timedelta, max_attempts: in
     for job in stale:
         if job.attempts < max_attempts:
             job.status, job.worker, job.stage = "queued", None, f"requeued: worker {job.worker} stopped beating"
+            job.progress = 0.0  # the next attempt starts over
             done.append((job.id, "requeued"))
         else:
             job.status, job.finished_at = "failed", utc_now()
@@ -512,3 +513,48 @@ def add_live_points(
                     "a retry must repeat the point exactly"
                 )
     return added, len(points) - added
+
+
+# -- privacy ---------------------------------------------------------------------------------------------------
+def delete_user(session: Session, *, user: str) -> dict[str, Any]:
+    """Remove a user and everything stored about them: trips, live trips and their points, user-scope
+    weights rows (and which of them is active), API keys bound to them. In the caller's transaction.
+    Returns what was removed, with the ids of the weights rows and live trips (for cache eviction); raises
+    ``NotFoundError`` for an unknown user."""
+    row = session.scalar(select(User).where(User.external_id == user))
+    if row is None:
+        raise NotFoundError(f"user {user} does not exist")
+    live = list(session.scalars(select(LiveTrip.id).where(LiveTrip.user_id == row.id)))
+    weights = list(session.scalars(select(Weights.id).where(Weights.scope == "user", Weights.scope_key == user)))
+    counts = {
+        "trips": session.scalar(select(func.count()).select_from(Trip).where(Trip.user_id == row.id)) or 0,
+        "live_trips": len(live),
+        "live_points": session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id.in_(live)))
+        or 0,
+        "weights": len(weights),
+        "api_keys": session.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.user_id == row.id)) or 0,
+    }
+    # Explicit, children first (not left to ON DELETE CASCADE, which SQLite applies only with its pragma on).
+    session.execute(delete(LivePoint).where(LivePoint.trip_id.in_(live)))
+    session.execute(delete(LiveTrip).where(LiveTrip.user_id == row.id))
+    session.execute(delete(ActiveWeights).where(ActiveWeights.weights_id.in_(weights)))
+    session.execute(
+        update(Weights).where(Weights.residuals_from.in_(weights)).values(residuals_from=None)
+    )  # no row names a user's row as its residual carrier, but keep the constraint whole
+    session.execute(delete(Weights).where(Weights.id.in_(weights)))
+    session.execute(delete(Trip).where(Trip.user_id == row.id))
+    session.execute(delete(ApiKey).where(ApiKey.user_id == row.id))
+    session.execute(delete(User).where(User.id == row.id))
+    session.flush()
+    return {"user": user, "deleted": counts, "weights_ids": weights, "live_trip_ids": live}
+
+
+def purge_raw_points(session: Session, *, older_than: timedelta) -> dict[str, int]:
+    """Drop the raw GPS points of trips that ended more than ``older_than`` ago: the live points of ended
+    live trips, and the stored points of trips (their matched segment paths, which training uses, stay)."""
+    cutoff = utc_now() - older_than
+    ended = select(LiveTrip.id).where(LiveTrip.status == "ended", LiveTrip.ended_at < cutoff)
+    live = session.execute(delete(LivePoint).where(LivePoint.trip_id.in_(ended)))
+    stored = session.execute(update(Trip).where(Trip.created_at < cutoff).values(points=[]))
+    session.flush()
+    return {"live_points": int(live.rowcount or 0), "trips": int(stored.rowcount or 0)}  # type: ignore[attr-defined]

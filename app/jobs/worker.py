@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import socket
 import time
@@ -34,12 +35,21 @@ def run_worker(
     heartbeat_s: float = 5.0,
     say: Callable[[str], None] = print,
     should_stop: Callable[[], bool] = lambda: False,
+    retention: timedelta | None = None,
 ) -> int:
     """Claim and run queued jobs until stopped (``once``: until the queue is empty). Before each claim,
-    running jobs with a stale heartbeat are requeued or failed. Returns the number of jobs run."""
+    running jobs with a stale heartbeat are requeued or failed, and (given ``retention``, at most hourly)
+    raw points older than it are dropped. Returns the number of jobs run."""
     worker = worker_name()
     ran = 0
+    purged_at = -math.inf
     while not should_stop():
+        if retention is not None and time.monotonic() - purged_at >= 3600.0:
+            with transaction(factory) as session:
+                purged = queries.purge_raw_points(session, older_than=retention)
+            purged_at = time.monotonic()
+            if purged["trips"] or purged["live_points"]:
+                say(f"retention: dropped the points of {purged['trips']} trips and {purged['live_points']} live points")
         with transaction(factory) as session:
             for job_id, action in queries.reap_stale_jobs(session, older_than=stale_after):
                 say(f"job {job_id}: {action} (its worker stopped sending heartbeats)")

@@ -26,7 +26,7 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.db import queries
@@ -129,6 +129,12 @@ class LRU(Generic[K, V]):
         with self._lock:
             self._items.pop(key, None)
             self.nbytes -= self._sizes.pop(key, 0)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
+            self._sizes.clear()
+            self.nbytes = 0
 
     def __len__(self) -> int:
         return len(self._items)
@@ -272,9 +278,9 @@ class Predictor:
         )
         self._residual_graphs: LRU[tuple[int, int], TurnGraph] = LRU(8, "residual_graph", on_cache_lookup)
         self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
-        self._ends: LRU[tuple[int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
-        self._lengths: LRU[tuple[int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
-        self._densities: LRU[tuple[int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
+        self._ends: LRU[tuple[int, int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
+        self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
@@ -435,25 +441,26 @@ class Predictor:
 
     def _trip_ends(
         self, session: Session, network_id: int, user: str | None
-    ) -> tuple[tuple[int, int, int], NDArray[np.int64]]:
-        """The cache key (network, user id or −1 for everyone, newest trip id) and the (n, 2) trip ends."""
+    ) -> tuple[tuple[int, int, int, int], NDArray[np.int64]]:
+        """The cache key (network, user id or −1 for everyone, newest trip id, number of trips — a deletion
+        changes it, in every process) and the (n, 2) trip ends."""
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
-        newest_query = select(Trip.id).where(Trip.network_id == network_id)
+        newest_query = select(func.max(Trip.id), func.count()).select_from(Trip).where(Trip.network_id == network_id)
         user_id = -1  # everyone
         if user is not None:
             found = session.scalar(select(User.id).where(User.external_id == user))
             if found is None:
-                return (network_id, -2, 0), np.zeros((0, 2), dtype=np.int64)
+                return (network_id, -2, 0, 0), np.zeros((0, 2), dtype=np.int64)
             user_id = found
             query = query.where(Trip.user_id == user_id)
             newest_query = newest_query.where(Trip.user_id == user_id)
-        newest = session.scalar(newest_query.order_by(Trip.id.desc()).limit(1)) or 0
+        newest, count = session.execute(newest_query).one()
 
         def load() -> NDArray[np.int64]:
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
-        key = (network_id, user_id, newest)
+        key = (network_id, user_id, int(newest or 0), int(count))
         return key, self._ends.get_or_create(key, load)
 
     def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
@@ -554,6 +561,16 @@ class Predictor:
 
     def forget_trip(self, trip_id: str) -> None:
         self._live.pop(trip_id)
+
+    def forget_user(self, weights_ids: Sequence[int], live_trip_ids: Sequence[str]) -> None:
+        """Drop what this process cached of a deleted user: their weights rows, live trips, and the trip-end
+        priors (which held their trips' ends)."""
+        for weights_id in weights_ids:
+            self._weights.pop(weights_id)
+        for trip_id in live_trip_ids:
+            self._live.pop(trip_id)
+        for cache in (self._ends, self._lengths, self._densities):
+            cache.clear()
 
     def cache_sizes(self) -> dict[str, tuple[int, int]]:
         """(entries, bytes) of the caches that hold solver state (bytes only where they are weighed)."""

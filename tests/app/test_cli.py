@@ -165,6 +165,11 @@ def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
         (["no-such-command"], "No such command 'no-such-command'"),
         (["evaluate"], "Missing option '--network'"),
         (["network", "synth", "--segments", "lots"], "Invalid value for '--segments'"),
+        (["keys", "create", "--role", "superuser"], "role must be admin or client"),
+        (["users", "delete", "nobody"], "user nobody does not exist"),
+        (["trips", "purge"], "say how old"),
+        # a database that is down: one line, not the driver's traceback
+        (["--database", "postgresql+psycopg://nobody@127.0.0.1:1/x", "jobs", "list"], "cannot use the database"),
     ):
         done = subprocess.run(
             [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(tmp_path), *args],

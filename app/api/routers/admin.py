@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+from typing import Annotated
+
+from fastapi import APIRouter, Path, status
 from sqlalchemy import select
 
 from app.api.deps import AdminDep, SessionDep, StateDep
-from app.api.errors import not_found
+from app.api.errors import invalid, not_found
 from app.api.schemas import JobCreated, JobOut, RetrainIn, WeightsOut
 from app.db import queries
-from app.db.tables import Network, TrainingJob, Weights
+from app.db.tables import Network, TrainingJob, User, Weights
 from app.jobs.background import ensure_worker
 from app.jobs.train import TrainingParameters
+
+#: a stored row's id, within the range both databases hold (PostgreSQL's integer is 32-bit)
+RowId = Annotated[int, Path(ge=1, le=2**31 - 1)]
 
 router = APIRouter(prefix="/v1/admin", tags=["admin"])
 
@@ -52,7 +57,18 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
     runs it; without one (the embedded default) this process starts one in the background."""
     body = body or RetrainIn()
     network = state.predictor.network_row(db, body.network)
-    queries.reap_stale_jobs(db, older_than=queries.STALE_AFTER)
+    if body.scope == "users":
+        known = set(db.scalars(select(User.external_id).where(User.external_id.in_(body.users))))
+        unknown = [user for user in body.users if user not in known]
+        if unknown:
+            shown = ", ".join(unknown[:5]) + (f" and {len(unknown) - 5} more" if len(unknown) > 5 else "")
+            raise invalid("users", f"no trips are stored for {shown}")
+    # A job whose worker died is requeued (or failed) for good — committed on its own, so a 409 below does
+    # not undo it — and, without a separate worker, this process starts one to run it.
+    if queries.reap_stale_jobs(db, older_than=queries.STALE_AFTER):
+        db.commit()
+        if state.settings.embedded_worker:
+            ensure_worker(state.settings, state.database_url)
     parameters = TrainingParameters(users=list(body.users))
     job = queries.enqueue_job(db, network_id=network.id, scope=body.scope, parameters=parameters.to_json())
     db.commit()
@@ -62,7 +78,7 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut)
-def get_job(job_id: int, db: SessionDep, _: AdminDep) -> JobOut:
+def get_job(job_id: RowId, db: SessionDep, _: AdminDep) -> JobOut:
     job = queries.get_job(db, job_id=job_id)
     network = db.scalar(select(Network.name).where(Network.id == job.network_id)) or "?"
     return _job_out(job, network)
@@ -80,7 +96,7 @@ def list_weights(db: SessionDep, _: AdminDep, network: str | None = None, limit:
 
 
 @router.post("/weights/{weights_id}/activate", response_model=WeightsOut)
-def activate(weights_id: int, db: SessionDep, _: AdminDep) -> WeightsOut:
+def activate(weights_id: RowId, db: SessionDep, _: AdminDep) -> WeightsOut:
     """Serve this weights row for its scope again (rollback); picked up by every API process at once."""
     if db.get(Weights, weights_id) is None:
         raise not_found(f"weights {weights_id} do not exist")

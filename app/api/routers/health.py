@@ -18,7 +18,7 @@ def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz")
+@router.get("/readyz", responses={503: {"description": "not ready: the checks say why"}})
 def readyz(state: StateDep) -> JSONResponse:
     checks: dict[str, str] = {}
     ready = True
@@ -42,6 +42,16 @@ def readyz(state: StateDep) -> JSONResponse:
     )
 
 
-@router.get("/metrics")
+@router.get(
+    "/metrics",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"text/plain; version=0.0.4": {"schema": {"type": "string"}}},
+            "description": "Prometheus text exposition",
+        }
+    },
+)
 def metrics(state: StateDep) -> Response:
+    """Prometheus metrics of this process (text exposition format)."""
     return state.metrics.exposition()

@@ -14,7 +14,7 @@ import numpy as np
 from fastapi import APIRouter, status
 
 from app.api.deps import CallerDep, SessionDep, StateDep
-from app.api.errors import ApiError, invalid
+from app.api.errors import ApiError, invalid, not_found
 from app.api.geometry import path_geometry
 from app.api.routers.common import weights_used
 from app.api.routers.destinations import destinations_out
@@ -41,7 +41,8 @@ def start_trip(body: TripIn, state: StateDep, db: SessionDep, who: CallerDep) ->
 
 def _trip(db: Any, who: Any, trip_id: str) -> tuple[LiveTrip, str, Network]:
     trip, user = queries.get_live_trip(db, trip_id=trip_id)
-    who.act_for(user)
+    if not who.may_act_for(user):  # answered as for a trip that does not exist: ids of others stay unknown
+        raise not_found(f"trip {trip_id} does not exist")
     network = db.get(Network, trip.network_id)
     return trip, user, network
 

@@ -1,0 +1,107 @@
+"""What every request must satisfy before a handler sees it (a plain ASGI middleware, in front of FastAPI):
+
+- a body of at most ``max_body_bytes`` (413 ``BodyTooLarge``), refused from its Content-Length before a byte
+  is read, or as soon as a streamed body passes the limit — never buffered beyond it — and all of it within
+  ``body_timeout_s`` (408 ``RequestTimeout``: a client trickling its body does not hold a connection);
+- a body, when there is one, sent as JSON (415 ``UnsupportedMediaType``);
+- no NUL character anywhere — path, query or body (400 ``InvalidValue``): PostgreSQL cannot store one in a
+  text column, and no name, id or key of procab has one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from app.api.errors import problem
+
+#: the default body limit: a 10,000-point prediction request is ~0.5 MB of JSON
+MAX_BODY_BYTES = 1_048_576
+_WITH_BODY = {"POST", "PUT", "PATCH"}
+
+
+class RequestLimits:
+    def __init__(self, app: ASGIApp, max_body_bytes: int = MAX_BODY_BYTES, body_timeout_s: float = 30.0) -> None:
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        path = scope.get("path", "")
+        raw_path = scope.get("raw_path") or path.encode()
+        if "\x00" in path or b"%00" in raw_path or b"%00" in scope.get("query_string", b""):
+            await self._refuse(scope, receive, send, 400, "InvalidValue", "the URL holds a NUL character (%00)")
+            return
+        headers = {name.lower(): value for name, value in scope.get("headers", [])}
+        declared = headers.get(b"content-length")
+        if declared is not None:
+            try:
+                length = int(declared)
+            except ValueError:
+                await self._refuse(scope, receive, send, 400, "InvalidValue", "Content-Length is not a number")
+                return
+            if length > self.max_body_bytes:
+                await self._too_large(scope, receive, send)
+                return
+        if scope.get("method") not in _WITH_BODY:
+            await self.app(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        deadline = asyncio.get_running_loop().time() + self.body_timeout_s
+        while True:
+            try:
+                message = await asyncio.wait_for(receive(), deadline - asyncio.get_running_loop().time())
+            except TimeoutError:
+                detail = f"the body did not arrive within {self.body_timeout_s:g} s"
+                await self._refuse(scope, receive, send, 408, "RequestTimeout", detail)
+                return
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.max_body_bytes:
+                await self._too_large(scope, receive, send)
+                return
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body = b"".join(chunks)
+        if body.strip():
+            media = headers.get(b"content-type", b"").split(b";")[0].strip().lower()
+            if media != b"application/json" and not media.endswith(b"+json"):
+                shown = media.decode("latin-1") or "none"
+                detail = f"send the body as application/json (Content-Type was {shown})"
+                await self._refuse(scope, receive, send, 415, "UnsupportedMediaType", detail)
+                return
+            if b"\x00" in body or b"\\u0000" in body:
+                await self._refuse(scope, receive, send, 400, "InvalidValue", "the body holds a NUL character")
+                return
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        detail = f"the body is larger than {self.max_body_bytes:,} bytes"
+        await self._refuse(scope, receive, send, 413, "BodyTooLarge", detail)
+
+    @staticmethod
+    async def _refuse(scope: Scope, receive: Receive, send: Send, status: int, code: str, detail: str) -> None:
+        response = problem(status, code, detail, instance=scope.get("path"))
+        headers: dict[str, Any] = {}
+        if status in (408, 413):
+            headers["connection"] = "close"
+        response.headers.update(headers)
+        await response(scope, receive, send)

@@ -1,0 +1,266 @@
+"""Inputs that once gave 500s or leaked, answered with a clear 4xx on both backends (issue 14)."""
+
+from __future__ import annotations
+
+from datetime import timedelta
+
+from sqlalchemy import func, select
+
+from app.db.base import utc_now
+from app.db.tables import LivePoint, LiveTrip, TrainingJob
+from tests.app.api.test_api import od as _od
+
+
+def test_ids_beyond_the_database_integer_range_are_a_400_naming_the_id(world, client):
+    for path, method in (
+        ("/v1/admin/weights/9223372036854775808/activate", client.post),
+        ("/v1/admin/weights/2147483648/activate", client.post),
+        ("/v1/admin/jobs/2147483648", client.get),
+        ("/v1/admin/jobs/0", client.get),
+    ):
+        response = method(path, headers=world.headers())
+        assert response.status_code == 400, (path, response.text)
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert response.json()["errors"][0]["field"] in ("weights_id", "job_id")
+    assert client.get("/v1/admin/jobs/2147483647", headers=world.headers()).status_code == 404
+
+
+def test_nul_characters_anywhere_are_a_400_and_store_nothing(world, client):
+    with world.factory() as session:
+        trips_before = session.scalar(select(func.count()).select_from(LiveTrip))
+    for response in (
+        client.post("/v1/trips", json={"user_id": "a\u0000b"}, headers=world.headers()),
+        client.get("/v1/trips/%00", headers=world.headers()),
+        client.get(
+            "/v1/routes", params={"origin": "0,0", "destination": "0,0", "user_id": "a\x00b"}, headers=world.headers()
+        ),
+        client.post(
+            "/v1/trips",
+            content=b'{"user_id": "a\x00b"}',
+            headers={**world.headers(), "content-type": "application/json"},
+        ),
+    ):
+        assert response.status_code == 400, response.text
+        assert "NUL" in response.json()["detail"]
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(LiveTrip)) == trips_before
+
+
+def test_bodies_over_the_limit_are_a_413_before_they_are_parsed(world):
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+
+    with TestClient(create_app(world.settings(max_body_bytes=4096))) as client:
+        big = {"user_id": world.user, "points": [[-8.6, 41.1, float(i)] for i in range(400)]}
+        response = client.post("/v1/destinations/predict", json=big, headers=world.headers())
+        assert response.status_code == 413 and response.json()["code"] == "BodyTooLarge"
+
+        def chunks():  # no Content-Length: refused as the stream passes the limit
+            yield b'{"user_id": "u", "points": ['
+            for i in range(1000):
+                yield b"[-8.6, 41.1, %d]," % i
+            yield b"[-8.6, 41.1, 1001]]}"
+
+        streamed = client.post(
+            "/v1/destinations/predict",
+            content=chunks(),
+            headers={**world.headers(), "content-type": "application/json"},
+        )
+        assert streamed.status_code == 413
+        small = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers())
+        assert small.status_code == 201
+
+
+def test_a_body_that_is_not_json_is_a_415(world, client):
+    response = client.post(
+        "/v1/trips", content=b"user_id=someone", headers={**world.headers(), "content-type": "text/plain"}
+    )
+    assert response.status_code == 415 and response.json()["code"] == "UnsupportedMediaType"
+    assert "text/plain" in response.json()["detail"]
+
+
+def test_another_users_trip_is_answered_as_one_that_does_not_exist(world, client):
+    other = str(world.drivers[1].user)
+    trip_id = client.post("/v1/trips", json={"user_id": other}, headers=world.headers()).json()["trip_id"]
+    theirs = client.get(f"/v1/trips/{trip_id}", headers=world.headers(world.client_key))
+    missing = client.get("/v1/trips/no-such-trip", headers=world.headers(world.client_key))
+    assert theirs.status_code == missing.status_code == 404
+    assert other not in theirs.text
+    lon, lat, t = world.timed_points(world.fresh_trips[0])[0]
+    point = {"points": [{"seq": 0, "lon": lon, "lat": lat, "t": t}]}
+    assert (
+        client.post(f"/v1/trips/{trip_id}/points", json=point, headers=world.headers(world.client_key)).status_code
+        == 404
+    )
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == trip_id)) == 0
+
+
+def test_retraining_unknown_users_is_a_400_naming_them(world, client):
+    response = client.post(
+        "/v1/admin/retrain", json={"scope": "users", "users": [world.user, "nobody", "no-one"]}, headers=world.headers()
+    )
+    assert response.status_code == 400 and response.json()["errors"][0]["field"] == "users"
+    assert "nobody" in response.json()["detail"] and "no-one" in response.json()["detail"]
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(TrainingJob).where(TrainingJob.status == "queued")) == 0
+
+
+def test_a_job_whose_worker_died_is_requeued_for_good_and_run(world, client, monkeypatch):
+    """A running job with a stale heartbeat (its worker was killed): retrain requeues it — kept although
+    retrain itself answers 409 — with its progress reset, and starts a worker for it."""
+    from app.api.routers import admin
+
+    started = []
+    monkeypatch.setattr(admin, "ensure_worker", lambda settings, url: started.append(url) or True)
+    with world.factory() as session:
+        job = TrainingJob(
+            network_id=world.network_id, scope="all", status="running", parameters={}, attempts=1, progress=0.6,
+            stage="users", worker="dead-worker", heartbeat_at=utc_now() - timedelta(minutes=5),
+        )  # fmt: skip
+        session.add(job)
+        session.commit()
+        job_id = job.id
+    settings = client.app.state.procab.settings
+    monkeypatch.setattr(settings, "embedded_worker", True)
+    response = client.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers())
+    assert response.status_code == 409, response.text
+    with world.factory() as session:
+        job = session.get(TrainingJob, job_id)
+        assert job.status == "queued" and job.progress == 0.0 and "requeued" in job.stage
+        session.delete(job)
+        session.commit()
+    assert started  # a worker was started for the requeued job
+
+
+def test_json_types_are_not_coerced(world, client):
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    lon, lat, t = world.timed_points(world.fresh_trips[0])[0]
+    for bad, field in (
+        ({"seq": 0, "lon": lon, "lat": lat, "t": False}, "t"),
+        ({"seq": True, "lon": lon, "lat": lat, "t": t}, "seq"),
+        ({"seq": 0, "lon": str(lon), "lat": lat, "t": t}, "lon"),
+    ):
+        response = client.post(f"/v1/trips/{trip_id}/points", json={"points": [bad]}, headers=world.headers())
+        assert response.status_code == 400, response.text
+        assert any(field in e["field"] for e in response.json()["errors"])
+    ended = client.post(f"/v1/trips/{trip_id}/end", json={"keep": 0}, headers=world.headers())
+    assert ended.status_code == 400 and ended.json()["errors"][0]["field"] == "keep"
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == trip_id)) == 0
+
+
+def test_a_wrong_method_is_a_405_that_says_which_are_allowed(world, client):
+    response = client.delete("/v1/routes", headers=world.headers())
+    assert response.status_code == 405 and "GET" in response.headers["allow"]
+
+
+def test_a_body_that_trickles_past_the_deadline_is_a_408_and_the_app_never_sees_it():
+    import asyncio
+
+    from app.api.limits import RequestLimits
+
+    reached = []
+
+    async def app(scope, receive, send):  # pragma: no cover - must not be reached
+        reached.append(scope)
+
+    async def main():
+        sent = []
+        chunks = [b'{"user_id": ', b'"u"', b"}"]
+
+        async def receive():
+            if len(chunks) > 2:
+                return {"type": "http.request", "body": chunks.pop(0), "more_body": True}
+            await asyncio.sleep(10)  # the client stalls
+            return {"type": "http.request", "body": b"}", "more_body": False}
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {
+            "type": "http", "method": "POST", "path": "/v1/trips", "raw_path": b"/v1/trips", "query_string": b"",
+            "headers": [(b"content-type", b"application/json")],
+        }  # fmt: skip
+        await RequestLimits(app, body_timeout_s=0.2)(scope, receive, send)
+        return sent
+
+    sent = asyncio.run(main())
+    assert not reached
+    assert sent[0]["type"] == "http.response.start" and sent[0]["status"] == 408
+    assert b"RequestTimeout" in b"".join(m.get("body", b"") for m in sent[1:])
+
+
+def test_deleting_a_user_removes_everything_about_them_and_they_are_no_longer_served(world, client):
+    from app.auth import new_key
+    from app.db.engine import transaction
+    from app.db.tables import ActiveWeights, ApiKey, Trip, User, Weights
+
+    victim = str(world.drivers[3].user)
+    _, origin, destination = _od(world)
+    params = {"origin": origin, "destination": destination, "user_id": victim}
+    before = client.get("/v1/routes", params=params, headers=world.headers())
+    assert before.json()["weights"]["scope"] == "user"  # their own weights served, and now cached
+    with transaction(world.factory) as session:
+        own_key, _ = new_key(session, role="client", user=victim)
+        other_key, _ = new_key(session, role="client", user=world.user)
+    trip_id = client.post("/v1/trips", json={"user_id": victim}, headers=world.headers(own_key)).json()["trip_id"]
+    lon, lat, t = world.timed_points(world.fresh_trips[0])[0]
+    point = {"points": [{"seq": 0, "lon": lon, "lat": lat, "t": t}]}
+    client.post(f"/v1/trips/{trip_id}/points", json=point, headers=world.headers(own_key))
+    with world.factory() as session:
+        user_id = session.scalar(select(User.id).where(User.external_id == victim))
+        trips = session.scalar(select(func.count()).select_from(Trip).where(Trip.user_id == user_id))
+    assert trips > 0
+    refused = client.delete(f"/v1/users/{victim}", headers=world.headers(other_key))
+    assert refused.status_code == 403  # another user's key may not
+    response = client.delete(f"/v1/users/{victim}", headers=world.headers(own_key))  # their own key may
+    assert response.status_code == 200, response.text
+    deleted = response.json()["deleted"]
+    assert deleted["trips"] == trips and deleted["live_trips"] == 1 and deleted["live_points"] == 1
+    assert deleted["weights"] >= 1 and deleted["api_keys"] == 1
+    with world.factory() as session:
+        assert session.scalar(select(User.id).where(User.external_id == victim)) is None
+        assert session.scalar(select(func.count()).select_from(Trip).where(Trip.user_id == user_id)) == 0
+        assert session.scalar(select(func.count()).select_from(LiveTrip).where(LiveTrip.id == trip_id)) == 0
+        assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == trip_id)) == 0
+        assert (
+            session.scalar(
+                select(func.count()).select_from(Weights).where(Weights.scope == "user", Weights.scope_key == victim)
+            )
+            == 0
+        )
+        assert (
+            session.scalar(select(func.count()).select_from(ActiveWeights).where(ActiveWeights.scope_key == victim))
+            == 0
+        )
+        assert session.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.user_id == user_id)) == 0
+    after = client.get("/v1/routes", params=params, headers=world.headers())
+    assert after.status_code == 200 and after.json()["weights"]["scope"] != "user"  # no longer their weights
+    assert client.get(f"/v1/trips/{trip_id}", headers=world.headers()).status_code == 404
+    assert client.get("/v1/routes", params=params, headers=world.headers(own_key)).status_code == 401  # key gone
+    assert client.delete(f"/v1/users/{victim}", headers=world.headers()).status_code == 404
+
+
+def test_old_raw_points_are_purged_and_the_matched_paths_stay(world):
+    from datetime import timedelta
+
+    from app.db import queries
+    from app.db.engine import transaction
+    from app.db.tables import Trip
+
+    with transaction(world.factory) as session:
+        trip = LiveTrip(id="purge-me", network_id=world.network_id, user_id=1, status="ended", ended_at=utc_now())
+        session.add(trip)
+        session.flush()
+        session.add(LivePoint(trip_id="purge-me", seq=0, lon=0.0, lat=0.0, t=0.0))
+    with transaction(world.factory) as session:
+        assert queries.purge_raw_points(session, older_than=timedelta(days=1))["live_points"] == 0  # too young
+    with transaction(world.factory) as session:
+        purged = queries.purge_raw_points(session, older_than=timedelta(seconds=0))
+    assert purged["live_points"] == 1 and purged["trips"] > 0
+    with world.factory() as session:
+        assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == "purge-me")) == 0
+        stored = session.scalars(select(Trip)).all()
+        assert all(t.points == [] for t in stored) and all(len(t.segment_path) >= 1 for t in stored)
