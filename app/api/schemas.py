@@ -4,13 +4,29 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
+
+
+def _json_integer(value: Any) -> Any:
+    """An integer as JSON Schema means one: 12 or 12.0, never true, "12" or 12.5."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError("should be an integer")
+    if isinstance(value, float):
+        if not value.is_integer():
+            raise ValueError("should be an integer")
+        return int(value)
+    return value
+
+
+JsonInt = Annotated[int, BeforeValidator(_json_integer)]
 
 # Numbers and flags are strict: JSON false is no time and 0 no flag (pydantic would otherwise coerce them).
 Longitude = Annotated[float, Field(ge=-180.0, le=180.0, allow_inf_nan=False, strict=True)]
 Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False, strict=True)]
 EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False, strict=True)]
-UserId = Annotated[str, Field(min_length=1, max_length=200)]
+#: no NUL character (PostgreSQL cannot store one; the server refuses any request holding one)
+NO_NUL = r"^[^\x00]*$"
+UserId = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_NUL)]
 NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
 
 #: the most points one request may carry
@@ -67,7 +83,7 @@ class PredictIn(Strict):
     user_id: UserId
     network: NetworkName | None = None
     points: TimedPoints = Field(min_length=2, max_length=MAX_POINTS)
-    k: int = Field(default=5, ge=1, le=50, strict=True)
+    k: JsonInt = Field(default=5, ge=1, le=50)
 
 
 BEST_GUESS = Field(
@@ -107,7 +123,7 @@ class TripCreated(BaseModel):
 
 
 class LivePointIn(Strict):
-    seq: int = Field(ge=0, le=10_000_000, strict=True)
+    seq: JsonInt = Field(ge=0, le=10_000_000)
     lon: Longitude
     lat: Latitude
     t: EpochSeconds
@@ -115,7 +131,7 @@ class LivePointIn(Strict):
 
 class LivePointsIn(Strict):
     points: list[LivePointIn] = Field(min_length=1, max_length=MAX_LIVE_POINTS)
-    k: int = Field(default=5, ge=1, le=50, strict=True)
+    k: JsonInt = Field(default=5, ge=1, le=50)
 
     @model_validator(mode="after")
     def _ordered(self) -> LivePointsIn:

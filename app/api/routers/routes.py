@@ -11,14 +11,16 @@ from sqlalchemy.orm import Session
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature
 from app.api.routers.common import weights_used
-from app.api.schemas import RouteOut, RoutesOut, Waypoint
+from app.api.schemas import NO_NUL, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
 from models.endpoints import Endpoint, trimmed_polyline, trimmed_sum
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 
-Coordinate = Annotated[str, Query(description="LON,LAT", examples=["-8.6105,41.1496"])]
-User = Annotated[str, Query(min_length=1, max_length=200, description="the user to personalise for")]
+#: LON,LAT as decimal degrees (the ranges are checked too: a 400 names the coordinate)
+COORDINATE = r"^\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*,\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*$"
+Coordinate = Annotated[str, Query(description="LON,LAT", examples=["-8.6105,41.1496"], pattern=COORDINATE)]
+User = Annotated[str, Query(min_length=1, max_length=200, pattern=NO_NUL, description="the user to personalise for")]
 NetworkQuery = Annotated[str | None, Query(max_length=100, description="optional while one network is served")]
 
 

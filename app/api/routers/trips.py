@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import uuid
 from itertools import pairwise
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, status
+from fastapi import APIRouter, Query, status
 
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, invalid, not_found
@@ -114,10 +114,10 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
 
 
 @router.get("/{trip_id}", response_model=TripState)
-def get_trip(trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, k: int = 5) -> TripState:
+def get_trip(
+    trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, k: Annotated[int, Query(ge=1, le=50)] = 5
+) -> TripState:
     """The trip's points so far, its current predictions and status."""
-    if not 1 <= k <= 50:
-        raise invalid("k", "must be between 1 and 50")
     trip, user, network = _trip(db, who, trip_id)
     return _state(state, db, trip, user, network, k)
 
