@@ -45,6 +45,10 @@ class Settings(BaseSettings):
         description="drop raw GPS points of trips that ended this many days ago (`procab worker` does it hourly, "
         "`procab trips purge` at once); unset: keep them",
     )
+    rate_limit_per_s: float = Field(
+        default=50.0, gt=0, description="requests per second one API key may send, on average (429 beyond)"
+    )
+    rate_limit_burst: float = Field(default=100.0, ge=1, description="requests one API key may send at once")
     preload_networks: bool = Field(default=True, description="load every registered network when the API starts")
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")

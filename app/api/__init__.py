@@ -12,7 +12,7 @@ from sqlalchemy import select
 
 from app.api import errors
 from app.api.deps import AppState
-from app.api.limits import RequestLimits
+from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
@@ -42,7 +42,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         on_solve=metrics.solve,
     )
     metrics.watch_caches(predictor.cache_sizes)
-    state = AppState(settings, session_factory(engine), predictor, metrics, url)
+    limiter = RateLimiter(settings.rate_limit_per_s, settings.rate_limit_burst)
+    state = AppState(settings, session_factory(engine), predictor, metrics, url, limiter)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -9,7 +9,8 @@ from typing import Annotated
 from fastapi import Depends, Header, Request
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.api.errors import forbidden, unauthorized
+from app.api.errors import forbidden, too_many, unauthorized
+from app.api.limits import RateLimiter
 from app.api.metrics import Metrics
 from app.auth import digest_of
 from app.db import queries
@@ -24,6 +25,7 @@ class AppState:
     predictor: Predictor
     metrics: Metrics
     database_url: str
+    limiter: RateLimiter
 
 
 def app_state(request: Request) -> AppState:
@@ -71,6 +73,9 @@ def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None,
     if found is None:
         raise unauthorized("unknown or revoked API key")
     row, user = found
+    wait = state.limiter.take(row.id)
+    if wait > 0.0:
+        raise too_many(f"this key sent more than {state.settings.rate_limit_per_s:g} requests a second", wait)
     return Caller(row.id, row.role, user)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -21,9 +22,12 @@ PROBLEM = "application/problem+json"
 class ApiError(Exception):
     """An error with its HTTP status and code; ``field`` names the offending input when there is one."""
 
-    def __init__(self, status: int, code: str, detail: str, *, field: str | None = None) -> None:
+    def __init__(
+        self, status: int, code: str, detail: str, *, field: str | None = None, headers: dict[str, str] | None = None
+    ) -> None:
         super().__init__(detail)
         self.status, self.code, self.detail, self.field = status, code, detail, field
+        self.headers = headers or {}
 
 
 def unauthorized(detail: str) -> ApiError:
@@ -38,6 +42,11 @@ def invalid(field: str, detail: str) -> ApiError:
     return ApiError(400, "InvalidValue", f"{field}: {detail}", field=field)
 
 
+def too_many(detail: str, retry_after_s: float) -> ApiError:
+    seconds = max(1, math.ceil(retry_after_s))
+    return ApiError(429, "TooManyRequests", f"{detail}; retry in {seconds} s", headers={"Retry-After": str(seconds)})
+
+
 def not_found(detail: str) -> ApiError:
     return ApiError(404, "NotFound", detail)
 
@@ -50,6 +59,7 @@ _TITLES = {
     405: "Method Not Allowed",
     408: "Request Timeout",
     415: "Unsupported Media Type",
+    429: "Too Many Requests",
     409: "Conflict",
     413: "Content Too Large",
     422: "Unprocessable Content",
@@ -96,7 +106,9 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError) -> JSONResponse:
         errors = [{"field": exc.field, "message": exc.detail}] if exc.field else None
-        return problem(exc.status, exc.code, exc.detail, instance=request.url.path, errors=errors)
+        response = problem(exc.status, exc.code, exc.detail, instance=request.url.path, errors=errors)
+        response.headers.update(exc.headers)
+        return response
 
     @app.exception_handler(ProcabError)
     async def domain_error(request: Request, exc: ProcabError) -> JSONResponse:
@@ -134,6 +146,7 @@ _PROBLEM_STATUSES = {
     409: "the request conflicts with the stored state (see `code`)",
     413: "the body is larger than the server accepts",
     415: "the body is not JSON",
+    429: "this key sent too many requests: retry after `Retry-After` seconds",
     503: "the weights serving this user are outside the convergence margin",
 }
 _CONFLICTS = {("post", "/v1/admin/retrain"), ("post", "/v1/trips/{trip_id}/points")}
@@ -172,7 +185,7 @@ def document_problems(schema: dict[str, Any]) -> dict[str, Any]:
             responses.pop("422", None)
             if path in _OPEN:
                 continue
-            statuses = [400, 401, 403, 404]
+            statuses = [400, 401, 403, 404, 429]
             if (method, path) in _CONFLICTS:
                 statuses.append(409)
             if "requestBody" in operation or method in ("post", "put", "patch"):

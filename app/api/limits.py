@@ -1,4 +1,5 @@
-"""What every request must satisfy before a handler sees it (a plain ASGI middleware, in front of FastAPI):
+"""What every request must satisfy before a handler sees it (a plain ASGI middleware, in front of FastAPI),
+and the per-key request rate (``RateLimiter``, applied once the key is known):
 
 - a body of at most ``max_body_bytes`` (413 ``BodyTooLarge``), refused from its Content-Length before a byte
   is read, or as soon as a streamed body passes the limit — never buffered beyond it — and all of it within
@@ -11,6 +12,8 @@
 from __future__ import annotations
 
 import asyncio
+import threading
+import time
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -105,3 +108,27 @@ class RequestLimits:
             headers["connection"] = "close"
         response.headers.update(headers)
         await response(scope, receive, send)
+
+
+class RateLimiter:
+    """A token bucket per API key, in this process: ``rate`` requests per second on average and bursts of
+    ``burst``. ``take`` answers 0 when a request may go ahead, else the seconds until it may (for a 429's
+    Retry-After). Under ``procab serve --workers N`` each process keeps its own buckets."""
+
+    def __init__(self, rate: float, burst: float) -> None:
+        self.rate, self.burst = rate, burst
+        self._buckets: dict[int, tuple[float, float]] = {}  # key id → (tokens, when)
+        self._lock = threading.Lock()
+
+    def take(self, key: int, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            tokens, when = self._buckets.get(key, (self.burst, now))
+            tokens = min(self.burst, tokens + (now - when) * self.rate)
+            if tokens >= 1.0:
+                self._buckets[key] = (tokens - 1.0, now)
+                return 0.0
+            self._buckets[key] = (tokens, now)
+            if len(self._buckets) > 100_000:  # keys long idle are full again: forget them
+                self._buckets = {k: v for k, v in self._buckets.items() if now - v[1] < self.burst / self.rate}
+            return (1.0 - tokens) / self.rate

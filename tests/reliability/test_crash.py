@@ -26,6 +26,7 @@ def _start(world, port: int) -> subprocess.Popen:
         [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(world.data_dir),
          "--database", world.url, "serve", "--port", str(port)],
         cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+        env={**os.environ, "PROCAB_RATE_LIMIT_PER_S": "1e9", "PROCAB_RATE_LIMIT_BURST": "1e9"},
     )  # fmt: skip
 
 

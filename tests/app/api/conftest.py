@@ -42,8 +42,10 @@ class World:
     fresh_trips: list = field(default_factory=list)  # simulated, not stored: for live tests
 
     def settings(self, **overrides):
+        # Tests send far more than a client would: no rate limit unless a test sets one.
+        unlimited = {"rate_limit_per_s": 1e9, "rate_limit_burst": 1e9}
         return get_settings(
-            **{"data_dir": self.data_dir, "database_url": self.url, "embedded_worker": False, **overrides}
+            **{"data_dir": self.data_dir, "database_url": self.url, "embedded_worker": False, **unlimited, **overrides}
         )
 
     def headers(self, key=None):

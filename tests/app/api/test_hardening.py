@@ -264,3 +264,22 @@ def test_old_raw_points_are_purged_and_the_matched_paths_stay(world):
         assert session.scalar(select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == "purge-me")) == 0
         stored = session.scalars(select(Trip)).all()
         assert all(t.points == [] for t in stored) and all(len(t.segment_path) >= 1 for t in stored)
+
+
+def test_a_key_over_its_request_rate_gets_a_429_with_retry_after_and_others_do_not(world):
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from app.api.limits import RateLimiter
+
+    with TestClient(create_app(world.settings(rate_limit_per_s=0.5, rate_limit_burst=3))) as client:
+        statuses = [client.get("/v1/admin/weights", headers=world.headers()).status_code for _ in range(4)]
+        assert statuses == [200, 200, 200, 429]
+        refused = client.get("/v1/admin/weights", headers=world.headers())
+        assert refused.status_code == 429 and refused.json()["code"] == "TooManyRequests"
+        assert 1 <= int(refused.headers["retry-after"]) <= 2
+        assert client.get("/v1/trips/none", headers=world.headers(world.client_key)).status_code == 404  # own bucket
+    bucket = RateLimiter(rate=2.0, burst=2.0)
+    assert [bucket.take(1, now=0.0), bucket.take(1, now=0.0)] == [0.0, 0.0]
+    assert bucket.take(1, now=0.0) == 0.5  # one token comes back in half a second
+    assert bucket.take(1, now=0.5) == 0.0 and bucket.take(2, now=0.5) == 0.0
