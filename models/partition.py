@@ -137,7 +137,11 @@ class FactorPattern:
 
     Found from one SuperLU factorisation of a reference M-matrix with the same pattern: the factors of an
     M-matrix have non-positive off-diagonals, so Gaussian elimination adds only terms of one sign and nothing
-    cancels — the entries it computes as non-zero are exactly the structural ones, for every θ."""
+    cancels — the entries it computes as non-zero are exactly the structural ones, for every θ. SuperLU's
+    stored entries are kept as they are (a supernode may store a structural zero), so a SuperLU factorisation
+    of any θ lays its values out entry for entry like this pattern (``PartitionSolver`` uses one when the
+    elimination is big enough for SuperLU's dense supernodes to beat the compiled loop: ``SUPERNODAL_FLOPS``).
+    ``flops``: the multiply-adds of one elimination, Σ_j Σ_{k ∈ U[:, j]} nnz(L[:, k])."""
 
     l_indptr: NDArray[np.int64]
     l_indices: NDArray[np.int32]
@@ -147,13 +151,18 @@ class FactorPattern:
     u_by_row: tuple[NDArray[np.int64], NDArray[np.int32]]
     l_to_row: NDArray[np.int64]
     u_to_row: NDArray[np.int64]
+    flops: int
 
     @classmethod
     def of(cls, ordering: TurnGraphOrdering) -> FactorPattern:
         m = ordering.n_segments
-        # Row sums of A below 1 make I − A a non-singular M-matrix: entries per row bound each out-degree.
-        weight = 0.5 / max(int(np.bincount(ordering.indices, minlength=m).max()), 1)
-        reference = ordering.matrix_data(np.full(ordering.turn_slot.shape[0], np.log(weight)))
+        # Row sums of A just below 1 (each turn 0.999 / out-degree of its segment): a non-singular M-matrix
+        # whose elimination keeps its fill far from underflow — with small weights, fill far down the
+        # elimination underflows to 0 and SuperLU drops it (on a 300k-segment city 0.1 per turn lost 98 fill
+        # entries), which would leave the pattern short of what another θ needs.
+        rows = ordering.indices[ordering.turn_slot]  # each turn's row: its source segment, permuted
+        turns_per_row = np.bincount(rows, minlength=m).astype(np.float64)
+        reference = ordering.matrix_data(np.log(0.999 / turns_per_row[rows]))
         matrix = sp.csc_matrix((reference, ordering.indices, ordering.indptr), shape=(m, m))
         factor = spla.splu(matrix, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
         if not (np.array_equal(factor.perm_r, np.arange(m)) and np.array_equal(factor.perm_c, np.arange(m))):
@@ -164,14 +173,15 @@ class FactorPattern:
             triangle.sort_indices()
             columns = np.repeat(np.arange(m), np.diff(triangle.indptr))
             rows = triangle.indices.astype(np.int64)
-            keep = ((rows > columns) if lower else (rows < columns)) & (triangle.data != 0.0)
+            keep = (rows > columns) if lower else (rows < columns)  # SuperLU's stored entries, zeros too
             rows, columns = rows[keep], columns[keep]
             indptr = np.concatenate([[0], np.cumsum(np.bincount(columns, minlength=m))]).astype(np.int64)
             to_row = np.lexsort((columns, rows)).astype(np.int64)
             row_indptr = np.concatenate([[0], np.cumsum(np.bincount(rows, minlength=m))]).astype(np.int64)
             parts.append((indptr, rows.astype(np.int32), (row_indptr, columns[to_row].astype(np.int32)), to_row))
         (l_indptr, l_indices, l_by_row, l_to_row), (u_indptr, u_indices, u_by_row, u_to_row) = parts
-        return cls(l_indptr, l_indices, u_indptr, u_indices, l_by_row, u_by_row, l_to_row, u_to_row)
+        flops = int(np.diff(l_indptr)[u_indices].sum())
+        return cls(l_indptr, l_indices, u_indptr, u_indices, l_by_row, u_by_row, l_to_row, u_to_row, flops)
 
     @cached_property
     def ones(self) -> NDArray[np.float64]:
@@ -262,6 +272,57 @@ def two_thread_rows(
     return descending[lab == -1], descending[lab == 0], descending[lab == 1]
 
 
+#: Above this many multiply-adds per elimination SuperLU's dense supernodes are used instead of the compiled
+#: loop. Its numeric phase alone is faster on big factors (a 300k-segment city, 1.2·10⁹: 0.9 s against the
+#: loop's 1.8 s), but laying its factors out for the solves costs another second there, so the loop wins on
+#: every network measured (Porto, 0.8·10⁶: 4.5 ms against SuperLU's 40 ms) and this bound is past them.
+SUPERNODAL_FLOPS = 5_000_000_000
+
+
+def _superlu_factors(
+    ordering: TurnGraphOrdering, rewards: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], int]:
+    """The strict L and U values (in the pattern's CSC order), U's diagonal, and −1 or the first failing
+    pivot, from SuperLU without pivoting on the ordering's matrix."""
+    m = ordering.n_segments
+    pattern = ordering.pattern
+    matrix = sp.csc_matrix((ordering.matrix_data(rewards), ordering.indices, ordering.indptr), shape=(m, m))
+    try:
+        factor = spla.splu(matrix, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
+    except RuntimeError:  # an exactly singular pivot
+        return np.zeros(0), np.zeros(0), np.zeros(0), 0
+    if not np.array_equal(factor.perm_r, np.arange(m)):
+        return np.zeros(0), np.zeros(0), np.zeros(0), 0  # SuperLU swapped a zero pivot away
+    values = []
+    diagonal = np.zeros(m)
+    for triangle, lower, indptr, indices in (
+        (factor.L, True, pattern.l_indptr, pattern.l_indices),
+        (factor.U, False, pattern.u_indptr, pattern.u_indices),
+    ):
+        triangle = triangle.tocsc()
+        triangle.sort_indices()
+        columns = np.repeat(np.arange(m), np.diff(triangle.indptr))
+        rows = triangle.indices
+        if not lower:
+            on_diagonal = rows == columns
+            diagonal[columns[on_diagonal]] = triangle.data[on_diagonal]
+        keep = rows > columns if lower else rows < columns
+        if keep.sum() == indptr[-1] and np.array_equal(rows[keep], indices):
+            values.append(np.ascontiguousarray(triangle.data[keep]))
+            continue
+        # SuperLU drops fill that underflowed to 0: place what it kept into the pattern, zeros elsewhere.
+        wanted = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr)) * m + indices
+        found = columns[keep].astype(np.int64) * m + rows[keep]
+        where = np.searchsorted(wanted, found)
+        if where.size and (where.max() >= wanted.shape[0] or not np.array_equal(wanted[where], found)):
+            raise NetworkError("SuperLU's factor has entries outside the network's factor pattern")
+        placed = np.zeros(wanted.shape[0])
+        placed[where] = triangle.data[keep]
+        values.append(placed)
+    bad = np.nonzero(~((diagonal > 0.0) & np.isfinite(diagonal)))[0]
+    return values[0], values[1], diagonal, int(bad[0]) if bad.size else -1
+
+
 class PartitionSolver:
     """Z(o→·) and Z(·→g) for one reward vector on one network, from a single factorisation.
 
@@ -280,21 +341,24 @@ class PartitionSolver:
         self.ordering = ordering
         m = ordering.n_segments
         pattern = ordering.pattern
-        lower = np.empty(pattern.l_indices.shape[0])
-        upper = np.empty(pattern.u_indices.shape[0])
-        diagonal = np.empty(m)
-        failed = kernels.lu_numeric(
-            ordering.indptr,
-            ordering.indices,
-            ordering.matrix_data(rewards),
-            pattern.l_indptr,
-            pattern.l_indices,
-            pattern.u_indptr,
-            pattern.u_indices,
-            lower,
-            upper,
-            diagonal,
-        )
+        if pattern.flops > SUPERNODAL_FLOPS:
+            lower, upper, diagonal, failed = _superlu_factors(ordering, rewards)
+        else:
+            lower = np.empty(pattern.l_indices.shape[0])
+            upper = np.empty(pattern.u_indices.shape[0])
+            diagonal = np.empty(m)
+            failed = kernels.lu_numeric(
+                ordering.indptr,
+                ordering.indices,
+                ordering.matrix_data(rewards),
+                pattern.l_indptr,
+                pattern.l_indices,
+                pattern.u_indptr,
+                pattern.u_indices,
+                lower,
+                upper,
+                diagonal,
+            )
         if failed >= 0:
             raise DivergentRewardError(
                 "the rewards make some cycle of turns cheap enough that Z is infinite "

@@ -219,3 +219,21 @@ def test_numeric_factorisation_on_the_fixed_pattern_equals_superlu(seed):
         (log_upper_by_row, -upper_rows, sp.csr_matrix),
     ):
         assert abs(layout((np.exp(log_weight), indices, indptr), (m, m)) - expected).max() < 1e-15
+
+
+def test_the_compiled_elimination_and_superlu_give_the_same_partition_functions(monkeypatch):
+    """Big factors go to SuperLU (``SUPERNODAL_FLOPS``), small ones to the compiled loop: the same answers,
+    with weights small enough that some fill underflows (SuperLU then drops entries the pattern keeps)."""
+    from models import partition
+
+    network, _ = synthetic_city(900, np.random.default_rng(5))
+    ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)
+    rewards = np.log(np.random.default_rng(6).uniform(1e-4, 0.2, network.n_turns))
+    compiled = PartitionSolver(ordering, rewards)
+    monkeypatch.setattr(partition, "SUPERNODAL_FLOPS", -1)
+    supernodal = PartitionSolver(ordering, rewards)
+    for segment in (0, 17, network.n_segments - 1):
+        np.testing.assert_allclose(supernodal.log_z_from(segment), compiled.log_z_from(segment), atol=1e-10)
+        np.testing.assert_allclose(supernodal.log_z_to(segment), compiled.log_z_to(segment), atol=1e-10)
+    with pytest.raises(DivergentRewardError):
+        PartitionSolver(ordering, rewards + 50.0)
