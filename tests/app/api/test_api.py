@@ -458,11 +458,13 @@ def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest(
 
 
 def test_identical_concurrent_retries_store_each_point_once_and_all_succeed(world, client):
-    """16 identical requests at once, for 10 points: every answer is 200 and each (trip, seq) is one row."""
+    """16 identical requests at once, for each of 100 points: every answer is 200 and each (trip, seq) is one
+    row."""
     from concurrent.futures import ThreadPoolExecutor
 
     trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
-    points = world.timed_points(world.fresh_trips[2])[:10]
+    line = world.timed_points(world.fresh_trips[2])
+    points = [(line[i % len(line)][0], line[i % len(line)][1], line[0][2] + 5.0 * i) for i in range(100)]
 
     def send(seq: int) -> int:
         lon, lat, t = points[seq]
