@@ -107,8 +107,8 @@ def run(data_dir: Path, users: int) -> None:
             timed_call("cached", client.get, "/v1/routes", params=route_query(taxi))
             timed_call("fastest", client.get, "/v1/routes", params=route_query(taxi, "fastest"))
             rows_bytes.append(predictor._weights.nbytes // max(len(predictor._weights), 1))
-        cached = [t for t in reversed(answered) if len(answered) - answered.index(t) < len(predictor._weights)]
-        for taxi in cached:  # the most recent, whose weights rows are still cached
+        still_cached = answered[max(0, len(answered) - len(predictor._weights) + 1) :]  # the most recent rows
+        for taxi in reversed(still_cached):
             points = by_taxi[taxi][0]
             half = points[: max(2, len(points) // 2)]
             body = {"user_id": taxi, "points": [[x, y, 1.4e9 + 15.0 * i] for i, (x, y) in enumerate(half)]}

@@ -183,6 +183,12 @@ class FactorPattern:
         flops = int(np.diff(l_indptr)[u_indices].sum())
         return cls(l_indptr, l_indices, u_indptr, u_indices, l_by_row, u_by_row, l_to_row, u_to_row, flops)
 
+    @property
+    def solver_nbytes(self) -> int:
+        """Bytes a solver on this pattern holds of its own in the linear domain: L's and U's entries and U's
+        inverse diagonal (``PartitionSolver.nbytes``)."""
+        return 8 * (self.l_indices.shape[0] + self.u_indices.shape[0] + self.l_indptr.shape[0] - 1)
+
     @cached_property
     def ones(self) -> NDArray[np.float64]:
         """(m,) the unit diagonal of L, shared by every solver."""
@@ -384,7 +390,7 @@ class PartitionSolver:
     @property
     def nbytes(self) -> int:
         """Bytes this solver holds of its own (the pattern and ordering are the network's, shared)."""
-        own = self._lower_by_col[2].nbytes + self._upper_by_row[2].nbytes + self._inv_diag.nbytes
+        own = self._pattern.solver_nbytes
         if "_log_factors" in self.__dict__:
             own += sum(part[2].nbytes for part in self._log_factors[:4]) + self._log_factors[4].nbytes
         return int(own)

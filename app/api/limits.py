@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -103,10 +102,8 @@ class RequestLimits:
     @staticmethod
     async def _refuse(scope: Scope, receive: Receive, send: Send, status: int, code: str, detail: str) -> None:
         response = problem(status, code, detail, instance=scope.get("path"))
-        headers: dict[str, Any] = {}
-        if status in (408, 413):
-            headers["connection"] = "close"
-        response.headers.update(headers)
+        if status in (408, 413):  # the rest of the body is not read: the connection cannot be reused
+            response.headers["connection"] = "close"
         await response(scope, receive, send)
 
 

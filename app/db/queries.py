@@ -534,14 +534,14 @@ def delete_user(session: Session, *, user: str) -> dict[str, Any]:
         "weights": len(weights),
         "api_keys": session.scalar(select(func.count()).select_from(ApiKey).where(ApiKey.user_id == row.id)) or 0,
     }
+    # Every API process keys its trip-end priors by (newest trip id, removals): a deletion must move the key.
+    networks = select(Trip.network_id).where(Trip.user_id == row.id).distinct()
+    session.execute(update(Network).where(Network.id.in_(networks)).values(trips_removed=Network.trips_removed + 1))
     # Explicit, children first (not left to ON DELETE CASCADE, which SQLite applies only with its pragma on).
     session.execute(delete(LivePoint).where(LivePoint.trip_id.in_(live)))
     session.execute(delete(LiveTrip).where(LiveTrip.user_id == row.id))
     session.execute(delete(ActiveWeights).where(ActiveWeights.weights_id.in_(weights)))
-    session.execute(
-        update(Weights).where(Weights.residuals_from.in_(weights)).values(residuals_from=None)
-    )  # no row names a user's row as its residual carrier, but keep the constraint whole
-    session.execute(delete(Weights).where(Weights.id.in_(weights)))
+    session.execute(delete(Weights).where(Weights.id.in_(weights)))  # a user's row carries no residuals
     session.execute(delete(Trip).where(Trip.user_id == row.id))
     session.execute(delete(ApiKey).where(ApiKey.user_id == row.id))
     session.execute(delete(User).where(User.id == row.id))
@@ -555,6 +555,7 @@ def purge_raw_points(session: Session, *, older_than: timedelta) -> dict[str, in
     cutoff = utc_now() - older_than
     ended = select(LiveTrip.id).where(LiveTrip.status == "ended", LiveTrip.ended_at < cutoff)
     live = session.execute(delete(LivePoint).where(LivePoint.trip_id.in_(ended)))
-    stored = session.execute(update(Trip).where(Trip.created_at < cutoff).values(points=[]))
+    holding = func.json_array_length(Trip.points) > 0  # an hourly purge leaves the emptied ones alone
+    stored = session.execute(update(Trip).where(Trip.created_at < cutoff, holding).values(points=[]))
     session.flush()
     return {"live_points": int(live.rowcount or 0), "trips": int(stored.rowcount or 0)}  # type: ignore[attr-defined]

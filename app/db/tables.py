@@ -44,6 +44,8 @@ class Network(Base):
     n_segments: Mapped[int] = mapped_column(Integer)
     n_turns: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+    #: raised when stored trips are deleted: with the newest trip id, what cached trip-end priors are keyed by
+    trips_removed: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
 
 
 class User(Base):

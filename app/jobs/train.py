@@ -208,12 +208,13 @@ class ScoreTask:
         theta = self.theta
         starts = _perron_starts(graph, self.starts_from)
         starts = None if starts is None else dict(starts)  # the bound's iterations update their copy
-        bound = spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering, starts=starts)
+        rewards = graph.rewards(theta)
+        bound = spectral_radius_bound(graph.network, rewards, ordering=graph.ordering, starts=starts)
         if not self.paths:
             return {"spectral_radius_bound": bound, "held_out_trips": 0}
         data = trip_data(graph, list(self.paths))
         log_likelihood = trip_log_likelihoods(graph, theta, data)
-        planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
+        planner = RoutePlanner(graph.network, -rewards, landmarks=0)
         ours = []
         for path in self.paths:
             try:

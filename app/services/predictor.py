@@ -26,7 +26,7 @@ from typing import Any, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import func, select
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db import queries
@@ -130,12 +130,6 @@ class LRU(Generic[K, V]):
             self._items.pop(key, None)
             self.nbytes -= self._sizes.pop(key, 0)
 
-    def clear(self) -> None:
-        with self._lock:
-            self._items.clear()
-            self._sizes.clear()
-            self.nbytes = 0
-
     def __len__(self) -> int:
         return len(self._items)
 
@@ -228,11 +222,8 @@ class ServedWeights:
         """What this row holds in memory (~5 MB on Porto: the factors, the costs; the network's share of it —
         ordering, factor pattern, features — is counted once with the network, not here)."""
         arrays = (self.theta, self.rewards, self.along_cost)
-        if self.factorising.done() and self.factorising.exception() is None:
-            factors = self.factorising.result().nbytes
-        else:  # what the factorisation will hold: L and U entries and U's diagonal
-            pattern = self.ordering.pattern
-            factors = 8 * (pattern.l_indices.shape[0] + pattern.u_indices.shape[0] + self.ordering.n_segments)
+        done = self.factorising.done() and self.factorising.exception() is None
+        factors = self.factorising.result().nbytes if done else self.ordering.pattern.solver_nbytes  # still running
         return int(sum(a.nbytes for a in arrays) + factors + self.planner.nbytes)
 
 
@@ -353,7 +344,7 @@ class Predictor:
             # route's search: only the route's probability waits for it.
             factorising = self._factorise.submit(self._timed_factorisation, graph.ordering, rewards)
             # No per-θ landmark set: it cost a new row ~200 ms, and a route's search starts from every origin
-            # candidate at once (Dijkstra), which landmarks do not speed up; the final pair's A* is quick.
+            # candidate at once (a bounded Dijkstra), which landmarks do not speed up.
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
@@ -442,10 +433,10 @@ class Predictor:
     def _trip_ends(
         self, session: Session, network_id: int, user: str | None
     ) -> tuple[tuple[int, int, int, int], NDArray[np.int64]]:
-        """The cache key (network, user id or −1 for everyone, newest trip id, number of trips — a deletion
-        changes it, in every process) and the (n, 2) trip ends."""
+        """The cache key (network, user id or −1 for everyone, newest trip id, the network's trip removals — a
+        deletion raises it, so every process sees it) and the (n, 2) trip ends."""
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
-        newest_query = select(func.max(Trip.id), func.count()).select_from(Trip).where(Trip.network_id == network_id)
+        newest_query = select(Trip.id).where(Trip.network_id == network_id)
         user_id = -1  # everyone
         if user is not None:
             found = session.scalar(select(User.id).where(User.external_id == user))
@@ -454,13 +445,14 @@ class Predictor:
             user_id = found
             query = query.where(Trip.user_id == user_id)
             newest_query = newest_query.where(Trip.user_id == user_id)
-        newest, count = session.execute(newest_query).one()
+        newest = session.scalar(newest_query.order_by(Trip.id.desc()).limit(1)) or 0
+        removed = session.scalar(select(Network.trips_removed).where(Network.id == network_id)) or 0
 
         def load() -> NDArray[np.int64]:
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
-        key = (network_id, user_id, int(newest or 0), int(count))
+        key = (network_id, user_id, int(newest), int(removed))
         return key, self._ends.get_or_create(key, load)
 
     def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
@@ -563,14 +555,12 @@ class Predictor:
         self._live.pop(trip_id)
 
     def forget_user(self, weights_ids: Sequence[int], live_trip_ids: Sequence[str]) -> None:
-        """Drop what this process cached of a deleted user: their weights rows, live trips, and the trip-end
-        priors (which held their trips' ends)."""
+        """Drop what this process cached of a deleted user: their weights rows and live trips (the trip-end
+        priors need nothing: the deletion moved their key)."""
         for weights_id in weights_ids:
             self._weights.pop(weights_id)
         for trip_id in live_trip_ids:
             self._live.pop(trip_id)
-        for cache in (self._ends, self._lengths, self._densities):
-            cache.clear()
 
     def cache_sizes(self) -> dict[str, tuple[int, int]]:
         """(entries, bytes) of the caches that hold solver state (bytes only where they are weighed)."""
