@@ -28,6 +28,11 @@ class Settings(BaseSettings):
         description="memory for the solver state of weights rows per API process (~5 MB a row on Porto); the "
         "least recently used rows are dropped beyond it and rebuilt on their next request",
     )
+    pretouch: bool = Field(
+        default=True,
+        description="touch the memory the weights cache may take when a network is loaded (resident from the "
+        "start), so a new weights row does not fault pages in on the request path (app/memory.py)",
+    )
     max_body_bytes: int = Field(
         default=1_048_576,
         ge=1024,

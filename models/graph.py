@@ -9,6 +9,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from models import kernels
 from models.features import TurnFeatures
 from models.network import RoadNetwork
 from models.partition import PartitionSolver, TurnGraphOrdering
@@ -72,13 +73,13 @@ class TurnGraph:
         )
 
     def rewards(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
-        """(k,) θ·f for every turn."""
-        theta = np.asarray(theta, dtype=np.float64)
+        """(k,) θ·f for every turn (plus the entered segment's residual when the graph carries them)."""
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
         if theta.shape != (self.n_features,):
             raise ValueError(f"theta must have shape ({self.n_features},), got {theta.shape}")
-        rewards = self.features.values @ theta
-        if self.segment_rewards is not None:
-            rewards = rewards + self.segment_rewards[self.network.turn_targets]
+        rewards = np.empty(self.network.n_turns)
+        segment_rewards = self.segment_rewards if self.segment_rewards is not None else np.zeros(0)
+        kernels.turn_rewards(*self.sparse_features, theta, self.network.turn_targets, segment_rewards, rewards)
         return rewards
 
     def solver(self, theta: NDArray[np.float64]) -> PartitionSolver:

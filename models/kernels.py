@@ -541,6 +541,47 @@ def feasible_potential(
     return distance, True
 
 
+# ---- rewards -------------------------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True)
+def turn_rewards(
+    feature_indptr: NDArray[np.int64],
+    feature_indices: NDArray[np.int32],
+    feature_values: NDArray[np.float64],
+    theta: NDArray[np.float64],
+    turn_targets: NDArray[np.int32],
+    segment_rewards: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """In place: ``out[j]`` (k,) = θ·f_j over turn j's CSR feature row, plus ``segment_rewards[t]`` (m,) of
+    the segment t it enters when that array is not empty (one pass, no (k, d) dense product)."""
+    with_segments = segment_rewards.shape[0] > 0
+    for j in range(out.shape[0]):
+        total = 0.0
+        for p in range(feature_indptr[j], feature_indptr[j + 1]):
+            total += feature_values[p] * theta[feature_indices[p]]
+        if with_segments:
+            total += segment_rewards[turn_targets[j]]
+        out[j] = total
+
+
+@njit(cache=True, nogil=True)
+def reweighted_costs(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    potential: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """In place: ``out[j]`` (k,) = max(c_j + π_s − π_t, 0) for turn j from s to t (Johnson's reweighting;
+    the clip only absorbs rounding when π is a feasible potential)."""
+    for s in range(turn_offsets.shape[0] - 1):
+        here = potential[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            out[j] = max(turn_cost[j] + here - potential[turn_targets[j]], 0.0)
+
+
 # ---- best-path trees -----------------------------------------------------------------------------------
 
 

@@ -42,31 +42,36 @@ class RoutePlanner:
     """
 
     def __init__(self, network: RoadNetwork, turn_cost: NDArray[np.float64], *, landmarks: int = 12) -> None:
-        turn_cost = np.asarray(turn_cost, dtype=np.float64)
+        turn_cost = np.ascontiguousarray(turn_cost, dtype=np.float64)
         if turn_cost.shape != (network.n_turns,):
             raise ValueError(f"turn_cost must have shape ({network.n_turns},), got {turn_cost.shape}")
         if not np.all(np.isfinite(turn_cost)):
             raise ValueError("turn costs must be finite")
         self.network = network
         self.turn_cost = turn_cost
-        self._potential = np.zeros(network.n_segments)
-        if turn_cost.size and turn_cost.min() < 0.0:
-            self._potential = _johnson_potential(network, turn_cost)
-        self._search_cost = np.ascontiguousarray(
-            turn_cost + self._potential[network.turn_sources] - self._potential[network.turn_targets]
-        )
-        self._search_cost = np.maximum(self._search_cost, 0.0)  # rounding of the reweighting
         self._end_lon, self._end_lat = network.segment_end_radians
-        # A* bound: no turn costs less per metre of the segment it enters (only without reweighting).
-        per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
-        self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.min() >= 0.0 else 0.0
+        if turn_cost.size and turn_cost.min() < 0.0:
+            # Johnson's reweighting c + π_s − π_t ≥ 0 (clipped at 0 against rounding); no per-metre A* bound.
+            self._potential = _johnson_potential(network, turn_cost)
+            self._search_cost = np.empty_like(turn_cost)
+            kernels.reweighted_costs(
+                network.turn_offsets, network.turn_targets, turn_cost, self._potential, self._search_cost
+            )
+            self.cost_per_metre = 0.0
+        else:
+            self._potential = np.zeros(network.n_segments)
+            self._search_cost = np.ascontiguousarray(turn_cost)
+            # A* bound: no turn costs less per metre of the segment it enters.
+            per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
+            self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
         self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
 
     @property
     def nbytes(self) -> int:
         """Bytes of this planner's own arrays (costs, reweighting, landmark distances)."""
-        arrays = (self.turn_cost, self._potential, self._search_cost, self._from_landmark, self._to_landmark)
-        return int(sum(a.nbytes for a in arrays))
+        arrays = (self.turn_cost, self._potential, self._from_landmark, self._to_landmark)
+        shared = self._search_cost is self.turn_cost or np.shares_memory(self._search_cost, self.turn_cost)
+        return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
 
     def cheapest_between(
         self,

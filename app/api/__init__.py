@@ -17,6 +17,7 @@ from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
 from app.db.tables import Network
+from app.memory import keep_freed_memory
 from app.services.predictor import Predictor
 from app.settings import Settings, get_settings
 from app.threads import single_threaded_blas
@@ -32,12 +33,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """The API over the configured database and data directory (the database must be migrated)."""
     settings = settings or get_settings()
     single_threaded_blas()  # requests run on a thread pool (and ``--workers`` processes): no BLAS threads too
+    # Before any request thread allocates: freed arrays stay resident in one shared heap (``app.memory``).
+    pretouch = settings.pretouch and keep_freed_memory()
     url = database_url(settings)
     engine = make_engine(url)
     metrics = Metrics()
     predictor = Predictor(
         settings.data_dir,
         weights_memory_mb=settings.weights_cache_mb,
+        pretouch=pretouch,
         on_cache_lookup=metrics.cache_lookup,
         on_solve=metrics.solve,
     )
@@ -50,7 +54,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.preload_networks:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
-                    predictor.network(row)
+                    predictor.warm(db, row)
         yield
         engine.dispose()
 

@@ -390,6 +390,14 @@ def list_weights(session: Session, *, network_id: int | None = None, limit: int 
     return [(row, row.id in active_ids) for row in session.scalars(query)]
 
 
+def count_active_weights(session: Session, *, network_id: int) -> int:
+    """How many weights rows serve some scope of a network (what a serving cache could ever hold of it)."""
+    return int(
+        session.scalar(select(func.count()).select_from(ActiveWeights).where(ActiveWeights.network_id == network_id))
+        or 0
+    )
+
+
 def active_weights_id_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[int, str, str]:
     """(weights id, scope, key) of the active weights that serve a user: theirs, else their group's, else the
     population's — one indexed query, so serving can check it on every request. A user unknown to the

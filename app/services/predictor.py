@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import numpy as np
+import scipy.sparse as sp
 from numpy.typing import NDArray
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -32,6 +33,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Network, Trip, User, Weights
 from app.io.artifacts import load_network
+from app.memory import pretouch
 from models.destinations import (
     DestinationTracker,
     Place,
@@ -159,15 +161,15 @@ class ServedNetwork:
         return self.graph.network
 
     @cached_property
-    def per_length_features(self) -> NDArray[np.float64]:
-        """(m, d) the features that grow along a segment (``PER_LENGTH``; the others 0) of a turn into each
-        segment — the same for every turn into it — so −(this @ θ) is each whole segment's driving cost
+    def per_length_features(self) -> sp.csr_matrix:
+        """(m, d) sparse: the features that grow along a segment (``PER_LENGTH``; the others 0) of a turn into
+        each segment — the same for every turn into it — so −(this @ θ) is each whole segment's driving cost
         (``models.endpoints.segment_costs``)."""
         features = self.graph.features.values
         per_length = np.isin(np.array(self.graph.feature_names), PER_LENGTH)
         out = np.zeros((self.network.n_segments, features.shape[1]))
         out[self.network.turn_targets] = np.where(per_length, features, 0.0)
-        return out
+        return sp.csr_matrix(out)
 
     @contextmanager
     def matcher(self) -> Iterator[MapMatcher]:
@@ -206,9 +208,8 @@ class ServedWeights:
     scope: str
     scope_key: str
     theta: NDArray[np.float64]
-    rewards: NDArray[np.float64]
     factorising: Future[PartitionSolver]  # started as the row is built, finished while its first route is searched
-    planner: RoutePlanner
+    planner: RoutePlanner  # its turn costs are −θ·f (the rewards, negated)
     along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
     ordering: TurnGraphOrdering
 
@@ -221,7 +222,7 @@ class ServedWeights:
     def nbytes(self) -> int:
         """What this row holds in memory (~5 MB on Porto: the factors, the costs; the network's share of it —
         ordering, factor pattern, features — is counted once with the network, not here)."""
-        arrays = (self.theta, self.rewards, self.along_cost)
+        arrays = (self.theta, self.along_cost)
         done = self.factorising.done() and self.factorising.exception() is None
         factors = self.factorising.result().nbytes if done else self.ordering.pattern.solver_nbytes  # still running
         return int(sum(a.nbytes for a in arrays) + factors + self.planner.nbytes)
@@ -257,6 +258,7 @@ class Predictor:
         trips_capacity: int = 4096,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
+        pretouch: bool = False,
     ) -> None:
         self.data_dir = data_dir
         self._networks: LRU[int, ServedNetwork] = LRU(8, "network", on_cache_lookup)
@@ -275,6 +277,7 @@ class Predictor:
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
+        self._pretouch, self.pretouched = pretouch, 0
 
     # -- resolving what serves a request ---------------------------------------------------------------------
     def network_row(self, session: Session, name: str | None) -> Network:
@@ -310,6 +313,21 @@ class Predictor:
         )
         served.per_length_features  # noqa: B018  (computed at load, not on a user's first request)
         return served
+
+    def warm(self, session: Session, row: Network) -> None:
+        """Before serving: load a network and the weights row that serves users unknown to it, and (with
+        ``pretouch``) touch as much memory as the weights cache may take for the network's active rows (each
+        the size of that one), within the cache's cap, so that new rows do not fault pages in on the request
+        path (``app.memory``)."""
+        try:
+            resolved = self.resolve(session, row, None)
+        except queries.NotFoundError:  # not trained yet
+            self.network(row)
+            return
+        if self._pretouch:
+            rows = min(queries.count_active_weights(session, network_id=row.id), self._weights.capacity)
+            wanted = min(rows * resolved.weights.nbytes, self._weights.max_bytes or 0)
+            self.pretouched += pretouch(max(wanted - self.pretouched, 0))
 
     def weights(self, served: ServedNetwork, weights_id: int, session: Session) -> ServedWeights:
         """Solver state of a weights row, loaded from the database only on a cache miss."""
@@ -349,9 +367,7 @@ class Predictor:
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
             along = -(served.per_length_features @ theta)
-            return ServedWeights(
-                row.id, row.scope, row.scope_key, theta, rewards, factorising, planner, along, graph.ordering
-            )
+            return ServedWeights(row.id, row.scope, row.scope_key, theta, factorising, planner, along, graph.ordering)
 
         return self._weights.get_or_create(weights_id, build)
 
@@ -385,7 +401,8 @@ class Predictor:
         if chosen.route.segments.shape[0] == 1:  # ahead on one segment: no turn, so no other way
             return [(chosen.route, 1.0)]
         log_z = float(self._log_z_to(weights, goal)[origin])
-        scored = [(route, float(np.exp(weights.rewards[route.turns].sum() - log_z))) for route in found]
+        cost = weights.planner.turn_cost  # −rewards
+        scored = [(route, float(np.exp(-cost[route.turns].sum() - log_z))) for route in found]
         return sorted(scored, key=lambda pair: -pair[1])
 
     def choose_endpoints(

@@ -22,7 +22,9 @@ def test_expected_entries_match_enumeration_on_a_tiny_graph():
     delta = np.random.default_rng(5).normal(0.0, 0.3, network.n_segments)
     with_residuals = graph.with_segment_rewards(delta)
     rewards = with_residuals.rewards(theta)
-    np.testing.assert_allclose(rewards, graph.rewards(theta) + delta[network.turn_targets])
+    dense = graph.features.values @ theta  # the compiled sparse rewards against the plain product
+    np.testing.assert_allclose(graph.rewards(theta), dense, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rewards, dense + delta[network.turn_targets], rtol=1e-12, atol=1e-12)
     pairs = [(0, 5), (2, 2), (7, 1), (3, 6)]
     # entry_statistics needs only each trip's origin, goal and weight: take any enumerated path between them.
     paths, weights = [], []

@@ -424,7 +424,8 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
 
     with TestClient(create_app(world.settings())) as probe:  # how big one row is here
         route(probe, users[0])
-        row_bytes = probe.app.state.procab.predictor._weights.nbytes
+        cached = probe.app.state.procab.predictor._weights  # the population's row (warmed at start) and the user's
+        row_bytes = max(cached._sizes.values())
     assert row_bytes > 0
     cap_mb = 2.5 * row_bytes / 2**20
     with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
@@ -440,6 +441,27 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
         again = route(client, users[0])  # dropped long ago: rebuilt, same answer
         assert again["routes"][0]["segments"] == first["routes"][0]["segments"]
         assert again["routes"][0]["probability"] == pytest.approx(first["routes"][0]["probability"], rel=1e-12)
+
+
+def test_startup_warms_the_population_row_and_touches_what_the_cache_may_take_within_its_cap(world):
+    """At start the served network's fallback row is built and memory for the network's active rows (each
+    that row's size) is touched ahead, never past the cache's cap (whole chunks); off with pretouch=false."""
+    from app.db.queries import count_active_weights
+    from app.memory import CHUNK
+
+    with world.factory() as db:
+        rows = count_active_weights(db, network_id=world.network_id)
+    assert rows > 2
+    with TestClient(create_app(world.settings())) as client:
+        predictor = client.app.state.procab.predictor
+        assert len(predictor._weights) == 1  # the population's (or default group's) row, before any request
+        row_bytes = predictor._weights.nbytes
+        assert predictor.pretouched == -(-rows * row_bytes // CHUNK) * CHUNK
+    cap_mb = 1.5 * row_bytes / 2**20
+    with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
+        assert client.app.state.procab.predictor.pretouched == -(-int(cap_mb * 2**20) // CHUNK) * CHUNK
+    with TestClient(create_app(world.settings(pretouch=False))) as client:
+        assert client.app.state.procab.predictor.pretouched == 0
 
 
 def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest():

@@ -1,0 +1,77 @@
+"""Resident memory ahead of the request path.
+
+A weights row seen for the first time needs ~4.5 MB of new arrays on Porto (costs, factors). Where those
+pages come from decides what the row costs: on this virtual machine the first touch of a page the guest
+never used costs ~2.5 µs (the hypervisor's fault on top of the kernel's), so a row built from fresh memory
+took 12–13 ms instead of 4–5, and glibc, which serves arrays over 128 KiB from ``mmap`` and unmaps them when
+they are freed, makes even reused memory fault again (~1 µs a page).
+
+So ``procab serve`` asks glibc (``mallopt``) for one heap shared by all threads, arrays of up to 64 MiB from
+that heap and no trimming of its free top, and when it loads a network it touches as much memory as the
+weights cache may hold for it (``pretouch``: ~0.6 s for 512 MB here), before any request waits on it. Rows
+then take resident pages, and an evicted row's pages serve the next one. The price: the process is resident
+at its cache's cap from the start (``PROCAB_PRETOUCH=false`` turns it off). Touching pages ahead in a
+background thread instead, as rows arrive, was tried: on two cores it competed with the requests (p99 of
+``/healthz`` 5 → 31 ms). Elsewhere than glibc this module does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+import numpy as np
+from numba import njit
+
+# glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+_M_ARENA_MAX = -8
+
+#: arrays up to this size come from the heap (and go back to it), not from mmap
+HEAP_ARRAYS_UP_TO = 64 * 2**20
+PAGE = 4096
+CHUNK = 8 * 2**20
+
+
+def _libc() -> ctypes.CDLL | None:
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        libc = ctypes.CDLL(name)
+        libc.mallopt  # noqa: B018  (glibc and musl have it; others may not)
+    except (OSError, AttributeError):
+        return None
+    return libc
+
+
+def keep_freed_memory() -> bool:
+    """Ask glibc for one heap shared by all threads (so pages one thread touched serve another), arrays of up
+    to ``HEAP_ARRAYS_UP_TO`` from it, and freed memory kept rather than returned; True when glibc accepted.
+    Call it before the request threads start (a thread keeps the heap it first allocated from)."""
+    libc = _libc()
+    if libc is None:
+        return False
+    settings = ((_M_ARENA_MAX, 1), (_M_MMAP_THRESHOLD, HEAP_ARRAYS_UP_TO), (_M_TRIM_THRESHOLD, 2**31 - 1))
+    return all(libc.mallopt(ctypes.c_int(key), ctypes.c_int(value)) == 1 for key, value in settings)
+
+
+@njit(cache=True, nogil=True)
+def _touch(buffer: np.ndarray) -> None:
+    """Write one byte per page (without the GIL, so requests run while pages fault in)."""
+    for i in range(0, buffer.shape[0], PAGE):
+        buffer[i] = 0
+
+
+def pretouch(nbytes: int) -> int:
+    """Allocate, touch and free ``nbytes`` (rounded up to whole chunks) so that, with ``keep_freed_memory``
+    on, the heap holds that much resident memory for later arrays; returns the bytes touched."""
+    chunks = []
+    for _ in range(-(-int(nbytes) // CHUNK)):
+        chunk = np.empty(CHUNK, dtype=np.uint8)
+        _touch(chunk)
+        chunks.append(chunk)
+    touched = len(chunks) * CHUNK
+    del chunks  # back to the heap, resident
+    return touched
