@@ -33,6 +33,12 @@ class Settings(BaseSettings):
         description="touch the memory the weights cache may take when a network is loaded (resident from the "
         "start), so a new weights row does not fault pages in on the request path (app/memory.py)",
     )
+    header_timeout_s: float = Field(
+        default=10.0,
+        gt=0,
+        description="seconds a request's line and headers may take before the server answers 408 and closes "
+        "the connection (procab serve)",
+    )
     max_body_bytes: int = Field(
         default=1_048_576,
         ge=1024,

@@ -9,6 +9,7 @@ import typer
 import uvicorn
 from sqlalchemy import select
 
+from app.api.protocol import HeaderDeadlineProtocol
 from app.auth import new_key
 from app.cli.common import cli, open_database, settings_of
 from app.db import queries
@@ -33,6 +34,7 @@ def serve(
     # Worker processes build the app from the environment: hand them this command's settings.
     os.environ["PROCAB_DATA_DIR"] = str(settings.data_dir)
     os.environ["PROCAB_DATABASE_URL"] = database_url(settings)
+    os.environ["PROCAB_HEADER_TIMEOUT_S"] = str(settings.header_timeout_s)  # read by the protocol in each worker
     uvicorn.run(
         "app.api:create_app",
         factory=True,
@@ -45,6 +47,7 @@ def serve(
         timeout_worker_healthcheck=120,
         timeout_keep_alive=5,  # idle keep-alive connections are closed after 5 s
         limit_concurrency=settings.max_connections,  # beyond it, 503 at once
+        http=HeaderDeadlineProtocol,  # a request's head within PROCAB_HEADER_TIMEOUT_S, or 408
     )
 
 
