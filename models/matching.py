@@ -49,6 +49,9 @@ class MatcherConfig:
     max_speed_mps: float = 50.0
     #: log-probability of explaining a point as an outlier instead of by a road (see ``MapMatcher.step``)
     outlier_log_penalty: float = -13.0
+    #: a point up to this far *behind* the previous one on the same segment is the same place (a stopped
+    #: car's GPS drifting back), reached by a route of 0 m, not by a loop round the block
+    backtrack_m: float = 50.0
 
 
 class SegmentGeometryIndex:
@@ -260,6 +263,7 @@ def _route_row(
     target_offsets: NDArray[np.float64],
     target_xy: NDArray[np.float64],
     bound: float,
+    backtrack: float,
     out: NDArray[np.float64],
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
@@ -268,16 +272,18 @@ def _route_row(
     generation: int,
 ) -> None:
     """Driving distances (into ``out`` (t,), +inf where none) from a position (segment, offset) to target
-    positions: exact for every route that ends within ``bound`` of a target segment's start. One A* over
+    positions: exact for every route that ends within ``bound`` of a target segment's start; a target on the
+    source segment ahead of it, or behind it by at most ``backtrack`` metres (GPS drift while standing), is
+    0 m or the metres ahead, with no turn. One A* over
     segment ends, aimed at the nearest target point and stopped once every target is settled.
     ``distance``/``stamp`` are a reusable workspace (an entry is valid only when its stamp equals
     ``generation``), and so are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search
     costs more than searching."""
     for j in range(targets.shape[0]):
         out[j] = np.inf
-        # Same segment, ahead of the start: no turn needed.
-        if targets[j] == source and target_offsets[j] >= source_offset:
-            out[j] = target_offsets[j] - source_offset
+        # Same segment, ahead of the start or drifted back a little: no turn needed.
+        if targets[j] == source and target_offsets[j] >= source_offset - backtrack:
+            out[j] = max(target_offsets[j] - source_offset, 0.0)
     # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
     # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
     horizon = bound + (np.max(target_offsets) if target_offsets.shape[0] else 0.0)
@@ -336,6 +342,7 @@ def _viterbi_step(
     great_circle: float,
     bound: float,
     beta: float,
+    backtrack: float,
     floor: NDArray[np.float64],
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
@@ -383,6 +390,7 @@ def _viterbi_step(
             target_offsets,
             target_xy,
             min(bound, limit),
+            backtrack,
             row,
             distance,
             stamp,
@@ -428,6 +436,7 @@ def _extend(
     great_circle_before: float,
     bound_before: float,
     beta: float,
+    backtrack: float,
     outlier_log_penalty: float,
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
@@ -441,7 +450,7 @@ def _extend(
     best, best_score, transition, generation = _viterbi_step(
         turn_offsets, turn_targets, length_m, end_xy,
         previous_segments, previous_offsets, previous_score,
-        segments, offsets, projected, great_circle, bound, beta,
+        segments, offsets, projected, great_circle, bound, beta, backtrack,
         np.full(segments.shape[0], -np.inf), distance, stamp, keys, items, generation,
     )  # fmt: skip
     incoming = -np.inf
@@ -453,7 +462,7 @@ def _extend(
         skip_best, skip_score, _, generation = _viterbi_step(
             turn_offsets, turn_targets, length_m, end_xy,
             before_segments, before_offsets, before_score,
-            segments, offsets, projected, great_circle_before, bound_before, beta,
+            segments, offsets, projected, great_circle_before, bound_before, beta, backtrack,
             best_score - outlier_log_penalty, distance, stamp, keys, items, generation,
         )  # fmt: skip
         for j in range(segments.shape[0]):
@@ -702,6 +711,7 @@ class MapMatcher:
             great_circle_before,
             self._bound(skipped, current, great_circle_before) if use_before else 0.0,
             self.config.beta_m,
+            self.config.backtrack_m,
             self.config.outlier_log_penalty,
             self._distance,
             self._stamp,
@@ -817,8 +827,11 @@ class MapMatcher:
                     continue
                 previous = piece[k - 1]
                 pc = chosen[k - 1]
-                same_ahead = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc]
-                if same_ahead:
+                # Ahead on the same segment, or drifted back within ``backtrack_m``: still there.
+                same_place = (
+                    segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc] - self.config.backtrack_m
+                )
+                if same_place:
                     continue
                 gc = _distance_xy(layer.point_xy, previous.point_xy)
                 between, self._generation = _route_path(

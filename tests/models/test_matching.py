@@ -3,7 +3,7 @@ import pytest
 
 from models.drivers import path_polyline, render_gps, sample_od_pairs
 from models.features import travel_time_s
-from models.geo import EARTH_RADIUS_M
+from models.geo import EARTH_RADIUS_M, haversine_m
 from models.matching import MapMatcher, MatcherConfig, SegmentGeometryIndex
 from models.metrics import route_match
 from models.planning import RoutePlanner
@@ -209,7 +209,7 @@ def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
             continue
         score = rng.normal(-20, 4, sources.size)
         score[rng.random(sources.size) < 0.2] = -np.inf
-        gc, bound, beta = float(np.linalg.norm(b - a)), 600.0, 50.0
+        gc, bound, beta, backtrack = float(np.linalg.norm(b - a)), 600.0, 50.0, matcher.config.backtrack_m
         full = np.empty((sources.size, targets.size))
         generation = matcher._generation
         for i in range(sources.size):
@@ -217,14 +217,14 @@ def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
             row = np.empty(targets.size)
             _route_row(
                 network.turn_offsets, network.turn_targets, network.length_m, matcher._end_xy,
-                int(sources[i]), float(source_offsets[i]), targets, target_offsets, target_xy, bound, row,
-                *work, generation,
+                int(sources[i]), float(source_offsets[i]), targets, target_offsets, target_xy, bound, backtrack,
+                row, *work, generation,
             )  # fmt: skip
             full[i] = row
         total = score[:, None] - np.abs(full - gc) / beta - np.log(beta)
         best, best_total, _, matcher._generation = _viterbi_step(
             network.turn_offsets, network.turn_targets, network.length_m, matcher._end_xy,
-            sources, source_offsets, score, targets, target_offsets, target_xy, gc, bound, beta,
+            sources, source_offsets, score, targets, target_offsets, target_xy, gc, bound, beta, backtrack,
             np.full(targets.size, -np.inf), *work, generation,
         )  # fmt: skip
         expected = total.max(axis=0)
@@ -234,3 +234,45 @@ def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
         np.testing.assert_array_equal(best[reachable], total.argmax(axis=0)[reachable])
         checked += int(reachable.sum())
     assert checked > 100
+
+
+def drive_with_drifting_stops(network, path, rng, *, stops=3, sigma_m=4.0):
+    """(n, 3) 1 Hz GPS points of a drive along ``path`` that stops ``stops`` times, each for 10–60 s, while its
+    GPS drifts 10–40 m backwards along the segment it stands on and comes back (issue 15), and the offsets of
+    the stops on their segments are at least the drift, so the true position never leaves the segment."""
+    line = path_polyline(network, path)
+    step = haversine_m(line[:-1, 0], line[:-1, 1], line[1:, 0], line[1:, 1])
+    distance = np.concatenate([[0.0], np.cumsum(step)])
+    along = np.arange(0.0, distance[-1], 8.0)  # 8 m/s
+    starts = np.concatenate([[0.0], np.cumsum(network.length_m[path])])
+    pieces, last = [], 0
+    for k in np.sort(rng.choice(np.arange(10, along.shape[0] - 10), size=stops, replace=False)):
+        drift, duration = rng.uniform(10.0, 40.0), int(rng.integers(10, 61))
+        into = along[k] - starts[np.searchsorted(starts, along[k], side="right") - 1]
+        if into < drift + 5.0:
+            continue  # too near the segment's start for this drift
+        pieces.append(along[last:k])
+        pieces.append(along[k] - drift * np.sin(np.pi * np.arange(duration) / duration))
+        last = k
+    pieces.append(along[last:])
+    at = np.concatenate(pieces)
+    lon, lat = np.interp(at, distance, line[:, 0]), np.interp(at, distance, line[:, 1])
+    noise = rng.normal(0.0, sigma_m, (at.shape[0], 2))
+    lat = lat + np.degrees(noise[:, 1] / EARTH_RADIUS_M)
+    lon = lon + np.degrees(noise[:, 0] / (EARTH_RADIUS_M * np.cos(np.radians(lat))))
+    return np.column_stack([lon, lat, np.arange(at.shape[0], dtype=np.float64)])
+
+
+def test_stops_whose_gps_drifts_backwards_stay_on_their_segment(city):
+    network, matcher = city
+    rng = np.random.default_rng(15)
+    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
+    recovered, breaks = [], 0
+    for origin, goal in sample_od_pairs(network, 30, rng, min_distance_m=1500.0):
+        path = planner.route(int(origin), int(goal)).segments
+        result = matcher.match(Trace("stops", drive_with_drifting_stops(network, path, rng)))
+        breaks += result.breaks
+        matched = np.concatenate([piece.segments for piece in result.pieces])
+        recovered.append(route_match(network.length_m, path, matched))
+    assert breaks == 0
+    assert np.mean(recovered) >= 0.99
