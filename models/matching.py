@@ -16,8 +16,9 @@ point) and agrees with the batch result when the trip ends.
 
 from __future__ import annotations
 
+import bisect
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -551,6 +552,21 @@ class MatchedPiece:
     point_indices: NDArray[np.int64]
 
 
+#: why a trace breaks between two pieces: points off the map in between; a jump faster than any car
+#: (``max_speed_mps``) between the timed points either side; or no route within the bound otherwise
+BREAK_REASONS = ("off_map", "too_fast", "no_route")
+
+
+@dataclass(frozen=True)
+class Break:
+    """Where the trace breaks: after point ``after`` (the previous piece's last point) and before point
+    ``before`` (the next piece's first), and why (``BREAK_REASONS``)."""
+
+    after: int
+    before: int
+    reason: str
+
+
 @dataclass
 class MatchResult:
     """Per point (n,): matched segment (−1 when skipped), offset along it, matched [lon, lat], distance to
@@ -565,6 +581,8 @@ class MatchResult:
     off_map: int = 0
     outliers: int = 0
     breaks: int = 0
+    #: one per break, in order: the break before ``pieces[k + 1]`` is ``break_points[k]``
+    break_points: list[Break] = field(default_factory=list)
 
     @property
     def matched_share(self) -> float:
@@ -752,6 +770,7 @@ class MapMatcher:
         layer = self._layer(i, point_xy, time)
         if layer is None:
             state.off_map += 1
+            state.off_map_points.append(i)
             return
         if last is None:
             layers.append([layer])
@@ -775,8 +794,8 @@ class MapMatcher:
             return
         # Two points in a row out of reach: a gap. A new piece starts at the first of them.
         state.outliers -= 1
-        state.breaks += 1
         start = state.pending
+        self._break(state, last, start)
         layers.append([start])
         state.last = start
         state.pending = None
@@ -784,9 +803,26 @@ class MapMatcher:
             layers[-1].append(layer)
             state.last = layer
         else:
-            state.breaks += 1
+            self._break(state, start, layer)
             layers.append([layer])
             state.last = layer
+
+    def _break(self, state: _RunState, last: _Layer, first: _Layer) -> None:
+        """Record a break between a piece's last layer and the next piece's first, with its reason."""
+        state.breaks += 1
+        at = bisect.bisect_right(state.off_map_points, last.index)
+        if at < len(state.off_map_points) and state.off_map_points[at] < first.index:
+            reason = "off_map"  # points off the map between the two
+        elif (
+            first.time == first.time
+            and last.time == last.time
+            and _distance_xy(first.point_xy, last.point_xy)
+            > self.config.max_speed_mps * max(first.time - last.time, 1.0)
+        ):
+            reason = "too_fast"
+        else:
+            reason = "no_route"
+        state.break_points.append(Break(last.index, first.index, reason))
 
     def _finish(self, n: int, layers: list[list[_Layer]], state: _RunState) -> MatchResult:
         point_segment = np.full(n, -1, dtype=np.int64)
@@ -862,6 +898,7 @@ class MapMatcher:
             off_map=state.off_map,
             outliers=state.outliers,
             breaks=state.breaks,
+            break_points=list(state.break_points),
         )
 
 
@@ -878,6 +915,8 @@ class _RunState:
     off_map: int = 0
     outliers: int = 0
     breaks: int = 0
+    break_points: list[Break] = field(default_factory=list)
+    off_map_points: list[int] = field(default_factory=list)  # indices, ascending
 
 
 class OnlineMatcher:
@@ -904,6 +943,11 @@ class OnlineMatcher:
             return None
         return int(last.segments[int(np.argmax(last.score))])
 
+    @property
+    def break_points(self) -> list[Break]:
+        """Where the trip broke into pieces so far, and why."""
+        return list(self._state.break_points)
+
     def path_so_far(self) -> NDArray[np.int64]:
         """The most likely segment path of the current piece, given the points so far."""
         if not self._layers:
@@ -918,5 +962,6 @@ class OnlineMatcher:
             off_map=self._state.off_map,
             outliers=self._state.outliers,
             breaks=self._state.breaks,
+            break_points=list(self._state.break_points),
         )
         return self.matcher._finish(self._count, self._layers, state)

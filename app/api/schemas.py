@@ -101,9 +101,22 @@ class DestinationOut(BaseModel):
     segment_id: int
 
 
+class MatchBreak(BaseModel):
+    after_point: int = Field(description="index of the last point of the piece before the break")
+    before_point: int = Field(description="index of the first point of the piece after it")
+    reason: Literal["off_map", "too_fast", "no_route"] = Field(
+        description="off_map: points between were too far from any road; too_fast: the jump between the two "
+        "points is faster than any car; no_route: no road connects them within the search bound"
+    )
+
+
 class MatchedOut(BaseModel):
-    segments: list[int]
+    segments: list[int] = Field(
+        description="the matched segment path: the longest piece (predictions) or the piece since the last break "
+        "(live trips)"
+    )
     current_segment: int | None
+    breaks: list[MatchBreak] = Field(default_factory=list, description="where the trace broke into pieces, and why")
 
 
 class PredictOut(BaseModel):
@@ -178,12 +191,22 @@ class MatchedPoint(BaseModel):
     distance_m: float
 
 
-class MatchOut(BaseModel):
+class MatchPiece(BaseModel):
     segments: list[int]
     geometry: Any
+    first_point: int = Field(description="index of the piece's first matched point")
+    last_point: int = Field(description="index of its last matched point")
+    distance_m: float
+
+
+class MatchOut(BaseModel):
+    segments: list[int] = Field(description="the longest piece's segment path (every piece is in pieces)")
+    geometry: Any = Field(description="the longest piece's geometry")
+    pieces: list[MatchPiece] = Field(description="every connected piece of the match, in trace order")
     points: list[MatchedPoint | None] = Field(description="per input point; null where it was skipped")
     matched_share: float
-    breaks: int
+    breaks: int = Field(description="how many times the trace broke (pieces − 1)")
+    break_points: list[MatchBreak] = Field(description="where each break is, and why")
 
 
 class RetrainIn(Strict):

@@ -548,6 +548,7 @@ class Predictor:
             "best_guess": None,
             "route": None,
             "path": [],
+            "breaks": state.matcher.break_points,
         }
         if current is None:
             return result

@@ -115,6 +115,16 @@ def test_standing_still_gaps_and_off_map_points(city):
     split = matcher.match(Trace("g", glued))
     assert split.breaks == 1 and len(split.pieces) == 2
     assert route_match(network.length_m, path, split.pieces[0].segments) > 0.9
+    # The break is named: where, and why (a jump no car makes in 1 s).
+    (gap_break,) = split.break_points
+    assert gap_break.reason == "too_fast"
+    assert gap_break.after == split.pieces[0].point_indices[-1] >= len(points) - 2  # its last point may stand
+    assert gap_break.before == split.pieces[1].point_indices[0] == len(points)
+    # The same jump with points off the map between the two pieces: an off-map break.
+    away = np.concatenate([points, points[-1:] + np.array([[0.5, 0.5, 1.0]]), far])
+    away[:, 2] = np.arange(away.shape[0]) * 15.0
+    (off_break,) = matcher.match(Trace("o", away)).break_points
+    assert off_break.reason == "off_map" and off_break.before == len(points) + 1  # after the point off the map
 
 
 def test_porto_synthetic_truth():

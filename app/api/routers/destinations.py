@@ -8,8 +8,19 @@ from fastapi import APIRouter
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.geometry import path_geometry
 from app.api.routers.common import weights_used
-from app.api.schemas import DestinationOut, MatchedOut, MatchedPoint, MatchIn, MatchOut, PredictIn, PredictOut
+from app.api.schemas import (
+    DestinationOut,
+    MatchBreak,
+    MatchedOut,
+    MatchedPoint,
+    MatchIn,
+    MatchOut,
+    MatchPiece,
+    PredictIn,
+    PredictOut,
+)
 from models.destinations import Place
+from models.matching import Break
 from models.trace import Trace
 
 router = APIRouter(prefix="/v1", tags=["destinations"])
@@ -20,6 +31,10 @@ def destinations_out(found: list[Place]) -> list[DestinationOut]:
         DestinationOut(location=(round(p.lon, 6), round(p.lat, 6)), probability=p.probability, segment_id=p.segment)
         for p in found
     ]
+
+
+def breaks_out(found: list[Break]) -> list[MatchBreak]:
+    return [MatchBreak(after_point=b.after, before_point=b.before, reason=b.reason) for b in found]  # type: ignore[arg-type]
 
 
 @router.post("/destinations/predict", response_model=PredictOut)
@@ -33,15 +48,20 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
     return PredictOut(
         destinations=destinations_out(found),
         best_guess=guess,
-        matched=MatchedOut(segments=[int(s) for s in path], current_segment=int(path[-1]) if path.size else None),
+        matched=MatchedOut(
+            segments=[int(s) for s in path],
+            current_segment=int(path[-1]) if path.size else None,
+            breaks=breaks_out(matched.break_points),
+        ),
         weights=weights_used(resolved),
     )
 
 
 @router.post("/match", response_model=MatchOut)
 def match(body: MatchIn, state: StateDep, db: SessionDep, who: CallerDep) -> MatchOut:
-    """Map matching as a service: the matched segment path (longest connected piece), its geometry and
-    each point's matched position."""
+    """Map matching as a service: every connected piece of the match (segments, geometry, the points it
+    covers), where and why the trace broke between pieces, and each point's matched position; ``segments``
+    and ``geometry`` repeat the longest piece."""
     served = state.predictor.network(state.predictor.network_row(db, body.network))
     trace = Trace("request", np.asarray(body.points, dtype=np.float64))
     with served.matcher() as matcher:
@@ -60,10 +80,23 @@ def match(body: MatchIn, state: StateDep, db: SessionDep, who: CallerDep) -> Mat
                 distance_m=round(float(result.point_distance[i]), 2),
             )
         )
+    network = served.network
+    pieces = [
+        MatchPiece(
+            segments=[int(s) for s in piece.segments],
+            geometry=path_geometry(network, piece.segments, "geojson"),
+            first_point=int(piece.point_indices[0]),
+            last_point=int(piece.point_indices[-1]),
+            distance_m=round(float(network.length_m[piece.segments].sum()), 1),
+        )
+        for piece in result.pieces
+    ]
     return MatchOut(
         segments=[int(s) for s in result.segments],
-        geometry=path_geometry(served.network, result.segments, "geojson"),
+        geometry=path_geometry(network, result.segments, "geojson"),
+        pieces=pieces,
         points=points,
         matched_share=result.matched_share,
         breaks=result.breaks,
+        break_points=breaks_out(result.break_points),
     )

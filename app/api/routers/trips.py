@@ -17,7 +17,7 @@ from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, invalid, not_found
 from app.api.geometry import path_geometry
 from app.api.routers.common import weights_used
-from app.api.routers.destinations import destinations_out
+from app.api.routers.destinations import breaks_out, destinations_out
 from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreated, TripEndIn, TripIn, TripState
 from app.db import queries
 from app.db.base import utc_now
@@ -83,7 +83,11 @@ def _state(
         points=len(points),
         accepted=accepted,
         ignored=ignored,
-        matched=MatchedOut(segments=update["path"], current_segment=update["current_segment"]),
+        matched=MatchedOut(
+            segments=update["path"],
+            current_segment=update["current_segment"],
+            breaks=breaks_out(update.get("breaks", [])),
+        ),
         destinations=destinations_out(update["destinations"]),
         best_guess=update["best_guess"],
         route=remaining,

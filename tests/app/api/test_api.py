@@ -195,6 +195,38 @@ def test_map_matching_as_a_service(world, client):
     assert all(p is None or p["distance_m"] < 5.0 for p in body["points"])
 
 
+def test_match_returns_every_piece_and_why_the_trace_broke(world, client):
+    """A trip driven twice, the second time starting 1 s after the first ends (a jump from its end back to
+    its start that no car makes): both pieces come back, each with its points, and the break between them is
+    named; ``segments`` is the longer piece."""
+    first = second = world.fresh_trips[1]
+    a = world.timed_points(first, spacing_s=3.0)
+    b = world.timed_points(second, start=a[-1][2] + 1.0, spacing_s=4.0)
+    jump = float(np.hypot(a[-1][0] - b[0][0], a[-1][1] - b[0][1]) * 111_000)  # metres, roughly
+    assert jump > 500.0, "the trip must end far from its start for a 1 s jump to be impossible"
+    response = client.post("/v1/match", json={"points": a + b}, headers=world.headers(world.open_key))
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["breaks"] == 1 and len(body["pieces"]) == 2
+    (gap,) = body["break_points"]
+    assert gap["reason"] == "too_fast" and gap["before_point"] == len(a)
+    one, two = body["pieces"]
+    assert one["last_point"] == gap["after_point"] and two["first_point"] == gap["before_point"]
+    assert route_match(world.network.length_m, first, np.asarray(one["segments"])) > 0.95
+    assert route_match(world.network.length_m, second, np.asarray(two["segments"])) > 0.95
+    longer = max(body["pieces"], key=lambda p: p["last_point"] - p["first_point"])
+    assert body["segments"] == longer["segments"]
+    assert all(p["geometry"]["type"] == "LineString" and p["distance_m"] > 0 for p in body["pieces"])
+    # A live trip streaming the same points says where it broke, and follows the piece since the break.
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    streamed = [{"seq": i, "lon": x, "lat": y, "t": t} for i, (x, y, t) in enumerate(a + b)]
+    live = client.post(f"/v1/trips/{trip_id}/points", json={"points": streamed}, headers=world.headers())
+    assert live.status_code == 200, live.text
+    matched = live.json()["matched"]
+    assert [(g["before_point"], g["reason"]) for g in matched["breaks"]] == [(len(a), "too_fast")]
+    assert route_match(world.network.length_m, second, np.asarray(matched["segments"])) > 0.95
+
+
 def test_bad_requests_name_the_field(world, client):
     _, origin, destination = od(world)
     cases = [
