@@ -9,7 +9,9 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from app.cli.common import Stages, choice, cli, settings_of
+from app.catalog import register_current_network
+from app.cli.common import Stages, choice, cli, open_database, settings_of
+from app.db.engine import transaction
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
 from app.settings import Settings
@@ -48,6 +50,14 @@ def print_summary(metadata: dict[str, Any], as_json: bool) -> None:
         )
 
 
+def register(settings: Settings, name: str, factory: Any) -> None:
+    """Register the network's current version in the database, so the API serves it at once."""
+    with transaction(factory) as session:
+        row = register_current_network(session, settings.data_dir, name)
+        row_id, version = row.id, row.version
+    typer.echo(f"registered {name} {version} in the database (network {row_id}): the API serves it now")
+
+
 @network_cli.command("import")
 def network_import(
     ctx: typer.Context,
@@ -56,9 +66,11 @@ def network_import(
     u_turns: Annotated[str, typer.Option(help="U-turns: all, dead_ends or none.")] = "all",
     driving_side: Annotated[str, typer.Option(help="right or left")] = "right",
 ) -> None:
-    """Import an OpenStreetMap extract as a road network with its turn features."""
+    """Import an OpenStreetMap extract as a road network with its turn features, and register it in the
+    database."""
     settings = settings_of(ctx)
     validate_name(name)
+    factory = open_database(settings)  # before the long part: a database that is not ready fails at once
     stages = Stages()
     network, report = read_osm(
         file,
@@ -70,6 +82,7 @@ def network_import(
     metadata = save_network(settings.data_dir, name, network, source={"kind": "osm", **report.as_dict()})
     stages("done")
     print_summary(metadata, as_json=False)
+    register(settings, name, factory)
 
 
 @network_cli.command("synth")
@@ -81,11 +94,14 @@ def network_synth(
     lon: Annotated[float, typer.Option(min=-180, max=180, help="Centre longitude.")] = -8.611,
     lat: Annotated[float, typer.Option(min=-80, max=80, help="Centre latitude.")] = 41.1496,
 ) -> None:
-    """Generate a seeded synthetic city (grid, arterials, ring motorway) and store it."""
+    """Generate a seeded synthetic city (grid, arterials, ring motorway), store it and register it in the
+    database."""
     settings = settings_of(ctx)
     validate_name(name)
+    factory = open_database(settings)
     synthesise(settings, name, segments, seed, (lon, lat), Stages())
     print_summary(read_metadata(settings.data_dir, name), as_json=False)
+    register(settings, name, factory)
 
 
 def synthesise(

@@ -2,6 +2,8 @@ import json
 import subprocess
 import sys
 
+import numpy as np
+
 from typer.testing import CliRunner
 
 from app.cli import cli
@@ -26,6 +28,27 @@ def test_synth_then_info_and_list(tmp_path):
     assert "small" in listing.output
     verified = invoke("network", "info", "small", "--verify", data_dir=tmp_path)
     assert verified.exit_code == 0 and "content hash matches" in verified.output
+
+
+def test_an_imported_network_is_served_at_once(tmp_path, osm_fixture):
+    """`network import` registers the network: the API matches on it before any trip was imported."""
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from app.io.artifacts import load_network
+    from app.settings import get_settings
+
+    result = invoke("network", "import", str(osm_fixture("crossroads.osm")), "--name", "cross", data_dir=tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "registered cross" in result.output
+    network = load_network(tmp_path, "cross").network
+    line = network.geometry(int(np.argmax(network.length_m)))
+    points = [[float(x), float(y), 10.0 * i] for i, (x, y) in enumerate(line)]
+    settings = get_settings(data_dir=tmp_path, require_auth=False, embedded_worker=False)
+    with TestClient(create_app(settings)) as client:
+        response = client.post("/v1/match", json={"network": "cross", "points": points})
+    assert response.status_code == 200, response.text
+    assert response.json()["segments"]
 
 
 def test_import_osm_reports_counts_and_class_mix(tmp_path, osm_fixture):
