@@ -3,7 +3,6 @@ import subprocess
 import sys
 
 import numpy as np
-
 from typer.testing import CliRunner
 
 from app.cli import cli
