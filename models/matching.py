@@ -53,6 +53,11 @@ class MatcherConfig:
     #: a point up to this far *behind* the previous one on the same segment is the same place (a stopped
     #: car's GPS drifting back), reached by a route of 0 m, not by a loop round the block
     backtrack_m: float = 50.0
+    #: a trace that runs off the map for at least ``off_map_break_points`` points in a row and farther than
+    #: ``off_map_break_m`` along them breaks there, instead of being glued by whatever route joins its ends
+    #: on the roads the extract has (a point or two off the map is an outlier, not a run)
+    off_map_break_m: float = 400.0
+    off_map_break_points: int = 3
 
 
 class SegmentGeometryIndex:
@@ -767,12 +772,26 @@ class MapMatcher:
         if last is not None and _distance_xy(point_xy, last.point_xy) < 2.0 * cfg.sigma_m:
             state.stationary += 1
             return
+        step = _distance_xy(point_xy, state.last_xy) if state.last_xy is not None else 0.0
+        state.last_xy = point_xy
         layer = self._layer(i, point_xy, time)
         if layer is None:
             state.off_map += 1
             state.off_map_points.append(i)
+            state.off_map_run_m += step
+            state.off_map_run_points += 1
             return
+        off_map_run = state.off_map_run_m + step if state.off_map_run_points >= cfg.off_map_break_points else 0.0
+        state.off_map_run_m, state.off_map_run_points = 0.0, 0
         if last is None:
+            layers.append([layer])
+            state.last = layer
+            return
+        if off_map_run > cfg.off_map_break_m:
+            # Back on the map after a long way off it: a new piece, not a guessed route between the two.
+            if state.pending is not None:
+                state.pending = None  # stays counted as an outlier
+            self._break(state, last, layer)
             layers.append([layer])
             state.last = layer
             return
@@ -917,6 +936,9 @@ class _RunState:
     breaks: int = 0
     break_points: list[Break] = field(default_factory=list)
     off_map_points: list[int] = field(default_factory=list)  # indices, ascending
+    last_xy: NDArray[np.float64] | None = None  # the previous point that was not standing still
+    off_map_run_m: float = 0.0  # metres along the trace through the points off the map since one on it
+    off_map_run_points: int = 0  # how many points that run has
 
 
 class OnlineMatcher:

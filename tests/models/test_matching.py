@@ -127,6 +127,26 @@ def test_standing_still_gaps_and_off_map_points(city):
     assert off_break.reason == "off_map" and off_break.before == len(points) + 1  # after the point off the map
 
 
+def test_a_long_run_off_the_map_breaks_the_trace_instead_of_inventing_a_route(city):
+    """Points that leave the map for a while (a road the extract lacks) split the trace into the pieces
+    either side, named off_map; one point off the map is an outlier and glues as before."""
+    network, matcher = city
+    ((path, points),) = planned_traces(network, 1, np.random.default_rng(76), interval_s=5.0)
+    half = points.shape[0] // 2
+    away = points[half : half + 4].copy()
+    away[:, 1] += np.degrees(3000.0 / EARTH_RADIUS_M)  # 3 km north of where the car is: no road there
+    trace = np.concatenate([points[:half], away, points[half + 4 :]])
+    result = matcher.match(Trace("off", trace))
+    assert [b.reason for b in result.break_points] == ["off_map"]
+    assert result.break_points[0].before == half + 4
+    matched = np.concatenate([piece.segments for piece in result.pieces])
+    assert route_match(network.length_m, path, matched) > 0.85
+    invented = np.setdiff1d(matched, path)
+    assert network.length_m[invented].sum() < 0.05 * network.length_m[path].sum()
+    spike = np.concatenate([points[:half], away[:1], points[half + 1 :]])
+    assert matcher.match(Trace("spike", spike)).breaks == 0
+
+
 def test_porto_synthetic_truth():
     from app.io.osm import read_osm
 
