@@ -33,6 +33,11 @@ class Settings(BaseSettings):
         description="touch the memory the weights cache may take when a network is loaded (resident from the "
         "start), so a new weights row does not fault pages in on the request path (app/memory.py)",
     )
+    max_match_body_bytes: int = Field(
+        default=16 * 1_048_576,
+        ge=1024,
+        description="largest body POST /v1/match accepts (a 200,000-point trace is ~7 MB of JSON)",
+    )
     header_timeout_s: float = Field(
         default=10.0,
         gt=0,

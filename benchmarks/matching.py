@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import time
+import tracemalloc
 
 import numpy as np
 
@@ -15,7 +16,12 @@ from app.io.osm import read_osm
 from app.io.traces import read_traces
 from app.matching import default_workers, match_traces
 from benchmarks.common import report, shared_data
-from models.matching import MapMatcher
+from models.drivers import render_gps
+from models.features import travel_time_s
+from models.matching import MapMatcher, MatcherConfig
+from models.network import RoadNetwork
+from models.planning import RoutePlanner
+from models.trace import Trace
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -61,6 +67,46 @@ def main(argv: list[str] | None = None) -> None:
                 "baseline: nearest-piece snapping",
                 f"{points / floor:,.0f} points/s (ratio {median / floor:.0f}x slower)",
             ),
+        ],
+    )
+    long_trace(network)
+
+
+def long_trace(network: RoadNetwork, n_points: int = 100_000) -> None:
+    """One 1 Hz drive of ``n_points`` on the network (routes chained end to start): time and peak memory of
+    matching it, settling as it goes (the default) against holding every Viterbi layer to the end (the
+    baseline, same run); the answers must be identical."""
+    rng = np.random.default_rng(15)
+    seconds = travel_time_s(network)
+    planner = RoutePlanner(network, seconds[network.turn_targets])
+    path = [int(rng.integers(network.n_segments))]
+    while seconds[path].sum() < 1.2 * n_points:
+        goal = int(rng.integers(network.n_segments))
+        if goal != path[-1]:
+            path.extend(int(s) for s in planner.route(path[-1], goal).segments[1:])
+    trace = Trace("long", render_gps(network, np.array(path), rng, sigma_m=5.0, interval_s=1.0)[:n_points])
+    figures = {}
+    for name, config in (("settling", MatcherConfig()), ("whole", MatcherConfig(settle_after=10**9))):
+        matcher = MapMatcher(network, config)
+        started = time.perf_counter()
+        result = matcher.match(trace)
+        elapsed = time.perf_counter() - started
+        tracemalloc.start()  # a second run for the memory: tracing slows allocation down
+        matcher.match(trace)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+        figures[name] = (elapsed, peak, result)
+    same = all(
+        np.array_equal(a.segments, b.segments)
+        for a, b in zip(figures["settling"][2].pieces, figures["whole"][2].pieces, strict=True)
+    )
+    (t_settle, m_settle, _), (t_whole, m_whole, _) = figures["settling"], figures["whole"]
+    report(
+        f"Map matching one {trace.n_points:,}-point trace (1 Hz)",
+        [
+            ("settling as it goes (default)", f"{t_settle:.1f} s, peak {m_settle / 2**20:.0f} MB traced"),
+            ("baseline: every layer to the end", f"{t_whole:.1f} s, peak {m_whole / 2**20:.0f} MB traced"),
+            ("memory ratio", f"{m_whole / max(m_settle, 1):.1f}x less; identical answer: {same}"),
         ],
     )
 

@@ -58,6 +58,9 @@ class MatcherConfig:
     #: on the roads the extract has (a point or two off the map is an outlier, not a run)
     off_map_break_m: float = 400.0
     off_map_break_points: int = 3
+    #: once a piece holds this many points, the start that every way back agrees on is decoded and its
+    #: Viterbi layers are dropped (exact: see ``MapMatcher._settle``), so memory stays bounded on any length
+    settle_after: int = 256
 
 
 class SegmentGeometryIndex:
@@ -805,6 +808,8 @@ class MapMatcher:
             piece.append(layer)
             state.last = layer
             state.pending = None
+            if len(piece) >= self.config.settle_after:
+                self._settle(state, layers)
             return
         if state.pending is None:
             # Unreachable from the last points: an outlier unless the next point cannot be reached either.
@@ -843,69 +848,137 @@ class MapMatcher:
             reason = "no_route"
         state.break_points.append(Break(last.index, first.index, reason))
 
+    def _backtrack(self, piece: list[_Layer], choice: int) -> tuple[list[_Layer], list[int], int]:
+        """The kept layers of a piece and their chosen candidates, first to last, from ``choice`` on its last
+        layer back to its first (a skip jumps over the previous layer: an outlier); and how many it skipped."""
+        kept: list[tuple[int, int]] = []  # (layer position, candidate), last first
+        skipped = 0
+        k = len(piece) - 1
+        while k >= 0:
+            kept.append((k, choice))
+            layer = piece[k]
+            if k == 0:
+                break
+            step_back = 2 if layer.back_skip[choice] else 1
+            skipped += step_back - 1
+            choice = int(layer.back[choice])
+            k -= step_back
+        kept.reverse()
+        return [piece[k] for k, _ in kept], [c for _, c in kept], skipped
+
+    def _assemble(self, piece: list[_Layer], chosen: list[int]) -> list[int]:
+        """The connected segment path through the chosen candidates of kept layers."""
+        segments: list[int] = []
+        for k, layer in enumerate(piece):
+            c = chosen[k]
+            segment = int(layer.segments[c])
+            if not segments:
+                segments.append(segment)
+                continue
+            previous = piece[k - 1]
+            pc = chosen[k - 1]
+            # Ahead on the same segment, or drifted back within ``backtrack_m``: still there.
+            same_place = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc] - self.config.backtrack_m
+            if same_place:
+                continue
+            gc = _distance_xy(layer.point_xy, previous.point_xy)
+            between, self._generation = _route_path(
+                self.network.turn_offsets,
+                self.network.turn_targets,
+                self.network.length_m,
+                segments[-1],
+                segment,
+                self.config.route_factor * gc + self.config.route_slack_m + 1e4,
+                self._distance,
+                self._stamp,
+                self._predecessor,
+                self._heap_keys,
+                self._heap_items,
+                self._generation,
+            )
+            segments.extend(int(s) for s in between)
+            segments.append(segment)
+        return segments
+
+    @staticmethod
+    def _records(
+        piece: list[_Layer], chosen: list[int]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(point indices, segments, offsets, xy (n, 2), distances) of the chosen candidates."""
+        index = np.array([layer.index for layer in piece], dtype=np.int64)
+        segment = np.array([layer.segments[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.int64)
+        offset = np.array([layer.offsets[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.float64)
+        xy = np.array([layer.projected[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.float64)
+        distance = np.array([layer.distance[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.float64)
+        return index, segment, offset, xy.reshape(-1, 2), distance
+
+    def _settle(self, state: _RunState, layers: list[list[_Layer]]) -> None:
+        """Decode the start of the current piece that every way back agrees on and drop its layers.
+
+        Follow the back-pointers of every live candidate of the last two layers (a later point may skip the
+        last one), latest first, until they all stand on one candidate of one layer p (none jumping over it).
+        Every later answer goes back through one of those candidates, so p's candidate and everything before
+        it are what the whole-trace decode chooses: they are decoded now, and the piece keeps its layers from
+        p on (p's back-pointers are never followed again: it is the piece's first layer now). Exact; memory
+        stays bounded by the layers since p."""
+        piece = layers[-1]
+        last = len(piece) - 1
+        # The next point may come from the last layer or, skipping it as an outlier, from the one before.
+        chains = {(k, j) for k in (last, last - 1) for j in np.nonzero(np.isfinite(piece[k].score))[0].tolist()}
+        while len(chains) > 1:
+            position = max(k for k, _ in chains)
+            if position == 0:
+                return  # no agreement inside the piece yet
+            moved = set()
+            for k, c in chains:
+                if k == position:
+                    layer = piece[k]
+                    moved.add((k - (2 if layer.back_skip[c] else 1), int(layer.back[c])))
+                else:
+                    moved.add((k, c))
+            chains = moved
+        if not chains:
+            return
+        ((p, c),) = chains
+        if p <= 0:
+            return
+        kept, chosen, skipped = self._backtrack(piece[: p + 1], c)
+        prefix = state.settled.setdefault(len(layers) - 1, _Prefix())
+        segments = self._assemble(kept, chosen)
+        if prefix.segments:
+            segments = segments[1:]  # the first is the previous settling's last
+        prefix.segments.extend(segments)
+        records = self._records(kept, chosen)
+        if prefix.parts:  # the first point is the previous settling's last: keep one
+            records = tuple(part[1:] for part in records)  # type: ignore[assignment]
+        prefix.parts.append(records)
+        prefix.outliers += skipped
+        del piece[:p]
+
     def _finish(self, n: int, layers: list[list[_Layer]], state: _RunState) -> MatchResult:
         point_segment = np.full(n, -1, dtype=np.int64)
         point_offset = np.full(n, np.nan)
         point_xy = np.full((n, 2), np.nan)
         point_distance = np.full(n, np.nan)
         pieces = []
-        for piece in layers:
-            # Backtrack from the best final candidate; a skip jumps over the previous layer (an outlier).
-            choice = int(np.argmax(piece[-1].score))
-            kept: list[tuple[int, int]] = []  # (layer position, candidate), last first
-            k = len(piece) - 1
-            while k >= 0:
-                kept.append((k, choice))
-                layer = piece[k]
-                if k == 0:
-                    break
-                step_back = 2 if layer.back_skip[choice] else 1
-                if step_back == 2:
-                    state.outliers += 1
-                choice = int(layer.back[choice])
-                k -= step_back
-            kept.reverse()
-            piece = [piece[k] for k, _ in kept]
-            chosen = [c for _, c in kept]
-            segments: list[int] = []
-            indices = []
-            for k, layer in enumerate(piece):
-                c = chosen[k]
-                segment = int(layer.segments[c])
-                point_segment[layer.index] = segment
-                point_offset[layer.index] = layer.offsets[c]
-                point_xy[layer.index] = layer.projected[c]
-                point_distance[layer.index] = layer.distance[c]
-                indices.append(layer.index)
-                if not segments:
-                    segments.append(segment)
-                    continue
-                previous = piece[k - 1]
-                pc = chosen[k - 1]
-                # Ahead on the same segment, or drifted back within ``backtrack_m``: still there.
-                same_place = (
-                    segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc] - self.config.backtrack_m
-                )
-                if same_place:
-                    continue
-                gc = _distance_xy(layer.point_xy, previous.point_xy)
-                between, self._generation = _route_path(
-                    self.network.turn_offsets,
-                    self.network.turn_targets,
-                    self.network.length_m,
-                    segments[-1],
-                    segment,
-                    self.config.route_factor * gc + self.config.route_slack_m + 1e4,
-                    self._distance,
-                    self._stamp,
-                    self._predecessor,
-                    self._heap_keys,
-                    self._heap_items,
-                    self._generation,
-                )
-                segments.extend(int(s) for s in between)
-                segments.append(segment)
-            pieces.append(MatchedPiece(np.array(segments, dtype=np.int64), np.array(indices, dtype=np.int64)))
+        outliers = state.outliers
+        for position, piece in enumerate(layers):
+            kept, chosen, skipped = self._backtrack(piece, int(np.argmax(piece[-1].score)))
+            outliers += skipped
+            segments = self._assemble(kept, chosen)
+            parts = [self._records(kept, chosen)]
+            prefix = state.settled.get(position)
+            if prefix is not None:
+                segments = prefix.segments + segments[1:]  # the piece's first layer is the prefix's last
+                parts = [*prefix.parts, tuple(part[1:] for part in parts[0])]  # type: ignore[list-item]
+                outliers += prefix.outliers
+            for index, segment, offset, xy, distance in parts:
+                point_segment[index] = segment
+                point_offset[index] = offset
+                point_xy[index] = xy
+                point_distance[index] = distance
+            indices = np.concatenate([part[0] for part in parts])
+            pieces.append(MatchedPiece(np.array(segments, dtype=np.int64), indices))
         lonlat = self.index.to_lonlat(point_xy)
         return MatchResult(
             pieces=pieces,
@@ -915,7 +988,7 @@ class MapMatcher:
             point_distance=point_distance,
             stationary=state.stationary,
             off_map=state.off_map,
-            outliers=state.outliers,
+            outliers=outliers,
             breaks=state.breaks,
             break_points=list(state.break_points),
         )
@@ -924,6 +997,18 @@ class MapMatcher:
 def _distance_xy(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
     """Metres between two local points (2,)."""
     return math.hypot(float(a[0] - b[0]), float(a[1] - b[1]))
+
+
+@dataclass
+class _Prefix:
+    """The settled start of a piece (``MapMatcher._settle``): its segment path, ending on the segment of the
+    layer the piece now starts with, and its points' matches, that layer's included."""
+
+    segments: list[int] = field(default_factory=list)
+    parts: list[
+        tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+    ] = field(default_factory=list)  # (point indices, segments, offsets, xy (n, 2), distances) per settling
+    outliers: int = 0
 
 
 @dataclass
@@ -939,6 +1024,7 @@ class _RunState:
     last_xy: NDArray[np.float64] | None = None  # the previous point that was not standing still
     off_map_run_m: float = 0.0  # metres along the trace through the points off the map since one on it
     off_map_run_points: int = 0  # how many points that run has
+    settled: dict[int, _Prefix] = field(default_factory=dict)  # by piece position in the layers
 
 
 class OnlineMatcher:
@@ -975,6 +1061,9 @@ class OnlineMatcher:
         if not self._layers:
             return np.zeros(0, dtype=np.int64)
         state = _RunState(stationary=self._state.stationary)
+        current = self._state.settled.get(len(self._layers) - 1)
+        if current is not None:
+            state.settled = {0: current}
         return self.matcher._finish(self._count, [list(self._layers[-1])], state).segments
 
     def finish(self) -> MatchResult:
@@ -985,5 +1074,6 @@ class OnlineMatcher:
             outliers=self._state.outliers,
             breaks=self._state.breaks,
             break_points=list(self._state.break_points),
+            settled=self._state.settled,
         )
         return self.matcher._finish(self._count, self._layers, state)

@@ -63,7 +63,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     errors.install(app)
     metrics.install(app)
     app.add_middleware(
-        RequestLimits, max_body_bytes=settings.max_body_bytes, body_timeout_s=settings.body_timeout_s
+        RequestLimits,
+        max_body_bytes=settings.max_body_bytes,
+        body_timeout_s=settings.body_timeout_s,
+        path_limits={"/v1/match": settings.max_match_body_bytes},
     )  # outermost: before any parsing
     for module in (routes, destinations, trips, users, admin, health):
         app.include_router(module.router)

@@ -1,7 +1,8 @@
 """What every request must satisfy before a handler sees it (a plain ASGI middleware, in front of FastAPI),
 and the per-key request rate (``RateLimiter``, applied once the key is known):
 
-- a body of at most ``max_body_bytes`` (413 ``BodyTooLarge``), refused from its Content-Length before a byte
+- a body of at most ``max_body_bytes`` (``path_limits`` may set another for a path: ``/v1/match`` takes long
+  traces) (413 ``BodyTooLarge``), refused from its Content-Length before a byte
   is read, or as soon as a streamed body passes the limit — never buffered beyond it — and all of it within
   ``body_timeout_s`` (408 ``RequestTimeout``: a client trickling its body does not hold a connection);
 - a body, when there is one, sent as JSON (415 ``UnsupportedMediaType``);
@@ -25,10 +26,17 @@ _WITH_BODY = {"POST", "PUT", "PATCH"}
 
 
 class RequestLimits:
-    def __init__(self, app: ASGIApp, max_body_bytes: int = MAX_BODY_BYTES, body_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        max_body_bytes: int = MAX_BODY_BYTES,
+        body_timeout_s: float = 30.0,
+        path_limits: dict[str, int] | None = None,
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
         self.body_timeout_s = body_timeout_s
+        self.path_limits = dict(path_limits or {})  # a larger (or smaller) body limit for some paths
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -47,7 +55,7 @@ class RequestLimits:
             except ValueError:
                 await self._refuse(scope, receive, send, 400, "InvalidValue", "Content-Length is not a number")
                 return
-            if length > self.max_body_bytes:
+            if length > self.path_limits.get(path, self.max_body_bytes):
                 await self._too_large(scope, receive, send)
                 return
         if scope.get("method") not in _WITH_BODY:
@@ -67,7 +75,7 @@ class RequestLimits:
                 return
             chunk = message.get("body", b"")
             size += len(chunk)
-            if size > self.max_body_bytes:
+            if size > self.path_limits.get(path, self.max_body_bytes):
                 await self._too_large(scope, receive, send)
                 return
             chunks.append(chunk)
@@ -96,7 +104,8 @@ class RequestLimits:
         await self.app(scope, replay, send)
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
-        detail = f"the body is larger than {self.max_body_bytes:,} bytes"
+        limit = self.path_limits.get(scope.get("path", ""), self.max_body_bytes)
+        detail = f"the body is larger than {limit:,} bytes"
         await self._refuse(scope, receive, send, 413, "BodyTooLarge", detail)
 
     @staticmethod

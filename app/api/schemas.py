@@ -31,6 +31,8 @@ NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Z
 
 #: the most points one request may carry
 MAX_POINTS = 10_000
+#: a map-matching request may be far longer (matched in bounded memory: ``MatcherConfig.settle_after``)
+MAX_MATCH_POINTS = 200_000
 MAX_LIVE_POINTS = 1_000
 
 
@@ -182,7 +184,7 @@ class TripEndIn(Strict):
 
 class MatchIn(Strict):
     network: NetworkName | None = None
-    points: TimedPoints = Field(min_length=1, max_length=MAX_POINTS)
+    points: TimedPoints = Field(min_length=1, max_length=MAX_MATCH_POINTS)
 
 
 class MatchedPoint(BaseModel):

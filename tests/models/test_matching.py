@@ -306,3 +306,45 @@ def test_stops_whose_gps_drifts_backwards_stay_on_their_segment(city):
         recovered.append(route_match(network.length_m, path, matched))
     assert breaks == 0
     assert np.mean(recovered) >= 0.99
+
+
+def _same_match(a, b) -> None:
+    assert len(a.pieces) == len(b.pieces)
+    for x, y in zip(a.pieces, b.pieces, strict=True):
+        np.testing.assert_array_equal(x.segments, y.segments)
+        np.testing.assert_array_equal(x.point_indices, y.point_indices)
+    np.testing.assert_array_equal(a.point_segment, b.point_segment)
+    np.testing.assert_array_equal(a.point_offset, b.point_offset)
+    np.testing.assert_array_equal(a.point_distance, b.point_distance)
+    assert (a.outliers, a.breaks, a.off_map, a.stationary) == (b.outliers, b.breaks, b.off_map, b.stationary)
+    assert a.break_points == b.break_points
+
+
+def test_settling_as_it_goes_gives_exactly_the_whole_trace_match(city):
+    """Decoding the agreed start of a piece every few points (bounded memory) changes nothing: outliers,
+    stops, gaps and a glued jump included; batch and online alike; and the layers held stay few."""
+    from models.matching import OnlineMatcher
+
+    network, _ = city
+    whole = MapMatcher(network, MatcherConfig(settle_after=10**9))
+    eager = MapMatcher(network, MatcherConfig(settle_after=4))
+    rng = np.random.default_rng(77)
+    traces = [points for _, points in planned_traces(network, 12, rng, interval_s=5.0)]
+    traces += [displace(points, 0.08, rng)[0] for _, points in planned_traces(network, 12, rng)]
+    od = sample_od_pairs(network, 6, rng, min_distance_m=1500.0)
+    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
+    traces += [drive_with_drifting_stops(network, planner.route(int(o), int(g)).segments, rng) for o, g in od]
+    glued = np.concatenate([traces[0], traces[1]])
+    glued[:, 2] = np.arange(glued.shape[0]) * 5.0
+    traces.append(glued)
+    for points in traces:
+        expected = whole.match(Trace("t", points))
+        _same_match(eager.match(Trace("t", points)), expected)
+        online = OnlineMatcher(eager)
+        held = 0
+        for x, y, t in points:
+            online.push(x, y, t)
+            held = max(held, len(online._layers[-1]))
+        _same_match(online.finish(), expected)
+        assert held <= 64  # settled every 4 points: only an unsettled tail is held
+    assert max(t.shape[0] for t in traces) > 300

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
-from fastapi import APIRouter
+import json
 
-from app.api.deps import CallerDep, SessionDep, StateDep
+import numpy as np
+from fastapi import APIRouter, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.constants import REF_TEMPLATE
+from pydantic import ValidationError
+from sqlalchemy.orm import Session
+
+from app.api.deps import AppState, CallerDep, SessionDep, StateDep
 from app.api.geometry import path_geometry
 from app.api.routers.common import weights_used
 from app.api.schemas import (
@@ -57,11 +64,42 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
     )
 
 
-@router.post("/match", response_model=MatchOut)
-def match(body: MatchIn, state: StateDep, db: SessionDep, who: CallerDep) -> MatchOut:
+#: the body of POST /v1/match as OpenAPI shows it (the handler parses it itself, off the event loop)
+_MATCH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"application/json": {"schema": MatchIn.model_json_schema(ref_template=REF_TEMPLATE)}},
+    }
+}
+
+
+def _parse_match(raw: bytes) -> MatchIn:
+    """The request body as ``MatchIn``, validated as FastAPI validates bodies (400s name the field)."""
+    try:
+        document = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RequestValidationError(
+            [{"type": "json_invalid", "loc": ("body",), "msg": f"the body is not valid JSON ({exc})"}]
+        ) from None
+    try:
+        return MatchIn.model_validate(document)
+    except ValidationError as exc:
+        raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in exc.errors()]) from None
+
+
+@router.post("/match", response_model=MatchOut, openapi_extra=_MATCH_BODY)
+async def match(request: Request, state: StateDep, db: SessionDep, who: CallerDep) -> MatchOut:
     """Map matching as a service: every connected piece of the match (segments, geometry, the points it
     covers), where and why the trace broke between pieces, and each point's matched position; ``segments``
-    and ``geometry`` repeat the longest piece."""
+    and ``geometry`` repeat the longest piece. Traces of up to 200,000 points (a body of up to
+    ``PROCAB_MAX_MATCH_BODY_BYTES``, 16 MiB), matched in bounded memory; the body is parsed and matched off
+    the event loop."""
+    raw = await request.body()
+    return await run_in_threadpool(_match, raw, state, db)
+
+
+def _match(raw: bytes, state: AppState, db: Session) -> MatchOut:
+    body = _parse_match(raw)
     served = state.predictor.network(state.predictor.network_row(db, body.network))
     trace = Trace("request", np.asarray(body.points, dtype=np.float64))
     with served.matcher() as matcher:

@@ -7,9 +7,11 @@ from sqlalchemy import func, select
 from app.api import create_app
 from app.db.tables import LivePoint, LiveTrip, Trip
 from app.jobs.worker import run_worker
-from models.features import FEATURE_SET_VERSION
+from models.drivers import render_gps
+from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.margin import MARGIN, spectral_radius_bound
 from models.metrics import route_match
+from models.planning import RoutePlanner
 
 
 def lonlat(world, segment, end=False):
@@ -225,6 +227,38 @@ def test_match_returns_every_piece_and_why_the_trace_broke(world, client):
     matched = live.json()["matched"]
     assert [(g["before_point"], g["reason"]) for g in matched["breaks"]] == [(len(a), "too_fast")]
     assert route_match(world.network.length_m, second, np.asarray(matched["segments"])) > 0.95
+
+
+def long_drive(network, n_points: int, rng) -> np.ndarray:
+    """(n, 3) a 1 Hz GPS trace of one long drive: routes chained end to start until it has ``n_points``."""
+    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
+    path = [int(rng.integers(network.n_segments))]
+    seconds = travel_time_s(network)
+    while seconds[path].sum() < 1.2 * n_points:  # render_gps drives at 60–100 % of free flow
+        goal = int(rng.integers(network.n_segments))
+        if goal != path[-1]:
+            path.extend(int(s) for s in planner.route(path[-1], goal).segments[1:])
+    points = render_gps(network, np.array(path), rng, sigma_m=5.0, interval_s=1.0)
+    return points[:n_points]
+
+
+def test_match_takes_a_100000_point_trace_and_answers_as_the_batch_match(world, client):
+    from models.matching import MapMatcher
+    from models.trace import Trace
+
+    points = long_drive(world.network, 100_000, np.random.default_rng(15))
+    assert points.shape[0] == 100_000
+    response = client.post("/v1/match", json={"points": points.tolist()}, headers=world.headers(world.open_key))
+    assert response.status_code == 200, response.text[:300]
+    body = response.json()
+    expected = MapMatcher(world.network).match(Trace("long", points))
+    assert [p["segments"] for p in body["pieces"]] == [piece.segments.tolist() for piece in expected.pieces]
+    served = [-1 if p is None else p["segment_id"] for p in body["points"]]
+    assert served == expected.point_segment.tolist()
+    assert body["breaks"] == expected.breaks and len(body["points"]) == 100_000
+    too_many = {"points": points.tolist() + points[-1:].tolist() * 100_001}
+    refused = client.post("/v1/match", json=too_many, headers=world.headers(world.open_key))
+    assert refused.status_code in (400, 413)
 
 
 def test_bad_requests_name_the_field(world, client):
