@@ -1,8 +1,9 @@
 """Map matching many traces at once, over worker processes (one per core by default).
 
 Batch imports are embarrassingly parallel: each trace is matched on its own. The workers are forked from
-this process, so they share its network arrays copy-on-write instead of receiving them; each builds its
-own ``MapMatcher`` once (geometry index and search workspaces) and matches a chunk of traces at a time.
+this process, so they share its network arrays and its ``MapMatcher`` (geometry index; each worker's search
+workspaces become its own on first write) copy-on-write instead of receiving them, and match a chunk of
+traces at a time.
 Results come back in input order.
 """
 
@@ -17,19 +18,12 @@ from models.matching import MapMatcher, MatcherConfig, MatchResult
 from models.network import RoadNetwork
 from models.trace import Trace
 
-_worker_matcher: MapMatcher | None = None
-_shared: tuple[RoadNetwork, MatcherConfig | None] | None = None
-
-
-def _start_worker() -> None:
-    global _worker_matcher
-    assert _shared is not None
-    _worker_matcher = MapMatcher(*_shared)
+_shared: MapMatcher | None = None  # set in the parent just before forking: every worker inherits it
 
 
 def _match_one(trace: Trace) -> MatchResult:
-    assert _worker_matcher is not None
-    return _worker_matcher.match(trace)
+    assert _shared is not None
+    return _shared.match(trace)
 
 
 def default_workers() -> int:
@@ -45,21 +39,26 @@ def match_traces(
     config: MatcherConfig | None = None,
     chunk: int = 8,
 ) -> Iterator[MatchResult]:
-    """Match every trace, in order; ``workers`` processes (default: one per core; 1 = in this process)."""
+    """Match every trace, in order; ``workers`` processes (default: one per core; 1 = in this process).
+
+    The matcher (geometry index, workspaces) is built once here and its compiled kernels loaded by matching
+    the first trace here; forked workers inherit both, so a worker starts matching at once — building a
+    matcher per worker cost ~0.2 s each on Porto, as much as matching 200 trips."""
     traces = list(traces)
     workers = default_workers() if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    matcher = MapMatcher(network, config)
     if workers == 1 or len(traces) < 2 * chunk or "fork" not in multiprocessing.get_all_start_methods():
-        matcher = MapMatcher(network, config)
         for trace in traces:
             yield matcher.match(trace)
         return
+    yield matcher.match(traces[0])
     global _shared
-    _shared = (network, config)
+    _shared = matcher
     try:
         context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker) as pool:
-            yield from pool.map(_match_one, traces, chunksize=chunk)
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            yield from pool.map(_match_one, traces[1:], chunksize=chunk)
     finally:
         _shared = None
