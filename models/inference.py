@@ -80,8 +80,10 @@ def destination_log_posterior(
         P(g | o→x) ∝ P(g) Z(x→g) / Z(o→g),
 
     normalised over g. ``log_z_from_origin`` is log Z(o→·) (computed once per trip), ``log_z_from_current``
-    is log Z(x→·). The reward of the trip so far is common to every g and cancels.
+    is log Z(x→·). The reward of the trip so far is common to every g and cancels. A goal out of reach from
+    x (Z(x→g) = 0, possible on a network that is not strongly connected) has probability 0.
     """
-    score = log_prior + log_z_from_current - log_z_from_origin
+    with np.errstate(invalid="ignore"):
+        score = np.where(np.isfinite(log_z_from_current), log_prior + log_z_from_current - log_z_from_origin, -np.inf)
     top = np.max(score)
     return score - (top + np.log(np.sum(np.exp(score - top))))

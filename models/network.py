@@ -57,6 +57,7 @@ BEARING_REACH_M = 20.0
 
 UTurnPolicy = Literal["all", "dead_ends", "none"]
 DrivingSide = Literal["right", "left"]
+Components = Literal["strong", "weak", "all"]
 
 _INT32_MAX = np.iinfo(np.int32).max
 
@@ -92,6 +93,7 @@ class ComponentReport:
     km_kept: float
     km_dropped: float
     turns_dropped: int
+    kept: str = "strong"  # which part was kept (``COMPONENTS``)
 
 
 def _readonly(array: NDArray) -> NDArray:
@@ -496,15 +498,26 @@ def build_road_network(
     return network, report
 
 
-def largest_strong_component(network: RoadNetwork) -> tuple[RoadNetwork, ComponentReport]:
-    """Keep the largest strongly connected component of the turn graph (every kept segment can reach every
-    other), so that partition functions and routes exist between any two kept segments."""
+#: which part of a network an import keeps: the largest strongly connected component (every segment reaches
+#: every other: routes and Z exist between any two), the largest weakly connected one (also the roads that
+#: only lead out of it or only into it, e.g. one-way roads cut at an extract's edge: some pairs then have no
+#: route), or every road
+COMPONENTS: tuple[str, ...] = Components.__args__  # type: ignore[attr-defined]
+
+
+def keep_components(network: RoadNetwork, which: str = "strong") -> tuple[RoadNetwork, ComponentReport]:
+    """The part of the network that ``which`` (``COMPONENTS``) keeps, and what it dropped."""
+    if which not in COMPONENTS:
+        raise ValueError(f"unknown component choice {which!r}: use one of {', '.join(COMPONENTS)}")
     if network.n_segments == 0:
         raise EmptyNetworkError("no segments to keep")
-    n_components, labels = connected_components(network.turn_matrix(), directed=True, connection="strong")
-    sizes = np.bincount(labels)
-    keep = labels == int(np.argmax(sizes))
-    sub = network.subnetwork(keep)
+    if which == "all":
+        n_components = int(connected_components(network.turn_matrix(), directed=True, connection="strong")[0])
+        keep = np.ones(network.n_segments, dtype=bool)
+    else:
+        n_components, labels = connected_components(network.turn_matrix(), directed=True, connection=which)
+        keep = labels == int(np.argmax(np.bincount(labels)))
+    sub = network.subnetwork(keep) if not keep.all() else network
     report = ComponentReport(
         components=int(n_components),
         segments_kept=sub.n_segments,
@@ -512,5 +525,12 @@ def largest_strong_component(network: RoadNetwork) -> tuple[RoadNetwork, Compone
         km_kept=float(network.length_m[keep].sum() / 1000.0),
         km_dropped=float(network.length_m[~keep].sum() / 1000.0),
         turns_dropped=network.n_turns - sub.n_turns,
+        kept=which,
     )
     return sub, report
+
+
+def largest_strong_component(network: RoadNetwork) -> tuple[RoadNetwork, ComponentReport]:
+    """Keep the largest strongly connected component of the turn graph (every kept segment can reach every
+    other), so that partition functions and routes exist between any two kept segments."""
+    return keep_components(network, "strong")

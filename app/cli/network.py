@@ -15,7 +15,7 @@ from app.db.engine import transaction
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
 from app.settings import Settings
-from models.network import DrivingSide, UTurnPolicy
+from models.network import Components, DrivingSide, UTurnPolicy
 from models.synthetic import synthetic_city
 
 network_cli = typer.Typer(no_args_is_help=True, help="Road networks: import, synthesise, inspect.")
@@ -44,10 +44,15 @@ def print_summary(metadata: dict[str, Any], as_json: bool) -> None:
     )
     component = (metadata.get("source") or {}).get("component")
     if component:
-        typer.echo(
-            f"dropped   {component['segments_dropped']:,} segments ({component['km_dropped']:,.1f} km) "
-            f"outside the largest strongly connected component of {component['components']:,}"
-        )
+        kept = component.get("kept", "strong")
+        part = {"strong": "strongly connected component", "weak": "weakly connected component"}.get(kept)
+        if part is None:
+            typer.echo(f"kept      every road ({component['components']:,} strongly connected components)")
+        else:
+            typer.echo(
+                f"dropped   {component['segments_dropped']:,} segments ({component['km_dropped']:,.1f} km) "
+                f"outside the largest {part} of {component['components']:,}"
+            )
 
 
 def register(settings: Settings, name: str, factory: Any) -> None:
@@ -65,6 +70,14 @@ def network_import(
     name: Annotated[str, typer.Option(help="Name to store the network under.")],
     u_turns: Annotated[str, typer.Option(help="U-turns: all, dead_ends or none.")] = "all",
     driving_side: Annotated[str, typer.Option(help="right or left")] = "right",
+    keep_components: Annotated[
+        str,
+        typer.Option(
+            help="strong: the largest strongly connected part (routes between any two segments); weak: the "
+            "largest weakly connected one (also roads that only lead out or in, e.g. one-way roads cut at the "
+            "extract's edge); all: every road."
+        ),
+    ] = "strong",
 ) -> None:
     """Import an OpenStreetMap extract as a road network with its turn features, and register it in the
     database."""
@@ -76,6 +89,7 @@ def network_import(
         file,
         u_turns=choice(u_turns, UTurnPolicy),
         driving_side=choice(driving_side, DrivingSide),
+        components=choice(keep_components, Components),
         progress=stages,
     )
     stages("computing turn features and writing the artifact")

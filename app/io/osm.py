@@ -41,7 +41,7 @@ from models.network import (
     TurnRestriction,
     UTurnPolicy,
     build_road_network,
-    largest_strong_component,
+    keep_components,
 )
 
 OSM_SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.gz", ".osm.bz2", ".xml", ".xml.gz", ".xml.bz2")
@@ -191,9 +191,12 @@ def read_osm(
     u_turns: UTurnPolicy = "all",
     driving_side: DrivingSide = "right",
     keep_largest_component: bool = True,
+    components: str = "strong",
     progress: Callable[[str], None] | None = None,
 ) -> tuple[RoadNetwork, OsmImportReport]:
-    """Read an OSM file into a RoadNetwork (by default its largest strongly connected component)."""
+    """Read an OSM file into a RoadNetwork: by default its largest strongly connected component;
+    ``components`` "weak" keeps the largest weakly connected one, "all" every road (``models.network.
+    keep_components``); ``keep_largest_component=False`` keeps everything and reports nothing."""
     path = Path(path)
     say = progress or (lambda message: None)
     if not path.is_file():
@@ -208,8 +211,10 @@ def read_osm(
     network, build_report = _build(ways, controls, raw_restrictions, report, u_turns, driving_side)
     report.build = build_report
     if keep_largest_component:
-        say("keeping the largest strongly connected component")
-        network, report.component = largest_strong_component(network)
+        say({"strong": "keeping the largest strongly connected component",
+             "weak": "keeping the largest weakly connected component",
+             "all": "keeping every road"}.get(components, "keeping components"))  # fmt: skip
+        network, report.component = keep_components(network, components)
     return network, report
 
 

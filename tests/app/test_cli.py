@@ -29,6 +29,21 @@ def test_synth_then_info_and_list(tmp_path):
     assert verified.exit_code == 0 and "content hash matches" in verified.output
 
 
+def test_import_keeps_the_components_asked_for(tmp_path, osm_fixture):
+    osm = str(osm_fixture("crossroads.osm"))
+    kept = invoke("network", "import", osm, "--name", "every", "--keep-components", "all", data_dir=tmp_path)
+    assert kept.exit_code == 0, kept.output
+    assert "kept      every road" in kept.output
+    assert (
+        json.loads(invoke("network", "info", "every", "--json", data_dir=tmp_path).stdout)["source"]["component"][
+            "kept"
+        ]
+        == "all"
+    )
+    wrong = invoke("network", "import", osm, "--name", "x", "--keep-components", "most", data_dir=tmp_path)
+    assert wrong.exit_code != 0 and "'most' is not one of: strong, weak, all" in str(wrong.exception)
+
+
 def test_an_imported_network_is_served_at_once(tmp_path, osm_fixture):
     """`network import` registers the network: the API matches on it before any trip was imported."""
     from fastapi.testclient import TestClient

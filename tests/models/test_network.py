@@ -124,3 +124,42 @@ def test_inconsistent_arrays_are_rejected():
 def test_empty_input_is_an_error():
     with pytest.raises(EmptyNetworkError):
         network_from_links(CROSS, [])
+
+
+def test_weak_and_all_components_keep_roads_that_only_lead_out_and_unreachable_goals_get_no_mass():
+    """A square with a one-way road leading out of it (a sink, as at an extract's clipped edge) and one
+    leading in: "strong" drops both, "weak" and "all" keep them; on the kept network Z and the destination
+    posterior stay finite — a goal out of reach has probability 0, not NaN — and a route to it is refused."""
+    from models.features import turn_features
+    from models.graph import TurnGraph
+    from models.inference import destination_log_posterior
+    from models.network import keep_components
+    from models.planning import NoRouteError, RoutePlanner
+    from tests.models.test_partition import LINKS, SQUARE
+    from tests.models.tiny import network_from_links
+
+    nodes = {**SQUARE, "E": (200.0, 0.0), "F": (-100.0, 100.0)}
+    links = [*LINKS, ("B", "E", {"way": 8, "oneway": True}), ("F", "D", {"way": 9, "oneway": True})]
+    network, _, seg = network_from_links(nodes, links)
+    strong, dropped = keep_components(network, "strong")
+    assert dropped.segments_dropped == 2 and strong.n_segments == network.n_segments - 2
+    weak, report = keep_components(network, "weak")
+    assert weak.n_segments == network.n_segments and report.segments_dropped == 0 and report.kept == "weak"
+    assert keep_components(network, "all")[0].n_segments == network.n_segments
+    with pytest.raises(ValueError, match="unknown component"):
+        keep_components(network, "most")
+    graph = TurnGraph(weak, turn_features(weak))
+    theta = graph.theta_from({"length_km": -5.0, "constant": -1.0})
+    solver = graph.solver(theta)
+    origin, current = seg["A", "B"], seg["B", "C"]
+    sink, source = seg["B", "E"], seg["F", "D"]
+    log_from_origin, log_from_current = solver.log_z_from(origin), solver.log_z_from(current)
+    assert np.isfinite(log_from_origin[sink]) and not np.isfinite(log_from_origin[source])
+    prior = np.full(weak.n_segments, 1.0 / weak.n_segments)
+    posterior = np.exp(destination_log_posterior(np.log(prior), log_from_origin, log_from_current))
+    assert np.all(np.isfinite(posterior)) and posterior.sum() == pytest.approx(1.0)
+    assert posterior[source] == 0.0 and posterior[sink] > 0.0  # the spur in is behind; the one out ahead
+    planner = RoutePlanner(weak, -graph.rewards(theta))
+    with pytest.raises(NoRouteError):
+        planner.route(origin, source)
+    assert planner.route(origin, sink).segments[-1] == sink
