@@ -98,7 +98,7 @@ def _common(a: list[NDArray[np.float64]], b: list[NDArray[np.float64]]) -> tuple
     return int(near_a.sum() + near_b.sum()), pa.shape[0] + pb.shape[0]
 
 
-def run(valhalla_python: Path, trips: int, tiles: Path | None) -> None:
+def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong") -> None:
     from app.io.osm import read_osm
     from app.io.traces import read_porto
     from models.drivers import path_polyline
@@ -139,7 +139,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None) -> None:
         )
         valhalla = json.loads(answer.stdout)
 
-    network, _ = read_osm(osm)
+    network, _ = read_osm(osm, components=components)
     matcher = MapMatcher(network)
     matcher.match(traces[0])  # compiled
     started = time.perf_counter()
@@ -167,7 +167,8 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None) -> None:
     agreement = np.array(per_trace)
     inside = np.array([c / n for k, c, n in on_map if k and n]) if any(k for k, _, _ in on_map) else np.array([np.nan])
     report(
-        f"Map matching beside Valhalla on {len(traces):,} Porto trips ({points:,} points, 15 s apart)",
+        f"Map matching beside Valhalla on {len(traces):,} Porto trips ({points:,} points, 15 s apart; procab "
+        f"keeps the {components} part of the network)",
         [
             ("procab (every piece), points/s", f"{points / procab_seconds:,.0f}  ({procab_seconds:.1f} s)"),
             (
@@ -202,8 +203,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--valhalla-python", type=Path, required=True, help="python of a venv with pyvalhalla-weekly")
     parser.add_argument("--trips", type=int, default=1000)
     parser.add_argument("--tiles", type=Path, help="keep Valhalla's tiles in this directory (built when empty)")
+    parser.add_argument("--keep-components", default="strong", help="procab's network: strong, weak or all")
     args = parser.parse_args(argv)
-    run(args.valhalla_python, args.trips, args.tiles)
+    run(args.valhalla_python, args.trips, args.tiles, args.keep_components)
 
 
 if __name__ == "__main__":
