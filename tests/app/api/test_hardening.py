@@ -283,3 +283,21 @@ def test_a_key_over_its_request_rate_gets_a_429_with_retry_after_and_others_do_n
     assert [bucket.take(1, now=0.0), bucket.take(1, now=0.0)] == [0.0, 0.0]
     assert bucket.take(1, now=0.0) == 0.5  # one token comes back in half a second
     assert bucket.take(1, now=0.5) == 0.0 and bucket.take(2, now=0.5) == 0.0
+
+
+def test_route_geometry_never_repeats_a_point_once_rounded():
+    """A projection a few centimetres from a vertex rounds to it: the line leaves the repeat out (as GeoJSON
+    and as polyline6) and keeps both ends."""
+    import numpy as np
+    import polyline
+
+    from app.api.geometry import line_geometry
+
+    line = np.array([[-8.61097701, 41.14562502], [-8.610977, 41.145625], [-8.610354, 41.145676], [-8.61, 41.1457]])
+    coordinates = line_geometry(line, "geojson")["coordinates"]
+    assert coordinates == [[-8.610977, 41.145625], [-8.610354, 41.145676], [-8.61, 41.1457]]
+    assert len(polyline.decode(line_geometry(line, "polyline6"), 6)) == 3
+    tail = np.array([[-8.61, 41.14], [-8.6, 41.14], [-8.60000001, 41.14000001]])
+    assert line_geometry(tail, "geojson")["coordinates"] == [[-8.61, 41.14], [-8.6, 41.14]]
+    point = np.array([[-8.6, 41.1], [-8.6, 41.1]])
+    assert len(line_geometry(point, "geojson")["coordinates"]) == 2  # a line keeps both ends
