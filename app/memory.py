@@ -7,10 +7,11 @@ took 12–13 ms instead of 4–5, and glibc, which serves arrays over 128 KiB fr
 they are freed, makes even reused memory fault again (~1 µs a page).
 
 So ``procab serve`` asks glibc (``mallopt``) for one heap shared by all threads, arrays of up to 64 MiB from
-that heap and no trimming of its free top, and when it loads a network it touches as much memory as the
-weights cache may hold for it (``pretouch``: ~0.6 s for 512 MB here), before any request waits on it. Rows
-then take resident pages, and an evicted row's pages serve the next one. The price: the process is resident
-at its cache's cap from the start (``PROCAB_PRETOUCH=false`` turns it off). Touching pages ahead in a
+that heap and no trimming of its free top, and at startup (``Predictor.warm``) it touches as much memory as
+the weights cache may hold for each network — its active rows times one row's size, within the cache's cap
+(``pretouch``: ~0.6 s for 512 MB here) — before any request waits on it. Rows then take resident pages, and
+an evicted row's pages serve the next one. The price: the process is resident at that size from the start
+(``PROCAB_PRETOUCH=false`` turns it off). Touching pages ahead in a
 background thread instead, as rows arrive, was tried: on two cores it competed with the requests (p99 of
 ``/healthz`` 5 → 31 ms). Elsewhere than glibc this module does nothing.
 """

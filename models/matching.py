@@ -19,6 +19,7 @@ from __future__ import annotations
 import bisect
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numba import njit
@@ -562,17 +563,17 @@ class MatchedPiece:
 
 #: why a trace breaks between two pieces: points off the map in between; a jump faster than any car
 #: (``max_speed_mps``) between the timed points either side; or no route within the bound otherwise
-BREAK_REASONS = ("off_map", "too_fast", "no_route")
+BreakReason = Literal["off_map", "too_fast", "no_route"]
 
 
 @dataclass(frozen=True)
 class Break:
     """Where the trace breaks: after point ``after`` (the previous piece's last point) and before point
-    ``before`` (the next piece's first), and why (``BREAK_REASONS``)."""
+    ``before`` (the next piece's first), and why (``BreakReason``)."""
 
     after: int
     before: int
-    reason: str
+    reason: BreakReason
 
 
 @dataclass
@@ -834,6 +835,7 @@ class MapMatcher:
     def _break(self, state: _RunState, last: _Layer, first: _Layer) -> None:
         """Record a break between a piece's last layer and the next piece's first, with its reason."""
         state.breaks += 1
+        reason: BreakReason
         at = bisect.bisect_right(state.off_map_points, last.index)
         if at < len(state.off_map_points) and state.off_map_points[at] < first.index:
             reason = "off_map"  # points off the map between the two

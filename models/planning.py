@@ -70,7 +70,7 @@ class RoutePlanner:
     def nbytes(self) -> int:
         """Bytes of this planner's own arrays (costs, reweighting, landmark distances)."""
         arrays = (self.turn_cost, self._potential, self._from_landmark, self._to_landmark)
-        shared = self._search_cost is self.turn_cost or np.shares_memory(self._search_cost, self.turn_cost)
+        shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
 
     def cheapest_between(

@@ -43,6 +43,7 @@ class RequestLimits:
             await self.app(scope, receive, send)
             return
         path = scope.get("path", "")
+        limit = self.path_limits.get(path, self.max_body_bytes)
         raw_path = scope.get("raw_path") or path.encode()
         if "\x00" in path or b"%00" in raw_path or b"%00" in scope.get("query_string", b""):
             await self._refuse(scope, receive, send, 400, "InvalidValue", "the URL holds a NUL character (%00)")
@@ -55,8 +56,8 @@ class RequestLimits:
             except ValueError:
                 await self._refuse(scope, receive, send, 400, "InvalidValue", "Content-Length is not a number")
                 return
-            if length > self.path_limits.get(path, self.max_body_bytes):
-                await self._too_large(scope, receive, send)
+            if length > limit:
+                await self._too_large(scope, receive, send, limit)
                 return
         if scope.get("method") not in _WITH_BODY:
             await self.app(scope, receive, send)
@@ -75,8 +76,8 @@ class RequestLimits:
                 return
             chunk = message.get("body", b"")
             size += len(chunk)
-            if size > self.path_limits.get(path, self.max_body_bytes):
-                await self._too_large(scope, receive, send)
+            if size > limit:
+                await self._too_large(scope, receive, send, limit)
                 return
             chunks.append(chunk)
             if not message.get("more_body", False):
@@ -103,8 +104,7 @@ class RequestLimits:
 
         await self.app(scope, replay, send)
 
-    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
-        limit = self.path_limits.get(scope.get("path", ""), self.max_body_bytes)
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
         detail = f"the body is larger than {limit:,} bytes"
         await self._refuse(scope, receive, send, 413, "BodyTooLarge", detail)
 

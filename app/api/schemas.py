@@ -6,6 +6,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
+from models.matching import BreakReason
+
 
 def _json_integer(value: Any) -> Any:
     """An integer as JSON Schema means one: 12 or 12.0, never true, "12" or 12.5."""
@@ -106,7 +108,7 @@ class DestinationOut(BaseModel):
 class MatchBreak(BaseModel):
     after_point: int = Field(description="index of the last point of the piece before the break")
     before_point: int = Field(description="index of the first point of the piece after it")
-    reason: Literal["off_map", "too_fast", "no_route"] = Field(
+    reason: BreakReason = Field(
         description="off_map: points between were too far from any road; too_fast: the jump between the two "
         "points is faster than any car; no_route: no road connects them within the search bound"
     )

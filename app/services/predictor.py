@@ -320,9 +320,8 @@ class Predictor:
         the size of that one), within the cache's cap, so that new rows do not fault pages in on the request
         path (``app.memory``)."""
         try:
-            resolved = self.resolve(session, row, None)
-        except queries.NotFoundError:  # not trained yet
-            self.network(row)
+            resolved = self.resolve(session, row, None)  # loads the network first
+        except queries.NotFoundError:  # not trained yet: the network alone is loaded
             return
         if self._pretouch:
             rows = min(queries.count_active_weights(session, network_id=row.id), self._weights.capacity)

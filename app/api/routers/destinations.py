@@ -41,7 +41,7 @@ def destinations_out(found: list[Place]) -> list[DestinationOut]:
 
 
 def breaks_out(found: list[Break]) -> list[MatchBreak]:
-    return [MatchBreak(after_point=b.after, before_point=b.before, reason=b.reason) for b in found]  # type: ignore[arg-type]
+    return [MatchBreak(after_point=b.after, before_point=b.before, reason=b.reason) for b in found]
 
 
 @router.post("/destinations/predict", response_model=PredictOut)
