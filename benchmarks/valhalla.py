@@ -14,7 +14,9 @@ lies within 15 m of the other line, (common samples of both) / (samples of both)
 and pooled over all traces (length-weighted), over all traces and over those both matched point for point
 (procab: no point off the map; Valhalla: no unmatched point) — where a trace leaves the roads of the extract,
 each matcher guesses how it got back — with the trivial reference of how far the raw GPS polyline itself
-agrees with each (what matching adds over drawing the trace).
+agrees with each (what matching adds over drawing the trace). Traces where two consecutive fixes lie farther
+apart than 50 m/s allow (GPS glitches: ~8 % of the shared trips jump ~6 km for a fix or two and come back) are
+reported apart: there procab drops the glitch as outliers while Valhalla drives to it and back.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from benchmarks.common import report, shared_data
+from models.trace import Trace
 
 STEP_M = 5.0
 NEAR_M = 15.0
@@ -98,6 +101,28 @@ def _common(a: list[NDArray[np.float64]], b: list[NDArray[np.float64]]) -> tuple
     return int(near_a.sum() + near_b.sum()), pa.shape[0] + pb.shape[0]
 
 
+def _jumps(trace: Trace) -> bool:
+    """Whether two consecutive fixes lie farther apart than a car drives in the time between (50 m/s)."""
+    from models.geo import haversine_m
+
+    p = trace.points
+    step = haversine_m(p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1])
+    return bool((step > 50.0 * np.maximum(np.diff(p[:, 2]), 1.0)).any())
+
+
+def _length(lines: list[NDArray[np.float64]]) -> float:
+    return float(sum(np.linalg.norm(np.diff(line, axis=0), axis=1).sum() for line in lines if line.shape[0] >= 2))
+
+
+def _median(rows: list[tuple[bool, int, int, float, float]], jumps: bool) -> float:
+    shares = [c / n for j, c, n, _, _ in rows if j == jumps and n]
+    return float(np.median(shares)) if shares else float("nan")
+
+
+def _pooled(rows: list[tuple[bool, int, int, float, float]], jumps: bool) -> float:
+    return sum(c for j, c, *_ in rows if j == jumps) / max(sum(n for j, _, n, *_ in rows if j == jumps), 1)
+
+
 def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong") -> None:
     from app.io.osm import read_osm
     from app.io.traces import read_porto
@@ -147,7 +172,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
     procab_seconds = time.perf_counter() - started
 
     projection = LocalProjection(*(float(v) for v in network.geometry_lonlat.mean(axis=0)))
-    per_trace, pooled_common, pooled_total, on_map = [], 0, 0, []
+    per_trace, pooled_common, pooled_total, on_map, glitched = [], 0, 0, [], []
     raw_agreement: dict[str, list[int]] = {"procab": [0, 0], "valhalla": [0, 0]}
     for trace, result, shape, unmatched in zip(traces, results, valhalla["shapes"], valhalla["unmatched"], strict=True):
         if shape is None or not result.pieces:
@@ -157,6 +182,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
         common, total = _common(ours, theirs)
         per_trace.append(common / total if total else np.nan)
         on_map.append((result.off_map == 0 and unmatched == 0, common, total))
+        glitched.append((_jumps(trace), common, total, _length(ours), _length(theirs)))
         pooled_common += common
         pooled_total += total
         raw = [projection.to_xy(trace.points[:, :2])]
@@ -187,6 +213,17 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
                 "  traces both matched point for point",
                 f"{sum(k for k, _, _ in on_map)}: median {np.nanmedian(inside):.3f}, pooled "
                 f"{sum(c for k, c, _ in on_map if k) / max(sum(n for k, _, n in on_map if k), 1):.3f}",
+            ),
+            (
+                "  traces with no jump a car cannot make",
+                f"{sum(not j for j, *_ in glitched)}: median {_median(glitched, False):.3f}, pooled "
+                f"{_pooled(glitched, False):.3f}",
+            ),
+            (
+                "  traces with such a jump (a GPS glitch)",
+                f"{sum(j for j, *_ in glitched)}: median {_median(glitched, True):.3f}, pooled "
+                f"{_pooled(glitched, True):.3f}; matched length Valhalla / procab "
+                f"{sum(v for j, *_, v in glitched if j) / max(sum(o for j, *_, o, _ in glitched if j), 1):.2f}",
             ),
             (
                 "reference: raw GPS line against each",

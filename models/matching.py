@@ -59,6 +59,10 @@ class MatcherConfig:
     #: on the roads the extract has (a point or two off the map is an outlier, not a run)
     off_map_break_m: float = 400.0
     off_map_break_points: int = 3
+    #: up to this many points in a row that no state can reach are held as outliers: a GPS glitch that jumps
+    #: kilometres away and back (the point after them is out of a car's reach from them, but reachable from
+    #: before them). Points out of reach that go on together (a gap in the data) break the trace.
+    max_outlier_run: int = 3
     #: once a piece holds this many points, the start that every way back agrees on is decoded and its
     #: Viterbi layers are dropped (exact: see ``MapMatcher._settle``), so memory stays bounded on any length
     settle_after: int = 256
@@ -764,6 +768,8 @@ class MapMatcher:
         state = _RunState()
         for i in range(trace.n_points):
             self._feed(i, xy[i], float(trace.points[i, 2]), state, layers)
+        if len(state.pending) >= 2:  # the trace ends on points out of reach of the rest: a piece of their own
+            self._flush_pending(state, layers)
         return self._finish(trace.n_points, layers, state)
 
     def _feed(
@@ -793,11 +799,17 @@ class MapMatcher:
             return
         if off_map_run > cfg.off_map_break_m:
             # Back on the map after a long way off it: a new piece, not a guessed route between the two.
-            if state.pending is not None:
-                state.pending = None  # stays counted as an outlier
+            state.pending.clear()  # stay counted as outliers
             self._break(state, last, layer)
             layers.append([layer])
             state.last = layer
+            return
+        if len(state.pending) >= 2 and self._continues(state.pending[-1], layer):
+            # The points out of reach go on together: a relocation (a gap in the data), not a glitch.
+            state.pending.append(layer)
+            state.outliers += 1
+            if len(state.pending) > cfg.max_outlier_run:
+                self._flush_pending(state, layers)
             return
         piece = layers[-1]
         before = piece[-2] if len(piece) >= 2 else None
@@ -808,28 +820,36 @@ class MapMatcher:
         ):
             piece.append(layer)
             state.last = layer
-            state.pending = None
+            state.pending.clear()  # a burst of glitches that the trace came back from: outliers
             if len(piece) >= self.config.settle_after:
                 self._settle(state, layers)
             return
-        if state.pending is None:
-            # Unreachable from the last points: an outlier unless the next point cannot be reached either.
-            state.pending = layer
-            state.outliers += 1
-            return
-        # Two points in a row out of reach: a gap. A new piece starts at the first of them.
-        state.outliers -= 1
-        start = state.pending
-        self._break(state, last, start)
-        layers.append([start])
-        state.last = start
-        state.pending = None
-        if self.step(start, layer, _distance_xy(point_xy, start.point_xy)):
-            layers[-1].append(layer)
-            state.last = layer
-        else:
-            self._break(state, start, layer)
-            layers.append([layer])
+        # Unreachable from the last points: an outlier unless the points after it cannot reach them either.
+        state.pending.append(layer)
+        state.outliers += 1
+        if len(state.pending) > cfg.max_outlier_run:
+            self._flush_pending(state, layers)
+
+    def _continues(self, previous: _Layer, current: _Layer) -> bool:
+        """Whether a car could drive from one point to the next in the time between (untimed: yes)."""
+        elapsed = current.time - previous.time
+        if elapsed != elapsed:
+            return True
+        return _distance_xy(current.point_xy, previous.point_xy) <= self.config.max_speed_mps * max(elapsed, 1.0)
+
+    def _flush_pending(self, state: _RunState, layers: list[list[_Layer]]) -> None:
+        """The held points out of reach were not a glitch (more of them in a row than ``max_outlier_run``, or
+        the trace ends on them): a new piece starts at the first, and the rest join it where they can."""
+        held, state.pending = state.pending, []
+        state.outliers -= len(held)
+        for layer in held:
+            last = state.last
+            assert last is not None
+            if layer is not held[0] and self.step(last, layer, _distance_xy(layer.point_xy, last.point_xy)):
+                layers[-1].append(layer)
+            else:
+                self._break(state, last, layer)
+                layers.append([layer])
             state.last = layer
 
     def _break(self, state: _RunState, last: _Layer, first: _Layer) -> None:
@@ -1016,7 +1036,7 @@ class _Prefix:
 @dataclass
 class _RunState:
     last: _Layer | None = None
-    pending: _Layer | None = None  # a point no state could reach, held until the next point decides
+    pending: list[_Layer] = field(default_factory=list)  # points no state could reach, held until a later one decides
     stationary: int = 0
     off_map: int = 0
     outliers: int = 0
@@ -1077,5 +1097,10 @@ class OnlineMatcher:
             breaks=self._state.breaks,
             break_points=list(self._state.break_points),
             settled=self._state.settled,
+            last=self._state.last,
+            pending=list(self._state.pending),
         )
-        return self.matcher._finish(self._count, self._layers, state)
+        layers = [list(piece) for piece in self._layers]
+        if len(state.pending) >= 2:  # as MapMatcher.match does at the end of a trace
+            self.matcher._flush_pending(state, layers)
+        return self.matcher._finish(self._count, layers, state)

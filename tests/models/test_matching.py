@@ -127,6 +127,43 @@ def test_standing_still_gaps_and_off_map_points(city):
     assert off_break.reason == "off_map" and off_break.before == len(points) + 1  # after the point off the map
 
 
+@pytest.mark.parametrize("burst", [1, 2, 3])
+def test_a_glitch_that_jumps_kilometres_away_and_back_is_outliers_not_pieces(city, burst):
+    """Real Porto traces jump ~6 km for a point or two and come back (15 s apart): the points of such a burst
+    are outliers of one piece; the same jump that stays away (more points out of reach, going on together)
+    breaks the trace, ending and starting where it did; online matching agrees with batch in both."""
+    from models.matching import OnlineMatcher
+
+    network, matcher = city
+    rng = np.random.default_rng(79)
+    ((path, points),) = planned_traces(network, 1, rng)
+    middle = points.shape[0] // 2
+    away = max(planned_traces(network, 12, rng), key=lambda c: np.linalg.norm(c[1][0, :2] - points[middle, :2]))[1]
+    assert np.linalg.norm(matcher.index.to_xy(away[0, :2]) - matcher.index.to_xy(points[middle, :2])) > 2500.0
+    glitched = np.concatenate([points[:middle], away[:burst], points[middle:]])
+    glitched[:, 2] = np.arange(glitched.shape[0]) * 15.0
+    result = matcher.match(Trace("g", glitched))
+    assert (result.breaks, len(result.pieces), result.outliers) == (0, 1, burst)
+    assert (result.point_segment[middle : middle + burst] == -1).all()
+    assert route_match(network.length_m, path, result.segments) > 0.9
+    online = OnlineMatcher(matcher)
+    for p in glitched:
+        online.push(*p)
+    np.testing.assert_array_equal(online.finish().point_segment, result.point_segment)
+    # Staying away: more points than a glitch, the trace does not come back.
+    moved = np.concatenate([points[:middle], away[: burst + 3]])
+    moved[:, 2] = np.arange(moved.shape[0]) * 15.0
+    split = matcher.match(Trace("m", moved))
+    assert split.breaks == 1 and split.outliers == 0
+    assert split.break_points[0].before == split.pieces[1].point_indices[0] == middle
+    online = OnlineMatcher(matcher)
+    for p in moved:
+        online.push(*p)
+    finished = online.finish()
+    assert finished.break_points == split.break_points
+    np.testing.assert_array_equal(finished.point_segment, split.point_segment)
+
+
 def test_a_long_run_off_the_map_breaks_the_trace_instead_of_inventing_a_route(city):
     """Points that leave the map for a while (a road the extract lacks) split the trace into the pieces
     either side, named off_map; one point off the map is an outlier and glues as before."""
