@@ -1,0 +1,101 @@
+"""The learned travel-time model of a network: a speed profile and the semi-Markov duration moments, fitted
+together from traversals (``fit_travel_times``), giving each segment's duration mean and variance per band."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.timing.bands import TimeBands
+from models.timing.durations import (
+    DurationMoments,
+    duration_features,
+    fit_duration_moments,
+    route_duration,
+    trip_pace_variance,
+)
+from models.timing.profiles import SpeedProfile, fit_speed_profile
+from models.timing.traversals import Traversals
+
+
+@dataclass(frozen=True, eq=False)
+class TravelTimes:
+    """``profile`` (expected times), ``moments`` (their spread) and ``features`` (m, q): each segment's
+    duration features."""
+
+    profile: SpeedProfile
+    moments: DurationMoments
+    features: NDArray[np.float64]
+
+    @property
+    def bands(self) -> TimeBands:
+        return self.profile.bands
+
+    def segment_moments(self, band: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(mean_s, variance_s2) (m,): each whole segment's duration in ``band`` (seed 3.4: μ·E[u], μ²·Var[u])."""
+        mu = self.profile.time_s(band)
+        mean, var = self.moments.relative(self.features)
+        return mu * mean, mu**2 * var
+
+    def route(
+        self,
+        expected_s: NDArray[np.float64],
+        variance_s2: NDArray[np.float64],
+        quantiles: tuple[float, ...] = (0.1, 0.9),
+    ) -> tuple[float, NDArray[np.float64]]:
+        """Mean and quantiles of a route whose parts have these means and variances (``route_duration``)."""
+        return route_duration(expected_s, variance_s2, self.moments.tau2, quantiles)
+
+
+def _per_trip(trip: NDArray[np.int64], *values: NDArray[np.float64]) -> list[NDArray[np.float64]]:
+    _, inverse = np.unique(trip, return_inverse=True)
+    return [np.bincount(inverse, weights=v) for v in values]
+
+
+def fit_travel_times(
+    posted_s: NDArray[np.float64],
+    length_m: NDArray[np.float64],
+    road_class: NDArray[np.integer],
+    end_control: NDArray[np.integer],
+    traversals: Traversals,
+    bands: TimeBands,
+    *,
+    n_classes: int,
+    rng: np.random.Generator,
+    folds: int = 2,
+) -> TravelTimes:
+    """Fit the profile on all ``traversals`` (plausible ones, ``traversals.plausible``) and the duration moments
+    and the trip pace τ² on relative durations cross-fitted by trip (each fold's u against a profile fitted
+    without it: in-sample u would be too close to 1 and the intervals too narrow).
+
+    ``posted_s``, ``length_m``, ``road_class``, ``end_control``: (m,) per segment.
+    """
+
+    def profile_of(mask: NDArray[np.bool_]) -> SpeedProfile:
+        part = Traversals(*(getattr(traversals, name)[mask] for name in Traversals.__dataclass_fields__))
+        return fit_speed_profile(posted_s, road_class, end_control, part, bands, n_classes=n_classes)
+
+    features = duration_features(length_m, end_control)
+    trips = np.unique(traversals.trip)
+    fold_of_trip = rng.integers(0, folds, trips.shape[0])
+    fold = fold_of_trip[np.searchsorted(trips, traversals.trip)]
+    band = bands.of(traversals.entered_at)
+    expected = np.zeros(traversals.n)
+    for f in range(folds):
+        held = fold == f
+        if held.all():  # a single trip: nothing to hold it out against but the posted times
+            expected[held] = posted_s[traversals.segment[held]]
+            continue
+        other = profile_of(~held)
+        expected[held] = (
+            other.moving_s[traversals.segment[held], band[held]]
+            + other.standing_s[traversals.segment[held], band[held]]
+        )
+    g = features[traversals.segment]
+    a, b = fit_duration_moments(g, traversals.duration_s / expected)
+    mean, var = DurationMoments(a, b, 0.0).relative(g)
+    observed, total, spread = _per_trip(traversals.trip, traversals.duration_s, expected * mean, expected**2 * var)
+    tau2 = trip_pace_variance(observed, total, spread / total**2)
+    return TravelTimes(profile_of(np.ones(traversals.n, dtype=bool)), DurationMoments(a, b, tau2), features)
