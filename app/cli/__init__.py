@@ -7,7 +7,7 @@ import sys
 import typer
 from typer.exceptions import TyperException
 
-from app.cli import data, demo, evaluate, network, serve, trips  # noqa: F401  (each registers its commands)
+from app.cli import data, demo, evaluate, network, serve, speeds, trips  # noqa: F401  (each registers its commands)
 from app.cli.common import cli
 from models.errors import ProcabError
 

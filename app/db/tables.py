@@ -189,3 +189,19 @@ class LivePoint(Base):
     lat: Mapped[float] = mapped_column(Float)
     t: Mapped[float] = mapped_column(Float)
     received_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+
+class TravelTimesRow(Base):
+    """A learned travel-time model of a network (``models.timing.TravelTimes``), immutable once stored; the
+    row with ``active`` serves the network's durations (at most one per network)."""
+
+    __tablename__ = "travel_times"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    network_id: Mapped[int] = mapped_column(ForeignKey("networks.id", ondelete="CASCADE"), index=True)
+    timezone: Mapped[str] = mapped_column(String(64))
+    hour_edges: Mapped[list[int]] = mapped_column(JSON)
+    model: Mapped[bytes] = mapped_column(LargeBinary)  # npz: profile arrays and duration moments
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    active: Mapped[bool] = mapped_column(default=False, server_default=text("false"))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)

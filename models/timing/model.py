@@ -99,3 +99,33 @@ def fit_travel_times(
     observed, total, spread = _per_trip(traversals.trip, traversals.duration_s, expected * mean, expected**2 * var)
     tau2 = trip_pace_variance(observed, total, spread / total**2)
     return TravelTimes(profile_of(np.ones(traversals.n, dtype=bool)), DurationMoments(a, b, tau2), features)
+
+
+def travel_times_arrays(model: TravelTimes) -> dict[str, NDArray]:
+    """The arrays that store ``model`` (its bands are stored beside them: ``TimeBands`` fields)."""
+    return {
+        **model.profile.arrays(),
+        "a": model.moments.a,
+        "b": model.moments.b,
+        "tau2": np.array([model.moments.tau2]),
+        "strengths": np.array([model.profile.segment_strength, model.profile.group_strength]),
+    }
+
+
+def travel_times_from_arrays(
+    arrays: dict[str, NDArray], bands: TimeBands, length_m: NDArray[np.float64], end_control: NDArray[np.integer]
+) -> TravelTimes:
+    """The inverse of ``travel_times_arrays`` for the network whose (m,) ``length_m``/``end_control`` are given."""
+    profile = SpeedProfile(
+        bands=bands,
+        moving_s=arrays["moving_s"],
+        standing_s=arrays["standing_s"],
+        traversals=arrays["traversals"],
+        class_factor=arrays["class_factor"],
+        segment_strength=float(arrays["strengths"][0]),
+        group_strength=float(arrays["strengths"][1]),
+    )
+    if profile.n_segments != length_m.shape[0]:
+        raise ValueError(f"the model has {profile.n_segments} segments, the network {length_m.shape[0]}")
+    moments = DurationMoments(arrays["a"], arrays["b"], float(arrays["tau2"][0]))
+    return TravelTimes(profile, moments, duration_features(length_m, end_control))
