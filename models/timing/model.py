@@ -51,7 +51,7 @@ class TravelTimes:
 
 def _per_trip(trip: NDArray[np.int64], *values: NDArray[np.float64]) -> list[NDArray[np.float64]]:
     _, inverse = np.unique(trip, return_inverse=True)
-    return [np.bincount(inverse, weights=v) for v in values]
+    return [np.bincount(inverse, weights=v).astype(np.float64) for v in values]
 
 
 def fit_travel_times(
@@ -79,7 +79,7 @@ def fit_travel_times(
 
     features = duration_features(length_m, end_control)
     trips = np.unique(traversals.trip)
-    fold_of_trip = rng.integers(0, folds, trips.shape[0])
+    fold_of_trip: NDArray[np.int64] = np.asarray(rng.integers(0, folds, trips.shape[0]), dtype=np.int64)
     fold = fold_of_trip[np.searchsorted(trips, traversals.trip)]
     band = bands.of(traversals.entered_at)
     expected = np.zeros(traversals.n)

@@ -44,7 +44,8 @@ class Traversals:
     @staticmethod
     def concatenate(parts: list[Traversals]) -> Traversals:
         if not parts:
-            return Traversals(*(np.zeros(0, dtype=d) for d in (np.int64, np.float64, np.float64, np.float64, np.int64)))
+            empty = np.zeros(0)
+            return Traversals(empty.astype(np.int64), empty, empty, empty, empty.astype(np.int64))
         return Traversals(
             *(np.concatenate([getattr(p, name) for p in parts]) for name in Traversals.__dataclass_fields__)
         )
