@@ -665,3 +665,17 @@ def power_bound(
             value = product[s] / top
             v[s] = value if value > floor else floor
     return best, min(estimate, best)
+
+
+@njit(cache=True, nogil=True)
+def tree_path_sums(order: NDArray[np.int64], predecessor: NDArray[np.int64], values: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+    """In place: ``out[s]`` (m, c) = ``out[p]`` + ``values[s]`` where p = ``predecessor[s]`` is s's parent in a
+    shortest-path tree from a root (−1 at the root and where out of reach: those rows stay as given).
+    ``order`` lists the reached segments by increasing distance from the root, parents before children."""
+    for i in range(order.shape[0]):
+        s = order[i]
+        p = predecessor[s]
+        if p < 0:
+            continue
+        for c in range(out.shape[1]):
+            out[s, c] = out[p, c] + values[s, c]

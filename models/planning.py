@@ -10,6 +10,7 @@ shortest path and makes all costs non-negative — if a negative cycle exists, t
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -118,6 +119,30 @@ class RoutePlanner:
         turn_ids = np.array(turns[::-1], dtype=np.int64)
         segments = np.concatenate([[at], self.network.turn_targets[turn_ids]]).astype(np.int64)
         return i, int(j), Route(segments=segments, turns=turn_ids, cost=float(self.turn_cost[turn_ids].sum()))
+
+    def tree_sums(self, origin: int, values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(m, c): for every segment, the sum of ``values`` (m, c) over the segments after ``origin`` on the
+        cheapest route to it, the segment itself included (0 at the origin, NaN out of reach). One
+        one-to-all Dijkstra on the (reweighted, non-negative) costs: the cheapest routes are the same."""
+        m = self.network.n_segments
+        if not 0 <= origin < m:
+            raise ValueError(f"origin segment {origin} is not in 0..{m - 1}")
+        values = np.ascontiguousarray(values, dtype=np.float64).reshape(m, -1)
+        distance, predecessor = dijkstra(self._search_graph, directed=True, indices=origin, return_predecessors=True)
+        reached = np.flatnonzero(np.isfinite(distance))
+        order = reached[np.argsort(distance[reached], kind="stable")].astype(np.int64)
+        out = np.full(values.shape, np.nan)
+        out[reached] = 0.0
+        kernels.tree_path_sums(order, np.where(predecessor < 0, -1, predecessor).astype(np.int64), values, out)
+        return out
+
+    @cached_property
+    def _search_graph(self) -> sp.csr_matrix:
+        """(m, m) the searched costs as a sparse graph (a zero cost stored as a tiny one: scipy drops zeros)."""
+        m = self.network.n_segments
+        return sp.csr_matrix(
+            (np.maximum(self._search_cost, 1e-300), self.network.turn_targets, self.network.turn_offsets), shape=(m, m)
+        )
 
     def route(self, origin: int, goal: int, *, turn_cost: NDArray[np.float64] | None = None) -> Route:
         """The cheapest route from ``origin`` to ``goal`` (``turn_cost`` overrides the costs for one search,

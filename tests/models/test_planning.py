@@ -167,3 +167,20 @@ def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city
         np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
         assert route.cost == pytest.approx(cost[route.turns].sum())
         assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_tree_sums_add_values_along_each_cheapest_route(city, signed):
+    """One one-to-all search gives, for every segment, the sum over the cheapest route to it — the same as
+    routing to each goal one by one (also under costs that need reweighting)."""
+    network, cost = city
+    cost = cost - 0.05 if signed else cost
+    planner = RoutePlanner(network, cost)
+    rng = np.random.default_rng(9)
+    values = np.column_stack([network.length_m, rng.random(network.n_segments)])
+    origin = int(rng.integers(network.n_segments))
+    sums = planner.tree_sums(origin, values)
+    assert sums.shape == (network.n_segments, 2) and (sums[origin] == 0).all()
+    for goal in rng.choice(network.n_segments, 40, replace=False):
+        route = planner.route(origin, int(goal))
+        np.testing.assert_allclose(sums[goal], values[route.segments[1:]].sum(axis=0), rtol=1e-9)

@@ -127,3 +127,30 @@ def test_route_intervals_cover_with_a_shared_trip_pace():
             into.append(low <= observed[k] <= high)
     assert 0.77 <= np.mean(covered) <= 0.83
     assert np.mean(naive) < 0.5
+
+
+def test_pace_posterior_learns_from_the_part_driven():
+    """A trip that took 1.5 × its expected time so far is expected to stay slow, more so the more it has
+    driven; with no shared pace (τ² = 0) nothing is learned; the prior has mean pace 1."""
+    from models.timing.remaining import pace_posterior, prior_pace
+
+    tau2 = 0.1
+    short = pace_posterior(tau2, 150.0, 100.0, within=0.3)
+    long = pace_posterior(tau2, 1500.0, 1000.0, within=0.01)
+    assert 0.0 < np.exp(short.mean) < np.exp(long.mean) < 1.5
+    assert long.var < short.var < tau2
+    assert pace_posterior(0.0, 150.0, 100.0, 0.3).mean == 0.0
+    prior = prior_pace(tau2)
+    assert np.exp(prior.mean + prior.var / 2) == pytest.approx(1.0)
+
+
+def test_mixture_quantiles_match_sampling():
+    from models.timing.remaining import mixture_quantiles
+
+    rng = np.random.default_rng(4)
+    weights = np.array([0.2, 0.5, 0.3])
+    mu, sigma = np.log([100.0, 300.0, 900.0]), np.array([0.2, 0.3, 0.1])
+    pick = rng.choice(3, 200000, p=weights)
+    sample = np.exp(rng.normal(mu[pick], sigma[pick]))
+    got = mixture_quantiles(weights, mu, sigma, (0.1, 0.5, 0.9), grid=2048)
+    np.testing.assert_allclose(got, np.quantile(sample, [0.1, 0.5, 0.9]), rtol=0.02)
