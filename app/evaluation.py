@@ -38,10 +38,12 @@ from models.destinations import SegmentIndex
 from models.drivers import planted_drivers, simulate_trips
 from models.errors import ProcabError
 from models.evaluation import DestinationScores, RouteScores, score_destinations, score_routes
+from models.features import travel_time_s
 from models.graph import TurnGraph
 from models.learning import FitMany
+from models.matching import MatchResult, SegmentGeometryIndex
 from models.metrics import TRIP_FRACTIONS
-from models.network import RoadNetwork
+from models.network import ROAD_CLASSES, RoadNetwork
 from models.predictors import (
     DestinationPredictor,
     LabelledTrips,
@@ -51,6 +53,19 @@ from models.predictors import (
     RoutePredictor,
     WeightsPredictor,
 )
+from models.timing.bands import TimeBands
+from models.timing.model import fit_travel_times
+from models.timing.scoring import METHODS as DURATION_METHODS
+from models.timing.scoring import (
+    Calibration,
+    CasePrediction,
+    DurationCase,
+    DurationScores,
+    cut_trip,
+    predict_case,
+    record,
+)
+from models.timing.traversals import Traversals, path_positions, plausible, trace_traversals
 from models.trace import Trace
 from models.trivial import CurrentPosition, DeadReckoning
 
@@ -69,6 +84,8 @@ MODELS = (
     "predestination",
 )
 GENERATORS = ("maxent", "noisy_cost")
+#: the newest timed training trips whose cut cases calibrate the trip-duration predictions
+CALIBRATION_TRIPS = 200
 Say = Callable[[str], None]
 
 
@@ -85,6 +102,10 @@ class EvaluationTrip:
     user: Hashable
     group: Hashable
     start: float
+    #: for timed GPS trips: the fixes' times and positions along ``path`` (n,), and the whole segments' times
+    times: NDArray[np.float64] | None = None
+    positions: NDArray[np.float64] | None = None
+    traversals: Traversals | None = None
 
 
 @dataclass(frozen=True)
@@ -105,6 +126,9 @@ class EvaluationConfig:
     models: tuple[str, ...] = MODELS
     #: remove one-segment matching spurs from the training paths (``models.cleaning``)
     clean: bool = True
+    #: timed trips: score their total time from these shares of it (``models.timing.scoring``), local time here
+    duration_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)
+    timezone: str = "UTC"
 
     def __post_init__(self) -> None:
         unknown = sorted(set(self.models) - set(MODELS))
@@ -132,28 +156,50 @@ def trips_from_traces(
         known = sorted({key for trace in traces for key in trace.tags})
         raise EvaluationError(f"no trace has the tag {group_by!r} (tags: {', '.join(known) or 'none'})")
     say(f"matching {len(traces):,} traces onto {network.n_segments:,} segments")
-    kept: list[tuple[Trace, NDArray[np.int64]]] = []
+    kept: list[tuple[Trace, NDArray[np.int64], tuple[Any, ...]]] = []
     unmatched = short = 0
+    index = SegmentGeometryIndex(network)
     for trace, matched in zip(traces, match_traces(network, traces, workers=workers), strict=True):
         if not matched.pieces:
             unmatched += 1
         elif matched.segments.shape[0] < 2:
             short += 1
         else:
-            kept.append((trace, matched.segments))
+            kept.append((trace, matched.segments, _timing(network, index, trace, matched, len(kept))))
     votes: dict[str, Counter[str]] = {}
-    for trace, _ in kept:
+    for trace, _, _ in kept:
         user = trace.user or f"trip:{trace.trip}"
         votes.setdefault(user, Counter())[trace.tags.get(group_by or "", "")] += 1
     group_of = {user: (count.most_common(1)[0][0] or "none") if group_by else "all" for user, count in votes.items()}
     trips = []
-    for trace, path in kept:
+    for trace, path, timing in kept:
         user = trace.user or f"trip:{trace.trip}"
         start = float(trace.points[0, 2]) if trace.n_points else math.nan
-        trips.append(EvaluationTrip(trace.trip, path, user, group_of[user], start))
+        trips.append(EvaluationTrip(trace.trip, path, user, group_of[user], start, *timing))
     stats = {"traces": len(traces), "matched": len(trips), "off_map": unmatched, "one_segment": short}
     say(f"matched {len(trips):,} trips ({unmatched:,} off the map, {short:,} on one segment)")
     return trips, stats
+
+
+def _timing(
+    network: RoadNetwork, index: SegmentGeometryIndex, trace: Trace, matched: MatchResult, number: int
+) -> tuple[Any, ...]:
+    """(times, positions along the longest piece, its whole segments' traversals), or Nones if untimed."""
+    times = trace.points[:, 2]
+    if not np.isfinite(times).all():
+        return None, None, None
+    piece = max(matched.pieces, key=lambda p: p.point_indices.shape[0])
+    kept = piece.point_indices
+    positions = path_positions(
+        network.length_m, piece.segments, matched.point_segment[kept], matched.point_offset[kept]
+    )
+    xy = index.to_xy(trace.points[:, :2])
+    found = trace_traversals(
+        network.length_m, xy, times, [(piece.segments, kept)], matched.point_segment, matched.point_offset, trip=number
+    )
+    good = plausible(found, network.length_m)
+    traversals = Traversals(*(getattr(found, name)[good] for name in Traversals.__dataclass_fields__))
+    return times[kept], positions, traversals
 
 
 def planted_trips(
@@ -242,6 +288,7 @@ class Evaluation:
     seconds: dict[str, float] = field(default_factory=dict)
     frequent: NDArray[np.bool_] | None = None  # test trips of users with many training trips
     fitted: dict[str, Any] = field(default_factory=dict)
+    durations: dict[float, DurationScores] = field(default_factory=dict)  # by share of the trip seen
 
 
 def evaluate(
@@ -373,7 +420,83 @@ def evaluate(
         timed(name, partial(destination_model.fit, graph, train))
         scoring = partial(score_destinations, graph, index, destination_model, test, fractions=config.fractions)
         result.destinations.append(timed(name, scoring))
+    if "maxent" in chosen and any(trips[i].times is not None for i in test_index):
+        say("fitting travel times and scoring trip durations")
+        result.durations, result.fitted["travel_times"] = timed(
+            "trip durations", partial(score_durations, graph, trips, train_index, test_index, population, config)
+        )
     return result
+
+
+def score_durations(
+    graph: TurnGraph,
+    trips: Sequence[EvaluationTrip],
+    train_index: NDArray[np.int64],
+    test_index: NDArray[np.int64],
+    population: MaxEntPopulation,
+    config: EvaluationConfig,
+) -> tuple[dict[float, DurationScores], dict[str, Any]]:
+    """Learn travel times from the timed training trips; score the timed test trips' total time from each of
+    ``config.duration_fractions`` of it (``models.timing.scoring``), destinations from the population model."""
+    network = graph.network
+    train = [trips[i] for i in train_index if trips[i].traversals is not None]
+    traversals = Traversals.concatenate([t.traversals for t in train if t.traversals is not None])
+    if traversals.n == 0:
+        return {}, {}
+    bands = TimeBands(config.timezone)
+    model = fit_travel_times(
+        travel_time_s(network),
+        network.length_m,
+        network.road_class,
+        network.end_control,
+        traversals,
+        bands,
+        n_classes=len(ROAD_CLASSES),
+        rng=np.random.default_rng(config.seed),
+    )
+    totals = np.array([t.times[-1] - t.times[0] for t in train if t.times is not None and t.times[-1] > t.times[0]])
+    destinations = MaxEntDestinations(population)
+    posted = travel_time_s(network)
+
+    def predictions(index: Iterable[int], fraction: float) -> list[tuple[DurationCase, CasePrediction]]:
+        out = []
+        for i in index:
+            trip = trips[i]
+            if trip.times is None or trip.positions is None:
+                continue
+            case = cut_trip(trip.path, network.length_m, trip.times, trip.positions, fraction)
+            if case is None:
+                continue
+            posterior = destinations.for_trip(int(case.prefix[0]), trip.user, trip.group).posterior(case.prefix)
+            planner = population.planner_for(trip.user, trip.group)
+            out.append((case, predict_case(case, posterior, planner, model, posted, network.length_m, totals)))
+        return out
+
+    # Calibration cases: the newest timed training trips (up to CALIBRATION_TRIPS), cut the same way.
+    timed_train = [i for i in train_index if trips[i].times is not None]
+    calibration_index = sorted(timed_train, key=lambda i: trips[i].start)[-CALIBRATION_TRIPS:]
+    out: dict[float, DurationScores] = {}
+    calibrations = {}
+    for fraction in config.duration_fractions:
+        seen = predictions(calibration_index, fraction)
+        calibration = Calibration.fit([p for _, p in seen], np.array([c.total_s - c.elapsed_s for c, _ in seen]))
+        calibrations[f"{fraction:g}"] = {
+            "shift": round(calibration.shift, 3),
+            "widen": round(calibration.widen, 3),
+            "point_shift": round(calibration.point_shift, 3),
+        }
+        scores = DurationScores()
+        for case, prediction in predictions(test_index, fraction):
+            record(scores, case, prediction, calibration)
+        out[fraction] = scores
+    fitted = {
+        "training_traversals": traversals.n,
+        "segments_seen": int((model.profile.traversals > 0).sum()),
+        "trip_pace_tau2": round(model.moments.tau2, 4),
+        "timezone": config.timezone,
+        "calibration": calibrations,
+    }
+    return out, fitted
 
 
 def _periods(
@@ -425,6 +548,15 @@ def metrics_of(evaluation: Evaluation) -> dict[str, Any]:
     }
     if frequent is not None and frequent.any():
         data["routes_frequent_users"] = {s.name: s.summary(frequent) for s in evaluation.routes}
+    if evaluation.durations:
+        data["durations"] = {
+            f"{fraction:g}": {
+                "trips": len(scores.total_s),
+                "rmsle": {name: round(scores.rmsle(name), 4) for name in DURATION_METHODS} if scores.total_s else {},
+                "remaining_interval_10_90_coverage": round(scores.coverage(), 3) if scores.total_s else None,
+            }
+            for fraction, scores in evaluation.durations.items()
+        }
     return _clean(data)
 
 
@@ -566,6 +698,33 @@ def report_markdown(data: dict[str, Any]) -> str:
             header,
             rule,
             *_destination_table(destinations, key, lower_is_better, digits),
+            "",
+        ]
+    durations = data.get("durations") or {}
+    if durations:
+        shares = list(durations)
+        lines += [
+            "## Trip duration from part of the trip (RMSLE of the total time; lower is better)",
+            "",
+            "Each timed test trip cut at a share of its time; every method predicts its total time (ECML/PKDD 2015's "
+            "second task). Trivial rows: the training trips' times, elapsed × distance ratio, posted speeds.",
+            "",
+            "| Method | " + " | ".join(f"{round(100 * float(f))}%" for f in shares) + " |",
+            "|---|" + "---:|" * len(shares),
+        ]
+        for name in DURATION_METHODS:
+            values = [durations[f]["rmsle"].get(name) for f in shares]
+            best = [min(durations[f]["rmsle"].values()) for f in shares]
+            cells = [
+                "–" if v is None else (f"**{v:.3f}**" if v == b else f"{v:.3f}")
+                for v, b in zip(values, best, strict=True)
+            ]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines += [
+            "| trips | " + " | ".join(str(durations[f]["trips"]) for f in shares) + " |",
+            "| procab's 10–90 % interval of the remaining time: coverage | "
+            + " | ".join(_percent(durations[f]["remaining_interval_10_90_coverage"]) for f in shares)
+            + " |",
             "",
         ]
     lines += [

@@ -668,7 +668,9 @@ def power_bound(
 
 
 @njit(cache=True, nogil=True)
-def tree_path_sums(order: NDArray[np.int64], predecessor: NDArray[np.int64], values: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+def tree_path_sums(
+    order: NDArray[np.int64], predecessor: NDArray[np.int64], values: NDArray[np.float64], out: NDArray[np.float64]
+) -> None:
     """In place: ``out[s]`` (m, c) = ``out[p]`` + ``values[s]`` where p = ``predecessor[s]`` is s's parent in a
     shortest-path tree from a root (−1 at the root and where out of reach: those rows stay as given).
     ``order`` lists the reached segments by increasing distance from the root, parents before children."""

@@ -193,6 +193,10 @@ class WeightsPredictor:
             raise RuntimeError(f"{self.name} is not fitted")
         return self._cache.get(self.theta_for(user, group))
 
+    def planner_for(self, user: Hashable, group: Hashable) -> RoutePlanner:
+        """The MAP route planner (costs −θ·f) that serves this user."""
+        return self._entry(user, group)[2]
+
     def for_trip(self, origin: int, goal: int, user: Hashable, group: Hashable) -> MaxEntTripRoutes:
         assert self._graph is not None
         rewards, solver, planner = self._entry(user, group)

@@ -72,15 +72,28 @@ class Waypoint(BaseModel):
 class RouteOut(BaseModel):
     geometry: Any = Field(description="GeoJSON LineString, or a polyline6 string")
     distance_m: float
-    duration_s: float
+    duration_s: float = Field(description="expected duration: learned travel times when the network has them")
+    duration_interval_s: tuple[float, float] | None = Field(
+        default=None, description="10–90 % interval of the duration (learned travel times only)"
+    )
     probability: float = Field(description="P(route | origin, destination) under the served weights")
     segments: list[int]
+
+
+class DurationsUsed(BaseModel):
+    source: Literal["learned", "posted"] = Field(
+        description="learned: the network's active travel times (procab speeds build); posted: posted speeds"
+    )
+    travel_times_id: int | None = None
+    band: str | None = Field(default=None, description="the time band of the departure, e.g. 'weekday morning'")
+    depart_at: int = Field(description="departure time used, epoch seconds")
 
 
 class RoutesOut(BaseModel):
     routes: list[RouteOut]
     waypoints: list[Waypoint]
     weights: WeightsUsed
+    durations: DurationsUsed
 
 
 class PredictIn(Strict):
@@ -103,6 +116,11 @@ class DestinationOut(BaseModel):
     location: tuple[float, float]
     probability: float
     segment_id: int
+    remaining_s: float | None = Field(
+        default=None, description="expected time to get there from the last point (learned times, trip's pace)"
+    )
+    remaining_interval_s: tuple[float, float] | None = Field(default=None, description="10–90 % interval")
+    arrival_at: float | None = Field(default=None, description="the last point's time + remaining_s (epoch s)")
 
 
 class MatchBreak(BaseModel):

@@ -25,6 +25,7 @@ from app.io.traces import FORMATS, read_traces, summarise_errors
 from app.jobs.executors import LocalExecutor
 from models.errors import ProcabError
 from models.graph import TurnGraph
+from models.timing.bands import time_zone
 
 
 def _grids(text: str) -> tuple[int, ...]:
@@ -67,6 +68,9 @@ def evaluate_command(
         MODELS
     ),
     workers: Annotated[int | None, typer.Option(min=1, help="Processes for matching and per-user fits.")] = None,
+    timezone: Annotated[
+        str, typer.Option(help="IANA time zone of the trips' local time (the travel times' time bands).")
+    ] = "UTC",
 ) -> None:
     """Map-match (or simulate) trips, split them, train every model on the training part and score the test
     part: route match, ≥ 90 % share, log-probability, turn accuracy, destination error by trip fraction.
@@ -82,6 +86,7 @@ def evaluate_command(
         markov_grids=_grids(markov_grids),
         baseline_trips=baseline_trips,
         models=tuple(part.strip() for part in models.split(",") if part.strip()),
+        timezone=time_zone(timezone).key,
     )
     artifact = load_network(settings.data_dir, network)
     graph = TurnGraph(artifact.network, artifact.features)

@@ -12,6 +12,7 @@ version stays loadable by its hash after a re-import.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -27,6 +28,8 @@ import numpy as np
 from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, TurnFeatures, turn_features
 from models.network import ROAD_CLASSES, RoadNetwork
+from models.timing.bands import TimeBands
+from models.timing.model import TravelTimes, travel_times_arrays, travel_times_from_arrays
 
 ARTIFACT_FORMAT = 1
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -164,3 +167,20 @@ def list_networks(data_dir: Path) -> list[str]:
     if not root.is_dir():
         return []
     return sorted(p.name for p in root.iterdir() if (p / "CURRENT").is_file())
+
+
+def encode_travel_times(model: TravelTimes) -> bytes:
+    """A learned travel-time model as the bytes of an .npz (stored in its database row)."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **travel_times_arrays(model))  # type: ignore[arg-type]
+    return buffer.getvalue()
+
+
+def decode_travel_times(blob: bytes, bands: TimeBands, network: RoadNetwork) -> TravelTimes:
+    """The inverse of ``encode_travel_times`` for the network it was learned on."""
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as stored:
+            arrays = {key: stored[key] for key in stored.files}
+        return travel_times_from_arrays(arrays, bands, network.length_m, network.end_control)
+    except (ValueError, OSError, KeyError) as exc:
+        raise ArtifactError(f"cannot read a stored travel-time model ({exc})") from None

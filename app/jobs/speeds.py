@@ -9,7 +9,6 @@ trivial rows), and how often the 10–90 % interval covers the true time.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -19,13 +18,13 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import queries
 from app.db.engine import transaction
-from app.io.artifacts import load_network
+from app.io.artifacts import encode_travel_times, load_network
 from app.matching import match_traces
 from models.errors import ProcabError
 from models.features import travel_time_s
 from models.network import ROAD_CLASSES, RoadNetwork
 from models.timing.bands import TimeBands
-from models.timing.model import TravelTimes, fit_travel_times, travel_times_arrays, travel_times_from_arrays
+from models.timing.model import TravelTimes, fit_travel_times
 from models.timing.traversals import Traversals, plausible, trace_traversals
 from models.trace import Trace
 
@@ -110,18 +109,6 @@ def holdout_metrics(
     }
 
 
-def encode(model: TravelTimes) -> bytes:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **travel_times_arrays(model))  # type: ignore[arg-type]
-    return buffer.getvalue()
-
-
-def decode(blob: bytes, bands: TimeBands, network: RoadNetwork) -> TravelTimes:
-    with np.load(io.BytesIO(blob), allow_pickle=False) as stored:
-        arrays = {key: stored[key] for key in stored.files}
-    return travel_times_from_arrays(arrays, bands, network.length_m, network.end_control)
-
-
 def build_travel_times(
     factory: sessionmaker[Session],
     data_dir: Path,
@@ -176,7 +163,7 @@ def build_travel_times(
             network_id=network_id,
             timezone=timezone,
             hour_edges=list(bands.hour_edges),
-            model=encode(model),
+            model=encode_travel_times(model),
             metrics=metrics,
         )
         metrics["id"] = stored_row.id

@@ -31,9 +31,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db import queries
-from app.db.tables import Network, Trip, User, Weights
-from app.io.artifacts import load_network
+from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
+from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
+from app.services.times import Duration, ServedTimes
 from models.destinations import (
     DestinationTracker,
     Place,
@@ -55,6 +56,7 @@ from models.matching import MapMatcher, MatchResult, OnlineMatcher
 from models.network import RoadNetwork
 from models.partition import PartitionSolver, TurnGraphOrdering
 from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
+from models.timing.bands import TimeBands
 from models.trace import Trace
 
 K = TypeVar("K")
@@ -63,6 +65,8 @@ V = TypeVar("V")
 #: how far (m) a requested origin or destination may lie from the nearest road
 SNAP_RADIUS_M = 200.0
 MATCHERS_PER_NETWORK = 4
+#: live trips get remaining times to this many of their top places (one route search each)
+ETA_PLACES = 5
 
 
 class NoSegmentError(ProcabError):
@@ -275,6 +279,7 @@ class Predictor:
         self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
+        self._times: LRU[tuple[int, int | None], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
         self._pretouch, self.pretouched = pretouch, 0
@@ -376,6 +381,23 @@ class Predictor:
         self._on_solve("factorise", time.perf_counter() - started)
         return solver
 
+    def times(self, session: Session, served: ServedNetwork) -> ServedTimes:
+        """The network's durations: its active learned travel times (one indexed lookup per call, so a new
+        ``procab speeds build`` serves at once in every process), else its posted speeds."""
+        row_id = queries.active_travel_times_id(session, network_id=served.row_id)
+
+        def load() -> ServedTimes:
+            times = ServedTimes(served.network, served.travel_time_s, posted_fastest=served.fastest)
+            if row_id is None:
+                return times
+            row = session.get(TravelTimesRow, row_id)
+            assert row is not None
+            bands = TimeBands(row.timezone, tuple(row.hour_edges))
+            times.row_id, times.model = row_id, decode_travel_times(row.model, bands, served.network)
+            return times
+
+        return self._times.get_or_create((served.row_id, row_id), load)
+
     def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
         """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""
         row = network if isinstance(network, Network) else self.network_row(session, network)
@@ -385,12 +407,19 @@ class Predictor:
 
     # -- routes and densities --------------------------------------------------------------------------------
     def routes(
-        self, resolved: Resolved, chosen: EndpointRoute, profile: str, alternatives: int
+        self,
+        resolved: Resolved,
+        chosen: EndpointRoute,
+        profile: str,
+        alternatives: int,
+        fastest: tuple[RoutePlanner, NDArray[np.float64]] | None = None,
     ) -> list[tuple[Route, float]]:
         """The chosen route and up to ``alternatives − 1`` others between its segments, each with its model
-        probability P(route | origin, goal), most probable first."""
+        probability P(route | origin, goal), most probable first. ``fastest``: the fastest profile's planner
+        and segment times (default: posted speeds)."""
         served, weights = resolved.network, resolved.weights
-        planner = {"personalized": weights.planner, "fastest": served.fastest, "shortest": served.shortest}[profile]
+        fastest_planner = served.fastest if fastest is None else fastest[0]
+        planner = {"personalized": weights.planner, "fastest": fastest_planner, "shortest": served.shortest}[profile]
         origin, goal = chosen.origin.segment, chosen.destination.segment
         found = [chosen.route]
         if alternatives > 1 and origin != goal:
@@ -405,16 +434,22 @@ class Predictor:
         return sorted(scored, key=lambda pair: -pair[1])
 
     def choose_endpoints(
-        self, resolved: Resolved, origins: list[Endpoint], destinations: list[Endpoint], profile: str
+        self,
+        resolved: Resolved,
+        origins: list[Endpoint],
+        destinations: list[Endpoint],
+        profile: str,
+        fastest: tuple[RoutePlanner, NDArray[np.float64]] | None = None,
     ) -> EndpointRoute:
         """The route's first and last points among the candidates (``models.endpoints.best_route``), chosen
         under the profile's costs: the served weights price each candidate's snap distance too (their costs
         are negative log-probabilities); fastest and shortest take the cheapest route from the candidates."""
         served, weights = resolved.network, resolved.weights
-        planner = {"personalized": weights.planner, "fastest": served.fastest, "shortest": served.shortest}[profile]
+        fastest_planner, fastest_s = (served.fastest, served.travel_time_s) if fastest is None else fastest
+        planner = {"personalized": weights.planner, "fastest": fastest_planner, "shortest": served.shortest}[profile]
         along = {
             "personalized": weights.along_cost,
-            "fastest": served.travel_time_s,
+            "fastest": fastest_s,
             "shortest": served.network.length_m,
         }
         started = time.perf_counter()
@@ -561,12 +596,43 @@ class Predictor:
         self._on_solve("destination", time.perf_counter() - started)
         top = places(served.segments, posterior, k)
         result["destinations"] = top
+        result["etas"] = self._etas(session, resolved, state, points, current, path, top[:ETA_PLACES])
         if top and top[0].segment != current:
             try:
                 result["route"] = weights.planner.route(current, top[0].segment)
             except NoRouteError:
                 result["route"] = None
         return result
+
+    def _etas(
+        self,
+        session: Session,
+        resolved: Resolved,
+        state: LiveState,
+        points: Sequence[tuple[int, float, float, float]],
+        current: int,
+        path: NDArray[np.int64],
+        top: list[Place],
+    ) -> dict[int, Duration]:
+        """Remaining time from the current segment to each place, along the MAP route, in the band of the last
+        point, at the pace of the trip so far (its current piece: since the last break)."""
+        times = self.times(session, resolved.network)
+        last_t = float(points[-1][3])
+        band = times.band(last_t if last_t == last_t else time.time())
+        breaks = state.matcher.break_points
+        first = breaks[-1].before if breaks else 0
+        first_t = float(points[min(first, len(points) - 1)][3])
+        elapsed = last_t - first_t
+        driven = path if path.shape[0] else np.array([current], dtype=np.int64)
+        pace = times.trip_pace(elapsed, driven, band) if elapsed == elapsed else times.trip_pace(0.0, driven[:0], band)
+        etas: dict[int, Duration] = {}
+        for place in top:
+            try:
+                route = resolved.weights.planner.route(current, place.segment)
+            except NoRouteError:
+                continue
+            etas[place.segment] = times.remaining(route, band, pace)
+        return etas
 
     def forget_trip(self, trip_id: str) -> None:
         self._live.pop(trip_id)

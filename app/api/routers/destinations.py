@@ -26,6 +26,7 @@ from app.api.schemas import (
     PredictIn,
     PredictOut,
 )
+from app.services.times import Duration
 from models.destinations import Place
 from models.matching import Break
 from models.trace import Trace
@@ -33,11 +34,26 @@ from models.trace import Trace
 router = APIRouter(prefix="/v1", tags=["destinations"])
 
 
-def destinations_out(found: list[Place]) -> list[DestinationOut]:
-    return [
-        DestinationOut(location=(round(p.lon, 6), round(p.lat, 6)), probability=p.probability, segment_id=p.segment)
-        for p in found
-    ]
+def destinations_out(
+    found: list[Place], etas: dict[int, Duration] | None = None, now: float | None = None
+) -> list[DestinationOut]:
+    """The places as the API shows them; with ``etas`` (by place segment), the remaining time to each and,
+    with ``now`` (the last point's time), the arrival time."""
+    out = []
+    for p in found:
+        eta = (etas or {}).get(p.segment)
+        interval = None if eta is None or eta.interval_s is None else tuple(round(v, 1) for v in eta.interval_s)
+        out.append(
+            DestinationOut(
+                location=(round(p.lon, 6), round(p.lat, 6)),
+                probability=p.probability,
+                segment_id=p.segment,
+                remaining_s=None if eta is None else round(eta.mean_s, 1),
+                remaining_interval_s=interval,  # type: ignore[arg-type]
+                arrival_at=None if eta is None or now is None or now != now else round(now + eta.mean_s, 1),
+            )
+        )
+    return out
 
 
 def breaks_out(found: list[Break]) -> list[MatchBreak]:

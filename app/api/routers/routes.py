@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -11,7 +12,7 @@ from sqlalchemy.orm import Session
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature
 from app.api.routers.common import weights_used
-from app.api.schemas import NO_NUL, RouteOut, RoutesOut, Waypoint
+from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
 from models.endpoints import Endpoint, trimmed_polyline, trimmed_sum
 
@@ -78,6 +79,10 @@ def routes(
     origin_bearing: Bearing = None,
     destination_bearing: Bearing = None,
     bearing_range: BearingRange = 45,
+    depart_at: Annotated[
+        int | None,
+        Query(ge=0, le=10**11, description="departure, epoch seconds (default: now): picks the time band"),
+    ] = None,
 ) -> RoutesOut:
     """The most probable routes first, under the user's weights (or the group's or population's, as
     ``weights.scope`` says), each with its probability P(route | origin, destination). The origin and the
@@ -88,21 +93,42 @@ def routes(
     bearings = (origin_bearing, destination_bearing, bearing_range)
     resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
     served = resolved.network
-    chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile)
+    times = state.predictor.times(db, served)
+    departure = int(time.time()) if depart_at is None else depart_at
+    band = times.band(departure)
+    mean_s, variance_s2 = times.moments(band)
+    fastest = (times.fastest(band), mean_s)
+    chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile, fastest)
     start, end = chosen.origin, chosen.destination
-    found = state.predictor.routes(resolved, chosen, profile, alternatives)
+    found = state.predictor.routes(resolved, chosen, profile, alternatives, fastest)
     net = served.network
-    out = [
-        RouteOut(
-            geometry=line_geometry(trimmed_polyline(net, route.segments, start, end), geometry),
-            distance_m=round(trimmed_sum(net, net.length_m, route.segments, start, end), 1),
-            duration_s=round(trimmed_sum(net, served.travel_time_s, route.segments, start, end), 1),
-            probability=probability,
-            segments=[int(s) for s in route.segments],
+    out = []
+    for route, probability in found:
+        duration = times.duration(
+            trimmed_sum(net, mean_s, route.segments, start, end),
+            trimmed_sum(net, variance_s2, route.segments, start, end),
         )
-        for route, probability in found
-    ]
-    return RoutesOut(routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used(resolved))
+        out.append(
+            RouteOut(
+                geometry=line_geometry(trimmed_polyline(net, route.segments, start, end), geometry),
+                distance_m=round(trimmed_sum(net, net.length_m, route.segments, start, end), 1),
+                duration_s=round(duration.mean_s, 1),
+                duration_interval_s=None
+                if duration.interval_s is None
+                else (round(duration.interval_s[0], 1), round(duration.interval_s[1], 1)),
+                probability=probability,
+                segments=[int(s) for s in route.segments],
+            )
+        )
+    used = DurationsUsed(
+        source=times.source,  # type: ignore[arg-type]
+        travel_times_id=times.row_id,
+        band=times.band_name(band),
+        depart_at=departure,
+    )
+    return RoutesOut(
+        routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used(resolved), durations=used
+    )
 
 
 @router.get("/path-density")

@@ -68,12 +68,16 @@ def _state(
     route = update["route"]
     served = resolved.network
     remaining = None
+    etas = update.get("etas", {})
     if route is not None:
+        eta = etas.get(int(route.segments[-1]))
         remaining = RemainingRoute(
             segments=[int(s) for s in route.segments],
             geometry=path_geometry(served.network, route.segments, "geojson"),
-            distance_m=float(served.network.length_m[route.segments].sum()),
-            duration_s=float(served.travel_time_s[route.segments].sum()),
+            distance_m=round(float(served.network.length_m[route.segments].sum()), 1),
+            duration_s=round(eta.mean_s, 1)
+            if eta is not None
+            else round(float(served.travel_time_s[route.segments].sum()), 1),
         )
     return TripState(
         trip_id=trip.id,
@@ -88,7 +92,7 @@ def _state(
             current_segment=update["current_segment"],
             breaks=breaks_out(update.get("breaks", [])),
         ),
-        destinations=destinations_out(update["destinations"]),
+        destinations=destinations_out(update["destinations"], etas, float(points[-1][3]) if points else None),
         best_guess=update["best_guess"],
         route=remaining,
         weights=weights_used(resolved),

@@ -7,8 +7,9 @@ import pytest
 from app.catalog import register_current_network
 from app.db import queries
 from app.db.engine import transaction
+from app.io.artifacts import decode_travel_times as decode
 from app.io.artifacts import save_network
-from app.jobs.speeds import TravelTimesError, build_travel_times, decode
+from app.jobs.speeds import TravelTimesError, build_travel_times
 from models.drivers import render_gps, sample_od_pairs
 from models.features import travel_time_s
 from models.planning import RoutePlanner

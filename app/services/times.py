@@ -1,0 +1,106 @@
+"""Durations as the API serves them: a network's active learned travel times (``models.timing``), else its
+posted speeds — per time band, with the fastest-route planner of that band built on first use."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.network import RoadNetwork
+from models.planning import Route, RoutePlanner, profile_turn_costs
+from models.timing.model import TravelTimes
+from models.timing.remaining import Pace, log_normal_parameters, pace_posterior, prior_pace
+
+#: the interval the API gives with a duration
+LOW, HIGH = 0.1, 0.9
+
+
+@dataclass(frozen=True)
+class Duration:
+    """A duration's mean and 10–90 % interval (None from posted speeds: they say nothing of the spread)."""
+
+    mean_s: float
+    interval_s: tuple[float, float] | None
+
+
+@dataclass
+class ServedTimes:
+    """Durations for one network: ``model`` is the active learned one (``row_id``), or None (posted speeds)."""
+
+    network: RoadNetwork
+    posted_s: NDArray[np.float64]
+    row_id: int | None = None
+    model: TravelTimes | None = None
+    posted_fastest: RoutePlanner | None = None
+    _fastest: dict[int, RoutePlanner] = field(default_factory=dict, repr=False)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def source(self) -> str:
+        return "posted" if self.model is None else "learned"
+
+    def band(self, epoch_s: float) -> int | None:
+        """The model's time band at ``epoch_s``, None from posted speeds."""
+        return None if self.model is None else self.model.bands.band(epoch_s)
+
+    def band_name(self, band: int | None) -> str | None:
+        return None if self.model is None or band is None else self.model.bands.names[band]
+
+    def moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(mean_s, variance_s2) (m,) of each whole segment in ``band``."""
+        if self.model is None or band is None:
+            return self.posted_s, np.zeros_like(self.posted_s)
+        return self.model.segment_moments(band)
+
+    def fastest(self, band: int | None) -> RoutePlanner:
+        """The fastest-route planner on the band's expected times."""
+        if self.model is None or band is None:
+            assert self.posted_fastest is not None
+            return self.posted_fastest
+        with self._lock:  # one build per band, whichever request asks first
+            planner = self._fastest.get(band)
+            if planner is None:
+                mean, _ = self.moments(band)
+                planner = RoutePlanner(self.network, profile_turn_costs(self.network, "fastest", mean))
+                self._fastest[band] = planner
+            return planner
+
+    def duration(self, mean_s: float, variance_s2: float) -> Duration:
+        """A route's duration from the sums of its parts' means and variances."""
+        if self.model is None:
+            return Duration(mean_s, None)
+        total, (low, high) = self.model.route(np.array([mean_s]), np.array([variance_s2]), (LOW, HIGH))
+        return Duration(total, (float(low), float(high)))
+
+    def trip_pace(self, elapsed_s: float, driven: NDArray[np.int64], band: int | None) -> Pace:
+        """The trip's pace so far: ``elapsed_s`` spent driving the segments ``driven`` (the first and the
+        current counted half)."""
+        if self.model is None or band is None or driven.shape[0] == 0:
+            return Pace(0.0, 0.0)
+        mean, var = self.moments(band)
+        share = np.ones(driven.shape[0])
+        share[0] = share[-1] = 0.5
+        expected = float((mean[driven] * share).sum())
+        spread = float((var[driven] * share).sum())
+        if expected <= 0:
+            return prior_pace(self.model.moments.tau2)
+        return pace_posterior(self.model.moments.tau2, elapsed_s, expected, spread / expected**2)
+
+    def remaining(self, route: Route, band: int | None, pace: Pace) -> Duration:
+        """From the middle of the route's first segment to the middle of its last, at the trip's pace."""
+        mean, var = self.moments(band)
+        segments = route.segments
+        if segments.shape[0] <= 1:
+            return Duration(0.0, (0.0, 0.0) if self.model is not None else None)
+        share = np.ones(segments.shape[0])
+        share[0] = share[-1] = 0.5
+        m, v = float((mean[segments] * share).sum()), float((var[segments] * share).sum())
+        if self.model is None:
+            return Duration(m, None)
+        mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
+        z = 1.2815515655446004  # the 90 % point of the standard normal
+        mu0, s0 = float(mu[0]), float(sigma[0])
+        return Duration(float(np.exp(mu0 + s0**2 / 2)), (float(np.exp(mu0 - z * s0)), float(np.exp(mu0 + z * s0))))
