@@ -68,3 +68,18 @@ def offset_lonlat(
     """Points at local east/north offsets (metres) from (lon0, lat0) (see ``LocalProjection``)."""
     lonlat = LocalProjection(lon0, lat0).to_lonlat(np.stack(np.broadcast_arrays(east_m, north_m), axis=-1))
     return lonlat[..., 0], lonlat[..., 1]
+
+
+def points_in_polygon(points: ArrayLike, ring: ArrayLike) -> NDArray[np.bool_]:
+    """(n,) whether each point (n, 2) lies inside the polygon ``ring`` (r, 2) — even-odd rule, same units
+    (e.g. [lon, lat] for a small polygon); the ring may or may not repeat its first vertex."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    v = np.asarray(ring, dtype=np.float64).reshape(-1, 2)
+    inside = np.zeros(p.shape[0], dtype=bool)
+    x, y = p[:, 0], p[:, 1]
+    for (x1, y1), (x2, y2) in zip(v, np.roll(v, -1, axis=0), strict=True):
+        crosses = (y1 > y) != (y2 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            at = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
+        inside ^= crosses & (x < at)
+    return inside

@@ -14,7 +14,7 @@ from app.api import errors
 from app.api.deps import AppState
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
-from app.api.routers import admin, destinations, health, routes, trips, users
+from app.api.routers import admin, destinations, health, incidents, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
 from app.db.tables import Network
 from app.memory import keep_freed_memory
@@ -68,7 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         body_timeout_s=settings.body_timeout_s,
         path_limits={"/v1/match": settings.max_match_body_bytes},
     )  # outermost: before any parsing
-    for module in (routes, destinations, trips, users, admin, health):
+    for module in (routes, destinations, trips, users, admin, incidents, health):
         app.include_router(module.router)
 
     def openapi() -> dict[str, Any]:

@@ -272,3 +272,56 @@ class WeightsOut(BaseModel):
     created_at: float
     metrics: dict[str, Any]
     theta: dict[str, float]
+
+
+#: the longest an incident may last (a closure for roadworks of a season; renew it after)
+MAX_INCIDENT_S = 366 * 86400
+#: a polygon ring: [[lon, lat], …], at least a triangle
+PolygonRing = Annotated[list[tuple[Longitude, Latitude]], Field(min_length=3, max_length=10_000)]
+
+
+class IncidentIn(Strict):
+    network: NetworkName | None = None
+    kind: Literal["closed", "slow"]
+    factor: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False, strict=False)] | None = Field(
+        default=None, description="slow only: travel times × factor (> 1)"
+    )
+    segments: list[Annotated[JsonInt, Field(ge=0, le=2**31 - 1)]] | None = Field(
+        default=None, max_length=100_000, description="the segments it affects; or give polygon"
+    )
+    polygon: PolygonRing | None = Field(
+        default=None, description="[[lon, lat], …]: every segment whose midpoint lies inside is affected"
+    )
+    starts_at: EpochSeconds | None = Field(default=None, description="default: now")
+    ends_at: EpochSeconds = Field(description="when it expires by itself (epoch s)")
+    description: Annotated[str, Field(max_length=500, pattern=NO_NUL)] = ""
+
+    @model_validator(mode="after")
+    def _consistent(self) -> IncidentIn:
+        if (self.segments is None) == (self.polygon is None):
+            raise ValueError("give exactly one of segments or polygon")
+        if self.segments is not None and not self.segments:
+            raise ValueError("segments must not be empty")
+        if self.kind == "slow" and self.factor is None:
+            raise ValueError("a slow incident needs a factor > 1")
+        if self.kind == "closed" and self.factor is not None:
+            raise ValueError("factor is for slow incidents only")
+        return self
+
+
+class IncidentOut(BaseModel):
+    id: int
+    network: str
+    kind: Literal["closed", "slow"]
+    factor: float
+    segments: list[int]
+    starts_at: float
+    ends_at: float
+    active: bool = Field(description="in force now")
+    description: str
+    created_at: float
+
+
+class IncidentsOut(BaseModel):
+    incidents: list[IncidentOut]
+    next_offset: int | None = Field(description="pass as offset for the next page; null on the last")

@@ -18,6 +18,7 @@ from app.db.base import utc_now
 from app.db.tables import (
     ActiveWeights,
     ApiKey,
+    Incident,
     LivePoint,
     LiveTrip,
     Network,
@@ -623,3 +624,51 @@ def list_travel_times(session: Session, *, network_id: int) -> list[TravelTimesR
             select(TravelTimesRow).where(TravelTimesRow.network_id == network_id).order_by(TravelTimesRow.id.desc())
         )
     )
+
+
+# -- incidents ------------------------------------------------------------------------------------------------
+def add_incident(
+    session: Session,
+    *,
+    network_id: int,
+    kind: str,
+    factor: float,
+    segments: Sequence[int],
+    starts_at: datetime,
+    ends_at: datetime,
+    description: str = "",
+) -> Incident:
+    row = Incident(
+        network_id=network_id,
+        kind=kind,
+        factor=factor,
+        segments=[int(s) for s in segments],
+        starts_at=starts_at,
+        ends_at=ends_at,
+        description=description,
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def active_incidents(session: Session, *, network_id: int, at: datetime) -> list[Incident]:
+    """The network's incidents in force at ``at`` (started, not ended), oldest first."""
+    query = (
+        select(Incident)
+        .where(Incident.network_id == network_id, Incident.starts_at <= at, Incident.ends_at > at)
+        .order_by(Incident.id)
+    )
+    return list(session.scalars(query))
+
+
+def list_incidents(
+    session: Session, *, network_id: int | None = None, at: datetime | None = None, limit: int = 100, offset: int = 0
+) -> list[Incident]:
+    """Incidents, newest first; with ``at``, only those not yet ended then."""
+    query = select(Incident).order_by(Incident.id.desc()).limit(limit).offset(offset)
+    if network_id is not None:
+        query = query.where(Incident.network_id == network_id)
+    if at is not None:
+        query = query.where(Incident.ends_at > at)
+    return list(session.scalars(query))

@@ -205,3 +205,22 @@ class TravelTimesRow(Base):
     metrics: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     active: Mapped[bool] = mapped_column(default=False, server_default=text("false"))
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+
+class Incident(Base):
+    """A closure or slowdown on a network's segments for a time window: served at once (no retraining),
+    ignored outside ``[starts_at, ends_at)``."""
+
+    __tablename__ = "incidents"
+    # Ids are never reused (SQLite reuses a deleted highest id without this): served caches key by them.
+    __table_args__ = {"sqlite_autoincrement": True}
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    network_id: Mapped[int] = mapped_column(ForeignKey("networks.id", ondelete="CASCADE"), index=True)
+    kind: Mapped[str] = mapped_column(String(20))  # closed | slow
+    factor: Mapped[float] = mapped_column(Float, default=1.0)  # slow: travel times × factor
+    segments: Mapped[list[int]] = mapped_column(JSON)
+    starts_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    ends_at: Mapped[datetime] = mapped_column(UTCDateTime, index=True)
+    description: Mapped[str] = mapped_column(String(500), default="")
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)

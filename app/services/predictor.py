@@ -31,6 +31,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db import queries
+from app.db.base import utc_now
 from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
@@ -57,6 +58,7 @@ from models.network import RoadNetwork
 from models.partition import PartitionSolver, TurnGraphOrdering
 from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
 from models.timing.bands import TimeBands
+from models.timing.incidents import IncidentEffect, incident_effect, incident_rewards
 from models.trace import Trace
 
 K = TypeVar("K")
@@ -216,6 +218,7 @@ class ServedWeights:
     planner: RoutePlanner  # its turn costs are −θ·f (the rewards, negated)
     along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
     ordering: TurnGraphOrdering
+    incidents: tuple[int, ...] = ()  # the incidents its costs carry (none: the row as trained)
 
     @property
     def solver(self) -> PartitionSolver:
@@ -241,6 +244,7 @@ class LiveState:
     matcher: OnlineMatcher
     tracker: DestinationTracker | None = None
     last_seq: int = -1
+    incidents: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -279,7 +283,15 @@ class Predictor:
         self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
-        self._times: LRU[tuple[int, int | None], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
+        self._times: LRU[tuple[int, int | None, tuple[int, ...]], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
+        self._effects: LRU[tuple[int, ...], IncidentEffect] = LRU(16, "incidents", on_cache_lookup)
+        self._incident_weights: LRU[tuple[int, tuple[int, ...]], ServedWeights] = LRU(
+            256,
+            "incident_weights",
+            on_cache_lookup,
+            weigh=lambda row: row.nbytes,
+            max_bytes=int(weights_memory_mb * 2**19),
+        )
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
         self._pretouch, self.pretouched = pretouch, 0
@@ -385,9 +397,10 @@ class Predictor:
         """The network's durations: its active learned travel times (one indexed lookup per call, so a new
         ``procab speeds build`` serves at once in every process), else its posted speeds."""
         row_id = queries.active_travel_times_id(session, network_id=served.row_id)
+        effect = self.incidents(session, served)
 
         def load() -> ServedTimes:
-            times = ServedTimes(served.network, served.travel_time_s, posted_fastest=served.fastest)
+            times = ServedTimes(served.network, served.travel_time_s, posted_fastest=served.fastest, effect=effect)
             if row_id is None:
                 return times
             row = session.get(TravelTimesRow, row_id)
@@ -396,14 +409,54 @@ class Predictor:
             times.row_id, times.model = row_id, decode_travel_times(row.model, bands, served.network)
             return times
 
-        return self._times.get_or_create((served.row_id, row_id), load)
+        return self._times.get_or_create((served.row_id, row_id, effect.key), load)
 
     def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
         """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""
         row = network if isinstance(network, Network) else self.network_row(session, network)
         served = self.network(row)
         weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
-        return Resolved(served, self.weights(served, weights_id, session), served_from)
+        weights = self.weights(served, weights_id, session)
+        effect = self.incidents(session, served)
+        if not effect.empty:
+            weights = self._weights_with(served, weights, effect)
+        return Resolved(served, weights, served_from)
+
+    def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
+        """The effect of the network's incidents in force now (one indexed lookup; cached by their ids, so an
+        incident that starts, ends or is deleted changes what is served at the next request)."""
+        found = queries.active_incidents(session, network_id=served.row_id, at=utc_now())
+        key = (served.row_id, *sorted(i.id for i in found))
+        return self._effects.get_or_create(
+            key,
+            lambda: incident_effect(served.network.n_segments, ((i.id, i.kind, i.factor, i.segments) for i in found)),
+        )
+
+    def _weights_with(self, served: ServedNetwork, base: ServedWeights, effect: IncidentEffect) -> ServedWeights:
+        """A weights row's solver state with incidents on its costs (``models.timing.incidents``)."""
+
+        def build() -> ServedWeights:
+            names = list(served.graph.feature_names)
+            time_weight = float(base.theta[names.index("time_min")]) if "time_min" in names else 0.0
+            time_feature = served.graph.features.values[:, names.index("time_min")] if "time_min" in names else 0.0
+            rewards = incident_rewards(
+                -base.planner.turn_cost, served.network.turn_targets, effect, time_weight, np.asarray(time_feature)
+            )
+            factorising = self._factorise.submit(self._timed_factorisation, base.ordering, rewards)
+            planner = RoutePlanner(served.network, -rewards, landmarks=0)
+            return ServedWeights(
+                base.weights_id,
+                base.scope,
+                base.scope_key,
+                base.theta,
+                factorising,
+                planner,
+                base.along_cost,
+                base.ordering,
+                incidents=effect.key,
+            )
+
+        return self._incident_weights.get_or_create((base.weights_id, effect.key), build)
 
     # -- routes and densities --------------------------------------------------------------------------------
     def routes(
@@ -522,7 +575,14 @@ class Predictor:
         length = self._lengths.get_or_create(
             key, lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
         )
-        return length.apply(prior, origin)
+        out = length.apply(prior, origin)
+        effect = self.incidents(session, served)
+        if not effect.empty and effect.closed.any():
+            open_roads = np.where(effect.closed, 0.0, out)  # no trip ends on a closed road
+            total = open_roads.sum()
+            if total > 0:
+                out = open_roads / total
+        return out
 
     def predict_destinations(
         self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
@@ -567,8 +627,10 @@ class Predictor:
         state = self._live.get(trip_id)
         with served.matcher() as matcher:
             if state is None or state.weights_id != weights.weights_id or state.points_seen > len(points):
-                state = LiveState(weights.weights_id, 0, OnlineMatcher(matcher))
+                state = LiveState(weights.weights_id, 0, OnlineMatcher(matcher), incidents=weights.incidents)
                 self._live.put(trip_id, state)
+            elif state.incidents != weights.incidents:  # an incident began or ended: new costs, same points
+                state.tracker, state.incidents = None, weights.incidents
             # The trip's Viterbi state is its own; the search workspaces are borrowed for this update.
             state.matcher.matcher = matcher
             for _seq, lon, lat, t in points[state.points_seen :]:

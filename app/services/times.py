@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from models.network import RoadNetwork
 from models.planning import Route, RoutePlanner, profile_turn_costs
+from models.timing.incidents import CLOSED_SECONDS, IncidentEffect
 from models.timing.model import TravelTimes
 from models.timing.remaining import Pace, log_normal_parameters, pace_posterior, prior_pace
 
@@ -35,6 +36,7 @@ class ServedTimes:
     row_id: int | None = None
     model: TravelTimes | None = None
     posted_fastest: RoutePlanner | None = None
+    effect: IncidentEffect | None = None  # incidents in force: slower and closed segments
     _fastest: dict[int, RoutePlanner] = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
@@ -49,23 +51,39 @@ class ServedTimes:
     def band_name(self, band: int | None) -> str | None:
         return None if self.model is None or band is None else self.model.bands.names[band]
 
+    @property
+    def incidents(self) -> bool:
+        return self.effect is not None and not self.effect.empty
+
     def moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(mean_s, variance_s2) (m,) of each whole segment in ``band``."""
+        """(mean_s, variance_s2) (m,) of each whole segment in ``band`` (slowed by the incidents in force)."""
         if self.model is None or band is None:
-            return self.posted_s, np.zeros_like(self.posted_s)
-        return self.model.segment_moments(band)
+            mean, var = self.posted_s, np.zeros_like(self.posted_s)
+        else:
+            mean, var = self.model.segment_moments(band)
+        if self.incidents:
+            assert self.effect is not None
+            mean, var = mean * self.effect.factor, var * self.effect.factor**2
+        return mean, var
 
     def fastest(self, band: int | None) -> RoutePlanner:
-        """The fastest-route planner on the band's expected times."""
-        if self.model is None or band is None:
+        """The fastest-route planner on the band's expected times (closed segments priced out)."""
+        if (self.model is None or band is None) and not self.incidents:
             assert self.posted_fastest is not None
             return self.posted_fastest
+        slot = -1 if self.model is None or band is None else band
         with self._lock:  # one build per band, whichever request asks first
-            planner = self._fastest.get(band)
+            planner = self._fastest.get(slot)
             if planner is None:
                 mean, _ = self.moments(band)
-                planner = RoutePlanner(self.network, profile_turn_costs(self.network, "fastest", mean))
-                self._fastest[band] = planner
+                costs = profile_turn_costs(self.network, "fastest", mean)
+                if self.incidents:
+                    assert self.effect is not None
+                    closed = self.effect.closed[self.network.turn_targets]
+                    costs = costs + np.where(closed, CLOSED_SECONDS, 0.0)
+                # Incidents come and go: no landmarks for a planner that may live minutes.
+                planner = RoutePlanner(self.network, costs, landmarks=0 if self.incidents else 12)
+                self._fastest[slot] = planner
             return planner
 
     def duration(self, mean_s: float, variance_s2: float) -> Duration:
