@@ -5,7 +5,7 @@ by a weights id never need invalidating."""
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any, ClassVar
+from typing import Any
 
 from sqlalchemy import (
     JSON,
@@ -213,7 +213,7 @@ class Incident(Base):
 
     __tablename__ = "incidents"
     # Ids are never reused (SQLite reuses a deleted highest id without this): served caches key by them.
-    __table_args__: ClassVar[dict[str, Any]] = {"sqlite_autoincrement": True}
+    __table_args__ = ({"sqlite_autoincrement": True},)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     network_id: Mapped[int] = mapped_column(ForeignKey("networks.id", ondelete="CASCADE"), index=True)
