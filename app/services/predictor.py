@@ -252,6 +252,7 @@ class Resolved:
     network: ServedNetwork
     weights: ServedWeights
     served_from: str  # "user", "group" or "population"
+    incidents: IncidentEffect | None = None  # in force when it was resolved (already on the weights' costs)
 
 
 class Predictor:
@@ -393,11 +394,13 @@ class Predictor:
         self._on_solve("factorise", time.perf_counter() - started)
         return solver
 
-    def times(self, session: Session, served: ServedNetwork) -> ServedTimes:
+    def times(self, session: Session, resolved: Resolved) -> ServedTimes:
         """The network's durations: its active learned travel times (one indexed lookup per call, so a new
-        ``procab speeds build`` serves at once in every process), else its posted speeds."""
+        ``procab speeds build`` serves at once in every process), else its posted speeds; with the incidents
+        in force when the request was resolved."""
+        served = resolved.network
         row_id = queries.active_travel_times_id(session, network_id=served.row_id)
-        effect = self.incidents(session, served)
+        effect = resolved.incidents if resolved.incidents is not None else self.incidents(session, served)
 
         def load() -> ServedTimes:
             times = ServedTimes(served.network, served.travel_time_s, posted_fastest=served.fastest, effect=effect)
@@ -420,7 +423,7 @@ class Predictor:
         effect = self.incidents(session, served)
         if not effect.empty:
             weights = self._weights_with(served, weights, effect)
-        return Resolved(served, weights, served_from)
+        return Resolved(served, weights, served_from, effect)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
         """The effect of the network's incidents in force now (one indexed lookup; cached by their ids, so an
@@ -559,8 +562,16 @@ class Predictor:
         key = (network_id, user_id, int(newest), int(removed))
         return key, self._ends.get_or_create(key, load)
 
-    def prior(self, session: Session, served: ServedNetwork, user: str | None, origin: int) -> NDArray[np.float64]:
-        """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go."""
+    def prior(
+        self,
+        session: Session,
+        served: ServedNetwork,
+        user: str | None,
+        origin: int,
+        incidents: IncidentEffect | None = None,
+    ) -> NDArray[np.float64]:
+        """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go; none on a
+        segment the ``incidents`` close."""
         key, everyone = self._trip_ends(session, served.row_id, None)
         # Everyone's smoothed trip ends are the same for every request: kept, keyed like everyone's trip ends.
         density = self._densities.get_or_create(key, lambda: kernel_density(served.segments, everyone[:, 1]))
@@ -576,8 +587,8 @@ class Predictor:
             key, lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
         )
         out = length.apply(prior, origin)
-        effect = self.incidents(session, served)
-        if not effect.empty and effect.closed.any():
+        effect = incidents
+        if effect is not None and not effect.empty and effect.closed.any():
             open_roads = np.where(effect.closed, 0.0, out)  # no trip ends on a closed road
             total = open_roads.sum()
             if total > 0:
@@ -597,7 +608,8 @@ class Predictor:
             raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
         started = time.perf_counter()
         origin = int(path[0])
-        tracker = DestinationTracker(resolved.weights.solver, self.prior(session, served, user, origin), origin)
+        prior = self.prior(session, served, user, origin, resolved.incidents)
+        tracker = DestinationTracker(resolved.weights.solver, prior, origin)
         posterior = tracker.update(int(path[-1]))
         probability = np.exp(posterior)
         guess = best_guess(served.segments, probability)
@@ -651,7 +663,8 @@ class Predictor:
         result["path"] = [int(s) for s in path]
         if state.tracker is None:
             origin = int(path[0]) if path.shape[0] else current
-            state.tracker = DestinationTracker(weights.solver, self.prior(session, served, user, origin), origin)
+            prior = self.prior(session, served, user, origin, resolved.incidents)
+            state.tracker = DestinationTracker(weights.solver, prior, origin)
         started = time.perf_counter()
         posterior = np.exp(state.tracker.update(current))
         result["best_guess"] = best_guess(served.segments, posterior)
@@ -678,7 +691,7 @@ class Predictor:
     ) -> dict[int, Duration]:
         """Remaining time from the current segment to each place, along the MAP route, in the band of the last
         point, at the pace of the trip so far (its current piece: since the last break)."""
-        times = self.times(session, resolved.network)
+        times = self.times(session, resolved)
         last_t = float(points[-1][3])
         band = times.band(last_t if last_t == last_t else time.time())
         breaks = state.matcher.break_points

@@ -93,7 +93,7 @@ def routes(
     bearings = (origin_bearing, destination_bearing, bearing_range)
     resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
     served = resolved.network
-    times = state.predictor.times(db, served)
+    times = state.predictor.times(db, resolved)
     departure = int(time.time()) if depart_at is None else depart_at
     band = times.band(departure)
     mean_s, variance_s2 = times.moments(band)
