@@ -420,11 +420,17 @@ def evaluate(
         timed(name, partial(destination_model.fit, graph, train))
         scoring = partial(score_destinations, graph, index, destination_model, test, fractions=config.fractions)
         result.destinations.append(timed(name, scoring))
-    if "maxent" in chosen and any(trips[i].times is not None for i in test_index):
-        say("fitting travel times and scoring trip durations")
+    # Trip durations take their destinations from the population model (features only if that is all that ran).
+    timing_model: MaxEntPopulation | None = (
+        population if "maxent" in chosen else features_only if "maxent-features" in chosen else None
+    )
+    if timing_model is not None and any(trips[i].times is not None for i in test_index):
+        say(f"fitting travel times and scoring trip durations (destinations: {timing_model.name})")
         result.durations, result.fitted["travel_times"] = timed(
-            "trip durations", partial(score_durations, graph, trips, train_index, test_index, population, config)
+            "trip durations",
+            partial(score_durations, graph, trips, train_index, test_index, timing_model, config),
         )
+        result.fitted["travel_times"]["destinations_from"] = timing_model.name
     return result
 
 

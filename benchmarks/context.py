@@ -105,7 +105,8 @@ def run(timezone: str) -> None:
         learned_population.graph_, learned_population.theta_, trip_data(learned_population.graph_, test.paths)
     )
 
-    rows = [("test trips (newest 20 %)", f"{len(test_index)}; bands {sorted(set(test_bands))} of {bands.names}")]
+    seen = ", ".join(f"{bands.names[b]} {test_bands.count(b)}" for b in sorted(set(test_bands)))
+    rows = [("test trips (newest 20 %)", f"{len(test_index)}: {seen}")]
     rows.append(("population, mean held-out log-likelihood per trip", f"{base.mean():.3f}"))
     for name, scores in (("weights by time band", by_band), ("learned travel times in time_min", learned)):
         low, high = _bootstrap(scores - base, rng)

@@ -261,9 +261,25 @@ class FittedDestinationPrior:
         self.users = np.asarray(users, dtype=object)
         self.bandwidth_m = choose_bandwidth(network, index, self.ends, np.random.default_rng(seed))
         self.length = TripLengthPrior(index, self.origins, self.ends)
+        self._population_density: NDArray[np.float64] | None = None
+        self._by_user: dict[Hashable, NDArray[np.float64]] = {}  # each user's P(g) before the trip length
 
     def for_trip(self, origin: int, user: Hashable) -> NDArray[np.float64]:
         """(m,) P(g | origin, user) before any of the trip is seen."""
-        user_ends = self.ends[self.users == user] if self.users.size else self.ends[:0]
-        prior = destination_prior(self.network, self.index, user_ends, self.ends, bandwidth_m=self.bandwidth_m)
+        prior = self._by_user.get(user)
+        if prior is None:
+            if self._population_density is None:
+                self._population_density = kernel_density(self.index, self.ends, self.bandwidth_m)
+            user_ends = self.ends[self.users == user] if self.users.size else self.ends[:0]
+            prior = destination_prior(
+                self.network,
+                self.index,
+                user_ends,
+                self.ends,
+                bandwidth_m=self.bandwidth_m,
+                population_density=self._population_density,
+            )
+            if len(self._by_user) >= 4096:  # bounded: a long evaluation sees many users
+                self._by_user.pop(next(iter(self._by_user)))
+            self._by_user[user] = prior
         return self.length.apply(prior, origin)

@@ -38,6 +38,16 @@ def _grids(text: str) -> tuple[int, ...]:
     return grids
 
 
+def _fractions(text: str) -> tuple[float, ...]:
+    try:
+        fractions = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise ProcabError(f"--duration-fractions must be comma-separated numbers, not {text!r}") from None
+    if not all(0.0 < f < 1.0 for f in fractions):
+        raise ProcabError("--duration-fractions must lie strictly between 0 and 1")
+    return fractions
+
+
 @cli.command("evaluate")
 def evaluate_command(
     ctx: typer.Context,
@@ -71,6 +81,9 @@ def evaluate_command(
     timezone: Annotated[
         str, typer.Option(help="IANA time zone of the trips' local time (the travel times' time bands).")
     ] = "UTC",
+    duration_fractions: Annotated[
+        str, typer.Option(help="Timed trips: shares of each trip's time to predict its total from.")
+    ] = "0.25,0.5,0.75",
 ) -> None:
     """Map-match (or simulate) trips, split them, train every model on the training part and score the test
     part: route match, ≥ 90 % share, log-probability, turn accuracy, destination error by trip fraction.
@@ -87,6 +100,7 @@ def evaluate_command(
         baseline_trips=baseline_trips,
         models=tuple(part.strip() for part in models.split(",") if part.strip()),
         timezone=time_zone(timezone).key,
+        duration_fractions=_fractions(duration_fractions),
     )
     artifact = load_network(settings.data_dir, network)
     graph = TurnGraph(artifact.network, artifact.features)

@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 
 from app.cli import cli
 from app.evaluation import EvaluationError, EvaluationTrip, split_trips
+from models.timing.scoring import METHODS as DURATION_METHODS
 from tests.conftest import require_shared
 
 runner = CliRunner()
@@ -132,7 +133,7 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
     result = invoke(
         "evaluate", "--network", "porto", "--trips", str(short), "--group-by", "CALL_TYPE",
         "--out", str(tmp_path / "r"), "--models", "fastest,markov,maxent-features,predestination", *SMALL,
-        data_dir=tmp_path,
+        "--timezone", "Europe/Lisbon", "--duration-fractions", "0.5", data_dir=tmp_path,
     )  # fmt: skip
     assert result.exit_code == 0, result.output
     metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
@@ -144,6 +145,13 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
     trivial = {"Current position (trivial)", "Dead reckoning (trivial)"}
     maxent = "MaxEnt (population, features only)"
     assert set(metrics["destinations"]) == {"Markov-1", "Markov-2", "Predestination", maxent} | trivial
+    # Trip durations from half of each timed test trip: every method scored, procab's interval checked.
+    (half,) = metrics["durations"].values()
+    assert half["trips"] >= 10 and set(half["rmsle"]) == set(DURATION_METHODS)
+    assert all(0.0 < v < 3.0 for v in half["rmsle"].values())
+    assert 0.0 <= half["remaining_interval_10_90_coverage"] <= 1.0
+    assert metrics["fitted"]["travel_times"]["destinations_from"] == maxent
+    assert "Trip duration from part of the trip" in (tmp_path / "r" / "report.md").read_text()
     # The test trips are later than the training trips, and the report says by how much.
     periods = metrics["meta"]["periods"]
     assert periods["gap_s"] >= 0 and periods["train_last"] <= periods["test_first"]
