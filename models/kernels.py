@@ -681,3 +681,60 @@ def tree_path_sums(
             continue
         for c in range(out.shape[1]):
             out[s, c] = out[p, c] + values[s, c]
+
+
+@njit(cache=True, nogil=True)
+def sums_to_targets(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    origin: int,
+    targets: NDArray[np.int64],
+    values: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """In place: ``out[i]`` (q, c) = the sum of ``values`` (m, c) over the segments after ``origin`` on the
+    cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]`` — one Dijkstra that stops once every
+    target is settled. Rows of targets out of reach stay as given (NaN, normally)."""
+    k = turn_targets.shape[0]
+    m = values.shape[0]
+    c = values.shape[1]
+    keys = np.empty(k + 1)
+    items = np.empty(k + 1, dtype=np.int64)
+    distance = np.full(m, np.inf)
+    settled_flag = np.zeros(m, dtype=np.bool_)
+    parent = np.full(m, -1, dtype=np.int64)
+    sums = np.zeros((m, c))
+    wanted = np.zeros(m, dtype=np.bool_)
+    remaining = 0
+    for i in range(targets.shape[0]):
+        if not wanted[targets[i]]:
+            wanted[targets[i]] = True
+            remaining += 1
+    distance[origin] = 0.0
+    size = _heap_push(keys, items, 0, 0.0, origin)
+    while size > 0 and remaining > 0:
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue
+        settled_flag[s] = True
+        p = parent[s]
+        if p >= 0:
+            for j in range(c):
+                sums[s, j] = sums[p, j] + values[s, j]
+        if wanted[s]:
+            remaining -= 1
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            candidate = d + turn_cost[j]
+            if candidate < distance[t] and not settled_flag[t]:
+                distance[t] = candidate
+                parent[t] = s
+                size = _heap_push(keys, items, size, candidate, t)
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if settled_flag[t]:
+            for j in range(c):
+                out[i, j] = sums[t, j]

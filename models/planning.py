@@ -136,6 +136,21 @@ class RoutePlanner:
         kernels.tree_path_sums(order, np.where(predecessor < 0, -1, predecessor).astype(np.int64), values, out)
         return out
 
+    def sums_to(self, origin: int, targets: NDArray[np.int64], values: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(q, c): for each of ``targets`` (q,), the sum of ``values`` (m, c) over the segments after ``origin``
+        on the cheapest route to it (as ``tree_sums``, NaN out of reach), by one search that stops once every
+        target is reached — for a few targets near the origin, far less work than the whole tree."""
+        m = self.network.n_segments
+        if not 0 <= origin < m:
+            raise ValueError(f"origin segment {origin} is not in 0..{m - 1}")
+        values = np.ascontiguousarray(values, dtype=np.float64).reshape(m, -1)
+        targets = np.ascontiguousarray(targets, dtype=np.int64)
+        out = np.full((targets.shape[0], values.shape[1]), np.nan)
+        kernels.sums_to_targets(
+            self.network.turn_offsets, self.network.turn_targets, self._search_cost, origin, targets, values, out
+        )
+        return out
+
     @cached_property
     def _search_graph(self) -> sp.csr_matrix:
         """(m, m) the searched costs as a sparse graph (a zero cost stored as a tiny one: scipy drops zeros)."""

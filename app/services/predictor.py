@@ -700,14 +700,7 @@ class Predictor:
         elapsed = last_t - first_t
         driven = path if path.shape[0] else np.array([current], dtype=np.int64)
         pace = times.trip_pace(elapsed, driven, band) if elapsed == elapsed else times.trip_pace(0.0, driven[:0], band)
-        etas: dict[int, Duration] = {}
-        for place in top:
-            try:
-                route = resolved.weights.planner.route(current, place.segment)
-            except NoRouteError:
-                continue
-            etas[place.segment] = times.remaining(route, band, pace)
-        return etas
+        return times.remaining(resolved.weights.planner, current, [p.segment for p in top], band, pace)
 
     def forget_trip(self, trip_id: str) -> None:
         self._live.pop(trip_id)

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.network import RoadNetwork
-from models.planning import Route, RoutePlanner, profile_turn_costs
+from models.planning import RoutePlanner, profile_turn_costs
 from models.timing.incidents import CLOSED_SECONDS, IncidentEffect
 from models.timing.model import TravelTimes
 from models.timing.remaining import Pace, log_normal_parameters, pace_posterior, prior_pace
@@ -38,6 +38,7 @@ class ServedTimes:
     posted_fastest: RoutePlanner | None = None
     effect: IncidentEffect | None = None  # incidents in force: slower and closed segments
     _fastest: dict[int, RoutePlanner] = field(default_factory=dict, repr=False)
+    _moments: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict, repr=False)
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
@@ -57,6 +58,17 @@ class ServedTimes:
 
     def moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(mean_s, variance_s2) (m,) of each whole segment in ``band`` (slowed by the incidents in force)."""
+        slot = -1 if self.model is None or band is None else band
+        found = self._moments.get(slot)
+        if found is None:
+            mean, var = self._compute_moments(band)
+            mean, var = np.array(mean), np.array(var)
+            mean.setflags(write=False)
+            var.setflags(write=False)
+            found = self._moments[slot] = (mean, var)
+        return found
+
+    def _compute_moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         if self.model is None or band is None:
             mean, var = self.posted_s, np.zeros_like(self.posted_s)
         else:
@@ -107,18 +119,32 @@ class ServedTimes:
             return prior_pace(self.model.moments.tau2)
         return pace_posterior(self.model.moments.tau2, elapsed_s, expected, spread / expected**2)
 
-    def remaining(self, route: Route, band: int | None, pace: Pace) -> Duration:
-        """From the middle of the route's first segment to the middle of its last, at the trip's pace."""
+    def remaining(
+        self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, pace: Pace
+    ) -> dict[int, Duration]:
+        """From the middle of ``current`` to the middle of each goal along ``planner``'s cheapest route, at the
+        trip's pace (one search that stops at the farthest goal); goals out of reach are left out."""
+        if not goals:
+            return {}
         mean, var = self.moments(band)
-        segments = route.segments
-        if segments.shape[0] <= 1:
-            return Duration(0.0, (0.0, 0.0) if self.model is not None else None)
-        share = np.ones(segments.shape[0])
-        share[0] = share[-1] = 0.5
-        m, v = float((mean[segments] * share).sum()), float((var[segments] * share).sum())
-        if self.model is None:
-            return Duration(m, None)
-        mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
+        columns = np.column_stack([mean, var])
+        sums = planner.sums_to(current, np.asarray(goals, dtype=np.int64), columns)
+        out: dict[int, Duration] = {}
         z = 1.2815515655446004  # the 90 % point of the standard normal
-        mu0, s0 = float(mu[0]), float(sigma[0])
-        return Duration(float(np.exp(mu0 + s0**2 / 2)), (float(np.exp(mu0 - z * s0)), float(np.exp(mu0 + z * s0))))
+        for goal, (m, v) in zip(goals, sums, strict=True):
+            if not np.isfinite(m):
+                continue
+            if goal == current:
+                out[goal] = Duration(0.0, (0.0, 0.0) if self.model is not None else None)
+                continue
+            m = max(float(m + 0.5 * (mean[current] - mean[goal])), 1.0)
+            v = max(float(v + 0.5 * (var[current] - var[goal])), 0.0)
+            if self.model is None:
+                out[goal] = Duration(m, None)
+                continue
+            mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
+            mu0, s0 = float(mu[0]), float(sigma[0])
+            out[goal] = Duration(
+                float(np.exp(mu0 + s0**2 / 2)), (float(np.exp(mu0 - z * s0)), float(np.exp(mu0 + z * s0)))
+            )
+        return out

@@ -181,6 +181,10 @@ def test_tree_sums_add_values_along_each_cheapest_route(city, signed):
     origin = int(rng.integers(network.n_segments))
     sums = planner.tree_sums(origin, values)
     assert sums.shape == (network.n_segments, 2) and (sums[origin] == 0).all()
-    for goal in rng.choice(network.n_segments, 40, replace=False):
+    goals = rng.choice(network.n_segments, 40, replace=False)
+    for goal in goals:
         route = planner.route(origin, int(goal))
         np.testing.assert_allclose(sums[goal], values[route.segments[1:]].sum(axis=0), rtol=1e-9)
+    # The same from a search that stops at the last of a few targets.
+    np.testing.assert_allclose(planner.sums_to(origin, goals[:5], values), sums[goals[:5]], rtol=1e-9)
+    np.testing.assert_allclose(planner.sums_to(origin, np.array([origin]), values), 0.0)
