@@ -280,33 +280,35 @@ MAX_INCIDENT_S = 366 * 86400
 PolygonRing = Annotated[list[tuple[Longitude, Latitude]], Field(min_length=3, max_length=10_000)]
 
 
-class IncidentIn(Strict):
+class SegmentsArea(Strict):
+    # The bounds before the validator, so that the schema states them as minimum/maximum.
+    segments: list[Annotated[int, Field(ge=0, le=2**31 - 1), BeforeValidator(_json_integer)]] = Field(
+        min_length=1, max_length=100_000, description="the segments it affects"
+    )
+
+
+class PolygonArea(Strict):
+    polygon: PolygonRing = Field(description="[[lon, lat], …]: every segment whose midpoint lies inside")
+
+
+class _IncidentBody(Strict):
     network: NetworkName | None = None
-    kind: Literal["closed", "slow"]
-    factor: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False, strict=False)] | None = Field(
-        default=None, description="slow only: travel times × factor (> 1)"
-    )
-    segments: list[Annotated[JsonInt, Field(ge=0, le=2**31 - 1)]] | None = Field(
-        default=None, max_length=100_000, description="the segments it affects; or give polygon"
-    )
-    polygon: PolygonRing | None = Field(
-        default=None, description="[[lon, lat], …]: every segment whose midpoint lies inside is affected"
-    )
+    where: SegmentsArea | PolygonArea = Field(description="{segments: [...]} or {polygon: [[lon, lat], ...]}")
     starts_at: EpochSeconds | None = Field(default=None, description="default: now")
     ends_at: EpochSeconds = Field(description="when it expires by itself (epoch s)")
     description: Annotated[str, Field(max_length=500, pattern=NO_NUL)] = ""
 
-    @model_validator(mode="after")
-    def _consistent(self) -> IncidentIn:
-        if (self.segments is None) == (self.polygon is None):
-            raise ValueError("give exactly one of segments or polygon")
-        if self.segments is not None and not self.segments:
-            raise ValueError("segments must not be empty")
-        if self.kind == "slow" and self.factor is None:
-            raise ValueError("a slow incident needs a factor > 1")
-        if self.kind == "closed" and self.factor is not None:
-            raise ValueError("factor is for slow incidents only")
-        return self
+
+class ClosureIn(_IncidentBody):
+    kind: Literal["closed"]
+
+
+class SlowdownIn(_IncidentBody):
+    kind: Literal["slow"]
+    factor: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False)] = Field(description="travel times × factor")
+
+
+IncidentIn = Annotated[ClosureIn | SlowdownIn, Field(discriminator="kind")]
 
 
 class IncidentOut(BaseModel):

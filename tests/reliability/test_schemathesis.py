@@ -4,7 +4,8 @@ Generated requests (valid and invalid, ``PROCAB_SCHEMATHESIS_EXAMPLES`` per oper
 process over a served world (a small city with trained weights, an admin key). Every schemathesis check is
 on but one, replaced: no 5xx, every status documented, every body and header as documented, invalid
 requests refused. A schema-valid request may still break a rule JSON Schema cannot state — no road within
-50 m of a point, times that go backwards, a network or trip that does not exist — so instead of
+50 m of a point, times that go backwards, a network or trip that does not exist, an incident that ends before
+it starts or names segments the network lacks — so instead of
 ``positive_data_acceptance`` a schema-valid request may be refused only with a problem+json 4xx whose
 ``code`` and detail say which rule, never with a generic validation error of a documented constraint.
 """
@@ -25,7 +26,8 @@ EXAMPLES = int(os.environ.get("PROCAB_SCHEMATHESIS_EXAMPLES", "400"))
 DOMAIN_CODES = {"NoSegment", "NoRoute", "NotFound", "Conflict", "PointConflict", "TripEnded", "InvalidValue"}
 #: what an InvalidValue for schema-valid data may be about (never a type, a bound or a required field)
 DOMAIN_RULES = ("earlier than", "must not decrease", "needs a non-empty users list", "no trips are stored",
-                "NUL", "say which network", "is more than", "is outside", "must be finite")  # fmt: skip
+                "NUL", "say which network", "is more than", "is outside", "must be finite",
+                "must be after starts_at", "lasts at most", "has segments 0..", "has its midpoint inside")  # fmt: skip
 
 
 def test_every_operation_answers_as_documented(world):

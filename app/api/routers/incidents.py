@@ -12,7 +12,15 @@ from sqlalchemy import select
 
 from app.api.deps import AdminDep, SessionDep, StateDep
 from app.api.errors import invalid, not_found
-from app.api.schemas import MAX_INCIDENT_S, IncidentIn, IncidentOut, IncidentsOut, NetworkName
+from app.api.schemas import (
+    MAX_INCIDENT_S,
+    IncidentIn,
+    IncidentOut,
+    IncidentsOut,
+    NetworkName,
+    SegmentsArea,
+    SlowdownIn,
+)
 from app.db import queries
 from app.db.base import utc_now
 from app.db.tables import Incident, Network
@@ -51,24 +59,23 @@ def create_incident(body: IncidentIn, state: StateDep, db: SessionDep, _: AdminD
         raise invalid("ends_at", "must be after starts_at (or after now when starts_at is not given)")
     if (ends - starts).total_seconds() > MAX_INCIDENT_S:
         raise invalid("ends_at", f"an incident lasts at most {MAX_INCIDENT_S // 86400} days; renew it after")
-    if body.segments is not None:
-        unknown = sorted({s for s in body.segments if s >= n})
+    if isinstance(body.where, SegmentsArea):
+        unknown = sorted({s for s in body.where.segments if s >= n})
         if unknown:
             shown = ", ".join(map(str, unknown[:5]))
-            raise invalid("segments", f"network {network.name} has segments 0..{n - 1}; not {shown}")
-        segments = sorted(set(body.segments))
+            raise invalid("where.segments", f"network {network.name} has segments 0..{n - 1}; not {shown}")
+        segments = sorted(set(body.where.segments))
     else:
-        assert body.polygon is not None
         net = served.network
         middle = np.array([net.geometry(s)[len(net.geometry(s)) // 2] for s in range(n)])
-        segments = np.flatnonzero(points_in_polygon(middle, np.asarray(body.polygon))).tolist()
+        segments = np.flatnonzero(points_in_polygon(middle, np.asarray(body.where.polygon))).tolist()
         if not segments:
-            raise invalid("polygon", f"no segment of network {network.name} has its midpoint inside it")
+            raise invalid("where.polygon", f"no segment of network {network.name} has its midpoint inside it")
     row = queries.add_incident(
         db,
         network_id=network.id,
         kind=body.kind,
-        factor=body.factor or 1.0,
+        factor=body.factor if isinstance(body, SlowdownIn) else 1.0,
         segments=segments,
         starts_at=starts,
         ends_at=ends,

@@ -41,7 +41,7 @@ def test_a_closure_reroutes_at_once_and_its_expiry_restores(world, client):
     ends = time.time() + 4.0
     created = client.post(
         "/v1/admin/incidents",
-        json={"kind": "closed", "segments": [busiest], "ends_at": ends, "description": "roadworks"},
+        json={"kind": "closed", "where": {"segments": [busiest]}, "ends_at": ends, "description": "roadworks"},
         headers=world.headers(),
     )
     assert created.status_code == 201, created.text
@@ -66,7 +66,7 @@ def test_a_slowdown_lengthens_durations_and_deleting_it_restores(world, client):
     inner = before["segments"][1:-1]
     created = client.post(
         "/v1/admin/incidents",
-        json={"kind": "slow", "factor": 3.0, "segments": inner, "ends_at": time.time() + 600},
+        json={"kind": "slow", "factor": 3.0, "where": {"segments": inner}, "ends_at": time.time() + 600},
         headers=world.headers(),
     ).json()
     during = _routes(world, client, profile="fastest")
@@ -89,7 +89,7 @@ def test_a_polygon_selects_the_segments_inside_it(world, client):
     ring = [[lon - d, lat - d], [lon + d, lat - d], [lon + d, lat + d], [lon - d, lat + d]]
     created = client.post(
         "/v1/admin/incidents",
-        json={"kind": "closed", "polygon": ring, "ends_at": time.time() + 60},
+        json={"kind": "closed", "where": {"polygon": ring}, "ends_at": time.time() + 60},
         headers=world.headers(),
     )
     assert created.status_code == 201, created.text
@@ -100,16 +100,22 @@ def test_a_polygon_selects_the_segments_inside_it(world, client):
 
 def test_bad_incidents_are_refused_by_name(world, client):
     soon = time.time() + 60
+    one = {"segments": [1]}
     cases = [
-        ({"kind": "closed", "ends_at": soon}, "segments or polygon"),
-        ({"kind": "closed", "segments": [1], "polygon": [[0, 0], [1, 0], [1, 1]], "ends_at": soon}, "exactly one"),
-        ({"kind": "slow", "segments": [1], "ends_at": soon}, "factor"),
-        ({"kind": "closed", "factor": 2.0, "segments": [1], "ends_at": soon}, "slow incidents only"),
-        ({"kind": "closed", "segments": [10**9], "ends_at": soon}, "segments"),
-        ({"kind": "closed", "segments": [1], "ends_at": time.time() - 10}, "ends_at"),
-        ({"kind": "closed", "segments": [1], "ends_at": soon + 400 * 86400}, "at most"),
-        ({"kind": "closed", "polygon": [[0.0, 0.0], [0.001, 0.0], [0.001, 0.001]], "ends_at": soon}, "no segment"),
-        ({"kind": "flooded", "segments": [1], "ends_at": soon}, "kind"),
+        ({"kind": "closed", "ends_at": soon}, "where"),
+        ({"kind": "closed", "where": {"segments": [1], "polygon": [[0, 0], [1, 0], [1, 1]]}, "ends_at": soon}, "where"),
+        ({"kind": "slow", "where": one, "ends_at": soon}, "factor"),
+        ({"kind": "closed", "factor": 2.0, "where": one, "ends_at": soon}, "factor"),
+        ({"kind": "slow", "factor": 1.0, "where": one, "ends_at": soon}, "factor"),
+        ({"kind": "closed", "where": {"segments": []}, "ends_at": soon}, "segments"),
+        ({"kind": "closed", "where": {"segments": [10**9]}, "ends_at": soon}, "has segments 0.."),
+        ({"kind": "closed", "where": one, "ends_at": time.time() - 10}, "must be after"),
+        ({"kind": "closed", "where": one, "ends_at": soon + 400 * 86400}, "lasts at most"),
+        (
+            {"kind": "closed", "where": {"polygon": [[0.0, 0.0], [0.001, 0.0], [0.001, 0.001]]}, "ends_at": soon},
+            "no segment",
+        ),
+        ({"kind": "flooded", "where": one, "ends_at": soon}, "kind"),
     ]
     for body, words in cases:
         response = client.post("/v1/admin/incidents", json=body, headers=world.headers())
@@ -118,7 +124,7 @@ def test_bad_incidents_are_refused_by_name(world, client):
     assert client.get("/v1/admin/incidents", headers=world.headers()).json()["incidents"] == []
     forbidden = client.post(
         "/v1/admin/incidents",
-        json={"kind": "closed", "segments": [1], "ends_at": soon},
+        json={"kind": "closed", "where": {"segments": [1]}, "ends_at": soon},
         headers=world.headers(world.client_key),
     )
     assert forbidden.status_code == 403
@@ -135,7 +141,7 @@ def test_a_closure_shows_in_a_live_trip_at_its_next_answer(world, client):
     ahead = first["route"]["segments"][2]
     incident = client.post(
         "/v1/admin/incidents",
-        json={"kind": "closed", "segments": [ahead], "ends_at": time.time() + 600},
+        json={"kind": "closed", "where": {"segments": [ahead]}, "ends_at": time.time() + 600},
         headers=world.headers(),
     ).json()
     then = client.get(f"/v1/trips/{trip_id}", headers=world.headers()).json()
