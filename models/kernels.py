@@ -495,15 +495,38 @@ def cheapest_to_any(
             total = distance[s] + end_cost[target_of[s]]
             if total < best:
                 best, best_index = total, target_of[s]
-        d = distance[s]
-        for j in range(turn_offsets[s], turn_offsets[s + 1]):
-            t = turn_targets[j]
-            candidate = d + turn_cost[j]
-            if candidate < distance[t] and not settled_flag[t]:
-                distance[t] = candidate
-                predecessor_turn[t] = j
-                size = _heap_push(keys, items, size, candidate, t)
+        size = _relax(
+            s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, True, keys, items, size
+        )
     return best_index
+
+
+@njit(cache=True, nogil=True)
+def _relax(
+    s: int,
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    distance: NDArray[np.float64],
+    settled_flag: NDArray[np.bool_],
+    back: NDArray[np.int64],
+    back_is_turn: bool,
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
+    size: int,
+) -> int:
+    """Dijkstra's relaxation of the turns out of settled segment ``s``: a cheaper way into a segment updates
+    its distance, its way back (the turn, or ``s`` itself, by ``back_is_turn``) and the heap; returns the
+    heap's size."""
+    d = distance[s]
+    for j in range(turn_offsets[s], turn_offsets[s + 1]):
+        t = turn_targets[j]
+        candidate = d + turn_cost[j]
+        if candidate < distance[t] and not settled_flag[t]:
+            distance[t] = candidate
+            back[t] = j if back_is_turn else s
+            size = _heap_push(keys, items, size, candidate, t)
+    return size
 
 
 @njit(cache=True, nogil=True)
@@ -725,14 +748,9 @@ def sums_to_targets(
                 sums[s, j] = sums[p, j] + values[s, j]
         if wanted[s]:
             remaining -= 1
-        d = distance[s]
-        for j in range(turn_offsets[s], turn_offsets[s + 1]):
-            t = turn_targets[j]
-            candidate = d + turn_cost[j]
-            if candidate < distance[t] and not settled_flag[t]:
-                distance[t] = candidate
-                parent[t] = s
-                size = _heap_push(keys, items, size, candidate, t)
+        size = _relax(
+            s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, parent, False, keys, items, size
+        )
     for i in range(targets.shape[0]):
         t = targets[i]
         if settled_flag[t]:
