@@ -43,7 +43,7 @@ from models.graph import TurnGraph
 from models.learning import FitMany
 from models.matching import MatchResult, SegmentGeometryIndex
 from models.metrics import TRIP_FRACTIONS
-from models.network import ROAD_CLASSES, RoadNetwork
+from models.network import RoadNetwork
 from models.predictors import (
     DestinationPredictor,
     LabelledTrips,
@@ -197,9 +197,7 @@ def _timing(
     found = trace_traversals(
         network.length_m, xy, times, [(piece.segments, kept)], matched.point_segment, matched.point_offset, trip=number
     )
-    good = plausible(found, network.length_m)
-    traversals = Traversals(*(getattr(found, name)[good] for name in Traversals.__dataclass_fields__))
-    return times[kept], positions, traversals
+    return times[kept], positions, found.subset(plausible(found, network.length_m))
 
 
 def planted_trips(
@@ -450,16 +448,7 @@ def score_durations(
     if traversals.n == 0:
         return {}, {}
     bands = TimeBands(config.timezone)
-    model = fit_travel_times(
-        travel_time_s(network),
-        network.length_m,
-        network.road_class,
-        network.end_control,
-        traversals,
-        bands,
-        n_classes=len(ROAD_CLASSES),
-        rng=np.random.default_rng(config.seed),
-    )
+    model = fit_travel_times(network, traversals, bands, rng=np.random.default_rng(config.seed))
     totals = np.array([t.times[-1] - t.times[0] for t in train if t.times is not None and t.times[-1] > t.times[0]])
     destinations = MaxEntDestinations(population)
     posted = travel_time_s(network)

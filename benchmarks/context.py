@@ -34,10 +34,9 @@ def run(timezone: str) -> None:
     from app.evaluation import labelled, split_trips, trips_from_traces
     from app.io.osm import read_osm
     from app.io.traces import read_porto
-    from models.features import FEATURE_NAMES, TurnFeatures, travel_time_s, turn_features
+    from models.features import FEATURE_NAMES, TurnFeatures, turn_features
     from models.graph import TurnGraph
     from models.learning import fit_hierarchical, trip_data, trip_log_likelihoods
-    from models.network import ROAD_CLASSES
     from models.predictors import MaxEntPopulation
     from models.timing.bands import TimeBands
     from models.timing.model import fit_travel_times
@@ -84,16 +83,7 @@ def run(timezone: str) -> None:
 
     # Learned travel times in the time feature.
     traversals = Traversals.concatenate([trips[i].traversals for i in train_index if trips[i].traversals is not None])
-    model = fit_travel_times(
-        travel_time_s(network),
-        network.length_m,
-        network.road_class,
-        network.end_control,
-        traversals,
-        bands,
-        n_classes=len(ROAD_CLASSES),
-        rng=rng,
-    )
+    model = fit_travel_times(network, traversals, bands, rng=rng)
     learned_minutes = np.mean([model.segment_moments(b)[0] for b in range(bands.n_bands)], axis=0) / 60.0
     values = np.array(features.values)
     values[:, FEATURE_NAMES.index("time_min")] = learned_minutes[network.turn_targets]

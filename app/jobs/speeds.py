@@ -22,9 +22,9 @@ from app.io.artifacts import encode_travel_times, load_network
 from app.matching import match_traces
 from models.errors import ProcabError
 from models.features import travel_time_s
-from models.network import ROAD_CLASSES, RoadNetwork
+from models.network import RoadNetwork
 from models.timing.bands import TimeBands
-from models.timing.model import TravelTimes, fit_travel_times
+from models.timing.model import fit_travel_times
 from models.timing.traversals import Traversals, plausible, trace_traversals
 from models.trace import Trace
 
@@ -53,25 +53,7 @@ def observed_traversals(
         if (k + 1) % 200 == 0 or k + 1 == len(traces):
             progress(0.7 * (k + 1) / len(traces), f"matching and timing ({k + 1}/{len(traces)} trips)")
     found = Traversals.concatenate(parts)
-    keep = plausible(found, network.length_m)
-    return Traversals(*(getattr(found, name)[keep] for name in Traversals.__dataclass_fields__))
-
-
-def _subset(traversals: Traversals, keep: np.ndarray) -> Traversals:
-    return Traversals(*(getattr(traversals, name)[keep] for name in Traversals.__dataclass_fields__))
-
-
-def _fit(network: RoadNetwork, traversals: Traversals, bands: TimeBands, seed: int) -> TravelTimes:
-    return fit_travel_times(
-        travel_time_s(network),
-        network.length_m,
-        network.road_class,
-        network.end_control,
-        traversals,
-        bands,
-        n_classes=len(ROAD_CLASSES),
-        rng=np.random.default_rng(seed),
-    )
+    return found.subset(plausible(found, network.length_m))
 
 
 def holdout_metrics(
@@ -83,7 +65,7 @@ def holdout_metrics(
         return {"held_out_trips": 0}
     cut = trips[int(np.floor((1.0 - share) * trips.shape[0]))]
     train, test = traversals.trip < cut, traversals.trip >= cut
-    model = _fit(network, _subset(traversals, train), bands, seed)
+    model = fit_travel_times(network, traversals.subset(train), bands, rng=np.random.default_rng(seed))
     posted = travel_time_s(network)
     factor = traversals.duration_s[train].sum() / posted[traversals.segment[train]].sum()
     band = bands.of(traversals.entered_at)
@@ -128,12 +110,7 @@ def build_travel_times(
         row = queries.get_network(session, name=network_name)
         network_id, version = row.id, row.version
         stored = queries.stored_traces(session, network_id=network_id)
-    traces = [
-        Trace(
-            str(trip_id), np.array([[p[0], p[1], np.nan if p[2] is None else p[2]] for p in points], dtype=np.float64)
-        )
-        for trip_id, points in stored
-    ]
+    traces = [Trace(str(trip_id), np.array(points, dtype=np.float64)) for trip_id, points in stored]  # None → NaN
     traces = [t for t in traces if t.n_points >= 3 and np.isfinite(t.points[:, 2]).all()]
     if not traces:
         raise TravelTimesError(f"network {network_name!r} has no stored trips with timed points to learn from")
@@ -145,7 +122,7 @@ def build_travel_times(
     progress(0.7, "held-out check (fit on the oldest trips, scored on the newest)")
     metrics = holdout_metrics(network, traversals, bands, share=holdout_share, seed=seed)
     progress(0.85, "fitting on every trip")
-    model = _fit(network, traversals, bands, seed)
+    model = fit_travel_times(network, traversals, bands, rng=np.random.default_rng(seed))
     metrics |= {
         "trips": len(traces),
         "traversals": traversals.n,

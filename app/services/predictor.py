@@ -699,7 +699,7 @@ class Predictor:
         first_t = float(points[min(first, len(points) - 1)][3])
         elapsed = last_t - first_t
         driven = path if path.shape[0] else np.array([current], dtype=np.int64)
-        pace = times.trip_pace(elapsed, driven, band) if elapsed == elapsed else times.trip_pace(0.0, driven[:0], band)
+        pace = times.trip_pace(elapsed, driven, band)  # untimed (NaN): the prior pace
         return times.remaining(resolved.weights.planner, current, [p.segment for p in top], band, pace)
 
     def forget_trip(self, trip_id: str) -> None:

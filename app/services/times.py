@@ -11,9 +11,10 @@ from numpy.typing import NDArray
 
 from models.network import RoadNetwork
 from models.planning import RoutePlanner, profile_turn_costs
+from models.timing.durations import Pace, log_normal_parameters, log_normal_quantiles, prior_pace
 from models.timing.incidents import CLOSED_SECONDS, IncidentEffect
 from models.timing.model import TravelTimes
-from models.timing.remaining import Pace, log_normal_parameters, pace_posterior, prior_pace
+from models.timing.remaining import pace_posterior
 
 #: the interval the API gives with a duration
 LOW, HIGH = 0.1, 0.9
@@ -60,12 +61,8 @@ class ServedTimes:
         """(mean_s, variance_s2) (m,) of each whole segment in ``band`` (slowed by the incidents in force)."""
         slot = -1 if self.model is None or band is None else band
         found = self._moments.get(slot)
-        if found is None:
-            mean, var = self._compute_moments(band)
-            mean, var = np.array(mean), np.array(var)
-            mean.setflags(write=False)
-            var.setflags(write=False)
-            found = self._moments[slot] = (mean, var)
+        if found is None:  # the model keeps its own per band; here the incidents' factors, once
+            found = self._moments[slot] = self._compute_moments(band)
         return found
 
     def _compute_moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -107,9 +104,11 @@ class ServedTimes:
 
     def trip_pace(self, elapsed_s: float, driven: NDArray[np.int64], band: int | None) -> Pace:
         """The trip's pace so far: ``elapsed_s`` spent driving the segments ``driven`` (the first and the
-        current counted half)."""
-        if self.model is None or band is None or driven.shape[0] == 0:
+        current counted half); the prior pace when there is nothing to learn from (no time, no segment)."""
+        if self.model is None or band is None:
             return Pace(0.0, 0.0)
+        if driven.shape[0] == 0:
+            return prior_pace(self.model.moments.tau2)
         mean, var = self.moments(band)
         share = np.ones(driven.shape[0])
         share[0] = share[-1] = 0.5
@@ -130,7 +129,6 @@ class ServedTimes:
         columns = np.column_stack([mean, var])
         sums = planner.sums_to(current, np.asarray(goals, dtype=np.int64), columns)
         out: dict[int, Duration] = {}
-        z = 1.2815515655446004  # the 90 % point of the standard normal
         for goal, (m, v) in zip(goals, sums, strict=True):
             if not np.isfinite(m):
                 continue
@@ -143,8 +141,6 @@ class ServedTimes:
                 out[goal] = Duration(m, None)
                 continue
             mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
-            mu0, s0 = float(mu[0]), float(sigma[0])
-            out[goal] = Duration(
-                float(np.exp(mu0 + s0**2 / 2)), (float(np.exp(mu0 - z * s0)), float(np.exp(mu0 + z * s0)))
-            )
+            low, high = log_normal_quantiles(mu, sigma, (LOW, HIGH))[0]
+            out[goal] = Duration(float(np.exp(mu[0] + sigma[0] ** 2 / 2)), (float(low), float(high)))
         return out

@@ -132,6 +132,32 @@ def trip_pace_variance(
     return float(max(np.log(np.mean(ratio**2) / np.mean(1.0 + within)), 0.0))
 
 
+@dataclass(frozen=True)
+class Pace:
+    """A trip's log pace log r ~ N(mean, var): the prior N(−τ²/2, τ²) (mean pace 1), or its posterior."""
+
+    mean: float
+    var: float
+
+
+def prior_pace(tau2: float) -> Pace:
+    return Pace(-tau2 / 2.0, tau2)
+
+
+def log_normal_parameters(expected_s: NDArray, spread_s2: NDArray, pace: Pace) -> tuple[NDArray, NDArray]:
+    """(μ, σ) (g,) of log T for routes whose parts' means and variances sum to M and V (g,), at ``pace``:
+    log T ~ N(log M − s²/2 + pace.mean, s² + pace.var) with s² = log(1 + V / M²) (module docstring)."""
+    within = spread_s2 / np.maximum(expected_s, 1e-9) ** 2
+    s2 = np.log1p(within)
+    return np.log(np.maximum(expected_s, 1e-9)) - s2 / 2.0 + pace.mean, np.sqrt(s2 + pace.var)
+
+
+def log_normal_quantiles(mu: NDArray, sigma: NDArray, quantiles: tuple[float, ...]) -> NDArray[np.float64]:
+    """(g, len(quantiles)) quantiles of the log-normals with these (μ, σ) (g,)."""
+    z = ndtri(np.asarray(quantiles, dtype=np.float64))
+    return np.exp(np.asarray(mu)[:, None] + np.asarray(sigma)[:, None] * z[None, :])
+
+
 def route_duration(
     expected_s: NDArray[np.float64],
     variance_s2: NDArray[np.float64],
@@ -143,7 +169,5 @@ def route_duration(
     total = float(np.sum(expected_s))
     if total <= 0:
         return 0.0, np.zeros(len(quantiles))
-    within = float(np.sum(variance_s2)) / total**2
-    s2 = tau2 + np.log1p(within)
-    z = ndtri(np.asarray(quantiles, dtype=np.float64))
-    return total, total * np.exp(-s2 / 2 + z * np.sqrt(s2))
+    mu, sigma = log_normal_parameters(np.array([total]), np.array([np.sum(variance_s2)]), prior_pace(tau2))
+    return total, log_normal_quantiles(mu, sigma, quantiles)[0]

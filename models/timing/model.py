@@ -3,11 +3,13 @@ together from traversals (``fit_travel_times``), giving each segment's duration 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
+from models.features import travel_time_s
+from models.network import ROAD_CLASSES, RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.durations import (
     DurationMoments,
@@ -28,16 +30,26 @@ class TravelTimes:
     profile: SpeedProfile
     moments: DurationMoments
     features: NDArray[np.float64]
+    _by_band: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(
+        default_factory=dict, init=False, repr=False
+    )
 
     @property
     def bands(self) -> TimeBands:
         return self.profile.bands
 
     def segment_moments(self, band: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(mean_s, variance_s2) (m,): each whole segment's duration in ``band`` (seed 3.4: μ·E[u], μ²·Var[u])."""
-        mu = self.profile.time_s(band)
-        mean, var = self.moments.relative(self.features)
-        return mu * mean, mu**2 * var
+        """(mean_s, variance_s2) (m,): each whole segment's duration in ``band`` (seed 3.4: μ·E[u], μ²·Var[u]);
+        computed once per band, read-only."""
+        found = self._by_band.get(band)
+        if found is None:
+            mu = self.profile.time_s(band)
+            mean, var = self.moments.relative(self.features)
+            found = (mu * mean, mu**2 * var)
+            for array in found:
+                array.setflags(write=False)
+            self._by_band[band] = found
+        return found
 
     def route(
         self,
@@ -55,29 +67,21 @@ def _per_trip(trip: NDArray[np.int64], *values: NDArray[np.float64]) -> list[NDA
 
 
 def fit_travel_times(
-    posted_s: NDArray[np.float64],
-    length_m: NDArray[np.float64],
-    road_class: NDArray[np.integer],
-    end_control: NDArray[np.integer],
-    traversals: Traversals,
-    bands: TimeBands,
-    *,
-    n_classes: int,
-    rng: np.random.Generator,
-    folds: int = 2,
+    network: RoadNetwork, traversals: Traversals, bands: TimeBands, *, rng: np.random.Generator, folds: int = 2
 ) -> TravelTimes:
     """Fit the profile on all ``traversals`` (plausible ones, ``traversals.plausible``) and the duration moments
     and the trip pace τ² on relative durations cross-fitted by trip (each fold's u against a profile fitted
-    without it: in-sample u would be too close to 1 and the intervals too narrow).
-
-    ``posted_s``, ``length_m``, ``road_class``, ``end_control``: (m,) per segment.
+    without it: in-sample u would be too close to 1 and the intervals too narrow). The prior is the network's
+    free-flow times (``models.features.travel_time_s``).
     """
+    posted_s, road_class, end_control = travel_time_s(network), network.road_class, network.end_control
 
     def profile_of(mask: NDArray[np.bool_]) -> SpeedProfile:
-        part = Traversals(*(getattr(traversals, name)[mask] for name in Traversals.__dataclass_fields__))
-        return fit_speed_profile(posted_s, road_class, end_control, part, bands, n_classes=n_classes)
+        return fit_speed_profile(
+            posted_s, road_class, end_control, traversals.subset(mask), bands, n_classes=len(ROAD_CLASSES)
+        )
 
-    features = duration_features(length_m, end_control)
+    features = duration_features(network.length_m, end_control)
     trips = np.unique(traversals.trip)
     fold_of_trip: NDArray[np.int64] = np.asarray(rng.integers(0, folds, trips.shape[0]), dtype=np.int64)
     fold = fold_of_trip[np.searchsorted(trips, traversals.trip)]

@@ -9,23 +9,11 @@ from its parts (``models.timing.durations``) and (m_r, v_r) the posterior of log
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtr
 
-
-@dataclass(frozen=True)
-class Pace:
-    """The posterior of a trip's log pace: mean and variance."""
-
-    mean: float
-    var: float
-
-
-def prior_pace(tau2: float) -> Pace:
-    return Pace(-tau2 / 2.0, tau2)
+from models.timing.durations import Pace, prior_pace
 
 
 def pace_posterior(tau2: float, observed_s: float, expected_s: float, within: float) -> Pace:
@@ -41,13 +29,6 @@ def pace_posterior(tau2: float, observed_s: float, expected_s: float, within: fl
     precision = 1.0 / tau2 + 1.0 / s2
     mean = ((-tau2 / 2.0) / tau2 + evidence / s2) / precision
     return Pace(float(mean), float(1.0 / precision))
-
-
-def log_normal_parameters(expected_s: NDArray, spread_s2: NDArray, pace: Pace) -> tuple[NDArray, NDArray]:
-    """(μ, σ) (g,) of log T for remaining routes with these sums of means M and variances (g,)."""
-    within = spread_s2 / np.maximum(expected_s, 1e-9) ** 2
-    s2 = np.log1p(within)
-    return np.log(np.maximum(expected_s, 1e-9)) - s2 / 2.0 + pace.mean, np.sqrt(s2 + pace.var)
 
 
 def mixture_quantiles(

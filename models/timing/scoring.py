@@ -21,8 +21,9 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
 from models.planning import RoutePlanner
+from models.timing.durations import log_normal_parameters, prior_pace
 from models.timing.model import TravelTimes
-from models.timing.remaining import log_normal_parameters, mixture_quantiles, pace_posterior, prior_pace
+from models.timing.remaining import mixture_quantiles, pace_posterior
 
 #: goals kept per prediction: the most probable, up to this many, and at least this much of the mass
 MAX_GOALS = 400
@@ -79,7 +80,11 @@ def cut_trip(
     first = int(np.clip(np.searchsorted(starts, x[0], side="right") - 1, 0, path.shape[0] - 1))
     if k <= first:
         return None  # still on the first segment: nothing to learn a pace from
-    share = lambda segment, at_m: float(np.clip((at_m - starts[segment]) / max(length_m[path[segment]], 1e-9), 0, 1))  # noqa: E731
+
+    def share(k: int, at_m: float) -> float:
+        """How much of the path's k-th segment lies behind ``at_m``."""
+        return float(np.clip((at_m - starts[k]) / max(length_m[path[k]], 1e-9), 0.0, 1.0))
+
     return DurationCase(
         prefix=path[first : k + 1].astype(np.int64),
         first_done=share(first, x[0]),

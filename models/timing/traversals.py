@@ -41,6 +41,10 @@ class Traversals:
     def n(self) -> int:
         return int(self.segment.shape[0])
 
+    def subset(self, keep: NDArray[np.bool_]) -> Traversals:
+        """The traversals where ``keep`` (k,) holds."""
+        return Traversals(*(getattr(self, name)[keep] for name in Traversals.__dataclass_fields__))
+
     @staticmethod
     def concatenate(parts: list[Traversals]) -> Traversals:
         if not parts:

@@ -66,9 +66,8 @@ def create_incident(body: IncidentIn, state: StateDep, db: SessionDep, _: AdminD
             raise invalid("where.segments", f"network {network.name} has segments 0..{n - 1}; not {shown}")
         segments = sorted(set(body.where.segments))
     else:
-        net = served.network
-        middle = np.array([net.geometry(s)[len(net.geometry(s)) // 2] for s in range(n)])
-        segments = np.flatnonzero(points_in_polygon(middle, np.asarray(body.where.polygon))).tolist()
+        inside = points_in_polygon(served.segments.lonlat, np.asarray(body.where.polygon))  # segment midpoints
+        segments = np.flatnonzero(inside).tolist()
         if not segments:
             raise invalid("where.polygon", f"no segment of network {network.name} has its midpoint inside it")
     row = queries.add_incident(

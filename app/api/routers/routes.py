@@ -97,7 +97,8 @@ def routes(
     departure = int(time.time()) if depart_at is None else depart_at
     band = times.band(departure)
     mean_s, variance_s2 = times.moments(band)
-    fastest = (times.fastest(band), mean_s)
+    # The fastest profile on the band's times (its planner is built on first use: only when asked for).
+    fastest = (times.fastest(band), mean_s) if profile == "fastest" else None
     chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile, fastest)
     start, end = chosen.origin, chosen.destination
     found = state.predictor.routes(resolved, chosen, profile, alternatives, fastest)

@@ -7,6 +7,7 @@ import time
 
 import numpy as np
 
+from models.destinations import SegmentIndex
 from tests.app.api.test_api import od
 
 
@@ -83,8 +84,7 @@ def test_a_slowdown_lengthens_durations_and_deleting_it_restores(world, client):
 def test_a_polygon_selects_the_segments_inside_it(world, client):
     network = world.network
     segment = int(np.argmax(network.length_m))
-    line = network.geometry(segment)
-    lon, lat = line[len(line) // 2]
+    lon, lat = SegmentIndex(network).lonlat[segment]  # the segment's midpoint
     d = 2e-4
     ring = [[lon - d, lat - d], [lon + d, lat - d], [lon + d, lat + d], [lon - d, lat + d]]
     created = client.post(

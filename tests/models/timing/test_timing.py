@@ -132,7 +132,8 @@ def test_route_intervals_cover_with_a_shared_trip_pace():
 def test_pace_posterior_learns_from_the_part_driven():
     """A trip that took 1.5 × its expected time so far is expected to stay slow, more so the more it has
     driven; with no shared pace (τ² = 0) nothing is learned; the prior has mean pace 1."""
-    from models.timing.remaining import pace_posterior, prior_pace
+    from models.timing.durations import prior_pace
+    from models.timing.remaining import pace_posterior
 
     tau2 = 0.1
     short = pace_posterior(tau2, 150.0, 100.0, within=0.3)
