@@ -4,7 +4,7 @@
 
 Valhalla is a peer, never a dependency of procab: it runs in a venv of its own (``python -m venv VENV &&
 VENV/bin/pip install pyvalhalla-weekly``), called as a subprocess that reads the traces as JSON and answers
-each one's matched shape. Its tiles are built from the same ``porto.osm.pbf`` by the venv's
+each one's matched shape; the two take turns, ``--repeat`` timed runs each (medians). Its tiles are built from the same ``porto.osm.pbf`` by the venv's
 ``valhalla_build_tiles`` (a few seconds; ``--tiles DIR`` keeps them). Both match the same traces (one thread
 each, in process, the time of the matching calls alone): Valhalla's ``trace_attributes`` with
 ``shape_match=map_snap`` and timestamps, default settings; procab's ``MapMatcher.match`` with every piece.
@@ -123,7 +123,7 @@ def _pooled(rows: list[tuple[bool, int, int, float, float]], jumps: bool) -> flo
     return sum(c for j, c, *_ in rows if j == jumps) / max(sum(n for j, _, n, *_ in rows if j == jumps), 1)
 
 
-def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong") -> None:
+def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong", repeat: int = 3) -> None:
     from app.io.osm import read_osm
     from app.io.traces import read_porto
     from models.drivers import path_polyline
@@ -154,22 +154,27 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
             )
         built = time.perf_counter() - started
         payload = json.dumps([t.points.tolist() for t in traces])
-        answer = subprocess.run(
-            [str(valhalla_python), "-c", VALHALLA_SIDE, str(config)],
-            input=payload,
-            capture_output=True,
-            text=True,
-            check=True,
-            env=env,
-        )
-        valhalla = json.loads(answer.stdout)
-
-    network, _ = read_osm(osm, components=components)
-    matcher = MapMatcher(network)
-    matcher.match(traces[0])  # compiled
-    started = time.perf_counter()
-    results = [matcher.match(trace) for trace in traces]
-    procab_seconds = time.perf_counter() - started
+        network, _ = read_osm(osm, components=components)
+        matcher = MapMatcher(network)
+        matcher.match(traces[0])  # compiled
+        # Runs alternate between the two (the machine is shared: its speed drifts within minutes).
+        valhalla_runs, procab_runs = [], []
+        for _ in range(repeat):
+            answer = subprocess.run(
+                [str(valhalla_python), "-c", VALHALLA_SIDE, str(config)],
+                input=payload,
+                capture_output=True,
+                text=True,
+                check=True,
+                env=env,
+            )
+            valhalla = json.loads(answer.stdout)
+            valhalla_runs.append(float(valhalla["seconds"]))
+            started = time.perf_counter()
+            results = [matcher.match(trace) for trace in traces]
+            procab_runs.append(time.perf_counter() - started)
+    valhalla_seconds, procab_seconds = float(np.median(valhalla_runs)), float(np.median(procab_runs))
+    ratios = np.array(valhalla_runs) / np.array(procab_runs)
 
     projection = LocalProjection(*(float(v) for v in network.geometry_lonlat.mean(axis=0)))
     per_trace, pooled_common, pooled_total, on_map, glitched = [], 0, 0, [], []
@@ -196,12 +201,18 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
         f"Map matching beside Valhalla on {len(traces):,} Porto trips ({points:,} points, 15 s apart; procab "
         f"keeps the {components} part of the network)",
         [
-            ("procab (every piece), points/s", f"{points / procab_seconds:,.0f}  ({procab_seconds:.1f} s)"),
             (
-                "Valhalla trace_attributes, points/s",
-                f"{points / valhalla['seconds']:,.0f}  ({valhalla['seconds']:.1f} s)",
+                f"procab (every piece), points/s, median of {repeat}",
+                f"{points / procab_seconds:,.0f}  ({procab_seconds:.1f} s)",
             ),
-            ("ratio procab / Valhalla", f"{valhalla['seconds'] / procab_seconds:.1f}×"),
+            (
+                f"Valhalla trace_attributes, points/s, median of {repeat}",
+                f"{points / valhalla_seconds:,.0f}  ({valhalla_seconds:.1f} s)",
+            ),
+            (
+                "ratio procab / Valhalla (median of runs, range)",
+                f"{np.median(ratios):.1f}×  ({ratios.min():.1f}–{ratios.max():.1f})",
+            ),
             (
                 "Valhalla failures (no match)",
                 f"{valhalla['failed']}; procab with no piece: {sum(not r.pieces for r in results)}",
@@ -241,8 +252,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--trips", type=int, default=1000)
     parser.add_argument("--tiles", type=Path, help="keep Valhalla's tiles in this directory (built when empty)")
     parser.add_argument("--keep-components", default="strong", help="procab's network: strong, weak or all")
+    parser.add_argument("--repeat", type=int, default=3, help="timed runs of each, alternating (medians reported)")
     args = parser.parse_args(argv)
-    run(args.valhalla_python, args.trips, args.tiles, args.keep_components)
+    run(args.valhalla_python, args.trips, args.tiles, args.keep_components, args.repeat)
 
 
 if __name__ == "__main__":

@@ -130,6 +130,12 @@ class SegmentGeometryIndex:
         """Up to ``limit`` segments within ``radius_m`` of a point, closest first: (segments, offsets along
         each segment in metres, distances, projected points (c, 2) in local metres). Compiled, over a grid
         of ``radius_m`` cells."""
+        return self._search(point_xy, radius_m, limit, 1.0)[:4]
+
+    def _search(
+        self, point_xy, radius_m: float, limit: int, sigma_m: float
+    ) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """``candidates`` and their Gaussian log emissions with σ = ``sigma_m`` (c,): one compiled call."""
         origin_x, origin_y, columns, keys, offsets, pieces = self._grid(radius_m)
         return _candidates(
             float(point_xy[0]),
@@ -151,6 +157,7 @@ class SegmentGeometryIndex:
             self.network.length_m,
             self._best,
             self._best_piece,
+            sigma_m,
         )
 
 
@@ -195,9 +202,11 @@ def _candidates(
     length_m: NDArray[np.float64],
     best: NDArray[np.float64],
     best_piece: NDArray[np.int64],
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """The candidate search of ``SegmentGeometryIndex.candidates`` over the 3×3 cells around the point.
-    ``best``/``best_piece`` (m,) are scratch space, left as found (+inf)."""
+    sigma: float,
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """The candidate search of ``SegmentGeometryIndex.candidates`` over the 3×3 cells around the point, and
+    each candidate's Gaussian log emission −½(d/σ)² − log(σ√(2π)). ``best``/``best_piece`` (m,) are scratch
+    space, left as found (+inf)."""
     cx = int(np.floor((x - origin_x) / radius))
     cy = int(np.floor((y - origin_y) / radius))
     touched = [np.int64(0)][:0]  # an empty, typed list
@@ -236,6 +245,8 @@ def _candidates(
     out_offset = np.empty(count)
     out_distance = np.empty(count)
     out_projected = np.empty((count, 2))
+    out_emission = np.empty(count)
+    log_norm = np.log(sigma * np.sqrt(2.0 * np.pi))
     for i in range(count):
         s = segs[order[i]]
         p = best_piece[s]
@@ -245,12 +256,13 @@ def _candidates(
         t = min(max(((x - ax) * ux + (y - ay) * uy) / length_sq, 0.0), 1.0)
         out_seg[i] = s
         out_distance[i] = best[s]
+        out_emission[i] = -0.5 * (best[s] / sigma) ** 2 - log_norm
         out_projected[i, 0] = ax + t * ux
         out_projected[i, 1] = ay + t * uy
         out_offset[i] = min((piece_offset[p] + t * piece_length[p]) * scale[s], length_m[s])
     for i in range(n):
         best[segs[i]] = np.inf
-    return out_seg, out_offset, out_distance, out_projected
+    return out_seg, out_offset, out_distance, out_projected, out_emission
 
 
 @njit(cache=True, nogil=True)
@@ -263,6 +275,9 @@ def _lower_bound_to_targets(s: int, end_xy: NDArray[np.float64], target_xy: NDAr
         if d < best:
             best = d
     return 0.99 * best
+
+
+_TAGS = 1 << 16  # more candidates per point than a target tag can tell apart (``_route_row``)
 
 
 @njit(cache=True, nogil=True)
@@ -281,6 +296,7 @@ def _route_row(
     out: NDArray[np.float64],
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
+    target_of: NDArray[np.int64],
     keys: NDArray[np.float64],
     items: NDArray[np.int64],
     generation: int,
@@ -292,8 +308,11 @@ def _route_row(
     segment ends, aimed at the nearest target point and stopped once every target is settled.
     ``distance``/``stamp`` are a reusable workspace (an entry is valid only when its stamp equals
     ``generation``), and so are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search
-    costs more than searching."""
+    costs more than searching — and ``target_of`` (m,): generation × (t + 1) + q on target q's segment (the
+    candidates of a point are distinct segments, fewer than ``_TAGS``), so a turn learns in O(1) whether it
+    enters a target."""
     for j in range(targets.shape[0]):
+        target_of[targets[j]] = generation * _TAGS + j
         out[j] = np.inf
         # Same segment, ahead of the start or drifted back a little: no turn needed.
         if targets[j] == source and target_offsets[j] >= source_offset - backtrack:
@@ -308,18 +327,15 @@ def _route_row(
     distance[source] = start
     stamp[source] = generation
     size = _heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
+    farthest = 0.0  # the largest distance found so far (+inf: a target not reached yet)
+    for q in range(targets.shape[0]):
+        farthest = max(farthest, out[q])
     while size > 0:
         f = keys[0]
         s = items[0]
         size = _heap_pop(keys, items, size)
-        if f > horizon:
-            break
         # Every target settled: no later way in can be shorter than the smallest key left.
-        farthest = 0.0
-        for q in range(targets.shape[0]):
-            if out[q] > farthest:
-                farthest = out[q]
-        if f >= farthest:
+        if f > horizon or f >= farthest:
             break
         d = f - _lower_bound_to_targets(s, end_xy, target_xy)
         if d > distance[s] + 1e-9:
@@ -328,11 +344,15 @@ def _route_row(
         for j in range(turn_offsets[s], turn_offsets[s + 1]):
             t = turn_targets[j]
             # Reaching a target segment: its start plus the target offset.
-            for q in range(targets.shape[0]):
-                if targets[q] == t:
-                    candidate = d + target_offsets[q]
-                    if candidate < out[q]:
-                        out[q] = candidate
+            tag = target_of[t] - generation * _TAGS
+            if 0 <= tag < targets.shape[0]:
+                candidate = d + target_offsets[tag]
+                if candidate < out[tag]:
+                    out[tag] = candidate
+                    farthest = 0.0
+                    for q in range(targets.shape[0]):
+                        if out[q] > farthest:
+                            farthest = out[q]
             nd = d + length_m[t]
             if stamp[t] != generation or nd < distance[t]:
                 stamp[t] = generation
@@ -360,6 +380,7 @@ def _viterbi_step(
     floor: NDArray[np.float64],
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
+    target_of: NDArray[np.int64],
     keys: NDArray[np.float64],
     items: NDArray[np.int64],
     generation: int,
@@ -408,6 +429,7 @@ def _viterbi_step(
             row,
             distance,
             stamp,
+            target_of,
             keys,
             items,
             generation,
@@ -454,6 +476,7 @@ def _extend(
     outlier_log_penalty: float,
     distance: NDArray[np.float64],
     stamp: NDArray[np.int64],
+    target_of: NDArray[np.int64],
     keys: NDArray[np.float64],
     items: NDArray[np.int64],
     generation: int,
@@ -465,7 +488,7 @@ def _extend(
         turn_offsets, turn_targets, length_m, end_xy,
         previous_segments, previous_offsets, previous_score,
         segments, offsets, projected, great_circle, bound, beta, backtrack,
-        np.full(segments.shape[0], -np.inf), distance, stamp, keys, items, generation,
+        np.full(segments.shape[0], -np.inf), distance, stamp, target_of, keys, items, generation,
     )  # fmt: skip
     incoming = -np.inf
     for j in range(segments.shape[0]):
@@ -477,7 +500,7 @@ def _extend(
             turn_offsets, turn_targets, length_m, end_xy,
             before_segments, before_offsets, before_score,
             segments, offsets, projected, great_circle_before, bound_before, beta, backtrack,
-            best_score - outlier_log_penalty, distance, stamp, keys, items, generation,
+            best_score - outlier_log_penalty, distance, stamp, target_of, keys, items, generation,
         )  # fmt: skip
         for j in range(segments.shape[0]):
             if skip_score[j] + outlier_log_penalty > best_score[j]:
@@ -557,6 +580,50 @@ def _route_path(
     return out, generation
 
 
+@njit(cache=True, nogil=True)
+def _glue_path(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    length_m: NDArray[np.float64],
+    segments: NDArray[np.int64],
+    offsets: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    route_factor: float,
+    route_slack: float,
+    backtrack: float,
+    distance: NDArray[np.float64],
+    stamp: NDArray[np.int64],
+    predecessor: NDArray[np.int64],
+    keys: NDArray[np.float64],
+    items: NDArray[np.int64],
+    generation: int,
+) -> tuple[NDArray[np.int64], int]:
+    """The connected segment path through matched positions (segment, offset) of consecutive kept points
+    (n,), with their local xy (n, 2): a point ahead on the same segment, or drifted back within
+    ``backtrack`` metres, stays there; otherwise the shortest way from the last segment to the point's
+    (``_route_path``, bounded by ``route_factor`` × the points' distance + ``route_slack``)."""
+    path = [np.int64(0)][:0]  # an empty, typed list
+    for k in range(segments.shape[0]):
+        segment = segments[k]
+        if k == 0:
+            path.append(segment)
+            continue
+        if segment == path[-1] and offsets[k] >= offsets[k - 1] - backtrack:
+            continue
+        gc = np.sqrt((xy[k, 0] - xy[k - 1, 0]) ** 2 + (xy[k, 1] - xy[k - 1, 1]) ** 2)
+        between, generation = _route_path(
+            turn_offsets, turn_targets, length_m, int(path[-1]), int(segment), route_factor * gc + route_slack,
+            distance, stamp, predecessor, keys, items, generation,
+        )  # fmt: skip
+        for s in between:
+            path.append(s)
+        path.append(segment)
+    out = np.empty(len(path), dtype=np.int64)
+    for i in range(len(path)):
+        out[i] = path[i]
+    return out, generation
+
+
 @dataclass
 class MatchedPiece:
     """A connected stretch of the trace: its segment path and the trace points it explains."""
@@ -628,29 +695,27 @@ class _Layer:
         "time",
     )
 
-    def __init__(self, index: int, segments, offsets, distance, projected, score, back) -> None:
+    def __init__(
+        self, index: int, segments, offsets, distance, projected, score, time: float, point_xy: list[float]
+    ) -> None:
         self.index = index
-        self.segments = segments
+        self.segments = segments  # (c,) closest first
         self.offsets = offsets
         self.distance = distance
         self.projected = projected
         self.score = score
-        self.back = back  # (c,) index into the previous layer's candidates; -1 starts a piece
-        self.back_skip = np.zeros(segments.shape[0], dtype=bool)  # the best way in skipped the previous point
+        # (c,) index into the previous layer's candidates, and whether the best way in skipped the previous
+        # point; set by ``MapMatcher.step`` (a piece's first layer keeps these empty: nothing is before it)
+        self.back = _NO_BACK
+        self.back_skip = _NO_SKIP
         self.suspicious = False  # reached only by a poor transition or fit: the next point may skip it
-        self.time = np.nan
-        self.point_xy = np.zeros(2)
+        self.time = time
+        self.point_xy = point_xy  # [x, y] local metres (Python floats: distances between points are scalar work)
 
 
-_NO_LAYER = _Layer(
-    -1,
-    np.zeros(0, dtype=np.int64),
-    np.zeros(0),
-    np.zeros(0),
-    np.zeros((0, 2)),
-    np.zeros(0),
-    np.zeros(0, dtype=np.int64),
-)
+_NO_BACK = np.zeros(0, dtype=np.int64)
+_NO_SKIP = np.zeros(0, dtype=bool)
+_NO_LAYER = _Layer(-1, np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.nan, [])
 
 
 class MapMatcher:
@@ -663,6 +728,7 @@ class MapMatcher:
         m = network.n_segments
         self._distance = np.zeros(m)
         self._stamp = np.zeros(m, dtype=np.int64)
+        self._target_of = np.zeros(m, dtype=np.int64)
         self._predecessor = np.zeros(m, dtype=np.int64)
         self._end_xy = np.ascontiguousarray(self.index.to_xy(network.node_lonlat[network.segment_end_node]))
         self._heap_keys = np.empty(network.n_turns + 1)
@@ -670,10 +736,6 @@ class MapMatcher:
         self._generation = 0
 
     # -- the HMM pieces -------------------------------------------------------------------------------------
-    def _emission(self, distance: NDArray[np.float64]) -> NDArray[np.float64]:
-        sigma = self.config.sigma_m
-        return -0.5 * (distance / sigma) ** 2 - np.log(sigma * np.sqrt(2.0 * np.pi))
-
     def _bound(self, previous: _Layer, current: _Layer, great_circle: float) -> float:
         """Longest route (m) considered between two layers: a factor of the great-circle distance, and for
         timed points what a top speed covers."""
@@ -684,22 +746,14 @@ class MapMatcher:
             bound = min(bound, cfg.max_speed_mps * max(elapsed, 1.0) + 2.0 * cfg.radius_m)
         return bound
 
-    def _layer(self, index: int, xy: NDArray[np.float64], time: float = np.nan) -> _Layer | None:
+    def _layer(self, index: int, xy: list[float], time: float = np.nan) -> _Layer | None:
         cfg = self.config
-        segments, offsets, distance, projected = self.index.candidates(xy, cfg.radius_m, cfg.max_candidates)
+        segments, offsets, distance, projected, emission = self.index._search(
+            xy, cfg.radius_m, cfg.max_candidates, cfg.sigma_m
+        )
         if segments.shape[0] == 0:
             return None
-        layer = _Layer(
-            index,
-            segments,
-            offsets,
-            distance,
-            projected,
-            self._emission(distance),
-            np.full(segments.shape[0], -1, dtype=np.int64),
-        )
-        layer.time = float(time)
-        layer.point_xy = xy
+        layer = _Layer(index, segments, offsets, distance, projected, emission, time, xy)
         return layer
 
     def step(
@@ -746,6 +800,7 @@ class MapMatcher:
             self.config.outlier_log_penalty,
             self._distance,
             self._stamp,
+            self._target_of,
             self._heap_keys,
             self._heap_items,
             self._generation,
@@ -753,8 +808,8 @@ class MapMatcher:
         if not feasible:
             return False
         current.suspicious = bool(
-            incoming < -np.log(self.config.beta_m) - 3.0 or np.min(current.distance) > 2.0 * self.config.sigma_m
-        )
+            incoming < -math.log(self.config.beta_m) - 3.0 or current.distance[0] > 2.0 * self.config.sigma_m
+        )  # candidates come closest first
         current.score = score
         current.back = back
         current.back_skip = back_skip
@@ -764,17 +819,16 @@ class MapMatcher:
     def match(self, trace: Trace) -> MatchResult:
         """Match a whole trace."""
         layers: list[list[_Layer]] = []  # one list per piece
-        xy = self.index.to_xy(trace.points[:, :2])
+        xy = self.index.to_xy(trace.points[:, :2]).tolist()
+        times = trace.points[:, 2].tolist()
         state = _RunState()
         for i in range(trace.n_points):
-            self._feed(i, xy[i], float(trace.points[i, 2]), state, layers)
+            self._feed(i, xy[i], times[i], state, layers)
         if len(state.pending) >= 2:  # the trace ends on points out of reach of the rest: a piece of their own
             self._flush_pending(state, layers)
         return self._finish(trace.n_points, layers, state)
 
-    def _feed(
-        self, i: int, point_xy: NDArray[np.float64], time: float, state: _RunState, layers: list[list[_Layer]]
-    ) -> None:
+    def _feed(self, i: int, point_xy: list[float], time: float, state: _RunState, layers: list[list[_Layer]]) -> None:
         """Process point i (batch and online matching share this): bounded work — at most
         2 × max_candidates bounded searches."""
         cfg = self.config
@@ -889,38 +943,27 @@ class MapMatcher:
         return [piece[k] for k, _ in kept], [c for _, c in kept], skipped
 
     def _assemble(self, piece: list[_Layer], chosen: list[int]) -> list[int]:
-        """The connected segment path through the chosen candidates of kept layers."""
-        segments: list[int] = []
-        for k, layer in enumerate(piece):
-            c = chosen[k]
-            segment = int(layer.segments[c])
-            if not segments:
-                segments.append(segment)
-                continue
-            previous = piece[k - 1]
-            pc = chosen[k - 1]
-            # Ahead on the same segment, or drifted back within ``backtrack_m``: still there.
-            same_place = segment == segments[-1] and layer.offsets[c] >= previous.offsets[pc] - self.config.backtrack_m
-            if same_place:
-                continue
-            gc = _distance_xy(layer.point_xy, previous.point_xy)
-            between, self._generation = _route_path(
-                self.network.turn_offsets,
-                self.network.turn_targets,
-                self.network.length_m,
-                segments[-1],
-                segment,
-                self.config.route_factor * gc + self.config.route_slack_m + 1e4,
-                self._distance,
-                self._stamp,
-                self._predecessor,
-                self._heap_keys,
-                self._heap_items,
-                self._generation,
-            )
-            segments.extend(int(s) for s in between)
-            segments.append(segment)
-        return segments
+        """The connected segment path through the chosen candidates of kept layers (``_glue_path``; the
+        route bound gets 10 km of slack: these points are known to connect)."""
+        cfg = self.config
+        path, self._generation = _glue_path(
+            self.network.turn_offsets,
+            self.network.turn_targets,
+            self.network.length_m,
+            np.array([layer.segments[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.int64),
+            np.array([layer.offsets[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.float64),
+            np.array([layer.point_xy for layer in piece], dtype=np.float64).reshape(-1, 2),
+            cfg.route_factor,
+            cfg.route_slack_m + 1e4,
+            cfg.backtrack_m,
+            self._distance,
+            self._stamp,
+            self._predecessor,
+            self._heap_keys,
+            self._heap_items,
+            self._generation,
+        )
+        return path.tolist()
 
     @staticmethod
     def _records(
@@ -1016,9 +1059,9 @@ class MapMatcher:
         )
 
 
-def _distance_xy(a: NDArray[np.float64], b: NDArray[np.float64]) -> float:
-    """Metres between two local points (2,)."""
-    return math.hypot(float(a[0] - b[0]), float(a[1] - b[1]))
+def _distance_xy(a: list[float], b: list[float]) -> float:
+    """Metres between two local points [x, y]."""
+    return math.hypot(a[0] - b[0], a[1] - b[1])
 
 
 @dataclass
@@ -1043,7 +1086,7 @@ class _RunState:
     breaks: int = 0
     break_points: list[Break] = field(default_factory=list)
     off_map_points: list[int] = field(default_factory=list)  # indices, ascending
-    last_xy: NDArray[np.float64] | None = None  # the previous point that was not standing still
+    last_xy: list[float] | None = None  # the previous point that was not standing still
     off_map_run_m: float = 0.0  # metres along the trace through the points off the map since one on it
     off_map_run_points: int = 0  # how many points that run has
     settled: dict[int, _Prefix] = field(default_factory=dict)  # by piece position in the layers
@@ -1061,7 +1104,7 @@ class OnlineMatcher:
 
     def push(self, lon: float, lat: float, time: float = np.nan) -> int | None:
         """Add a point; returns the most likely current segment (None until a point is on the map)."""
-        point_xy = self.matcher.index.to_xy(np.array([lon, lat], dtype=np.float64))
+        point_xy = self.matcher.index.to_xy(np.array([lon, lat], dtype=np.float64)).tolist()
         self.matcher._feed(self._count, point_xy, float(time), self._state, self._layers)
         self._count += 1
         return self.current_segment

@@ -265,7 +265,7 @@ def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
     network, matcher = city
     rng = np.random.default_rng(5)
     index = matcher.index
-    work = (matcher._distance, matcher._stamp, matcher._heap_keys, matcher._heap_items)
+    work = (matcher._distance, matcher._stamp, matcher._target_of, matcher._heap_keys, matcher._heap_items)
     checked = 0
     for _ in range(60):
         a = index.to_xy(network.geometry(int(rng.integers(network.n_segments))))[0] + rng.normal(0, 10, 2)
