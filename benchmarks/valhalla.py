@@ -38,6 +38,10 @@ from models.trace import Trace
 
 STEP_M = 5.0
 NEAR_M = 15.0
+#: a glitch is at most this many fixes; a matched line farther than DETOUR_M from every other fix of its
+#: trace is a drive to the glitch (reported apart: neither matcher's road there was driven)
+GLITCH_FIXES = 3
+DETOUR_M = 300.0
 
 #: the Valhalla side, run by the other venv's python: traces (JSON [[lon, lat, t], …] per trace) on stdin
 VALHALLA_SIDE = """
@@ -88,12 +92,19 @@ def _samples(xy: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.column_stack([np.interp(at, along, xy[:, 0]), np.interp(at, along, xy[:, 1])])
 
 
-def _common(a: list[NDArray[np.float64]], b: list[NDArray[np.float64]]) -> tuple[int, int]:
-    """(samples of both in common, samples of both) for two matched results, each a list of polylines."""
+def _common(
+    a: list[NDArray[np.float64]], b: list[NDArray[np.float64]], near: NDArray[np.float64] | None = None
+) -> tuple[int, int]:
+    """(samples of both in common, samples of both) for two matched results, each a list of polylines; with
+    ``near`` (k, 2), only the samples within ``DETOUR_M`` of one of those points count."""
     sa = [_samples(line) for line in a if line.shape[0] >= 2]
     sb = [_samples(line) for line in b if line.shape[0] >= 2]
     pa = np.concatenate(sa) if sa else np.zeros((0, 2))
     pb = np.concatenate(sb) if sb else np.zeros((0, 2))
+    if near is not None and near.shape[0]:
+        fixes = cKDTree(near)
+        pa = pa[fixes.query(pa, distance_upper_bound=DETOUR_M)[0] <= DETOUR_M] if pa.shape[0] else pa
+        pb = pb[fixes.query(pb, distance_upper_bound=DETOUR_M)[0] <= DETOUR_M] if pb.shape[0] else pb
     if pa.shape[0] == 0 or pb.shape[0] == 0:
         return 0, pa.shape[0] + pb.shape[0]
     near_a = cKDTree(pb).query(pa, distance_upper_bound=NEAR_M + STEP_M / 2)[0] <= NEAR_M + STEP_M / 2
@@ -101,13 +112,30 @@ def _common(a: list[NDArray[np.float64]], b: list[NDArray[np.float64]]) -> tuple
     return int(near_a.sum() + near_b.sum()), pa.shape[0] + pb.shape[0]
 
 
-def _jumps(trace: Trace) -> bool:
-    """Whether two consecutive fixes lie farther apart than a car drives in the time between (50 m/s)."""
+def _too_fast(trace: Trace) -> NDArray[np.bool_]:
+    """(n − 1,) whether each step between consecutive fixes is longer than a car drives in its time (50 m/s)."""
     from models.geo import haversine_m
 
     p = trace.points
     step = haversine_m(p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1])
-    return bool((step > 50.0 * np.maximum(np.diff(p[:, 2]), 1.0)).any())
+    return step > 50.0 * np.maximum(np.diff(p[:, 2]), 1.0)
+
+
+def _jumps(trace: Trace) -> bool:
+    """Whether two consecutive fixes lie farther apart than a car drives in the time between."""
+    return bool(_too_fast(trace).any())
+
+
+def _glitch_fixes(trace: Trace) -> NDArray[np.bool_]:
+    """(n,) the fixes of glitches: up to ``GLITCH_FIXES`` in a row that the trace jumps to and back from
+    (a step too fast out of them and one back), judged on the raw fixes alone, not by either matcher."""
+    fast = _too_fast(trace)
+    glitch = np.zeros(trace.n_points, dtype=bool)
+    for i in np.nonzero(fast)[0]:
+        back = [j for j in range(i + 1, min(i + 1 + GLITCH_FIXES, fast.shape[0])) if fast[j]]
+        if back:
+            glitch[i + 1 : back[0] + 1] = True
+    return glitch
 
 
 def _length(lines: list[NDArray[np.float64]]) -> float:
@@ -177,7 +205,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
     ratios = np.array(valhalla_runs) / np.array(procab_runs)
 
     projection = LocalProjection(*(float(v) for v in network.geometry_lonlat.mean(axis=0)))
-    per_trace, pooled_common, pooled_total, on_map, glitched = [], 0, 0, [], []
+    per_trace, pooled_common, pooled_total, on_map, glitched, detours_out = [], 0, 0, [], [], []
     raw_agreement: dict[str, list[int]] = {"procab": [0, 0], "valhalla": [0, 0]}
     for trace, result, shape, unmatched in zip(traces, results, valhalla["shapes"], valhalla["unmatched"], strict=True):
         if shape is None or not result.pieces:
@@ -188,6 +216,11 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
         per_trace.append(common / total if total else np.nan)
         on_map.append((result.off_map == 0 and unmatched == 0, common, total))
         glitched.append((_jumps(trace), common, total, _length(ours), _length(theirs)))
+        good = ~_glitch_fixes(trace)
+        if good.all():
+            detours_out.append((common, total))
+        else:
+            detours_out.append(_common(ours, theirs, projection.to_xy(trace.points[good, :2])))
         pooled_common += common
         pooled_total += total
         raw = [projection.to_xy(trace.points[:, :2])]
@@ -237,6 +270,12 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
                 f"{sum(v for j, *_, v in glitched if j) / max(sum(o for j, *_, o, _ in glitched if j), 1):.2f}",
             ),
             (
+                "  all traces, drives to a glitch left out",
+                f"median {np.median([c / n for c, n in detours_out if n]):.3f}, pooled "
+                f"{sum(c for c, _ in detours_out) / max(sum(n for _, n in detours_out), 1):.3f} (matched lines "
+                f"farther than {DETOUR_M:.0f} m from every fix but the glitch's)",
+            ),
+            (
                 "reference: raw GPS line against each",
                 f"procab {raw_agreement['procab'][0] / max(raw_agreement['procab'][1], 1):.3f}, "
                 f"Valhalla {raw_agreement['valhalla'][0] / max(raw_agreement['valhalla'][1], 1):.3f}",
@@ -251,7 +290,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--valhalla-python", type=Path, required=True, help="python of a venv with pyvalhalla-weekly")
     parser.add_argument("--trips", type=int, default=1000)
     parser.add_argument("--tiles", type=Path, help="keep Valhalla's tiles in this directory (built when empty)")
-    parser.add_argument("--keep-components", default="strong", help="procab's network: strong, weak or all")
+    parser.add_argument(
+        "--keep-components",
+        default="weak",
+        help="procab's network: strong, weak or all (weak, the default here: Valhalla keeps every road, and the "
+        "strong part of the Porto extract lacks one-way roads cut at its edge that trips drive)",
+    )
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each, alternating (medians reported)")
     args = parser.parse_args(argv)
     run(args.valhalla_python, args.trips, args.tiles, args.keep_components, args.repeat)
