@@ -6,8 +6,9 @@ Valhalla is a peer, never a dependency of procab: it runs in a venv of its own (
 VENV/bin/pip install pyvalhalla-weekly``), called as a subprocess that reads the traces as JSON and answers
 each one's matched shape. Its tiles are built from the same ``porto.osm.pbf`` by the venv's
 ``valhalla_build_tiles`` (a few seconds; ``--tiles DIR`` keeps them). Both match the same traces (one thread
-each, in process, the time of the matching calls alone; the two take turns, ``--repeat`` runs each, medians): Valhalla's ``trace_attributes`` with
-``shape_match=map_snap`` and timestamps, default settings; procab's ``MapMatcher.match`` with every piece.
+each, in process, the time of the matching calls alone; the two take turns, ``--repeat`` runs each, medians):
+Valhalla's ``trace_attributes`` with ``shape_match=map_snap`` and timestamps, default settings; procab's
+``MapMatcher.match`` with every piece.
 
 Agreement is the share of length in common: both matched lines sampled every 5 m, a sample "in common" when it
 lies within 15 m of the other line, (common samples of both) / (samples of both). Reported per trace (median)
