@@ -18,7 +18,7 @@ install: $(STAMP)
 
 ## run: install, build the embedded demo (synthetic city, database, training job), then serve the API
 run: $(STAMP)
-	$(BIN)/procab demo
+	$(BIN)/procab demo --host $(HOST) --port $(PORT)
 	$(BIN)/procab serve --host $(HOST) --port $(PORT)
 
 ## test: install and run the whole test suite

@@ -76,7 +76,9 @@ class RouteOut(BaseModel):
     duration_interval_s: tuple[float, float] | None = Field(
         default=None, description="10–90 % interval of the duration (learned travel times only)"
     )
-    probability: float = Field(description="P(route | origin, destination) under the served weights")
+    probability: float | None = Field(
+        description="P(route | origin, destination) under the served weights (null before any training)"
+    )
     segments: list[int]
 
 
@@ -90,9 +92,11 @@ class DurationsUsed(BaseModel):
 
 
 class RoutesOut(BaseModel):
-    routes: list[RouteOut]
+    routes: list[RouteOut] = Field(description="the profile's best route first, then its alternatives")
     waypoints: list[Waypoint]
-    weights: WeightsUsed
+    weights: WeightsUsed | None = Field(
+        description="the weights that priced the routes (null for fastest/shortest before any training)"
+    )
     durations: DurationsUsed
 
 
@@ -260,6 +264,11 @@ class JobOut(BaseModel):
     created_at: float
     started_at: float | None
     finished_at: float | None
+
+
+class JobsOut(BaseModel):
+    jobs: list[JobOut] = Field(description="newest first")
+    next_offset: int | None = Field(description="pass as offset for the next page; null on the last")
 
 
 class WeightsOut(BaseModel):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import typer
 
 from app.auth import new_key
@@ -14,7 +16,11 @@ from app.jobs.executors import LocalExecutor
 
 
 @cli.command("demo")
-def demo(ctx: typer.Context) -> None:
+def demo(
+    ctx: typer.Context,
+    host: Annotated[str, typer.Option(help="where the API will serve (for the addresses printed)")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535, help="the API's port (for the addresses printed)")] = 8000,
+) -> None:
     """Build the embedded demo: a synthetic city, simulated drivers in the database, a training job, and a
     prediction from the active weights."""
     settings = settings_of(ctx)
@@ -55,11 +61,13 @@ def demo(ctx: typer.Context) -> None:
     typer.echo(f"Data under {settings.data_dir}; database {database_url(settings)}.")
     typer.echo(f"A client key for {result.example_user}: {client_key}")
     typer.echo(f"An admin key:                    {admin_key}")
-    typer.echo("Once the API serves (make run starts it on 127.0.0.1:8000), try:")
+    base = f"http://{host}:{port}"
+    typer.echo(f"Once the API serves (make run starts it on {host}:{port}):")
+    typer.echo(f"  open {base}/map#key={admin_key} for the map (click an origin, then a destination)")
     typer.echo(
         f"  curl -H 'Authorization: Bearer {client_key}' "
-        f"'http://127.0.0.1:8000/v1/routes?origin={origin[0]:.6f},{origin[1]:.6f}"
+        f"'{base}/v1/routes?origin={origin[0]:.6f},{origin[1]:.6f}"
         f"&destination={destination[0]:.6f},{destination[1]:.6f}&user_id={result.example_user}&alternatives=2'"
     )
-    typer.echo(f"  curl -X POST -H 'Authorization: Bearer {admin_key}' http://127.0.0.1:8000/v1/admin/retrain")
-    typer.echo("  open http://127.0.0.1:8000/docs for the whole API")
+    typer.echo(f"  curl -X POST -H 'Authorization: Bearer {admin_key}' {base}/v1/admin/retrain")
+    typer.echo(f"  open {base}/docs for the whole API")

@@ -236,6 +236,19 @@ def get_job(session: Session, *, job_id: int) -> TrainingJob:
     return job
 
 
+def list_jobs(
+    session: Session, *, network_id: int | None = None, status: str | None = None, limit: int, offset: int = 0
+) -> list[tuple[TrainingJob, str]]:
+    """Training jobs newest first, each with its network's name."""
+    query = select(TrainingJob, Network.name).join(Network, Network.id == TrainingJob.network_id)
+    if network_id is not None:
+        query = query.where(TrainingJob.network_id == network_id)
+    if status is not None:
+        query = query.where(TrainingJob.status == status)
+    rows = session.execute(query.order_by(TrainingJob.id.desc()).limit(limit).offset(offset)).all()
+    return [(job, name) for job, name in rows]
+
+
 def claim_job(session: Session, *, worker: str, job_id: int | None = None) -> int | None:
     """Mark the oldest queued job (or ``job_id``) running for ``worker``; None if there is none or another
     worker got it first. The conditional UPDATE is atomic on both backends, so a job is claimed once."""

@@ -250,9 +250,16 @@ class LiveState:
 @dataclass(frozen=True)
 class Resolved:
     network: ServedNetwork
-    weights: ServedWeights
-    served_from: str  # "user", "group" or "population"
+    weights_or_none: ServedWeights | None  # None: the network has no trained weights yet (fastest/shortest only)
+    served_from: str  # "user", "group" or "population" ("" without weights)
     incidents: IncidentEffect | None = None  # in force when it was resolved (already on the weights' costs)
+
+    @property
+    def weights(self) -> ServedWeights:
+        """The served weights; a 404 naming the missing training when there are none."""
+        if self.weights_or_none is None:
+            raise queries.NotFoundError("no trained weights for this network yet (run `procab train`)")
+        return self.weights_or_none
 
 
 class Predictor:
@@ -414,13 +421,22 @@ class Predictor:
 
         return self._times.get_or_create((served.row_id, row_id, effect.key), load)
 
-    def resolve(self, session: Session, network: str | Network | None, user: str | None) -> Resolved:
-        """What serves ``user`` on a network (its row, or its name, or None while only one is served)."""
+    def resolve(
+        self, session: Session, network: str | Network | None, user: str | None, *, need_weights: bool = True
+    ) -> Resolved:
+        """What serves ``user`` on a network (its row, or its name, or None while only one is served).
+        ``need_weights=False``: a network with no trained weights yet resolves too (``Resolved.weights``
+        then answers 404; fastest and shortest routes need none)."""
         row = network if isinstance(network, Network) else self.network_row(session, network)
         served = self.network(row)
-        weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
-        weights = self.weights(served, weights_id, session)
         effect = self.incidents(session, served)
+        try:
+            weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
+        except queries.NotFoundError:
+            if need_weights:
+                raise
+            return Resolved(served, None, "", effect)
+        weights = self.weights(served, weights_id, session)
         if not effect.empty:
             weights = self._weights_with(served, weights, effect)
         return Resolved(served, weights, served_from, effect)
@@ -469,13 +485,15 @@ class Predictor:
         profile: str,
         alternatives: int,
         fastest: tuple[RoutePlanner, NDArray[np.float64]] | None = None,
-    ) -> list[tuple[Route, float]]:
-        """The chosen route and up to ``alternatives − 1`` others between its segments, each with its model
-        probability P(route | origin, goal), most probable first. ``fastest``: the fastest profile's planner
-        and segment times (default: posted speeds)."""
-        served, weights = resolved.network, resolved.weights
+    ) -> list[tuple[Route, float | None]]:
+        """The chosen route and up to ``alternatives − 1`` others between its segments, the profile's best
+        first (for personalized: the most probable), each with its model probability P(route | origin, goal)
+        (None when the network has no trained weights). ``fastest``: the fastest profile's planner and segment
+        times (default: posted speeds)."""
+        served, weights = resolved.network, resolved.weights_or_none
         fastest_planner = served.fastest if fastest is None else fastest[0]
-        planner = {"personalized": weights.planner, "fastest": fastest_planner, "shortest": served.shortest}[profile]
+        planners = {"fastest": fastest_planner, "shortest": served.shortest}
+        planner = resolved.weights.planner if profile == "personalized" else planners[profile]
         origin, goal = chosen.origin.segment, chosen.destination.segment
         found = [chosen.route]
         if alternatives > 1 and origin != goal:
@@ -484,10 +502,12 @@ class Predictor:
             self._on_solve("route", time.perf_counter() - started)
         if chosen.route.segments.shape[0] == 1:  # ahead on one segment: no turn, so no other way
             return [(chosen.route, 1.0)]
+        if weights is None:
+            return [(route, None) for route in found]
         log_z = float(self._log_z_to(weights, goal)[origin])
         cost = weights.planner.turn_cost  # −rewards
-        scored = [(route, float(np.exp(-cost[route.turns].sum() - log_z))) for route in found]
-        return sorted(scored, key=lambda pair: -pair[1])
+        # In the planner's order: cheapest under the profile first (under the weights that is the most probable).
+        return [(route, float(np.exp(-cost[route.turns].sum() - log_z))) for route in found]
 
     def choose_endpoints(
         self,
@@ -500,17 +520,18 @@ class Predictor:
         """The route's first and last points among the candidates (``models.endpoints.best_route``), chosen
         under the profile's costs: the served weights price each candidate's snap distance too (their costs
         are negative log-probabilities); fastest and shortest take the cheapest route from the candidates."""
-        served, weights = resolved.network, resolved.weights
+        served = resolved.network
         fastest_planner, fastest_s = (served.fastest, served.travel_time_s) if fastest is None else fastest
-        planner = {"personalized": weights.planner, "fastest": fastest_planner, "shortest": served.shortest}[profile]
-        along = {
-            "personalized": weights.along_cost,
-            "fastest": fastest_s,
-            "shortest": served.network.length_m,
-        }
+        if profile == "personalized":
+            planner, along = resolved.weights.planner, resolved.weights.along_cost
+        else:
+            planner, along = {
+                "fastest": (fastest_planner, fastest_s),
+                "shortest": (served.shortest, served.network.length_m),
+            }[profile]
         started = time.perf_counter()
         chosen = best_route(
-            planner, origins, destinations, along[profile], snap_weight=1.0 if profile == "personalized" else 0.0
+            planner, origins, destinations, along, snap_weight=1.0 if profile == "personalized" else 0.0
         )
         self._on_solve("route", time.perf_counter() - started)
         return chosen

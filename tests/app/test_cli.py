@@ -106,9 +106,12 @@ def test_demo_builds_stores_trains_and_predicts(tmp_path):
         assert connection.scalar(select(func.count()).select_from(ActiveWeights)) == 9
         assert connection.scalar(select(TrainingJob.status)) == "succeeded"
     engine.dispose()
-    again = invoke("demo", data_dir=tmp_path)  # rerunning is safe: no duplicate trips, a new training
+    assert "http://127.0.0.1:8000/map#key=pk_" in result.output
+    # rerunning is safe: no duplicate trips, a new training; the addresses name the port it will serve on
+    again = invoke("demo", "--port", "8101", data_dir=tmp_path)
     assert again.exit_code == 0, again.output
     assert "job 2 on" in again.output
+    assert "http://127.0.0.1:8101/map#key=pk_" in again.output and ":8000" not in again.output
 
 
 def test_trips_import_matches_and_stores(tmp_path):

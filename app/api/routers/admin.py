@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, status
+from fastapi import APIRouter, Path, Query, status
 from sqlalchemy import select
 
 from app.api.deps import AdminDep, SessionDep, StateDep
 from app.api.errors import invalid, not_found
-from app.api.schemas import JobCreated, JobOut, RetrainIn, WeightsOut
+from app.api.schemas import JobCreated, JobOut, JobsOut, NetworkName, RetrainIn, WeightsOut
 from app.db import queries
 from app.db.tables import Network, TrainingJob, User, Weights
 from app.jobs.background import ensure_worker
@@ -27,7 +27,7 @@ def _job_out(job: TrainingJob, network: str) -> JobOut:
         network=network,
         scope=job.scope,
         status=job.status,
-        progress=job.progress,
+        progress=round(job.progress, 3),
         stage=job.stage,
         error=job.error,
         result=job.result,
@@ -75,6 +75,24 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
     if state.settings.embedded_worker:
         ensure_worker(state.settings, state.database_url)
     return JobCreated(job_id=job.id, status=job.status)
+
+
+@router.get("/jobs", response_model=JobsOut)
+def list_jobs(
+    db: SessionDep,
+    _: AdminDep,
+    network: Annotated[NetworkName | None, Query()] = None,
+    status: Annotated[Literal["queued", "running", "succeeded", "failed"] | None, Query()] = None,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**31 - 1)] = 0,
+) -> JobsOut:
+    """Training jobs, newest first (as ``procab jobs list``), optionally of one network or status."""
+    network_id = None if network is None else queries.get_network(db, name=network).id
+    rows = queries.list_jobs(db, network_id=network_id, status=status, limit=limit + 1, offset=offset)
+    return JobsOut(
+        jobs=[_job_out(job, name) for job, name in rows[:limit]],
+        next_offset=offset + limit if len(rows) > limit else None,
+    )
 
 
 @router.get("/jobs/{job_id}", response_model=JobOut)

@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature
-from app.api.routers.common import weights_used
+from app.api.routers.common import weights_used, weights_used_if_any
 from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
 from models.endpoints import Endpoint, trimmed_polyline, trimmed_sum
@@ -41,12 +41,13 @@ def _trip_ends(
     user_id: str,
     network: str | None,
     bearings: tuple[int | None, int | None, int],
+    need_weights: bool = True,
 ) -> tuple[Resolved, list[Endpoint], list[Endpoint]]:
     """What serves the user, and where on the road the origin and destination may be (each the coordinate's
     projection onto every segment near it, filtered by the bearing when one is given)."""
     who.act_for(user_id)
     start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
-    resolved = state.predictor.resolve(db, network, user_id)
+    resolved = state.predictor.resolve(db, network, user_id, need_weights=need_weights)
     served = resolved.network
     origin_bearing, destination_bearing, spread = bearings
     return (
@@ -58,7 +59,7 @@ def _trip_ends(
 
 def _waypoint(end: Endpoint) -> Waypoint:
     return Waypoint(
-        location=(round(end.lonlat[0], 7), round(end.lonlat[1], 7)),
+        location=(round(end.lonlat[0], 6), round(end.lonlat[1], 6)),
         segment_id=end.segment,
         distance_m=round(end.distance_m, 2),
     )
@@ -84,14 +85,18 @@ def routes(
         Query(ge=0, le=10**11, description="departure, epoch seconds (default: now): picks the time band"),
     ] = None,
 ) -> RoutesOut:
-    """The most probable routes first, under the user's weights (or the group's or population's, as
-    ``weights.scope`` says), each with its probability P(route | origin, destination). The origin and the
+    """The profile's best route first (personalized: the most probable under the user's weights, or the
+    group's or population's, as ``weights.scope`` says; fastest, shortest: the quickest, the shortest),
+    then up to ``alternatives − 1`` others, each with its probability P(route | origin, destination) under
+    those weights (fastest and shortest answer before any training, with no probabilities). The origin and the
     destination are points on the road: every segment near each coordinate (both directions of a street,
     parallel carriageways) is a candidate, and the profile's costs choose among them (the served weights
     also price how far each candidate lies from the coordinate); routes start and end at those points, and
     the waypoints are the points themselves."""
     bearings = (origin_bearing, destination_bearing, bearing_range)
-    resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
+    resolved, origins, destinations = _trip_ends(
+        state, db, who, origin, destination, user_id, network, bearings, need_weights=profile == "personalized"
+    )
     served = resolved.network
     times = state.predictor.times(db, resolved)
     departure = int(time.time()) if depart_at is None else depart_at
@@ -128,7 +133,7 @@ def routes(
         depart_at=departure,
     )
     return RoutesOut(
-        routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used(resolved), durations=used
+        routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used_if_any(resolved), durations=used
     )
 
 

@@ -588,3 +588,78 @@ def test_a_repeated_seq_with_other_coordinates_is_a_conflict_and_stores_nothing(
     assert twice.status_code == 409 and "seq 1" in twice.json()["detail"]
     with world.factory() as session:  # seq 1 was in both refused requests: not stored
         assert session.scalars(select(LivePoint.seq).where(LivePoint.trip_id == trip_id)).all() == [0]
+
+
+def _decimals(value: float) -> int:
+    text = repr(float(value))
+    return 0 if "e" in text or "." not in text else len(text.split(".")[1].rstrip("0"))
+
+
+@pytest.mark.parametrize("profile", ["personalized", "fastest", "shortest"])
+def test_the_profiles_best_route_comes_first_with_rounded_numbers_and_waypoints_on_it(world, client, profile):
+    """Issue 17: with alternatives, the fastest route is first for profile=fastest (not the most probable),
+    the shortest for shortest; metres and seconds to 0.1, coordinates to 6 decimals, waypoints where the
+    geometry starts and ends."""
+    _, origin, destination = od(world, 1)
+    body = client.get(
+        "/v1/routes",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "alternatives": 4,
+                "profile": profile},
+        headers=world.headers(),
+    ).json()  # fmt: skip
+    routes = body["routes"]
+    assert len(routes) >= 2, "the synthetic city has alternatives between these ends"
+    key = {"personalized": lambda r: -r["probability"], "fastest": lambda r: r["duration_s"],
+           "shortest": lambda r: r["distance_m"]}[profile]  # fmt: skip
+    assert key(routes[0]) <= min(key(r) for r in routes) + 0.05
+    for route in routes:
+        assert _decimals(route["distance_m"]) <= 1 and _decimals(route["duration_s"]) <= 1
+        assert 0.0 < route["probability"] <= 1.0
+        line = route["geometry"]["coordinates"]
+        assert all(_decimals(v) <= 6 for point in line for v in point)
+        assert line[0] == list(body["waypoints"][0]["location"]) and line[-1] == list(body["waypoints"][1]["location"])
+    for waypoint in body["waypoints"]:
+        assert all(_decimals(v) <= 6 for v in waypoint["location"])
+
+
+def test_fastest_and_shortest_routes_need_no_training(world, client, tmp_path):
+    """A network registered but never trained serves fastest and shortest routes (no probabilities, no
+    weights), while the personalised profile says what is missing."""
+    from app.catalog import register_current_network
+    from app.db.engine import transaction
+    from app.io.artifacts import save_network
+
+    save_network(world.data_dir, "untrained", world.network)
+    with transaction(world.factory) as session:
+        register_current_network(session, world.data_dir, "untrained")
+    _, origin, destination = od(world, 2)
+    query = {"origin": origin, "destination": destination, "user_id": world.user, "network": "untrained"}
+    for profile in ("fastest", "shortest"):
+        response = client.get("/v1/routes", params={**query, "profile": profile, "alternatives": 2},
+                              headers=world.headers())  # fmt: skip
+        assert response.status_code == 200, response.text
+        body = response.json()
+        assert body["weights"] is None and body["durations"]["source"] == "posted"
+        assert all(r["probability"] is None for r in body["routes"]) and body["routes"][0]["distance_m"] > 0
+    response = client.get("/v1/routes", params=query, headers=world.headers())
+    assert response.status_code == 404 and "procab train" in response.json()["detail"]
+
+
+def test_jobs_are_listed_newest_first_with_paging(world, client):
+    from app.db import queries
+    from app.db.engine import transaction
+
+    with transaction(world.factory) as session:
+        for _ in range(3):
+            queries.enqueue_job(session, network_id=world.network_id, scope="all", parameters={}).status = "failed"
+    first = client.get("/v1/admin/jobs", params={"limit": 2}, headers=world.headers()).json()
+    assert len(first["jobs"]) == 2 and first["next_offset"] == 2
+    ids = [job["id"] for job in first["jobs"]]
+    assert ids == sorted(ids, reverse=True)
+    rest = client.get("/v1/admin/jobs", params={"limit": 2, "offset": 2}, headers=world.headers()).json()
+    assert not set(ids) & {job["id"] for job in rest["jobs"]}
+    failed = client.get("/v1/admin/jobs", params={"status": "failed", "limit": 500}, headers=world.headers()).json()
+    assert len(failed["jobs"]) >= 3 and all(job["status"] == "failed" for job in failed["jobs"])
+    assert all(_decimals(job["progress"]) <= 3 for job in failed["jobs"] + first["jobs"])
+    assert client.get("/v1/admin/jobs", headers=world.headers(world.client_key)).status_code == 403
+    assert client.get("/v1/admin/jobs", params={"status": "nope"}, headers=world.headers()).status_code in (400, 422)
