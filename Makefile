@@ -3,15 +3,20 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
+WEB    := app/web
 HOST   ?= 127.0.0.1
 PORT   ?= 8000
 
 .PHONY: install run test bench lint openapi clean
 
-$(STAMP): pyproject.toml
+# The map page's libraries come from the npm registry at build time (package-lock.json pins them; install
+# scripts are not run) and are copied into app/web/static/vendor: the page fetches nothing at run time.
+$(STAMP): pyproject.toml $(WEB)/package-lock.json
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	npm ci --prefix $(WEB) --ignore-scripts --no-audit --no-fund --loglevel=error
+	$(BIN)/python -m app.web.build
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -39,4 +44,4 @@ lint: $(STAMP)
 	$(BIN)/mypy
 
 clean:
-	rm -rf $(VENV) var .pytest_cache .ruff_cache .mypy_cache
+	rm -rf $(VENV) var .pytest_cache .ruff_cache .mypy_cache $(WEB)/node_modules $(WEB)/static/vendor test-artifacts

@@ -14,13 +14,14 @@ from app.api import errors
 from app.api.deps import AppState
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
-from app.api.routers import admin, destinations, health, incidents, routes, trips, users
+from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
 from app.db.tables import Network
 from app.memory import keep_freed_memory
 from app.services.predictor import Predictor
 from app.settings import Settings, get_settings
 from app.threads import single_threaded_blas
+from app.web import pages
 
 API_VERSION = "1.0.0"
 DESCRIPTION = """procab learns how people drive (maximum-entropy inverse optimal control) and predicts their
@@ -58,7 +59,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         engine.dispose()
 
-    app = FastAPI(title="procab", version=API_VERSION, description=DESCRIPTION, lifespan=lifespan)
+    app = FastAPI(
+        title="procab",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+        docs_url=None,  # served by app.web with local assets
+        redoc_url=None,
+    )
     app.state.procab = state
     errors.install(app)
     metrics.install(app)
@@ -68,8 +76,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         body_timeout_s=settings.body_timeout_s,
         path_limits={"/v1/match": settings.max_match_body_bytes},
     )  # outermost: before any parsing
-    for module in (routes, destinations, trips, users, admin, incidents, health):
+    for module in (routes, destinations, trips, networks, users, admin, incidents, health):
         app.include_router(module.router)
+    pages.install(app)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

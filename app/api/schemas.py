@@ -336,3 +336,68 @@ class IncidentOut(BaseModel):
 class IncidentsOut(BaseModel):
     incidents: list[IncidentOut]
     next_offset: int | None = Field(description="pass as offset for the next page; null on the last")
+
+
+class NetworkOut(BaseModel):
+    name: str
+    version: str
+    segments: int
+    bbox: tuple[float, float, float, float] = Field(description="west, south, east, north")
+    trained: bool = Field(description="whether any weights are active (personalised routes and predictions)")
+    feature_names: list[str]
+
+
+class NetworksOut(BaseModel):
+    networks: list[NetworkOut]
+
+
+class UserOut(BaseModel):
+    user_id: str
+    group: str
+    trips: int = Field(description="stored trips (all networks)")
+
+
+class UsersOut(BaseModel):
+    users: list[UserOut]
+    next_offset: int | None = Field(description="pass as offset for the next page; null on the last")
+
+
+class StoredTripOut(BaseModel):
+    trip_id: int
+    network: str
+    external_id: str
+    source: str
+    started_at: float | None
+    points: int
+    distance_m: float = Field(description="length of the matched path")
+
+
+class StoredTripsOut(BaseModel):
+    trips: list[StoredTripOut] = Field(description="newest first")
+    next_offset: int | None = Field(description="pass as offset for the next page; null on the last")
+
+
+class StoredTripDetail(StoredTripOut):
+    coordinates: list[tuple[float, float, float | None]] = Field(description="[lon, lat, t] as recorded")
+    segments: list[int] = Field(description="the matched path (its longest piece)")
+    geometry: Any = Field(description="the matched path as a GeoJSON LineString")
+
+
+class FeatureWeight(BaseModel):
+    feature: str
+    what: str = Field(description="what the feature counts, in words")
+    theta: float = Field(description="the served weight (reward per unit; negative: a cost)")
+    population_theta: float
+    seconds: float | None = Field(
+        description="the cost per unit as seconds of driving (60 θ / θ_time_min); null without a time weight"
+    )
+    population_seconds: float | None
+    words: str = Field(description="e.g. 'avoids left turns: 40 s each'")
+
+
+class WeightsExplainedOut(BaseModel):
+    user_id: str
+    network: str
+    weights: WeightsUsed
+    population_id: int
+    features: list[FeatureWeight]

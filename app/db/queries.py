@@ -169,6 +169,44 @@ def add_trips(session: Session, *, network: Network, trips: Iterable[NewTrip]) -
     return added, present
 
 
+def list_users(session: Session, *, only: str | None = None, limit: int, offset: int = 0) -> list[tuple[str, str, int]]:
+    """(user id, group, stored trips) by user id, optionally just one user."""
+    trips = select(func.count(Trip.id)).where(Trip.user_id == User.id).correlate(User).scalar_subquery()
+    query = select(User.external_id, User.group_key, trips).order_by(User.external_id)
+    if only is not None:
+        query = query.where(User.external_id == only)
+    return [(u, g, int(n)) for u, g, n in session.execute(query.limit(limit).offset(offset)).all()]
+
+
+def list_user_trips(
+    session: Session, *, user: str, network_id: int | None = None, limit: int, offset: int = 0
+) -> list[tuple[Trip, str]]:
+    """A user's stored trips, newest first (by start, then id), each with its network's name."""
+    query = (
+        select(Trip, Network.name)
+        .join(User, User.id == Trip.user_id)
+        .join(Network, Network.id == Trip.network_id)
+        .where(User.external_id == user)
+    )
+    if network_id is not None:
+        query = query.where(Trip.network_id == network_id)
+    query = query.order_by(Trip.started_at.desc(), Trip.id.desc()).limit(limit).offset(offset)
+    return [(trip, name) for trip, name in session.execute(query).all()]
+
+
+def get_user_trip(session: Session, *, user: str, trip_id: int) -> tuple[Trip, str]:
+    """One stored trip of a user, with its network's name (NotFound for another user's trip too)."""
+    found = session.execute(
+        select(Trip, Network.name)
+        .join(User, User.id == Trip.user_id)
+        .join(Network, Network.id == Trip.network_id)
+        .where(User.external_id == user, Trip.id == trip_id)
+    ).first()
+    if found is None:
+        raise NotFoundError(f"user {user!r} has no stored trip {trip_id}")
+    return found[0], found[1]
+
+
 def trip_id_of(session: Session, *, network_id: int, user: str, external_id: str) -> int | None:
     query = (
         select(Trip.id)

@@ -1,21 +1,153 @@
-"""DELETE /v1/users/{user_id}: remove a user and everything stored about them."""
+"""Users: who is stored, their trips and their weights in words (the map page reads these), and
+DELETE /v1/users/{user_id} (remove a user and everything stored about them)."""
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path
+import numpy as np
+from fastapi import APIRouter, Path, Query
 
 from app.api.deps import CallerDep, SessionDep, StateDep
+from app.api.geometry import path_geometry
+from app.api.routers.common import weights_used
+from app.api.schemas import (
+    FeatureWeight,
+    NetworkName,
+    StoredTripDetail,
+    StoredTripOut,
+    StoredTripsOut,
+    UserOut,
+    UsersOut,
+    WeightsExplainedOut,
+)
 from app.db import queries
+from app.db.tables import Trip
+from app.services.explain import explain
 
-router = APIRouter(prefix="/v1/users", tags=["privacy"])
+router = APIRouter(prefix="/v1/users", tags=["users"])
+
+UserPath = Annotated[str, Path(min_length=1, max_length=200)]
+Limit = Annotated[int, Query(ge=1, le=500)]
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 
-@router.delete("/{user_id}")
-def delete_user(
-    user_id: Annotated[str, Path(min_length=1, max_length=200)], state: StateDep, db: SessionDep, who: CallerDep
-) -> dict[str, Any]:
+@router.get("", response_model=UsersOut)
+def list_users(db: SessionDep, who: CallerDep, limit: Limit = 100, offset: Offset = 0) -> UsersOut:
+    """Stored users by id, with their group and trip count: all of them for an admin key (or a client key
+    bound to no user), only its own user for a key bound to one."""
+    only = None if who.role == "admin" or who.user is None else who.user
+    rows = queries.list_users(db, only=only, limit=limit + 1, offset=offset)
+    return UsersOut(
+        users=[UserOut(user_id=u, group=g, trips=n) for u, g, n in rows[:limit]],
+        next_offset=offset + limit if len(rows) > limit else None,
+    )
+
+
+def _trip_out(state: Any, db: Any, trip: Trip, network: str) -> dict[str, Any]:
+    served = state.predictor.network(queries.get_network(db, name=network))
+    length = served.network.length_m
+    path = np.asarray(trip.segment_path, dtype=np.int64)
+    path = path[(path >= 0) & (path < length.shape[0])]  # a path of an older version of the network
+    return {
+        "trip_id": trip.id,
+        "network": network,
+        "external_id": trip.external_id,
+        "source": trip.source,
+        "started_at": trip.started_at.timestamp() if trip.started_at else None,
+        "points": len(trip.points),
+        "distance_m": round(float(length[path].sum()), 1),
+    }
+
+
+@router.get("/{user_id}/trips", response_model=StoredTripsOut)
+def list_trips(
+    user_id: UserPath,
+    state: StateDep,
+    db: SessionDep,
+    who: CallerDep,
+    network: Annotated[NetworkName | None, Query()] = None,
+    limit: Limit = 50,
+    offset: Offset = 0,
+) -> StoredTripsOut:
+    """A user's stored trips, newest first (an admin key, or the user's own)."""
+    who.act_for(user_id)
+    network_id = None if network is None else queries.get_network(db, name=network).id
+    rows = queries.list_user_trips(db, user=user_id, network_id=network_id, limit=limit + 1, offset=offset)
+    return StoredTripsOut(
+        trips=[StoredTripOut(**_trip_out(state, db, trip, name)) for trip, name in rows[:limit]],
+        next_offset=offset + limit if len(rows) > limit else None,
+    )
+
+
+@router.get("/{user_id}/trips/{trip_id}", response_model=StoredTripDetail)
+def get_trip(
+    user_id: UserPath,
+    trip_id: Annotated[int, Path(ge=1, le=2**31 - 1)],
+    state: StateDep,
+    db: SessionDep,
+    who: CallerDep,
+) -> StoredTripDetail:
+    """One stored trip: its recorded points and its matched path (to replay it on the map page)."""
+    who.act_for(user_id)
+    trip, network = queries.get_user_trip(db, user=user_id, trip_id=trip_id)
+    served = state.predictor.network(queries.get_network(db, name=network))
+    path = np.asarray(trip.segment_path, dtype=np.int64)
+    path = path[(path >= 0) & (path < served.network.n_segments)]
+    coordinates = [
+        (round(float(p[0]), 6), round(float(p[1]), 6), None if len(p) < 3 or p[2] is None else float(p[2]))
+        for p in trip.points
+    ]
+    return StoredTripDetail(
+        **_trip_out(state, db, trip, network),
+        coordinates=coordinates,
+        segments=[int(s) for s in path],
+        geometry=path_geometry(served.network, path, "geojson"),
+    )
+
+
+@router.get("/{user_id}/weights", response_model=WeightsExplainedOut)
+def explained_weights(
+    user_id: UserPath,
+    state: StateDep,
+    db: SessionDep,
+    who: CallerDep,
+    network: Annotated[NetworkName | None, Query()] = None,
+) -> WeightsExplainedOut:
+    """The weights that serve the user (theirs, their group's or the population's) next to the population's,
+    each as seconds of driving per unit in words ("avoids left turns: 40 s each"): a path's probability is
+    ∝ exp(θ·f), so 60 θ_k / θ_time_min is what one unit of feature k costs in seconds of driving."""
+    who.act_for(user_id)
+    row = state.predictor.network_row(db, network)
+    resolved = state.predictor.resolve(db, row, user_id)
+    population_row, _ = queries.weights_for_user(db, network_id=row.id, user=None)
+    active = queries.active_weights(db, network_id=row.id)
+    population = active.get(("population", ""), population_row)
+    names = list(resolved.network.graph.feature_names)
+    mine = explain(names, list(resolved.weights.theta))
+    theirs = {e.feature: e for e in explain(list(population.feature_names), list(population.theta))}
+    return WeightsExplainedOut(
+        user_id=user_id,
+        network=row.name,
+        weights=weights_used(resolved),
+        population_id=population.id,
+        features=[
+            FeatureWeight(
+                feature=e.feature,
+                what=e.what,
+                theta=round(e.theta, 6),
+                population_theta=round(theirs[e.feature].theta, 6) if e.feature in theirs else 0.0,
+                seconds=e.seconds,
+                population_seconds=theirs[e.feature].seconds if e.feature in theirs else None,
+                words=e.words,
+            )
+            for e in mine
+        ],
+    )
+
+
+@router.delete("/{user_id}", tags=["privacy"])
+def delete_user(user_id: UserPath, state: StateDep, db: SessionDep, who: CallerDep) -> dict[str, Any]:
     """Delete the user's trips, live trips and their points, user-scope weights and bound API keys, in one
     transaction (an admin key, or the user's own). Every API process stops serving them at once: which
     weights serve a user and the destination priors are read from the database per request; this process

@@ -663,3 +663,69 @@ def test_jobs_are_listed_newest_first_with_paging(world, client):
     assert all(_decimals(job["progress"]) <= 3 for job in failed["jobs"] + first["jobs"])
     assert client.get("/v1/admin/jobs", headers=world.headers(world.client_key)).status_code == 403
     assert client.get("/v1/admin/jobs", params={"status": "nope"}, headers=world.headers()).status_code in (400, 422)
+
+
+def test_the_map_page_and_the_docs_are_served_with_local_assets_only(client):
+    page = client.get("/map")
+    assert page.status_code == 200 and "text/html" in page.headers["content-type"]
+    assert client.get("/", follow_redirects=False).headers["location"] == "/map"
+    docs = client.get("/docs").text
+    for html in (page.text, docs):
+        assert "https://" not in html.replace("https://www.openstreetmap.org", ""), "nothing from a CDN"
+    for asset in (
+        "/static/vendor/leaflet/leaflet.js",
+        "/static/map.js",
+        "/static/vendor/swagger-ui/swagger-ui-bundle.js",
+    ):
+        assert asset in page.text + docs and client.get(asset).status_code == 200
+
+
+def test_networks_and_their_segments_for_drawing(world, client):
+    networks = client.get("/v1/networks", headers=world.headers(world.client_key)).json()["networks"]
+    town = next(n for n in networks if n["name"] == "town")
+    assert town["segments"] == world.network.n_segments and town["trained"]
+    points = world.network.geometry_lonlat
+    expected = [points[:, 0].min(), points[:, 1].min(), points[:, 0].max(), points[:, 1].max()]
+    assert np.allclose(town["bbox"], expected, atol=1e-6)
+    geojson = client.get("/v1/networks/town/segments", headers=world.headers())
+    features = geojson.json()["features"]
+    assert len(features) == world.network.n_segments
+    s = 17
+    assert features[s]["properties"]["segment_id"] == s
+    assert np.allclose(features[s]["geometry"]["coordinates"], world.network.geometry(s), atol=1e-6)
+    encoded = client.get("/v1/networks/town/segments", params={"geometry": "polyline6"}, headers=world.headers()).json()
+    decoded = polyline.decode(encoded["features"][s]["geometry"], 6)
+    assert np.allclose([(lon, lat) for lat, lon in decoded], world.network.geometry(s), atol=1e-6)
+    again = client.get(
+        "/v1/networks/town/segments", headers={**world.headers(), "If-None-Match": geojson.headers["etag"]}
+    )
+    assert again.status_code == 304
+    assert client.get("/v1/networks/nowhere/segments", headers=world.headers()).status_code == 404
+    assert client.get("/v1/networks/town/segments").status_code == 401
+
+
+def test_users_their_stored_trips_and_their_weights_in_words(world, client):
+    everyone = client.get("/v1/users", params={"limit": 2}, headers=world.headers()).json()
+    assert len(everyone["users"]) == 2 and everyone["next_offset"] == 2
+    own = client.get("/v1/users", headers=world.headers(world.client_key)).json()["users"]
+    assert [u["user_id"] for u in own] == [world.user] and own[0]["trips"] > 0
+    trips = client.get(f"/v1/users/{world.user}/trips", headers=world.headers(world.client_key)).json()["trips"]
+    assert len(trips) == own[0]["trips"] and all(t["network"] == "town" for t in trips)
+    detail = client.get(f"/v1/users/{world.user}/trips/{trips[0]['trip_id']}", headers=world.headers()).json()
+    assert detail["segments"] and detail["geometry"]["type"] == "LineString"
+    other = str(world.drivers[1].user)
+    assert client.get(f"/v1/users/{other}/trips", headers=world.headers(world.client_key)).status_code == 403
+    assert client.get(f"/v1/users/{world.user}/trips/999999", headers=world.headers()).status_code == 404
+    weights = client.get(f"/v1/users/{world.user}/weights", headers=world.headers(world.client_key)).json()
+    assert weights["weights"]["scope"] == "user"
+    features = {f["feature"]: f for f in weights["features"]}
+    per_minute = features["time_min"]["theta"]
+    assert per_minute < 0 and features["time_min"]["seconds"] == 60.0
+    for f in features.values():
+        if f["feature"] == "time_min" or f["seconds"] is None or abs(f["seconds"]) < 0.5:
+            continue
+        # A weight of the same sign as time's is a cost: avoided, worth that many seconds of driving.
+        assert (f["seconds"] > 0) == (f["theta"] * per_minute > 0)
+        assert f["words"].startswith("avoids" if f["seconds"] > 0 else "prefers")
+        assert abs(f["seconds"] - 60.0 * f["theta"] / per_minute) < 0.1 + 1e-3 * abs(f["seconds"])
+    assert "left turns" in features["turn_left"]["words"]

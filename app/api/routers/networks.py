@@ -1,0 +1,120 @@
+"""GET /v1/networks and GET /v1/networks/{name}/segments: what is served, and its roads for drawing."""
+
+from __future__ import annotations
+
+import json
+import threading
+from typing import Annotated
+
+import numpy as np
+import polyline
+from fastapi import APIRouter, Path, Query, Request, Response
+from sqlalchemy import select
+
+from app.api.deps import CallerDep, SessionDep, StateDep
+from app.api.geometry import GeometryFormat
+from app.api.schemas import NetworkOut, NetworksOut
+from app.db import queries
+from app.db.tables import ActiveWeights, Network
+from app.services.predictor import ServedNetwork
+from models.network import ROAD_CLASSES
+
+router = APIRouter(prefix="/v1/networks", tags=["networks"])
+
+#: encoded segment collections by (network version, format): built once per process, a few MB for a city
+_PAYLOADS: dict[tuple[str, str], bytes] = {}
+_PAYLOADS_LOCK = threading.Lock()
+
+
+def _bbox(served: ServedNetwork) -> tuple[float, float, float, float]:
+    points = served.network.geometry_lonlat
+    west, south = points.min(axis=0)
+    east, north = points.max(axis=0)
+    return (round(float(west), 6), round(float(south), 6), round(float(east), 6), round(float(north), 6))
+
+
+def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
+    """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 string in place of the
+    geometry), with its id, road class and length; coordinates to 6 decimals."""
+    key = (served.version, fmt)
+    with _PAYLOADS_LOCK:
+        found = _PAYLOADS.get(key)
+    if found is not None:
+        return found
+    network = served.network
+    rounded = np.round(network.geometry_lonlat, 6)
+    offsets = network.geometry_offsets
+    features = []
+    for s in range(network.n_segments):
+        line = rounded[offsets[s] : offsets[s + 1]]
+        geometry: object
+        if fmt == "polyline6":
+            geometry = polyline.encode([(lat, lon) for lon, lat in line.tolist()], 6)
+        else:
+            geometry = {"type": "LineString", "coordinates": line.tolist()}
+        features.append(
+            {
+                "type": "Feature",
+                "geometry": geometry,
+                "properties": {
+                    "segment_id": s,
+                    "road_class": ROAD_CLASSES[int(network.road_class[s])],
+                    "length_m": round(float(network.length_m[s]), 1),
+                },
+            }
+        )
+    body = {
+        "type": "FeatureCollection",
+        "features": features,
+        "properties": {"network": served.name, "version": served.version, "bbox": _bbox(served)},
+    }
+    payload = json.dumps(body, separators=(",", ":")).encode()
+    with _PAYLOADS_LOCK:
+        _PAYLOADS[key] = payload
+    return payload
+
+
+@router.get("", response_model=NetworksOut)
+def list_networks(state: StateDep, db: SessionDep, _: CallerDep) -> NetworksOut:
+    """The networks this deployment serves (the newest version of each name), with their extent and whether
+    they have trained weights."""
+    names = sorted(set(db.scalars(select(Network.name))))
+    out = []
+    for name in names:
+        row = queries.get_network(db, name=name)
+        served = state.predictor.network(row)
+        trained = db.scalar(select(ActiveWeights.weights_id).where(ActiveWeights.network_id == row.id).limit(1))
+        out.append(
+            NetworkOut(
+                name=name,
+                version=row.version,
+                segments=row.n_segments,
+                bbox=_bbox(served),
+                trained=trained is not None,
+                feature_names=list(row.feature_names),
+            )
+        )
+    return NetworksOut(networks=out)
+
+
+@router.get(
+    "/{name}/segments",
+    responses={200: {"content": {"application/json": {}}, "description": "a GeoJSON FeatureCollection"}},
+)
+def segments(
+    name: Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")],
+    request: Request,
+    state: StateDep,
+    db: SessionDep,
+    _: CallerDep,
+    geometry: Annotated[GeometryFormat, Query(description="geojson LineStrings or polyline6 strings")] = "geojson",
+) -> Response:
+    """Every road segment of a network as a GeoJSON FeatureCollection (``segment_id``, ``road_class``,
+    ``length_m``) — the base layer of the map page. Cached by the client by its ETag (the network version)."""
+    row = queries.get_network(db, name=name)
+    etag = f'"{row.version}-{geometry}"'
+    headers = {"ETag": etag, "Cache-Control": "private, max-age=3600"}
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers=headers)
+    payload = _segments_payload(state.predictor.network(row), geometry)
+    return Response(payload, media_type="application/json", headers=headers)
