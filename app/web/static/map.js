@@ -80,7 +80,7 @@ function decodePolyline6(encoded) {
 const lonlatToLatLng = ([lon, lat]) => [lat, lon];
 const minutes = (s) => (s == null ? "–" : s < 90 ? `${Math.round(s)} s` : `${(s / 60).toFixed(1)} min`);
 const km = (m) => (m < 1000 ? `${Math.round(m)} m` : `${(m / 1000).toFixed(2)} km`);
-const percent = (p) => (p == null ? "no probability (untrained)" : `${(100 * p).toFixed(p < 0.01 ? 2 : 1)} %`);
+const percent = (p) => (p == null ? "no probability (untrained)" : p < 1e-4 ? "< 0.01 %" : `${(100 * p).toFixed(p < 0.01 ? 2 : 1)} %`);
 
 function heat(v) {
   // expected visits 0 → 1: yellow → red → dark red
@@ -316,6 +316,7 @@ async function replay() {
   const updates = Math.min(40, points.length);
   const created = await api("/v1/trips", { method: "POST", body: { user_id: state.user, network: state.network } });
   state.live = { id: created.trip_id, points, next: 0, updates, truth: points[points.length - 1] };
+  layers.routes.clearLayers(); layers.density.clearLayers(); layers.markers.clearLayers();
   state.posteriors = [];
   $("stop").disabled = false;
   $("trip-status").textContent = `Replaying trip #${tripId} as live trip ${created.trip_id}…`;
