@@ -101,7 +101,8 @@ def served_demo(tmp_path_factory) -> Iterator[ServedDemo]:
                     break
             except OSError:
                 if server.poll() is not None or time.monotonic() > deadline:
-                    raise AssertionError(f"procab serve did not start: {server.stderr.read() if server.stderr else ''}")
+                    said = server.stderr.read() if server.stderr else ""
+                    raise AssertionError(f"procab serve did not start: {said}") from None
                 time.sleep(0.3)
         values = [float(v) for v in example.groups()]
         yield ServedDemo(base, address.group(1), (values[0], values[1]), (values[2], values[3]), demo.stdout)

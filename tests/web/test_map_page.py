@@ -6,6 +6,7 @@ a stored trip replayed with the destination posterior changing point by point, t
 from __future__ import annotations
 
 import re
+from itertools import pairwise
 
 from tests.web.conftest import ARTIFACTS
 
@@ -41,9 +42,12 @@ def test_the_printed_address_shows_the_city_and_two_clicks_give_a_personalised_r
     page.wait_for_function("Number(document.body.dataset.density || 0) > 0", timeout=30_000)
     many = int(page.evaluate("document.body.dataset.density"))
     page.screenshot(path=str(ARTIFACTS / "map-route-density.png"))
-    page.evaluate(
-        "() => { const s = document.getElementById('density-threshold'); s.value = '0.3'; s.dispatchEvent(new Event('input')); }"
-    )
+    raise_threshold = """() => {
+        const slider = document.getElementById('density-threshold');
+        slider.value = '0.3';
+        slider.dispatchEvent(new Event('input'));
+    }"""
+    page.evaluate(raise_threshold)
     few = int(page.evaluate("document.body.dataset.density"))
     assert 0 < few < many, "a higher threshold shows fewer segments"
 
@@ -66,7 +70,7 @@ def test_a_replayed_trip_updates_the_destination_posterior_point_by_point(served
     page.screenshot(path=str(ARTIFACTS / "map-live-trip.png"))
     posteriors = page.evaluate("procab.state.posteriors")
     assert all(len(p) >= 1 for p in posteriors)
-    assert any(a != b for a, b in zip(posteriors, posteriors[1:])), "the posterior changes as points arrive"
+    assert any(a != b for a, b in pairwise(posteriors)), "the posterior changes as points arrive"
     assert page.locator("#places li").count() >= 3
     page.wait_for_function("document.getElementById('trip-status').textContent.includes('Done')", timeout=90_000)
     assert not page.errors, page.errors
