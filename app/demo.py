@@ -1,5 +1,6 @@
 """The embedded demo behind ``make run``: simulated drivers on the synthetic city go into the database,
-a training job learns their weights, and the active weights predict a new trip."""
+a training job learns their weights, and the active weights predict new trips (scored against fastest and
+shortest routes, and the destination as each trip unfolds)."""
 
 from __future__ import annotations
 
@@ -16,16 +17,31 @@ from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor
+from app.jobs.train import TrainingParameters
 from app.jobs.worker import train_now
 from models.destinations import DestinationTracker, SegmentIndex, destination_prior, places
-from models.drivers import path_polyline, planted_drivers, simulate_trips
+from models.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
 from models.features import travel_time_s
 from models.graph import TurnGraph
 from models.metrics import route_match
+from models.partition import PartitionSolver
 from models.planning import RoutePlanner, profile_turn_costs
 
 #: simulated trips start on 2026-07-01 (epoch seconds), one every ten minutes
 DEMO_EPOCH = 1_782_864_000.0
+
+
+#: the demo's drivers: twice as decided as the simulator's default population, and groups far apart, so that
+#: what personalisation learns shows (routes that beat fastest, destinations that narrow)
+DEMO_SCALE = 2.0
+DEMO_GROUP_SPREAD = 0.5
+TRIPS_PER_DRIVER = 25  # stored, for training
+HELD_OUT_PER_DRIVER = 5  # simulated after them, not stored: what the demo scores
+#: fractions of a held-out trip after which its destination is predicted
+FRACTIONS = (0.0, 0.25, 0.5, 0.75)
+NEAR_M = 300.0  # "the true destination" is every segment within this of its end
+#: the demo trains without per-segment residuals (simulated drivers have none) and over two strengths
+DEMO_TRAINING = TrainingParameters(residuals=False, strengths=(8.0, 32.0))
 
 
 @dataclass(frozen=True)
@@ -36,9 +52,10 @@ class DemoReport:
     training: dict[str, Any]
     population_cosine: float
     user_cosine_median: float
-    map_route_match: float
-    fastest_route_match: float
-    destination_found: bool
+    held_out: int
+    route_match: dict[str, float]  # mean share of each held-out route covered, by profile
+    destination_probability: dict[float, float]  # mean P(within NEAR_M of the true end) by fraction driven
+    destination_top3: dict[float, float]  # share of held-out trips whose end is in the top 3 places
     served_from: str
     example_user: str
     example_origin: tuple[float, float]
@@ -58,16 +75,22 @@ def run_demo(
     say: Callable[[str], None],
     on_progress: Callable[[float, str], None] | None = None,
 ) -> DemoReport:
-    """Simulate 2 groups × 3 drivers × 25 trips from planted weights, store them, train, and predict."""
+    """Simulate 2 groups × 3 drivers, each going between four places of their own (``habitual_trips``),
+    store 25 trips each, train, and score the next 5 of each driver with the active weights: personalised
+    routes against fastest and shortest, and the destination posterior as the trip unfolds."""
     artifact = load_network(data_dir, network_name)
     network = artifact.network
     graph = TurnGraph(network, artifact.features)
     rng = np.random.default_rng(seed)
-    say("simulating 2 groups × 3 drivers × 25 trips from planted weights")
-    population, _, drivers = planted_drivers(graph, 2, 3, rng)
-    trips = simulate_trips(graph, drivers, 25, rng)
+    total = TRIPS_PER_DRIVER + HELD_OUT_PER_DRIVER
+    say(f"simulating 2 groups × 3 drivers × {total} trips between places of their own, from planted weights")
+    base = {name: DEMO_SCALE * value for name, value in POPULATION_WEIGHTS.items() if name in graph.feature_names}
+    population, _, drivers = planted_drivers(graph, 2, 3, rng, base=base, group_spread=DEMO_GROUP_SPREAD)
+    trips, _ = habitual_trips(graph, drivers, total, rng)
+    stored = [t for k, t in enumerate(trips) if k % total < TRIPS_PER_DRIVER]
+    held_out = [t for k, t in enumerate(trips) if k % total >= TRIPS_PER_DRIVER]
     new_trips = []
-    for i, trip in enumerate(trips):
+    for i, trip in enumerate(stored):
         line = path_polyline(network, trip.segments)
         times = DEMO_EPOCH + 600.0 * i + 5.0 * np.arange(line.shape[0])
         new_trips.append(
@@ -88,30 +111,52 @@ def run_demo(
         added, _ = queries.add_trips(session, network=row, trips=new_trips)
     say(f"stored {added} new trips; training population, group and per-driver weights")
     job_id, result = train_now(
-        factory, data_dir=data_dir, network_id=network_id, executor=executor, on_progress=on_progress
+        factory,
+        data_dir=data_dir,
+        network_id=network_id,
+        parameters=DEMO_TRAINING,
+        executor=executor,
+        on_progress=on_progress,
     )
 
-    say("predicting a new trip of the first driver from the active weights")
-    driver = drivers[0]
+    say(f"scoring {len(held_out)} new trips of the drivers with the active weights")
     with factory() as session:
-        weights, served_from = queries.weights_for_user(session, network_id=network_id, user=f"driver-{driver.user}")
         active = queries.active_weights(session, network_id=network_id)
-        served = graph.with_segment_rewards(queries.segment_rewards_of(session, weights))  # θ with its residuals
-    theta = np.asarray(weights.theta)
+        served = {
+            d.user: queries.weights_for_user(session, network_id=network_id, user=f"driver-{d.user}") for d in drivers
+        }
     user_cosines = [
         _cosine(np.asarray(active[("user", f"driver-{d.user}")].theta), d.theta)
         for d in drivers
         if ("user", f"driver-{d.user}") in active
     ]
-    new_trip = simulate_trips(graph, [driver], 1, rng, min_distance_m=1500.0)[0].segments
-    origin, goal = int(new_trip[0]), int(new_trip[-1])
-    personal = RoutePlanner(network, -served.rewards(theta)).route(origin, goal)
-    fastest = RoutePlanner(network, profile_turn_costs(network, "fastest", travel_time_s(network))).route(origin, goal)
+    fastest = RoutePlanner(network, profile_turn_costs(network, "fastest", travel_time_s(network)))
+    shortest = RoutePlanner(network, profile_turn_costs(network, "shortest", network.length_m))
     index = SegmentIndex(network)
-    past_ends = np.array([t.segments[-1] for t in trips if t.user == driver.user], dtype=np.int64)
-    all_ends = np.array([t.segments[-1] for t in trips], dtype=np.int64)
-    tracker = DestinationTracker(served.solver(theta), destination_prior(network, index, past_ends, all_ends), origin)
-    top = places(index, np.exp(tracker.update(int(new_trip[len(new_trip) // 2]))), 3)
+    all_ends = np.array([t.segments[-1] for t in stored], dtype=np.int64)
+    matches: dict[str, list[float]] = {"personalised": [], "fastest": [], "shortest": []}
+    probability: dict[float, list[float]] = {f: [] for f in FRACTIONS}
+    top3: dict[float, list[bool]] = {f: [] for f in FRACTIONS}
+    for driver in drivers:
+        weights, _ = served[driver.user]
+        rewards = graph.rewards(np.asarray(weights.theta))
+        personal, solver = RoutePlanner(network, -rewards), PartitionSolver(graph.ordering, rewards)
+        past_ends = np.array([t.segments[-1] for t in stored if t.user == driver.user], dtype=np.int64)
+        prior = destination_prior(network, index, past_ends, all_ends)
+        for trip in (t for t in held_out if t.user == driver.user):
+            path = trip.segments
+            origin, goal = int(path[0]), int(path[-1])
+            for name, planner in (("personalised", personal), ("fastest", fastest), ("shortest", shortest)):
+                matches[name].append(route_match(network.length_m, path, planner.route(origin, goal).segments))
+            tracker = DestinationTracker(solver, prior, origin)
+            near = np.asarray(index.tree.query_ball_point(index.xy[goal], r=NEAR_M), dtype=np.int64)
+            for fraction in FRACTIONS:
+                at = int(path[int(fraction * (path.shape[0] - 1))])
+                posterior = prior / prior.sum() if fraction == 0.0 else np.exp(tracker.update(at))
+                probability[fraction].append(float(posterior[near].sum()))
+                top3[fraction].append(any(goal in place.segments for place in places(index, posterior, 3)))
+    example = held_out[0].segments
+    served_from = served[drivers[0].user][1]
     return DemoReport(
         trips_added=added,
         users=len(drivers),
@@ -119,11 +164,12 @@ def run_demo(
         training=result,
         population_cosine=_cosine(np.asarray(active[("population", "")].theta), population),
         user_cosine_median=float(np.median(user_cosines)) if user_cosines else float("nan"),
-        map_route_match=route_match(network.length_m, new_trip, personal.segments),
-        fastest_route_match=route_match(network.length_m, new_trip, fastest.segments),
-        destination_found=any(goal in place.segments for place in top),
+        held_out=len(held_out),
+        route_match={name: float(np.mean(values)) for name, values in matches.items()},
+        destination_probability={f: float(np.mean(v)) for f, v in probability.items()},
+        destination_top3={f: float(np.mean(v)) for f, v in top3.items()},
         served_from=served_from,
-        example_user=f"driver-{driver.user}",
-        example_origin=tuple(float(v) for v in network.geometry(origin)[0]),  # type: ignore[arg-type]
-        example_destination=tuple(float(v) for v in network.geometry(goal)[-1]),  # type: ignore[arg-type]
+        example_user=f"driver-{drivers[0].user}",
+        example_origin=tuple(float(v) for v in network.geometry(int(example[0]))[0]),  # type: ignore[arg-type]
+        example_destination=tuple(float(v) for v in network.geometry(int(example[-1]))[-1]),  # type: ignore[arg-type]
     )

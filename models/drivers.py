@@ -153,6 +153,53 @@ def sample_noisy_cost_path(
     return RoutePlanner(network, noisy, landmarks=0).route(origin, goal).segments
 
 
+def habitual_places(
+    network: RoadNetwork, n: int, rng: np.random.Generator, *, min_distance_m: float = 1500.0
+) -> NDArray[np.int64]:
+    """(n,) segments, pairwise at least ``min_distance_m`` apart (great circle between their ends): the
+    places one driver goes between (home, work, …). Raises ``ValueError`` when the network is too small."""
+    end = network.node_lonlat[network.segment_end_node]
+    chosen: list[int] = []
+    for _ in range(1000 * n):
+        if len(chosen) == n:
+            break
+        s = int(rng.integers(network.n_segments))
+        if all(haversine_m(end[s, 0], end[s, 1], end[c, 0], end[c, 1]) >= min_distance_m for c in chosen):
+            chosen.append(s)
+    if len(chosen) < n:
+        raise ValueError(f"could not place {n} segments {min_distance_m:.0f} m apart on this network")
+    return np.array(chosen, dtype=np.int64)
+
+
+def habitual_trips(
+    graph: TurnGraph,
+    drivers: list[Driver],
+    trips_per_driver: int,
+    rng: np.random.Generator,
+    *,
+    places_per_driver: int = 4,
+    min_distance_m: float = 1500.0,
+) -> tuple[list[SimulatedTrip], dict[Hashable, NDArray[np.int64]]]:
+    """Trips of drivers who go between a few places of their own: each driver's ``habitual_places``, and a
+    day of chained trips — each starts where the previous one ended and goes to another of the driver's
+    places, chosen at random, along a MaxEnt path of the driver's weights (seed Eq. 6). Returns the trips
+    (driver by driver, in order) and every driver's places."""
+    trips: list[SimulatedTrip] = []
+    places: dict[Hashable, NDArray[np.int64]] = {}
+    for driver in drivers:
+        own = habitual_places(graph.network, places_per_driver, rng, min_distance_m=min_distance_m)
+        places[driver.user] = own
+        rewards = graph.rewards(driver.theta)
+        solver = PartitionSolver(graph.ordering, rewards)
+        at = int(rng.integers(places_per_driver))
+        for _ in range(trips_per_driver):
+            to = int(rng.choice([k for k in range(places_per_driver) if k != at]))
+            path = sample_maxent_path(graph, solver, rewards, int(own[at]), int(own[to]), rng)
+            trips.append(SimulatedTrip(driver.user, driver.group, path))
+            at = to
+    return trips, places
+
+
 def simulate_trips(
     graph: TurnGraph,
     drivers: list[Driver],

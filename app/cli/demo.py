@@ -21,8 +21,9 @@ def demo(
     host: Annotated[str, typer.Option(help="where the API will serve (for the addresses printed)")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=1, max=65535, help="the API's port (for the addresses printed)")] = 8000,
 ) -> None:
-    """Build the embedded demo: a synthetic city, simulated drivers in the database, a training job, and a
-    prediction from the active weights."""
+    """Build the embedded demo: a synthetic city, simulated drivers in the database, a training job, and
+    predictions for new trips from the active weights (routes against fastest and shortest, destinations
+    as the trips unfold)."""
     settings = settings_of(ctx)
     stages = Stages()
     metadata = synthesise(
@@ -46,12 +47,18 @@ def demo(
         f"recovery   cosine(population θ, planted) = {result.population_cosine:.3f}; "
         f"median per-driver cosine {result.user_cosine_median:.3f}"
     )
+    matches = result.route_match
     typer.echo(
-        f"new trip   personalised MAP route ({result.served_from} weights) covers {result.map_route_match:.0%} "
-        f"of the true route (fastest route: {result.fastest_route_match:.0%})"
+        f"new trips  {result.held_out} more trips of the drivers (not stored; {result.served_from} weights): the "
+        f"personalised route covers "
+        f"{matches['personalised']:.0%} of the driven one, fastest {matches['fastest']:.0%}, shortest "
+        f"{matches['shortest']:.0%}"
     )
+    names = {0.0: "at the start", 0.25: "after a quarter", 0.5: "halfway", 0.75: "at three quarters"}
+    narrowing = " → ".join(f"{p:.0%} {names.get(f, f'at {f:.0%}')}" for f, p in result.destination_probability.items())
+    typer.echo(f"destination  P(within 300 m of where the trip ends): {narrowing}")
     typer.echo(
-        f"halfway    true destination {'is' if result.destination_found else 'is not'} in the top-3 predicted places"
+        "             in the top 3 places: " + " → ".join(f"{share:.0%}" for share in result.destination_top3.values())
     )
     with transaction(factory) as session:
         client_key, _ = new_key(session, role="client", user=result.example_user, name="demo client")

@@ -1,4 +1,5 @@
 import json
+import re
 import subprocess
 import sys
 
@@ -99,7 +100,18 @@ def test_demo_builds_stores_trains_and_predicts(tmp_path):
     assert result.exit_code == 0, result.output
     assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()
     assert "9 rows active: population, 2 groups, 6 users" in result.output
-    assert "cosine(population θ, planted)" in result.output and "personalised MAP route (user weights)" in result.output
+    assert "cosine(population θ, planted)" in result.output
+    # What the demo is for (issue 17): personalised routes clearly beat fastest, the destination narrows.
+    routes = re.search(
+        r"personalised route covers (\d+)% of the driven one, fastest (\d+)%, shortest (\d+)%", result.output
+    )
+    assert routes, result.output
+    personal, fastest, shortest = (int(v) for v in routes.groups())
+    assert personal >= fastest + 15 and personal >= shortest + 15
+    narrowing = re.search(
+        r"P\(within 300 m of where the trip ends\): (\d+)% .* → (\d+)% at three quarters", result.output
+    )
+    assert narrowing and int(narrowing.group(2)) >= 2 * int(narrowing.group(1)), result.output
     engine = create_engine(f"sqlite:///{tmp_path / 'procab.db'}")
     with engine.connect() as connection:
         assert connection.scalar(select(func.count()).select_from(Trip)) == 150
