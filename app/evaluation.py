@@ -87,6 +87,8 @@ GENERATORS = ("maxent", "noisy_cost")
 #: the newest timed training trips whose cut cases calibrate the trip-duration predictions
 CALIBRATION_TRIPS = 200
 Say = Callable[[str], None]
+#: (share of the work done, what is being done) — a progress bar's feed (``app.cli.common.Progress``)
+OnProgress = Callable[[float, str], None]
 
 
 class EvaluationError(ProcabError):
@@ -148,9 +150,11 @@ def trips_from_traces(
     group_by: str | None = None,
     workers: int | None = None,
     say: Say | None = None,
+    on_progress: OnProgress | None = None,
 ) -> tuple[list[EvaluationTrip], dict[str, int]]:
     """Map-match traces and keep the longest matched piece of each (≥ 2 segments). A driver's group is their
-    most frequent value of the trace tag ``group_by`` (e.g. Porto's CALL_TYPE), else everyone is in 'all'."""
+    most frequent value of the trace tag ``group_by`` (e.g. Porto's CALL_TYPE), else everyone is in 'all'.
+    ``on_progress`` hears of every matched trace."""
     say = say or (lambda message: None)
     if group_by is not None and traces and not any(group_by in trace.tags for trace in traces):
         known = sorted({key for trace in traces for key in trace.tags})
@@ -159,7 +163,9 @@ def trips_from_traces(
     kept: list[tuple[Trace, NDArray[np.int64], tuple[Any, ...]]] = []
     unmatched = short = 0
     index = SegmentGeometryIndex(network)
-    for trace, matched in zip(traces, match_traces(network, traces, workers=workers), strict=True):
+    for k, (trace, matched) in enumerate(zip(traces, match_traces(network, traces, workers=workers), strict=True)):
+        if on_progress is not None:
+            on_progress((k + 1) / len(traces), f"matching ({k + 1}/{len(traces)} trips)")
         if not matched.pieces:
             unmatched += 1
         elif matched.segments.shape[0] < 2:
@@ -298,10 +304,21 @@ def evaluate(
     executor: Executor | None = None,
     meta: dict[str, Any] | None = None,
     say: Say | None = None,
+    on_progress: OnProgress | None = None,
 ) -> Evaluation:
     """Split, fit every model on the training trips, score the test trips. ``truth`` (planted drivers' θ)
-    adds the oracle rows."""
-    say = say or (lambda message: None)
+    adds the oracle rows. Stages go to ``on_progress`` with the share of fits and scorings done when it is
+    given, else to ``say``."""
+    if on_progress is not None:
+        steps = {"done": 0, "total": 20}  # made exact once the models are known
+
+        def say(message: str) -> None:  # every stage but a fit's own lines is a step
+            if not message.startswith("  "):
+                steps["done"] += 1
+            on_progress(min(steps["done"] / steps["total"], 1.0), message.strip())
+
+    else:
+        say = say or (lambda message: None)
     train_index, test_index = split_trips(trips, config.split, config.seed, config.test_share)
     train, test = labelled(trips, train_index), labelled(trips, test_index)
     if config.clean:  # every model learns from training paths without matching spurs; test paths stay as matched
@@ -379,6 +396,8 @@ def evaluate(
         if truth is not None:
             oracle = WeightsPredictor("Oracle (true weights)", lambda user, group: truth[user])
             routes.append(oracle)
+        if on_progress is not None:  # split, fit + score per route model, then (at most 9) destination models
+            steps["total"] = steps["done"] + 2 * len(routes) + 9 + 1
         for model in routes:
             say(f"fitting {model.name}")
             timed(model.name, partial(model.fit, graph, train))
@@ -412,6 +431,8 @@ def evaluate(
     destinations = [model for key, model in destination_candidates if key in chosen or key == "trivial"]
     if oracle is not None:
         destinations.append(MaxEntDestinations(oracle))
+    if on_progress is not None:  # now known: one step per destination model, and the durations
+        steps["total"] = steps["done"] + len(destinations) + 1
     for destination_model in destinations:
         name = f"{destination_model.name} (destinations)"
         say(f"fitting and scoring {name}")

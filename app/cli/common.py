@@ -90,6 +90,24 @@ class Progress:
             self.bar.close()
 
 
+def print_table(headers: list[str], rows: list[list[Any]], *, empty: str, right: frozenset[str] = frozenset()) -> None:
+    """Rows under their column headers, each column as wide as its widest cell (those named in ``right``
+    aligned right, as numbers are); ``empty`` instead when there are none."""
+    if not rows:
+        typer.echo(empty)
+        return
+    cells = [[str(value) for value in row] for row in rows]
+    widths = [max(len(headers[k]), *(len(row[k]) for row in cells)) for k in range(len(headers))]
+
+    def line(values: list[str]) -> str:
+        padded = [v.rjust(w) if h in right else v.ljust(w) for v, w, h in zip(values, widths, headers, strict=True)]
+        return "  ".join(padded).rstrip()
+
+    typer.echo(line(headers))
+    for row in cells:
+        typer.echo(line(row))
+
+
 def settings_of(ctx: typer.Context) -> Settings:
     settings = ctx.obj
     assert isinstance(settings, Settings)

@@ -12,7 +12,7 @@ import typer
 from sqlalchemy import select
 
 from app.catalog import register_current_network
-from app.cli.common import Progress, cli, open_database, settings_of
+from app.cli.common import Progress, cli, open_database, print_table, settings_of
 from app.db import queries
 from app.db.engine import database_url, make_engine, transaction
 from app.db.migrate import current_revision, downgrade, head_revision, upgrade
@@ -214,13 +214,23 @@ def jobs_list(ctx: typer.Context, limit: Annotated[int, typer.Option(min=1)] = 2
             .order_by(TrainingJob.id.desc())
             .limit(limit)
         ).all()
-    if not rows:
-        typer.echo("no jobs")
-    for job, name in rows:
-        typer.echo(
-            f"{job.id}\t{job.status}\t{job.progress:.0%}\t{name}\t{job.scope}\t{job.created_at:%Y-%m-%d %H:%M:%S}"
-            f"\t{job.stage}"
-        )
+    print_table(
+        ["id", "status", "progress", "network", "scope", "created", "stage"],
+        [
+            [
+                job.id,
+                job.status,
+                f"{job.progress:.0%}",
+                name,
+                job.scope,
+                f"{job.created_at:%Y-%m-%d %H:%M:%S}",
+                job.stage,
+            ]
+            for job, name in rows
+        ],
+        empty="no jobs",
+        right=frozenset({"id", "progress"}),
+    )
 
 
 @jobs_cli.command("show")
@@ -245,21 +255,34 @@ def weights_list(
     with factory() as session:
         network_id = queries.get_network(session, name=network).id if network else None
         rows = queries.list_weights(session, network_id=network_id, limit=limit)
-    if not rows:
-        typer.echo("no weights")
+    table = []
     for row, active in rows:
         metrics = row.metrics
         score = (
-            f"held-out LL {metrics['held_out_log_likelihood']:.2f} ({metrics['held_out_trips']} trips)"
+            f"{metrics['held_out_log_likelihood']:.2f} ({metrics['held_out_trips']} trips)"
             if metrics.get("held_out_trips")
-            else f"{metrics.get('train_trips', 0)} train trips"
+            else f"– ({metrics.get('train_trips', 0)} train trips)"
         )
         bound = metrics.get("spectral_radius_bound")
-        margin = f"ρ(A) ≤ {bound:.3f}" if bound is not None else "ρ(A) unknown"
-        typer.echo(
-            f"{'*' if active else ' '} {row.id}\t{row.scope}\t{row.scope_key or '-'}\tjob {row.job_id}\t"
-            f"{row.created_at:%Y-%m-%d %H:%M:%S}\t{score}\t{margin}"
+        margin = f"{bound:.3f}" if bound is not None else "unknown"
+        table.append(
+            [
+                "*" if active else "",
+                row.id,
+                row.scope,
+                row.scope_key or "-",
+                row.job_id if row.job_id is not None else "-",
+                f"{row.created_at:%Y-%m-%d %H:%M:%S}",
+                score,
+                margin,
+            ]
         )
+    print_table(
+        ["active", "id", "scope", "key", "job", "created", "held-out LL per trip", "ρ(A) ≤"],
+        table,
+        empty="no weights",
+        right=frozenset({"id", "job"}),
+    )
 
 
 @weights_cli.command("activate")

@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 
 import typer
 
-from app.cli.common import Stages, choice, cli, settings_of
+from app.cli.common import Progress, Stages, choice, cli, settings_of
 from app.evaluation import (
     GENERATORS,
     MODELS,
@@ -114,9 +114,13 @@ def evaluate_command(
         read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson"]))
         for line in summarise_errors(read.errors):
             typer.echo(f"skipped    {line}", err=True)
-        evaluation_trips, stats = trips_from_traces(
-            graph.network, read.traces, group_by=group_by, workers=workers, say=stages
-        )
+        matching = Progress("matching")
+        try:
+            evaluation_trips, stats = trips_from_traces(
+                graph.network, read.traces, group_by=group_by, workers=workers, say=stages, on_progress=matching
+            )
+        finally:
+            matching.close()
         meta |= {"source": trips.name, "matching": stats, "rejected_rows": len(read.errors)}
     else:
         generator = choice(planted or "", Literal["maxent", "noisy_cost"])
@@ -125,9 +129,13 @@ def evaluate_command(
             graph, generator, seed, groups=groups, users_per_group=drivers_per_group, trips_per_user=trips_per_driver
         )
         meta |= {"source": f"planted drivers ({generator} generator)", "generator": generator}
-    result = evaluate(
-        graph, evaluation_trips, config, truth=truth, executor=LocalExecutor(workers), meta=meta, say=stages
-    )
+    show = Progress("evaluating")
+    try:
+        result = evaluate(
+            graph, evaluation_trips, config, truth=truth, executor=LocalExecutor(workers), meta=meta, on_progress=show
+        )
+    finally:
+        show.close()
     files = write_report(result, out)
     stages("done")
     for path in files:

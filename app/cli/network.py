@@ -10,7 +10,7 @@ import numpy as np
 import typer
 
 from app.catalog import register_current_network
-from app.cli.common import Stages, choice, cli, open_database, settings_of
+from app.cli.common import Stages, choice, cli, open_database, print_table, settings_of
 from app.db.engine import transaction
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
@@ -162,8 +162,13 @@ def network_list(ctx: typer.Context) -> None:
     """List stored networks."""
     settings = settings_of(ctx)
     names = list_networks(settings.data_dir)
-    if not names:
-        typer.echo(f"no networks in {settings.data_dir}")
+    rows = []
     for name in names:
         metadata = read_metadata(settings.data_dir, name)
-        typer.echo(f"{name}\t{metadata['version']}\t{metadata['segments']:,} segments\t{metadata['turns']:,} turns")
+        rows.append([name, metadata["version"], f"{metadata['segments']:,}", f"{metadata['turns']:,}"])
+    print_table(
+        ["name", "version", "segments", "turns"],
+        rows,
+        empty=f"no networks in {settings.data_dir}",
+        right=frozenset({"segments", "turns"}),
+    )

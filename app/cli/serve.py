@@ -11,7 +11,7 @@ from sqlalchemy import select
 
 from app.api.protocol import HeaderDeadlineProtocol
 from app.auth import new_key
-from app.cli.common import cli, open_database, settings_of
+from app.cli.common import cli, open_database, print_table, settings_of
 from app.db import queries
 from app.db.engine import database_url, transaction
 from app.db.tables import ApiKey, User
@@ -76,9 +76,22 @@ def keys_list(ctx: typer.Context) -> None:
     factory = open_database(settings_of(ctx))
     with factory() as session:
         rows = session.execute(select(ApiKey, User.external_id).outerjoin(User, User.id == ApiKey.user_id)).all()
-    for row, user in rows:
-        state = f"revoked {row.revoked_at:%Y-%m-%d}" if row.revoked_at else "active"
-        typer.echo(f"{row.id}\t{row.prefix}…\t{row.role}\t{user or '-'}\t{state}\t{row.name}")
+    print_table(
+        ["id", "key", "role", "user", "state", "name"],
+        [
+            [
+                row.id,
+                f"{row.prefix}…",
+                row.role,
+                user or "-",
+                f"revoked {row.revoked_at:%Y-%m-%d}" if row.revoked_at else "active",
+                row.name,
+            ]
+            for row, user in rows
+        ],
+        empty="no keys (procab keys create)",
+        right=frozenset({"id"}),
+    )
 
 
 @keys_cli.command("revoke")

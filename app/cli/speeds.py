@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 
 from app.catalog import register_current_network
-from app.cli.common import Progress, cli, open_database, settings_of
+from app.cli.common import Progress, cli, open_database, print_table, settings_of
 from app.db import queries
 from app.db.engine import transaction
 from app.jobs.speeds import build_travel_times
@@ -67,10 +67,22 @@ def speeds_list(ctx: typer.Context, network: Annotated[str, typer.Option(help="S
     with transaction(factory) as session:
         row = queries.get_network(session, name=network)
         rows = queries.list_travel_times(session, network_id=row.id)
-        typer.echo(f"{'':1} {'id':>5}  {'created':20} {'timezone':18} {'trips':>6}  held-out error (learned / posted)")
+        table = []
         for r in rows:
             errors = r.metrics.get("median_abs_error_s", {})
-            typer.echo(
-                f"{'*' if r.active else ' '} {r.id:>5}  {r.created_at:%Y-%m-%d %H:%M:%S}  {r.timezone:18} "
-                f"{r.metrics.get('trips', 0):>6}  {errors.get('learned', '–')} / {errors.get('posted', '–')} s"
+            table.append(
+                [
+                    "*" if r.active else "",
+                    r.id,
+                    f"{r.created_at:%Y-%m-%d %H:%M:%S}",
+                    r.timezone,
+                    r.metrics.get("trips", 0),
+                    f"{errors.get('learned', '–')} / {errors.get('posted', '–')} s",
+                ]
             )
+    print_table(
+        ["active", "id", "created", "timezone", "trips", "held-out median error (learned / posted)"],
+        table,
+        empty=f"no travel times for {network} (procab speeds build)",
+        right=frozenset({"id", "trips"}),
+    )

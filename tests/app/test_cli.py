@@ -24,8 +24,8 @@ def test_synth_then_info_and_list(tmp_path):
     metadata = json.loads(info.stdout)
     assert metadata["name"] == "small" and metadata["source"]["seed"] == 3
     assert 500 < metadata["segments"] < 700
-    listing = invoke("network", "list", data_dir=tmp_path)
-    assert "small" in listing.output
+    listing = invoke("network", "list", data_dir=tmp_path).output.splitlines()
+    assert listing[0].split() == ["name", "version", "segments", "turns"] and listing[1].startswith("small ")
     verified = invoke("network", "info", "small", "--verify", data_dir=tmp_path)
     assert verified.exit_code == 0 and "content hash matches" in verified.output
 
@@ -191,19 +191,21 @@ def test_users_train_jobs_and_weights_commands(tmp_path, monkeypatch):
     trained = invoke("train", "--network", "demo", "--max-iter", "30", data_dir=tmp_path)
     assert trained.exit_code == 0, trained.output
     assert "succeeded on local" in trained.output and "groups" in trained.output
-    jobs = invoke("jobs", "list", data_dir=tmp_path)
-    assert jobs.output.splitlines()[0].split("\t")[:2] == ["2", "succeeded"]
+    jobs = invoke("jobs", "list", data_dir=tmp_path).output.splitlines()
+    assert jobs[0].split()[:3] == ["id", "status", "progress"]  # a table under its headers
+    assert jobs[1].split()[:2] == ["2", "succeeded"]
     shown = json.loads(invoke("jobs", "show", "2", data_dir=tmp_path).stdout)
     # Groups with trips: 30-39 (two regrouped drivers), g0 (its third driver) and g1; 60+ has no trips yet.
     assert shown["status"] == "succeeded" and shown["result"]["groups"] == 3
     listing = invoke("weights", "list", "--network", "demo", data_dir=tmp_path).output.splitlines()
-    first_population = [line for line in listing if "\tpopulation\t" in line][-1]
-    weights_id = first_population.split("\t")[0].strip(" *")
+    assert listing[0].split()[:3] == ["active", "id", "scope"]
+    first_population = [line for line in listing if " population " in line][-1]
+    weights_id = first_population.split()[0]
     assert not first_population.startswith("*")  # the newer training's row is active
     rolled = invoke("weights", "activate", weights_id, data_dir=tmp_path)
     assert rolled.exit_code == 0 and f"weights {weights_id} for population" in rolled.output
     listing = invoke("weights", "list", "--network", "demo", data_dir=tmp_path).output.splitlines()
-    assert any(line.startswith(f"* {weights_id}\t") for line in listing)
+    assert any(line.split()[:2] == ["*", weights_id] for line in listing)
     queued = invoke("train", "--network", "demo", "--queue", data_dir=tmp_path)
     assert "queued job 3" in queued.output
     worker = invoke("worker", "--once", data_dir=tmp_path)
