@@ -1,4 +1,11 @@
 # One image for both roles: the API (`procab serve`) and the training worker (`procab worker`).
+
+# The map page's front-end libraries, from the npm registry at build time (nothing is fetched at run time).
+FROM node:20-slim AS web
+WORKDIR /web
+COPY app/web/package.json app/web/package-lock.json ./
+RUN npm ci --ignore-scripts --no-audit --no-fund --loglevel=error
+
 FROM python:3.11-slim AS base
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
@@ -17,7 +24,9 @@ COPY app ./app
 COPY models ./models
 COPY migrations ./migrations
 COPY alembic.ini ./
-RUN pip install -e . \
+COPY --from=web /web/node_modules ./app/web/node_modules
+RUN python -m app.web.build && rm -rf app/web/node_modules \
+    && pip install -e . \
     && apt-get purge -y build-essential && apt-get autoremove -y \
     && useradd --system --home-dir /var/lib/procab --create-home procab
 
