@@ -15,6 +15,11 @@ from models.network import RoadNetwork
 GeometryFormat = Literal["geojson", "polyline6"]
 
 
+def significant(value: float, digits: int = 6) -> float:
+    """A probability (or any float) to ``digits`` significant digits: tiny ones keep their size."""
+    return float(f"{value:.{digits}g}")
+
+
 def parse_lonlat(field: str, text: str) -> tuple[float, float]:
     """'LON,LAT' → (lon, lat), checked."""
     parts = text.split(",")

@@ -13,7 +13,7 @@ from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, CallerDep, SessionDep, StateDep
-from app.api.geometry import path_geometry
+from app.api.geometry import path_geometry, significant
 from app.api.routers.common import weights_used
 from app.api.schemas import (
     DestinationOut,
@@ -46,7 +46,7 @@ def destinations_out(
         out.append(
             DestinationOut(
                 location=(round(p.lon, 6), round(p.lat, 6)),
-                probability=p.probability,
+                probability=significant(p.probability),
                 segment_id=p.segment,
                 remaining_s=None if eta is None else round(eta.mean_s, 1),
                 remaining_interval_s=interval,  # type: ignore[arg-type]
@@ -131,7 +131,7 @@ def _match(raw: bytes, state: AppState, db: Session) -> MatchOut:
             MatchedPoint(
                 location=(round(float(lon), 6), round(float(lat), 6)),
                 segment_id=segment,
-                distance_m=round(float(result.point_distance[i]), 2),
+                distance_m=round(float(result.point_distance[i]), 1),
             )
         )
     network = served.network

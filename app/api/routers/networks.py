@@ -21,8 +21,8 @@ from models.network import ROAD_CLASSES
 
 router = APIRouter(prefix="/v1/networks", tags=["networks"])
 
-#: encoded segment collections by (network version, format): built once per process, a few MB for a city
-_PAYLOADS: dict[tuple[str, str], bytes] = {}
+#: encoded segment collections by (name, version, format): built once per process, a few MB for a city
+_PAYLOADS: dict[tuple[str, str, str], bytes] = {}
 _PAYLOADS_LOCK = threading.Lock()
 
 
@@ -36,7 +36,7 @@ def _bbox(served: ServedNetwork) -> tuple[float, float, float, float]:
 def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 string in place of the
     geometry), with its id, road class and length; coordinates to 6 decimals."""
-    key = (served.version, fmt)
+    key = (served.name, served.version, fmt)
     with _PAYLOADS_LOCK:
         found = _PAYLOADS.get(key)
     if found is not None:

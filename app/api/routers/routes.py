@@ -10,7 +10,7 @@ from fastapi import APIRouter, Query
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
-from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature
+from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature, significant
 from app.api.routers.common import weights_used, weights_used_if_any
 from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
@@ -61,7 +61,7 @@ def _waypoint(end: Endpoint) -> Waypoint:
     return Waypoint(
         location=(round(end.lonlat[0], 6), round(end.lonlat[1], 6)),
         segment_id=end.segment,
-        distance_m=round(end.distance_m, 2),
+        distance_m=round(end.distance_m, 1),
     )
 
 
@@ -122,7 +122,7 @@ def routes(
                 duration_interval_s=None
                 if duration.interval_s is None
                 else (round(duration.interval_s[0], 1), round(duration.interval_s[1], 1)),
-                probability=probability,
+                probability=None if probability is None else significant(probability),
                 segments=[int(s) for s in route.segments],
             )
         )

@@ -37,7 +37,7 @@ def test_routes_are_connected_most_probable_first_and_personalised(world, client
     routes = body["routes"]
     probabilities = [r["probability"] for r in routes]
     assert probabilities == sorted(probabilities, reverse=True)
-    assert all(0.0 < p <= 1.0 for p in probabilities) and sum(probabilities) <= 1.0 + 1e-9
+    assert all(0.0 < p <= 1.0 for p in probabilities) and sum(probabilities) <= 1.0 + 1e-5  # 6 significant digits
     first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
     for route in routes:
         segments = np.asarray(route["segments"])
@@ -614,12 +614,12 @@ def test_the_profiles_best_route_comes_first_with_rounded_numbers_and_waypoints_
     assert key(routes[0]) <= min(key(r) for r in routes) + 0.05
     for route in routes:
         assert _decimals(route["distance_m"]) <= 1 and _decimals(route["duration_s"]) <= 1
-        assert 0.0 < route["probability"] <= 1.0
+        assert 0.0 < route["probability"] <= 1.0 and float(f"{route['probability']:.6g}") == route["probability"]
         line = route["geometry"]["coordinates"]
         assert all(_decimals(v) <= 6 for point in line for v in point)
         assert line[0] == list(body["waypoints"][0]["location"]) and line[-1] == list(body["waypoints"][1]["location"])
     for waypoint in body["waypoints"]:
-        assert all(_decimals(v) <= 6 for v in waypoint["location"])
+        assert all(_decimals(v) <= 6 for v in waypoint["location"]) and _decimals(waypoint["distance_m"]) <= 1
 
 
 def test_fastest_and_shortest_routes_need_no_training(world, client, tmp_path):
@@ -627,6 +627,7 @@ def test_fastest_and_shortest_routes_need_no_training(world, client, tmp_path):
     weights), while the personalised profile says what is missing."""
     from app.catalog import register_current_network
     from app.db.engine import transaction
+    from app.db.tables import Network
     from app.io.artifacts import save_network
 
     save_network(world.data_dir, "untrained", world.network)
@@ -634,15 +635,19 @@ def test_fastest_and_shortest_routes_need_no_training(world, client, tmp_path):
         register_current_network(session, world.data_dir, "untrained")
     _, origin, destination = od(world, 2)
     query = {"origin": origin, "destination": destination, "user_id": world.user, "network": "untrained"}
-    for profile in ("fastest", "shortest"):
-        response = client.get("/v1/routes", params={**query, "profile": profile, "alternatives": 2},
-                              headers=world.headers())  # fmt: skip
-        assert response.status_code == 200, response.text
-        body = response.json()
-        assert body["weights"] is None and body["durations"]["source"] == "posted"
-        assert all(r["probability"] is None for r in body["routes"]) and body["routes"][0]["distance_m"] > 0
-    response = client.get("/v1/routes", params=query, headers=world.headers())
-    assert response.status_code == 404 and "procab train" in response.json()["detail"]
+    try:
+        for profile in ("fastest", "shortest"):
+            response = client.get("/v1/routes", params={**query, "profile": profile, "alternatives": 2},
+                                  headers=world.headers())  # fmt: skip
+            assert response.status_code == 200, response.text
+            body = response.json()
+            assert body["weights"] is None and body["durations"]["source"] == "posted"
+            assert all(r["probability"] is None for r in body["routes"]) and body["routes"][0]["distance_m"] > 0
+        response = client.get("/v1/routes", params=query, headers=world.headers())
+        assert response.status_code == 404 and "procab train" in response.json()["detail"]
+    finally:  # the other tests of this module serve one network
+        with transaction(world.factory) as session:
+            session.query(Network).filter(Network.name == "untrained").delete()
 
 
 def test_jobs_are_listed_newest_first_with_paging(world, client):
