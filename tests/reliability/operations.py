@@ -1,4 +1,5 @@
-"""The API against its own OpenAPI document, on both backends (issue 14).
+"""The API against its own OpenAPI document (issue 14): the check the two ``test_schemathesis_*`` files run,
+one per backend, so that pytest-xdist runs the backends side by side (each takes ~4 min).
 
 Generated requests (valid and invalid, ``PROCAB_SCHEMATHESIS_EXAMPLES`` per operation) go to the app in
 process over a served world (a small city with trained weights, an admin key). Every schemathesis check is
@@ -30,7 +31,7 @@ DOMAIN_RULES = ("earlier than", "must not decrease", "needs a non-empty users li
                 "must be after starts_at", "lasts at most", "has segments 0..", "has its midpoint inside")  # fmt: skip
 
 
-def test_every_operation_answers_as_documented(world):
+def every_operation_answers_as_documented(world) -> None:  # type: ignore[no-untyped-def]
     app = create_app(world.settings())
     failures: list[str] = []
     calls = 0
