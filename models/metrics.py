@@ -83,3 +83,23 @@ def turn_accuracy(predicted_next: NDArray[np.int64], true_next: NDArray[np.int64
     if predicted_next.shape != true_next.shape:
         raise ValueError("one prediction per decision")
     return float(np.mean(predicted_next == true_next)) if true_next.size else float("nan")
+
+
+def adjusted_rand_index(truth: NDArray[np.integer], found: NDArray[np.integer]) -> float:
+    """Hubert and Arabie's adjusted Rand index of two labellings (n,) of the same items: 1 for the same
+    partition (whatever the label names), about 0 for independent ones."""
+    truth, found = np.asarray(truth), np.asarray(found)
+    if truth.shape != found.shape or truth.ndim != 1:
+        raise ValueError("two labellings of the same items are needed")
+    _, a = np.unique(truth, return_inverse=True)
+    _, b = np.unique(found, return_inverse=True)
+    table = np.zeros((a.max() + 1, b.max() + 1))
+    np.add.at(table, (a, b), 1.0)
+
+    def pairs(x: NDArray[np.float64]) -> float:
+        return float((x * (x - 1.0) / 2.0).sum())
+
+    both, rows, columns = pairs(table), pairs(table.sum(axis=1)), pairs(table.sum(axis=0))
+    expected = rows * columns / pairs(np.array([float(truth.shape[0])]))
+    top = 0.5 * (rows + columns)
+    return 1.0 if top == expected else (both - expected) / (top - expected)

@@ -1,0 +1,96 @@
+"""Latent driver types by EM (issue 18): the pieces against brute force, and planted types recovered."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from models.driver_types import choose_types, driver_log_likelihoods, fit_types, type_posterior
+from models.drivers import planted_drivers, simulate_trips
+from models.features import turn_features
+from models.graph import TurnGraph
+from models.learning import MaxEntIRL, trip_data, trip_log_likelihoods
+from models.metrics import adjusted_rand_index
+from models.synthetic import synthetic_city
+
+
+def test_adjusted_rand_index_against_pair_counting():
+    """Against its definition, counted over every pair of items, on random labellings; and known values."""
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        n = int(rng.integers(4, 12))
+        a, b = rng.integers(0, 3, n), rng.integers(0, 4, n)
+        pairs = list(itertools.combinations(range(n), 2))
+        same_a = np.array([a[i] == a[j] for i, j in pairs])
+        same_b = np.array([b[i] == b[j] for i, j in pairs])
+        index = float((same_a & same_b).sum())
+        expected = same_a.sum() * same_b.sum() / len(pairs)
+        top = 0.5 * (same_a.sum() + same_b.sum())
+        want = 1.0 if top == expected else (index - expected) / (top - expected)
+        assert adjusted_rand_index(a, b) == pytest.approx(want, abs=1e-12)
+    assert adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([1, 1, 0, 0])) == 1.0
+    assert adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([0, 0, 1, 2])) == pytest.approx(4 / 7)
+    assert adjusted_rand_index(np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1])) == pytest.approx(-0.5)
+
+
+def test_type_posterior_is_bayes_rule():
+    rng = np.random.default_rng(1)
+    log_likelihood, log_weights = rng.normal(-20, 5, (6, 3)), np.log(np.array([0.5, 0.3, 0.2]))
+    posterior, marginal = type_posterior(log_likelihood, log_weights)
+    joint = np.exp(log_likelihood) * np.exp(log_weights)
+    np.testing.assert_allclose(posterior, joint / joint.sum(axis=1, keepdims=True), rtol=1e-10)
+    np.testing.assert_allclose(marginal, np.log(joint.sum(axis=1)), rtol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def typed_city():
+    """3 planted types far apart, 8 drivers each (a driver = their type's θ and a little of their own),
+    20 trips per driver; the labels are kept only to score the fit."""
+    rng = np.random.default_rng(4)
+    network, _ = synthetic_city(900, rng)
+    graph = TurnGraph(network, turn_features(network))
+    _, types, drivers = planted_drivers(graph, 3, 8, rng, group_spread=1.2, user_spread=0.05)
+    trips = simulate_trips(graph, drivers, 20, rng, min_distance_m=600.0)
+    index = {d.user: u for u, d in enumerate(drivers)}
+    data = trip_data(graph, [t.segments for t in trips])
+    owner = np.array([index[t.user] for t in trips], dtype=np.int64)
+    truth = np.array([list(types).index(d.group) for d in drivers], dtype=np.int64)
+    pooled = MaxEntIRL(l2=1.0).fit(graph, data).theta_
+    return graph, data, owner, truth, np.array([types[g] for g in types]), pooled, rng
+
+
+def test_driver_log_likelihoods_sum_each_drivers_trips(typed_city):
+    graph, data, owner, _, planted, _, _ = typed_city
+    found = driver_log_likelihoods(graph, planted, data, owner, int(owner.max()) + 1)
+    for k in range(planted.shape[0]):
+        per_trip = trip_log_likelihoods(graph, planted[k], data)
+        np.testing.assert_allclose(found[:, k], np.bincount(owner, weights=per_trip), rtol=1e-10)
+
+
+def test_em_recovers_planted_types_and_their_weights(typed_city):
+    """The drivers' types up to naming (ARI), and each type's θ as the fit that knows the labels finds it:
+    on this city some features move together (motorways are the roads faster than 80 km/h), so even that
+    fit is only ~0.9 from the planted θ by cosine — EM must match it, not do better."""
+    graph, data, owner, truth, planted, pooled, rng = typed_city
+    mixture = fit_types(graph, data, owner, 3, rng, population=pooled, restarts=2)
+    assert mixture.n_types == 3 and mixture.converged
+    assert adjusted_rand_index(truth, mixture.labels) >= 0.9
+    for k in range(3):
+        fitted = mixture.theta[np.bincount(mixture.labels[truth == k], minlength=3).argmax()]
+        keep = np.nonzero(truth[owner] == k)[0]
+        labelled = MaxEntIRL(l2=1.0, prior=pooled).fit(graph, data.subset(keep)).theta_
+        assert _cosine(fitted, labelled) >= 0.98, k
+        assert _cosine(fitted, planted[k]) >= 0.8, k
+    assert np.all(mixture.responsibilities.max(axis=1) > 0.9), "20 trips each settle a driver's type"
+
+
+def _cosine(a, b):
+    return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+
+def test_bic_prefers_the_planted_number_of_types(typed_city):
+    graph, data, owner, _, _, pooled, rng = typed_city
+    best, scores = choose_types(graph, data, owner, (1, 3), rng, population=pooled, restarts=1)
+    assert best.n_types == 3 and scores[3] < scores[1]
