@@ -7,7 +7,7 @@ likelihood of driver u's trips is Σ_k π_k Π_{i∈u} P(ζ_i | o_i, g_i, θ_k) 
   (``driver_log_likelihoods``: one factorisation and two sparse solves per trip per type); a driver's
   posterior over types is r_uk ∝ π_k exp(Σ_{i∈u} log P(ζ_i | θ_k)) (``type_posterior``).
 - M-step: each θ_k is a MaxEnt fit to every trip weighted by its driver's r_uk (``MaxEntIRL`` with sample
-  weights, warm-started), shrunk toward the population's θ with a weak prior; π_k = mean_u r_uk.
+  weights, warm-started) under a weak Gaussian prior; π_k = mean_u r_uk.
 
 The penalised log-likelihood never decreases (up to the fits' tolerance). EM finds a local optimum, so it
 starts from clusters of the drivers' own one-step estimates (k-means++ on Newton steps from the population,
@@ -31,6 +31,10 @@ from models.learning import MaxEntIRL, TripData, newton_from_prior, pooled_fishe
 
 #: trips whose driver holds less than this posterior mass on a type do not enter its M-step fit
 MIN_WEIGHT = 1e-4
+#: strength (in trips) of each type's Gaussian prior N(0, I/l2): on 3 planted types × 30 drivers × 30 trips
+#: the worst type's cosine to the planted θ was 0.90 with it against 0.78 with a prior of 1 trip toward the
+#: pooled θ (``python -m benchmarks.types``)
+PRIOR_STRENGTH = 5.0
 
 
 @dataclass(frozen=True)
@@ -137,7 +141,8 @@ def fit_types(
     rng: np.random.Generator,
     *,
     population: NDArray[np.float64],
-    l2: float = 1.0,
+    prior: NDArray[np.float64] | None = None,
+    l2: float = PRIOR_STRENGTH,
     restarts: int = 3,
     max_iter: int = 50,
     tol: float = 1e-4,
@@ -145,7 +150,10 @@ def fit_types(
 ) -> TypeMixture:
     """K driver types by EM from ``restarts`` starts (k-means++ on the drivers' one-step estimates, each with
     its own seed); the start with the highest penalised log-likelihood is kept. ``drivers`` (n,) names each
-    trip's driver 0..u−1; ``population`` (d,) is the prior mean of every type (strength ``l2`` trips);
+    trip's driver 0..u−1; ``population`` (d,) the pooled fit, where the starts are estimated from;
+    ``prior`` (d,) the mean of every type's Gaussian prior, of strength ``l2`` trips (default 0, as for the
+    population's own fit: directions the trips cannot tell apart — on the synthetic city motorways are the
+    roads faster than 80 km/h — stay near 0 instead of near the pooled θ's guess);
     stops when the log-likelihood per trip gains less than ``tol``. Types left with less than one driver's
     mass are dropped as they appear (``dropped``)."""
     drivers = np.asarray(drivers, dtype=np.int64)
@@ -153,6 +161,7 @@ def fit_types(
     if k < 1 or k > n_drivers:
         raise ValueError(f"k must be between 1 and the number of drivers ({n_drivers}), got {k}")
     n = float(trips.weights.sum())
+    centre = np.zeros(graph.n_features) if prior is None else np.asarray(prior, dtype=np.float64)
     best: TypeMixture | None = None
     best_value = -math.inf
     for _ in range(max(restarts, 1)):
@@ -163,7 +172,7 @@ def fit_types(
         )
         responsibilities = responsibilities[:, responsibilities.sum(axis=0) >= 1.0 - 1e-9]
         dropped = k - responsibilities.shape[1]
-        fits = [MaxEntIRL(l2=l2, prior=population, max_iter=fit_iter, warm_start=True) for _ in range(k)]
+        fits = [MaxEntIRL(l2=l2, prior=centre, max_iter=fit_iter, warm_start=True) for _ in range(k)]
         fits = fits[: responsibilities.shape[1]]
         previous, converged, iterations = -math.inf, False, 0
         theta = _m_step(graph, trips, drivers, responsibilities, fits)
@@ -173,7 +182,7 @@ def fit_types(
             iterations += 1
             log_likelihood = driver_log_likelihoods(graph, theta, trips, drivers, n_drivers)
             responsibilities, marginal = type_posterior(log_likelihood, log_weights)
-            penalty = 0.5 * l2 * float(((theta - population) ** 2).sum())
+            penalty = 0.5 * l2 * float(((theta - centre) ** 2).sum())
             value = (float(marginal.sum()) - penalty) / n
             mass = responsibilities.sum(axis=0)
             alive = mass >= 1.0
@@ -220,7 +229,9 @@ def choose_types(
     population: NDArray[np.float64],
     **options: float,
 ) -> tuple[TypeMixture, dict[int, float]]:
-    """The mixture with the lowest BIC among ``ks`` type counts, and every count's BIC."""
+    """The mixture with the lowest BIC among ``ks`` type counts (on a tie, the fewest types: a count whose
+    extra types were dropped for lack of mass is the smaller mixture again), and every count's BIC."""
     fitted = {k: fit_types(graph, trips, drivers, k, rng, population=population, **options) for k in ks}  # type: ignore[arg-type]
     scores = {k: mixture.bic for k, mixture in fitted.items()}
-    return fitted[min(scores, key=scores.__getitem__)], scores
+    best = min(fitted, key=lambda k: (round(fitted[k].bic, 6), fitted[k].n_types))
+    return fitted[best], scores

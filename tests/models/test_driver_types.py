@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from models.driver_types import choose_types, driver_log_likelihoods, fit_types, type_posterior
+from models.driver_types import PRIOR_STRENGTH, choose_types, driver_log_likelihoods, fit_types, type_posterior
 from models.drivers import planted_drivers, simulate_trips
 from models.features import turn_features
 from models.graph import TurnGraph
@@ -80,7 +80,7 @@ def test_em_recovers_planted_types_and_their_weights(typed_city):
     for k in range(3):
         fitted = mixture.theta[np.bincount(mixture.labels[truth == k], minlength=3).argmax()]
         keep = np.nonzero(truth[owner] == k)[0]
-        labelled = MaxEntIRL(l2=1.0, prior=pooled).fit(graph, data.subset(keep)).theta_
+        labelled = MaxEntIRL(l2=PRIOR_STRENGTH).fit(graph, data.subset(keep)).theta_
         assert _cosine(fitted, labelled) >= 0.98, k
         assert _cosine(fitted, planted[k]) >= 0.8, k
     assert np.all(mixture.responsibilities.max(axis=1) > 0.9), "20 trips each settle a driver's type"
