@@ -102,6 +102,88 @@ def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int],
     )
 
 
+def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed: int, spread: float) -> None:
+    """A new driver's type from a few trips: 10 new drivers per type, each with 1, 2, 3 or 5 trips seen and
+    10 more held out. Their held-out log-likelihood per trip under: the pooled θ (trivial); group shrinkage
+    (``fit_hierarchical`` over two demographic groups that cut across the types, the new driver's own few
+    trips included: what procab serves today); the type posterior from the trips seen (a mixture of the
+    types' θ); and the most probable type's θ. Plus the posterior probability of the true type."""
+    from models.driver_types import fit_types, type_posterior
+    from models.drivers import planted_drivers, simulate_trips
+    from models.features import turn_features
+    from models.graph import TurnGraph
+    from models.learning import MaxEntIRL, fit_hierarchical, trip_data, trip_log_likelihoods
+    from models.synthetic import synthetic_city
+
+    rng = np.random.default_rng(seed)
+    network, _ = synthetic_city(segments, rng)
+    graph = TurnGraph(network, turn_features(network))
+    _, _, people = planted_drivers(graph, n_types, drivers + 10, rng, group_spread=spread, user_spread=0.05)
+    old = [p for p in people if int(str(p.user).rsplit("-u", 1)[1]) < drivers]
+    new = [p for p in people if int(str(p.user).rsplit("-u", 1)[1]) >= drivers]
+    simulated = simulate_trips(graph, old, trips, rng)
+    index = {d.user: u for u, d in enumerate(old)}
+    data = trip_data(graph, [t.segments for t in simulated])
+    owner = np.array([index[t.user] for t in simulated], dtype=np.int64)
+    demographic = {d.user: f"d{int(rng.integers(2))}" for d in people}  # groups that do not follow the types
+    pooled = MaxEntIRL(l2=1.0).fit(graph, data).theta_
+    mixture = fit_types(graph, data, owner, n_types, rng, population=pooled)
+    later = simulate_trips(graph, new, 15, rng)
+    rows: list[tuple[str, str]] = []
+    by_driver: dict[object, list] = {}
+    for trip in later:
+        by_driver.setdefault(trip.user, []).append(trip)
+    for seen in (1, 2, 3, 5):
+        observed = [t for d in new for t in by_driver[d.user][:seen]]
+        held = [t for d in new for t in by_driver[d.user][5:15]]  # the same 10 for every count seen
+        users = [t.user for t in simulated] + [t.user for t in observed]
+        hierarchy = fit_hierarchical(
+            graph,
+            trip_data(graph, [t.segments for t in simulated] + [t.segments for t in observed]),
+            users,
+            [demographic[u] for u in users],
+            rng=np.random.default_rng(seed),
+            population=pooled,
+        )
+        scores: dict[str, list[float]] = {"pooled θ": [], "group shrinkage": [], "types (posterior)": [],
+                                          "types (most probable)": []}  # fmt: skip
+        truth_probability, hits = [], []
+        for driver in new:
+            mine = trip_data(graph, [t.segments for t in observed if t.user == driver.user])
+            test = trip_data(graph, [t.segments for t in held if t.user == driver.user])
+            log_likelihood = np.array([[trip_log_likelihoods(graph, th, mine).sum() for th in mixture.theta]])
+            posterior, _ = type_posterior(log_likelihood, mixture.log_weights)
+            per_type = np.array([trip_log_likelihoods(graph, th, test) for th in mixture.theta])  # (K, t)
+            scores["pooled θ"].append(float(trip_log_likelihoods(graph, pooled, test).mean()))
+            user_theta = hierarchy.theta_for(driver.user, demographic[driver.user])
+            scores["group shrinkage"].append(float(trip_log_likelihoods(graph, user_theta, test).mean()))
+            weighted = np.log(np.maximum(posterior[0], 1e-300))[:, None] + per_type
+            scores["types (posterior)"].append(float(np.logaddexp.reduce(weighted, axis=0).mean()))
+            scores["types (most probable)"].append(float(per_type[int(posterior[0].argmax())].mean()))
+            true_k = np.bincount(
+                mixture.labels[[index[d.user] for d in old if d.group == driver.group]], minlength=mixture.n_types
+            ).argmax()
+            truth_probability.append(float(posterior[0, true_k]))
+            hits.append(bool(posterior[0].argmax() == true_k))
+        rows.append(
+            (
+                f"{seen} trip{'s' if seen > 1 else ''} seen: held-out LL per trip",
+                "; ".join(f"{name} {np.mean(values):.3f}" for name, values in scores.items()),
+            )
+        )
+        rows.append(
+            (
+                f"{seen} trip{'s' if seen > 1 else ''} seen: the true type",
+                f"posterior {np.mean(truth_probability):.3f}, most probable {np.mean(hits):.0%} of {len(new)} drivers",
+            )
+        )
+    report(
+        f"New drivers' types from a few trips: {len(new)} new drivers ({n_types} planted types; {drivers} × "
+        f"{trips} trips per type for training; groups cut across the types), seed {seed}",
+        rows,
+    )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--types", type=int, default=3)
@@ -110,8 +192,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--segments", type=int, default=2000)
     parser.add_argument("--spread", type=float, default=1.2, help="how far types lie from the population")
     parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--new-drivers", action="store_true", help="instead: new drivers' types from a few trips")
     args = parser.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    if args.new_drivers:
+        for seed in seeds:
+            run_new_drivers(args.types, args.drivers, args.trips, args.segments, seed, args.spread)
+        return
     run(args.types, args.drivers, args.trips, args.segments, seeds, args.spread)
 
 
