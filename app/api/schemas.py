@@ -239,6 +239,9 @@ class RetrainIn(Strict):
     scope: Literal["all", "users"] = "all"
     network: NetworkName | None = None
     users: list[UserId] = Field(default_factory=list, max_length=10_000)
+    types: Annotated[JsonInt, Field(ge=0, le=20)] | Literal["auto"] = Field(
+        default=0, description="latent driver types by EM (scope all): K types, 0 for none, or auto (K by BIC)"
+    )
 
     @model_validator(mode="after")
     def _users_for_users_scope(self) -> RetrainIn:
@@ -401,3 +404,18 @@ class WeightsExplainedOut(BaseModel):
     weights: WeightsUsed
     population_id: int
     features: list[FeatureWeight]
+
+
+class DriverTypeOut(BaseModel):
+    type: str = Field(description="the type's key (t0, t1, …)")
+    weights_id: int
+    prior: float = Field(description="the type's share of drivers (mixing weight)")
+    probability: float = Field(description="posterior probability given the user's stored trips")
+
+
+class UserTypeOut(BaseModel):
+    user_id: str
+    network: str
+    trips: int = Field(description="the user's stored trips the posterior is computed from")
+    most_probable: str | None = Field(description="the type of highest posterior (null with no trips: the prior)")
+    types: list[DriverTypeOut]

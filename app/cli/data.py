@@ -132,12 +132,21 @@ def train(
     queue: Annotated[bool, typer.Option("--queue", help="Only queue the job for `procab worker`.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the shrinkage-strength sampling.")] = 0,
     max_iter: Annotated[int, typer.Option(min=1, help="Iteration budget per fit.")] = 100,
+    types: Annotated[
+        str, typer.Option(help="Latent driver types by EM: a number K (0: none) or 'auto' (K by BIC).")
+    ] = "0",
 ) -> None:
     """Learn population, group and per-user weights from the stored trips, and activate them."""
     settings = settings_of(ctx)
     factory = open_database(settings)
     chosen = [u.strip() for u in users.split(",") if u.strip()] if users else []
-    parameters = TrainingParameters(seed=seed, max_iter=max_iter, users=chosen)
+    if types != "auto" and not types.isdigit():
+        raise ProcabError(f"--types takes a whole number or 'auto', not {types!r}")
+    parameters = TrainingParameters.from_json(
+        {"seed": seed, "max_iter": max_iter, "users": chosen, "types": types if types == "auto" else int(types)}
+    )
+    if parameters.types and chosen:
+        raise ProcabError("--types needs a full training (no --users)")
     scope = "users" if chosen else "all"
     with transaction(factory) as session:
         network_id = register_current_network(session, settings.data_dir, network).id
@@ -168,6 +177,10 @@ def print_training_result(result: dict[str, Any]) -> None:
         f"weights    {result['weights']} rows active: population, {result['groups']} groups, {result['users']} users"
     )
     typer.echo(f"trips      {result['train_trips']:,} for training, {result['held_out_trips']:,} held out")
+    types = result.get("types")
+    if types:
+        shares = ", ".join(f"{key} {share:.0%}" for key, share in types["mixing"].items())
+        typer.echo(f"types      {types['k']} latent driver types ({shares}); BIC by K {types['bic']}")
     population = result.get("population") or {}
     if population.get("held_out_trips"):
         typer.echo(

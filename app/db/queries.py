@@ -390,6 +390,10 @@ def store_and_activate(
         )
         for w in weights
     ]
+    if any(w.scope == "type" for w in weights):  # a run's types replace the last run's, whatever their number
+        session.execute(
+            delete(ActiveWeights).where(ActiveWeights.network_id == network.id, ActiveWeights.scope == "type")
+        )
     session.add_all(rows)
     session.flush()
     carrier = next((row.id for row, w in zip(rows, weights, strict=True) if w.segment_rewards is not None), None)

@@ -29,6 +29,7 @@ from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
 from models.cleaning import clean_path
+from models.driver_types import choose_types, fit_types
 from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.graph import TurnGraph
@@ -39,6 +40,9 @@ from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
 from models.residuals import RESIDUAL_STRENGTH, fit_with_residuals
 
 SCOPES = ("all", "users")
+#: the most latent driver types a training may be asked for ("auto" tries 1 … AUTO_TYPES)
+MAX_TYPES = 20
+AUTO_TYPES = 5
 #: where fit_hierarchical's levels start, as fractions of the fitting
 LEVEL_STARTS = (0.2, 0.3, 0.4, 0.6, 1.0)
 
@@ -73,6 +77,9 @@ class TrainingParameters:
     seed: int = 0
     #: for scope "users": whom to refit (toward their group's active weights)
     users: list[str] = field(default_factory=list)
+    #: latent driver types (``models.driver_types``): 0 none, K types, or "auto" (K from 1 to 5 by BIC);
+    #: stored as weights rows of scope "type", keys t0 … t(K−1) (not yet serving anyone: issue 18)
+    types: int | str = 0
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> TrainingParameters:
@@ -92,6 +99,11 @@ class TrainingParameters:
             steps = getattr(parameters, name)
             if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= 100:
                 raise TrainingError(f"{name} must be a whole number from 0 (fit to convergence) to 100")
+        types = parameters.types
+        if not (
+            types == "auto" or (isinstance(types, int) and not isinstance(types, bool) and 0 <= types <= MAX_TYPES)
+        ):
+            raise TrainingError(f"types must be a whole number from 0 (none) to {MAX_TYPES}, or 'auto'")
         if parameters.residual_strength <= 0:
             raise TrainingError("residual_strength must be a positive number")
         return parameters
@@ -350,6 +362,7 @@ def _train(
 
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
+    types_found: _Types | None = None
     strengths: dict[str, float] = {}
     # Per-segment residuals: a full run learns them with the population's θ, and every level is fitted on
     # top of them; a users run fits on top of the active population's.
@@ -396,6 +409,10 @@ def _train(
             thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})
             thetas.update({("user", str(k)): v for k, v in fitted.users.items()})
             strengths = {"group": fitted.group_strength, "user": fitted.user_strength}
+            if parameters.types:
+                fitting_progress("types: latent driver types by EM", 1.0)
+                types_found = _fit_types(graph, data, [t.user for t in split.train], fitted.population, parameters, rng)
+                thetas.update({("type", f"t{k}"): theta for k, theta in enumerate(types_found.theta)})
         else:
             thetas.update(
                 _refit_users(
@@ -416,10 +433,13 @@ def _train(
     for trip in split.held_out:
         heldout_by_user[trip.user].append(trip)
     train_counts: dict[tuple[str, str], int] = defaultdict(int)
+    type_of: dict[str, str] = {} if types_found is None else types_found.user_types
     for trip in split.train:
         train_counts[("population", "")] += 1
         train_counts[("group", trip.group)] += 1
         train_counts[("user", trip.user)] += 1
+        if trip.user in type_of:
+            train_counts[("type", type_of[trip.user])] += 1
     fastest = _fastest_matches(graph, split.held_out)
     levels = list(thetas)
     tasks = []
@@ -428,6 +448,8 @@ def _train(
             held = split.held_out
         elif level == "group":
             held = [t for t in split.held_out if t.group == key]
+        elif level == "type":  # the held-out trips of the drivers whose most probable type it is
+            held = [t for t in split.held_out if type_of.get(t.user) == key]
         else:
             held = heldout_by_user.get(key, [])
         tasks.append(
@@ -445,6 +467,9 @@ def _train(
         metrics["train_trips"] = train_counts[(level, key)]
         if level in strengths:
             metrics["shrinkage_strength"] = strengths[level]
+        if level == "type" and types_found is not None:
+            metrics["mixing_weight"] = types_found.mixing[key]
+            metrics["drivers"] = sum(1 for t in type_of.values() if t == key)
         carries = level == "population" and residuals_from == "run"
         new.append(
             queries.NewWeights(
@@ -469,6 +494,8 @@ def _train(
         "executor": executor.name,
         "population": population_metrics,
     }
+    if types_found is not None:
+        summary["types"] = types_found.summary()
     with transaction(factory) as session:
         job = session.get(TrainingJob, job_id, with_for_update=True)
         if job is None or job.status != "running" or job.worker != heartbeat.worker:
@@ -486,6 +513,55 @@ def _train(
         job.result, job.finished_at = summary, utc_now()
     progress(1.0, "done")
     return summary
+
+
+@dataclass(frozen=True)
+class _Types:
+    """A training's latent driver types: θ per type (K, d), mixing weight per type key, each user's posterior
+    over types and most probable type, and the BIC of every K tried."""
+
+    theta: np.ndarray
+    mixing: dict[str, float]
+    posterior: dict[str, list[float]]
+    user_types: dict[str, str]
+    bic: dict[int, float]
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "k": int(self.theta.shape[0]),
+            "mixing": self.mixing,
+            "bic": {str(k): round(v, 1) for k, v in self.bic.items()},
+            "posterior": self.posterior,
+        }
+
+
+def _fit_types(
+    graph: TurnGraph,
+    data: TripData,
+    users: list[str],
+    population: np.ndarray,
+    parameters: TrainingParameters,
+    rng: np.random.Generator,
+) -> _Types:
+    """EM over the training trips' drivers (``models.driver_types``), K given or chosen by BIC."""
+    names = list(dict.fromkeys(users))
+    index = {user: u for u, user in enumerate(names)}
+    owner = np.array([index[user] for user in users], dtype=np.int64)
+    if parameters.types == "auto":
+        ks = tuple(range(1, min(AUTO_TYPES, len(names)) + 1))
+        mixture, bic = choose_types(graph, data, owner, ks, rng, population=population)
+    else:
+        k = min(int(parameters.types), len(names))
+        mixture = fit_types(graph, data, owner, k, rng, population=population)
+        bic = {k: mixture.bic}
+    keys = [f"t{k}" for k in range(mixture.n_types)]
+    return _Types(
+        theta=mixture.theta,
+        mixing={key: round(float(np.exp(w)), 6) for key, w in zip(keys, mixture.log_weights, strict=True)},
+        posterior={user: [round(float(p), 6) for p in mixture.responsibilities[u]] for user, u in index.items()},
+        user_types={user: keys[int(mixture.labels[u])] for user, u in index.items()},
+        bic={int(k): float(v) for k, v in bic.items()},
+    )
 
 
 def _active_user_strength(active: dict[tuple[str, str], Any]) -> float:

@@ -222,6 +222,7 @@ def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
         (["keys", "create", "--role", "superuser"], "role must be admin or client"),
         (["users", "delete", "nobody"], "user nobody does not exist"),
         (["trips", "purge"], "say how old"),
+        (["train", "--network", "demo", "--types", "lots"], "--types takes a whole number or 'auto'"),
         # a database that is down: one line, not the driver's traceback
         (["--database", "postgresql+psycopg://nobody@127.0.0.1:1/x", "jobs", "list"], "cannot use the database"),
     ):

@@ -28,7 +28,8 @@ DOMAIN_CODES = {"NoSegment", "NoRoute", "NotFound", "Conflict", "PointConflict",
 #: what an InvalidValue for schema-valid data may be about (never a type, a bound or a required field)
 DOMAIN_RULES = ("earlier than", "must not decrease", "needs a non-empty users list", "no trips are stored",
                 "NUL", "say which network", "is more than", "is outside", "must be finite",
-                "must be after starts_at", "lasts at most", "has segments 0..", "has its midpoint inside")  # fmt: skip
+                "must be after starts_at", "lasts at most", "has segments 0..", "has its midpoint inside",
+                "need a full training")  # fmt: skip
 
 
 def every_operation_answers_as_documented(world) -> None:  # type: ignore[no-untyped-def]

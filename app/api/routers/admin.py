@@ -69,7 +69,9 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
         db.commit()
         if state.settings.embedded_worker:
             ensure_worker(state.settings, state.database_url)
-    parameters = TrainingParameters(users=list(body.users))
+    if body.types and body.scope != "all":
+        raise invalid("types", "latent driver types need a full training (scope all)")
+    parameters = TrainingParameters(users=list(body.users), types=body.types)
     job = queries.enqueue_job(db, network_id=network.id, scope=body.scope, parameters=parameters.to_json())
     db.commit()
     if state.settings.embedded_worker:

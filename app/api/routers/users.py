@@ -9,9 +9,11 @@ import numpy as np
 from fastapi import APIRouter, Path, Query
 
 from app.api.deps import CallerDep, SessionDep, StateDep
-from app.api.geometry import path_geometry
+from app.api.errors import not_found
+from app.api.geometry import path_geometry, significant
 from app.api.routers.common import weights_used
 from app.api.schemas import (
+    DriverTypeOut,
     FeatureWeight,
     NetworkName,
     StoredTripDetail,
@@ -19,11 +21,15 @@ from app.api.schemas import (
     StoredTripsOut,
     UserOut,
     UsersOut,
+    UserTypeOut,
     WeightsExplainedOut,
 )
 from app.db import queries
 from app.db.tables import Trip
 from app.services.explain import explain
+from models.cleaning import clean_path
+from models.driver_types import type_posterior
+from models.learning import trip_data, trip_statistics
 
 router = APIRouter(prefix="/v1/users", tags=["users"])
 
@@ -142,6 +148,57 @@ def explained_weights(
                 words=e.words,
             )
             for e in mine
+        ],
+    )
+
+
+@router.get("/{user_id}/type", response_model=UserTypeOut)
+def driver_type(
+    user_id: UserPath,
+    state: StateDep,
+    db: SessionDep,
+    who: CallerDep,
+    network: Annotated[NetworkName | None, Query()] = None,
+) -> UserTypeOut:
+    """The user's posterior over the latent driver types of the last training with ``types``
+    (``procab train --types K``): P(type k | trips) ∝ π_k Π_i P(ζ_i | θ_k), over every trip of theirs stored
+    now — so it follows a new driver from their first trip on, without retraining (an admin key, or the
+    user's own)."""
+    who.act_for(user_id)
+    row = state.predictor.network_row(db, network)
+    active = queries.active_weights(db, network_id=row.id)
+    rows = sorted((w for (scope, _), w in active.items() if scope == "type"), key=lambda w: w.scope_key)
+    if not rows:
+        raise not_found(f"no driver types are trained on {row.name} (procab train --types K)")
+    served = state.predictor.network(row)
+    graph = served.graph
+    stored = queries.training_trips(db, network_id=row.id, users=[user_id])
+    log_prior = np.log(np.array([max(float(w.metrics.get("mixing_weight", 0.0)), 1e-12) for w in rows]))
+    log_prior -= np.logaddexp.reduce(log_prior)
+    log_likelihood = np.zeros((1, len(rows)))
+    if stored:
+        paths = [clean_path(graph.network, np.asarray(t.segment_path, dtype=np.int64)) for t in stored]
+        data = trip_data(graph, paths)
+        turns = [graph.network.path_turns(path) for path in paths]
+        for k, w in enumerate(rows):
+            weights = state.predictor.weights(served, w.id, db)  # θ with the residuals it was fitted on
+            rewards = -weights.planner.turn_cost
+            log_z, _ = trip_statistics(graph, weights.solver, rewards, data)
+            log_likelihood[0, k] = sum(float(rewards[t].sum()) for t in turns) - float(log_z.sum())
+    posterior, _ = type_posterior(log_likelihood, log_prior)
+    return UserTypeOut(
+        user_id=user_id,
+        network=row.name,
+        trips=len(stored),
+        most_probable=rows[int(posterior[0].argmax())].scope_key if stored else None,
+        types=[
+            DriverTypeOut(
+                type=w.scope_key,
+                weights_id=w.id,
+                prior=round(float(np.exp(log_prior[k])), 6),
+                probability=significant(float(posterior[0, k])),
+            )
+            for k, w in enumerate(rows)
         ],
     )
 

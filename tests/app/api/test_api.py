@@ -734,3 +734,40 @@ def test_users_their_stored_trips_and_their_weights_in_words(world, client):
         assert f["words"].startswith("avoids" if f["seconds"] > 0 else "prefers")
         assert abs(f["seconds"] - 60.0 * f["theta"] / per_minute) < 0.1 + 1e-3 * abs(f["seconds"])
     assert "left turns" in features["turn_left"]["words"]
+
+
+def test_a_training_with_latent_types_serves_each_users_type_posterior(world, client):
+    """Issue 18: ``types`` in a training stores one weights row per type (scope "type") and every user's
+    posterior in the job's result; ``GET /v1/users/{id}/type`` recomputes a user's posterior from their
+    stored trips against the active types."""
+    from app.jobs.executors import LocalExecutor
+    from app.jobs.train import TrainingParameters
+    from app.jobs.worker import train_now
+
+    before = client.get(f"/v1/users/{world.user}/type", headers=world.headers())
+    assert before.status_code == 404 and "--types" in before.json()["detail"]
+    parameters = TrainingParameters(strengths=(4.0, 32.0), max_iter=40, types=2, residuals=False)
+    _, result = train_now(
+        world.factory, data_dir=world.data_dir, network_id=world.network_id, parameters=parameters,
+        executor=LocalExecutor(1),
+    )  # fmt: skip
+    types = result["types"]  # 2 asked; a type no driver holds is dropped (4 drivers, 2 planted groups close by)
+    k = types["k"]
+    assert k in (1, 2) and len(types["mixing"]) == k and sum(types["mixing"].values()) == pytest.approx(1.0, abs=1e-5)
+    assert set(types["posterior"]) == {str(d.user) for d in world.drivers}
+    assert all(len(p) == k and sum(p) == pytest.approx(1.0, abs=1e-5) for p in types["posterior"].values())
+    body = client.get(f"/v1/users/{world.user}/type", headers=world.headers(world.client_key)).json()
+    probabilities = [t["probability"] for t in body["types"]]
+    assert [t["type"] for t in body["types"]] == [f"t{i}" for i in range(k)] and body["trips"] > 0
+    assert sum(probabilities) == pytest.approx(1.0, abs=1e-5)
+    assert body["most_probable"] == body["types"][int(np.argmax(probabilities))]["type"]
+    # The same posterior as the training's, up to the trips held out of it (here: the same argmax).
+    assert body["most_probable"] == f"t{int(np.argmax(types['posterior'][world.user]))}"
+    other = str(world.drivers[1].user)
+    assert client.get(f"/v1/users/{other}/type", headers=world.headers(world.client_key)).status_code == 403
+    newcomer = client.get("/v1/users/nobody-yet/type", headers=world.headers()).json()
+    assert newcomer["trips"] == 0 and newcomer["most_probable"] is None
+    assert [t["probability"] for t in newcomer["types"]] == pytest.approx([t["prior"] for t in newcomer["types"]])
+    refused = client.post("/v1/admin/retrain", json={"scope": "users", "users": [world.user], "types": 2},
+                          headers=world.headers())  # fmt: skip
+    assert refused.status_code == 400 and refused.json()["errors"][0]["field"] == "types", refused.text
