@@ -239,7 +239,8 @@ class RetrainIn(Strict):
     scope: Literal["all", "users"] = "all"
     network: NetworkName | None = None
     users: list[UserId] = Field(default_factory=list, max_length=10_000)
-    types: Annotated[JsonInt, Field(ge=0, le=20)] | Literal["auto"] = Field(
+    # The bounds before the validator, so that the schema states them as minimum/maximum.
+    types: Annotated[int, Field(ge=0, le=20), BeforeValidator(_json_integer)] | Literal["auto"] = Field(
         default=0, description="latent driver types by EM (scope all): K types, 0 for none, or auto (K by BIC)"
     )
 
