@@ -204,10 +204,13 @@ def _likelihood_terms(
     return value, trips.feature_counts - expected
 
 
-def trip_log_likelihoods(graph: TurnGraph, theta: NDArray[np.float64], trips: TripData) -> NDArray[np.float64]:
-    """(n,) log P(ζ_i | o_i, g_i, θ) of each trip."""
+def trip_log_likelihoods(
+    graph: TurnGraph, theta: NDArray[np.float64], trips: TripData, *, solver: PartitionSolver | None = None
+) -> NDArray[np.float64]:
+    """(n,) log P(ζ_i | o_i, g_i, θ) of each trip. ``solver``: the factorisation at ``graph.rewards(θ)``, when
+    the caller already holds one (a served weights row)."""
     rewards = graph.rewards(theta)
-    solver = PartitionSolver(graph.ordering, rewards)
+    solver = PartitionSolver(graph.ordering, rewards) if solver is None else solver
     log_z, _ = trip_statistics(graph, solver, rewards, trips)
     return trips.feature_counts @ theta + trips.residual_counts(graph) - log_z
 

@@ -36,6 +36,7 @@ from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
 from app.services.times import Duration, ServedTimes
+from models.cleaning import clean_path
 from models.destinations import (
     DestinationTracker,
     Place,
@@ -51,7 +52,7 @@ from models.errors import ProcabError
 from models.features import PER_LENGTH, travel_time_s
 from models.graph import TurnGraph
 from models.inference import segment_visits
-from models.learning import check_margin
+from models.learning import check_margin, trip_data, trip_log_likelihoods
 from models.margin import MARGIN
 from models.matching import MapMatcher, MatchResult, OnlineMatcher
 from models.network import RoadNetwork
@@ -365,17 +366,7 @@ class Predictor:
                 raise ProcabError(f"weights {row.id} were learned on other features than network {served.name}")
             if row.segment_rewards is not None and len(row.segment_rewards) != 8 * served.network.n_segments:
                 raise ProcabError(f"weights {row.id} carry residuals for another network than {served.name}")
-            # θ goes with the per-segment residuals it was fitted on top of (the run's population row's), whose
-            # graph every row of the run shares.
-            carrier = row.id if row.segment_rewards is not None else row.residuals_from
-            graph = (
-                served.graph
-                if carrier is None
-                else self._residual_graphs.get_or_create(
-                    (served.row_id, carrier),
-                    lambda: served.graph.with_segment_rewards(queries.segment_rewards_of(session, row)),
-                )
-            )
+            graph = self._row_graph(served, row, session)
             # Served only inside the convergence margin. A fit never writes anything else and stores the bound
             # it certified; a row without one (written before the margin existed) is checked here.
             bound = (row.metrics or {}).get("spectral_radius_bound")
@@ -394,6 +385,32 @@ class Predictor:
             return ServedWeights(row.id, row.scope, row.scope_key, theta, factorising, planner, along, graph.ordering)
 
         return self._weights.get_or_create(weights_id, build)
+
+    def _row_graph(self, served: ServedNetwork, row: Weights, session: Session) -> TurnGraph:
+        """The graph a weights row's θ goes with: the network's, with the per-segment residuals it was fitted on
+        top of (the run's population row's), whose graph every row of the run shares."""
+        carrier = row.id if row.segment_rewards is not None else row.residuals_from
+        if carrier is None:
+            return served.graph
+        return self._residual_graphs.get_or_create(
+            (served.row_id, carrier),
+            lambda: served.graph.with_segment_rewards(queries.segment_rewards_of(session, row)),
+        )
+
+    def type_log_likelihoods(
+        self, session: Session, served: ServedNetwork, rows: Sequence[Weights], paths: Sequence[NDArray[np.int64]]
+    ) -> NDArray[np.float64]:
+        """(K,) Σ_i log P(ζ_i | θ_k) of segment paths under each latent type's weights row, on the rows' cached
+        factorisations (``models.driver_types``: the likelihood a driver's type posterior is made of)."""
+        out = np.zeros(len(rows))
+        if not paths:
+            return out
+        trips = trip_data(served.graph, [clean_path(served.network, np.asarray(p, dtype=np.int64)) for p in paths])
+        for k, row in enumerate(rows):
+            solver = self.weights(served, row.id, session).solver
+            graph = self._row_graph(served, row, session)
+            out[k] = float(trip_log_likelihoods(graph, np.asarray(row.theta), trips, solver=solver).sum())
+        return out
 
     def _timed_factorisation(self, ordering: TurnGraphOrdering, rewards: NDArray[np.float64]) -> PartitionSolver:
         started = time.perf_counter()

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import threading
 from typing import Annotated
 
 import numpy as np
@@ -16,14 +15,14 @@ from app.api.geometry import GeometryFormat
 from app.api.schemas import NetworkOut, NetworksOut
 from app.db import queries
 from app.db.tables import ActiveWeights, Network
-from app.services.predictor import ServedNetwork
+from app.services.predictor import LRU, ServedNetwork
 from models.network import ROAD_CLASSES
 
 router = APIRouter(prefix="/v1/networks", tags=["networks"])
 
-#: encoded segment collections by (name, version, format): built once per process, a few MB for a city
-_PAYLOADS: dict[tuple[str, str, str], bytes] = {}
-_PAYLOADS_LOCK = threading.Lock()
+#: encoded segment collections by (name, version, format): a few MB for a city, built once per process and
+#: kept for the last few (an older version's go)
+_PAYLOADS: LRU[tuple[str, str, str], bytes] = LRU(4, "segments_payload")
 
 
 def _bbox(served: ServedNetwork) -> tuple[float, float, float, float]:
@@ -36,11 +35,10 @@ def _bbox(served: ServedNetwork) -> tuple[float, float, float, float]:
 def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 string in place of the
     geometry), with its id, road class and length; coordinates to 6 decimals."""
-    key = (served.name, served.version, fmt)
-    with _PAYLOADS_LOCK:
-        found = _PAYLOADS.get(key)
-    if found is not None:
-        return found
+    return _PAYLOADS.get_or_create((served.name, served.version, fmt), lambda: _encode_segments(served, fmt))
+
+
+def _encode_segments(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     network = served.network
     rounded = np.round(network.geometry_lonlat, 6)
     offsets = network.geometry_offsets
@@ -68,10 +66,7 @@ def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
         "features": features,
         "properties": {"network": served.name, "version": served.version, "bbox": _bbox(served)},
     }
-    payload = json.dumps(body, separators=(",", ":")).encode()
-    with _PAYLOADS_LOCK:
-        _PAYLOADS[key] = payload
-    return payload
+    return json.dumps(body, separators=(",", ":")).encode()
 
 
 @router.get("", response_model=NetworksOut)

@@ -7,6 +7,7 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Path, Query
+from numpy.typing import NDArray
 
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import not_found
@@ -27,9 +28,8 @@ from app.api.schemas import (
 from app.db import queries
 from app.db.tables import Trip
 from app.services.explain import explain
-from models.cleaning import clean_path
+from app.services.predictor import ServedNetwork
 from models.driver_types import type_posterior
-from models.learning import trip_data, trip_statistics
 
 router = APIRouter(prefix="/v1/users", tags=["users"])
 
@@ -50,11 +50,13 @@ def list_users(db: SessionDep, who: CallerDep, limit: Limit = 100, offset: Offse
     )
 
 
-def _trip_out(state: Any, db: Any, trip: Trip, network: str) -> dict[str, Any]:
-    served = state.predictor.network(queries.get_network(db, name=network))
-    length = served.network.length_m
+def _valid_path(trip: Trip, served: ServedNetwork) -> NDArray[np.int64]:
+    """The trip's matched path, without segments the served version lacks (one matched on an older one)."""
     path = np.asarray(trip.segment_path, dtype=np.int64)
-    path = path[(path >= 0) & (path < length.shape[0])]  # a path of an older version of the network
+    return path[(path >= 0) & (path < served.network.n_segments)]
+
+
+def _trip_out(trip: Trip, network: str, served: ServedNetwork) -> dict[str, Any]:
     return {
         "trip_id": trip.id,
         "network": network,
@@ -62,7 +64,7 @@ def _trip_out(state: Any, db: Any, trip: Trip, network: str) -> dict[str, Any]:
         "source": trip.source,
         "started_at": trip.started_at.timestamp() if trip.started_at else None,
         "points": len(trip.points),
-        "distance_m": round(float(length[path].sum()), 1),
+        "distance_m": round(float(served.network.length_m[_valid_path(trip, served)].sum()), 1),
     }
 
 
@@ -80,8 +82,9 @@ def list_trips(
     who.act_for(user_id)
     network_id = None if network is None else queries.get_network(db, name=network).id
     rows = queries.list_user_trips(db, user=user_id, network_id=network_id, limit=limit + 1, offset=offset)
+    served = {name: state.predictor.network(queries.get_network(db, name=name)) for name in {n for _, n in rows}}
     return StoredTripsOut(
-        trips=[StoredTripOut(**_trip_out(state, db, trip, name)) for trip, name in rows[:limit]],
+        trips=[StoredTripOut(**_trip_out(trip, name, served[name])) for trip, name in rows[:limit]],
         next_offset=offset + limit if len(rows) > limit else None,
     )
 
@@ -98,14 +101,13 @@ def get_trip(
     who.act_for(user_id)
     trip, network = queries.get_user_trip(db, user=user_id, trip_id=trip_id)
     served = state.predictor.network(queries.get_network(db, name=network))
-    path = np.asarray(trip.segment_path, dtype=np.int64)
-    path = path[(path >= 0) & (path < served.network.n_segments)]
+    path = _valid_path(trip, served)
     coordinates = [
         (round(float(p[0]), 6), round(float(p[1]), 6), None if len(p) < 3 or p[2] is None else float(p[2]))
         for p in trip.points
     ]
     return StoredTripDetail(
-        **_trip_out(state, db, trip, network),
+        **_trip_out(trip, network, served),
         coordinates=coordinates,
         segments=[int(s) for s in path],
         geometry=path_geometry(served.network, path, "geojson"),
@@ -170,21 +172,11 @@ def driver_type(
     rows = sorted((w for (scope, _), w in active.items() if scope == "type"), key=lambda w: w.scope_key)
     if not rows:
         raise not_found(f"no driver types are trained on {row.name} (procab train --types K)")
-    served = state.predictor.network(row)
-    graph = served.graph
     stored = queries.training_trips(db, network_id=row.id, users=[user_id])
     log_prior = np.log(np.array([max(float(w.metrics.get("mixing_weight", 0.0)), 1e-12) for w in rows]))
     log_prior -= np.logaddexp.reduce(log_prior)
-    log_likelihood = np.zeros((1, len(rows)))
-    if stored:
-        paths = [clean_path(graph.network, np.asarray(t.segment_path, dtype=np.int64)) for t in stored]
-        data = trip_data(graph, paths)
-        turns = [graph.network.path_turns(path) for path in paths]
-        for k, w in enumerate(rows):
-            weights = state.predictor.weights(served, w.id, db)  # θ with the residuals it was fitted on
-            rewards = -weights.planner.turn_cost
-            log_z, _ = trip_statistics(graph, weights.solver, rewards, data)
-            log_likelihood[0, k] = sum(float(rewards[t].sum()) for t in turns) - float(log_z.sum())
+    paths = [np.asarray(t.segment_path, dtype=np.int64) for t in stored]
+    log_likelihood = state.predictor.type_log_likelihoods(db, state.predictor.network(row), rows, paths)[None, :]
     posterior, _ = type_posterior(log_likelihood, log_prior)
     return UserTypeOut(
         user_id=user_id,
