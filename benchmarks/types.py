@@ -102,17 +102,45 @@ def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int],
     )
 
 
+def _route_match(graph, theta: np.ndarray, test) -> float:
+    """Mean share of each held-out path's length that the MAP route under θ between its ends covers."""
+    from models.metrics import route_match
+    from models.planning import NoRouteError, RoutePlanner
+
+    planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
+    out = []
+    for path in test:
+        try:
+            route = planner.route(int(path[0]), int(path[-1])).segments
+        except NoRouteError:
+            route = np.zeros(0, dtype=np.int64)
+        out.append(route_match(graph.network.length_m, path, route))
+    return float(np.mean(out))
+
+
 def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed: int, spread: float) -> None:
-    """A new driver's type from a few trips: 10 new drivers per type, each with 1, 2, 3 or 5 trips seen and
-    10 more held out. Their held-out log-likelihood per trip under: the pooled θ (trivial); group shrinkage
-    (``fit_hierarchical`` over two demographic groups that cut across the types, the new driver's own few
-    trips included: what procab serves today); the type posterior from the trips seen (a mixture of the
-    types' θ); and the most probable type's θ. Plus the posterior probability of the true type."""
-    from models.driver_types import fit_types, type_posterior
+    """A new driver's type from a few trips, and which weights to serve a driver from: 10 new drivers per
+    type, each with 1, 2, 3 or 5 trips seen and 10 more held out; the training drivers with their ``trips``
+    trips each and 5 more held out. Held-out log-likelihood per trip and route match (the MAP route between
+    the held-out trip's ends) under: the pooled θ (trivial); group shrinkage (``fit_hierarchical`` over two
+    demographic groups that cut across the types, the new driver's own few trips included: what procab
+    served before types); the type posterior from the trips seen (a mixture of the types' θ: a likelihood,
+    no single route); the most probable type's θ; the driver's own trips shrunk toward that type
+    (``fit_hierarchical(user_parents=…)``, the same strength as toward a group: what training serves now);
+    and shrunk toward the posterior mean of the types' θ. Plus the posterior probability of the true type."""
+    from models.driver_types import driver_log_likelihoods, fit_types, type_posterior
     from models.drivers import planted_drivers, simulate_trips
     from models.features import turn_features
     from models.graph import TurnGraph
-    from models.learning import MaxEntIRL, fit_hierarchical, trip_data, trip_log_likelihoods
+    from models.learning import (
+        MaxEntIRL,
+        Parents,
+        fit_hierarchical,
+        newton_from_prior,
+        pooled_fisher,
+        trip_data,
+        trip_log_likelihoods,
+    )
     from models.synthetic import synthetic_city
 
     rng = np.random.default_rng(seed)
@@ -122,61 +150,112 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
     old = [p for p in people if int(str(p.user).rsplit("-u", 1)[1]) < drivers]
     new = [p for p in people if int(str(p.user).rsplit("-u", 1)[1]) >= drivers]
     simulated = simulate_trips(graph, old, trips, rng)
+    old_held = simulate_trips(graph, old, 5, rng)
     index = {d.user: u for u, d in enumerate(old)}
     data = trip_data(graph, [t.segments for t in simulated])
     owner = np.array([index[t.user] for t in simulated], dtype=np.int64)
     demographic = {d.user: f"d{int(rng.integers(2))}" for d in people}  # groups that do not follow the types
     pooled = MaxEntIRL(l2=1.0).fit(graph, data).theta_
     mixture = fit_types(graph, data, owner, n_types, rng, population=pooled)
+    type_keys = list(range(mixture.n_types))
+    type_theta = dict(zip(type_keys, mixture.theta, strict=True))
+    fishers = {
+        k: pooled_fisher(graph, data.subset(np.nonzero(mixture.labels[owner] == k)[0]), type_theta[k])
+        for k in type_keys
+    }
     later = simulate_trips(graph, new, 15, rng)
     rows: list[tuple[str, str]] = []
     by_driver: dict[object, list] = {}
     for trip in later:
         by_driver.setdefault(trip.user, []).append(trip)
+    names = ("pooled θ", "group shrinkage", "types (posterior)", "most probable type", "own → type",
+             "own → posterior mean")  # fmt: skip
+    old_rows: dict[str, tuple[float, float]] = {}
     for seen in (1, 2, 3, 5):
         observed = [t for d in new for t in by_driver[d.user][:seen]]
         held = [t for d in new for t in by_driver[d.user][5:15]]  # the same 10 for every count seen
         users = [t.user for t in simulated] + [t.user for t in observed]
-        hierarchy = fit_hierarchical(
-            graph,
-            trip_data(graph, [t.segments for t in simulated] + [t.segments for t in observed]),
-            users,
-            [demographic[u] for u in users],
-            rng=np.random.default_rng(seed),
-            population=pooled,
+        all_data = trip_data(graph, [t.segments for t in simulated] + [t.segments for t in observed])
+        # Every driver's type posterior from the trips seen (the training drivers' from EM).
+        new_index = {d.user: u for u, d in enumerate(new)}
+        new_owner = np.array([new_index[t.user] for t in observed], dtype=np.int64)
+        new_data = trip_data(graph, [t.segments for t in observed])
+        posterior_new, _ = type_posterior(
+            driver_log_likelihoods(graph, mixture.theta, new_data, new_owner, len(new)), mixture.log_weights
         )
-        scores: dict[str, list[float]] = {"pooled θ": [], "group shrinkage": [], "types (posterior)": [],
-                                          "types (most probable)": []}  # fmt: skip
+        most_probable = {d.user: int(posterior_new[new_index[d.user]].argmax()) for d in new}
+        most_probable.update({d.user: int(mixture.labels[index[d.user]]) for d in old})
+        common = dict(rng=np.random.default_rng(seed), population=pooled)
+        hierarchy = fit_hierarchical(graph, all_data, users, [demographic[u] for u in users], **common)
+        typed = fit_hierarchical(
+            graph, all_data, users, [demographic[u] for u in users], **common,
+            user_parents=Parents(most_probable, type_theta),
+        )  # fmt: skip
+        scores: dict[str, list[float]] = {name: [] for name in names}
+        matches: dict[str, list[float]] = {name: [] for name in names if name != "types (posterior)"}
         truth_probability, hits = [], []
         for driver in new:
+            u = new_index[driver.user]
             mine = trip_data(graph, [t.segments for t in observed if t.user == driver.user])
-            test = trip_data(graph, [t.segments for t in held if t.user == driver.user])
-            log_likelihood = np.array([[trip_log_likelihoods(graph, th, mine).sum() for th in mixture.theta]])
-            posterior, _ = type_posterior(log_likelihood, mixture.log_weights)
+            test_paths = [t.segments for t in held if t.user == driver.user]
+            test = trip_data(graph, test_paths)
+            posterior = posterior_new[u]
+            k = most_probable[driver.user]
+            mean_theta = posterior @ mixture.theta
+            thetas = {
+                "pooled θ": pooled,
+                "group shrinkage": hierarchy.theta_for(driver.user, demographic[driver.user]),
+                "most probable type": type_theta[k],
+                "own → type": typed.theta_for(driver.user),
+                "own → posterior mean": newton_from_prior(
+                    graph, mine, mean_theta, hierarchy.user_strength, fisher=fishers[k]
+                ),
+            }
+            for name, theta in thetas.items():
+                scores[name].append(float(trip_log_likelihoods(graph, theta, test).mean()))
+                matches[name].append(_route_match(graph, theta, test_paths))
             per_type = np.array([trip_log_likelihoods(graph, th, test) for th in mixture.theta])  # (K, t)
-            scores["pooled θ"].append(float(trip_log_likelihoods(graph, pooled, test).mean()))
-            user_theta = hierarchy.theta_for(driver.user, demographic[driver.user])
-            scores["group shrinkage"].append(float(trip_log_likelihoods(graph, user_theta, test).mean()))
-            weighted = np.log(np.maximum(posterior[0], 1e-300))[:, None] + per_type
+            weighted = np.log(np.maximum(posterior, 1e-300))[:, None] + per_type
             scores["types (posterior)"].append(float(np.logaddexp.reduce(weighted, axis=0).mean()))
-            scores["types (most probable)"].append(float(per_type[int(posterior[0].argmax())].mean()))
             true_k = np.bincount(
                 mixture.labels[[index[d.user] for d in old if d.group == driver.group]], minlength=mixture.n_types
             ).argmax()
-            truth_probability.append(float(posterior[0, true_k]))
-            hits.append(bool(posterior[0].argmax() == true_k))
+            truth_probability.append(float(posterior[true_k]))
+            hits.append(bool(k == true_k))
+        plural = "s" if seen > 1 else ""
         rows.append(
             (
-                f"{seen} trip{'s' if seen > 1 else ''} seen: held-out LL per trip",
+                f"{seen} trip{plural} seen: held-out LL per trip",
                 "; ".join(f"{name} {np.mean(values):.3f}" for name, values in scores.items()),
             )
         )
         rows.append(
             (
-                f"{seen} trip{'s' if seen > 1 else ''} seen: the true type",
+                f"{seen} trip{plural} seen: route match",
+                "; ".join(f"{name} {np.mean(values):.3f}" for name, values in matches.items()),
+            )
+        )
+        rows.append(
+            (
+                f"{seen} trip{plural} seen: the true type",
                 f"posterior {np.mean(truth_probability):.3f}, most probable {np.mean(hits):.0%} of {len(new)} drivers",
             )
         )
+        if seen == 1:  # the training drivers, with all their trips: shrinking toward a type must cost them nothing
+            for name, fit in (("group shrinkage", hierarchy), ("own → type", typed)):
+                lls, ms = [], []
+                for driver in old:
+                    test_paths = [t.segments for t in old_held if t.user == driver.user]
+                    theta = fit.theta_for(driver.user)
+                    lls.append(float(trip_log_likelihoods(graph, theta, trip_data(graph, test_paths)).mean()))
+                    ms.append(_route_match(graph, theta, test_paths))
+                old_rows[name] = (float(np.mean(lls)), float(np.mean(ms)))
+    rows.append(
+        (
+            f"training drivers ({trips} trips each, 5 held out): LL / route match",
+            "; ".join(f"{name} {ll:.3f} / {m:.3f}" for name, (ll, m) in old_rows.items()),
+        )
+    )
     report(
         f"New drivers' types from a few trips: {len(new)} new drivers ({n_types} planted types; {drivers} × "
         f"{trips} trips per type for training; groups cut across the types), seed {seed}",

@@ -20,7 +20,7 @@ import threading
 from collections.abc import Callable, Hashable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -81,6 +81,17 @@ class TripData:
     @property
     def n_trips(self) -> int:
         return int(self.origins.shape[0])
+
+    @staticmethod
+    def concat(parts: Sequence[TripData]) -> TripData:
+        """The trips of several ``TripData`` on one graph, in order."""
+        return TripData(
+            np.concatenate([p.origins for p in parts]),
+            np.concatenate([p.goals for p in parts]),
+            np.concatenate([p.feature_counts for p in parts]),
+            np.concatenate([p.weights for p in parts]),
+            sp.vstack([p.entries for p in parts]).tocsr(),
+        )
 
     def subset(self, index: NDArray[np.integer]) -> TripData:
         return TripData(
@@ -595,6 +606,15 @@ class HierarchicalWeights:
         return "population"
 
 
+@dataclass(frozen=True)
+class Parents:
+    """Whom a level's members shrink toward instead of their group: ``of`` member → parent key, ``theta``
+    parent key → (d,) θ (a driver's latent type, ``models.driver_types``)."""
+
+    of: Mapping[Any, Hashable]
+    theta: Mapping[Any, NDArray[np.float64]]
+
+
 @dataclass(frozen=True, eq=False)
 class FitTask:
     """One penalised fit: trips, the prior mean (d,) and its strength in trips. ``newton_steps``: instead of
@@ -818,6 +838,7 @@ def fit_hierarchical(
     population: NDArray[np.float64] | None = None,
     group_steps: int | None = 2,
     user_steps: int | None = 1,
+    user_parents: Parents | None = None,
 ) -> HierarchicalWeights:
     """Population θ ← all trips; group θ ← its trips, shrunk toward the population; user θ ← its trips,
     shrunk toward its group. Each level's strength (prior precision, in trips) is the one in ``strengths``
@@ -826,7 +847,9 @@ def fit_hierarchical(
     ``groups[i]`` label trip i. Member fits go through ``fit_many`` (default: in this process);
     ``progress(stage, fraction done)`` is told as each level starts. ``population`` skips the population
     fit with θ already fitted on these trips. ``group_steps``/``user_steps``: member fits as that many Newton
-    steps from the parent's θ (``newton_from_prior``; None: fitted to convergence)."""
+    steps from the parent's θ (``newton_from_prior``; None: fitted to convergence). ``user_parents``: users it
+    names shrink toward their parent's θ (their latent type's) instead of their group's, with the Fisher
+    information of the parent's own members' trips."""
     say = progress or (lambda message, fraction: None)
     fits = fit_many or serial_fits(graph)
     users_arr = np.asarray(users, dtype=object)
@@ -868,12 +891,23 @@ def fit_hierarchical(
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
-    user_priors = {u: groups_theta[user_group[u]] for u in user_members}
-    by_group: dict[Hashable, NDArray[np.float64] | None] = {}
+    # Each user's parent: their group, or the parent ``user_parents`` names (keys kept apart from groups').
+    parent_of: dict[Hashable, tuple[str, Hashable]] = {u: ("group", user_group[u]) for u in user_members}
+    parent_theta: dict[tuple[str, Hashable], NDArray[np.float64]] = {("group", g): t for g, t in groups_theta.items()}
+    if user_parents is not None:
+        for u in user_members:
+            if u in user_parents.of:
+                parent_of[u] = ("parent", user_parents.of[u])
+                parent_theta[parent_of[u]] = np.asarray(user_parents.theta[user_parents.of[u]], dtype=np.float64)
+    user_priors = {u: parent_theta[parent_of[u]] for u in user_members}
+    by_parent: dict[tuple[str, Hashable], NDArray[np.float64] | None] = {}
     if user_steps is not None:
-        say(f"users: the Fisher information of {len(groups_theta)} groups", 0.4)
-        by_group = {g: pooled_fisher(graph, trips.subset(group_members[g]), groups_theta[g]) for g in groups_theta}
-    user_fishers = {u: by_group.get(user_group[u]) for u in user_members}
+        parents = sorted(set(parent_of.values()), key=str)
+        say(f"users: the Fisher information of {len(parents)} parents", 0.4)
+        for parent in parents:
+            index = np.concatenate([user_members[u] for u in user_members if parent_of[u] == parent])
+            by_parent[parent] = pooled_fisher(graph, trips.subset(index), parent_theta[parent])
+    user_fishers = {u: by_parent.get(parent_of[u]) for u in user_members}
     say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
     user_strength, user_scores = _choose_strength(
         graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter,

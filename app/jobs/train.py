@@ -29,11 +29,19 @@ from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
 from models.cleaning import clean_path
-from models.driver_types import choose_types, fit_types
+from models.driver_types import choose_types, fit_types, type_posterior
 from models.errors import ProcabError
 from models.features import FEATURE_SET_VERSION, travel_time_s
 from models.graph import TurnGraph
-from models.learning import FitTask, TripData, fit_hierarchical, trip_data, trip_log_likelihoods
+from models.learning import (
+    FitTask,
+    MaxEntIRL,
+    Parents,
+    TripData,
+    fit_hierarchical,
+    trip_data,
+    trip_log_likelihoods,
+)
 from models.margin import PerronStarts, inverse_perron, spectral_radius_bound
 from models.metrics import route_match
 from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
@@ -78,7 +86,8 @@ class TrainingParameters:
     #: for scope "users": whom to refit (toward their group's active weights)
     users: list[str] = field(default_factory=list)
     #: latent driver types (``models.driver_types``): 0 none, K types, or "auto" (K from 1 to 5 by BIC);
-    #: stored as weights rows of scope "type", keys t0 … t(K−1) (not yet serving anyone: issue 18)
+    #: stored as weights rows of scope "type", keys t0 … t(K−1); every driver's own weights are then shrunk toward
+    #: their most probable type instead of their group
     types: int | str = 0
 
     @classmethod
@@ -363,6 +372,7 @@ def _train(
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
     types_found: _Types | None = None
+    prior_of: dict[str, str] = {}  # each fitted user's prior: "type t1" or "group g"
     strengths: dict[str, float] = {}
     # Per-segment residuals: a full run learns them with the population's θ, and every level is fitted on
     # top of them; a users run fits on top of the active population's.
@@ -389,6 +399,23 @@ def _train(
     graph = graph.with_segment_rewards(residuals)
     with executor.bind(graph, on_done=fits_done) as fit_many:
         if scope == "all":
+            user_parents: Parents | None = None
+            if parameters.types:
+                # Types first: every driver's own weights are then shrunk toward their most probable type instead
+                # of their group (held-out better for few trips and many: ``python -m benchmarks.types
+                # --new-drivers``); groups are still fitted, for drivers without trips.
+                if population is None:
+                    fitting_progress("population: θ", 0.0)
+                    population = (
+                        MaxEntIRL(l2=parameters.population_l2, max_iter=parameters.max_iter).fit(graph, data).theta_
+                    )
+                fitting_progress("types: latent driver types by EM", 0.0)
+                types_found = _fit_types(graph, data, [t.user for t in split.train], population, parameters, rng)
+                thetas.update({("type", f"t{k}"): theta for k, theta in enumerate(types_found.theta)})
+                user_parents = Parents(
+                    types_found.user_types,
+                    {f"t{k}": theta for k, theta in enumerate(types_found.theta)},
+                )
             fitted = fit_hierarchical(
                 graph,
                 data,
@@ -404,28 +431,28 @@ def _train(
                 population=population,
                 user_steps=parameters.user_steps or None,
                 group_steps=parameters.group_steps or None,
+                user_parents=user_parents,
             )
             thetas[("population", "")] = fitted.population
             thetas.update({("group", str(k)): v for k, v in fitted.groups.items()})
             thetas.update({("user", str(k)): v for k, v in fitted.users.items()})
             strengths = {"group": fitted.group_strength, "user": fitted.user_strength}
-            if parameters.types:
-                fitting_progress("types: latent driver types by EM", 1.0)
-                types_found = _fit_types(graph, data, [t.user for t in split.train], fitted.population, parameters, rng)
-                thetas.update({("type", f"t{k}"): theta for k, theta in enumerate(types_found.theta)})
-        else:
-            thetas.update(
-                _refit_users(
-                    graph,
-                    data,
-                    split.train,
-                    user_groups,
-                    active,
-                    fit_many,
-                    parameters.user_steps or None,
-                    fitting_progress,
+            for trip in split.train:
+                prior_of[trip.user] = (
+                    f"type {types_found.user_types[trip.user]}" if types_found is not None else f"group {trip.group}"
                 )
+        else:
+            refitted, prior_of = _refit_users(
+                graph,
+                data,
+                split.train,
+                user_groups,
+                active,
+                fit_many,
+                parameters.user_steps or None,
+                fitting_progress,
             )
+            thetas.update(refitted)
             strengths = {"user": _active_user_strength(active)}
     heartbeat.check()
 
@@ -467,6 +494,8 @@ def _train(
         metrics["train_trips"] = train_counts[(level, key)]
         if level in strengths:
             metrics["shrinkage_strength"] = strengths[level]
+        if level == "user" and key in prior_of:
+            metrics["prior"] = prior_of[key]
         if level == "type" and types_found is not None:
             metrics["mixing_weight"] = types_found.mixing[key]
             metrics["drivers"] = sum(1 for t in type_of.values() if t == key)
@@ -581,18 +610,37 @@ def _refit_users(
     fit_many: Any,
     steps: int | None,
     progress: Callable[[str, float], None],
-) -> dict[tuple[str, str], np.ndarray]:
-    """Scope "users": each listed user refitted toward their group's active weights (else the population's)."""
+) -> tuple[dict[tuple[str, str], np.ndarray], dict[str, str]]:
+    """Scope "users": each listed user refitted toward their most probable active type (from their trips: the
+    posterior ``models.driver_types.type_posterior``) when types are active, else toward their group's active
+    weights (else the population's). Returns the θs and each user's prior ("type t1", "group g")."""
     members: dict[str, list[int]] = defaultdict(list)
     for i, trip in enumerate(train):
         members[trip.user].append(i)
     strength = _active_user_strength(active)
-    tasks, keys = [], []
+    types = sorted((key, row) for (level, key), row in active.items() if level == "type")
+    tasks, keys, priors = [], [], {}
     for user, index in members.items():
-        prior_row = active.get(("group", user_groups.get(user, "default"))) or active.get(("population", ""))
+        own = data.subset(np.asarray(index))
+        if types:
+            log_likelihood = np.array(
+                [[float(trip_log_likelihoods(graph, np.asarray(row.theta), own).sum()) for _, row in types]]
+            )
+            mixing = np.array([float(row.metrics.get("mixing_weight", 1.0 / len(types))) for _, row in types])
+            posterior, _ = type_posterior(log_likelihood, np.log(np.maximum(mixing, 1e-300)))
+            key, prior_row = types[int(posterior[0].argmax())]
+            priors[user] = f"type {key}"
+        else:
+            group = user_groups.get(user, "default")
+            prior_row = active.get(("group", group))
+            priors[user] = f"group {group}"
+            if prior_row is None:
+                prior_row = active.get(("population", ""))
+                priors[user] = "population"
         if prior_row is None:
             raise TrainingError("scope 'users' needs trained group or population weights: train scope 'all' first")
-        tasks.append(FitTask(data.subset(np.asarray(index)), np.asarray(prior_row.theta), strength, newton_steps=steps))
+        tasks.append(FitTask(own, np.asarray(prior_row.theta), strength, newton_steps=steps))
         keys.append(("user", user))
-    progress(f"users: fitting {len(tasks)} users toward their groups", 0.1)
-    return dict(zip(keys, fit_many(tasks), strict=True))
+    toward = "their types" if types else "their groups"
+    progress(f"users: fitting {len(tasks)} users toward {toward}", 0.1)
+    return dict(zip(keys, fit_many(tasks), strict=True)), priors

@@ -11,7 +11,7 @@ from models.driver_types import PRIOR_STRENGTH, choose_types, driver_log_likelih
 from models.drivers import planted_drivers, simulate_trips
 from models.features import turn_features
 from models.graph import TurnGraph
-from models.learning import MaxEntIRL, trip_data, trip_log_likelihoods
+from models.learning import MaxEntIRL, TripData, trip_data, trip_log_likelihoods
 from models.metrics import adjusted_rand_index
 from models.synthetic import synthetic_city
 
@@ -94,3 +94,48 @@ def test_bic_prefers_the_planted_number_of_types(typed_city):
     graph, data, owner, _, _, pooled, rng = typed_city
     best, scores = choose_types(graph, data, owner, (1, 3), rng, population=pooled, restarts=1)
     assert best.n_types == 3 and scores[3] < scores[1]
+
+
+def test_few_trip_drivers_are_served_better_from_their_type_than_from_their_group(typed_city):
+    """Issue 18: a new driver with 2 trips, shrunk toward the type those trips make most probable
+    (``fit_hierarchical(user_parents=…)``, what a training with types serves), predicts their next trips
+    better than shrunk toward a demographic group that cuts across the types; and with a prior far stronger
+    than their trips, a driver's weights are their type's θ exactly (the parent is really the type)."""
+    from models.drivers import Driver
+    from models.learning import Parents, fit_hierarchical
+
+    graph, data, owner, _, planted, pooled, _ = typed_city
+    rng = np.random.default_rng(11)
+    mixture = fit_types(graph, data, owner, 3, np.random.default_rng(5), population=pooled, restarts=1)
+    n_old = int(owner.max()) + 1
+    new = [Driver(f"new{k}-{j}", f"g{k}", planted[k]) for k in range(3) for j in range(3)]
+    later = simulate_trips(graph, new, 10, rng, min_distance_m=600.0)
+    seen = [t for d in new for t in [u for u in later if u.user == d.user][:2]]
+    held = [t for d in new for t in [u for u in later if u.user == d.user][2:]]
+    new_index = {d.user: u for u, d in enumerate(new)}
+    seen_data = trip_data(graph, [t.segments for t in seen])
+    seen_owner = np.array([new_index[t.user] for t in seen], dtype=np.int64)
+    posterior, _ = type_posterior(
+        driver_log_likelihoods(graph, mixture.theta, seen_data, seen_owner, len(new)), mixture.log_weights
+    )
+    parents = {d.user: int(posterior[new_index[d.user]].argmax()) for d in new}
+    users = [f"old{u}" for u in owner] + [t.user for t in seen]
+    parents.update({f"old{u}": int(mixture.labels[u]) for u in range(n_old)})
+    names = sorted(set(users))
+    groups = [f"d{names.index(u) % 2}" for u in users]  # demographic groups that cut across the types
+    combined = TripData.concat([data, trip_data(graph, [t.segments for t in seen])])
+    common = dict(strengths=(4.0, 16.0), rng=np.random.default_rng(0), population=pooled)
+    by_group = fit_hierarchical(graph, combined, users, groups, **common)
+    by_type = fit_hierarchical(graph, combined, users, groups, **common,
+                               user_parents=Parents(parents, dict(enumerate(mixture.theta))))  # fmt: skip
+    score = {"group": [], "type": []}
+    for d in new:
+        test = trip_data(graph, [t.segments for t in held if t.user == d.user])
+        score["group"].append(trip_log_likelihoods(graph, by_group.theta_for(d.user), test).mean())
+        score["type"].append(trip_log_likelihoods(graph, by_type.theta_for(d.user), test).mean())
+    assert np.mean(score["type"]) > np.mean(score["group"]) + 0.3, score
+    assert np.mean(np.array(score["type"]) > np.array(score["group"])) >= 0.7
+    rigid = fit_hierarchical(graph, combined, users, groups, **{**common, "strengths": (1e9,)},
+                             user_parents=Parents(parents, dict(enumerate(mixture.theta))))  # fmt: skip
+    for d in new[:3]:
+        np.testing.assert_allclose(rigid.theta_for(d.user), mixture.theta[parents[d.user]], atol=1e-5)

@@ -771,3 +771,20 @@ def test_a_training_with_latent_types_serves_each_users_type_posterior(world, cl
     refused = client.post("/v1/admin/retrain", json={"scope": "users", "users": [world.user], "types": 2},
                           headers=world.headers())  # fmt: skip
     assert refused.status_code == 400 and refused.json()["errors"][0]["field"] == "types", refused.text
+    # Every driver's own weights were shrunk toward their most probable type, and so is a users refit.
+    from app.db import queries
+
+    with world.factory() as session:
+        active = queries.active_weights(session, network_id=world.network_id)
+        for driver in world.drivers:
+            row = active[("user", str(driver.user))]
+            want = f"t{int(np.argmax(types['posterior'][str(driver.user)]))}"
+            assert row.metrics["prior"] == f"type {want}", row.metrics
+    train_now(
+        world.factory, data_dir=world.data_dir, network_id=world.network_id, scope="users",
+        parameters=TrainingParameters(users=[world.user]), executor=LocalExecutor(1),
+    )  # fmt: skip
+    with world.factory() as session:
+        row = queries.active_weights(session, network_id=world.network_id)[("user", world.user)]
+        # the same trips (the same held-out split) under the same types: the training's most probable type
+        assert row.metrics["prior"] == f"type t{int(np.argmax(types['posterior'][world.user]))}", row.metrics
