@@ -10,7 +10,8 @@ plausible speed and add Gaussian noise in metres. Everything takes a ``numpy.ran
 from __future__ import annotations
 
 from collections.abc import Hashable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,6 +48,7 @@ class Driver:
     user: Hashable
     group: Hashable
     theta: NDArray[np.float64]
+    attributes: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,48 @@ def planted_drivers(
         for j in range(users_per_group)
     ]
     return population, groups, drivers
+
+
+#: the planted drivers' vehicles (``planted_attribute_drivers``)
+VEHICLES = ("car", "van", "moto")
+
+
+def planted_attribute_drivers(
+    graph: TurnGraph,
+    n_drivers: int,
+    rng: np.random.Generator,
+    *,
+    relevant: bool = True,
+    spread: float = 0.6,
+    user_spread: float = 0.05,
+    prefix: str = "a",
+) -> list[Driver]:
+    """Drivers with an ``age`` (uniform 18–80) and a ``vehicle`` (``VEHICLES``). With ``relevant``, θ =
+    population + (age − 49)/18 · a + b_vehicle + a little of their own (``user_spread``·|w|), where a and every
+    b are drawn once per call as N(0, spread·|w|) on the ``VARYING`` features (draw training and new drivers
+    in one call: they share the effects): the attributes drive preferences. Without, each driver's θ moves by
+    a deviation of the same size drawn independently of their attributes (the attributes say nothing).
+    All in the group "default"; weights outside the convergence margin are redrawn."""
+    population = graph.theta_from({k: v for k, v in POPULATION_WEIGHTS.items() if k in graph.feature_names})
+    size = np.abs(population) * np.isin(np.array(graph.feature_names), VARYING)
+    age_effect = rng.normal(0.0, 1.0, population.shape) * spread * size
+    vehicle_effect = {v: rng.normal(0.0, 1.0, population.shape) * spread * size for v in VEHICLES}
+    drivers = []
+    for j in range(n_drivers):
+        for _ in range(100):
+            age = float(rng.uniform(18.0, 80.0))
+            vehicle = str(rng.choice(VEHICLES))
+            if relevant:
+                mean = population + (age - 49.0) / 18.0 * age_effect + vehicle_effect[vehicle]
+            else:
+                mean = population + rng.normal(0.0, 1.0, population.shape) * spread * size * np.sqrt(2.0)
+            theta = mean + rng.normal(0.0, 1.0, population.shape) * user_spread * size
+            if spectral_radius_bound(graph.network, graph.rewards(theta), ordering=graph.ordering) <= MARGIN:
+                break
+        else:
+            raise DivergentRewardError("could not draw convergent weights; lower the spread")
+        drivers.append(Driver(f"{prefix}{j}", "default", theta, {"age": round(age), "vehicle": vehicle}))
+    return drivers
 
 
 def sample_od_pairs(
