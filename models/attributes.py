@@ -54,6 +54,8 @@ ATTRIBUTE_FEATURES = (
 #: prior strength of every effect, in trips, when none is chosen (a training chooses among ``STRENGTHS``)
 EFFECT_STRENGTH = 10.0
 OTHER = "other"
+#: the key of a driver with no known level in any column (served as if they had no attributes)
+NO_LEVELS = "-"
 #: a column is numeric when at least this share of its present values are numbers (the rest count as missing)
 NUMERIC_SHARE = 0.9
 _MISSING = ("", "nan", "none", "null", "na", "n/a")
@@ -135,7 +137,7 @@ class AttributeEncoding:
             k = column.level(attributes.get(column.name))
             if k >= 0:
                 parts.append(f"{column.name}={column.levels[k]}")
-        return ";".join(parts) or "-"
+        return ";".join(parts) or NO_LEVELS
 
     def to_json(self) -> dict[str, Any]:
         columns = [

@@ -30,6 +30,7 @@ EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False, stri
 NO_NUL = r"^[^\x00]*$"
 UserId = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_NUL)]
 NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
+AttributeName = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_NUL)]
 
 #: the most points one request may carry
 MAX_POINTS = 10_000
@@ -59,7 +60,7 @@ TimedPoints = Annotated[list[tuple[Longitude, Latitude, EpochSeconds]], AfterVal
 
 class WeightsUsed(BaseModel):
     id: int
-    scope: Literal["user", "group", "population"]
+    scope: Literal["user", "attribute", "group", "population"]
     key: str
 
 
@@ -242,6 +243,14 @@ class RetrainIn(Strict):
     # The bounds before the validator, so that the schema states them as minimum/maximum.
     types: Annotated[int, Field(ge=0, le=20), BeforeValidator(_json_integer)] | Literal["auto"] = Field(
         default=0, description="latent driver types by EM (scope all): K types, 0 for none, or auto (K by BIC)"
+    )
+    attributes: list[AttributeName] = Field(
+        default_factory=list,
+        max_length=20,
+        description="users' attribute columns to learn preferences from (scope all; models.attributes)",
+    )
+    attribute_features: list[AttributeName] = Field(
+        default_factory=list, max_length=64, description="road features the attributes act on (default: a chosen set)"
     )
 
     @model_validator(mode="after")

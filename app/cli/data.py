@@ -135,6 +135,14 @@ def train(
     types: Annotated[
         str, typer.Option(help="Latent driver types by EM: a number K (0: none) or 'auto' (K by BIC).")
     ] = "0",
+    attributes: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated `users import` columns to learn preferences from (age, vehicle, …)."),
+    ] = None,
+    attribute_features: Annotated[
+        str | None,
+        typer.Option(help="Comma-separated road features the attributes act on (default: time, road classes, turns)."),
+    ] = None,
 ) -> None:
     """Learn population, group and per-user weights from the stored trips, and activate them."""
     settings = settings_of(ctx)
@@ -142,11 +150,22 @@ def train(
     chosen = [u.strip() for u in users.split(",") if u.strip()] if users else []
     if types != "auto" and not types.isdigit():
         raise ProcabError(f"--types takes a whole number or 'auto', not {types!r}")
+    columns = [c.strip() for c in attributes.split(",") if c.strip()] if attributes else []
+    crossed = [c.strip() for c in attribute_features.split(",") if c.strip()] if attribute_features else []
     parameters = TrainingParameters.from_json(
-        {"seed": seed, "max_iter": max_iter, "users": chosen, "types": types if types == "auto" else int(types)}
+        {
+            "seed": seed,
+            "max_iter": max_iter,
+            "users": chosen,
+            "types": types if types == "auto" else int(types),
+            "attributes": columns,
+            "attribute_features": crossed,
+        }
     )
     if parameters.types and chosen:
         raise ProcabError("--types needs a full training (no --users)")
+    if (columns or crossed) and chosen:
+        raise ProcabError("--attributes needs a full training (no --users)")
     scope = "users" if chosen else "all"
     with transaction(factory) as session:
         network_id = register_current_network(session, settings.data_dir, network).id
@@ -181,6 +200,17 @@ def print_training_result(result: dict[str, Any]) -> None:
     if types:
         shares = ", ".join(f"{key} {share:.0%}" for key, share in types["mixing"].items())
         typer.echo(f"types      {types['k']} latent driver types ({shares}); BIC by K {types['bic']}")
+    learned = result.get("attributes")
+    if learned:
+        state = (
+            "switched off: they say nothing held-out drivers' trips show"
+            if learned["switched_off"]
+            else (f"effect prior {learned['effect_strength']:g} trips")
+        )
+        typer.echo(
+            f"attributes {', '.join(learned['columns'])}: {len(learned['levels'])} levels, "
+            f"{learned['combinations']} combinations served; {state}"
+        )
     population = result.get("population") or {}
     if population.get("held_out_trips"):
         typer.echo(

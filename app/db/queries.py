@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -28,6 +29,7 @@ from app.db.tables import (
     User,
     Weights,
 )
+from models.attributes import NO_LEVELS, AttributeEncoding
 from models.errors import ProcabError
 
 #: a running job whose heartbeat is older than this has lost its worker
@@ -115,6 +117,12 @@ def user_groups(session: Session, *, users: Sequence[str]) -> list[tuple[str, st
         return []
     query = select(User.external_id, User.group_key).where(User.external_id.in_(list(users)))
     return [(external_id, group) for external_id, group in session.execute(query)]
+
+
+def user_attributes(session: Session) -> dict[str, dict[str, Any]]:
+    """External id → attributes of every user that has any (``users import``), trips or not."""
+    query = select(User.external_id, User.attributes)
+    return {external_id: dict(attributes) for external_id, attributes in session.execute(query) if attributes}
 
 
 # -- trips ----------------------------------------------------------------------------------------------------
@@ -390,9 +398,13 @@ def store_and_activate(
         )
         for w in weights
     ]
-    if any(w.scope == "type" for w in weights):  # a run's types replace the last run's, whatever their number
+    # A full run (it has a population row) replaces the last full run's types and attribute combinations,
+    # whatever their number: none of them may outlive the population their weights were fitted beside.
+    if any(w.scope == "population" for w in weights):
         session.execute(
-            delete(ActiveWeights).where(ActiveWeights.network_id == network.id, ActiveWeights.scope == "type")
+            delete(ActiveWeights).where(
+                ActiveWeights.network_id == network.id, ActiveWeights.scope.in_(("type", "attribute"))
+            )
         )
     session.add_all(rows)
     session.flush()
@@ -465,10 +477,39 @@ def count_active_weights(session: Session, *, network_id: int) -> int:
     )
 
 
+#: attribute encodings of weights rows by id (rows never change: a training inserts new ones)
+_ENCODINGS: dict[int, AttributeEncoding] = {}
+_ENCODINGS_KEPT = 64
+_ENCODINGS_LOCK = threading.Lock()
+
+
+def _attribute_key(session: Session, weights_id: int, user: str) -> str | None:
+    """The level combination a user's stored attributes fall in, under the encoding of the attribute row
+    ``weights_id`` (every attribute row of a run shares it); None without attributes it knows."""
+    attributes = session.scalar(select(User.attributes).where(User.external_id == user))
+    if not attributes:
+        return None
+    with _ENCODINGS_LOCK:
+        encoding = _ENCODINGS.get(weights_id)
+    if encoding is None:
+        row = session.get(Weights, weights_id)
+        if row is None or "encoding" not in (row.metrics or {}):
+            return None
+        encoding = AttributeEncoding.from_json(row.metrics["encoding"])
+        with _ENCODINGS_LOCK:
+            while len(_ENCODINGS) >= _ENCODINGS_KEPT:
+                _ENCODINGS.pop(next(iter(_ENCODINGS)))
+            _ENCODINGS[weights_id] = encoding
+    key = encoding.key(attributes)
+    return None if key == NO_LEVELS else key
+
+
 def active_weights_id_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[int, str, str]:
-    """(weights id, scope, key) of the active weights that serve a user: theirs, else their group's, else the
-    population's — one indexed query, so serving can check it on every request. A user unknown to the
-    database is served from the default group, then the population."""
+    """(weights id, scope, key) of the active weights that serve a user: theirs, else those of the combination
+    of attributes they have (``models.attributes``, when a training learned attributes), else their group's,
+    else the population's — one indexed query (and one more for a user without their own row on a network
+    with attribute rows), so serving can check it on every request. A user unknown to the database is served
+    from the default group, then the population."""
     group = select(
         func.coalesce(select(User.group_key).where(User.external_id == user).scalar_subquery(), "default")
     ).scalar_subquery()
@@ -476,6 +517,7 @@ def active_weights_id_for_user(session: Session, *, network_id: int, user: str |
     if user is not None:
         wanted.append(and_(ActiveWeights.scope == "user", ActiveWeights.scope_key == user))
         wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == group))
+        wanted.append(ActiveWeights.scope == "attribute")
     else:
         wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == "default"))
     rows = session.execute(
@@ -483,7 +525,12 @@ def active_weights_id_for_user(session: Session, *, network_id: int, user: str |
             ActiveWeights.network_id == network_id, or_(*wanted)
         )
     ).all()
-    found = {scope: (weights_id, scope, key) for scope, key, weights_id in rows}
+    found = {scope: (weights_id, scope, key) for scope, key, weights_id in rows if scope != "attribute"}
+    combinations = {key: weights_id for scope, key, weights_id in rows if scope == "attribute"}
+    if "user" not in found and combinations and user is not None:
+        key = _attribute_key(session, next(iter(combinations.values())), user)
+        if key is not None and key in combinations:
+            return combinations[key], "attribute", key
     for scope in ("user", "group", "population"):
         if scope in found:
             return found[scope]

@@ -24,7 +24,8 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db.base import Base, UTCDateTime, utc_now
 
-SCOPES = ("population", "group", "user", "type")  # "type": latent driver types (issue 18)
+# "type": latent driver types; "attribute": drivers described by their attributes (issue 18)
+SCOPES = ("population", "group", "user", "type", "attribute")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed")
 ROLES = ("admin", "client")
 #: jobs in these states hold their scope: a second job on the same (network, scope) is refused

@@ -28,6 +28,16 @@ from app.db.engine import transaction
 from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
+from models.attributes import (
+    NO_LEVELS,
+    AttributeEncoding,
+    crossed_features,
+    encode_drivers,
+    fit_attribute_weights,
+    fit_encoding,
+)
+from models.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
+from models.attributes import choose_strength as choose_attribute_strength
 from models.cleaning import clean_path
 from models.driver_types import choose_types, fit_types, type_posterior
 from models.errors import ProcabError
@@ -89,6 +99,11 @@ class TrainingParameters:
     #: stored as weights rows of scope "type", keys t0 … t(K−1); every driver's own weights are then shrunk toward
     #: their most probable type instead of their group
     types: int | str = 0
+    #: attribute columns of ``users import`` to learn preferences from (``models.attributes``); empty: none.
+    #: Stored as weights rows of scope "attribute", one per combination of levels the known users have
+    attributes: list[str] = field(default_factory=list)
+    #: the road features the attributes act on (empty: ``models.attributes.ATTRIBUTE_FEATURES``)
+    attribute_features: list[str] = field(default_factory=list)
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> TrainingParameters:
@@ -113,6 +128,12 @@ class TrainingParameters:
             types == "auto" or (isinstance(types, int) and not isinstance(types, bool) and 0 <= types <= MAX_TYPES)
         ):
             raise TrainingError(f"types must be a whole number from 0 (none) to {MAX_TYPES}, or 'auto'")
+        for name in ("attributes", "attribute_features"):
+            names = getattr(parameters, name)
+            if not isinstance(names, list) or not all(isinstance(n, str) and n for n in names):
+                raise TrainingError(f"{name} must be a list of names")
+            if len(set(names)) != len(names):
+                raise TrainingError(f"{name} names a column twice")
         if parameters.residual_strength <= 0:
             raise TrainingError("residual_strength must be a positive number")
         return parameters
@@ -337,6 +358,7 @@ def _train(
         )
         active = queries.active_weights(session, network_id=network.id)
         user_groups = dict(queries.user_groups(session, users=sorted({t.user for t in trips})))
+        known_attributes = queries.user_attributes(session) if scope != "all" else {}
     if not trips:
         raise TrainingError(f"no matched trips with two or more segments on network {network.name}")
     split = split_by_time(trips, parameters)
@@ -372,6 +394,7 @@ def _train(
     new: list[queries.NewWeights] = []
     thetas: dict[tuple[str, str], np.ndarray] = {}
     types_found: _Types | None = None
+    attributes_found: _Attributes | None = None
     prior_of: dict[str, str] = {}  # each fitted user's prior: "type t1" or "group g"
     strengths: dict[str, float] = {}
     # Per-segment residuals: a full run learns them with the population's θ, and every level is fitted on
@@ -400,15 +423,25 @@ def _train(
     with executor.bind(graph, on_done=fits_done) as fit_many:
         if scope == "all":
             user_parents: Parents | None = None
+            if (parameters.types or parameters.attributes) and population is None:
+                fitting_progress("population: θ", 0.0)
+                population = (
+                    MaxEntIRL(l2=parameters.population_l2, max_iter=parameters.max_iter).fit(graph, data).theta_
+                )
+            if parameters.attributes:
+                assert population is not None
+                fitting_progress(f"attributes: effects of {', '.join(parameters.attributes)}", 0.0)
+                with factory() as session:
+                    known = queries.user_attributes(session)
+                attributes_found = _fit_attributes(graph, data, split.train, known, population, parameters)
+                thetas.update({("attribute", key): theta for key, theta in attributes_found.theta.items()})
+                cells = {u: k for u, k in attributes_found.user_keys.items() if k in attributes_found.theta}
+                user_parents = Parents(cells, attributes_found.theta)
             if parameters.types:
                 # Types first: every driver's own weights are then shrunk toward their most probable type instead
                 # of their group (held-out better for few trips and many: ``python -m benchmarks.types
                 # --new-drivers``); groups are still fitted, for drivers without trips.
-                if population is None:
-                    fitting_progress("population: θ", 0.0)
-                    population = (
-                        MaxEntIRL(l2=parameters.population_l2, max_iter=parameters.max_iter).fit(graph, data).theta_
-                    )
+                assert population is not None
                 fitting_progress("types: latent driver types by EM", 0.0)
                 types_found = _fit_types(graph, data, [t.user for t in split.train], population, parameters, rng)
                 thetas.update({("type", f"t{k}"): theta for k, theta in enumerate(types_found.theta)})
@@ -438,9 +471,12 @@ def _train(
             thetas.update({("user", str(k)): v for k, v in fitted.users.items()})
             strengths = {"group": fitted.group_strength, "user": fitted.user_strength}
             for trip in split.train:
-                prior_of[trip.user] = (
-                    f"type {types_found.user_types[trip.user]}" if types_found is not None else f"group {trip.group}"
-                )
+                if types_found is not None:
+                    prior_of[trip.user] = f"type {types_found.user_types[trip.user]}"
+                elif user_parents is not None and trip.user in user_parents.of:
+                    prior_of[trip.user] = f"attribute {user_parents.of[trip.user]}"
+                else:
+                    prior_of[trip.user] = f"group {trip.group}"
         else:
             refitted, prior_of = _refit_users(
                 graph,
@@ -451,6 +487,7 @@ def _train(
                 fit_many,
                 parameters.user_steps or None,
                 fitting_progress,
+                known_attributes,
             )
             thetas.update(refitted)
             strengths = {"user": _active_user_strength(active)}
@@ -461,12 +498,15 @@ def _train(
         heldout_by_user[trip.user].append(trip)
     train_counts: dict[tuple[str, str], int] = defaultdict(int)
     type_of: dict[str, str] = {} if types_found is None else types_found.user_types
+    attribute_of: dict[str, str] = {} if attributes_found is None else attributes_found.user_keys
     for trip in split.train:
         train_counts[("population", "")] += 1
         train_counts[("group", trip.group)] += 1
         train_counts[("user", trip.user)] += 1
         if trip.user in type_of:
             train_counts[("type", type_of[trip.user])] += 1
+        if trip.user in attribute_of:
+            train_counts[("attribute", attribute_of[trip.user])] += 1
     fastest = _fastest_matches(graph, split.held_out)
     levels = list(thetas)
     tasks = []
@@ -477,6 +517,8 @@ def _train(
             held = [t for t in split.held_out if t.group == key]
         elif level == "type":  # the held-out trips of the drivers whose most probable type it is
             held = [t for t in split.held_out if type_of.get(t.user) == key]
+        elif level == "attribute":  # the held-out trips of the drivers with this combination of levels
+            held = [t for t in split.held_out if attribute_of.get(t.user) == key]
         else:
             held = heldout_by_user.get(key, [])
         tasks.append(
@@ -496,6 +538,8 @@ def _train(
             metrics["shrinkage_strength"] = strengths[level]
         if level == "user" and key in prior_of:
             metrics["prior"] = prior_of[key]
+        if level == "attribute" and attributes_found is not None:
+            metrics.update(attributes_found.row_metrics(key))
         if level == "type" and types_found is not None:
             metrics["mixing_weight"] = types_found.mixing[key]
             metrics["drivers"] = sum(1 for t in type_of.values() if t == key)
@@ -525,6 +569,8 @@ def _train(
     }
     if types_found is not None:
         summary["types"] = types_found.summary()
+    if attributes_found is not None:
+        summary["attributes"] = attributes_found.summary()
     with transaction(factory) as session:
         job = session.get(TrainingJob, job_id, with_for_update=True)
         if job is None or job.status != "running" or job.worker != heartbeat.worker:
@@ -593,6 +639,85 @@ def _fit_types(
     )
 
 
+@dataclass(frozen=True)
+class _Attributes:
+    """A training's attribute model: the encoding, θ per combination of levels the known users have (keyed by
+    ``AttributeEncoding.key``), every known user's combination, the effect strength chosen and its scores."""
+
+    encoding: AttributeEncoding
+    theta: dict[str, np.ndarray]
+    user_keys: dict[str, str]
+    strength: float
+    scores: dict[float, float]
+    effects: dict[str, Any]
+
+    def row_metrics(self, key: str) -> dict[str, Any]:
+        return {
+            "encoding": self.encoding.to_json(),
+            "effect_strength": self.strength,
+            "users": sum(1 for k in self.user_keys.values() if k == key),
+        }
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "columns": [c.name for c in self.encoding.columns],
+            "levels": self.encoding.level_names,
+            "combinations": len(self.theta),
+            "effect_strength": self.strength,
+            "held_out_drivers_log_likelihood": {f"{k:g}": round(v, 4) for k, v in self.scores.items()},
+            "switched_off": self.strength >= max(ATTRIBUTE_STRENGTHS),
+            **self.effects,
+        }
+
+
+def _fit_attributes(
+    graph: TurnGraph,
+    data: TripData,
+    train: list[queries.TrainingTrip],
+    known: dict[str, dict[str, Any]],
+    population: np.ndarray,
+    parameters: TrainingParameters,
+) -> _Attributes:
+    """θ_0 and the attributes' effects from the training trips (``models.attributes``), the effects' strength
+    chosen by held-out drivers; then θ of every combination of levels any known user has (trips or not)."""
+    missing = [name for name in parameters.attributes if not any(name in a for a in known.values())]
+    if missing:
+        raise TrainingError(f"no user has the attribute {', '.join(missing)} (see `procab users import`)")
+    try:
+        crossed = crossed_features(graph, parameters.attribute_features or None)
+        encoding = fit_encoding(list(known.values()), parameters.attributes)
+    except ValueError as exc:
+        raise TrainingError(str(exc)) from None
+    drivers = list(dict.fromkeys(t.user for t in train))
+    everyone = drivers + sorted(set(known) - set(drivers))
+    cell_of, indicators, keys = encode_drivers(encoding, [known.get(u, {}) for u in everyone])
+    index = {u: i for i, u in enumerate(everyone)}
+    owner = np.array([index[t.user] for t in train], dtype=np.int64)
+    rng = np.random.default_rng(parameters.seed)
+    strength, scores = choose_attribute_strength(
+        graph, data, owner, cell_of[: len(drivers)], indicators, crossed=crossed, start=population, rng=rng,
+        l2=parameters.population_l2,
+    )  # fmt: skip
+    fitted = fit_attribute_weights(
+        graph, data, cell_of[owner], indicators, crossed=crossed, start=population, l2=parameters.population_l2,
+        strength=strength, max_iter=parameters.max_iter,
+    )  # fmt: skip
+    theta = {key: fitted.certified_theta(graph, indicators[c]) for c, key in enumerate(keys) if key != NO_LEVELS}
+    names = encoding.level_names
+    effects = {
+        "features": [graph.feature_names[i] for i in fitted.crossed],
+        "effects": {names[k]: [round(float(x), 6) for x in fitted.effects[k]] for k in range(len(names))},
+    }
+    return _Attributes(
+        encoding,
+        theta,
+        {u: keys[cell_of[index[u]]] for u in everyone if keys[cell_of[index[u]]] != NO_LEVELS},
+        strength,
+        scores,
+        effects,
+    )
+
+
 def _active_user_strength(active: dict[tuple[str, str], Any]) -> float:
     """The user shrinkage strength the last full training chose (16 trips if there was none)."""
     for (level, _), row in active.items():
@@ -610,15 +735,25 @@ def _refit_users(
     fit_many: Any,
     steps: int | None,
     progress: Callable[[str, float], None],
+    attributes: dict[str, dict[str, Any]],
 ) -> tuple[dict[tuple[str, str], np.ndarray], dict[str, str]]:
     """Scope "users": each listed user refitted toward their most probable active type (from their trips: the
-    posterior ``models.driver_types.type_posterior``) when types are active, else toward their group's active
-    weights (else the population's). Returns the θs and each user's prior ("type t1", "group g")."""
+    posterior ``models.driver_types.type_posterior``) when types are active, else toward the active row of
+    their combination of attributes, else toward their group's active weights (else the population's).
+    Returns the θs and each user's prior ("type t1", "attribute age=30–45", "group g")."""
     members: dict[str, list[int]] = defaultdict(list)
     for i, trip in enumerate(train):
         members[trip.user].append(i)
     strength = _active_user_strength(active)
     types = sorted((key, row) for (level, key), row in active.items() if level == "type")
+    combinations = {key: row for (level, key), row in active.items() if level == "attribute"}
+    cells: dict[str, str] = {}  # user → their combination's key, where it has an active row
+    if combinations:
+        encoding = AttributeEncoding.from_json(next(iter(combinations.values())).metrics["encoding"])
+        for user in members:
+            key = encoding.key(attributes.get(user, {}))
+            if key in combinations:
+                cells[user] = key
     tasks, keys, priors = [], [], {}
     for user, index in members.items():
         own = data.subset(np.asarray(index))
@@ -630,6 +765,9 @@ def _refit_users(
             posterior, _ = type_posterior(log_likelihood, np.log(np.maximum(mixing, 1e-300)))
             key, prior_row = types[int(posterior[0].argmax())]
             priors[user] = f"type {key}"
+        elif user in cells:
+            prior_row = active[("attribute", cells[user])]
+            priors[user] = f"attribute {cells[user]}"
         else:
             group = user_groups.get(user, "default")
             prior_row = active.get(("group", group))
@@ -641,6 +779,6 @@ def _refit_users(
             raise TrainingError("scope 'users' needs trained group or population weights: train scope 'all' first")
         tasks.append(FitTask(own, np.asarray(prior_row.theta), strength, newton_steps=steps))
         keys.append(("user", user))
-    toward = "their types" if types else "their groups"
+    toward = "their types" if types else "their attributes' or groups' weights" if cells else "their groups"
     progress(f"users: fitting {len(tasks)} users toward {toward}", 0.1)
     return dict(zip(keys, fit_many(tasks), strict=True)), priors

@@ -252,7 +252,7 @@ class LiveState:
 class Resolved:
     network: ServedNetwork
     weights_or_none: ServedWeights | None  # None: the network has no trained weights yet (fastest/shortest only)
-    served_from: str  # "user", "group" or "population" ("" without weights)
+    served_from: str  # "user", "attribute", "group" or "population" ("" without weights)
     incidents: IncidentEffect | None = None  # in force when it was resolved (already on the weights' costs)
 
     @property

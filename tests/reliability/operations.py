@@ -29,7 +29,8 @@ DOMAIN_CODES = {"NoSegment", "NoRoute", "NotFound", "Conflict", "PointConflict",
 DOMAIN_RULES = ("earlier than", "must not decrease", "needs a non-empty users list", "no trips are stored",
                 "NUL", "say which network", "is more than", "is outside", "must be finite",
                 "must be after starts_at", "lasts at most", "has segments 0..", "has its midpoint inside",
-                "need a full training")  # fmt: skip
+                "need a full training", "is named twice", "no user has the attribute", "unknown features",
+                "need attributes")  # fmt: skip
 
 
 def every_operation_answers_as_documented(world) -> None:  # type: ignore[no-untyped-def]

@@ -71,7 +71,27 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
             ensure_worker(state.settings, state.database_url)
     if body.types and body.scope != "all":
         raise invalid("types", "latent driver types need a full training (scope all)")
-    parameters = TrainingParameters(users=list(body.users), types=body.types)
+    if (body.attributes or body.attribute_features) and body.scope != "all":
+        raise invalid("attributes", "attribute features need a full training (scope all)")
+    if len(set(body.attributes)) != len(body.attributes):
+        raise invalid("attributes", "an attribute is named twice")
+    if body.attributes:
+        with_attributes = queries.user_attributes(db)
+        missing = [name for name in body.attributes if not any(name in a for a in with_attributes.values())]
+        if missing:
+            raise invalid("attributes", f"no user has the attribute {', '.join(missing)} (see `procab users import`)")
+    if body.attribute_features:
+        unknown = sorted(set(body.attribute_features) - set(network.feature_names))
+        if unknown:
+            raise invalid("attribute_features", f"unknown features: {', '.join(unknown)}")
+        if not body.attributes:
+            raise invalid("attribute_features", "attribute_features need attributes")
+    parameters = TrainingParameters(
+        users=list(body.users),
+        types=body.types,
+        attributes=list(body.attributes),
+        attribute_features=list(body.attribute_features),
+    )
     job = queries.enqueue_job(db, network_id=network.id, scope=body.scope, parameters=parameters.to_json())
     db.commit()
     if state.settings.embedded_worker:

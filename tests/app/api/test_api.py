@@ -788,3 +788,26 @@ def test_a_training_with_latent_types_serves_each_users_type_posterior(world, cl
         row = queries.active_weights(session, network_id=world.network_id)[("user", world.user)]
         # the same trips (the same held-out split) under the same types: the training's most probable type
         assert row.metrics["prior"] == f"type t{int(np.argmax(types['posterior'][world.user]))}", row.metrics
+
+
+def test_retrain_with_attributes_names_what_is_wrong(world, client):
+    """Issue 18: attribute features are asked for by column; a column no user has, a users-scope request and
+    an unknown road feature are 400s naming the field, and nothing is queued."""
+    from app.db.tables import TrainingJob
+
+    with world.factory() as session:
+        before = session.query(TrainingJob).count()
+    cases = [
+        ({"attributes": ["height"]}, "attributes", "no user has the attribute height"),
+        ({"attributes": ["a", "a"]}, "attributes", "named twice"),
+        ({"scope": "users", "users": [world.user], "attributes": ["age"]}, "attributes", "full training"),
+        ({"attribute_features": ["no_such_feature"]}, "attribute_features", "unknown features: no_such_feature"),
+        ({"attribute_features": ["time_min"]}, "attribute_features", "need attributes"),
+    ]
+    for body, field, words in cases:
+        response = client.post("/v1/admin/retrain", json=body, headers=world.headers())
+        assert response.status_code == 400, (body, response.text)
+        error = response.json()["errors"][0]
+        assert error["field"] == field and words in response.json()["detail"], (body, response.text)
+    with world.factory() as session:
+        assert session.query(TrainingJob).count() == before

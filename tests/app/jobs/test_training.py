@@ -235,3 +235,65 @@ def test_dask_batches_many_small_fits_and_keeps_their_order():
     assert len(seen) == 8 and seen[-1] == (40, 40)
     for task, theta in zip(tasks, thetas, strict=True):
         np.testing.assert_allclose(theta, run_fit_task(graph, task), rtol=0, atol=1e-10)
+
+
+def test_a_training_with_attributes_serves_drivers_without_trips_from_their_attributes(training_setup):
+    """Issue 18 (seed 3.5): ``attributes`` learns the effects of users' attributes from everybody's trips and
+    stores a weights row per combination of levels the known users have — users without trips included —
+    which serves any of them without their own row; users' own rows shrink toward their combination's; a
+    full run without attributes takes the combinations out of service; a column nobody has fails the job."""
+    from app.jobs.train import TrainingError
+
+    setup = training_setup
+    vehicles = {str(d.user): ("car" if i % 2 else "van") for i, d in enumerate(setup.drivers)}
+    with transaction(setup.factory) as session:
+        queries.upsert_users(
+            session,
+            rows=[(u, u.split("-")[0], {"vehicle": v, "age": "40"}) for u, v in vehicles.items()]
+            + [(f"new-{v}-{j}", "default", {"vehicle": v}) for v in ("car", "van") for j in range(2)]
+            + [("new-blank", "default", {"vehicle": ""})],
+        )
+    parameters = TrainingParameters(strengths=(4.0, 32.0), max_iter=40, attributes=["vehicle"], residuals=False)
+    _, result = train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=parameters,
+        executor=LocalExecutor(1),
+    )  # fmt: skip
+    found = result["attributes"]
+    assert found["columns"] == ["vehicle"] and found["levels"] == ["vehicle=car", "vehicle=van"]
+    assert found["combinations"] == 2
+    assert set(found["held_out_drivers_log_likelihood"]) == {"10", "100", "1000", "1e+09"}
+    assert found["features"] and set(found["effects"]) == {"vehicle=car", "vehicle=van"}
+    with setup.factory() as session:
+        active = queries.active_weights(session, network_id=setup.network_id)
+        car = active[("attribute", "vehicle=car")]
+        assert car.metrics["users"] == 4 and car.metrics["encoding"]["columns"][0]["name"] == "vehicle"
+        assert car.metrics["spectral_radius_bound"] <= 0.95
+        for user, vehicle in vehicles.items():
+            assert active[("user", user)].metrics["prior"] == f"attribute vehicle={vehicle}"
+        _, scope, key = queries.active_weights_id_for_user(session, network_id=setup.network_id, user="new-van-1")
+        assert (scope, key) == ("attribute", "vehicle=van")
+        # no level known: served as if without attributes (their group "default" has no row: the population)
+        assert queries.active_weights_id_for_user(session, network_id=setup.network_id, user="new-blank")[1] == (
+            "population"
+        )
+        assert queries.active_weights_id_for_user(session, network_id=setup.network_id, user="g0-u0")[1] == "user"
+    # A users refit shrinks toward the user's combination.
+    train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, scope="users",
+        parameters=TrainingParameters(users=["g0-u0"]), executor=LocalExecutor(1),
+    )  # fmt: skip
+    with setup.factory() as session:
+        row = queries.active_weights(session, network_id=setup.network_id)[("user", "g0-u0")]
+        assert row.metrics["prior"] == f"attribute vehicle={vehicles['g0-u0']}"
+    # A full run without attributes: no combination serves anyone any more.
+    train_now(setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST)
+    with setup.factory() as session:
+        assert not [k for k in queries.active_weights(session, network_id=setup.network_id) if k[0] == "attribute"]
+        assert queries.active_weights_id_for_user(session, network_id=setup.network_id, user="new-van-1")[1] in (
+            "group", "population",
+        )  # fmt: skip
+    with pytest.raises(TrainingError, match="no user has the attribute height"):
+        train_now(
+            setup.factory, data_dir=setup.data_dir, network_id=setup.network_id,
+            parameters=TrainingParameters(strengths=(4.0,), max_iter=10, attributes=["height"]),
+        )  # fmt: skip
