@@ -35,7 +35,7 @@ from models.baselines import (
 )
 from models.cleaning import clean_path
 from models.destinations import SegmentIndex
-from models.drivers import planted_drivers, simulate_trips
+from models.drivers import planted_attribute_drivers, planted_drivers, simulate_trips
 from models.errors import ProcabError
 from models.evaluation import DestinationScores, RouteScores, score_destinations, score_routes
 from models.features import travel_time_s
@@ -47,9 +47,11 @@ from models.network import RoadNetwork
 from models.predictors import (
     DestinationPredictor,
     LabelledTrips,
+    MaxEntAttributes,
     MaxEntDestinations,
     MaxEntPerUser,
     MaxEntPopulation,
+    MaxEntTypes,
     RoutePredictor,
     WeightsPredictor,
 )
@@ -82,8 +84,16 @@ MODELS = (
     "maxent-features",
     "maxent-user",
     "predestination",
+    "maxent-types",
+    "maxent-attributes",
 )
+#: what runs unless ``models`` says otherwise: types (EM, several fits per K) and attributes (drivers with
+#: attributes) are asked for by name, or come with the planted populations that plant them
+DEFAULT_MODELS = MODELS[:-2]
 GENERATORS = ("maxent", "noisy_cost")
+#: planted populations: demographic groups given to the models; latent types (groups hidden: every trip's group
+#: is "default"); drivers whose age and vehicle drive their weights (``planted_attribute_drivers``)
+POPULATIONS = ("groups", "types", "attributes")
 #: the newest timed training trips whose cut cases calibrate the trip-duration predictions
 CALIBRATION_TRIPS = 200
 Say = Callable[[str], None]
@@ -108,6 +118,8 @@ class EvaluationTrip:
     times: NDArray[np.float64] | None = None
     positions: NDArray[np.float64] | None = None
     traversals: Traversals | None = None
+    #: the driver's attributes (``users import`` columns; planted: age and vehicle)
+    attributes: dict[str, Any] | None = None
 
 
 @dataclass(frozen=True)
@@ -125,7 +137,7 @@ class EvaluationConfig:
     #: users with at least this many training trips are summarised apart (per-user against population)
     frequent_user_trips: int = 20
     fractions: tuple[float, ...] = TRIP_FRACTIONS
-    models: tuple[str, ...] = MODELS
+    models: tuple[str, ...] = DEFAULT_MODELS
     #: remove one-segment matching spurs from the training paths (``models.cleaning``)
     clean: bool = True
     #: timed trips: score their total time from these shares of it (``models.timing.scoring``), local time here
@@ -216,18 +228,37 @@ def planted_trips(
     trips_per_user: int = 40,
     group_spread: float = 0.35,
     user_spread: float = 0.35,
+    population: str = "groups",
 ) -> tuple[list[EvaluationTrip], dict[Hashable, NDArray[np.float64]]]:
     """Trips of simulated drivers with known weights (``models.drivers``): the trips and each driver's θ.
-    Start times are the simulation order, one trip per driver per "day"."""
+    Start times are the simulation order, one trip per driver per "day". ``population`` (``POPULATIONS``):
+    "groups" — ``groups`` demographic groups, given to the models; "types" — ``groups`` latent types far apart
+    (spread 1.2, drivers 0.05 around their type), their labels hidden (every trip's group is "default");
+    "attributes" — ``groups × users_per_group`` drivers whose age and vehicle drive their weights, the
+    attributes on every trip."""
     if generator not in GENERATORS:
         raise EvaluationError(f"unknown generator {generator!r}: use one of {', '.join(GENERATORS)}")
+    if population not in POPULATIONS:
+        raise EvaluationError(f"unknown population {population!r}: use one of {', '.join(POPULATIONS)}")
     rng = np.random.default_rng(seed)
-    _, _, drivers = planted_drivers(
-        graph, groups, users_per_group, rng, group_spread=group_spread, user_spread=user_spread
-    )
+    if population == "attributes":
+        drivers = planted_attribute_drivers(graph, groups * users_per_group, rng)
+    else:
+        spreads = (1.2, 0.05) if population == "types" else (group_spread, user_spread)
+        _, _, drivers = planted_drivers(
+            graph, groups, users_per_group, rng, group_spread=spreads[0], user_spread=spreads[1]
+        )
     simulated = simulate_trips(graph, drivers, trips_per_user, rng, generator=generator)
+    attributes = {driver.user: driver.attributes or None for driver in drivers}
     trips = [
-        EvaluationTrip(f"sim-{i}", t.segments, t.user, t.group, float(i % trips_per_user) * 86400.0 + i)
+        EvaluationTrip(
+            f"sim-{i}",
+            t.segments,
+            t.user,
+            "default" if population == "types" else t.group,
+            float(i % trips_per_user) * 86400.0 + i,
+            attributes=attributes[t.user],
+        )
         for i, t in enumerate(simulated)
         if t.segments.shape[0] >= 2
     ]
@@ -391,6 +422,27 @@ def evaluate(
             ("maxent-features", features_only),
             ("maxent-user", per_user_model),
         ]
+        latent: list[tuple[str, WeightsPredictor]] = []  # types and attributes: their destinations too
+        if "maxent-types" in chosen:
+            types_say = throttled("MaxEnt (types)")
+            types_model = MaxEntTypes(
+                seed=config.seed, fit_many=fits_on, progress=lambda stage, _: types_say(stage), population=population
+            )
+            latent.append(("maxent-types", types_model))
+        if "maxent-attributes" in chosen:
+            known = {t.user: t.attributes for t in trips if t.attributes}
+            columns = sorted({name for a in known.values() for name in a})
+            if not columns:
+                raise EvaluationError(
+                    "maxent-attributes needs drivers with attributes (planted: --population attributes)"
+                )
+            attributes_say = throttled("MaxEnt (attributes)")
+            attributes_model = MaxEntAttributes(
+                known, columns, seed=config.seed, fit_many=fits_on, population=population,
+                progress=lambda stage, _: attributes_say(stage),
+            )  # fmt: skip
+            latent.append(("maxent-attributes", attributes_model))
+        candidates += latent
         routes = [model for key, model in candidates if key in chosen or key == "fastest"]
         oracle = None
         if truth is not None:
@@ -428,6 +480,7 @@ def evaluate(
         ("maxent-features", MaxEntDestinations(features_only)),
         ("maxent-user", MaxEntDestinations(per_user_model)),
     ]
+    destination_candidates += [(key, MaxEntDestinations(model)) for key, model in latent if key in chosen]
     destinations = [model for key, model in destination_candidates if key in chosen or key == "trivial"]
     if oracle is not None:
         destinations.append(MaxEntDestinations(oracle))

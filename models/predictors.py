@@ -12,17 +12,26 @@ evaluation (``models.evaluation``) asks for test trips.
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Callable, Hashable, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from models.attributes import (
+    NO_LEVELS,
+    choose_strength,
+    crossed_features,
+    encode_drivers,
+    fit_attribute_weights,
+    fit_encoding,
+)
 from models.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
+from models.driver_types import TypeMixture, choose_types
 from models.graph import TurnGraph
 from models.inference import path_log_probability, turn_log_probabilities
-from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, fit_hierarchical, trip_data
+from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, Parents, TripData, fit_hierarchical, trip_data
 from models.partition import PartitionSolver
 from models.planning import RoutePlanner
 from models.residuals import fit_with_residuals
@@ -263,9 +272,16 @@ class MaxEntPerUser(WeightsPredictor):
     def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
         if self._population is not None and self._population.graph_ is not None:
             graph = self._population.graph_  # users and groups fit on top of the population's residuals
+        data = trip_data(graph, trips.paths)
+        population = None if self._population is None else self._population.theta_
+        parents = None
+        if self.needs_population:
+            if population is None:
+                population = MaxEntIRL(l2=1.0, max_iter=self.max_iter).fit(graph, data).theta_
+            parents = self._user_parents(graph, data, trips, population)
         weights = fit_hierarchical(
             graph,
-            trip_data(graph, trips.paths),
+            data,
             list(trips.users),
             list(trips.groups),
             strengths=self.strengths,
@@ -274,11 +290,100 @@ class MaxEntPerUser(WeightsPredictor):
             rng=np.random.default_rng(self.seed),
             fit_many=None if self._fit_many is None else self._fit_many(graph),
             progress=self._progress,
-            population=None if self._population is None else self._population.theta_,
+            population=population,
+            user_parents=parents,
         )
         self.weights_ = weights
-        self._theta_for = lambda user, group: weights.theta_for(user, group)
+        self._theta_for = lambda user, group: (
+            weights.users[user] if user in weights.users else self._unseen(user, group, weights)
+        )
         self._attach(graph, trips)
+
+    #: whether ``_user_parents`` is used (it needs the population's θ first)
+    needs_population = False
+
+    def _user_parents(
+        self, graph: TurnGraph, data: TripData, trips: LabelledTrips, population: NDArray[np.float64]
+    ) -> Parents | None:
+        """Whom each user shrinks toward instead of their group (None: their groups)."""
+        return None
+
+    def _unseen(self, user: Hashable, group: Hashable, weights: HierarchicalWeights) -> NDArray[np.float64]:
+        """θ of a user without training trips: their group's, else the population's."""
+        return weights.theta_for(None, group)
+
+
+class MaxEntTypes(MaxEntPerUser):
+    """Latent driver types by EM over the training drivers (``models.driver_types``; K by BIC among 1 …
+    ``max_types``), every driver's θ shrunk toward their most probable type instead of their group — what a
+    training with ``types`` serves. A user unseen in training gets their group's θ."""
+
+    needs_population = True
+
+    def __init__(self, name: str = "MaxEnt (types)", *, max_types: int = 5, **options: Any) -> None:
+        super().__init__(name, **options)
+        self.max_types = max_types
+        self.types_: TypeMixture | None = None
+
+    def _user_parents(
+        self, graph: TurnGraph, data: TripData, trips: LabelledTrips, population: NDArray[np.float64]
+    ) -> Parents | None:
+        names = list(dict.fromkeys(trips.users))
+        index = {user: u for u, user in enumerate(names)}
+        owner = np.array([index[user] for user in trips.users], dtype=np.int64)
+        ks = tuple(range(1, min(self.max_types, len(names)) + 1))
+        mixture, _ = choose_types(graph, data, owner, ks, np.random.default_rng(self.seed), population=population)
+        self.types_ = mixture
+        return Parents({user: int(mixture.labels[u]) for user, u in index.items()}, dict(enumerate(mixture.theta)))
+
+
+class MaxEntAttributes(MaxEntPerUser):
+    """θ from drivers' attributes (``models.attributes``: θ_0 plus each level's effect on the crossed road
+    features, the effects' strength chosen by held-out drivers), every driver's own θ shrunk toward their
+    combination's — what a training with ``attributes`` serves. ``attributes``: every known driver's
+    attributes (test drivers included: a driver without training trips is served their combination's θ)."""
+
+    needs_population = True
+
+    def __init__(
+        self,
+        attributes: Mapping[Hashable, Mapping[str, Any]],
+        columns: Sequence[str],
+        name: str = "MaxEnt (attributes)",
+        **options: Any,
+    ) -> None:
+        super().__init__(name, **options)
+        self.attributes, self.columns = attributes, list(columns)
+        self.strength_: float | None = None
+        self._combination: dict[Hashable, NDArray[np.float64]] = {}
+
+    def _user_parents(
+        self, graph: TurnGraph, data: TripData, trips: LabelledTrips, population: NDArray[np.float64]
+    ) -> Parents | None:
+        encoding = fit_encoding(list(self.attributes.values()), self.columns)
+        drivers = list(dict.fromkeys(trips.users))
+        everyone = drivers + [u for u in self.attributes if u not in set(drivers)]
+        cell_of, indicators, keys = encode_drivers(encoding, [self.attributes.get(u, {}) for u in everyone])
+        index = {u: i for i, u in enumerate(everyone)}
+        owner = np.array([index[u] for u in trips.users], dtype=np.int64)
+        crossed = crossed_features(graph)
+        rng = np.random.default_rng(self.seed)
+        self.strength_, _ = choose_strength(
+            graph, data, owner, cell_of[: len(drivers)], indicators, crossed=crossed, start=population, rng=rng
+        )
+        fitted = fit_attribute_weights(
+            graph, data, cell_of[owner], indicators, crossed=crossed, start=population, strength=self.strength_
+        )
+        theta = {key: fitted.certified_theta(graph, indicators[c]) for c, key in enumerate(keys) if key != NO_LEVELS}
+        self._combination = {u: theta[keys[cell_of[index[u]]]] for u in everyone if keys[cell_of[index[u]]] in theta}
+        of = {u: keys[cell_of[index[u]]] for u in drivers if keys[cell_of[index[u]]] in theta}
+        return Parents(of, theta)
+
+    def _unseen(self, user: Hashable, group: Hashable, weights: HierarchicalWeights) -> NDArray[np.float64]:
+        """θ of a user without training trips: their combination's, else their group's."""
+        if user in self._combination:
+            return self._combination[user]
+        return weights.theta_for(None, group)
 
 
 class MaxEntDestinations:

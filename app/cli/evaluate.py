@@ -11,8 +11,10 @@ import typer
 
 from app.cli.common import Progress, Stages, choice, cli, settings_of
 from app.evaluation import (
+    DEFAULT_MODELS,
     GENERATORS,
     MODELS,
+    POPULATIONS,
     SPLITS,
     EvaluationConfig,
     evaluate,
@@ -62,7 +64,14 @@ def evaluate_command(
         str | None,
         typer.Option(help=f"Instead of --trips: simulated drivers with known weights ({', '.join(GENERATORS)})."),
     ] = None,
-    groups: Annotated[int, typer.Option(min=1, help="Planted: groups of drivers.")] = 3,
+    population: Annotated[
+        str,
+        typer.Option(
+            help=f"Planted: {', '.join(POPULATIONS)} — demographic groups given to the models, latent types with "
+            "their labels hidden (adds maxent-types), or drivers whose attributes drive them (adds maxent-attributes)."
+        ),
+    ] = "groups",
+    groups: Annotated[int, typer.Option(min=1, help="Planted: groups (or types) of drivers.")] = 3,
     drivers_per_group: Annotated[int, typer.Option(min=1, help="Planted: drivers per group.")] = 6,
     trips_per_driver: Annotated[int, typer.Option(min=2, help="Planted: trips per driver.")] = 40,
     split: Annotated[str, typer.Option(help=f"How to split train/test: {', '.join(SPLITS)}.")] = "time",
@@ -74,9 +83,9 @@ def evaluate_command(
     baseline_trips: Annotated[
         int, typer.Option(min=1, help="Training trips the Boltzmann and max-margin baselines fit on.")
     ] = 150,
-    models: Annotated[str, typer.Option(help=f"Comma-separated models to run: {', '.join(MODELS)}.")] = ",".join(
-        MODELS
-    ),
+    models: Annotated[
+        str, typer.Option(help=f"Comma-separated models to run: {', '.join(MODELS)} (default: all but the last two).")
+    ] = ",".join(DEFAULT_MODELS),
     workers: Annotated[int | None, typer.Option(min=1, help="Processes for matching and per-user fits.")] = None,
     timezone: Annotated[
         str, typer.Option(help="IANA time zone of the trips' local time (the travel times' time bands).")
@@ -92,13 +101,20 @@ def evaluate_command(
     stages = Stages()
     if (trips is None) == (planted is None):
         raise ProcabError("give exactly one of --trips FILE or --planted GENERATOR")
+    chosen_models = tuple(part.strip() for part in models.split(",") if part.strip())
+    kind = choice(population, Literal["groups", "types", "attributes"])
+    if planted is None and kind != "groups":
+        raise ProcabError("--population plants drivers: it goes with --planted")
+    extra = {"types": "maxent-types", "attributes": "maxent-attributes"}.get(kind)
+    if extra is not None and extra not in chosen_models:
+        chosen_models += (extra,)
     config = EvaluationConfig(
         split=choice(split, Literal["time", "user", "random"]),
         seed=seed,
         test_share=test_share,
         markov_grids=_grids(markov_grids),
         baseline_trips=baseline_trips,
-        models=tuple(part.strip() for part in models.split(",") if part.strip()),
+        models=chosen_models,
         timezone=time_zone(timezone).key,
         duration_fractions=_fractions(duration_fractions),
     )
@@ -126,9 +142,14 @@ def evaluate_command(
         generator = choice(planted or "", Literal["maxent", "noisy_cost"])
         stages(f"simulating {groups * drivers_per_group} drivers × {trips_per_driver} trips ({generator})")
         evaluation_trips, truth = planted_trips(
-            graph, generator, seed, groups=groups, users_per_group=drivers_per_group, trips_per_user=trips_per_driver
-        )
-        meta |= {"source": f"planted drivers ({generator} generator)", "generator": generator}
+            graph, generator, seed, groups=groups, users_per_group=drivers_per_group, trips_per_user=trips_per_driver,
+            population=kind,
+        )  # fmt: skip
+        meta |= {
+            "source": f"planted drivers ({generator} generator, {kind})",
+            "generator": generator,
+            "population": kind,
+        }
     show = Progress("evaluating")
     try:
         result = evaluate(

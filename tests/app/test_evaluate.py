@@ -75,6 +75,31 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
     assert again["routes"] == metrics["routes"] and again["destinations"] == metrics["destinations"]
 
 
+@pytest.mark.parametrize(
+    ("population", "split", "model", "drivers", "trips"),
+    [("types", "time", "MaxEnt (types)", 6, 20), ("attributes", "user", "MaxEnt (attributes)", 8, 14)],
+)
+def test_planted_types_and_attributes_have_their_rows_and_beat_group_shrinkage(
+    city, tmp_path, population, split, model, drivers, trips
+):
+    """Issue 18: ``--population types`` plants latent types and hides their labels (every trip's group is
+    "default"), ``--population attributes`` drivers whose age and vehicle drive their weights; each adds its
+    model's rows (routes and destinations), and that model explains the test trips better than group
+    shrinkage — for attributes on drivers it has never seen (split by user)."""
+    args = ["evaluate", "--network", "city", "--planted", "maxent", "--population", population, "--groups", "3"]
+    args += ["--drivers-per-group", str(drivers), "--trips-per-driver", str(trips), "--split", split, "--seed", "1"]
+    args += ["--models", "fastest,maxent,maxent-user", "--out", str(tmp_path), *SMALL]
+    result = invoke(*args, data_dir=city)
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    routes = metrics["routes"]
+    assert model in routes and model in metrics["destinations"]
+    assert routes[model]["log_probability"] > routes["MaxEnt (per user)"]["log_probability"] + 0.2, routes
+    assert routes[model]["matching"] > routes["MaxEnt (per user)"]["matching"], routes
+    assert f"| {model} |" in (tmp_path / "report.md").read_text()
+    assert metrics["meta"]["population"] == population
+
+
 def test_bad_requests_name_the_problem(city, tmp_path):
     base = ["evaluate", "--network", "city", "--out", str(tmp_path)]
     cases = {
@@ -84,6 +109,8 @@ def test_bad_requests_name_the_problem(city, tmp_path):
         "--markov-grids": ["--planted", "maxent", "--markov-grids", "a"],
         "unknown models astrology": ["--planted", "maxent", "--models", "fastest,astrology"],
         "no network named 'nowhere'": ["--planted", "maxent", "--network", "nowhere"],
+        "'tribes' is not one of": ["--planted", "maxent", "--population", "tribes"],
+        "needs drivers with attributes": ["--planted", "maxent", "--models", "fastest,maxent-attributes"],
     }
     for message, extra in cases.items():
         result = invoke(*base, *extra, data_dir=city)
