@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import and_, delete, func, or_, select, update
+from sqlalchemy import and_, bindparam, delete, func, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -504,27 +504,37 @@ def _attribute_key(session: Session, weights_id: int, user: str) -> str | None:
     return None if key == NO_LEVELS else key
 
 
+_USER_GROUP = select(
+    func.coalesce(select(User.group_key).where(User.external_id == bindparam("user")).scalar_subquery(), "default")
+).scalar_subquery()
+_WEIGHTS_FOR_USER = select(ActiveWeights.scope, ActiveWeights.scope_key, ActiveWeights.weights_id).where(
+    ActiveWeights.network_id == bindparam("network_id"),
+    or_(
+        ActiveWeights.scope == "population",
+        ActiveWeights.scope == "attribute",
+        and_(ActiveWeights.scope == "user", ActiveWeights.scope_key == bindparam("user")),
+        and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == _USER_GROUP),
+    ),
+)
+_WEIGHTS_FOR_NOBODY = select(ActiveWeights.scope, ActiveWeights.scope_key, ActiveWeights.weights_id).where(
+    ActiveWeights.network_id == bindparam("network_id"),
+    or_(
+        ActiveWeights.scope == "population",
+        and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == "default"),
+    ),
+)
+
+
 def active_weights_id_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[int, str, str]:
     """(weights id, scope, key) of the active weights that serve a user: theirs, else those of the combination
     of attributes they have (``models.attributes``, when a training learned attributes), else their group's,
     else the population's — one indexed query (and one more for a user without their own row on a network
     with attribute rows), so serving can check it on every request. A user unknown to the database is served
     from the default group, then the population."""
-    group = select(
-        func.coalesce(select(User.group_key).where(User.external_id == user).scalar_subquery(), "default")
-    ).scalar_subquery()
-    wanted = [ActiveWeights.scope == "population"]
-    if user is not None:
-        wanted.append(and_(ActiveWeights.scope == "user", ActiveWeights.scope_key == user))
-        wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == group))
-        wanted.append(ActiveWeights.scope == "attribute")
+    if user is None:
+        rows = session.execute(_WEIGHTS_FOR_NOBODY, {"network_id": network_id}).all()
     else:
-        wanted.append(and_(ActiveWeights.scope == "group", ActiveWeights.scope_key == "default"))
-    rows = session.execute(
-        select(ActiveWeights.scope, ActiveWeights.scope_key, ActiveWeights.weights_id).where(
-            ActiveWeights.network_id == network_id, or_(*wanted)
-        )
-    ).all()
+        rows = session.execute(_WEIGHTS_FOR_USER, {"network_id": network_id, "user": user}).all()
     found = {scope: (weights_id, scope, key) for scope, key, weights_id in rows if scope != "attribute"}
     combinations = {key: weights_id for scope, key, weights_id in rows if scope == "attribute"}
     if "user" not in found and combinations and user is not None:
@@ -556,14 +566,25 @@ def create_api_key(session: Session, *, digest: str, prefix: str, role: str, use
     return row
 
 
-def find_api_key(session: Session, *, digest: str) -> tuple[ApiKey, str | None] | None:
-    """The live key with this digest and the external id of the user it is bound to."""
-    found = session.execute(
-        select(ApiKey, User.external_id)
-        .outerjoin(User, User.id == ApiKey.user_id)
-        .where(ApiKey.digest == digest, ApiKey.revoked_at.is_(None))
-    ).first()
-    return None if found is None else (found[0], found[1])
+@dataclass(frozen=True)
+class FoundKey:
+    id: int
+    role: str
+
+
+#: The statements of every request's path, built once: a statement object keeps its compiled form and cache
+#: key, so a request spends its time in the database, not in building SQL (``benchmarks.api``).
+_FIND_KEY = (
+    select(ApiKey.id, ApiKey.role, User.external_id)
+    .outerjoin(User, User.id == ApiKey.user_id)
+    .where(ApiKey.digest == bindparam("digest"), ApiKey.revoked_at.is_(None))
+)
+
+
+def find_api_key(session: Session, *, digest: str) -> tuple[FoundKey, str | None] | None:
+    """The live key with this digest (its id and role) and the external id of the user it is bound to."""
+    found = session.execute(_FIND_KEY, {"digest": digest}).first()
+    return None if found is None else (FoundKey(found[0], found[1]), found[2])
 
 
 def revoke_api_key(session: Session, *, key_id: int) -> None:
@@ -581,20 +602,39 @@ def create_live_trip(session: Session, *, trip_id: str, network_id: int, user: s
     return row
 
 
-def get_live_trip(session: Session, *, trip_id: str) -> tuple[LiveTrip, str]:
-    """The live trip and its user's external id."""
-    found = session.execute(
-        select(LiveTrip, User.external_id).join(User, User.id == LiveTrip.user_id).where(LiveTrip.id == trip_id)
-    ).first()
+_LIVE_TRIP = (
+    select(LiveTrip, User.external_id, Network)
+    .join(User, User.id == LiveTrip.user_id)
+    .join(Network, Network.id == LiveTrip.network_id)
+    .where(LiveTrip.id == bindparam("trip_id"))
+)
+
+
+def get_live_trip(session: Session, *, trip_id: str) -> tuple[LiveTrip, str, Network]:
+    """The live trip, its user's external id and its network's row (one query)."""
+    found = session.execute(_LIVE_TRIP, {"trip_id": trip_id}).first()
     if found is None:
         raise NotFoundError(f"trip {trip_id} does not exist")
-    return found[0], found[1]
+    return found[0], found[1], found[2]
+
+
+_COUNT_LIVE_POINTS = select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == bindparam("trip_id"))
+_LIVE_POINTS = (
+    select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t)
+    .where(LivePoint.trip_id == bindparam("trip_id"))
+    .order_by(LivePoint.seq)
+)
+
+
+def count_live_points(session: Session, *, trip_id: str) -> int:
+    """How many points a live trip has stored (points are never removed from a live trip: the same count
+    is the same points)."""
+    return int(session.execute(_COUNT_LIVE_POINTS, {"trip_id": trip_id}).scalar_one())
 
 
 def live_points(session: Session, *, trip_id: str) -> list[tuple[int, float, float, float]]:
     """(seq, lon, lat, t) of a live trip, by seq."""
-    query = select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t).where(LivePoint.trip_id == trip_id)
-    return [tuple(row) for row in session.execute(query.order_by(LivePoint.seq))]  # type: ignore[misc]
+    return [tuple(row) for row in session.execute(_LIVE_POINTS, {"trip_id": trip_id})]  # type: ignore[misc]
 
 
 class PointConflictError(ProcabError):
@@ -713,11 +753,14 @@ def store_travel_times(
     return row
 
 
+_ACTIVE_TRAVEL_TIMES = select(TravelTimesRow.id).where(
+    TravelTimesRow.network_id == bindparam("network_id"), TravelTimesRow.active.is_(True)
+)
+
+
 def active_travel_times_id(session: Session, *, network_id: int) -> int | None:
     """The id of the network's active travel-time model, or None (durations from posted speeds)."""
-    return session.scalar(
-        select(TravelTimesRow.id).where(TravelTimesRow.network_id == network_id, TravelTimesRow.active.is_(True))
-    )
+    return session.execute(_ACTIVE_TRAVEL_TIMES, {"network_id": network_id}).scalar()
 
 
 def list_travel_times(session: Session, *, network_id: int) -> list[TravelTimesRow]:
@@ -752,6 +795,24 @@ def add_incident(
     session.add(row)
     session.flush()
     return row
+
+
+_ACTIVE_INCIDENT_IDS = (
+    select(Incident.id)
+    .where(Incident.network_id == bindparam("network_id"), Incident.starts_at <= bindparam("at"))
+    .where(Incident.ends_at > bindparam("at"))
+    .order_by(Incident.id)
+)
+
+
+def active_incident_ids(session: Session, *, network_id: int, at: datetime) -> list[int]:
+    """The ids of the network's incidents in force at ``at``, oldest first (what serving checks per request;
+    the rows are read only when the set changes)."""
+    return list(session.execute(_ACTIVE_INCIDENT_IDS, {"network_id": network_id, "at": at}).scalars())
+
+
+def incidents_by_id(session: Session, *, ids: Sequence[int]) -> list[Incident]:
+    return list(session.scalars(select(Incident).where(Incident.id.in_(list(ids))).order_by(Incident.id)))
 
 
 def active_incidents(session: Session, *, network_id: int, at: datetime) -> list[Incident]:

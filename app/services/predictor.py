@@ -238,14 +238,18 @@ class ServedWeights:
 
 @dataclass
 class LiveState:
-    """A live trip's cached state: how many stored points it has seen, its matcher and tracker."""
+    """A live trip's cached state: the stored points it has seen (seq, lon, lat, t; by seq), its matcher and
+    tracker."""
 
     weights_id: int
-    points_seen: int
+    points: list[tuple[int, float, float, float]]
     matcher: OnlineMatcher
     tracker: DestinationTracker | None = None
-    last_seq: int = -1
     incidents: tuple[int, ...] = ()
+
+    @property
+    def points_seen(self) -> int:
+        return len(self.points)
 
 
 @dataclass(frozen=True)
@@ -461,12 +465,14 @@ class Predictor:
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
         """The effect of the network's incidents in force now (one indexed lookup; cached by their ids, so an
         incident that starts, ends or is deleted changes what is served at the next request)."""
-        found = queries.active_incidents(session, network_id=served.row_id, at=utc_now())
-        key = (served.row_id, *sorted(i.id for i in found))
-        return self._effects.get_or_create(
-            key,
-            lambda: incident_effect(served.network.n_segments, ((i.id, i.kind, i.factor, i.segments) for i in found)),
-        )
+        ids = queries.active_incident_ids(session, network_id=served.row_id, at=utc_now())
+        key = (served.row_id, *sorted(ids))
+
+        def load() -> IncidentEffect:
+            found = queries.incidents_by_id(session, ids=ids) if ids else []
+            return incident_effect(served.network.n_segments, ((i.id, i.kind, i.factor, i.segments) for i in found))
+
+        return self._effects.get_or_create(key, load)
 
     def _weights_with(self, served: ServedNetwork, base: ServedWeights, effect: IncidentEffect) -> ServedWeights:
         """A weights row's solver state with incidents on its costs (``models.timing.incidents``)."""
@@ -676,8 +682,14 @@ class Predictor:
         served, weights = resolved.network, resolved.weights
         state = self._live.get(trip_id)
         with served.matcher() as matcher:
-            if state is None or state.weights_id != weights.weights_id or state.points_seen > len(points):
-                state = LiveState(weights.weights_id, 0, OnlineMatcher(matcher), incidents=weights.incidents)
+            seen = 0 if state is None else state.points_seen
+            if (
+                state is None
+                or state.weights_id != weights.weights_id
+                or seen > len(points)
+                or list(points[:seen]) != state.points  # a point arrived out of order: matched again from the start
+            ):
+                state = LiveState(weights.weights_id, [], OnlineMatcher(matcher), incidents=weights.incidents)
                 self._live.put(trip_id, state)
             elif state.incidents != weights.incidents:  # an incident began or ended: new costs, same points
                 state.tracker, state.incidents = None, weights.incidents
@@ -685,7 +697,7 @@ class Predictor:
             state.matcher.matcher = matcher
             for _seq, lon, lat, t in points[state.points_seen :]:
                 state.matcher.push(lon, lat, t)
-            state.points_seen = len(points)
+            state.points = list(points)
             current = state.matcher.current_segment
             path = state.matcher.path_so_far()
         result: dict[str, Any] = {
@@ -739,6 +751,15 @@ class Predictor:
         driven = path if path.shape[0] else np.array([current], dtype=np.int64)
         pace = times.trip_pace(elapsed, driven, band)  # untimed (NaN): the prior pace
         return times.remaining(resolved.weights.planner, current, [p.segment for p in top], band, pace)
+
+    def live_points(self, session: Session, trip_id: str) -> list[tuple[int, float, float, float]]:
+        """A live trip's stored points (seq, lon, lat, t; by seq): from this process's cache when the database
+        holds as many as it has seen (points are only ever added, so the same count is the same points: one
+        count instead of reading them all), else read (another process added some, or the trip is not cached)."""
+        state = self._live.get(trip_id)
+        if state is not None and queries.count_live_points(session, trip_id=trip_id) == state.points_seen:
+            return list(state.points)
+        return queries.live_points(session, trip_id=trip_id)
 
     def forget_trip(self, trip_id: str) -> None:
         self._live.pop(trip_id)

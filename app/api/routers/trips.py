@@ -40,10 +40,9 @@ def start_trip(body: TripIn, state: StateDep, db: SessionDep, who: CallerDep) ->
 
 
 def _trip(db: Any, who: Any, trip_id: str) -> tuple[LiveTrip, str, Network]:
-    trip, user = queries.get_live_trip(db, trip_id=trip_id)
+    trip, user, network = queries.get_live_trip(db, trip_id=trip_id)
     if not who.may_act_for(user):  # answered as for a trip that does not exist: ids of others stay unknown
         raise not_found(f"trip {trip_id} does not exist")
-    network = db.get(Network, trip.network_id)
     return trip, user, network
 
 
@@ -59,7 +58,7 @@ def _state(
     points: list[tuple[int, float, float, float]] | None = None,
 ) -> TripState:
     resolved: Resolved = state.predictor.resolve(db, network, user)
-    points = queries.live_points(db, trip_id=trip.id) if points is None else points
+    points = state.predictor.live_points(db, trip.id) if points is None else points
     update: dict[str, Any] = {"current_segment": None, "destinations": [], "best_guess": None, "route": None}
     update["path"] = []
     if points and trip.status == "active":
@@ -107,7 +106,7 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
     trip, user, network = _trip(db, who, trip_id)
     if trip.status != "active":
         raise ApiError(409, "TripEnded", f"trip {trip_id} has ended; start a new one")
-    stored = {seq: (seq, lon, lat, t) for seq, lon, lat, t in queries.live_points(db, trip_id=trip_id)}
+    stored = {point[0]: point for point in state.predictor.live_points(db, trip_id)}
     incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
     merged = dict(stored)
     for point in incoming:
