@@ -13,7 +13,7 @@ hedges between the places where the most probable one is a gamble.
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Sequence
+from collections.abc import Hashable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,6 +45,8 @@ class SegmentIndex:
         self.to_xy, self.to_lonlat = projection.to_xy, projection.to_lonlat
         self.xy = self.to_xy(lonlat)
         self.tree = cKDTree(self.xy)
+        #: (m,) every midpoint's 100 m cell (``point_estimate``'s pooling, asked on every live update)
+        self.cells = cell_keys(self.xy, 100.0)
 
 
 def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
@@ -122,6 +124,22 @@ class Place:
     segments: NDArray[np.int64]
 
 
+def _most_probable_first(probability: NDArray[np.float64], first: int) -> Iterator[int]:
+    """Segment indices by decreasing probability: the ``first`` by a partial sort, the rest (rarely needed:
+    only when the first did not make enough places) by a full one."""
+    m = probability.shape[0]
+    if first < m:
+        head = np.argpartition(-probability, first)[:first]
+        head = head[np.argsort(-probability[head], kind="stable")]
+        yield from (int(i) for i in head)
+        rest = np.ones(m, dtype=bool)
+        rest[head] = False
+        tail = np.nonzero(rest)[0]
+        yield from (int(i) for i in tail[np.argsort(-probability[tail], kind="stable")])
+        return
+    yield from (int(i) for i in np.argsort(-probability, kind="stable"))
+
+
 def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, radius_m: float = KERNEL_M) -> list[Place]:
     """The ``k`` most likely places: greedily, the most probable unclaimed segment claims every unclaimed
     segment within ``radius_m``; a place's probability is the sum over its segments, its location their
@@ -129,9 +147,8 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
     if k < 1:
         raise ValueError("k must be at least 1")
     claimed = np.zeros(probability.shape[0], dtype=bool)
-    order = np.argsort(-probability)
     found: list[Place] = []
-    for top in order:
+    for top in _most_probable_first(probability, 64 * k):
         if len(found) >= k:
             break
         if claimed[top]:
@@ -146,6 +163,12 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
     return sorted(found, key=lambda place: -place.probability)
 
 
+def cell_keys(xy: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:
+    """(m,) the index of each (m, 2) point's square cell of side ``cell_m`` (row-major over their bounding box)."""
+    cell = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
+    return np.asarray(cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1], dtype=np.int64)
+
+
 def point_estimate(
     xy: NDArray[np.float64],
     probability: NDArray[np.float64],
@@ -153,6 +176,7 @@ def point_estimate(
     mass: float = 0.999,
     tol_m: float = 0.5,
     cell_m: float = 100.0,
+    cells: NDArray[np.int64] | None = None,
 ) -> NDArray[np.float64]:
     """(2,) the point y minimising the expected distance Σ_s P(s) |xy_s − y| (the Bayes guess when an answer
     is scored by its distance to the true end): the geometric median of the (m,) distribution over the (m, 2)
@@ -160,14 +184,14 @@ def point_estimate(
     the probability. With ``cell_m`` > 0 the probability is first pooled into square cells of that side, each
     at its probability-weighted centroid (a posterior spreads over tens of thousands of segments; a few
     thousand cells move the answer by metres, and the live-trip path pays milliseconds less); 0 keeps every
-    point. Distances are floored at 1 m so that the iteration never divides by zero."""
+    point; ``cells`` (m,) the points' cells, ``cell_keys(xy, cell_m)`` computed once by a caller that asks many
+    times about the same points. Distances are floored at 1 m so that the iteration never divides by zero."""
     total = float(probability.sum())
     if probability.shape != (xy.shape[0],) or not total > 0:
         raise ValueError("probability must be a non-negative (m,) vector with positive mass")
     points, weight = xy, probability
     if cell_m > 0.0:
-        cell = np.floor((xy - xy.min(axis=0)) / cell_m).astype(np.int64)
-        key = cell[:, 0] * (int(cell[:, 1].max()) + 1) + cell[:, 1]
+        key = cell_keys(xy, cell_m) if cells is None else cells
         pooled = np.asarray(np.bincount(key, weights=probability), dtype=np.float64)
         used = np.nonzero(pooled > 0.0)[0]
         weight = pooled[used]

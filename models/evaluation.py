@@ -146,7 +146,7 @@ def score_destinations(
             top = places(index, posterior, 1)[0]
             top_xy = index.to_xy(np.array([[top.lon, top.lat]]))[0]
             top1[i, c], expected[i, c] = destination_errors_km(index.xy, posterior, top_xy, true_xy)
-            point[i, c] = float(np.hypot(*(point_estimate(index.xy, posterior) - true_xy))) / 1000.0
+            point[i, c] = float(np.hypot(*(point_estimate(index.xy, posterior, cells=index.cells) - true_xy))) / 1000.0
         if progress is not None:
             progress(i + 1, n)
     return DestinationScores(predictor.name, tuple(fractions), top1, expected, point)

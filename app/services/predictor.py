@@ -145,7 +145,7 @@ class LRU(Generic[K, V]):
 
 def best_guess(index: SegmentIndex, probability: NDArray[np.float64]) -> tuple[float, float]:
     """(lon, lat) of the posterior's geometric median (``point_estimate``), rounded to 6 decimals."""
-    lon, lat = index.to_lonlat(point_estimate(index.xy, probability)[None, :])[0]
+    lon, lat = index.to_lonlat(point_estimate(index.xy, probability, cells=index.cells)[None, :])[0]
     return round(float(lon), 6), round(float(lat), 6)
 
 

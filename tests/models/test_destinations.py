@@ -181,3 +181,19 @@ def test_the_best_guess_is_closer_on_average_than_the_top_place(world):
         top_distance = _expected_distance(index.xy, posterior, top_xy)
         better += _expected_distance(index.xy, posterior, guess) <= top_distance + 1e-9
     assert better == 10
+
+
+def test_segments_by_probability_partially_sorted_are_all_segments_in_order():
+    """``places`` walks segments most probable first through a partial sort: every segment once, in
+    non-increasing probability, ties included, whatever the head size; precomputed cells pool as computed."""
+    from models.destinations import _most_probable_first, cell_keys
+
+    rng = np.random.default_rng(3)
+    for m, first in ((50, 5), (50, 60), (400, 64), (7, 0)):
+        probability = rng.choice([0.0, 0.1, 0.25, 0.5], size=m) * rng.random(m).round(1)
+        order = list(_most_probable_first(probability, first))
+        assert sorted(order) == list(range(m))
+        assert np.all(np.diff(probability[order]) <= 0.0)
+    xy = rng.normal(0, 2000, (300, 2))
+    weights = rng.random(300)
+    np.testing.assert_array_equal(point_estimate(xy, weights), point_estimate(xy, weights, cells=cell_keys(xy, 100.0)))
