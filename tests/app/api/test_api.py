@@ -364,6 +364,37 @@ def test_live_trips_are_not_in_memory_only(world):
         assert session.get(LiveTrip, trip_id).status == "active"
 
 
+def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
+    """Issue 19: two API processes (each with its own caches) behind a client that alternates between them,
+    one point per request — each must notice the points the other stored (its cached points are checked
+    against the database's count) — answer at the end as a server that saw every point; a point that
+    arrives out of order (a lower seq, later) is matched in its place, not after the others."""
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+
+    trip = world.fresh_trips[1]
+    points = world.timed_points(trip)
+    order = list(range(len(points)))
+    order[-3], order[-2] = order[-2], order[-3]  # the second-to-last point is sent after the last one
+    with TestClient(create_app(world.settings())) as a, TestClient(create_app(world.settings())) as b:
+        trip_id = a.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        for turn, i in enumerate(order):
+            server = (a, b)[turn % 2]
+            point = {"seq": i, "lon": points[i][0], "lat": points[i][1], "t": points[i][2]}
+            response = server.post(f"/v1/trips/{trip_id}/points", json={"points": [point]}, headers=world.headers())
+            assert response.status_code == 200, response.text
+            assert response.json()["points"] == turn + 1
+        last = response.json()
+        from_a = a.get(f"/v1/trips/{trip_id}", headers=world.headers()).json()
+    with TestClient(create_app(world.settings())) as fresh:
+        again = fresh.get(f"/v1/trips/{trip_id}", headers=world.headers()).json()
+    for answer in (last, from_a):
+        assert answer["matched"] == again["matched"]
+        assert [d["segment_id"] for d in answer["destinations"]] == [d["segment_id"] for d in again["destinations"]]
+        assert answer["destinations"] == again["destinations"]
+
+
 def test_without_a_worker_the_api_runs_retraining_in_a_background_process(world):
     import time
 
