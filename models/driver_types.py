@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -147,6 +148,7 @@ def fit_types(
     max_iter: int = 50,
     tol: float = 1e-4,
     fit_iter: int = 30,
+    progress: Callable[[str], None] | None = None,
 ) -> TypeMixture:
     """K driver types by EM from ``restarts`` starts (k-means++ on the drivers' one-step estimates, each with
     its own seed); the start with the highest penalised log-likelihood is kept. ``drivers`` (n,) names each
@@ -155,7 +157,7 @@ def fit_types(
     population's own fit: directions the trips cannot tell apart — on the synthetic city motorways are the
     roads faster than 80 km/h — stay near 0 instead of near the pooled θ's guess);
     stops when the log-likelihood per trip gains less than ``tol``. Types left with less than one driver's
-    mass are dropped as they appear (``dropped``)."""
+    mass are dropped as they appear (``dropped``). ``progress`` is told each restart's iterations."""
     drivers = np.asarray(drivers, dtype=np.int64)
     n_drivers = int(drivers.max()) + 1
     if k < 1 or k > n_drivers:
@@ -164,7 +166,9 @@ def fit_types(
     centre = np.zeros(graph.n_features) if prior is None else np.asarray(prior, dtype=np.float64)
     best: TypeMixture | None = None
     best_value = -math.inf
-    for _ in range(max(restarts, 1)):
+    say = progress or (lambda stage: None)
+    for restart in range(max(restarts, 1)):
+        say(f"{k} types, start {restart + 1}/{max(restarts, 1)}")
         responsibilities = (
             np.ones((n_drivers, 1))
             if k == 1
@@ -184,6 +188,7 @@ def fit_types(
             responsibilities, marginal = type_posterior(log_likelihood, log_weights)
             penalty = 0.5 * l2 * float(((theta - centre) ** 2).sum())
             value = (float(marginal.sum()) - penalty) / n
+            say(f"{k} types, start {restart + 1}: iteration {iterations}, log-likelihood per trip {value:.3f}")
             mass = responsibilities.sum(axis=0)
             alive = mass >= 1.0
             if not alive.all():  # a type no driver holds: drop it and carry on with the rest
@@ -227,11 +232,15 @@ def choose_types(
     rng: np.random.Generator,
     *,
     population: NDArray[np.float64],
+    progress: Callable[[str], None] | None = None,
     **options: float,
 ) -> tuple[TypeMixture, dict[int, float]]:
     """The mixture with the lowest BIC among ``ks`` type counts (on a tie, the fewest types: a count whose
     extra types were dropped for lack of mass is the smaller mixture again), and every count's BIC."""
-    fitted = {k: fit_types(graph, trips, drivers, k, rng, population=population, **options) for k in ks}  # type: ignore[arg-type]
+    fitted = {
+        k: fit_types(graph, trips, drivers, k, rng, population=population, progress=progress, **options)  # type: ignore[arg-type]
+        for k in ks
+    }
     scores = {k: mixture.bic for k, mixture in fitted.items()}
     best = min(fitted, key=lambda k: (round(fitted[k].bic, 6), fitted[k].n_types))
     return fitted[best], scores

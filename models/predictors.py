@@ -332,7 +332,11 @@ class MaxEntTypes(MaxEntPerUser):
         index = {user: u for u, user in enumerate(names)}
         owner = np.array([index[user] for user in trips.users], dtype=np.int64)
         ks = tuple(range(1, min(self.max_types, len(names)) + 1))
-        mixture, _ = choose_types(graph, data, owner, ks, np.random.default_rng(self.seed), population=population)
+        say = self._progress
+        mixture, _ = choose_types(
+            graph, data, owner, ks, np.random.default_rng(self.seed), population=population,
+            progress=None if say is None else (lambda stage: say(f"types: {stage}", 0.1)),
+        )  # fmt: skip
         self.types_ = mixture
         return Parents({user: int(mixture.labels[u]) for user, u in index.items()}, dict(enumerate(mixture.theta)))
 

@@ -443,7 +443,10 @@ def _train(
                 # --new-drivers``); groups are still fitted, for drivers without trips.
                 assert population is not None
                 fitting_progress("types: latent driver types by EM", 0.0)
-                types_found = _fit_types(graph, data, [t.user for t in split.train], population, parameters, rng)
+                types_found = _fit_types(
+                    graph, data, [t.user for t in split.train], population, parameters, rng,
+                    lambda stage: fitting_progress(f"types: {stage}", 0.0),
+                )  # fmt: skip
                 thetas.update({("type", f"t{k}"): theta for k, theta in enumerate(types_found.theta)})
                 user_parents = Parents(
                     types_found.user_types,
@@ -617,6 +620,7 @@ def _fit_types(
     population: np.ndarray,
     parameters: TrainingParameters,
     rng: np.random.Generator,
+    progress: Callable[[str], None] | None = None,
 ) -> _Types:
     """EM over the training trips' drivers (``models.driver_types``), K given or chosen by BIC."""
     names = list(dict.fromkeys(users))
@@ -624,10 +628,10 @@ def _fit_types(
     owner = np.array([index[user] for user in users], dtype=np.int64)
     if parameters.types == "auto":
         ks = tuple(range(1, min(AUTO_TYPES, len(names)) + 1))
-        mixture, bic = choose_types(graph, data, owner, ks, rng, population=population)
+        mixture, bic = choose_types(graph, data, owner, ks, rng, population=population, progress=progress)
     else:
         k = min(int(parameters.types), len(names))
-        mixture = fit_types(graph, data, owner, k, rng, population=population)
+        mixture = fit_types(graph, data, owner, k, rng, population=population, progress=progress)
         bic = {k: mixture.bic}
     keys = [f"t{k}" for k in range(mixture.n_types)]
     return _Types(
