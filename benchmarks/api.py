@@ -82,6 +82,7 @@ class Recorder:
     def __init__(self) -> None:
         self.latency: dict[str, list[float]] = defaultdict(list)
         self.errors: dict[str, int] = defaultdict(int)
+        self.statuses: dict[str, dict[int, int]] = defaultdict(lambda: defaultdict(int))
 
     async def call(self, name: str, request) -> httpx.Response | None:  # type: ignore[no-untyped-def]
         started = time.perf_counter()
@@ -93,6 +94,9 @@ class Recorder:
         self.latency[name].append(time.perf_counter() - started)
         if response.status_code >= 400:
             self.errors[name] += 1
+            self.statuses[name][response.status_code] += 1
+            if self.statuses[name][response.status_code] == 1:
+                print(f"{name}: {response.status_code} {response.text[:300]}", file=sys.stderr)
         return response
 
     def row(self, name: str) -> str:

@@ -47,6 +47,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         on_solve=metrics.solve,
     )
     metrics.watch_caches(predictor.cache_sizes)
+    metrics.watch_database(engine)
     limiter = RateLimiter(settings.rate_limit_per_s, settings.rate_limit_burst)
     state = AppState(settings, session_factory(engine), predictor, metrics, url, limiter)
 

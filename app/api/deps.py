@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Annotated
@@ -69,7 +70,9 @@ def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None,
     scheme, _, key = authorization.partition(" ")
     if scheme.lower() != "bearer" or not key.strip():
         raise unauthorized("the Authorization header must be 'Bearer KEY'")
+    started = time.perf_counter()
     found = queries.find_api_key(db, digest=digest_of(key.strip()))
+    state.metrics.stage("auth", time.perf_counter() - started)
     if found is None:
         raise unauthorized("unknown or revoked API key")
     row, user = found

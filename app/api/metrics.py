@@ -6,12 +6,16 @@ process reports its own figures at ``/metrics``.
 
 from __future__ import annotations
 
+import os
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
+from typing import Any
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI, Response
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
+from sqlalchemy import Engine, event
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 10.0)
 
@@ -36,6 +40,15 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.stages = Histogram(
+            "procab_stage_seconds",
+            "Server-side time per stage of a request: auth (the key and the rate limit), db (each SQL statement)",
+            ["stage"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
+        self.process = Gauge("procab_process", "This API process (one per worker)", ["pid"], registry=self.registry)
+        self.process.labels(str(os.getpid())).set(1)
 
         self.cache_entries = Gauge(
             "procab_cache_entries", "Entries held by the predictor's solver caches", ["cache"], registry=self.registry
@@ -60,15 +73,53 @@ class Metrics:
     def solve(self, kind: str, seconds: float) -> None:
         self.solves.labels(kind).observe(seconds)
 
+    def stage(self, stage: str, seconds: float) -> None:
+        self.stages.labels(stage).observe(seconds)
+
+    def watch_database(self, engine: Engine) -> None:
+        """Time every SQL statement the engine runs (stage "db")."""
+
+        @event.listens_for(engine, "before_cursor_execute")
+        def before(conn: Any, cursor: Any, statement: Any, parameters: Any, context: Any, executemany: Any) -> None:
+            conn.info.setdefault("procab_started", []).append(time.perf_counter())
+
+        @event.listens_for(engine, "after_cursor_execute")
+        def after(conn: Any, cursor: Any, statement: Any, parameters: Any, context: Any, executemany: Any) -> None:
+            started = conn.info["procab_started"].pop()
+            self.stages.labels("db").observe(time.perf_counter() - started)
+
     def exposition(self) -> Response:
         return Response(generate_latest(self.registry), media_type=CONTENT_TYPE_LATEST)
 
     def install(self, app: FastAPI) -> None:
-        @app.middleware("http")
-        async def measure(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-            started = time.perf_counter()
-            response = await call_next(request)
-            route = request.scope.get("route")
+        """Time every request by route and status: a plain ASGI middleware (Starlette's ``BaseHTTPMiddleware``
+        runs each request in a task group of its own, a measurable share of a live-point update)."""
+        app.add_middleware(_Timing, metrics=self)
+
+
+class _Timing:
+    """ASGI middleware observing ``procab_request_seconds`` when a response has been sent."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics) -> None:
+        self.app, self.metrics = app, metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = {"code": 500}
+
+        async def sending(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                status["code"] = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, sending)
+        finally:
+            route = scope.get("route")
             path = getattr(route, "path", "unmatched")
-            self.requests.labels(request.method, path, str(response.status_code)).observe(time.perf_counter() - started)
-            return response
+            self.metrics.requests.labels(scope["method"], path, str(status["code"])).observe(
+                time.perf_counter() - started
+            )

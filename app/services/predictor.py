@@ -694,12 +694,14 @@ class Predictor:
             elif state.incidents != weights.incidents:  # an incident began or ended: new costs, same points
                 state.tracker, state.incidents = None, weights.incidents
             # The trip's Viterbi state is its own; the search workspaces are borrowed for this update.
+            started = time.perf_counter()
             state.matcher.matcher = matcher
             for _seq, lon, lat, t in points[state.points_seen :]:
                 state.matcher.push(lon, lat, t)
             state.points = list(points)
             current = state.matcher.current_segment
             path = state.matcher.path_so_far()
+            self._on_solve("match", time.perf_counter() - started)
         result: dict[str, Any] = {
             "current_segment": current,
             "destinations": [],
@@ -721,12 +723,16 @@ class Predictor:
         self._on_solve("destination", time.perf_counter() - started)
         top = places(served.segments, posterior, k)
         result["destinations"] = top
+        started = time.perf_counter()
         result["etas"] = self._etas(session, resolved, state, points, current, path, top[:ETA_PLACES])
+        self._on_solve("eta", time.perf_counter() - started)
         if top and top[0].segment != current:
+            started = time.perf_counter()
             try:
                 result["route"] = weights.planner.route(current, top[0].segment)
             except NoRouteError:
                 result["route"] = None
+            self._on_solve("route", time.perf_counter() - started)
         return result
 
     def _etas(

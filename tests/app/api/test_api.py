@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import polyline
 import pytest
@@ -336,6 +338,14 @@ def test_metrics_and_readiness(world, client):
     text = client.get("/metrics").text
     assert 'procab_request_seconds_bucket{le="0.01",method="GET",route="/v1/routes"' in text
     assert "procab_cache_lookups_total" in text and "procab_solve_seconds" in text
+    # Server-side stages (issue 19): every SQL statement, the key lookup, and a live update's parts.
+    assert 'procab_stage_seconds_count{stage="db"}' in text and 'procab_stage_seconds_count{stage="auth"}' in text
+    assert 'procab_solve_seconds_count{kind="match"}' in text and 'procab_solve_seconds_count{kind="eta"}' in text
+    assert f'procab_process{{pid="{os.getpid()}"}} 1.0' in text
+    # A request that fails in a handler is timed with its status too.
+    assert client.get("/v1/trips/no-such-trip", headers=world.headers()).status_code == 404
+    text = client.get("/metrics").text
+    assert 'route="/v1/trips/{trip_id}",status="404"' in text
 
 
 def test_live_trips_are_not_in_memory_only(world):
