@@ -4,10 +4,14 @@ Sets up its own world in a temporary directory (the Porto network; population an
 the planted generator, activated as a training would — this measures serving, not training), starts
 ``procab serve --workers 2``, and drives it from this process with asyncio + httpx:
 1. steady load — 32 live trips each posting one point per second (real Porto taxi traces, 15 s apart
-   in the data, replayed at 1 s), 4 routes/s and 2 predictions/s; p50/p99 per endpoint;
-2. a ramp — ever more live trips — up to the rate at which the point updates' p99 passes 100 ms.
+   in the data, replayed at 1 s), 4 routes/s and 2 predictions/s; p50/p99 per endpoint, the median of
+   ``--repeats`` runs (the machine is shared: single runs vary by 2× and more);
+2. the server's own account of a point update, from every worker's ``/metrics``: time in the handler and
+   per stage (auth, each SQL statement, matching, the destination posterior, ETAs, the remaining route);
+3. a ramp — ever more live trips — to the rates at which the point updates' p99 passes 25 ms and 100 ms.
 Baseline in the same run: GET /healthz (the HTTP floor) and the predictor's live update called in-process.
 The load generator shares the machine's 2 cores with the server: the figures include that contention.
+4xx answers are counted apart from errors (a route between trace ends outside the extract is a 400).
 """
 
 from __future__ import annotations
@@ -83,6 +87,7 @@ class Recorder:
         self.latency: dict[str, list[float]] = defaultdict(list)
         self.errors: dict[str, int] = defaultdict(int)
         self.statuses: dict[str, dict[int, int]] = defaultdict(lambda: defaultdict(int))
+        self.refused: dict[str, int] = defaultdict(int)
 
     async def call(self, name: str, request) -> httpx.Response | None:  # type: ignore[no-untyped-def]
         started = time.perf_counter()
@@ -92,11 +97,10 @@ class Recorder:
             self.errors[name] += 1
             return None
         self.latency[name].append(time.perf_counter() - started)
-        if response.status_code >= 400:
+        if response.status_code >= 500:
             self.errors[name] += 1
-            self.statuses[name][response.status_code] += 1
-            if self.statuses[name][response.status_code] == 1:
-                print(f"{name}: {response.status_code} {response.text[:300]}", file=sys.stderr)
+        elif response.status_code >= 400:
+            self.refused[name] += 1
         return response
 
     def row(self, name: str) -> str:
@@ -105,8 +109,12 @@ class Recorder:
             return "no responses"
         return (
             f"p50 {np.percentile(values, 50):6.1f} ms · p99 {np.percentile(values, 99):6.1f} ms · "
-            f"{values.size:,} requests, {self.errors[name]} errors"
+            f"{values.size:,} requests, {self.errors[name]} errors, {self.refused[name]} refused (4xx)"
         )
+
+    def percentiles(self, name: str) -> tuple[float, float]:
+        values = np.asarray(self.latency[name]) * 1000
+        return (float("nan"), float("nan")) if values.size == 0 else tuple(np.percentile(values, [50, 99]))  # type: ignore[return-value]
 
 
 async def live_trip(
@@ -175,6 +183,57 @@ async def run_load(base: str, key: str, traces, users, trips: int, seconds: floa
     return rec
 
 
+def scrape(base: str, scrapes: int = 24) -> dict[str, str]:
+    """Every worker's /metrics text (by pid), from repeated scrapes: the kernel spreads connections over the
+    workers, so a few dozen reach each."""
+    out: dict[str, str] = {}
+    for _ in range(scrapes):
+        try:
+            text = httpx.get(f"{base}/metrics", timeout=10).text
+        except httpx.HTTPError:
+            continue
+        pid = next((line.split('"')[1] for line in text.splitlines() if line.startswith("procab_process{")), "?")
+        out[pid] = text
+    return out
+
+
+def _totals(texts: dict[str, str], metric: str, label: str) -> dict[str, tuple[float, float]]:
+    """(sum, count) of a histogram by one label's value, summed over the workers' expositions."""
+    found: dict[str, list[float]] = defaultdict(lambda: [0.0, 0.0])
+    for text in texts.values():
+        for line in text.splitlines():
+            for part, slot in (("_sum{", 0), ("_count{", 1)):
+                if line.startswith(metric + part):
+                    labels, value = line[len(metric + part) :].rsplit("} ", 1)
+                    key = dict(item.split("=", 1) for item in labels.split(","))
+                    if label in key:
+                        found[key[label].strip('"')][slot] += float(value)
+    return {k: (v[0], v[1]) for k, v in found.items()}
+
+
+def server_stages(before: dict[str, str], after: dict[str, str]) -> list[tuple[str, str]]:
+    """Mean server-side milliseconds per point update, by stage, between two scrapes."""
+    rows = []
+
+    def delta(metric: str, label: str) -> dict[str, tuple[float, float]]:
+        a, b = _totals(before, metric, label), _totals(after, metric, label)
+        return {k: (b[k][0] - a.get(k, (0.0, 0.0))[0], b[k][1] - a.get(k, (0.0, 0.0))[1]) for k in b}
+
+    requests = delta("procab_request_seconds", "route")
+    points = requests.get("/v1/trips/{trip_id}/points", (0.0, 0.0))
+    updates = max(points[1], 1.0)
+    every = sum(count for _, count in requests.values()) or 1.0
+    rows.append(("server: point update, request to response", f"{points[0] / updates * 1000:.2f} ms mean"))
+    stages = delta("procab_stage_seconds", "stage")
+    solves = delta("procab_solve_seconds", "kind")
+    for name, (total, count) in sorted(stages.items()):
+        rows.append((f"server: {name}", f"{total / every * 1000:.2f} ms per request ({count / every:.1f} per request)"))
+    for name in ("match", "destination", "eta", "route"):
+        total, count = solves.get(name, (0.0, 0.0))
+        rows.append((f"server: {name} (live updates and the rest)", f"{total / updates * 1000:.2f} ms per update"))
+    return rows
+
+
 def in_process_update(data_dir: Path, url: str, traces, user: str) -> float:  # type: ignore[no-untyped-def]
     """Median seconds of one live-trip update called directly on the predictor (no HTTP, no DB write)."""
     from app.db.engine import make_engine, session_factory
@@ -199,6 +258,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seconds", type=float, default=40.0, help="length of the steady-load phase")
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--database", default=None, help="database URL (default: SQLite in the temp directory)")
+    parser.add_argument("--repeats", type=int, default=3, help="steady-load runs (medians reported)")
     args = parser.parse_args(argv)
     trips_file = shared_data("porto/trips_2013-07-01.csv")
     if trips_file is None or shared_data("porto/porto.osm.pbf") is None:
@@ -232,10 +292,28 @@ def main(argv: list[str] | None = None) -> None:
                     raise SystemExit("the server did not come up")
                 time.sleep(0.5)
             asyncio.run(run_load(base, client, traces, users, 8, 8.0, True))  # warm every worker's caches
-            steady = asyncio.run(run_load(base, client, traces, users, 32, args.seconds, True))
             names = ["POST /v1/trips/{id}/points", "GET /v1/routes", "POST /v1/destinations/predict", "GET /healthz"]
-            rows = [(name, steady.row(name)) for name in names]
-            update_p50 = float(np.median(steady.latency[names[0]])) if steady.latency[names[0]] else float("nan")
+            runs, stage_rows = [], []
+            for repeat in range(max(args.repeats, 1)):
+                before = scrape(base)
+                runs.append(asyncio.run(run_load(base, client, traces, users, 32, args.seconds, True)))
+                if repeat == 0:
+                    stage_rows = server_stages(before, scrape(base))
+            rows = []
+            for name in names:
+                p50s, p99s = zip(*(run.percentiles(name) for run in runs), strict=True)
+                count = sum(len(run.latency[name]) for run in runs)
+                errors = sum(run.errors[name] for run in runs)
+                refused = sum(run.refused[name] for run in runs)
+                rows.append(
+                    (
+                        name,
+                        f"p50 {np.median(p50s):6.1f} ms · p99 {np.median(p99s):6.1f} ms (medians of {len(runs)} runs; "
+                        f"p99 {min(p99s):.1f}–{max(p99s):.1f}) · {count:,} requests, {errors} errors, "
+                        f"{refused} refused (4xx)",
+                    )
+                )
+            update_p50 = float(np.median([run.percentiles(names[0])[0] for run in runs])) / 1000
             rows.append(
                 (
                     "baseline: live update in-process",
@@ -244,18 +322,24 @@ def main(argv: list[str] | None = None) -> None:
             )
             report(
                 f"API load on Porto: 32 live trips at 1 point/s + 4 routes/s + 2 predictions/s, {args.workers} workers",
-                rows,
+                rows + stage_rows,
             )
             ramp_rows = []
-            for trips in (64, 128, 192, 256, 384, 512):
+            crossed: dict[float, float] = {}
+            for trips in (16, 32, 64, 96, 128, 192, 256, 384, 512):
                 rec = asyncio.run(run_load(base, client, traces, users, trips, 15.0, False))
                 values = np.asarray(rec.latency[names[0]])
                 rate = values.size / 15.0
                 p99 = float(np.percentile(values, 99)) * 1000 if values.size else float("inf")
                 ramp_rows.append((f"{trips} live trips", f"{rate:6.0f} updates/s · p99 {p99:7.1f} ms"))
+                for limit in (25.0, 100.0):
+                    if p99 > limit and limit not in crossed:
+                        crossed[limit] = rate
                 if p99 > 100.0:
-                    ramp_rows.append(("p99 passes 100 ms at", f"about {rate:.0f} point updates/s"))
                     break
+            for limit in (25.0, 100.0):
+                where = f"about {crossed[limit]:.0f} point updates/s" if limit in crossed else "not within the ramp"
+                ramp_rows.append((f"p99 passes {limit:.0f} ms at", where))
             report("API ramp: live trips at 1 point/s each", ramp_rows)
         finally:
             os.killpg(server.pid, signal.SIGTERM)

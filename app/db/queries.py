@@ -641,6 +641,26 @@ class PointConflictError(ProcabError):
     """A point repeats a stored seq with other coordinates or time: a retry must send the same point."""
 
 
+def _insert_points(dialect: str) -> Any:
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    return (postgresql.insert if dialect == "postgresql" else sqlite.insert)(LivePoint)
+
+
+_INSERT_POINT: dict[str, Any] = {}
+
+
+def _insert_point(dialect: str) -> Any:
+    """INSERT of one live point that skips a stored (trip, seq), built once per dialect."""
+    if dialect not in _INSERT_POINT:  # on the table (Core): with parameters, an ORM insert would be a bulk one
+        from sqlalchemy.dialects import postgresql, sqlite
+
+        insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+        table: Any = LivePoint.__table__
+        _INSERT_POINT[dialect] = insert(table).on_conflict_do_nothing(index_elements=["trip_id", "seq"])
+    return _INSERT_POINT[dialect]
+
+
 def add_live_points(
     session: Session, *, trip_id: str, points: Sequence[tuple[int, float, float, float]]
 ) -> tuple[int, int]:
@@ -654,13 +674,13 @@ def add_live_points(
         if earlier != point:
             raise PointConflictError(f"seq {point[0]} is sent twice with different coordinates or times")
     rows = [{"trip_id": trip_id, "seq": seq, "lon": lon, "lat": lat, "t": t} for seq, lon, lat, t in unique.values()]
-    from sqlalchemy.dialects import postgresql, sqlite
-
     dialect = session.get_bind().dialect.name
-    insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
     now = utc_now()
-    statement = insert(LivePoint).values([{**row, "received_at": now} for row in rows])
-    result = session.execute(statement.on_conflict_do_nothing(index_elements=["trip_id", "seq"]))
+    if len(rows) == 1:  # a live car's usual request: one statement, compiled once per dialect
+        result = session.execute(_insert_point(dialect), {**rows[0], "received_at": now})
+    else:
+        statement = _insert_points(dialect).values([{**row, "received_at": now} for row in rows])
+        result = session.execute(statement.on_conflict_do_nothing(index_elements=["trip_id", "seq"]))
     added = max(int(result.rowcount or 0), 0)  # type: ignore[attr-defined]
     if added < len(rows):  # some were stored already: only the very same point is a retry
         stored = session.execute(
