@@ -19,13 +19,13 @@ from app.io.artifacts import load_network
 from app.jobs.executors import Executor
 from app.jobs.train import TrainingParameters
 from app.jobs.worker import train_now
-from models.destinations import DestinationTracker, SegmentIndex, destination_prior, places
-from models.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
-from models.features import travel_time_s
-from models.graph import TurnGraph
-from models.metrics import route_match
-from models.partition import PartitionSolver
-from models.planning import RoutePlanner, profile_turn_costs
+from models.evaluation.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
+from models.evaluation.metrics import route_match
+from models.maxent.destinations import DestinationTracker, SegmentIndex, destination_prior, places
+from models.maxent.partition import PartitionSolver
+from models.network.features import travel_time_s
+from models.network.graph import TurnGraph
+from models.network.planning import RoutePlanner, profile_turn_costs
 
 #: simulated trips start on 2026-07-01 (epoch seconds), one every ten minutes
 DEMO_EPOCH = 1_782_864_000.0

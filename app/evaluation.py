@@ -1,7 +1,7 @@
 """``procab evaluate``: train every model on one part of the trips, score them on the rest, write a report.
 
 Trips come from a GPS file (map-matched here) or from planted drivers with known weights (either generator
-of ``models.drivers``). The split is by time (the earliest share trains), by user, or at random, all
+of ``models.evaluation.drivers``). The split is by time (the earliest share trains), by user, or at random, all
 seeded. The report has the seed's tables — route prediction (Table 2), Markov models by destination grid
 against travel time and MaxEnt (Table 3), destination error against the share of the trip seen (Fig. 4) —
 as ``report.md``, every number in ``metrics.json``, and PNG plots.
@@ -25,7 +25,8 @@ from numpy.typing import NDArray
 
 from app.jobs.executors import Executor, LocalExecutor
 from app.matching import match_traces
-from models.baselines import (
+from models.errors import ProcabError
+from models.evaluation.baselines import (
     BoltzmannActions,
     FixedCostRoutes,
     MarkovDestinations,
@@ -33,18 +34,9 @@ from models.baselines import (
     MaxMarginPlanning,
     Predestination,
 )
-from models.cleaning import clean_path
-from models.destinations import SegmentIndex
-from models.drivers import planted_attribute_drivers, planted_drivers, simulate_trips
-from models.errors import ProcabError
-from models.evaluation import DestinationScores, RouteScores, score_destinations, score_routes
-from models.features import travel_time_s
-from models.graph import TurnGraph
-from models.learning import FitMany
-from models.matching import MatchResult, SegmentGeometryIndex
-from models.metrics import TRIP_FRACTIONS
-from models.network import RoadNetwork
-from models.predictors import (
+from models.evaluation.drivers import planted_attribute_drivers, planted_drivers, simulate_trips
+from models.evaluation.metrics import TRIP_FRACTIONS
+from models.evaluation.predictors import (
     DestinationPredictor,
     LabelledTrips,
     MaxEntAttributes,
@@ -55,6 +47,16 @@ from models.predictors import (
     RoutePredictor,
     WeightsPredictor,
 )
+from models.evaluation.scores import DestinationScores, RouteScores, score_destinations, score_routes
+from models.evaluation.trivial import CurrentPosition, DeadReckoning
+from models.matching.cleaning import clean_path
+from models.matching.hmm import MatchResult, SegmentGeometryIndex
+from models.matching.trace import Trace
+from models.maxent.destinations import SegmentIndex
+from models.maxent.learning import FitMany
+from models.network.features import travel_time_s
+from models.network.graph import TurnGraph
+from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.model import fit_travel_times
 from models.timing.scoring import METHODS as DURATION_METHODS
@@ -68,8 +70,6 @@ from models.timing.scoring import (
     record,
 )
 from models.timing.traversals import Traversals, path_positions, plausible, trace_traversals
-from models.trace import Trace
-from models.trivial import CurrentPosition, DeadReckoning
 
 SPLITS = ("time", "user", "random")
 #: the models ``evaluate`` can run ("markov" is the route and the destination models; planted runs add the oracle).
@@ -138,7 +138,7 @@ class EvaluationConfig:
     frequent_user_trips: int = 20
     fractions: tuple[float, ...] = TRIP_FRACTIONS
     models: tuple[str, ...] = DEFAULT_MODELS
-    #: remove one-segment matching spurs from the training paths (``models.cleaning``)
+    #: remove one-segment matching spurs from the training paths (``models.matching.cleaning``)
     clean: bool = True
     #: timed trips: score their total time from these shares of it (``models.timing.scoring``), local time here
     duration_fractions: tuple[float, ...] = (0.25, 0.5, 0.75)
@@ -230,7 +230,7 @@ def planted_trips(
     user_spread: float = 0.35,
     population: str = "groups",
 ) -> tuple[list[EvaluationTrip], dict[Hashable, NDArray[np.float64]]]:
-    """Trips of simulated drivers with known weights (``models.drivers``): the trips and each driver's θ.
+    """Trips of simulated drivers with known weights (``models.evaluation.drivers``): the trips and each driver's θ.
     Start times are the simulation order, one trip per driver per "day". ``population`` (``POPULATIONS``):
     "groups" — ``groups`` demographic groups, given to the models; "types" — ``groups`` latent types far apart
     (spread 1.2, drivers 0.05 around their type), their labels hidden (every trip's group is "default");

@@ -14,9 +14,9 @@ import os
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 
-from models.matching import MapMatcher, MatcherConfig, MatchResult
-from models.network import RoadNetwork
-from models.trace import Trace
+from models.matching.hmm import MapMatcher, MatcherConfig, MatchResult
+from models.matching.trace import Trace
+from models.network.roads import RoadNetwork
 
 _shared: MapMatcher | None = None  # set in the parent just before forking: every worker inherits it
 

@@ -49,9 +49,9 @@ def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
     from app.db.migrate import upgrade
     from app.io.artifacts import save_network
     from app.io.osm import read_osm
-    from models.drivers import planted_drivers
-    from models.features import FEATURE_SET_VERSION, turn_features
-    from models.graph import TurnGraph
+    from models.evaluation.drivers import planted_drivers
+    from models.network.features import FEATURE_SET_VERSION, turn_features
+    from models.network.graph import TurnGraph
 
     osm = shared_data("porto/porto.osm.pbf")
     assert osm is not None

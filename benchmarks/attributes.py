@@ -3,11 +3,11 @@ their attributes than by the population's weights — and no worse when the attr
 
 ``python -m benchmarks.attributes [--drivers 60] [--new 30] [--trips 15] [--segments 2000] [--seeds 0,1,2]``
 
-The simulator gives every driver an age and a vehicle (``models.drivers.planted_attribute_drivers``). With
+The simulator gives every driver an age and a vehicle (``models.evaluation.drivers.planted_attribute_drivers``). With
 relevant attributes a driver's θ is the population's plus an age effect and a vehicle effect; with irrelevant
 ones, a deviation of the same size drawn without looking at them. The model learns θ_0 and the effects of the
 age bands and vehicles on the crossed road features from the training drivers' trips
-(``models.attributes``); new drivers, with attributes and no trips, are scored on 10 trips each by held-out
+(``models.maxent.attributes``); new drivers, with attributes and no trips, are scored on 10 trips each by held-out
 log-likelihood per trip and route match (the MAP route between each trip's ends), against the pooled θ (the
 population row: what serves a driver without trips) and the driver's planted θ (the ceiling).
 """
@@ -24,18 +24,18 @@ from benchmarks.common import report
 
 def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], strength: float | None) -> None:
     from benchmarks.types import _route_match
-    from models.attributes import (
+    from models.evaluation.drivers import planted_attribute_drivers, simulate_trips
+    from models.maxent.attributes import (
         choose_strength,
         crossed_features,
         encode_drivers,
         fit_attribute_weights,
         fit_encoding,
     )
-    from models.drivers import planted_attribute_drivers, simulate_trips
-    from models.features import turn_features
-    from models.graph import TurnGraph
-    from models.learning import MaxEntIRL, trip_data, trip_log_likelihoods
-    from models.synthetic import synthetic_city
+    from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
+    from models.network.features import turn_features
+    from models.network.graph import TurnGraph
+    from models.network.synthetic import synthetic_city
 
     rows: list[tuple[str, str]] = []
     gains: dict[str, list[float]] = {"relevant": [], "irrelevant": []}

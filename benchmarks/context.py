@@ -34,10 +34,10 @@ def run(timezone: str) -> None:
     from app.evaluation import labelled, split_trips, trips_from_traces
     from app.io.osm import read_osm
     from app.io.traces import read_porto
-    from models.features import FEATURE_NAMES, TurnFeatures, turn_features
-    from models.graph import TurnGraph
-    from models.learning import fit_hierarchical, trip_data, trip_log_likelihoods
-    from models.predictors import MaxEntPopulation
+    from models.evaluation.predictors import MaxEntPopulation
+    from models.maxent.learning import fit_hierarchical, trip_data, trip_log_likelihoods
+    from models.network.features import FEATURE_NAMES, TurnFeatures, turn_features
+    from models.network.graph import TurnGraph
     from models.timing.bands import TimeBands
     from models.timing.model import fit_travel_times
     from models.timing.traversals import Traversals

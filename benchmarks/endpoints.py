@@ -29,7 +29,7 @@ def _interval(differences: np.ndarray) -> str:
 def _heading(points: list[list[float]], end: int) -> float | None:
     """Degrees from north of the first move away from the trip's first point (end=1) or of the last move
     into its last point (end=−1), over GPS points at least 10 m apart; None when the car never moved."""
-    from models.geo import haversine_m, initial_bearing_deg
+    from models.network.geo import haversine_m, initial_bearing_deg
 
     ordered = points if end == 1 else points[::-1]
     here = ordered[0]
@@ -49,8 +49,8 @@ def run(data_dir: Path, every_trip: bool = False) -> None:
     from app.jobs.train import TrainingParameters, split_by_time
     from app.services.predictor import NoSegmentError, Predictor
     from app.settings import Settings
-    from models.metrics import route_match, share_at_least
-    from models.planning import NoRouteError
+    from models.evaluation.metrics import route_match, share_at_least
+    from models.network.planning import NoRouteError
 
     settings = Settings(data_dir=data_dir)
     factory = session_factory(make_engine(database_url(settings)))

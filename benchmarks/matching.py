@@ -16,12 +16,12 @@ from app.io.osm import read_osm
 from app.io.traces import read_traces
 from app.matching import default_workers, match_traces
 from benchmarks.common import report, shared_data
-from models.drivers import render_gps
-from models.features import travel_time_s
-from models.matching import MapMatcher, MatcherConfig
-from models.network import RoadNetwork
-from models.planning import RoutePlanner
-from models.trace import Trace
+from models.evaluation.drivers import render_gps
+from models.matching.hmm import MapMatcher, MatcherConfig
+from models.matching.trace import Trace
+from models.network.features import travel_time_s
+from models.network.planning import RoutePlanner
+from models.network.roads import RoadNetwork
 
 
 def main(argv: list[str] | None = None) -> None:

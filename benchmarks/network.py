@@ -17,8 +17,8 @@ import osmium
 
 from app.io.osm import read_osm, road_file_processor
 from benchmarks.common import median_seconds, report, shared_data
-from models.features import turn_features
-from models.synthetic import synthetic_city
+from models.network.features import turn_features
+from models.network.synthetic import synthetic_city
 
 
 def bare_osmium_pass(path: Path) -> int:

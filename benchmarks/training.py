@@ -4,7 +4,7 @@
 
 - Simulated drivers (``--users`` × ``--trips`` on a synthetic city, planted weights): the per-user stage —
   one Newton step from the group's θ with the group's pooled Fisher information per driver
-  (``models.learning.newton_from_prior``) — on a Dask ``LocalCluster`` with 1 and with 2 worker processes
+  (``models.maxent.learning.newton_from_prior``) — on a Dask ``LocalCluster`` with 1 and with 2 worker processes
   (the graph scattered once per worker), in drivers per second, the speed-up, and the same stage fitted to
   convergence per driver (the baseline: what a driver's fit cost before) on a sample, in the same run.
 - ``--porto`` (needs the shared data): the same per-user stage for the Porto taxis on their matched trips,
@@ -22,10 +22,8 @@ import numpy as np
 
 from app.jobs.executors import DaskExecutor
 from benchmarks.common import report, shared_data
-from models.drivers import planted_drivers, simulate_trips
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.learning import (
+from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.maxent.learning import (
     FitTask,
     MaxEntIRL,
     TripData,
@@ -34,7 +32,9 @@ from models.learning import (
     run_fit_task,
     trip_data,
 )
-from models.synthetic import synthetic_city
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 
 
 def user_tasks(
@@ -128,8 +128,8 @@ def porto() -> None:
     from app.evaluation import trips_from_traces
     from app.io.osm import read_osm
     from app.io.traces import read_traces
-    from models.cleaning import clean_path
-    from models.residuals import fit_with_residuals
+    from models.matching.cleaning import clean_path
+    from models.maxent.residuals import fit_with_residuals
 
     osm, csv = shared_data("porto/porto.osm.pbf"), shared_data("porto/trips_2013-07-01.csv")
     if osm is None or csv is None:

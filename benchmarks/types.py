@@ -27,13 +27,13 @@ def _cosine(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int], spread: float) -> None:
-    from models.driver_types import PRIOR_STRENGTH, fit_types, initial_responsibilities
-    from models.drivers import planted_drivers, simulate_trips
-    from models.features import turn_features
-    from models.graph import TurnGraph
-    from models.learning import MaxEntIRL, trip_data
-    from models.metrics import adjusted_rand_index
-    from models.synthetic import synthetic_city
+    from models.evaluation.drivers import planted_drivers, simulate_trips
+    from models.evaluation.metrics import adjusted_rand_index
+    from models.maxent.driver_types import PRIOR_STRENGTH, fit_types, initial_responsibilities
+    from models.maxent.learning import MaxEntIRL, trip_data
+    from models.network.features import turn_features
+    from models.network.graph import TurnGraph
+    from models.network.synthetic import synthetic_city
 
     rows: list[tuple[str, str]] = []
     summary: dict[str, list[float]] = {"ari": [], "ari_start": [], "em": [], "labelled": [], "pooled": []}
@@ -104,8 +104,8 @@ def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int],
 
 def _route_match(graph, theta: np.ndarray, test) -> float:
     """Mean share of each held-out path's length that the MAP route under θ between its ends covers."""
-    from models.metrics import route_match
-    from models.planning import NoRouteError, RoutePlanner
+    from models.evaluation.metrics import route_match
+    from models.network.planning import NoRouteError, RoutePlanner
 
     planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
     out = []
@@ -128,11 +128,9 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
     no single route); the most probable type's θ; the driver's own trips shrunk toward that type
     (``fit_hierarchical(user_parents=…)``, the same strength as toward a group: what training serves now);
     and shrunk toward the posterior mean of the types' θ. Plus the posterior probability of the true type."""
-    from models.driver_types import driver_log_likelihoods, fit_types, type_posterior
-    from models.drivers import planted_drivers, simulate_trips
-    from models.features import turn_features
-    from models.graph import TurnGraph
-    from models.learning import (
+    from models.evaluation.drivers import planted_drivers, simulate_trips
+    from models.maxent.driver_types import driver_log_likelihoods, fit_types, type_posterior
+    from models.maxent.learning import (
         MaxEntIRL,
         Parents,
         fit_hierarchical,
@@ -141,7 +139,9 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
         trip_data,
         trip_log_likelihoods,
     )
-    from models.synthetic import synthetic_city
+    from models.network.features import turn_features
+    from models.network.graph import TurnGraph
+    from models.network.synthetic import synthetic_city
 
     rng = np.random.default_rng(seed)
     network, _ = synthetic_city(segments, rng)

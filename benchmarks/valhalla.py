@@ -35,7 +35,7 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from benchmarks.common import report, shared_data
-from models.trace import Trace
+from models.matching.trace import Trace
 
 STEP_M = 5.0
 NEAR_M = 15.0
@@ -115,7 +115,7 @@ def _common(
 
 def _too_fast(trace: Trace) -> NDArray[np.bool_]:
     """(n − 1,) whether each step between consecutive fixes is longer than a car drives in its time (50 m/s)."""
-    from models.geo import haversine_m
+    from models.network.geo import haversine_m
 
     p = trace.points
     step = haversine_m(p[:-1, 0], p[:-1, 1], p[1:, 0], p[1:, 1])
@@ -155,9 +155,9 @@ def _pooled(rows: list[tuple[bool, int, int, float, float]], jumps: bool) -> flo
 def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong", repeat: int = 3) -> None:
     from app.io.osm import read_osm
     from app.io.traces import read_porto
-    from models.drivers import path_polyline
-    from models.geo import LocalProjection
-    from models.matching import MapMatcher
+    from models.evaluation.drivers import path_polyline
+    from models.matching.hmm import MapMatcher
+    from models.network.geo import LocalProjection
 
     osm, csv = shared_data("porto/porto.osm.pbf"), shared_data("porto/trips_2013-07-01.csv")
     assert osm is not None and csv is not None, "needs ../shared/data/porto"

@@ -2,7 +2,7 @@
 
 SciPy has no fast single-vector sparse triangular solve (SuperLU's own solve costs several times a plain loop
 on road graphs, ``spsolve_triangular`` far more), so the few loops that dominate inference live here. Each
-works on plain CSR/CSC arrays; callers in ``models.partition`` own the meaning. Scatter form (by columns)
+works on plain CSR/CSC arrays; callers in ``models.maxent.partition`` own the meaning. Scatter form (by columns)
 skips the zeros of a sparse right-hand side; gather form (by rows) is faster once the vector is dense.
 
 Conventions: a triangular factor is given *strictly* (no diagonal) as ``(indptr, indices, weight)`` where

@@ -14,7 +14,7 @@ from app.db.queries import NotFoundError, PointConflictError, ScopeBusyError
 from app.io.artifacts import ArtifactError
 from app.services.predictor import NoSegmentError
 from models.errors import DivergentRewardError, ProcabError
-from models.planning import NoRouteError
+from models.network.planning import NoRouteError
 
 PROBLEM = "application/problem+json"
 

@@ -9,8 +9,8 @@ import polyline
 from numpy.typing import NDArray
 
 from app.api.errors import invalid
-from models.drivers import path_polyline
-from models.network import RoadNetwork
+from models.evaluation.drivers import path_polyline
+from models.network.roads import RoadNetwork
 
 GeometryFormat = Literal["geojson", "polyline6"]
 

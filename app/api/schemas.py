@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from models.matching import BreakReason
+from models.matching.hmm import BreakReason
 
 
 def _json_integer(value: Any) -> Any:
@@ -247,7 +247,7 @@ class RetrainIn(Strict):
     attributes: list[AttributeName] = Field(
         default_factory=list,
         max_length=20,
-        description="users' attribute columns to learn preferences from (scope all; models.attributes)",
+        description="users' attribute columns to learn preferences from (scope all; models.maxent.attributes)",
     )
     attribute_features: list[AttributeName] = Field(
         default_factory=list, max_length=64, description="road features the attributes act on (default: a chosen set)"

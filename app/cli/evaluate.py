@@ -26,7 +26,7 @@ from app.io.artifacts import load_network
 from app.io.traces import FORMATS, read_traces, summarise_errors
 from app.jobs.executors import LocalExecutor
 from models.errors import ProcabError
-from models.graph import TurnGraph
+from models.network.graph import TurnGraph
 from models.timing.bands import time_zone
 
 

@@ -15,8 +15,8 @@ from app.db.engine import transaction
 from app.io.artifacts import list_networks, load_network, read_metadata, save_network, validate_name
 from app.io.osm import read_osm
 from app.settings import Settings
-from models.network import Components, DrivingSide, UTurnPolicy
-from models.synthetic import synthetic_city
+from models.network.roads import Components, DrivingSide, UTurnPolicy
+from models.network.synthetic import synthetic_city
 
 network_cli = typer.Typer(no_args_is_help=True, help="Road networks: import, synthesise, inspect.")
 cli.add_typer(network_cli, name="network")

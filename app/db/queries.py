@@ -29,8 +29,8 @@ from app.db.tables import (
     User,
     Weights,
 )
-from models.attributes import NO_LEVELS, AttributeEncoding
 from models.errors import ProcabError
+from models.maxent.attributes import NO_LEVELS, AttributeEncoding
 
 #: a running job whose heartbeat is older than this has lost its worker
 STALE_AFTER = timedelta(seconds=60)
@@ -527,7 +527,7 @@ _WEIGHTS_FOR_NOBODY = select(ActiveWeights.scope, ActiveWeights.scope_key, Activ
 
 def active_weights_id_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[int, str, str]:
     """(weights id, scope, key) of the active weights that serve a user: theirs, else those of the combination
-    of attributes they have (``models.attributes``, when a training learned attributes), else their group's,
+    of attributes they have (``models.maxent.attributes``, when a training learned attributes), else their group's,
     else the population's — one indexed query (and one more for a user without their own row on a network
     with attribute rows), so serving can check it on every request. A user unknown to the database is served
     from the default group, then the population."""

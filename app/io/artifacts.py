@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from models.errors import ProcabError
-from models.features import FEATURE_SET_VERSION, TurnFeatures, turn_features
-from models.network import ROAD_CLASSES, RoadNetwork
+from models.network.features import FEATURE_SET_VERSION, TurnFeatures, turn_features
+from models.network.roads import ROAD_CLASSES, RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.model import TravelTimes, travel_times_arrays, travel_times_from_arrays
 

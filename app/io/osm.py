@@ -1,6 +1,6 @@
 """OpenStreetMap → RoadNetwork, read with pyosmium (``.osm.pbf``, ``.osm``, ``.osm.gz``, ``.osm.bz2``).
 
-What counts as road: ways whose ``highway`` is in ``models.network.ROAD_CLASSES``, minus areas, ways closed to
+What counts as road: ways whose ``highway`` is in ``models.network.roads.ROAD_CLASSES``, minus areas, ways closed to
 cars (``access``/``vehicle``/``motor_vehicle``/``motorcar`` = no, private, …; the most specific tag wins) and
 ``oneway=reversible`` ways (their direction changes with the hour, so no fixed turn graph can hold them;
 routers such as OSRM skip them too). ``oneway=yes|true|1`` is forward only, ``-1|reverse`` backward only;
@@ -27,9 +27,9 @@ import osmium
 from osmium.osm import NODE, RELATION, WAY
 
 from models.errors import NetworkError
-from models.features import parse_maxspeed
-from models.geo import haversine_m
-from models.network import (
+from models.network.features import parse_maxspeed
+from models.network.geo import haversine_m
+from models.network.roads import (
     CONTROL_GIVE_WAY,
     CONTROL_SIGNALS,
     CONTROL_STOP,
@@ -195,7 +195,7 @@ def read_osm(
     progress: Callable[[str], None] | None = None,
 ) -> tuple[RoadNetwork, OsmImportReport]:
     """Read an OSM file into a RoadNetwork: by default its largest strongly connected component;
-    ``components`` "weak" keeps the largest weakly connected one, "all" every road (``models.network.
+    ``components`` "weak" keeps the largest weakly connected one, "all" every road (``models.network.roads.
     keep_components``); ``keep_largest_component=False`` keeps everything and reports nothing."""
     path = Path(path)
     say = progress or (lambda message: None)

@@ -20,7 +20,7 @@ import gpxpy.gpx
 import numpy as np
 
 from models.errors import ProcabError
-from models.trace import Trace
+from models.matching.trace import Trace
 
 PORTO_INTERVAL_S = 15.0
 PORTO_TAGS = ("CALL_TYPE", "ORIGIN_STAND", "DAY_TYPE")

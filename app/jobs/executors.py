@@ -1,6 +1,6 @@
 """Where a training job's per-member work runs: a local process pool (default) or a Dask cluster.
 
-The work is any task with ``run(graph)`` (``GraphTask``): the fits (``models.learning.FitTask``) and the
+The work is any task with ``run(graph)`` (``GraphTask``): the fits (``models.maxent.learning.FitTask``) and the
 held-out scoring of each fitted weights row (``app.jobs.train.ScoreTask``).
 
 Either way the turn graph travels once, not per task: local workers are forked after the graph (and its
@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from app.matching import default_workers
 from app.threads import single_threaded_blas
 from models.errors import ProcabError
-from models.graph import TurnGraph
+from models.network.graph import TurnGraph
 
 #: told the number of tasks finished so far, and how many there are, after each one finishes
 OnDone = Callable[[int, int], None]
@@ -39,7 +39,7 @@ class GraphTask(Protocol):
 
 
 #: Runs tasks on the bound graph, anywhere, returning their results in task order. A ``RunMany`` is a
-#: ``models.learning.FitMany`` when the tasks are fits.
+#: ``models.maxent.learning.FitMany`` when the tasks are fits.
 RunMany = Callable[[Sequence[GraphTask]], list[Any]]
 
 

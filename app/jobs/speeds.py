@@ -21,12 +21,12 @@ from app.db.engine import transaction
 from app.io.artifacts import encode_travel_times, load_network
 from app.matching import match_traces
 from models.errors import ProcabError
-from models.features import travel_time_s
-from models.network import RoadNetwork
+from models.matching.trace import Trace
+from models.network.features import travel_time_s
+from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.model import fit_travel_times
 from models.timing.traversals import Traversals, plausible, trace_traversals
-from models.trace import Trace
 
 
 class TravelTimesError(ProcabError):
@@ -37,7 +37,7 @@ def observed_traversals(
     network: RoadNetwork, traces: list[Trace], *, workers: int | None, progress: Callable[[float, str], None]
 ) -> Traversals:
     """Every traversal of a whole segment in the traces (numbered by their order), plausible ones only."""
-    from models.matching import SegmentGeometryIndex
+    from models.matching.hmm import SegmentGeometryIndex
 
     index = SegmentGeometryIndex(network)
     parts = []

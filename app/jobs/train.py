@@ -28,7 +28,10 @@ from app.db.engine import transaction
 from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
-from models.attributes import (
+from models.errors import ProcabError
+from models.evaluation.metrics import route_match
+from models.matching.cleaning import clean_path
+from models.maxent.attributes import (
     NO_LEVELS,
     AttributeEncoding,
     crossed_features,
@@ -36,14 +39,10 @@ from models.attributes import (
     fit_attribute_weights,
     fit_encoding,
 )
-from models.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
-from models.attributes import choose_strength as choose_attribute_strength
-from models.cleaning import clean_path
-from models.driver_types import choose_types, fit_types, type_posterior
-from models.errors import ProcabError
-from models.features import FEATURE_SET_VERSION, travel_time_s
-from models.graph import TurnGraph
-from models.learning import (
+from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
+from models.maxent.attributes import choose_strength as choose_attribute_strength
+from models.maxent.driver_types import choose_types, fit_types, type_posterior
+from models.maxent.learning import (
     FitTask,
     MaxEntIRL,
     Parents,
@@ -52,10 +51,11 @@ from models.learning import (
     trip_data,
     trip_log_likelihoods,
 )
-from models.margin import PerronStarts, inverse_perron, spectral_radius_bound
-from models.metrics import route_match
-from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
-from models.residuals import RESIDUAL_STRENGTH, fit_with_residuals
+from models.maxent.margin import PerronStarts, inverse_perron, spectral_radius_bound
+from models.maxent.residuals import RESIDUAL_STRENGTH, fit_with_residuals
+from models.network.features import FEATURE_SET_VERSION, travel_time_s
+from models.network.graph import TurnGraph
+from models.network.planning import NoRouteError, RoutePlanner, profile_turn_costs
 
 SCOPES = ("all", "users")
 #: the most latent driver types a training may be asked for ("auto" tries 1 … AUTO_TYPES)
@@ -84,7 +84,7 @@ class TrainingParameters:
     #: at most this many members choose each level's shrinkage strength
     strength_sample: int = 40
     population_l2: float = 1.0
-    #: learn one reward per segment with the population's θ (``models.residuals``), of this prior strength
+    #: learn one reward per segment with the population's θ (``models.maxent.residuals``), of this prior strength
     residuals: bool = True
     residual_strength: float = RESIDUAL_STRENGTH
     max_iter: int = 100
@@ -95,14 +95,14 @@ class TrainingParameters:
     seed: int = 0
     #: for scope "users": whom to refit (toward their group's active weights)
     users: list[str] = field(default_factory=list)
-    #: latent driver types (``models.driver_types``): 0 none, K types, or "auto" (K from 1 to 5 by BIC);
+    #: latent driver types (``models.maxent.driver_types``): 0 none, K types, or "auto" (K from 1 to 5 by BIC);
     #: stored as weights rows of scope "type", keys t0 … t(K−1); every driver's own weights are then shrunk toward
     #: their most probable type instead of their group
     types: int | str = 0
-    #: attribute columns of ``users import`` to learn preferences from (``models.attributes``); empty: none.
+    #: attribute columns of ``users import`` to learn preferences from (``models.maxent.attributes``); empty: none.
     #: Stored as weights rows of scope "attribute", one per combination of levels the known users have
     attributes: list[str] = field(default_factory=list)
-    #: the road features the attributes act on (empty: ``models.attributes.ATTRIBUTE_FEATURES``)
+    #: the road features the attributes act on (empty: ``models.maxent.attributes.ATTRIBUTE_FEATURES``)
     attribute_features: list[str] = field(default_factory=list)
 
     @classmethod
@@ -245,7 +245,7 @@ class ScoreTask:
     starts_from: np.ndarray | None = None  # θ whose Perron vectors start the bound's iterations
 
     def run(self, graph: TurnGraph) -> dict[str, Any]:
-        """The certified bound on ρ(exp(θ·f)) (≤ ``models.margin.MARGIN`` for every row a fit writes), the
+        """The certified bound on ρ(exp(θ·f)) (≤ ``models.maxent.margin.MARGIN`` for every row a fit writes), the
         mean held-out log-likelihood, and the MAP route's match against the fastest route's (seed Table 2)."""
         theta = self.theta
         starts = _perron_starts(graph, self.starts_from)
@@ -622,7 +622,7 @@ def _fit_types(
     rng: np.random.Generator,
     progress: Callable[[str], None] | None = None,
 ) -> _Types:
-    """EM over the training trips' drivers (``models.driver_types``), K given or chosen by BIC."""
+    """EM over the training trips' drivers (``models.maxent.driver_types``), K given or chosen by BIC."""
     names = list(dict.fromkeys(users))
     index = {user: u for u, user in enumerate(names)}
     owner = np.array([index[user] for user in users], dtype=np.int64)
@@ -682,7 +682,7 @@ def _fit_attributes(
     population: np.ndarray,
     parameters: TrainingParameters,
 ) -> _Attributes:
-    """θ_0 and the attributes' effects from the training trips (``models.attributes``), the effects' strength
+    """θ_0 and the attributes' effects from the training trips (``models.maxent.attributes``), the effects' strength
     chosen by held-out drivers; then θ of every combination of levels any known user has (trips or not)."""
     missing = [name for name in parameters.attributes if not any(name in a for a in known.values())]
     if missing:
@@ -742,7 +742,7 @@ def _refit_users(
     attributes: dict[str, dict[str, Any]],
 ) -> tuple[dict[tuple[str, str], np.ndarray], dict[str, str]]:
     """Scope "users": each listed user refitted toward their most probable active type (from their trips: the
-    posterior ``models.driver_types.type_posterior``) when types are active, else toward the active row of
+    posterior ``models.maxent.driver_types.type_posterior``) when types are active, else toward the active row of
     their combination of attributes, else toward their group's active weights (else the population's).
     Returns the θs and each user's prior ("type t1", "attribute age=30–45", "group g")."""
     members: dict[str, list[int]] = defaultdict(list)

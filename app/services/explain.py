@@ -4,14 +4,14 @@
 A path's probability is ∝ exp(θ·f) (seed Eq. 6), so a driver trades one unit of feature k against
 θ_k / θ_time_min minutes of driving: with θ_time_min < 0 (time is a cost), 60 θ_k / θ_time_min is how many
 seconds of driving one unit of k costs them (negative: they would drive that much longer to get one). Road-class
-and lane features are per km against local streets, turns against going straight (``models.features``)."""
+and lane features are per km against local streets, turns against going straight (``models.network.features``)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from models.features import CLASS_GROUPS
+from models.network.features import CLASS_GROUPS
 
 #: what one unit of each feature is, and how a unit is named in "N s <per>"
 _UNITS: dict[str, tuple[str, str]] = {

@@ -36,8 +36,12 @@ from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
 from app.services.times import Duration, ServedTimes
-from models.cleaning import clean_path
-from models.destinations import (
+from models.errors import ProcabError
+from models.matching.cleaning import clean_path
+from models.matching.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates
+from models.matching.hmm import MapMatcher, MatchResult, OnlineMatcher
+from models.matching.trace import Trace
+from models.maxent.destinations import (
     DestinationTracker,
     Place,
     SegmentIndex,
@@ -47,20 +51,16 @@ from models.destinations import (
     places,
     point_estimate,
 )
-from models.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates
-from models.errors import ProcabError
-from models.features import PER_LENGTH, travel_time_s
-from models.graph import TurnGraph
-from models.inference import segment_visits
-from models.learning import check_margin, trip_data, trip_log_likelihoods
-from models.margin import MARGIN
-from models.matching import MapMatcher, MatchResult, OnlineMatcher
-from models.network import RoadNetwork
-from models.partition import PartitionSolver, TurnGraphOrdering
-from models.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
+from models.maxent.inference import segment_visits
+from models.maxent.learning import check_margin, trip_data, trip_log_likelihoods
+from models.maxent.margin import MARGIN
+from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.network.features import PER_LENGTH, travel_time_s
+from models.network.graph import TurnGraph
+from models.network.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
+from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.incidents import IncidentEffect, incident_effect, incident_rewards
-from models.trace import Trace
 
 K = TypeVar("K")
 V = TypeVar("V")
@@ -171,7 +171,7 @@ class ServedNetwork:
     def per_length_features(self) -> sp.csr_matrix:
         """(m, d) sparse: the features that grow along a segment (``PER_LENGTH``; the others 0) of a turn into
         each segment — the same for every turn into it — so −(this @ θ) is each whole segment's driving cost
-        (``models.endpoints.segment_costs``)."""
+        (``models.matching.endpoints.segment_costs``)."""
         features = self.graph.features.values
         per_length = np.isin(np.array(self.graph.feature_names), PER_LENGTH)
         out = np.zeros((self.network.n_segments, features.shape[1]))
@@ -197,7 +197,7 @@ class ServedNetwork:
         bearing_range: float = 45.0,
         radius_m: float = SNAP_RADIUS_M,
     ) -> list[Endpoint]:
-        """Where on the road a requested coordinate may be (``models.endpoints.endpoint_candidates``: both
+        """Where on the road a requested coordinate may be (``models.matching.endpoints.endpoint_candidates``: both
         directions of a street, parallel carriageways, each the coordinate's projection); raises
         ``NoSegmentError`` when no segment within ``radius_m`` qualifies."""
         with self.matcher() as matcher:
@@ -405,7 +405,7 @@ class Predictor:
         self, session: Session, served: ServedNetwork, rows: Sequence[Weights], paths: Sequence[NDArray[np.int64]]
     ) -> NDArray[np.float64]:
         """(K,) Σ_i log P(ζ_i | θ_k) of segment paths under each latent type's weights row, on the rows' cached
-        factorisations (``models.driver_types``: the likelihood a driver's type posterior is made of)."""
+        factorisations (``models.maxent.driver_types``: the likelihood a driver's type posterior is made of)."""
         out = np.zeros(len(rows))
         if not paths:
             return out
@@ -540,7 +540,7 @@ class Predictor:
         profile: str,
         fastest: tuple[RoutePlanner, NDArray[np.float64]] | None = None,
     ) -> EndpointRoute:
-        """The route's first and last points among the candidates (``models.endpoints.best_route``), chosen
+        """The route's first and last points among the candidates (``models.matching.endpoints.best_route``), chosen
         under the profile's costs: the served weights price each candidate's snap distance too (their costs
         are negative log-probabilities); fastest and shortest take the cheapest route from the candidates."""
         served = resolved.network

@@ -9,8 +9,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from models.network import RoadNetwork
-from models.planning import RoutePlanner, profile_turn_costs
+from models.network.planning import RoutePlanner, profile_turn_costs
+from models.network.roads import RoadNetwork
 from models.timing.durations import Pace, log_normal_parameters, log_normal_quantiles, prior_pace
 from models.timing.incidents import CLOSED_SECONDS, IncidentEffect
 from models.timing.model import TravelTimes

@@ -21,7 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.special import ndtri
 
-from models.network import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP
+from models.network.roads import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP
 
 DURATION_FEATURES: tuple[str, ...] = ("constant", "signals", "stop_or_give_way", "short_lt_50m", "long_gt_300m")
 #: relative durations beyond this are clipped before the moments are taken (a stop for something else)

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from models.features import travel_time_s
-from models.network import ROAD_CLASSES, RoadNetwork
+from models.network.features import travel_time_s
+from models.network.roads import ROAD_CLASSES, RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.durations import (
     DurationMoments,
@@ -72,7 +72,7 @@ def fit_travel_times(
     """Fit the profile on all ``traversals`` (plausible ones, ``traversals.plausible``) and the duration moments
     and the trip pace τ² on relative durations cross-fitted by trip (each fold's u against a profile fitted
     without it: in-sample u would be too close to 1 and the intervals too narrow). The prior is the network's
-    free-flow times (``models.features.travel_time_s``).
+    free-flow times (``models.network.features.travel_time_s``).
     """
     posted_s, road_class, end_control = travel_time_s(network), network.road_class, network.end_control
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.network import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP
+from models.network.roads import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP
 from models.timing.bands import TimeBands
 from models.timing.traversals import Traversals
 

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize_scalar
 
-from models.planning import RoutePlanner
+from models.network.planning import RoutePlanner
 from models.timing.durations import log_normal_parameters, prior_pace
 from models.timing.model import TravelTimes
 from models.timing.remaining import mixture_quantiles, pace_posterior

@@ -11,10 +11,10 @@ from app.catalog import register_current_network
 from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import save_network
-from models.drivers import planted_drivers, simulate_trips
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.synthetic import synthetic_city
+from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 
 
 def seed_drivers(

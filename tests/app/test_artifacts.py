@@ -11,8 +11,8 @@ from app.io.artifacts import (
     read_metadata,
     save_network,
 )
-from models.features import turn_features
-from models.synthetic import synthetic_city
+from models.network.features import turn_features
+from models.network.synthetic import synthetic_city
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ import osmium
 import pytest
 
 from app.io.osm import OsmImportError, read_osm
-from models.features import TURN_TYPES, turn_features
-from models.network import CONTROL_SIGNALS, CONTROL_STOP, ROAD_CLASS_INDEX
+from models.network.features import TURN_TYPES, turn_features
+from models.network.roads import CONTROL_SIGNALS, CONTROL_STOP, ROAD_CLASS_INDEX
 from tests.conftest import require_shared
 
 

@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from app.matching import match_traces
-from models.drivers import render_gps, sample_od_pairs
-from models.features import travel_time_s
-from models.planning import RoutePlanner
-from models.synthetic import synthetic_city
-from models.trace import Trace
+from models.evaluation.drivers import render_gps, sample_od_pairs
+from models.matching.trace import Trace
+from models.network.features import travel_time_s
+from models.network.planning import RoutePlanner
+from models.network.synthetic import synthetic_city
 
 
 def test_worker_processes_give_the_serial_results_in_order():

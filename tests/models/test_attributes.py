@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.attributes import (
+from models.evaluation.drivers import planted_attribute_drivers, simulate_trips
+from models.maxent.attributes import (
     OTHER,
     AttributeEncoding,
     _Objective,
@@ -16,11 +17,10 @@ from models.attributes import (
     fit_attribute_weights,
     fit_encoding,
 )
-from models.drivers import planted_attribute_drivers, simulate_trips
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.learning import MaxEntIRL, trip_data, trip_log_likelihoods
-from models.synthetic import synthetic_city
+from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 
 
 def test_encoding_bands_numbers_keeps_common_levels_and_reads_missing_values():
@@ -88,7 +88,7 @@ def test_with_one_combination_and_no_effects_it_is_the_maxent_fit(attribute_city
     )  # fmt: skip
     assert fitted.converged
     # The same optimum: the same training log-likelihood, and θ up to the flat directions' slack.
-    from models.learning import mean_log_likelihood
+    from models.maxent.learning import mean_log_likelihood
 
     want, got = mean_log_likelihood(graph, plain, data)[0], mean_log_likelihood(graph, fitted.theta0, data)[0]
     assert got == pytest.approx(want, abs=1e-5)

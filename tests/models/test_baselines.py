@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import dijkstra
 
-from models.baselines import (
+from models.evaluation.baselines import (
     BoltzmannActions,
     FixedCostRoutes,
     MarkovDestinations,
@@ -17,13 +17,13 @@ from models.baselines import (
     ReverseSearch,
     grid_cells,
 )
-from models.destinations import SegmentIndex
-from models.drivers import planted_drivers, simulate_trips
-from models.evaluation import score_destinations, score_routes
-from models.features import travel_time_s, turn_features
-from models.graph import TurnGraph
-from models.predictors import LabelledTrips
-from models.synthetic import synthetic_city
+from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.evaluation.predictors import LabelledTrips
+from models.evaluation.scores import score_destinations, score_routes
+from models.maxent.destinations import SegmentIndex
+from models.network.features import travel_time_s, turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 from tests.models.tiny import network_from_links, two_way
 
 

@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 
-from models.cleaning import clean_path, spur_count
+from models.matching.cleaning import clean_path, spur_count
 from tests.models.tiny import network_from_links, two_way
 
 # A street A–B–C–D with a side street B–E, all two-way; U-turns allowed only where a street ends (E, A, D).

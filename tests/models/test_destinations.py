@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from models.destinations import (
+from models.evaluation.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
+from models.maxent.destinations import (
     DestinationTracker,
     SegmentIndex,
     TripLengthPrior,
@@ -11,11 +12,10 @@ from models.destinations import (
     places,
     point_estimate,
 )
-from models.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.inference import destination_log_posterior
-from models.synthetic import synthetic_city
+from models.maxent.inference import destination_log_posterior
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 
 
 @pytest.fixture(scope="module")
@@ -186,7 +186,7 @@ def test_the_best_guess_is_closer_on_average_than_the_top_place(world):
 def test_segments_by_probability_partially_sorted_are_all_segments_in_order():
     """``places`` walks segments most probable first through a partial sort: every segment once, in
     non-increasing probability, ties included, whatever the head size; precomputed cells pool as computed."""
-    from models.destinations import _most_probable_first, cell_keys
+    from models.maxent.destinations import _most_probable_first, cell_keys
 
     rng = np.random.default_rng(3)
     for m, first in ((50, 5), (50, 60), (400, 64), (7, 0)):

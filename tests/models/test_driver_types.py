@@ -7,13 +7,13 @@ import itertools
 import numpy as np
 import pytest
 
-from models.driver_types import PRIOR_STRENGTH, choose_types, driver_log_likelihoods, fit_types, type_posterior
-from models.drivers import planted_drivers, simulate_trips
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.learning import MaxEntIRL, TripData, trip_data, trip_log_likelihoods
-from models.metrics import adjusted_rand_index
-from models.synthetic import synthetic_city
+from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.evaluation.metrics import adjusted_rand_index
+from models.maxent.driver_types import PRIOR_STRENGTH, choose_types, driver_log_likelihoods, fit_types, type_posterior
+from models.maxent.learning import MaxEntIRL, TripData, trip_data, trip_log_likelihoods
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 
 
 def test_adjusted_rand_index_against_pair_counting():
@@ -101,8 +101,8 @@ def test_few_trip_drivers_are_served_better_from_their_type_than_from_their_grou
     (``fit_hierarchical(user_parents=…)``, what a training with types serves), predicts their next trips
     better than shrunk toward a demographic group that cuts across the types; and with a prior far stronger
     than their trips, a driver's weights are their type's θ exactly (the parent is really the type)."""
-    from models.drivers import Driver
-    from models.learning import Parents, fit_hierarchical
+    from models.evaluation.drivers import Driver
+    from models.maxent.learning import Parents, fit_hierarchical
 
     graph, data, owner, _, planted, pooled, _ = typed_city
     rng = np.random.default_rng(11)

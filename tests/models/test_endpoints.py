@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from models.endpoints import best_route, endpoint_candidates, segment_costs, trimmed_polyline, trimmed_sum
-from models.geo import offset_lonlat
-from models.matching import SegmentGeometryIndex
-from models.planning import RoutePlanner, profile_turn_costs
+from models.matching.endpoints import best_route, endpoint_candidates, segment_costs, trimmed_polyline, trimmed_sum
+from models.matching.hmm import SegmentGeometryIndex
+from models.network.geo import offset_lonlat
+from models.network.planning import RoutePlanner, profile_turn_costs
 from tests.models.tiny import ORIGIN, network_from_links, two_way
 
 # A two-way street A–B–C–D of 200 m blocks, west to east, and a one-way side street B→E north of B.
@@ -82,8 +82,8 @@ def test_on_one_segment_ahead_needs_no_turn_and_behind_goes_round(street):
 
 def test_one_search_from_every_origin_candidate_finds_the_cheapest_pair():
     # Brute force: every origin × destination candidate pair priced one by one, as the price is defined.
-    from models.features import travel_time_s
-    from models.synthetic import synthetic_city
+    from models.network.features import travel_time_s
+    from models.network.synthetic import synthetic_city
 
     network, _ = synthetic_city(1500, np.random.default_rng(8))
     index = SegmentGeometryIndex(network)

@@ -3,15 +3,15 @@ import math
 import numpy as np
 import pytest
 
-from models.features import (
+from models.network.features import (
     DEFAULT_SPEED_KMH,
     FEATURE_NAMES,
     TURN_TYPES,
     parse_maxspeed,
     turn_features,
 )
-from models.network import CONTROL_SIGNALS, CONTROL_STOP
-from models.synthetic import synthetic_city
+from models.network.roads import CONTROL_SIGNALS, CONTROL_STOP
+from models.network.synthetic import synthetic_city
 from tests.models.tiny import network_from_links
 
 

@@ -1,6 +1,6 @@
 import numpy as np
 
-from models.geo import LocalProjection, haversine_m, offset_lonlat
+from models.network.geo import LocalProjection, haversine_m, offset_lonlat
 
 
 def test_local_projection_round_trips_and_agrees_with_great_circle_distance():

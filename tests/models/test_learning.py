@@ -1,11 +1,9 @@
 import numpy as np
 import pytest
 
-from models.drivers import Driver, planted_drivers, simulate_trips
 from models.errors import DivergentRewardError
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.learning import (
+from models.evaluation.drivers import Driver, planted_drivers, simulate_trips
+from models.maxent.learning import (
     MaxEntIRL,
     NotFittedError,
     check_margin,
@@ -16,8 +14,10 @@ from models.learning import (
     trip_data,
     trip_log_likelihoods,
 )
-from models.margin import MARGIN, margin_barrier, spectral_radius_bound
-from models.synthetic import synthetic_city
+from models.maxent.margin import MARGIN, margin_barrier, spectral_radius_bound
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way
 

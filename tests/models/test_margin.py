@@ -5,9 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.margin import (
+from models.maxent.margin import (
     MARGIN,
     inverse_perron,
     log_rho_gradient,
@@ -17,6 +15,8 @@ from models.margin import (
     turn_matrix,
     within,
 )
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
 from tests.models.test_partition import LINKS, SQUARE
 from tests.models.tiny import network_from_links
 

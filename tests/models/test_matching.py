@@ -1,14 +1,14 @@
 import numpy as np
 import pytest
 
-from models.drivers import path_polyline, render_gps, sample_od_pairs
-from models.features import travel_time_s
-from models.geo import EARTH_RADIUS_M, haversine_m
-from models.matching import MapMatcher, MatcherConfig, SegmentGeometryIndex
-from models.metrics import route_match
-from models.planning import RoutePlanner
-from models.synthetic import synthetic_city
-from models.trace import Trace
+from models.evaluation.drivers import path_polyline, render_gps, sample_od_pairs
+from models.evaluation.metrics import route_match
+from models.matching.hmm import MapMatcher, MatcherConfig, SegmentGeometryIndex
+from models.matching.trace import Trace
+from models.network.features import travel_time_s
+from models.network.geo import EARTH_RADIUS_M, haversine_m
+from models.network.planning import RoutePlanner
+from models.network.synthetic import synthetic_city
 from tests.conftest import require_shared
 
 
@@ -132,7 +132,7 @@ def test_a_glitch_that_jumps_kilometres_away_and_back_is_outliers_not_pieces(cit
     """Real Porto traces jump ~6 km for a point or two and come back (15 s apart): the points of such a burst
     are outliers of one piece; the same jump that stays away (more points out of reach, going on together)
     breaks the trace, ending and starting where it did; online matching agrees with batch in both."""
-    from models.matching import OnlineMatcher
+    from models.matching.hmm import OnlineMatcher
 
     network, matcher = city
     rng = np.random.default_rng(79)
@@ -215,7 +215,7 @@ def test_real_gpx_tracks_match_within_30_m(name):
 
 
 def test_online_matching_agrees_with_batch(city):
-    from models.matching import OnlineMatcher
+    from models.matching.hmm import OnlineMatcher
 
     network, matcher = city
     rng = np.random.default_rng(75)
@@ -243,7 +243,7 @@ def test_online_matching_agrees_with_batch(city):
 def test_online_and_batch_agree_on_porto_trips():
     from app.io.osm import read_osm
     from app.io.traces import read_traces
-    from models.matching import OnlineMatcher
+    from models.matching.hmm import OnlineMatcher
 
     network, _ = read_osm(require_shared("porto/porto.osm.pbf"))
     traces = read_traces(require_shared("porto/trips_2013-07-01.csv"), "porto").traces[:60]
@@ -260,7 +260,7 @@ def test_online_and_batch_agree_on_porto_trips():
 def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
     """The compiled step bounds each source's search by what it could still win; the result must be the
     argmax over the complete (p, c) matrix of route distances."""
-    from models.matching import _route_row, _viterbi_step
+    from models.matching.hmm import _route_row, _viterbi_step
 
     network, matcher = city
     rng = np.random.default_rng(5)
@@ -360,7 +360,7 @@ def _same_match(a, b) -> None:
 def test_settling_as_it_goes_gives_exactly_the_whole_trace_match(city):
     """Decoding the agreed start of a piece every few points (bounded memory) changes nothing: outliers,
     stops, gaps and a glued jump included; batch and online alike; and the layers held stay few."""
-    from models.matching import OnlineMatcher
+    from models.matching.hmm import OnlineMatcher
 
     network, _ = city
     whole = MapMatcher(network, MatcherConfig(settle_after=10**9))

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from models.metrics import (
+from models.evaluation.metrics import (
     decision_steps,
     destination_errors_km,
     mean_log_probability,

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from models.errors import EmptyNetworkError, NetworkError
-from models.network import largest_strong_component
+from models.network.roads import largest_strong_component
 from tests.models.tiny import network_from_links, two_way
 
 CROSS = {"C": (0.0, 0.0), "N": (0.0, 100.0), "E": (100.0, 0.0), "S": (0.0, -100.0), "W": (-100.0, 0.0)}
@@ -130,11 +130,11 @@ def test_weak_and_all_components_keep_roads_that_only_lead_out_and_unreachable_g
     """A square with a one-way road leading out of it (a sink, as at an extract's clipped edge) and one
     leading in: "strong" drops both, "weak" and "all" keep them; on the kept network Z and the destination
     posterior stay finite — a goal out of reach has probability 0, not NaN — and a route to it is refused."""
-    from models.features import turn_features
-    from models.graph import TurnGraph
-    from models.inference import destination_log_posterior
-    from models.network import keep_components
-    from models.planning import NoRouteError, RoutePlanner
+    from models.maxent.inference import destination_log_posterior
+    from models.network.features import turn_features
+    from models.network.graph import TurnGraph
+    from models.network.planning import NoRouteError, RoutePlanner
+    from models.network.roads import keep_components
     from tests.models.test_partition import LINKS, SQUARE
     from tests.models.tiny import network_from_links
 

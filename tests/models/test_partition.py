@@ -4,8 +4,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from models.errors import DivergentRewardError
-from models.features import turn_features
-from models.inference import (
+from models.maxent.inference import (
     destination_log_posterior,
     expected_features,
     path_log_probability,
@@ -14,8 +13,9 @@ from models.inference import (
     turn_log_probabilities,
     turn_visits,
 )
-from models.partition import PartitionSolver, TurnGraphOrdering
-from models.synthetic import synthetic_city
+from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.network.features import turn_features
+from models.network.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way
 
@@ -224,7 +224,7 @@ def test_numeric_factorisation_on_the_fixed_pattern_equals_superlu(seed):
 def test_the_compiled_elimination_and_superlu_give_the_same_partition_functions(monkeypatch):
     """Big factors go to SuperLU (``SUPERNODAL_FLOPS``), small ones to the compiled loop: the same answers,
     with weights small enough that some fill underflows (SuperLU then drops entries the pattern keeps)."""
-    from models import partition
+    from models.maxent import partition
 
     network, _ = synthetic_city(900, np.random.default_rng(5))
     ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)

@@ -4,9 +4,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import bellman_ford, dijkstra
 
 from models.errors import DivergentRewardError
-from models.features import travel_time_s, turn_features
-from models.planning import NoRouteError, RoutePlanner, profile_turn_costs
-from models.synthetic import synthetic_city
+from models.network.features import travel_time_s, turn_features
+from models.network.planning import NoRouteError, RoutePlanner, profile_turn_costs
+from models.network.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way
 
@@ -119,7 +119,7 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     from scipy.sparse.csgraph import bellman_ford
 
     from models.kernels import feasible_potential
-    from models.synthetic import synthetic_city
+    from models.network.synthetic import synthetic_city
 
     rng = np.random.default_rng(4)
     network, _ = synthetic_city(1500, rng)

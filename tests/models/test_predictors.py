@@ -3,13 +3,19 @@
 import numpy as np
 import pytest
 
-from models.destinations import SegmentIndex
-from models.evaluation import score_destinations, score_routes
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.metrics import route_match
-from models.planning import NoRouteError
-from models.predictors import LabelledTrips, MaxEntDestinations, MaxEntPerUser, MaxEntPopulation, WeightsPredictor
+from models.evaluation.metrics import route_match
+from models.evaluation.predictors import (
+    LabelledTrips,
+    MaxEntDestinations,
+    MaxEntPerUser,
+    MaxEntPopulation,
+    WeightsPredictor,
+)
+from models.evaluation.scores import score_destinations, score_routes
+from models.maxent.destinations import SegmentIndex
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
+from models.network.planning import NoRouteError
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 from models.errors import DivergentRewardError
-from models.partition import PartitionSolver, TurnGraphOrdering
-from models.stochastic import (
+from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.maxent.stochastic import (
     MaxCausalEntIRL,
     causal_log_likelihood,
     causal_policy,
@@ -132,6 +132,6 @@ def test_rewards_that_never_cost_diverge(grid):
 
 
 def _demo():
-    from models.stochastic import Demonstration
+    from models.maxent.stochastic import Demonstration
 
     return Demonstration(np.array([0, 3]), np.array([0]))

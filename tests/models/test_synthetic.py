@@ -2,9 +2,9 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import connected_components
 
-from models.geo import haversine_m
-from models.network import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP, ROAD_CLASS_INDEX
-from models.synthetic import SIZE_TOLERANCE, synthetic_city
+from models.network.geo import haversine_m
+from models.network.roads import CONTROL_GIVE_WAY, CONTROL_SIGNALS, CONTROL_STOP, ROAD_CLASS_INDEX
+from models.network.synthetic import SIZE_TOLERANCE, synthetic_city
 
 
 def test_same_seed_same_city_and_other_seed_other_city():

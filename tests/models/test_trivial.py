@@ -5,11 +5,11 @@ import itertools
 import numpy as np
 import pytest
 
-from models.destinations import SegmentIndex
-from models.features import turn_features
-from models.graph import TurnGraph
-from models.predictors import LabelledTrips
-from models.trivial import CurrentPosition, DeadReckoning
+from models.evaluation.predictors import LabelledTrips
+from models.evaluation.trivial import CurrentPosition, DeadReckoning
+from models.maxent.destinations import SegmentIndex
+from models.network.features import turn_features
+from models.network.graph import TurnGraph
 from tests.models.tiny import network_from_links, two_way
 
 # A straight street of five 200 m blocks, west to east, both ways.

@@ -6,8 +6,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-from models.geo import offset_lonlat
-from models.network import (
+from models.network.geo import offset_lonlat
+from models.network.roads import (
     ROAD_CLASS_INDEX,
     BuildReport,
     RoadNetwork,

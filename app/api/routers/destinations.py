@@ -27,9 +27,9 @@ from app.api.schemas import (
     PredictOut,
 )
 from app.services.times import Duration
-from models.destinations import Place
-from models.matching import Break
-from models.trace import Trace
+from models.matching.hmm import Break
+from models.matching.trace import Trace
+from models.maxent.destinations import Place
 
 router = APIRouter(prefix="/v1", tags=["destinations"])
 

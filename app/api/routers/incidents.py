@@ -24,7 +24,7 @@ from app.api.schemas import (
 from app.db import queries
 from app.db.base import utc_now
 from app.db.tables import Incident, Network
-from models.geo import points_in_polygon
+from models.network.geo import points_in_polygon
 
 router = APIRouter(prefix="/v1/admin/incidents", tags=["admin"])
 RowId = Annotated[int, Path(ge=1, le=2**31 - 1)]

@@ -16,7 +16,7 @@ from app.api.schemas import NetworkOut, NetworksOut
 from app.db import queries
 from app.db.tables import ActiveWeights, Network
 from app.services.predictor import LRU, ServedNetwork
-from models.network import ROAD_CLASSES
+from models.network.roads import ROAD_CLASSES
 
 router = APIRouter(prefix="/v1/networks", tags=["networks"])
 

@@ -14,7 +14,7 @@ from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segmen
 from app.api.routers.common import weights_used, weights_used_if_any
 from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
-from models.endpoints import Endpoint, trimmed_polyline, trimmed_sum
+from models.matching.endpoints import Endpoint, trimmed_polyline, trimmed_sum
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 

@@ -23,7 +23,7 @@ from app.db import queries
 from app.db.base import utc_now
 from app.db.tables import LiveTrip, Network
 from app.services.predictor import Resolved
-from models.trace import Trace
+from models.matching.trace import Trace
 
 router = APIRouter(prefix="/v1/trips", tags=["live trips"])
 

@@ -29,7 +29,7 @@ from app.db import queries
 from app.db.tables import Trip
 from app.services.explain import explain
 from app.services.predictor import ServedNetwork
-from models.driver_types import type_posterior
+from models.maxent.driver_types import type_posterior
 
 router = APIRouter(prefix="/v1/users", tags=["users"])
 

@@ -18,8 +18,8 @@ from app.jobs.executors import LocalExecutor
 from app.jobs.train import TrainingParameters
 from app.jobs.worker import train_now
 from app.settings import get_settings
-from models.drivers import path_polyline, simulate_trips
-from models.graph import TurnGraph
+from models.evaluation.drivers import path_polyline, simulate_trips
+from models.network.graph import TurnGraph
 from tests.app.seed import seed_drivers
 from tests.conftest import _fresh_postgres
 

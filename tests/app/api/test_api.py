@@ -9,11 +9,11 @@ from sqlalchemy import func, select
 from app.api import create_app
 from app.db.tables import LivePoint, LiveTrip, Trip
 from app.jobs.worker import run_worker
-from models.drivers import render_gps
-from models.features import FEATURE_SET_VERSION, travel_time_s
-from models.margin import MARGIN, spectral_radius_bound
-from models.metrics import route_match
-from models.planning import RoutePlanner
+from models.evaluation.drivers import render_gps
+from models.evaluation.metrics import route_match
+from models.maxent.margin import MARGIN, spectral_radius_bound
+from models.network.features import FEATURE_SET_VERSION, travel_time_s
+from models.network.planning import RoutePlanner
 
 
 def lonlat(world, segment, end=False):
@@ -245,8 +245,8 @@ def long_drive(network, n_points: int, rng) -> np.ndarray:
 
 
 def test_match_takes_a_100000_point_trace_and_answers_as_the_batch_match(world, client):
-    from models.matching import MapMatcher
-    from models.trace import Trace
+    from models.matching.hmm import MapMatcher
+    from models.matching.trace import Trace
 
     points = long_drive(world.network, 100_000, np.random.default_rng(15))
     assert points.shape[0] == 100_000
@@ -495,7 +495,7 @@ def test_only_weights_inside_the_convergence_margin_are_served(world, client):
 def test_personalised_routes_use_the_weights_and_their_per_segment_residuals(world, client):
     from app.db import queries
     from app.db.tables import Weights
-    from models.planning import RoutePlanner
+    from models.network.planning import RoutePlanner
 
     for k in range(len(world.fresh_trips)):
         _, origin, destination = od(world, k)

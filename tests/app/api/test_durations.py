@@ -8,8 +8,8 @@ import numpy as np
 from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import encode_travel_times
-from models.features import travel_time_s
-from models.network import ROAD_CLASSES
+from models.network.features import travel_time_s
+from models.network.roads import ROAD_CLASSES
 from models.timing.bands import TimeBands
 from models.timing.durations import DurationMoments, duration_features
 from models.timing.model import TravelTimes

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 
-from models.destinations import SegmentIndex
+from models.maxent.destinations import SegmentIndex
 from tests.app.api.test_api import od
 
 

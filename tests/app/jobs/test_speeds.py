@@ -10,10 +10,10 @@ from app.db.engine import transaction
 from app.io.artifacts import decode_travel_times as decode
 from app.io.artifacts import save_network
 from app.jobs.speeds import TravelTimesError, build_travel_times
-from models.drivers import render_gps, sample_od_pairs
-from models.features import travel_time_s
-from models.planning import RoutePlanner
-from models.synthetic import synthetic_city
+from models.evaluation.drivers import render_gps, sample_od_pairs
+from models.network.features import travel_time_s
+from models.network.planning import RoutePlanner
+from models.network.synthetic import synthetic_city
 from models.timing.bands import TimeBands
 
 

@@ -206,11 +206,11 @@ def test_training_parameters_name_what_is_wrong(bad, message):
 def test_dask_batches_many_small_fits_and_keeps_their_order():
     from distributed import Client, LocalCluster
 
-    from models.drivers import planted_drivers, simulate_trips
-    from models.features import turn_features
-    from models.graph import TurnGraph
-    from models.learning import FitTask, MaxEntIRL, pooled_fisher, run_fit_task, trip_data
-    from models.synthetic import synthetic_city
+    from models.evaluation.drivers import planted_drivers, simulate_trips
+    from models.maxent.learning import FitTask, MaxEntIRL, pooled_fisher, run_fit_task, trip_data
+    from models.network.features import turn_features
+    from models.network.graph import TurnGraph
+    from models.network.synthetic import synthetic_city
 
     network, _ = synthetic_city(800, np.random.default_rng(5))
     graph = TurnGraph(network, turn_features(network))

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from models.features import travel_time_s
-from models.planning import RoutePlanner
-from models.synthetic import synthetic_city
+from models.network.features import travel_time_s
+from models.network.planning import RoutePlanner
+from models.network.synthetic import synthetic_city
 from models.timing.scoring import Calibration, CasePrediction, cut_trip, driven_moments, remaining_by_goal
 
 

@@ -2,8 +2,8 @@
 path densities and expected feature counts.
 
 All inputs are arrays: ``rewards`` (k,) = θ·f per turn, turn ``sources``/``targets`` (k,), and log partition
-vectors from ``models.partition`` — ``log_z_to`` (m,) = log Z(s→g) for one goal g, ``log_z_from`` (m,) =
-log Z(o→s) for one origin o. Path semantics are those of ``models.partition`` (a path may pass its goal
+vectors from ``models.maxent.partition`` — ``log_z_to`` (m,) = log Z(s→g) for one goal g, ``log_z_from`` (m,) =
+log Z(o→s) for one origin o. Path semantics are those of ``models.maxent.partition`` (a path may pass its goal
 before it ends there; at the goal a driver stops with probability 1 / Z(g→g)).
 """
 

@@ -1,4 +1,4 @@
-"""The predict interface that procab's MaxEnt model and every baseline (``models.baselines``) share, and the
+"""The predict interface that procab's MaxEnt model and every baseline (``models.evaluation.baselines``) share, and the
 MaxEnt predictors themselves (population weights, per-user shrinkage weights, fixed "oracle" weights).
 
 A **route predictor** is fitted on labelled trips and then asked, per trip with a known origin and goal, for
@@ -6,7 +6,7 @@ a ``TripRoutes``: the predicted route, the log-probability of any path (NaN for 
 probabilistic), and scores of the turns out of a segment given the path so far (the highest is the predicted
 turn). A **destination predictor** gives, per trip with a known origin, a ``TripDestinations`` that turns the
 path so far into (m,) destination probabilities over segments. Fitting sees training trips only; the
-evaluation (``models.evaluation``) asks for test trips.
+evaluation (``models.evaluation.scores``) asks for test trips.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.attributes import (
+from models.maxent.attributes import (
     NO_LEVELS,
     choose_strength,
     crossed_features,
@@ -27,14 +27,22 @@ from models.attributes import (
     fit_attribute_weights,
     fit_encoding,
 )
-from models.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
-from models.driver_types import TypeMixture, choose_types
-from models.graph import TurnGraph
-from models.inference import path_log_probability, turn_log_probabilities
-from models.learning import FitMany, HierarchicalWeights, MaxEntIRL, Parents, TripData, fit_hierarchical, trip_data
-from models.partition import PartitionSolver
-from models.planning import RoutePlanner
-from models.residuals import fit_with_residuals
+from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
+from models.maxent.driver_types import TypeMixture, choose_types
+from models.maxent.inference import path_log_probability, turn_log_probabilities
+from models.maxent.learning import (
+    FitMany,
+    HierarchicalWeights,
+    MaxEntIRL,
+    Parents,
+    TripData,
+    fit_hierarchical,
+    trip_data,
+)
+from models.maxent.partition import PartitionSolver
+from models.maxent.residuals import fit_with_residuals
+from models.network.graph import TurnGraph
+from models.network.planning import RoutePlanner
 
 
 @dataclass(frozen=True, eq=False)
@@ -218,7 +226,7 @@ class WeightsPredictor:
 
 class MaxEntPopulation(WeightsPredictor):
     """One θ for everyone: penalised maximum likelihood on all training trips; with ``residuals``, also one
-    learned reward per segment (``models.residuals``), and ``graph_`` is the graph that carries them."""
+    learned reward per segment (``models.maxent.residuals``), and ``graph_`` is the graph that carries them."""
 
     def __init__(
         self,
@@ -314,7 +322,7 @@ class MaxEntPerUser(WeightsPredictor):
 
 
 class MaxEntTypes(MaxEntPerUser):
-    """Latent driver types by EM over the training drivers (``models.driver_types``; K by BIC among 1 …
+    """Latent driver types by EM over the training drivers (``models.maxent.driver_types``; K by BIC among 1 …
     ``max_types``), every driver's θ shrunk toward their most probable type instead of their group — what a
     training with ``types`` serves. A user unseen in training gets their group's θ."""
 
@@ -342,7 +350,7 @@ class MaxEntTypes(MaxEntPerUser):
 
 
 class MaxEntAttributes(MaxEntPerUser):
-    """θ from drivers' attributes (``models.attributes``: θ_0 plus each level's effect on the crossed road
+    """θ from drivers' attributes (``models.maxent.attributes``: θ_0 plus each level's effect on the crossed road
     features, the effects' strength chosen by held-out drivers), every driver's own θ shrunk toward their
     combination's — what a training with ``attributes`` serves. ``attributes``: every known driver's
     attributes (test drivers included: a driver without training trips is served their combination's θ)."""

@@ -11,7 +11,7 @@ and δ is learned from the population's trips (groups and users share it; their 
 Z(o→t) Z(t→g) / Z(o→g) (Eq. 13) summed over trips. ``fit_segment_rewards`` takes diagonal Newton steps —
 curvature ≈ expected entries + strength, an upper bound on the diagonal of the Fisher information, so steps
 are conservative — with a backtracking line search that, like the θ fit, rejects any δ outside the
-convergence margin and adds its barrier (``models.margin.segment_margin_barrier``). ``fit_with_residuals``
+convergence margin and adds its barrier (``models.maxent.margin.segment_margin_barrier``). ``fit_with_residuals``
 alternates θ and δ (both concave subproblems of one concave problem).
 """
 
@@ -24,10 +24,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
-from models.graph import TurnGraph
-from models.learning import BATCH, MaxEntIRL, TripData
-from models.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
-from models.partition import HUGE, TINY, PartitionSolver
+from models.maxent.learning import BATCH, MaxEntIRL, TripData
+from models.maxent.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
+from models.maxent.partition import HUGE, TINY, PartitionSolver
+from models.network.graph import TurnGraph
 
 #: Prior precision of every residual, in trips (chosen on Porto: 2 beat 8 by 1.5 points of route match).
 RESIDUAL_STRENGTH = 2.0

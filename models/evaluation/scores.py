@@ -17,9 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.destinations import SegmentIndex, places, point_estimate
-from models.graph import TurnGraph
-from models.metrics import (
+from models.evaluation.metrics import (
     TRIP_FRACTIONS,
     decision_steps,
     destination_errors_km,
@@ -28,8 +26,10 @@ from models.metrics import (
     route_match,
     share_at_least,
 )
-from models.planning import NoRouteError
-from models.predictors import DestinationPredictor, LabelledTrips, RoutePredictor
+from models.evaluation.predictors import DestinationPredictor, LabelledTrips, RoutePredictor
+from models.maxent.destinations import SegmentIndex, places, point_estimate
+from models.network.graph import TurnGraph
+from models.network.planning import NoRouteError
 
 Progress = Callable[[int, int], None]
 

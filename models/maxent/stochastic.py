@@ -8,7 +8,7 @@ each action only on what is known when it is taken, which gives the soft Bellman
 
 and the policy π(a | s) = exp(Q(s, a) − V(s)). The goal is absorbing: a trajectory ends when it arrives.
 With deterministic dynamics this reduces to the path model with first-arrival semantics
-(V(s) = log Z(s→g) − log Z(g→g) in ``models.partition``).
+(V(s) = log Z(s→g) − log Z(g→g) in ``models.maxent.partition``).
 
 Actions are stored flat and grouped by state (CSR): ``action_offsets`` (S + 1,), ``action_state`` (A,),
 ``transitions`` a sparse row-stochastic (A, S) matrix and ``features`` (A, d).
@@ -26,7 +26,7 @@ import scipy.sparse.linalg as spla
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
-from models.optimize import minimize_lbfgs
+from models.maxent.optimize import minimize_lbfgs
 
 _VALUE_LIMIT = 1e6  # soft values beyond this mean the recursion diverges
 

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.network import (
+from models.network.roads import (
     CONTROL_GIVE_WAY,
     CONTROL_SIGNALS,
     CONTROL_STOP,

@@ -1,5 +1,5 @@
 """The trivial destination answers every destination model must beat, behind the destination predictor
-interface (``models.predictors``). Both put all probability on one segment, so their top-1 and
+interface (``models.evaluation.predictors``). Both put all probability on one segment, so their top-1 and
 probability-weighted errors are the same number.
 
 - ``CurrentPosition``: "the trip ends where the car is now" — the segment reached so far.
@@ -8,7 +8,7 @@ probability-weighted errors are the same number.
   training trips, E[L − D | L > D], times their straight-line-to-route ratio — and ends on the segment nearest
   that point.
 
-(The trivial route answer, the fastest route, is ``models.baselines.FixedCostRoutes.fastest``.)
+(The trivial route answer, the fastest route, is ``models.evaluation.baselines.FixedCostRoutes.fastest``.)
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ from collections.abc import Hashable
 import numpy as np
 from numpy.typing import NDArray
 
-from models.destinations import SegmentIndex
-from models.graph import TurnGraph
-from models.predictors import LabelledTrips
+from models.evaluation.predictors import LabelledTrips
+from models.maxent.destinations import SegmentIndex
+from models.network.graph import TurnGraph
 
 #: How far back along the path the heading is taken from (metres).
 HEADING_M = 300.0

@@ -19,7 +19,7 @@ from scipy.sparse.csgraph import dijkstra
 
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
-from models.network import RoadNetwork
+from models.network.roads import RoadNetwork
 
 
 class NoRouteError(ProcabError):

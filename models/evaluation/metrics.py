@@ -1,7 +1,7 @@
 """Evaluation metrics on segment paths and destination predictions (seed Tables 2–3 and Fig. 4).
 
 Paths are (n,) segment ids; ``length_m`` is the network's (m,) segment lengths; positions are (m, 2) local
-metres (``models.destinations.SegmentIndex.xy``).
+metres (``models.maxent.destinations.SegmentIndex.xy``).
 """
 
 from __future__ import annotations

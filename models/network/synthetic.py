@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.geo import offset_lonlat
-from models.network import (
+from models.network.geo import offset_lonlat
+from models.network.roads import (
     CONTROL_GIVE_WAY,
     CONTROL_SIGNALS,
     CONTROL_STOP,

@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.graph import TurnGraph
-from models.learning import TripData, _likelihood_terms, _score_covariance, margin_start, trip_log_likelihoods
-from models.margin import MARGIN, SAFETY, certify_shift, within
+from models.maxent.learning import TripData, _likelihood_terms, _score_covariance, margin_start, trip_log_likelihoods
+from models.maxent.margin import MARGIN, SAFETY, certify_shift, within
+from models.network.graph import TurnGraph
 
 #: numeric attributes are cut into at most this many quantile bands
 BANDS = 4
@@ -204,7 +204,8 @@ class AttributeWeights:
     def certified_theta(self, graph: TurnGraph, indicators: NDArray[np.float64]) -> NDArray[np.float64]:
         """(d,) ``theta(z)`` inside the convergence margin: a combination of levels no training driver had adds
         effects that were never checked together, so when its certified ρ exceeds the margin its per-decision
-        ``constant`` weight is lowered until it does not (ρ scales by e^shift; ``models.margin.certify_shift``)."""
+        ``constant`` weight is lowered until it does not (ρ scales by e^shift;
+        ``models.maxent.margin.certify_shift``)."""
         theta = self.theta(indicators)
         shift = certify_shift(graph.network, graph.rewards(theta), ordering=graph.ordering)
         if shift < 0.0:

@@ -1,5 +1,5 @@
 """The models procab's MaxEnt predictor is measured against (seed Tables 2–3 and Fig. 4), behind the same
-interface (``models.predictors``):
+interface (``models.evaluation.predictors``):
 
 Route predictors
   - ``FixedCostRoutes``: the cheapest route under a fixed cost: free-flow travel time ("fastest") or length
@@ -38,13 +38,13 @@ from scipy.optimize import minimize
 from scipy.sparse.csgraph import dijkstra
 
 from models import kernels
-from models.destinations import FittedDestinationPrior, SegmentIndex
-from models.features import travel_time_s
-from models.graph import TurnGraph
-from models.metrics import route_match
-from models.network import RoadNetwork
-from models.planning import NoRouteError, RoutePlanner
-from models.predictors import LabelledTrips
+from models.evaluation.metrics import route_match
+from models.evaluation.predictors import LabelledTrips
+from models.maxent.destinations import FittedDestinationPrior, SegmentIndex
+from models.network.features import travel_time_s
+from models.network.graph import TurnGraph
+from models.network.planning import NoRouteError, RoutePlanner
+from models.network.roads import RoadNetwork
 
 #: smallest turn cost a shortest-path search sees (SciPy's csgraph drops explicit zeros)
 COST_FLOOR = 1e-9

@@ -1,11 +1,11 @@
 """Learning reward weights θ from observed trips: maximum likelihood in the MaxEnt path model.
 
 For trips ζ_i from o_i to g_i the log-likelihood is Σ_i [θ·f̃_i + δ̃_i − log Z(o_i→g_i)] (δ̃: the
-per-segment residuals the path collects when the graph carries them, ``models.residuals``), concave in θ,
+per-segment residuals the path collects when the graph carries them, ``models.maxent.residuals``), concave in θ,
 with gradient f̃ − E[f] (seed Eq. 14: observed minus expected feature counts). ``MaxEntIRL`` maximises it
 under a Gaussian prior (L2 toward ``prior``, in units of trips: strength λ counts as λ trips' worth of
 evidence), optional L1 and an optional all-prices constraint, inside the convergence margin (certified
-ρ(A) ≤ ``models.margin.MARGIN``, with a log barrier), by proximal Newton steps with the empirical Fisher
+ρ(A) ≤ ``models.maxent.margin.MARGIN``, with a log barrier), by proximal Newton steps with the empirical Fisher
 information (or L-BFGS for small samples). ``fit_hierarchical`` learns a population θ, group θs
 shrunk toward it and user θs shrunk toward their group, with the shrinkage strengths chosen by held-out
 likelihood.
@@ -28,8 +28,7 @@ from numpy.typing import NDArray
 
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
-from models.graph import TurnGraph
-from models.margin import (
+from models.maxent.margin import (
     MARGIN,
     SAFETY,
     Barrier,
@@ -39,8 +38,9 @@ from models.margin import (
     spectral_radius_bound,
     within,
 )
-from models.optimize import MinimizeResult, minimize_lbfgs
-from models.partition import HUGE, TINY, PartitionSolver
+from models.maxent.optimize import MinimizeResult, minimize_lbfgs
+from models.maxent.partition import HUGE, TINY, PartitionSolver
+from models.network.graph import TurnGraph
 
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
 BATCH = 32
@@ -233,7 +233,7 @@ START_SLACK = 0.5
 def margin_start(graph: TurnGraph, theta: NDArray[np.float64]) -> NDArray[np.float64]:
     """(d,) θ itself when its certified ρ(A) is below MARGIN, else θ with its per-decision ``constant``
     weight lowered until ρ(A) ≤ MARGIN·e^−START_SLACK: a starting point strictly inside the convergence margin
-    (``models.margin``). Adding δ to the constant weight multiplies A, hence ρ(A), by e^δ: one shift does it."""
+    (``models.maxent.margin``). Adding δ to the constant weight multiplies A, hence ρ(A), by e^δ: one shift does it."""
     theta = np.array(theta, dtype=np.float64)
     if "constant" not in graph.feature_names:
         raise ValueError("a margin start needs the 'constant' feature")
@@ -393,7 +393,7 @@ ON_MARGIN = 1e-3
 
 class _Penalised(NamedTuple):
     """J(θ) at one θ with what a Newton step needs: the gradient (d,), per-trip scores (n, d), and the margin
-    barrier (``models.margin.Barrier``: its curvature, ∇ log ρ, slack and Perron vectors)."""
+    barrier (``models.maxent.margin.Barrier``: its curvature, ∇ log ρ, slack and Perron vectors)."""
 
     value: float
     gradient: NDArray[np.float64]
@@ -410,7 +410,7 @@ def _penalised(
     starts: PerronStarts | None = None,
 ) -> _Penalised | None:
     """Smooth part of the objective, J(θ) = mean log-likelihood − ½ l2 ‖θ − prior‖² + the margin barrier
-    (``models.margin.margin_barrier``, its power iterations begun from ``starts``), and what a Newton step
+    (``models.maxent.margin.margin_barrier``, its power iterations begun from ``starts``), and what a Newton step
     needs; None outside the margin (ρ(A) not below ``MARGIN``, exactly), so no such θ is ever accepted."""
     rewards = graph.rewards(theta)
     barrier = margin_barrier(graph.ordering, graph.network, graph.features.values, rewards, starts=starts)
@@ -609,7 +609,7 @@ class HierarchicalWeights:
 @dataclass(frozen=True)
 class Parents:
     """Whom a level's members shrink toward instead of their group: ``of`` member → parent key, ``theta``
-    parent key → (d,) θ (a driver's latent type, ``models.driver_types``)."""
+    parent key → (d,) θ (a driver's latent type, ``models.maxent.driver_types``)."""
 
     of: Mapping[Any, Hashable]
     theta: Mapping[Any, NDArray[np.float64]]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from models.network import RoadNetwork
+from models.network.roads import RoadNetwork
 
 
 def _has_turn(network: RoadNetwork, source: int, target: int) -> bool:

@@ -10,16 +10,16 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from models import kernels
-from models.features import TurnFeatures
-from models.network import RoadNetwork
-from models.partition import PartitionSolver, TurnGraphOrdering
+from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.network.features import TurnFeatures
+from models.network.roads import RoadNetwork
 
 
 @dataclass(frozen=True, eq=False)
 class TurnGraph:
     """A network with its (k, d) turn features. Rewards are θ·f per turn, plus ``segment_rewards[t]`` (m,)
     for every turn that enters segment t when the graph carries learned per-segment residuals (the
-    population's, ``models.residuals``); ``solver(θ)`` factorises once."""
+    population's, ``models.maxent.residuals``); ``solver(θ)`` factorises once."""
 
     network: RoadNetwork
     features: TurnFeatures

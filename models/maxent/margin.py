@@ -34,8 +34,8 @@ from numpy.typing import NDArray
 
 from models import kernels
 from models.errors import DivergentRewardError
-from models.network import RoadNetwork
-from models.partition import PartitionSolver, TurnGraphOrdering
+from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.network.roads import RoadNetwork
 
 #: Every weights row training writes has a certified ρ(A) ≤ MARGIN.
 MARGIN = 0.95

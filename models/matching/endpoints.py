@@ -22,10 +22,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.geo import initial_bearing_deg
-from models.matching import SegmentGeometryIndex
-from models.network import RoadNetwork
-from models.planning import NoRouteError, Route, RoutePlanner
+from models.matching.hmm import SegmentGeometryIndex
+from models.network.geo import initial_bearing_deg
+from models.network.planning import NoRouteError, Route, RoutePlanner
+from models.network.roads import RoadNetwork
 
 #: Candidates are the segments within this many metres of the nearest one (both directions of a street, a
 #: parallel carriageway), at most ``MAX_CANDIDATES`` of them.
@@ -103,7 +103,7 @@ def endpoint_candidates(
 
 def segment_costs(network: RoadNetwork, per_length_turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
     """(m,) the cost of driving the whole of each segment, from the (k,) per-length part of every turn's cost
-    (e.g. of the per-km and per-minute features: ``models.features.PER_LENGTH``), which is the same for
+    (e.g. of the per-km and per-minute features: ``models.network.features.PER_LENGTH``), which is the same for
     every turn into a segment."""
     cost = np.zeros(network.n_segments)
     cost[network.turn_targets] = per_length_turn_cost

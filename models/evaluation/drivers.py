@@ -17,13 +17,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
-from models.features import free_flow_speed_kmh
-from models.geo import EARTH_RADIUS_M, haversine_m
-from models.graph import TurnGraph
-from models.margin import MARGIN, spectral_radius_bound
-from models.network import RoadNetwork
-from models.partition import PartitionSolver
-from models.planning import RoutePlanner
+from models.maxent.margin import MARGIN, spectral_radius_bound
+from models.maxent.partition import PartitionSolver
+from models.network.features import free_flow_speed_kmh
+from models.network.geo import EARTH_RADIUS_M, haversine_m
+from models.network.graph import TurnGraph
+from models.network.planning import RoutePlanner
+from models.network.roads import RoadNetwork
 
 #: Planted population weights (per feature name): what drivers pay for time, turns and junctions.
 POPULATION_WEIGHTS: dict[str, float] = {
@@ -70,7 +70,7 @@ def planted_drivers(
 ) -> tuple[NDArray[np.float64], dict[Hashable, NDArray[np.float64]], list[Driver]]:
     """Population θ, group θs and drivers: group = population + N(0, group_spread·|w|) on ``VARYING``
     features, driver = group + N(0, user_spread·|w|). Weights outside the convergence margin (certified
-    ρ(A) > ``models.margin.MARGIN``, which includes every θ whose Z diverges) are redrawn."""
+    ρ(A) > ``models.maxent.margin.MARGIN``, which includes every θ whose Z diverges) are redrawn."""
     population = graph.theta_from(base or {k: v for k, v in POPULATION_WEIGHTS.items() if k in graph.feature_names})
     varying = np.isin(np.array(graph.feature_names), VARYING)
     size = np.abs(population) * varying

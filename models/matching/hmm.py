@@ -26,10 +26,10 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from models.geo import LocalProjection
 from models.kernels import _heap_pop, _heap_push
-from models.network import RoadNetwork
-from models.trace import Trace
+from models.matching.trace import Trace
+from models.network.geo import LocalProjection
+from models.network.roads import RoadNetwork
 
 # Defaults chosen on the Porto taxi trips (15 s sampling, urban canyons): see the issue note.
 SIGMA_M = 10.0

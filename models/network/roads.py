@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from scipy.sparse.csgraph import connected_components
 
 from models.errors import EmptyNetworkError, NetworkError
-from models.geo import haversine_m, initial_bearing_deg, signed_turn_deg
+from models.network.geo import haversine_m, initial_bearing_deg, signed_turn_deg
 
 #: Road classes (OSM ``highway`` values that cars may use); ``road_class`` stores an index into this tuple.
 ROAD_CLASSES: tuple[str, ...] = (

@@ -20,10 +20,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from models.geo import LocalProjection
-from models.inference import destination_log_posterior
-from models.network import RoadNetwork
-from models.partition import PartitionSolver
+from models.maxent.inference import destination_log_posterior
+from models.maxent.partition import PartitionSolver
+from models.network.geo import LocalProjection
+from models.network.roads import RoadNetwork
 
 USER_TRUST_TRIPS = 5.0
 OPEN_WORLD = 0.05

@@ -1,0 +1,1 @@
+"""From GPS to segments: HMM map matching (``hmm``), traces, path cleaning and route endpoints."""
