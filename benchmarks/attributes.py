@@ -25,13 +25,7 @@ from benchmarks.common import report
 def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], strength: float | None) -> None:
     from benchmarks.types import _route_match
     from models.evaluation.drivers import planted_attribute_drivers, simulate_trips
-    from models.maxent.attributes import (
-        choose_strength,
-        crossed_features,
-        encode_drivers,
-        fit_attribute_weights,
-        fit_encoding,
-    )
+    from models.maxent.attributes import STRENGTHS, fit_attributes
     from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
     from models.network.features import turn_features
     from models.network.graph import TurnGraph
@@ -50,22 +44,13 @@ def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], str
             simulated = simulate_trips(graph, old, trips, rng)
             data = trip_data(graph, [t.segments for t in simulated])
             pooled = MaxEntIRL(l2=1.0).fit(graph, data).theta_
-            encoding = fit_encoding([p.attributes for p in people], ["age", "vehicle"])
-            cell_of, indicators, _ = encode_drivers(encoding, [p.attributes for p in people])
-            index = {p.user: u for u, p in enumerate(people)}
-            owner = np.array([index[t.user] for t in simulated], dtype=np.int64)
             started = time.perf_counter()
-            chosen, by_strength = strength, {}
-            if chosen is None:
-                chosen, by_strength = choose_strength(
-                    graph, data, owner, cell_of[:drivers], indicators, crossed=crossed_features(graph),
-                    start=pooled, rng=np.random.default_rng(seed),
-                )  # fmt: skip
-            fitted = fit_attribute_weights(
-                graph, data, cell_of[owner], indicators, crossed=crossed_features(graph), start=pooled,
-                strength=chosen,
+            fitted = fit_attributes(
+                graph, data, [t.user for t in simulated], {p.user: p.attributes for p in people}, ["age", "vehicle"],
+                start=pooled, rng=np.random.default_rng(seed), strengths=STRENGTHS if strength is None else (strength,),
             )  # fmt: skip
             seconds = time.perf_counter() - started
+            chosen, by_strength = fitted.strength, fitted.scores
             held = simulate_trips(graph, fresh, 10, rng)
             scores: dict[str, list[float]] = {"population θ": [], "attributes": [], "planted θ": []}
             matches: dict[str, list[float]] = {name: [] for name in scores}
@@ -74,7 +59,7 @@ def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], str
                 test = trip_data(graph, paths)
                 thetas = {
                     "population θ": pooled,
-                    "attributes": fitted.certified_theta(graph, indicators[cell_of[index[person.user]]]),
+                    "attributes": fitted.theta.get(fitted.key_of.get(person.user, ""), pooled),
                     "planted θ": person.theta,
                 }
                 for name, theta in thetas.items():
@@ -94,7 +79,7 @@ def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], str
                     f"{gain:+.3f} ({np.std(np.subtract(scores['attributes'], scores['population θ'])):.3f}); "
                     f"strength {chosen:g} trips (held-out drivers: "
                     f"{', '.join(f'{k:g}: {v:.3f}' for k, v in by_strength.items()) or 'given'}); "
-                    f"{seconds:.1f} s, {indicators.shape[0]} combinations",
+                    f"{seconds:.1f} s, {len(fitted.theta)} combinations",
                 )
             )
     for label, values in gains.items():

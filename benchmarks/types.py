@@ -104,18 +104,10 @@ def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int],
 
 def _route_match(graph, theta: np.ndarray, test) -> float:
     """Mean share of each held-out path's length that the MAP route under θ between its ends covers."""
-    from models.evaluation.metrics import route_match
-    from models.network.planning import NoRouteError, RoutePlanner
+    from models.evaluation.scores import planned_route_matches
+    from models.network.planning import RoutePlanner
 
-    planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
-    out = []
-    for path in test:
-        try:
-            route = planner.route(int(path[0]), int(path[-1])).segments
-        except NoRouteError:
-            route = np.zeros(0, dtype=np.int64)
-        out.append(route_match(graph.network.length_m, path, route))
-    return float(np.mean(out))
+    return float(np.mean(planned_route_matches(RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0), test)))
 
 
 def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed: int, spread: float) -> None:

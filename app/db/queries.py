@@ -641,23 +641,22 @@ class PointConflictError(ProcabError):
     """A point repeats a stored seq with other coordinates or time: a retry must send the same point."""
 
 
-def _insert_points(dialect: str) -> Any:
+def _insert(dialect: str, target: Any) -> Any:
+    """An INSERT of the backend's dialect (both have ON CONFLICT DO NOTHING)."""
     from sqlalchemy.dialects import postgresql, sqlite
 
-    return (postgresql.insert if dialect == "postgresql" else sqlite.insert)(LivePoint)
+    return (postgresql.insert if dialect == "postgresql" else sqlite.insert)(target)
 
 
 _INSERT_POINT: dict[str, Any] = {}
 
 
 def _insert_point(dialect: str) -> Any:
-    """INSERT of one live point that skips a stored (trip, seq), built once per dialect."""
-    if dialect not in _INSERT_POINT:  # on the table (Core): with parameters, an ORM insert would be a bulk one
-        from sqlalchemy.dialects import postgresql, sqlite
-
-        insert = postgresql.insert if dialect == "postgresql" else sqlite.insert
+    """INSERT of one live point that skips a stored (trip, seq), built once per dialect — on the table (Core):
+    with parameters, an ORM insert would be a bulk one, without a row count."""
+    if dialect not in _INSERT_POINT:
         table: Any = LivePoint.__table__
-        _INSERT_POINT[dialect] = insert(table).on_conflict_do_nothing(index_elements=["trip_id", "seq"])
+        _INSERT_POINT[dialect] = _insert(dialect, table).on_conflict_do_nothing(index_elements=["trip_id", "seq"])
     return _INSERT_POINT[dialect]
 
 
@@ -679,7 +678,7 @@ def add_live_points(
     if len(rows) == 1:  # a live car's usual request: one statement, compiled once per dialect
         result = session.execute(_insert_point(dialect), {**rows[0], "received_at": now})
     else:
-        statement = _insert_points(dialect).values([{**row, "received_at": now} for row in rows])
+        statement = _insert(dialect, LivePoint).values([{**row, "received_at": now} for row in rows])
         result = session.execute(statement.on_conflict_do_nothing(index_elements=["trip_id", "seq"]))
     added = max(int(result.rowcount or 0), 0)  # type: ignore[attr-defined]
     if added < len(rows):  # some were stored already: only the very same point is a retry
@@ -833,16 +832,6 @@ def active_incident_ids(session: Session, *, network_id: int, at: datetime) -> l
 
 def incidents_by_id(session: Session, *, ids: Sequence[int]) -> list[Incident]:
     return list(session.scalars(select(Incident).where(Incident.id.in_(list(ids))).order_by(Incident.id)))
-
-
-def active_incidents(session: Session, *, network_id: int, at: datetime) -> list[Incident]:
-    """The network's incidents in force at ``at`` (started, not ended), oldest first."""
-    query = (
-        select(Incident)
-        .where(Incident.network_id == network_id, Incident.starts_at <= at, Incident.ends_at > at)
-        .order_by(Incident.id)
-    )
-    return list(session.scalars(query))
 
 
 def list_incidents(

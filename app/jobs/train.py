@@ -29,19 +29,11 @@ from app.db.tables import Network, TrainingJob
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor, LocalExecutor
 from models.errors import ProcabError
-from models.evaluation.metrics import route_match
+from models.evaluation.scores import planned_route_matches
 from models.matching.cleaning import clean_path
-from models.maxent.attributes import (
-    NO_LEVELS,
-    AttributeEncoding,
-    crossed_features,
-    encode_drivers,
-    fit_attribute_weights,
-    fit_encoding,
-)
 from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
-from models.maxent.attributes import choose_strength as choose_attribute_strength
-from models.maxent.driver_types import choose_types, fit_types, type_posterior
+from models.maxent.attributes import AttributeEncoding, fit_attributes, missing_columns
+from models.maxent.driver_types import driver_log_likelihoods, fit_driver_types, type_posterior
 from models.maxent.learning import (
     FitTask,
     MaxEntIRL,
@@ -55,7 +47,7 @@ from models.maxent.margin import PerronStarts, inverse_perron, spectral_radius_b
 from models.maxent.residuals import RESIDUAL_STRENGTH, fit_with_residuals
 from models.network.features import FEATURE_SET_VERSION, travel_time_s
 from models.network.graph import TurnGraph
-from models.network.planning import NoRouteError, RoutePlanner, profile_turn_costs
+from models.network.planning import RoutePlanner, profile_turn_costs
 
 SCOPES = ("all", "users")
 #: the most latent driver types a training may be asked for ("auto" tries 1 … AUTO_TYPES)
@@ -256,14 +248,7 @@ class ScoreTask:
             return {"spectral_radius_bound": bound, "held_out_trips": 0}
         data = trip_data(graph, list(self.paths))
         log_likelihood = trip_log_likelihoods(graph, theta, data)
-        planner = RoutePlanner(graph.network, -rewards, landmarks=0)
-        ours = []
-        for path in self.paths:
-            try:
-                route = planner.route(int(path[0]), int(path[-1])).segments
-            except NoRouteError:
-                route = np.zeros(0, dtype=np.int64)
-            ours.append(route_match(graph.network.length_m, path, route))
+        ours = planned_route_matches(RoutePlanner(graph.network, -rewards, landmarks=0), self.paths)
         return {
             "spectral_radius_bound": bound,
             "held_out_trips": len(self.paths),
@@ -277,15 +262,8 @@ class ScoreTask:
 def _fastest_matches(graph: TurnGraph, trips: list[queries.TrainingTrip]) -> dict[int, float]:
     """Each held-out trip's fastest route's match (seed Table 2's baseline), by trip id."""
     planner = RoutePlanner(graph.network, profile_turn_costs(graph.network, "fastest", travel_time_s(graph.network)))
-    out = {}
-    for trip in trips:
-        path = np.asarray(trip.segment_path, dtype=np.int64)
-        try:
-            quick = planner.route(int(path[0]), int(path[-1])).segments
-        except NoRouteError:
-            quick = np.zeros(0, dtype=np.int64)
-        out[trip.trip_id] = route_match(graph.network.length_m, path, quick)
-    return out
+    matches = planned_route_matches(planner, [np.asarray(t.segment_path, dtype=np.int64) for t in trips])
+    return {trip.trip_id: float(match) for trip, match in zip(trips, matches, strict=True)}
 
 
 def _load_graph(data_dir: Path, network: Network) -> TurnGraph:
@@ -623,22 +601,17 @@ def _fit_types(
     progress: Callable[[str], None] | None = None,
 ) -> _Types:
     """EM over the training trips' drivers (``models.maxent.driver_types``), K given or chosen by BIC."""
-    names = list(dict.fromkeys(users))
-    index = {user: u for u, user in enumerate(names)}
-    owner = np.array([index[user] for user in users], dtype=np.int64)
-    if parameters.types == "auto":
-        ks = tuple(range(1, min(AUTO_TYPES, len(names)) + 1))
-        mixture, bic = choose_types(graph, data, owner, ks, rng, population=population, progress=progress)
-    else:
-        k = min(int(parameters.types), len(names))
-        mixture = fit_types(graph, data, owner, k, rng, population=population, progress=progress)
-        bic = {k: mixture.bic}
+    mixture, bic, names = fit_driver_types(
+        graph, data, users, parameters.types, rng, population=population, max_types=AUTO_TYPES, progress=progress
+    )
     keys = [f"t{k}" for k in range(mixture.n_types)]
     return _Types(
         theta=mixture.theta,
         mixing={key: round(float(np.exp(w)), 6) for key, w in zip(keys, mixture.log_weights, strict=True)},
-        posterior={user: [round(float(p), 6) for p in mixture.responsibilities[u]] for user, u in index.items()},
-        user_types={user: keys[int(mixture.labels[u])] for user, u in index.items()},
+        posterior={
+            str(user): [round(float(p), 6) for p in mixture.responsibilities[u]] for u, user in enumerate(names)
+        },
+        user_types={str(user): keys[int(mixture.labels[u])] for u, user in enumerate(names)},
         bic={int(k): float(v) for k, v in bic.items()},
     )
 
@@ -682,44 +655,26 @@ def _fit_attributes(
     population: np.ndarray,
     parameters: TrainingParameters,
 ) -> _Attributes:
-    """θ_0 and the attributes' effects from the training trips (``models.maxent.attributes``), the effects' strength
-    chosen by held-out drivers; then θ of every combination of levels any known user has (trips or not)."""
-    missing = [name for name in parameters.attributes if not any(name in a for a in known.values())]
+    """θ_0 and the attributes' effects from the training trips (``models.maxent.attributes.fit_attributes``), the
+    effects' strength chosen by held-out drivers; then θ of every combination of levels any known user has
+    (trips or not)."""
+    missing = missing_columns(list(known.values()), parameters.attributes)
     if missing:
         raise TrainingError(f"no user has the attribute {', '.join(missing)} (see `procab users import`)")
     try:
-        crossed = crossed_features(graph, parameters.attribute_features or None)
-        encoding = fit_encoding(list(known.values()), parameters.attributes)
+        fitted = fit_attributes(
+            graph, data, [t.user for t in train], known, parameters.attributes, start=population,
+            features=parameters.attribute_features or None, l2=parameters.population_l2,
+            rng=np.random.default_rng(parameters.seed), max_iter=parameters.max_iter,
+        )  # fmt: skip
     except ValueError as exc:
         raise TrainingError(str(exc)) from None
-    drivers = list(dict.fromkeys(t.user for t in train))
-    everyone = drivers + sorted(set(known) - set(drivers))
-    cell_of, indicators, keys = encode_drivers(encoding, [known.get(u, {}) for u in everyone])
-    index = {u: i for i, u in enumerate(everyone)}
-    owner = np.array([index[t.user] for t in train], dtype=np.int64)
-    rng = np.random.default_rng(parameters.seed)
-    strength, scores = choose_attribute_strength(
-        graph, data, owner, cell_of[: len(drivers)], indicators, crossed=crossed, start=population, rng=rng,
-        l2=parameters.population_l2,
-    )  # fmt: skip
-    fitted = fit_attribute_weights(
-        graph, data, cell_of[owner], indicators, crossed=crossed, start=population, l2=parameters.population_l2,
-        strength=strength, max_iter=parameters.max_iter,
-    )  # fmt: skip
-    theta = {key: fitted.certified_theta(graph, indicators[c]) for c, key in enumerate(keys) if key != NO_LEVELS}
-    names = encoding.level_names
+    names = fitted.encoding.level_names
     effects = {
-        "features": [graph.feature_names[i] for i in fitted.crossed],
-        "effects": {names[k]: [round(float(x), 6) for x in fitted.effects[k]] for k in range(len(names))},
+        "features": [graph.feature_names[i] for i in fitted.weights.crossed],
+        "effects": {names[k]: [round(float(x), 6) for x in fitted.weights.effects[k]] for k in range(len(names))},
     }
-    return _Attributes(
-        encoding,
-        theta,
-        {u: keys[cell_of[index[u]]] for u in everyone if keys[cell_of[index[u]]] != NO_LEVELS},
-        strength,
-        scores,
-        effects,
-    )
+    return _Attributes(fitted.encoding, fitted.theta, fitted.key_of, fitted.strength, fitted.scores, effects)
 
 
 def _active_user_strength(active: dict[tuple[str, str], Any]) -> float:
@@ -758,16 +713,23 @@ def _refit_users(
             key = encoding.key(attributes.get(user, {}))
             if key in combinations:
                 cells[user] = key
+    most_probable: dict[str, int] = {}
+    if types:  # every listed user's posterior at once: one factorisation per type
+        names = list(members)
+        owner = np.empty(data.n_trips, dtype=np.int64)
+        for u, user in enumerate(names):
+            owner[members[user]] = u
+        theta = np.array([row.theta for _, row in types], dtype=np.float64)
+        mixing = np.array([float(row.metrics.get("mixing_weight", 1.0 / len(types))) for _, row in types])
+        posterior, _ = type_posterior(
+            driver_log_likelihoods(graph, theta, data, owner, len(names)), np.log(np.maximum(mixing, 1e-300))
+        )
+        most_probable = {user: int(posterior[u].argmax()) for u, user in enumerate(names)}
     tasks, keys, priors = [], [], {}
     for user, index in members.items():
         own = data.subset(np.asarray(index))
         if types:
-            log_likelihood = np.array(
-                [[float(trip_log_likelihoods(graph, np.asarray(row.theta), own).sum()) for _, row in types]]
-            )
-            mixing = np.array([float(row.metrics.get("mixing_weight", 1.0 / len(types))) for _, row in types])
-            posterior, _ = type_posterior(log_likelihood, np.log(np.maximum(mixing, 1e-300)))
-            key, prior_row = types[int(posterior[0].argmax())]
+            key, prior_row = types[most_probable[user]]
             priors[user] = f"type {key}"
         elif user in cells:
             prior_row = active[("attribute", cells[user])]

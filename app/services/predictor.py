@@ -683,11 +683,13 @@ class Predictor:
         state = self._live.get(trip_id)
         with served.matcher() as matcher:
             seen = 0 if state is None else state.points_seen
+            # Points are unique by seq, sorted, and only ever added: the first ``seen`` are the ones matched
+            # exactly when the last of them is (a point that arrived out of order shifts it: matched again).
             if (
                 state is None
                 or state.weights_id != weights.weights_id
                 or seen > len(points)
-                or list(points[:seen]) != state.points  # a point arrived out of order: matched again from the start
+                or (seen > 0 and points[seen - 1] != state.points[-1])
             ):
                 state = LiveState(weights.weights_id, [], OnlineMatcher(matcher), incidents=weights.incidents)
                 self._live.put(trip_id, state)
@@ -696,9 +698,10 @@ class Predictor:
             # The trip's Viterbi state is its own; the search workspaces are borrowed for this update.
             started = time.perf_counter()
             state.matcher.matcher = matcher
-            for _seq, lon, lat, t in points[state.points_seen :]:
+            new = points[state.points_seen :]
+            for _seq, lon, lat, t in new:
                 state.matcher.push(lon, lat, t)
-            state.points = list(points)
+            state.points.extend(new)
             current = state.matcher.current_segment
             path = state.matcher.path_so_far()
             self._on_solve("match", time.perf_counter() - started)

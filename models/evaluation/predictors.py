@@ -19,16 +19,9 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from models.maxent.attributes import (
-    NO_LEVELS,
-    choose_strength,
-    crossed_features,
-    encode_drivers,
-    fit_attribute_weights,
-    fit_encoding,
-)
+from models.maxent.attributes import fit_attributes
 from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
-from models.maxent.driver_types import TypeMixture, choose_types
+from models.maxent.driver_types import TypeMixture, fit_driver_types
 from models.maxent.inference import path_log_probability, turn_log_probabilities
 from models.maxent.learning import (
     FitMany,
@@ -336,17 +329,13 @@ class MaxEntTypes(MaxEntPerUser):
     def _user_parents(
         self, graph: TurnGraph, data: TripData, trips: LabelledTrips, population: NDArray[np.float64]
     ) -> Parents | None:
-        names = list(dict.fromkeys(trips.users))
-        index = {user: u for u, user in enumerate(names)}
-        owner = np.array([index[user] for user in trips.users], dtype=np.int64)
-        ks = tuple(range(1, min(self.max_types, len(names)) + 1))
         say = self._progress
-        mixture, _ = choose_types(
-            graph, data, owner, ks, np.random.default_rng(self.seed), population=population,
-            progress=None if say is None else (lambda stage: say(f"types: {stage}", 0.1)),
+        mixture, _, names = fit_driver_types(
+            graph, data, list(trips.users), "auto", np.random.default_rng(self.seed), population=population,
+            max_types=self.max_types, progress=None if say is None else (lambda stage: say(f"types: {stage}", 0.1)),
         )  # fmt: skip
         self.types_ = mixture
-        return Parents({user: int(mixture.labels[u]) for user, u in index.items()}, dict(enumerate(mixture.theta)))
+        return Parents({user: int(mixture.labels[u]) for u, user in enumerate(names)}, dict(enumerate(mixture.theta)))
 
 
 class MaxEntAttributes(MaxEntPerUser):
@@ -372,24 +361,14 @@ class MaxEntAttributes(MaxEntPerUser):
     def _user_parents(
         self, graph: TurnGraph, data: TripData, trips: LabelledTrips, population: NDArray[np.float64]
     ) -> Parents | None:
-        encoding = fit_encoding(list(self.attributes.values()), self.columns)
-        drivers = list(dict.fromkeys(trips.users))
-        everyone = drivers + [u for u in self.attributes if u not in set(drivers)]
-        cell_of, indicators, keys = encode_drivers(encoding, [self.attributes.get(u, {}) for u in everyone])
-        index = {u: i for i, u in enumerate(everyone)}
-        owner = np.array([index[u] for u in trips.users], dtype=np.int64)
-        crossed = crossed_features(graph)
-        rng = np.random.default_rng(self.seed)
-        self.strength_, _ = choose_strength(
-            graph, data, owner, cell_of[: len(drivers)], indicators, crossed=crossed, start=population, rng=rng
-        )
-        fitted = fit_attribute_weights(
-            graph, data, cell_of[owner], indicators, crossed=crossed, start=population, strength=self.strength_
-        )
-        theta = {key: fitted.certified_theta(graph, indicators[c]) for c, key in enumerate(keys) if key != NO_LEVELS}
-        self._combination = {u: theta[keys[cell_of[index[u]]]] for u in everyone if keys[cell_of[index[u]]] in theta}
-        of = {u: keys[cell_of[index[u]]] for u in drivers if keys[cell_of[index[u]]] in theta}
-        return Parents(of, theta)
+        fitted = fit_attributes(
+            graph, data, list(trips.users), self.attributes, self.columns, start=population,
+            rng=np.random.default_rng(self.seed),
+        )  # fmt: skip
+        self.strength_ = fitted.strength
+        self._combination = {u: fitted.theta[key] for u, key in fitted.key_of.items()}
+        drivers = set(trips.users)
+        return Parents({u: key for u, key in fitted.key_of.items() if u in drivers}, fitted.theta)
 
     def _unseen(self, user: Hashable, group: Hashable, weights: HierarchicalWeights) -> NDArray[np.float64]:
         """θ of a user without training trips: their combination's, else their group's."""

@@ -11,7 +11,7 @@ users with many trips) can be summarised.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +29,7 @@ from models.evaluation.metrics import (
 from models.evaluation.predictors import DestinationPredictor, LabelledTrips, RoutePredictor
 from models.maxent.destinations import SegmentIndex, places, point_estimate
 from models.network.graph import TurnGraph
-from models.network.planning import NoRouteError
+from models.network.planning import NoRouteError, RoutePlanner
 
 Progress = Callable[[int, int], None]
 
@@ -59,6 +59,20 @@ class RouteScores:
             "log_probability": mean_log_probability(self.log_probability[keep]) if self.probabilistic else float("nan"),
             "turn_accuracy": float(self.correct_turns[keep].sum()) / decisions if decisions else float("nan"),
         }
+
+
+def planned_route_matches(planner: RoutePlanner, paths: Sequence[NDArray[np.int64]]) -> NDArray[np.float64]:
+    """(n,) the route match (seed Table 2) of ``planner``'s cheapest route between each path's first and last
+    segments; 0 where it has no route."""
+    length = planner.network.length_m
+    out = np.zeros(len(paths))
+    for i, path in enumerate(paths):
+        path = np.asarray(path, dtype=np.int64)
+        try:
+            out[i] = route_match(length, path, planner.route(int(path[0]), int(path[-1])).segments)
+        except NoRouteError:
+            out[i] = 0.0
+    return out
 
 
 def score_routes(

@@ -410,3 +410,66 @@ def choose_strength(
                 totals[strength] += float(part.weights @ trip_log_likelihoods(graph, theta, part))
     scores = {s: v / max(count, 1.0) for s, v in totals.items()}
     return max(scores, key=lambda s: scores[s]), scores
+
+
+def missing_columns(records: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> list[str]:
+    """The ``columns`` no record has a value for (in order)."""
+    return [name for name in columns if not any(not _missing(r.get(name)) for r in records)]
+
+
+@dataclass(frozen=True)
+class AttributeFit:
+    """A fitted attribute model, ready to serve: the encoding, the fitted weights, θ of every combination of
+    levels some known driver has (by ``AttributeEncoding.key``; none for ``NO_LEVELS``), each known driver's
+    combination key (drivers with no known level left out), the effect strength chosen and every strength's
+    held-out score."""
+
+    encoding: AttributeEncoding
+    weights: AttributeWeights
+    theta: dict[str, NDArray[np.float64]]
+    key_of: dict[Any, str]
+    strength: float
+    scores: dict[float, float]
+
+
+def fit_attributes(
+    graph: TurnGraph,
+    trips: TripData,
+    trip_drivers: Sequence[Any],
+    known: Mapping[Any, Mapping[str, Any]],
+    columns: Sequence[str],
+    *,
+    start: NDArray[np.float64],
+    features: Sequence[str] | None = None,
+    l2: float = 1.0,
+    rng: np.random.Generator,
+    max_iter: int = 50,
+    strengths: Sequence[float] = STRENGTHS,
+) -> AttributeFit:
+    """The whole attribute model from trips (``trip_drivers`` (n,) names each trip's driver) and every known
+    driver's attributes (``known``, drivers without trips included: their combinations are served too): the
+    encoding over all known drivers (``fit_encoding``), the effect strength by held-out drivers
+    (``choose_strength``), the fit (``fit_attribute_weights``) and each combination's certified θ.
+    ``features``: the crossed road features (default ``ATTRIBUTE_FEATURES``); ``strengths``: the candidates (one:
+    that strength, nothing chosen). Raises ``ValueError`` for a column no driver has or an unknown feature."""
+    crossed = crossed_features(graph, features)
+    encoding = fit_encoding(list(known.values()), columns)
+    drivers = list(dict.fromkeys(trip_drivers))
+    seen = set(drivers)
+    everyone = drivers + [u for u in known if u not in seen]
+    cell_of, indicators, keys = encode_drivers(encoding, [known.get(u, {}) for u in everyone])
+    index = {u: i for i, u in enumerate(everyone)}
+    owner = np.array([index[u] for u in trip_drivers], dtype=np.int64)
+    strength, scores = float(strengths[0]), dict[float, float]()
+    if len(strengths) > 1:
+        strength, scores = choose_strength(
+            graph, trips, owner, cell_of[: len(drivers)], indicators, crossed=crossed, start=start,
+            strengths=strengths, rng=rng, l2=l2,
+        )  # fmt: skip
+    fitted = fit_attribute_weights(
+        graph, trips, cell_of[owner], indicators, crossed=crossed, start=start, l2=l2, strength=strength,
+        max_iter=max_iter,
+    )  # fmt: skip
+    theta = {key: fitted.certified_theta(graph, indicators[c]) for c, key in enumerate(keys) if key != NO_LEVELS}
+    key_of = {u: keys[cell_of[i]] for u, i in index.items() if keys[cell_of[i]] in theta}
+    return AttributeFit(encoding, fitted, theta, key_of, strength, scores)

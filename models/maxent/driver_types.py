@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -244,3 +244,31 @@ def choose_types(
     scores = {k: mixture.bic for k, mixture in fitted.items()}
     best = min(fitted, key=lambda k: (round(fitted[k].bic, 6), fitted[k].n_types))
     return fitted[best], scores
+
+
+def fit_driver_types(
+    graph: TurnGraph,
+    trips: TripData,
+    trip_drivers: Sequence[Hashable],
+    k: int | str,
+    rng: np.random.Generator,
+    *,
+    population: NDArray[np.float64],
+    max_types: int = 5,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[TypeMixture, dict[int, float], list[Hashable]]:
+    """Types of the drivers named per trip (``trip_drivers`` (n,), any labels): ``k`` types (at most one per
+    driver), or ``"auto"`` for the lowest BIC among 1 … ``max_types``. Returns the mixture (its rows of
+    ``responsibilities`` in the order of the returned drivers, first appearance first) and the BIC of each K
+    fitted."""
+    names = list(dict.fromkeys(trip_drivers))
+    index = {name: u for u, name in enumerate(names)}
+    owner = np.array([index[name] for name in trip_drivers], dtype=np.int64)
+    if k == "auto":
+        ks = tuple(range(1, min(max_types, len(names)) + 1))
+        mixture, bic = choose_types(graph, trips, owner, ks, rng, population=population, progress=progress)
+    else:
+        count = min(int(k), len(names))
+        mixture = fit_types(graph, trips, owner, count, rng, population=population, progress=progress)
+        bic = {count: mixture.bic}
+    return mixture, bic, names

@@ -14,6 +14,7 @@ from app.db import queries
 from app.db.tables import Network, TrainingJob, User, Weights
 from app.jobs.background import ensure_worker
 from app.jobs.train import TrainingParameters
+from models.maxent.attributes import missing_columns
 
 #: a stored row's id, within the range both databases hold (PostgreSQL's integer is 32-bit)
 RowId = Annotated[int, Path(ge=1, le=2**31 - 1)]
@@ -76,8 +77,7 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
     if len(set(body.attributes)) != len(body.attributes):
         raise invalid("attributes", "an attribute is named twice")
     if body.attributes:
-        with_attributes = queries.user_attributes(db)
-        missing = [name for name in body.attributes if not any(name in a for a in with_attributes.values())]
+        missing = missing_columns(list(queries.user_attributes(db).values()), body.attributes)
         if missing:
             raise invalid("attributes", f"no user has the attribute {', '.join(missing)} (see `procab users import`)")
     if body.attribute_features:

@@ -99,6 +99,13 @@ def _state(
     )
 
 
+def _check_times(points: list[tuple[int, float, float, float]]) -> None:
+    """Times must not decrease with seq (a 400 naming the first point that goes back)."""
+    for before, after in pairwise(points):
+        if after[3] < before[3]:
+            raise invalid("points", f"point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}")
+
+
 @router.post("/{trip_id}/points", response_model=TripState)
 def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
     """Add points (any order, by ``seq``); answers with the top-k destinations and the most likely remaining
@@ -106,15 +113,22 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
     trip, user, network = _trip(db, who, trip_id)
     if trip.status != "active":
         raise ApiError(409, "TripEnded", f"trip {trip_id} has ended; start a new one")
-    stored = {point[0]: point for point in state.predictor.live_points(db, trip_id)}
+    stored = state.predictor.live_points(db, trip_id)
     incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
-    merged = dict(stored)
-    for point in incoming:
-        merged.setdefault(point[0], point)
-    ordered = [merged[seq] for seq in sorted(merged)]
-    for before, after in pairwise(ordered):
-        if after[3] < before[3]:
-            raise invalid("points", f"point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}")
+    last = stored[-1][0] if stored else -1
+    if all(point[0] > last for point in incoming):  # a car's usual request: only points after the stored ones
+        fresh: dict[int, tuple[int, float, float, float]] = {}
+        for point in incoming:
+            fresh.setdefault(point[0], point)
+        ordered = stored[-1:] + [fresh[seq] for seq in sorted(fresh)]  # only these can be out of time order
+        _check_times(ordered)
+        ordered = stored + ordered[1 if stored else 0 :]
+    else:
+        merged = {point[0]: point for point in stored}
+        for point in incoming:
+            merged.setdefault(point[0], point)
+        ordered = [merged[seq] for seq in sorted(merged)]
+        _check_times(ordered)
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
     return _state(state, db, trip, user, network, body.k, accepted, ignored, ordered)
