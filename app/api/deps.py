@@ -71,7 +71,11 @@ def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None,
     if scheme.lower() != "bearer" or not key.strip():
         raise unauthorized("the Authorization header must be 'Bearer KEY'")
     started = time.perf_counter()
-    found = queries.find_api_key(db, digest=digest_of(key.strip()))
+    digest = digest_of(key.strip())
+    # Kept per serving generation: creating or revoking any key raises it, in every process at once.
+    found = state.predictor.serving.get(
+        db, ("key", digest), lambda: queries.find_api_key(db, digest=digest), keep_none=False
+    )
     state.metrics.stage("auth", time.perf_counter() - started)
     if found is None:
         raise unauthorized("unknown or revoked API key")

@@ -602,34 +602,46 @@ def create_live_trip(session: Session, *, trip_id: str, network_id: int, user: s
     return row
 
 
+_LIVE_TRIPS: Any = LiveTrip.__table__
+_COUNT_LIVE_POINTS = select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == bindparam("trip_id"))
+#: on the tables (Core): a live point's request reads columns, and loading ORM objects cost it more than the query
 _LIVE_TRIP = (
-    select(LiveTrip, User.external_id, Network)
-    .join(User, User.id == LiveTrip.user_id)
-    .join(Network, Network.id == LiveTrip.network_id)
-    .where(LiveTrip.id == bindparam("trip_id"))
+    select(
+        _LIVE_TRIPS.c.status,
+        _LIVE_TRIPS.c.trip_id,
+        _LIVE_TRIPS.c.network_id,
+        User.__table__.c.external_id,
+        _COUNT_LIVE_POINTS.scalar_subquery(),
+    )
+    .join(User.__table__, User.__table__.c.id == _LIVE_TRIPS.c.user_id)
+    .where(_LIVE_TRIPS.c.id == bindparam("trip_id"))
 )
 
 
-def get_live_trip(session: Session, *, trip_id: str) -> tuple[LiveTrip, str, Network]:
-    """The live trip, its user's external id and its network's row (one query)."""
+@dataclass(frozen=True)
+class FoundTrip:
+    id: str
+    status: str
+    stored_trip_id: int | None  # the stored trip it became when it ended with ``keep``
+    network_id: int
+    user: str  # the user's external id
+    points: int  # how many points it has stored
+
+
+def get_live_trip(session: Session, *, trip_id: str) -> FoundTrip:
+    """A live trip: its status, stored trip, network, its user's external id and its number of stored points
+    (one query)."""
     found = session.execute(_LIVE_TRIP, {"trip_id": trip_id}).first()
     if found is None:
         raise NotFoundError(f"trip {trip_id} does not exist")
-    return found[0], found[1], found[2]
+    return FoundTrip(trip_id, str(found[0]), found[1], int(found[2]), str(found[3]), int(found[4]))
 
 
-_COUNT_LIVE_POINTS = select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == bindparam("trip_id"))
 _LIVE_POINTS = (
     select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t)
     .where(LivePoint.trip_id == bindparam("trip_id"))
     .order_by(LivePoint.seq)
 )
-
-
-def count_live_points(session: Session, *, trip_id: str) -> int:
-    """How many points a live trip has stored (points are never removed from a live trip: the same count
-    is the same points)."""
-    return int(session.execute(_COUNT_LIVE_POINTS, {"trip_id": trip_id}).scalar_one())
 
 
 def live_points(session: Session, *, trip_id: str) -> list[tuple[int, float, float, float]]:
@@ -816,18 +828,18 @@ def add_incident(
     return row
 
 
-_ACTIVE_INCIDENT_IDS = (
-    select(Incident.id)
-    .where(Incident.network_id == bindparam("network_id"), Incident.starts_at <= bindparam("at"))
-    .where(Incident.ends_at > bindparam("at"))
+_OPEN_INCIDENTS = (
+    select(Incident.id, Incident.starts_at, Incident.ends_at)
+    .where(Incident.network_id == bindparam("network_id"), Incident.ends_at > bindparam("at"))
     .order_by(Incident.id)
 )
 
 
-def active_incident_ids(session: Session, *, network_id: int, at: datetime) -> list[int]:
-    """The ids of the network's incidents in force at ``at``, oldest first (what serving checks per request;
-    the rows are read only when the set changes)."""
-    return list(session.execute(_ACTIVE_INCIDENT_IDS, {"network_id": network_id, "at": at}).scalars())
+def open_incidents(session: Session, *, network_id: int, at: datetime) -> list[tuple[int, datetime, datetime]]:
+    """(id, starts_at, ends_at) of the network's incidents not yet ended at ``at`` (in force or still to
+    come), oldest first: serving keeps them until one of them changes and picks those in force by time."""
+    rows = session.execute(_OPEN_INCIDENTS, {"network_id": network_id, "at": at}).all()
+    return [(int(i), starts, ends) for i, starts, ends in rows]
 
 
 def incidents_by_id(session: Session, *, ids: Sequence[int]) -> list[Incident]:

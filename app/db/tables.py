@@ -9,6 +9,7 @@ from typing import Any
 
 from sqlalchemy import (
     JSON,
+    BigInteger,
     CheckConstraint,
     Float,
     ForeignKey,
@@ -225,3 +226,15 @@ class Incident(Base):
     ends_at: Mapped[datetime] = mapped_column(UTCDateTime, index=True)
     description: Mapped[str] = mapped_column(String(500), default="")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
+
+
+class ServingGeneration(Base):
+    """One row: a counter that database triggers raise on every write to the tables a request is resolved
+    from (api_keys, users, active_weights, travel_times, incidents, networks; migration 0009). API processes
+    cache what they resolve from those tables and check only this counter per request."""
+
+    __tablename__ = "serving_generation"
+    __table_args__ = (CheckConstraint("id = 1", name="one_row"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
+    value: Mapped[int] = mapped_column(BigInteger)

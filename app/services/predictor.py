@@ -6,8 +6,10 @@ Caches (all in-process and bounded; a miss recomputes, so any API worker can ans
   factorised partition solver and the MAP-route planner;
 - per live trip: its online matcher and destination tracker (Z(o→·) once per trip, one Z(x→·) per new
   segment), rebuilt from the stored points after a miss.
-Which weights row serves a user is looked up in the database on every request (one indexed query), so
-newly activated weights are picked up without a restart.
+Which weights row serves a user, the network's travel-time model and incidents are kept per value of the
+database's serving generation (``app.db.generation``: one counter that triggers raise on every write to
+those tables), read once per request: newly activated weights, a revoked key or a new incident are
+picked up by every process at its next request, without a restart.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from sqlalchemy.orm import Session
 
 from app.db import queries
 from app.db.base import utc_now
+from app.db.generation import GenerationCache
 from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
@@ -258,6 +261,7 @@ class Resolved:
     weights_or_none: ServedWeights | None  # None: the network has no trained weights yet (fastest/shortest only)
     served_from: str  # "user", "attribute", "group" or "population" ("" without weights)
     incidents: IncidentEffect | None = None  # in force when it was resolved (already on the weights' costs)
+    travel_times_id: int | None = None  # the network's active travel-time model when it was resolved (None: posted)
 
     @property
     def weights(self) -> ServedWeights:
@@ -308,10 +312,27 @@ class Predictor:
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
         self._pretouch, self.pretouched = pretouch, 0
+        #: lookups from the tables the serving generation watches (keys, weights pointers, travel times, incidents)
+        self.serving = GenerationCache()
 
     # -- resolving what serves a request ---------------------------------------------------------------------
     def network_row(self, session: Session, name: str | None) -> Network:
-        """The network a request names, or the only one served when it names none."""
+        """The network a request names, or the only one served when it names none (kept per serving
+        generation: a network imported or removed raises it). The row is detached: read it, do not change it."""
+        return self.serving.get(session, ("network", name), lambda: self._network_row(session, name))
+
+    def network_row_by_id(self, session: Session, network_id: int) -> Network:
+        """A network's row by id (kept per serving generation, detached: read it, do not change it)."""
+
+        def load() -> Network:
+            row = session.get(Network, network_id)
+            if row is None:
+                raise queries.NotFoundError(f"network {network_id} does not exist")
+            return row
+
+        return self.serving.get(session, ("network-id", network_id), load)
+
+    def _network_row(self, session: Session, name: str | None) -> Network:
         if name is not None:
             return queries.get_network(session, name=name)
         names = session.scalars(select(Network.name).distinct()).all()
@@ -423,11 +444,11 @@ class Predictor:
         return solver
 
     def times(self, session: Session, resolved: Resolved) -> ServedTimes:
-        """The network's durations: its active learned travel times (one indexed lookup per call, so a new
-        ``procab speeds build`` serves at once in every process), else its posted speeds; with the incidents
-        in force when the request was resolved."""
+        """The network's durations: its active learned travel times when the request was resolved (a new
+        ``procab speeds build`` raises the serving generation, so it serves at once in every process), else its
+        posted speeds; with the incidents in force when the request was resolved."""
         served = resolved.network
-        row_id = queries.active_travel_times_id(session, network_id=served.row_id)
+        row_id = resolved.travel_times_id
         effect = resolved.incidents if resolved.incidents is not None else self.incidents(session, served)
 
         def load() -> ServedTimes:
@@ -451,21 +472,35 @@ class Predictor:
         row = network if isinstance(network, Network) else self.network_row(session, network)
         served = self.network(row)
         effect = self.incidents(session, served)
+        times_id = self.serving.get(
+            session, ("travel_times", row.id), lambda: queries.active_travel_times_id(session, network_id=row.id)
+        )
         try:
-            weights_id, served_from, _ = queries.active_weights_id_for_user(session, network_id=row.id, user=user)
+            weights_id, served_from, _ = self.serving.get(
+                session,
+                ("weights", row.id, user),
+                lambda: queries.active_weights_id_for_user(session, network_id=row.id, user=user),
+            )
         except queries.NotFoundError:
             if need_weights:
                 raise
-            return Resolved(served, None, "", effect)
+            return Resolved(served, None, "", effect, times_id)
         weights = self.weights(served, weights_id, session)
         if not effect.empty:
             weights = self._weights_with(served, weights, effect)
-        return Resolved(served, weights, served_from, effect)
+        return Resolved(served, weights, served_from, effect, times_id)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
-        """The effect of the network's incidents in force now (one indexed lookup; cached by their ids, so an
-        incident that starts, ends or is deleted changes what is served at the next request)."""
-        ids = queries.active_incident_ids(session, network_id=served.row_id, at=utc_now())
+        """The effect of the network's incidents in force now: those not yet ended are kept per serving
+        generation (an incident added, changed or deleted raises it) and picked by time on every request, so
+        one that starts or ends changes what is served at the next request; the effect is cached by their ids."""
+        now = utc_now()
+        upcoming = self.serving.get(
+            session,
+            ("incidents", served.row_id),
+            lambda: queries.open_incidents(session, network_id=served.row_id, at=now),
+        )
+        ids = [i for i, starts, ends in upcoming if starts <= now < ends]
         key = (served.row_id, *sorted(ids))
 
         def load() -> IncidentEffect:
@@ -761,12 +796,13 @@ class Predictor:
         pace = times.trip_pace(elapsed, driven, band)  # untimed (NaN): the prior pace
         return times.remaining(resolved.weights.planner, current, [p.segment for p in top], band, pace)
 
-    def live_points(self, session: Session, trip_id: str) -> list[tuple[int, float, float, float]]:
-        """A live trip's stored points (seq, lon, lat, t; by seq): from this process's cache when the database
-        holds as many as it has seen (points are only ever added, so the same count is the same points: one
-        count instead of reading them all), else read (another process added some, or the trip is not cached)."""
+    def live_points(self, session: Session, trip_id: str, stored: int) -> list[tuple[int, float, float, float]]:
+        """A live trip's ``stored`` points (seq, lon, lat, t; by seq): from this process's cache when it has
+        seen as many (points are only ever added, so the same count is the same points: the count comes with
+        the trip's row instead of reading them all), else read (another process added some, or the trip is
+        not cached)."""
         state = self._live.get(trip_id)
-        if state is not None and queries.count_live_points(session, trip_id=trip_id) == state.points_seen:
+        if state is not None and stored == state.points_seen:
             return list(state.points)
         return queries.live_points(session, trip_id=trip_id)
 

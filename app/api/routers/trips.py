@@ -7,6 +7,7 @@ Points are committed before the answer is computed, so a client that lost an ans
 from __future__ import annotations
 
 import uuid
+from dataclasses import replace
 from itertools import pairwise
 from typing import Annotated, Any
 
@@ -39,31 +40,32 @@ def start_trip(body: TripIn, state: StateDep, db: SessionDep, who: CallerDep) ->
     return TripCreated(trip_id=trip_id)
 
 
-def _trip(db: Any, who: Any, trip_id: str) -> tuple[LiveTrip, str, Network]:
-    trip, user, network = queries.get_live_trip(db, trip_id=trip_id)
-    if not who.may_act_for(user):  # answered as for a trip that does not exist: ids of others stay unknown
+def _trip(state: Any, db: Any, who: Any, trip_id: str) -> tuple[queries.FoundTrip, Network]:
+    found = queries.get_live_trip(db, trip_id=trip_id)
+    if not who.may_act_for(found.user):  # answered as for a trip that does not exist: ids of others stay unknown
         raise not_found(f"trip {trip_id} does not exist")
-    return trip, user, network
+    return found, state.predictor.network_row_by_id(db, found.network_id)
 
 
 def _state(
     state: Any,
     db: Any,
-    trip: LiveTrip,
-    user: str,
+    trip: queries.FoundTrip,
     network: Network,
     k: int,
     accepted: int = 0,
     ignored: int = 0,
     points: list[tuple[int, float, float, float]] | None = None,
+    resolved: Resolved | None = None,
 ) -> TripState:
-    resolved: Resolved = state.predictor.resolve(db, network, user)
-    points = state.predictor.live_points(db, trip.id) if points is None else points
+    if resolved is None:
+        resolved = state.predictor.resolve(db, network, trip.user)
+    points = queries.live_points(db, trip_id=trip.id) if points is None else points
     update: dict[str, Any] = {"current_segment": None, "destinations": [], "best_guess": None, "route": None}
     update["path"] = []
     if points and trip.status == "active":
         with state.predictor.live_lock(trip.id):
-            update = state.predictor.live_update(db, resolved, user, trip.id, points, k)
+            update = state.predictor.live_update(db, resolved, trip.user, trip.id, points, k)
     route = update["route"]
     served = resolved.network
     remaining = None
@@ -80,7 +82,7 @@ def _state(
         )
     return TripState(
         trip_id=trip.id,
-        user_id=user,
+        user_id=trip.user,
         network=network.name,
         status=trip.status,  # type: ignore[arg-type]
         points=len(points),
@@ -95,7 +97,7 @@ def _state(
         best_guess=update["best_guess"],
         route=remaining,
         weights=weights_used(resolved),
-        stored_trip_id=trip.trip_id,
+        stored_trip_id=trip.stored_trip_id,
     )
 
 
@@ -110,10 +112,12 @@ def _check_times(points: list[tuple[int, float, float, float]]) -> None:
 def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
     """Add points (any order, by ``seq``); answers with the top-k destinations and the most likely remaining
     route. Points are stored before the answer is computed; a repeated ``seq`` is ignored."""
-    trip, user, network = _trip(db, who, trip_id)
+    trip, network = _trip(state, db, who, trip_id)
     if trip.status != "active":
         raise ApiError(409, "TripEnded", f"trip {trip_id} has ended; start a new one")
-    stored = state.predictor.live_points(db, trip_id)
+    # What serves the trip, resolved before the points are stored: a refusal stores nothing.
+    resolved = state.predictor.resolve(db, network, trip.user)
+    stored = state.predictor.live_points(db, trip_id, trip.points)
     incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
     last = stored[-1][0] if stored else -1
     if all(point[0] > last for point in incoming):  # a car's usual request: only points after the stored ones
@@ -131,7 +135,7 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
         _check_times(ordered)
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
-    return _state(state, db, trip, user, network, body.k, accepted, ignored, ordered)
+    return _state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved)
 
 
 @router.get("/{trip_id}", response_model=TripState)
@@ -139,17 +143,19 @@ def get_trip(
     trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, k: Annotated[int, Query(ge=1, le=50)] = 5
 ) -> TripState:
     """The trip's points so far, its current predictions and status."""
-    trip, user, network = _trip(db, who, trip_id)
-    return _state(state, db, trip, user, network, k)
+    trip, network = _trip(state, db, who, trip_id)
+    return _state(state, db, trip, network, k, points=state.predictor.live_points(db, trip_id, trip.points))
 
 
 @router.post("/{trip_id}/end", response_model=TripState)
 def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
     """End the trip; with ``keep`` (default) it is map-matched as a whole and stored for training."""
-    trip, user, network = _trip(db, who, trip_id)
+    trip, network = _trip(state, db, who, trip_id)
+    user = trip.user
     if trip.status == "ended":
-        return _state(state, db, trip, user, network, 5)
+        return _state(state, db, trip, network, 5)
     points = queries.live_points(db, trip_id=trip_id)
+    stored_id = trip.stored_trip_id
     if body.keep and len(points) >= 2:
         served = state.predictor.network(network)
         trace = Trace(trip_id, np.asarray([[lon, lat, t] for _, lon, lat, t in points], dtype=np.float64), user)
@@ -166,9 +172,10 @@ def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who
                 breaks=matched.breaks,
             )
             queries.add_trips(db, network=network, trips=[stored])
-            trip.trip_id = queries.trip_id_of(db, network_id=network.id, user=user, external_id=f"live-{trip_id}")
-    trip.status = "ended"
-    trip.ended_at = utc_now()
+            stored_id = queries.trip_id_of(db, network_id=network.id, user=user, external_id=f"live-{trip_id}")
+    row = db.get(LiveTrip, trip_id)
+    assert row is not None
+    row.status, row.ended_at, row.trip_id = "ended", utc_now(), stored_id
     db.commit()
     state.predictor.forget_trip(trip_id)
-    return _state(state, db, trip, user, network, 5)
+    return _state(state, db, replace(trip, status="ended", stored_trip_id=stored_id), network, 5)

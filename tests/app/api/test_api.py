@@ -405,6 +405,28 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
         assert answer["destinations"] == again["destinations"]
 
 
+def test_a_key_revoked_elsewhere_is_refused_at_the_next_request_of_a_server_that_had_it_cached(world):
+    """Issue 19: servers keep key lookups per serving generation; a revocation by another process (here the
+    CLI's query, in its own transaction) raises it, so the key fails at once, not after a cache's lifetime."""
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+    from app.auth import new_key
+    from app.db import queries
+    from app.db.engine import transaction
+
+    with transaction(world.factory) as session:
+        key, key_id = new_key(session, role="client")
+    with TestClient(create_app(world.settings())) as server:
+        for _ in range(2):  # the second is answered from the cache
+            assert server.get("/v1/networks", headers=world.headers(key)).status_code == 200
+        with transaction(world.factory) as session:
+            queries.revoke_api_key(session, key_id=key_id)
+        refused = server.get("/v1/networks", headers=world.headers(key))
+        assert refused.status_code == 401, refused.text
+        assert server.get("/v1/networks", headers=world.headers()).status_code == 200  # other keys still work
+
+
 def test_without_a_worker_the_api_runs_retraining_in_a_background_process(world):
     import time
 
