@@ -152,7 +152,7 @@ def run_demo(
             near = np.asarray(index.tree.query_ball_point(index.xy[goal], r=NEAR_M), dtype=np.int64)
             for fraction in FRACTIONS:
                 at = int(path[int(fraction * (path.shape[0] - 1))])
-                posterior = prior / prior.sum() if fraction == 0.0 else np.exp(tracker.update(at))
+                posterior = prior / prior.sum() if fraction == 0.0 else tracker.probability(at)
                 probability[fraction].append(float(posterior[near].sum()))
                 top3[fraction].append(any(goal in place.segments for place in places(index, posterior, 3)))
     example = held_out[0].segments

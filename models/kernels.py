@@ -710,15 +710,18 @@ def tree_path_sums(
 def sums_to_targets(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
+    turn_sources: NDArray[np.int32],
     turn_cost: NDArray[np.float64],
     origin: int,
     targets: NDArray[np.int64],
     values: NDArray[np.float64],
     out: NDArray[np.float64],
+    back: NDArray[np.int64],
 ) -> None:
     """In place: ``out[i]`` (q, c) = the sum of ``values`` (m, c) over the segments after ``origin`` on the
     cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]`` — one Dijkstra that stops once every
-    target is settled. Rows of targets out of reach stay as given (NaN, normally)."""
+    target is settled. Rows of targets out of reach stay as given (NaN, normally). ``back`` (m,), filled with
+    −1 by the caller: the turn into each settled segment on its cheapest route (the routes themselves)."""
     k = turn_targets.shape[0]
     m = values.shape[0]
     c = values.shape[1]
@@ -726,7 +729,6 @@ def sums_to_targets(
     items = np.empty(k + 1, dtype=np.int64)
     distance = np.full(m, np.inf)
     settled_flag = np.zeros(m, dtype=np.bool_)
-    parent = np.full(m, -1, dtype=np.int64)
     sums = np.zeros((m, c))
     wanted = np.zeros(m, dtype=np.bool_)
     remaining = 0
@@ -742,17 +744,139 @@ def sums_to_targets(
         if settled_flag[s]:
             continue
         settled_flag[s] = True
-        p = parent[s]
-        if p >= 0:
+        if back[s] >= 0:
+            p = turn_sources[back[s]]
             for j in range(c):
                 sums[s, j] = sums[p, j] + values[s, j]
         if wanted[s]:
             remaining -= 1
-        size = _relax(
-            s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, parent, False, keys, items, size
-        )
+        size = _relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, back, True, keys, items, size)
     for i in range(targets.shape[0]):
         t = targets[i]
         if settled_flag[t]:
             for j in range(c):
                 out[i, j] = sums[t, j]
+
+
+# ---- destination posterior ---------------------------------------------------------------------------------
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def posterior_probability(
+    log_prior: NDArray[np.float64],
+    log_z_from_origin: NDArray[np.float64],
+    log_z_from_current: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> None:
+    """In place: ``out`` (m,) = P(g | o→x) ∝ P(g) Z(x→g) / Z(o→g), normalised (seed Eq. 15) — the exponent of
+    ``models.maxent.inference.destination_log_posterior`` in two passes; 0 where Z(x→g) = 0 or P(g) = 0."""
+    m = out.shape[0]
+    top = -np.inf
+    for g in range(m):
+        current = log_z_from_current[g]
+        score = -np.inf
+        if current > -np.inf and current < np.inf and log_prior[g] > -np.inf:
+            score = log_prior[g] + current - log_z_from_origin[g]
+        out[g] = score
+        if score > top:
+            top = score
+    total = 0.0
+    for g in range(m):
+        value = np.exp(out[g] - top) if out[g] > -np.inf else 0.0
+        out[g] = value
+        total += value
+    scale = 1.0 / total
+    for g in range(m):
+        out[g] *= scale
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def weiszfeld(
+    points: NDArray[np.float64], weight: NDArray[np.float64], tol: float, max_iter: int
+) -> tuple[float, float]:
+    """The geometric median of (n, 2) ``points`` with (n,) ``weight`` (summing to 1): Weiszfeld's iteration from
+    the weighted mean until a step is shorter than ``tol``; distances floored at 1 so it never divides by 0."""
+    n = points.shape[0]
+    x = 0.0
+    y = 0.0
+    for i in range(n):
+        x += weight[i] * points[i, 0]
+        y += weight[i] * points[i, 1]
+    for _ in range(max_iter):
+        total = 0.0
+        sx = 0.0
+        sy = 0.0
+        for i in range(n):
+            dx = points[i, 0] - x
+            dy = points[i, 1] - y
+            d = max(np.sqrt(dx * dx + dy * dy), 1.0)
+            pull = weight[i] / d
+            total += pull
+            sx += pull * points[i, 0]
+            sy += pull * points[i, 1]
+        nx = sx / total
+        ny = sy / total
+        step = np.sqrt((nx - x) ** 2 + (ny - y) ** 2)
+        x = nx
+        y = ny
+        if step < tol:
+            break
+    return x, y
+
+
+@njit(cache=True, nogil=True)
+def pooled_median(
+    cells: NDArray[np.int64],
+    n_cells: int,
+    probability: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    mass: float,
+    tol: float,
+    max_iter: int,
+) -> tuple[float, float]:
+    """The geometric median of (m,) ``probability`` over (m, 2) points ``xy`` pooled into ``cells`` (m,) < n_cells,
+    each cell at its probability-weighted centroid, over the heaviest cells holding ``mass`` of the total
+    (``models.maxent.destinations.point_estimate``). Cells lighter than (1 − mass)·total / n_used are never
+    among those kept (together they weigh less than the dropped share), so only the others are sorted."""
+    weight = np.zeros(n_cells)
+    sx = np.zeros(n_cells)
+    sy = np.zeros(n_cells)
+    total = 0.0
+    for i in range(cells.shape[0]):
+        c = cells[i]
+        p = probability[i]
+        weight[c] += p
+        sx[c] += p * xy[i, 0]
+        sy[c] += p * xy[i, 1]
+        total += p
+    used = 0
+    for c in range(n_cells):
+        if weight[c] > 0.0:
+            used += 1
+    floor = (1.0 - mass) * total / max(used, 1)
+    heavy = np.empty(used, dtype=np.int64)
+    n = 0
+    for c in range(n_cells):
+        if weight[c] > 0.0 and weight[c] >= floor:
+            heavy[n] = c
+            n += 1
+    heavy = heavy[:n]
+    order = heavy[np.argsort(-weight[heavy])]
+    kept = 0
+    cumulative = 0.0
+    for j in range(n):  # the first cells whose cumulative weight reaches mass·total (searchsorted, left, + 1)
+        kept = j + 1
+        cumulative += weight[order[j]]
+        if cumulative >= mass * total:
+            break
+    points = np.empty((kept, 2))
+    share = np.empty(kept)
+    held = 0.0
+    for j in range(kept):
+        c = order[j]
+        points[j, 0] = sx[c] / weight[c]
+        points[j, 1] = sy[c] / weight[c]
+        held += weight[c]
+    for j in range(kept):
+        share[j] = weight[order[j]] / held
+    return weiszfeld(points, share, tol, max_iter)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -47,6 +48,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         on_solve=metrics.solve,
     )
     metrics.watch_caches(predictor.cache_sizes)
+    metrics.watch_gc()
     metrics.watch_database(engine)
     limiter = RateLimiter(settings.rate_limit_per_s, settings.rate_limit_burst)
     state = AppState(settings, session_factory(engine), predictor, metrics, url, limiter)
@@ -57,6 +59,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
                     predictor.warm(db, row)
+        # What startup built lives as long as the process: out of the collector's reach, so that a full
+        # collection walks only what requests made since (``procab_gc_seconds`` shows the pauses).
+        gc.collect()
+        gc.freeze()
         yield
         engine.dispose()
 

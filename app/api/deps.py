@@ -1,9 +1,14 @@
-"""Dependencies of the handlers: the app state, a request-scoped session, the caller's key."""
+"""Dependencies of the handlers: the app state, a request-scoped session, the caller's key.
+
+FastAPI runs a sync dependency on the thread pool, one hop (~170 µs of CPU here) each, and a live-point update
+had five of them: those that do no I/O are ``async`` (opening a session touches nothing; closing one returns
+its connection, which never waits). ``caller`` stays sync: it checks a connection out of the pool, which
+waits when the pool is empty — on the event loop that wait would stop the requests that hold them."""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -29,7 +34,7 @@ class AppState:
     limiter: RateLimiter
 
 
-def app_state(request: Request) -> AppState:
+async def app_state(request: Request) -> AppState:
     state = request.app.state.procab
     assert isinstance(state, AppState)
     return state
@@ -38,8 +43,9 @@ def app_state(request: Request) -> AppState:
 StateDep = Annotated[AppState, Depends(app_state)]
 
 
-def session(state: StateDep) -> Iterator[Session]:
-    """One session per request; handlers commit what they store, everything else is rolled back."""
+async def session(state: StateDep) -> AsyncIterator[Session]:
+    """One session per request; handlers commit what they store, everything else is rolled back. Opening
+    one touches nothing; closing one after a commit returns nothing to the pool."""
     with state.factory() as db:
         yield db
 
@@ -89,7 +95,7 @@ def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None,
 CallerDep = Annotated[Caller, Depends(caller)]
 
 
-def admin(who: CallerDep) -> Caller:
+async def admin(who: CallerDep) -> Caller:
     if who.role != "admin":
         raise forbidden("this endpoint needs an admin key")
     return who

@@ -6,8 +6,10 @@ process reports its own figures at ``/metrics``.
 
 from __future__ import annotations
 
+import gc
 import os
 import time
+import weakref
 from collections.abc import Callable
 from typing import Any
 
@@ -47,6 +49,13 @@ class Metrics:
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
         )
+        self.gc_pauses = Histogram(
+            "procab_gc_seconds",
+            "Pauses of Python's cyclic garbage collector, by generation (every thread waits for them)",
+            ["generation"],
+            buckets=LATENCY_BUCKETS,
+            registry=self.registry,
+        )
         self.process = Gauge("procab_process", "This API process (one per worker)", ["pid"], registry=self.registry)
         self.process.labels(str(os.getpid())).set(1)
 
@@ -56,6 +65,23 @@ class Metrics:
         self.cache_bytes = Gauge(
             "procab_cache_bytes", "Memory held by the predictor's weighed caches", ["cache"], registry=self.registry
         )
+
+    def watch_gc(self) -> None:
+        """Observe every collection's pause (the callback goes when these metrics do)."""
+        me = weakref.ref(self)
+        started: list[float] = []
+
+        def callback(phase: str, info: dict[str, int]) -> None:
+            metrics = me()
+            if metrics is None:
+                gc.callbacks.remove(callback)
+                return
+            if phase == "start":
+                started.append(time.perf_counter())
+            elif started:
+                metrics.gc_pauses.labels(str(info["generation"])).observe(time.perf_counter() - started.pop())
+
+        gc.callbacks.append(callback)
 
     def watch_caches(self, sizes: Callable[[], dict[str, tuple[int, int]]]) -> None:
         """Report the caches' entries and bytes at every scrape."""

@@ -26,6 +26,9 @@ def serve(
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
     workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
+    access_log: Annotated[
+        bool, typer.Option(help="A log line per request (off by default: /metrics counts requests).")
+    ] = False,
 ) -> None:
     """Serve the HTTP API (see /docs). Any worker process answers any request: trip state lives in the
     database."""
@@ -42,6 +45,7 @@ def serve(
         port=port,
         workers=workers,
         log_level="info",
+        access_log=access_log,
         # A worker loads the networks before it answers: on a busy machine that takes longer than uvicorn's
         # default health check allows, and the supervisor would kill it as dead at every start.
         timeout_worker_healthcheck=120,

@@ -556,6 +556,40 @@ def weights_for_user(session: Session, *, network_id: int, user: str | None) -> 
     return row, scope
 
 
+_TRIPS: Any = Trip.__table__
+_USER_ID = select(User.__table__.c.id).where(User.__table__.c.external_id == bindparam("user")).scalar_subquery()
+_TRIP_END_KEYS = select(
+    _USER_ID,
+    select(func.max(_TRIPS.c.id))
+    .where(_TRIPS.c.network_id == bindparam("network_id"), _TRIPS.c.user_id == _USER_ID)
+    .scalar_subquery(),
+    select(func.max(_TRIPS.c.id)).where(_TRIPS.c.network_id == bindparam("network_id")).scalar_subquery(),
+    select(Network.__table__.c.trips_removed)
+    .where(Network.__table__.c.id == bindparam("network_id"))
+    .scalar_subquery(),
+)
+
+
+@dataclass(frozen=True)
+class TripEndKeys:
+    """What the cached trip ends of a network (everyone's and one user's) are valid for."""
+
+    user_id: int | None  # None: the user is not known
+    newest_of_user: int  # the user's newest stored trip id (0: none)
+    newest: int  # everyone's
+    removed: int  # the network's trip removals (a deletion raises it)
+
+
+def trip_end_keys(session: Session, *, network_id: int, user: str | None) -> TripEndKeys:
+    """The newest stored trip ids (the user's and everyone's), the user's id and the network's removals: one
+    query, asked when a live trip's prior is built."""
+    found = session.execute(_TRIP_END_KEYS, {"network_id": network_id, "user": user or ""}).one()
+    user_id = None if user is None or found[0] is None else int(found[0])
+    return TripEndKeys(
+        user_id, int(found[1] or 0) if user_id is not None else 0, int(found[2] or 0), int(found[3] or 0)
+    )
+
+
 # -- API keys ----------------------------------------------------------------------------------------------------
 def create_api_key(session: Session, *, digest: str, prefix: str, role: str, user: str | None, name: str) -> ApiKey:
     """Store a key's digest; a key bound to a user may act only for that user."""

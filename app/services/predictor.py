@@ -35,7 +35,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.base import utc_now
 from app.db.generation import GenerationCache
-from app.db.tables import Network, TravelTimesRow, Trip, User, Weights
+from app.db.tables import Network, TravelTimesRow, Trip, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
 from app.services.times import Duration, ServedTimes
@@ -617,28 +617,24 @@ class Predictor:
         return self._trip_ends(session, network_id, user)[1]
 
     def _trip_ends(
-        self, session: Session, network_id: int, user: str | None
+        self, session: Session, network_id: int, user: str | None, keys: queries.TripEndKeys | None = None
     ) -> tuple[tuple[int, int, int, int], NDArray[np.int64]]:
         """The cache key (network, user id or −1 for everyone, newest trip id, the network's trip removals — a
-        deletion raises it, so every process sees it) and the (n, 2) trip ends."""
+        deletion raises it, so every process sees it) and the (n, 2) trip ends. ``keys``: already read."""
+        keys = keys or queries.trip_end_keys(session, network_id=network_id, user=user)
         query = select(Trip.segment_path).where(Trip.network_id == network_id)
-        newest_query = select(Trip.id).where(Trip.network_id == network_id)
-        user_id = -1  # everyone
+        user_id, newest = -1, keys.newest  # everyone
         if user is not None:
-            found = session.scalar(select(User.id).where(User.external_id == user))
-            if found is None:
+            if keys.user_id is None:
                 return (network_id, -2, 0, 0), np.zeros((0, 2), dtype=np.int64)
-            user_id = found
+            user_id, newest = keys.user_id, keys.newest_of_user
             query = query.where(Trip.user_id == user_id)
-            newest_query = newest_query.where(Trip.user_id == user_id)
-        newest = session.scalar(newest_query.order_by(Trip.id.desc()).limit(1)) or 0
-        removed = session.scalar(select(Network.trips_removed).where(Network.id == network_id)) or 0
 
         def load() -> NDArray[np.int64]:
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
-        key = (network_id, user_id, int(newest), int(removed))
+        key = (network_id, user_id, int(newest), int(keys.removed))
         return key, self._ends.get_or_create(key, load)
 
     def prior(
@@ -651,13 +647,14 @@ class Predictor:
     ) -> NDArray[np.float64]:
         """(m,) P(g | origin, user): past trip ends (the user's and everyone's) times how far trips go; none on a
         segment the ``incidents`` close."""
-        key, everyone = self._trip_ends(session, served.row_id, None)
+        keys = queries.trip_end_keys(session, network_id=served.row_id, user=user)  # one query for both
+        key, everyone = self._trip_ends(session, served.row_id, None, keys)
         # Everyone's smoothed trip ends are the same for every request: kept, keyed like everyone's trip ends.
         density = self._densities.get_or_create(key, lambda: kernel_density(served.segments, everyone[:, 1]))
         prior = destination_prior(
             served.network,
             served.segments,
-            self.trip_ends(session, served.row_id, user)[:, 1],
+            self._trip_ends(session, served.row_id, user, keys)[1][:, 1],
             everyone[:, 1],
             population_density=density,
         )
@@ -689,8 +686,7 @@ class Predictor:
         origin = int(path[0])
         prior = self.prior(session, served, user, origin, resolved.incidents)
         tracker = DestinationTracker(resolved.weights.solver, prior, origin)
-        posterior = tracker.update(int(path[-1]))
-        probability = np.exp(posterior)
+        probability = tracker.probability(int(path[-1]))
         guess = best_guess(served.segments, probability)
         self._on_solve("destination", time.perf_counter() - started)
         return places(served.segments, probability, k), guess, matched
@@ -751,26 +747,25 @@ class Predictor:
         if current is None:
             return result
         result["path"] = [int(s) for s in path]
-        if state.tracker is None:
-            origin = int(path[0]) if path.shape[0] else current
+        origin = int(path[0]) if path.shape[0] else current
+        # The posterior is a function of the points alone: the trip's origin is where its path starts now
+        # (more points can move the matched start), so that any server, whichever points it saw, answers alike.
+        if state.tracker is None or state.tracker.origin != origin:
             prior = self.prior(session, served, user, origin, resolved.incidents)
             state.tracker = DestinationTracker(weights.solver, prior, origin)
         started = time.perf_counter()
-        posterior = np.exp(state.tracker.update(current))
+        posterior = state.tracker.probability(current)
         result["best_guess"] = best_guess(served.segments, posterior)
         self._on_solve("destination", time.perf_counter() - started)
         top = places(served.segments, posterior, k)
         result["destinations"] = top
         started = time.perf_counter()
-        result["etas"] = self._etas(session, resolved, state, points, current, path, top[:ETA_PLACES])
+        # The remaining route (to the most likely place) comes from the ETAs' own search.
+        goal = top[0].segment if top and top[0].segment != current else None
+        result["etas"], result["route"] = self._etas(
+            session, resolved, state, points, current, path, top[:ETA_PLACES], goal
+        )
         self._on_solve("eta", time.perf_counter() - started)
-        if top and top[0].segment != current:
-            started = time.perf_counter()
-            try:
-                result["route"] = weights.planner.route(current, top[0].segment)
-            except NoRouteError:
-                result["route"] = None
-            self._on_solve("route", time.perf_counter() - started)
         return result
 
     def _etas(
@@ -782,9 +777,11 @@ class Predictor:
         current: int,
         path: NDArray[np.int64],
         top: list[Place],
-    ) -> dict[int, Duration]:
+        route_to: int | None,
+    ) -> tuple[dict[int, Duration], Route | None]:
         """Remaining time from the current segment to each place, along the MAP route, in the band of the last
-        point, at the pace of the trip so far (its current piece: since the last break)."""
+        point, at the pace of the trip so far (its current piece: since the last break); and the MAP route to
+        ``route_to`` (one of the places) from the same search."""
         times = self.times(session, resolved)
         last_t = float(points[-1][3])
         band = times.band(last_t if last_t == last_t else time.time())
@@ -794,7 +791,8 @@ class Predictor:
         elapsed = last_t - first_t
         driven = path if path.shape[0] else np.array([current], dtype=np.int64)
         pace = times.trip_pace(elapsed, driven, band)  # untimed (NaN): the prior pace
-        return times.remaining(resolved.weights.planner, current, [p.segment for p in top], band, pace)
+        goals = [p.segment for p in top]
+        return times.remaining(resolved.weights.planner, current, goals, band, pace, route_to=route_to)
 
     def live_points(self, session: Session, trip_id: str, stored: int) -> list[tuple[int, float, float, float]]:
         """A live trip's ``stored`` points (seq, lon, lat, t; by seq): from this process's cache when it has

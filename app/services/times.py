@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from models.network.planning import RoutePlanner, profile_turn_costs
+from models.network.planning import Route, RoutePlanner, profile_turn_costs
 from models.network.roads import RoadNetwork
 from models.timing.durations import Pace, log_normal_parameters, log_normal_quantiles, prior_pace
 from models.timing.incidents import CLOSED_SECONDS, IncidentEffect
@@ -119,15 +119,23 @@ class ServedTimes:
         return pace_posterior(self.model.moments.tau2, elapsed_s, expected, spread / expected**2)
 
     def remaining(
-        self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, pace: Pace
-    ) -> dict[int, Duration]:
+        self,
+        planner: RoutePlanner,
+        current: int,
+        goals: list[int],
+        band: int | None,
+        pace: Pace,
+        *,
+        route_to: int | None = None,
+    ) -> tuple[dict[int, Duration], Route | None]:
         """From the middle of ``current`` to the middle of each goal along ``planner``'s cheapest route, at the
-        trip's pace (one search that stops at the farthest goal); goals out of reach are left out."""
+        trip's pace (one search that stops at the farthest goal); goals out of reach are left out. With
+        ``route_to`` (one of the goals), that cheapest route too, from the same search (None out of reach)."""
         if not goals:
-            return {}
+            return {}, None
         mean, var = self.moments(band)
         columns = np.column_stack([mean, var])
-        sums = planner.sums_to(current, np.asarray(goals, dtype=np.int64), columns)
+        sums, route = planner.sums_and_route(current, np.asarray(goals, dtype=np.int64), columns, route_to)
         out: dict[int, Duration] = {}
         for goal, (m, v) in zip(goals, sums, strict=True):
             if not np.isfinite(m):
@@ -143,4 +151,4 @@ class ServedTimes:
             mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
             low, high = log_normal_quantiles(mu, sigma, (LOW, HIGH))[0]
             out[goal] = Duration(float(np.exp(mu[0] + sigma[0] ** 2 / 2)), (float(low), float(high)))
-        return out
+        return out, route

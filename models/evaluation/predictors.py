@@ -156,7 +156,7 @@ class MaxEntTripDestinations:
         self.tracker = DestinationTracker(solver, prior, origin)
 
     def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
-        return np.exp(self.tracker.update(int(path[-1])))
+        return self.tracker.probability(int(path[-1]))
 
 
 class WeightsPredictor:

@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from models import kernels
 from models.maxent.inference import destination_log_posterior
 from models.maxent.partition import PartitionSolver
 from models.network.geo import LocalProjection
@@ -101,16 +102,35 @@ class DestinationTracker:
         self.origin = origin
         self.log_z_from_origin = solver.log_z_from(origin)
         self.current = origin
-        self._log_posterior = destination_log_posterior(self.log_prior, self.log_z_from_origin, self.log_z_from_origin)
+        # Computed when first asked (a live trip asks for probabilities, never for this log form).
+        self._log_posterior: NDArray[np.float64] | None = None
+        self._probability: NDArray[np.float64] | None = None
+
+    def _log_z_from(self, current: int) -> NDArray[np.float64]:
+        return self.log_z_from_origin if current == self.origin else self.solver.log_z_from(current)
 
     def update(self, current: int) -> NDArray[np.float64]:
         """(m,) log P(g | trip so far) after reaching segment ``current`` (cached while it stays the same)."""
-        if current != self.current:
-            self.current = current
-            self._log_posterior = destination_log_posterior(
-                self.log_prior, self.log_z_from_origin, self.solver.log_z_from(current)
-            )
+        if current != self.current or self._log_posterior is None:
+            log_z_from_current = self._log_z_from(current)
+            self.current, self._probability = current, None
+            self._log_posterior = destination_log_posterior(self.log_prior, self.log_z_from_origin, log_z_from_current)
         return self._log_posterior
+
+    def probability(self, current: int) -> NDArray[np.float64]:
+        """(m,) P(g | trip so far) after reaching segment ``current`` — ``exp(update(current))``, in one compiled
+        pass over Z(x→·) (``kernels.posterior_probability``; what serving asks for on every live update).
+        Cached while ``current`` stays; the tracker keeps one of the two forms, not both."""
+        if current == self.current and self._probability is not None:
+            return self._probability
+        if current == self.current and self._log_posterior is not None:
+            self._probability = np.exp(self._log_posterior)
+        else:
+            log_z_from_current = self._log_z_from(current)
+            self.current, self._probability = current, np.empty(self.log_prior.shape[0])
+            kernels.posterior_probability(self.log_prior, self.log_z_from_origin, log_z_from_current, self._probability)
+        self._log_posterior = None
+        return self._probability
 
 
 @dataclass(frozen=True)
@@ -189,27 +209,15 @@ def point_estimate(
     total = float(probability.sum())
     if probability.shape != (xy.shape[0],) or not total > 0:
         raise ValueError("probability must be a non-negative (m,) vector with positive mass")
-    points, weight = xy, probability
+    points, weight = np.ascontiguousarray(xy, dtype=np.float64), np.ascontiguousarray(probability, dtype=np.float64)
     if cell_m > 0.0:
-        key = cell_keys(xy, cell_m) if cells is None else cells
-        pooled = np.asarray(np.bincount(key, weights=probability), dtype=np.float64)
-        used = np.nonzero(pooled > 0.0)[0]
-        weight = pooled[used]
-        points = np.column_stack([np.bincount(key, weights=probability * xy[:, k])[used] / weight for k in range(2)])
-    order = np.argsort(-weight)
-    cumulative = np.cumsum(weight[order])
-    keep = order[: int(np.searchsorted(cumulative, mass * total)) + 1]
-    points = points[keep]
-    weight = weight[keep] / weight[keep].sum()
-    y = weight @ points
-    for _ in range(200):
-        pull = weight / np.maximum(np.hypot(points[:, 0] - y[0], points[:, 1] - y[1]), 1.0)
-        moved = (pull @ points) / pull.sum()
-        step = float(np.hypot(*(moved - y)))
-        y = moved
-        if step < tol_m:
-            break
-    return np.asarray(y, dtype=np.float64)
+        key = cell_keys(xy, cell_m) if cells is None else np.ascontiguousarray(cells, dtype=np.int64)
+        x, y = kernels.pooled_median(key, int(key.max()) + 1, weight, points, mass, tol_m, 200)
+        return np.array([x, y], dtype=np.float64)
+    order = np.argsort(-weight, kind="stable")
+    keep = order[: int(np.searchsorted(np.cumsum(weight[order]), mass * total)) + 1]
+    x, y = kernels.weiszfeld(np.ascontiguousarray(points[keep]), weight[keep] / weight[keep].sum(), tol_m, 200)
+    return np.array([x, y], dtype=np.float64)
 
 
 class TripLengthPrior:

@@ -140,16 +140,30 @@ class RoutePlanner:
         """(q, c): for each of ``targets`` (q,), the sum of ``values`` (m, c) over the segments after ``origin``
         on the cheapest route to it (as ``tree_sums``, NaN out of reach), by one search that stops once every
         target is reached — for a few targets near the origin, far less work than the whole tree."""
+        return self.sums_and_route(origin, targets, values, None)[0]
+
+    def sums_and_route(
+        self, origin: int, targets: NDArray[np.int64], values: NDArray[np.float64], goal: int | None
+    ) -> tuple[NDArray[np.float64], Route | None]:
+        """``sums_to`` and, from the same search, the cheapest route to ``goal`` (one of ``targets``; None when
+        it is out of reach or not asked): a live update's ETAs and its remaining route in one search."""
         m = self.network.n_segments
         if not 0 <= origin < m:
             raise ValueError(f"origin segment {origin} is not in 0..{m - 1}")
         values = np.ascontiguousarray(values, dtype=np.float64).reshape(m, -1)
         targets = np.ascontiguousarray(targets, dtype=np.int64)
+        if goal is not None and goal not in targets:
+            raise ValueError(f"goal {goal} is not among the targets")
         out = np.full((targets.shape[0], values.shape[1]), np.nan)
+        back = np.full(m, -1, dtype=np.int64)
+        network = self.network
         kernels.sums_to_targets(
-            self.network.turn_offsets, self.network.turn_targets, self._search_cost, origin, targets, values, out
-        )
-        return out
+            network.turn_offsets, network.turn_targets, network.turn_sources, self._search_cost, origin, targets,
+            values, out, back,
+        )  # fmt: skip
+        if goal is None or (goal != origin and back[goal] < 0):
+            return out, None
+        return out, self._walk_back(origin, goal, back)
 
     @cached_property
     def _search_graph(self) -> sp.csr_matrix:
@@ -185,10 +199,14 @@ class RoutePlanner:
         )
         if settled < 0:
             raise NoRouteError(f"no route from segment {origin} to segment {goal}")
+        return self._walk_back(origin, goal, predecessor)
+
+    def _walk_back(self, origin: int, goal: int, back: NDArray[np.int64]) -> Route:
+        """The route to ``goal`` from the turn into each segment on its way from ``origin`` (``back``)."""
         turns = []
         at = goal
         while at != origin:
-            j = int(predecessor[at])
+            j = int(back[at])
             turns.append(j)
             at = int(self.network.turn_sources[j])
         turn_ids = np.array(turns[::-1], dtype=np.int64)

@@ -197,3 +197,52 @@ def test_segments_by_probability_partially_sorted_are_all_segments_in_order():
     xy = rng.normal(0, 2000, (300, 2))
     weights = rng.random(300)
     np.testing.assert_array_equal(point_estimate(xy, weights), point_estimate(xy, weights, cells=cell_keys(xy, 100.0)))
+
+
+def test_the_compiled_posterior_and_pooled_median_agree_with_plain_numpy():
+    """Issue 19's compiled pieces of a live update against the numpy they replaced: the posterior's
+    probabilities (unreachable goals and goals without prior mass get 0), the best guess with its mass cut
+    (only points heavier than (1 − mass)·total / n are sorted: the same points are kept)."""
+    from models import kernels
+    from models.maxent.destinations import cell_keys
+    from models.maxent.inference import destination_log_posterior
+
+    rng = np.random.default_rng(11)
+    m = 5000
+    log_prior = np.log(rng.dirichlet(np.full(m, 0.2)))
+    log_prior[:50] = -np.inf
+    log_z_origin, log_z_current = rng.normal(0, 30, m), rng.normal(0, 30, m)
+    log_z_current[50:90] = -np.inf
+    out = np.empty(m)
+    kernels.posterior_probability(log_prior, log_z_origin, log_z_current, out)
+    np.testing.assert_allclose(
+        out, np.exp(destination_log_posterior(log_prior, log_z_origin, log_z_current)), rtol=1e-9
+    )
+    assert out[:90].max() == 0.0 and out.sum() == pytest.approx(1.0)
+
+    def reference(xy, probability, mass=0.999, tol_m=0.5, cell_m=100.0):
+        key = cell_keys(xy, cell_m)
+        pooled = np.bincount(key, weights=probability)
+        used = np.nonzero(pooled > 0.0)[0]
+        weight = pooled[used]
+        points = np.column_stack([np.bincount(key, weights=probability * xy[:, k])[used] / weight for k in range(2)])
+        order = np.argsort(-weight, kind="stable")
+        keep = order[: int(np.searchsorted(np.cumsum(weight[order]), mass * probability.sum())) + 1]
+        points, weight = points[keep], weight[keep] / weight[keep].sum()
+        y = weight @ points
+        for _ in range(200):
+            pull = weight / np.maximum(np.hypot(points[:, 0] - y[0], points[:, 1] - y[1]), 1.0)
+            moved = (pull @ points) / pull.sum()
+            step = float(np.hypot(*(moved - y)))
+            y = moved
+            if step < tol_m:
+                break
+        return y
+
+    for spread in (0.05, 1.0):
+        xy = rng.normal(0, 3000, (m, 2))
+        probability = rng.dirichlet(np.full(m, spread))
+        for mass in (0.9, 0.999, 1.0):
+            np.testing.assert_allclose(
+                point_estimate(xy, probability, mass=mass), reference(xy, probability, mass), atol=1e-6
+            )

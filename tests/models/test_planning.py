@@ -188,3 +188,14 @@ def test_tree_sums_add_values_along_each_cheapest_route(city, signed):
     # The same from a search that stops at the last of a few targets.
     np.testing.assert_allclose(planner.sums_to(origin, goals[:5], values), sums[goals[:5]], rtol=1e-9)
     np.testing.assert_allclose(planner.sums_to(origin, np.array([origin]), values), 0.0)
+    # And the cheapest route to one of them from that same search: the A* route's.
+    for goal in goals[:5]:
+        found, route = planner.sums_and_route(origin, goals[:5], values, int(goal))
+        np.testing.assert_allclose(found, sums[goals[:5]], rtol=1e-9)
+        assert route is not None
+        expected = planner.route(origin, int(goal))
+        assert route.cost == pytest.approx(expected.cost) and route.segments[0] == origin
+        assert route.segments[-1] == goal and np.array_equal(route.segments, expected.segments)
+    assert planner.sums_and_route(origin, goals[:5], values, None)[1] is None
+    with pytest.raises(ValueError, match="not among the targets"):
+        planner.sums_and_route(origin, goals[:5], values, int(goals[6]))

@@ -12,7 +12,7 @@ from itertools import pairwise
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Query, status
+from fastapi import APIRouter, Query, Response, status
 
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, invalid, not_found
@@ -135,7 +135,9 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
         _check_times(ordered)
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
-    return _state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved)
+    answer = _state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved)
+    # Written here, as FastAPI would write the model (without its second validation of what it is given).
+    return Response(answer.model_dump_json(), media_type="application/json")  # type: ignore[return-value]
 
 
 @router.get("/{trip_id}", response_model=TripState)

@@ -403,6 +403,7 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
         assert answer["matched"] == again["matched"]
         assert [d["segment_id"] for d in answer["destinations"]] == [d["segment_id"] for d in again["destinations"]]
         assert answer["destinations"] == again["destinations"]
+        assert answer["best_guess"] == again["best_guess"] and answer["route"] == again["route"]
 
 
 def test_a_key_revoked_elsewhere_is_refused_at_the_next_request_of_a_server_that_had_it_cached(world):
