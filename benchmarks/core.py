@@ -59,6 +59,12 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
         per_origin.append(time.perf_counter() - t0)
         fallbacks += int(values.min() < np.log(1e-280))
     ours = float(np.median(per_origin))
+    linear = []
+    for origin in origins:
+        t0 = time.perf_counter()
+        solver.z_from(int(origin))
+        linear.append(time.perf_counter() - t0)
+    ours_linear = float(np.median(linear))
 
     matrix = (
         sp.identity(m, format="csc")
@@ -66,14 +72,17 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
     ).tocsc()
     splu_setup, factor = median_seconds(lambda: spla.splu(matrix), 3)
     unit = np.zeros(m)
-    times = []
+    times, linear_times = [], []
     for origin in origins[:50]:
         unit[:] = 0.0
         unit[origin] = 1.0
         t0 = time.perf_counter()
         np.log(factor.solve(unit, trans="T"))
         times.append(time.perf_counter() - t0)
-    splu_solve = float(np.median(times))
+        t0 = time.perf_counter()
+        factor.solve(unit, trans="T")
+        linear_times.append(time.perf_counter() - t0)
+    splu_solve, splu_linear = float(np.median(times)), float(np.median(linear_times))
     spsolve_times = []
     for origin in origins[:5]:
         unit[:] = 0.0
@@ -89,9 +98,11 @@ def partition_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: i
             ("per-θ setup (factorisation), median of 5", ms(setup)),
             ("baseline: splu factorisation", f"{ms(splu_setup)}  (ratio {splu_setup / setup:.1f}x)"),
             ("factor nnz (L+U)", f"{solver.factor_nnz:,}"),
-            (f"Z(o→·) per origin, median of {queries}", ms(ours)),
+            (f"log Z(o→·) per origin, median of {queries}", ms(ours)),
             ("   of which needed the log-space path", f"{fallbacks} of {queries}"),
-            ("baseline: splu solve per origin", f"{ms(splu_solve)}  (ratio {splu_solve / ours:.1f}x)"),
+            ("baseline: splu solve per origin, and its log", f"{ms(splu_solve)}  (ratio {splu_solve / ours:.1f}x)"),
+            ("Z(o→·) per origin, linear domain (a live update's)", ms(ours_linear)),
+            ("baseline: splu solve per origin", f"{ms(splu_linear)}  (ratio {splu_linear / ours_linear:.1f}x)"),
             ("baseline: spsolve per query", f"{ms(spsolve)}  (ratio {spsolve / ours:.0f}x)"),
         ],
     )
@@ -161,6 +172,13 @@ def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: 
         tracker.update(int(current))
         times.append(time.perf_counter() - t0)
     ours = float(np.median(times))
+    tracker.probability(int(currents[0]))
+    probabilities = []
+    for current in currents[1:]:
+        t0 = time.perf_counter()
+        tracker.probability(int(current))
+        probabilities.append(time.perf_counter() - t0)
+    ours_probability = float(np.median(probabilities))
     rewards = graph.rewards(theta)
     matrix = (
         sp.identity(m, format="csc")
@@ -181,8 +199,12 @@ def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: 
     report(
         "Porto: destination posterior update (new current segment)",
         [
-            (f"update, median of {queries - 1}", ms(ours)),
+            (f"update (log posterior), median of {queries - 1}", ms(ours)),
             ("baseline: same with splu solve", f"{ms(baseline)}  (ratio {baseline / ours:.1f}x)"),
+            (
+                "update as probabilities (a live update's)",
+                f"{ms(ours_probability)}  (ratio {baseline / ours_probability:.1f}x)",
+            ),
         ],
     )
 

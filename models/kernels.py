@@ -824,6 +824,30 @@ def weiszfeld(
     return x, y
 
 
+@njit(cache=True, nogil=True, fastmath=True)
+def posterior_ratio(
+    prior: NDArray[np.float64],
+    z_from_origin: NDArray[np.float64],
+    z_from_current: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> bool:
+    """In place: ``out`` (m,) = P(g) Z(x→g) / Z(o→g), normalised (seed Eq. 15) from linear-domain partition
+    functions — no logarithm, no exponential; 0 where Z(o→g) = 0. False (``out`` unusable) when the sum is
+    not a positive finite number: the caller takes the log-domain way (``posterior_probability``)."""
+    m = out.shape[0]
+    total = 0.0
+    for g in range(m):
+        value = prior[g] * z_from_current[g] / z_from_origin[g] if z_from_origin[g] > 0.0 else 0.0
+        out[g] = value
+        total += value
+    if not (total > 0.0 and total < np.inf):
+        return False
+    scale = 1.0 / total
+    for g in range(m):
+        out[g] *= scale
+    return True
+
+
 @njit(cache=True, nogil=True)
 def pooled_median(
     cells: NDArray[np.int64],

@@ -91,20 +91,40 @@ def destination_prior(
 
 
 class DestinationTracker:
-    """The destination posterior of one trip in progress: Z(o→·) once, Z(x→·) per new current segment."""
+    """The destination posterior of one trip in progress: Z(o→·) once, Z(x→·) per new current segment.
+
+    The partition functions are kept in the linear domain while they stay in the solver's safe range (they
+    almost always do): the posterior is then a ratio, P(g) Z(x→g) / Z(o→g), with no logarithm or exponential
+    per goal; the log domain takes over where they do not (``update`` always answers in it)."""
 
     def __init__(self, solver: PartitionSolver, prior: NDArray[np.float64], origin: int) -> None:
         if prior.shape != (solver.n_segments,) or np.any(prior < 0) or not np.isclose(prior.sum(), 1.0):
             raise ValueError("prior must be a probability vector over segments")
         self.solver = solver
-        with np.errstate(divide="ignore"):
-            self.log_prior = np.log(prior)
+        self.prior = np.ascontiguousarray(prior, dtype=np.float64)
         self.origin = origin
-        self.log_z_from_origin = solver.log_z_from(origin)
+        self.z_from_origin = solver.z_from(origin)  # None: outside the linear range
+        self._log_z_from_origin = None if self.z_from_origin is not None else solver.log_z_from(origin)
+        self._log_prior: NDArray[np.float64] | None = None
         self.current = origin
         # Computed when first asked (a live trip asks for probabilities, never for this log form).
         self._log_posterior: NDArray[np.float64] | None = None
         self._probability: NDArray[np.float64] | None = None
+
+    @property
+    def log_prior(self) -> NDArray[np.float64]:
+        if self._log_prior is None:
+            with np.errstate(divide="ignore"):
+                self._log_prior = np.log(self.prior)
+        return self._log_prior
+
+    @property
+    def log_z_from_origin(self) -> NDArray[np.float64]:
+        """(m,) log Z(o→·)."""
+        if self._log_z_from_origin is None:
+            assert self.z_from_origin is not None
+            self._log_z_from_origin = np.log(self.z_from_origin)
+        return self._log_z_from_origin
 
     def _log_z_from(self, current: int) -> NDArray[np.float64]:
         return self.log_z_from_origin if current == self.origin else self.solver.log_z_from(current)
@@ -118,17 +138,27 @@ class DestinationTracker:
         return self._log_posterior
 
     def probability(self, current: int) -> NDArray[np.float64]:
-        """(m,) P(g | trip so far) after reaching segment ``current`` — ``exp(update(current))``, in one compiled
-        pass over Z(x→·) (``kernels.posterior_probability``; what serving asks for on every live update).
-        Cached while ``current`` stays; the tracker keeps one of the two forms, not both."""
+        """(m,) P(g | trip so far) after reaching segment ``current`` — ``exp(update(current))`` — in one
+        compiled pass (``kernels.posterior_ratio`` on linear Z, else ``kernels.posterior_probability``: what
+        serving asks for on every live update). Cached while ``current`` stays; the tracker keeps one of the
+        two forms, not both."""
         if current == self.current and self._probability is not None:
             return self._probability
         if current == self.current and self._log_posterior is not None:
             self._probability = np.exp(self._log_posterior)
         else:
-            log_z_from_current = self._log_z_from(current)
-            self.current, self._probability = current, np.empty(self.log_prior.shape[0])
-            kernels.posterior_probability(self.log_prior, self.log_z_from_origin, log_z_from_current, self._probability)
+            out = np.empty(self.prior.shape[0])
+            z_origin = self.z_from_origin
+            z_current = None
+            if z_origin is not None:
+                z_current = z_origin if current == self.origin else self.solver.z_from(current)
+            if (
+                z_origin is None
+                or z_current is None
+                or not kernels.posterior_ratio(self.prior, z_origin, z_current, out)
+            ):
+                kernels.posterior_probability(self.log_prior, self.log_z_from_origin, self._log_z_from(current), out)
+            self.current, self._probability = current, out
         self._log_posterior = None
         return self._probability
 

@@ -478,13 +478,31 @@ class PartitionSolver:
         out[order] = log_x
         return out
 
-    def _log_of_unit(self, segment: int, transpose: bool) -> NDArray[np.float64]:
+    def _unit_solve(self, segment: int, transpose: bool) -> NDArray[np.float64]:
+        """(m,) the linear-domain solution for a unit right-hand side at ``segment``, in the permuted order."""
         m = self.n_segments
         if not 0 <= segment < m:
             raise IndexError(f"segment {segment} is not in 0..{m - 1}")
         x = np.zeros(m)
         x[self.ordering.position[segment]] = 1.0
         self._solve_in_place(x, transpose)
+        return x
+
+    def z_from(self, origin: int) -> NDArray[np.float64] | None:
+        """(m,) Z(origin→g) for every segment g in the linear domain — the partition functions themselves,
+        without the logarithm ``log_z_from`` takes of each — or None when some entry leaves [TINY, HUGE] (a
+        very long way to some goal; ``log_z_from`` is then exact). What a live update needs: the posterior
+        is a ratio of these (``kernels.posterior_ratio``)."""
+        x = self._unit_solve(origin, transpose=True)
+        if not (x.min() >= TINY and x.max() <= HUGE):
+            return None
+        out = np.empty_like(x)
+        out[self.ordering.order] = x
+        return out
+
+    def _log_of_unit(self, segment: int, transpose: bool) -> NDArray[np.float64]:
+        m = self.n_segments
+        x = self._unit_solve(segment, transpose)
         if x.min() >= TINY and x.max() <= HUGE:
             out = np.empty(m)
             kernels.gather_log(x, self.ordering.order, out)

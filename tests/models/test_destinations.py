@@ -44,24 +44,40 @@ def test_prior_mixes_user_population_and_open_world(world):
 
 
 def test_tracker_caches_origin_and_solves_once_per_new_segment(world):
+    """One solve for the origin, one per new current segment, whichever form is asked; the linear-domain
+    ratio (what a live update computes) is the log-domain posterior's exponential."""
     graph, population, _ = world
     solver = graph.solver(population)
     calls = []
-    original = solver.log_z_from
+    log_z_from, z_from = solver.log_z_from, solver.z_from
 
-    def counting(segment):
-        calls.append(segment)
-        return original(segment)
+    def counting(solve):
+        def counted(segment):
+            calls.append(segment)
+            return solve(segment)
 
-    solver.log_z_from = counting
-    prior = np.full(graph.network.n_segments, 1.0 / graph.network.n_segments)
+        return counted
+
+    solver.log_z_from, solver.z_from = counting(log_z_from), counting(z_from)
+    prior = np.random.default_rng(2).dirichlet(np.full(graph.network.n_segments, 0.5))
     tracker = DestinationTracker(solver, prior, origin=5)
     assert calls == [5]
     first = tracker.update(9)
     tracker.update(9)
     assert calls == [5, 9]
-    np.testing.assert_allclose(first, destination_log_posterior(np.log(prior), original(5), original(9)))
+    expected = destination_log_posterior(np.log(prior), log_z_from(5), log_z_from(9))
+    np.testing.assert_allclose(first, expected)
     assert np.exp(first).sum() == pytest.approx(1.0)
+    np.testing.assert_allclose(tracker.probability(9), np.exp(expected), rtol=1e-9, atol=1e-300)
+    assert calls == [5, 9]  # from the log form already there
+    np.testing.assert_allclose(tracker.probability(12), np.exp(tracker.update(12)), rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(
+        tracker.probability(12), np.exp(destination_log_posterior(np.log(prior), log_z_from(5), log_z_from(12))),
+        rtol=1e-9, atol=1e-300,
+    )  # fmt: skip
+    np.testing.assert_allclose(
+        tracker.probability(5), np.exp(destination_log_posterior(np.log(prior), *[log_z_from(5)] * 2))
+    )
 
 
 def test_posterior_converges_to_the_true_destination(world):

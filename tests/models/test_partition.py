@@ -167,6 +167,7 @@ def test_long_paths_stay_exact_in_log_space():
     np.testing.assert_allclose(log_z, expected, rtol=1e-12, atol=1e-9)
     hops_from = (np.arange(n) - 7) % n
     np.testing.assert_allclose(solver.log_z_from(7), -c * hops_from - np.log1p(-np.exp(-c * n)), atol=1e-9)
+    assert solver.z_from(7) is None  # the linear domain says it cannot, instead of answering 0
 
 
 def test_agrees_with_a_direct_sparse_solve_on_a_city():
@@ -186,6 +187,7 @@ def test_agrees_with_a_direct_sparse_solve_on_a_city():
         unit[segment] = 1.0
         np.testing.assert_allclose(solver.log_z_to(segment), np.log(direct.solve(unit)), atol=1e-10)
         np.testing.assert_allclose(solver.log_z_from(segment), np.log(direct.solve(unit, trans="T")), atol=1e-10)
+        np.testing.assert_allclose(solver.z_from(segment), direct.solve(unit, trans="T"), rtol=1e-10)
     many = np.zeros((m, 5))
     many[np.arange(5) * 7, np.arange(5)] = 1.0
     np.testing.assert_allclose(solver.solve(many, transpose=True), direct.solve(many, trans="T"), rtol=1e-10)
