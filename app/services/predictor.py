@@ -350,7 +350,12 @@ class Predictor:
         seconds = travel_time_s(network)
         matchers: queue.Queue[MapMatcher] = queue.Queue()
         for _ in range(MATCHERS_PER_NETWORK):
-            matchers.put(MapMatcher(network))
+            matcher = MapMatcher(network)
+            # The candidate grids for matching and for snapping a requested coordinate (tens of ms each),
+            # built now rather than in the first requests that borrow each matcher.
+            for radius in (matcher.config.radius_m, SNAP_RADIUS_M):
+                matcher.index._grid(radius)
+            matchers.put(matcher)
         served = ServedNetwork(
             row_id=row.id,
             name=row.name,
