@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -59,10 +58,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
                     predictor.warm(db, row)
-        # What startup built lives as long as the process: out of the collector's reach, so that a full
-        # collection walks only what requests made since (``procab_gc_seconds`` shows the pauses).
-        gc.collect()
-        gc.freeze()
         yield
         engine.dispose()
 

@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
+from fastapi import Response
+from pydantic import BaseModel
+
 from app.api.schemas import WeightsUsed
 from app.services.predictor import Resolved
+
+
+def answer(model: BaseModel) -> Response:
+    """``model`` written as the JSON answer here. Given the model itself, FastAPI validates a sync handler's
+    return value against the response model once more — on the thread pool, one more hop (~170 µs of CPU) —
+    before writing the same JSON. The decorator's ``response_model`` still documents the answer."""
+    return Response(model.model_dump_json(), media_type="application/json")
 
 
 def weights_used(resolved: Resolved) -> WeightsUsed:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.constants import REF_TEMPLATE
@@ -14,7 +14,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, CallerDep, SessionDep, StateDep
 from app.api.geometry import path_geometry, significant
-from app.api.routers.common import weights_used
+from app.api.routers.common import answer, weights_used
 from app.api.schemas import (
     DestinationOut,
     MatchBreak,
@@ -61,22 +61,24 @@ def breaks_out(found: list[Break]) -> list[MatchBreak]:
 
 
 @router.post("/destinations/predict", response_model=PredictOut)
-def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) -> PredictOut:
+def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """Where is this partial trip going? The top-k places, P(g | trip so far) ∝ P(g) Z(x→g) / Z(o→g)."""
     who.act_for(body.user_id)
     resolved = state.predictor.resolve(db, body.network, body.user_id)
     trace = Trace("request", np.asarray(body.points, dtype=np.float64), body.user_id)
     found, guess, matched = state.predictor.predict_destinations(db, resolved, body.user_id, trace, body.k)
     path = matched.segments
-    return PredictOut(
-        destinations=destinations_out(found),
-        best_guess=guess,
-        matched=MatchedOut(
-            segments=[int(s) for s in path],
-            current_segment=int(path[-1]) if path.size else None,
-            breaks=breaks_out(matched.break_points),
-        ),
-        weights=weights_used(resolved),
+    return answer(
+        PredictOut(
+            destinations=destinations_out(found),
+            best_guess=guess,
+            matched=MatchedOut(
+                segments=[int(s) for s in path],
+                current_segment=int(path[-1]) if path.size else None,
+                breaks=breaks_out(matched.break_points),
+            ),
+            weights=weights_used(resolved),
+        )
     )
 
 

@@ -6,12 +6,12 @@ import time
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature, significant
-from app.api.routers.common import weights_used, weights_used_if_any
+from app.api.routers.common import answer, weights_used, weights_used_if_any
 from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
 from models.matching.endpoints import Endpoint, trimmed_polyline, trimmed_sum
@@ -84,7 +84,7 @@ def routes(
         int | None,
         Query(ge=0, le=10**11, description="departure, epoch seconds (default: now): picks the time band"),
     ] = None,
-) -> RoutesOut:
+) -> Response:
     """The profile's best route first (personalized: the most probable under the user's weights, or the
     group's or population's, as ``weights.scope`` says; fastest, shortest: the quickest, the shortest),
     then up to ``alternatives − 1`` others, each with its probability P(route | origin, destination) under
@@ -132,8 +132,13 @@ def routes(
         band=times.band_name(band),
         depart_at=departure,
     )
-    return RoutesOut(
-        routes=out, waypoints=[_waypoint(start), _waypoint(end)], weights=weights_used_if_any(resolved), durations=used
+    return answer(
+        RoutesOut(
+            routes=out,
+            waypoints=[_waypoint(start), _waypoint(end)],
+            weights=weights_used_if_any(resolved),
+            durations=used,
+        )
     )
 
 

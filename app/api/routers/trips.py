@@ -17,7 +17,7 @@ from fastapi import APIRouter, Query, Response, status
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, invalid, not_found
 from app.api.geometry import path_geometry
-from app.api.routers.common import weights_used
+from app.api.routers.common import answer, weights_used
 from app.api.routers.destinations import breaks_out, destinations_out
 from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreated, TripEndIn, TripIn, TripState
 from app.db import queries
@@ -109,7 +109,7 @@ def _check_times(points: list[tuple[int, float, float, float]]) -> None:
 
 
 @router.post("/{trip_id}/points", response_model=TripState)
-def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
+def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """Add points (any order, by ``seq``); answers with the top-k destinations and the most likely remaining
     route. Points are stored before the answer is computed; a repeated ``seq`` is ignored."""
     trip, network = _trip(state, db, who, trip_id)
@@ -135,27 +135,25 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
         _check_times(ordered)
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
-    answer = _state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved)
-    # Written here, as FastAPI would write the model (without its second validation of what it is given).
-    return Response(answer.model_dump_json(), media_type="application/json")  # type: ignore[return-value]
+    return answer(_state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved))
 
 
 @router.get("/{trip_id}", response_model=TripState)
 def get_trip(
     trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, k: Annotated[int, Query(ge=1, le=50)] = 5
-) -> TripState:
+) -> Response:
     """The trip's points so far, its current predictions and status."""
     trip, network = _trip(state, db, who, trip_id)
-    return _state(state, db, trip, network, k, points=state.predictor.live_points(db, trip_id, trip.points))
+    return answer(_state(state, db, trip, network, k, points=state.predictor.live_points(db, trip_id, trip.points)))
 
 
 @router.post("/{trip_id}/end", response_model=TripState)
-def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripState:
+def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """End the trip; with ``keep`` (default) it is map-matched as a whole and stored for training."""
     trip, network = _trip(state, db, who, trip_id)
     user = trip.user
     if trip.status == "ended":
-        return _state(state, db, trip, network, 5)
+        return answer(_state(state, db, trip, network, 5))
     points = queries.live_points(db, trip_id=trip_id)
     stored_id = trip.stored_trip_id
     if body.keep and len(points) >= 2:
@@ -180,4 +178,4 @@ def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who
     row.status, row.ended_at, row.trip_id = "ended", utc_now(), stored_id
     db.commit()
     state.predictor.forget_trip(trip_id)
-    return _state(state, db, replace(trip, status="ended", stored_trip_id=stored_id), network, 5)
+    return answer(_state(state, db, replace(trip, status="ended", stored_trip_id=stored_id), network, 5))
