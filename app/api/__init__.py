@@ -9,9 +9,11 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from sqlalchemy import select
+from starlette.types import Receive, Scope, Send
 
 from app.api import errors
 from app.api.deps import AppState
+from app.api.hot import HotPoints, trip_of
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
@@ -30,7 +32,19 @@ seconds. Errors are RFC 9457 problem+json with a `code` (NoRoute, NoSegment, Inv
 Unauthorized, Forbidden, Conflict). Send `Authorization: Bearer KEY` (keys: `procab keys create`)."""
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+class ProcabAPI(FastAPI):
+    """FastAPI, with the live-point update answered before its middleware stack (``app.api.hot``)."""
+
+    hot: HotPoints | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.hot is not None and trip_of(scope) is not None:
+            await self.hot(scope, receive, send)
+            return
+        await super().__call__(scope, receive, send)
+
+
+def create_app(settings: Settings | None = None) -> ProcabAPI:
     """The API over the configured database and data directory (the database must be migrated)."""
     settings = settings or get_settings()
     single_threaded_blas()  # requests run on a thread pool (and ``--workers`` processes): no BLAS threads too
@@ -61,7 +75,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         engine.dispose()
 
-    app = FastAPI(
+    app = ProcabAPI(
         title="procab",
         version=API_VERSION,
         description=DESCRIPTION,
@@ -72,12 +86,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.procab = state
     errors.install(app)
     metrics.install(app)
-    app.add_middleware(
-        RequestLimits,
-        max_body_bytes=settings.max_body_bytes,
-        body_timeout_s=settings.body_timeout_s,
-        path_limits={"/v1/match": settings.max_match_body_bytes},
-    )  # outermost: before any parsing
+    limits: dict[str, Any] = {
+        "max_body_bytes": settings.max_body_bytes,
+        "body_timeout_s": settings.body_timeout_s,
+        "path_limits": {"/v1/match": settings.max_match_body_bytes},
+    }
+    app.add_middleware(RequestLimits, **limits)  # outermost: before any parsing
+    app.hot = HotPoints(state, super(ProcabAPI, app).__call__, limits)
     for module in (routes, destinations, trips, networks, users, admin, incidents, health):
         app.include_router(module.router)
     pages.install(app)

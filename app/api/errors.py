@@ -102,20 +102,30 @@ def _domain(exc: ProcabError) -> tuple[int, str]:
     return 400, "InvalidValue"
 
 
+def api_problem(exc: ApiError, path: str) -> JSONResponse:
+    """The answer to an ``ApiError`` raised while serving ``path``."""
+    errors = [{"field": exc.field, "message": exc.detail}] if exc.field else None
+    response = problem(exc.status, exc.code, exc.detail, instance=path, errors=errors)
+    response.headers.update(exc.headers)
+    return response
+
+
+def domain_problem(exc: ProcabError, path: str) -> JSONResponse:
+    """The answer to a domain error (``models.errors.ProcabError``) raised while serving ``path``."""
+    status, code = _domain(exc)
+    field = getattr(exc, "field", None)
+    errors = [{"field": field, "message": str(exc)}] if field else None
+    return problem(status, code, str(exc), instance=path, errors=errors)
+
+
 def install(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, exc: ApiError) -> JSONResponse:
-        errors = [{"field": exc.field, "message": exc.detail}] if exc.field else None
-        response = problem(exc.status, exc.code, exc.detail, instance=request.url.path, errors=errors)
-        response.headers.update(exc.headers)
-        return response
+        return api_problem(exc, request.url.path)
 
     @app.exception_handler(ProcabError)
     async def domain_error(request: Request, exc: ProcabError) -> JSONResponse:
-        status, code = _domain(exc)
-        field = getattr(exc, "field", None)
-        errors = [{"field": field, "message": str(exc)}] if field else None
-        return problem(status, code, str(exc), instance=request.url.path, errors=errors)
+        return domain_problem(exc, request.url.path)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -93,16 +93,7 @@ class RequestLimits:
             if b"\x00" in body or b"\\u0000" in body:
                 await self._refuse(scope, receive, send, 400, "InvalidValue", "the body holds a NUL character")
                 return
-        replayed = False
-
-        async def replay() -> Message:
-            nonlocal replayed
-            if replayed:
-                return await receive()
-            replayed = True
-            return {"type": "http.request", "body": body, "more_body": False}
-
-        await self.app(scope, replay, send)
+        await self.app(scope, replay_body(body, receive), send)
 
     async def _too_large(self, scope: Scope, receive: Receive, send: Send, limit: int) -> None:
         detail = f"the body is larger than {limit:,} bytes"
@@ -114,6 +105,20 @@ class RequestLimits:
         if status in (408, 413):  # the rest of the body is not read: the connection cannot be reused
             response.headers["connection"] = "close"
         await response(scope, receive, send)
+
+
+def replay_body(body: bytes, receive: Receive) -> Receive:
+    """A ``receive`` that hands the whole ``body`` over in its first message, then defers to ``receive``."""
+    sent = False
+
+    async def replay() -> Message:
+        nonlocal sent
+        if sent:
+            return await receive()
+        sent = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    return replay
 
 
 class RateLimiter:

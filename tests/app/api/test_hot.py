@@ -1,0 +1,121 @@
+"""Issue 19: the live-point update served before FastAPI's stack (``app.api.hot``) answers exactly as the
+router's own handler does — the same answers, the same errors, the same limits, the same metrics."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.api import create_app
+from app.api.hot import trip_of
+
+
+def _without_hot_path(settings):
+    app = create_app(settings)
+    app.hot = None  # every request through FastAPI's middleware, router and dependencies
+    return app
+
+
+def _comparable(answer: dict) -> dict:
+    return {key: value for key, value in answer.items() if key not in ("trip_id",)}
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "trip"),
+    [
+        ("POST", "/v1/trips/abc/points", "abc"),
+        ("POST", "/v1/trips/a b/points", "a b"),
+        ("GET", "/v1/trips/abc/points", None),
+        ("POST", "/v1/trips//points", None),
+        ("POST", "/v1/trips/abc/points/", None),
+        ("POST", "/v1/trips/a/b/points", None),
+        ("POST", "/v1/trips/abc/end", None),
+    ],
+)
+def test_only_the_live_point_update_takes_the_hot_path(method, path, trip):
+    scope = {"type": "http", "method": method, "path": path}
+    assert trip_of(scope) == trip
+
+
+def test_the_hot_path_answers_as_the_router_does(world):
+    """Two trips fed the same points, one through each path: the same answers at every point, a retry and a
+    bad request alike, and the request counted under the route's label."""
+    points = world.timed_points(world.fresh_trips[2])
+    headers = world.headers(world.client_key)
+    with TestClient(create_app(world.settings())) as hot, TestClient(_without_hot_path(world.settings())) as plain:
+        trips = {
+            name: client.post("/v1/trips", json={"user_id": world.user}, headers=headers).json()["trip_id"]
+            for name, client in (("hot", hot), ("plain", plain))
+        }
+
+        def both(body, *, raw: bytes | None = None, with_headers=headers):
+            answers = []
+            for name, client in (("hot", hot), ("plain", plain)):
+                url = f"/v1/trips/{trips[name]}/points"
+                if raw is None:
+                    response = client.post(url, json=body, headers=with_headers)
+                else:
+                    response = client.post(
+                        url, content=raw, headers={**with_headers, "content-type": "application/json"}
+                    )
+                answers.append(response)
+            one, other = answers
+            assert one.status_code == other.status_code, (one.text, other.text)
+            assert one.headers["content-type"] == other.headers["content-type"]
+            left, right = one.json(), other.json()
+            if one.status_code != 200:  # problems name the path, which holds the trip id
+                left["instance"], right["instance"] = (r.pop("instance").replace(trips[n], "ID")
+                                                       for r, n in ((left, "hot"), (right, "plain")))  # fmt: skip
+            assert _comparable(left) == _comparable(right)
+            return one
+
+        for seq, (lon, lat, t) in enumerate(points):
+            answer = both({"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": 3})
+            assert answer.status_code == 200
+        assert answer.json()["destinations"]
+        lon, lat, t = points[0]
+        retry = both({"points": [{"seq": 0, "lon": lon, "lat": lat, "t": t}]})
+        assert retry.json()["ignored"] == 1
+        conflict = both({"points": [{"seq": 0, "lon": lon + 0.01, "lat": lat, "t": t}]})
+        assert conflict.status_code == 409 and conflict.json()["code"] == "PointConflict"
+        earlier = both({"points": [{"seq": len(points), "lon": lon, "lat": lat, "t": t - 1e3}]})
+        assert earlier.status_code == 400 and "seq" in earlier.json()["detail"]
+        # Refused by the body's model: handed to the router, whose answer it is.
+        for bad in ({"points": []}, {"points": [{"seq": 1, "lon": 500, "lat": 0, "t": 1}]}, {"k": 3}, [1, 2]):
+            assert both(bad).status_code == 400
+        assert both(None, raw=b"{not json").status_code == 400
+        # The key before the body, on both paths: a missing key is a 401 whatever the body.
+        for body in ({"points": [{"seq": 99, "lon": lon, "lat": lat, "t": t + 1e4}]}, {"points": []}):
+            assert both(body, with_headers={}).status_code == 401
+        other_users = world.headers(world.open_key)  # a key bound to no user may act for any
+        assert both({"points": [{"seq": 99, "lon": lon, "lat": lat, "t": t + 1e4}]}, with_headers=other_users)
+        metrics = hot.get("/metrics").text
+    counted = [
+        line for line in metrics.splitlines()
+        if line.startswith("procab_request_seconds_count{") and 'route="/v1/trips/{trip_id}/points"' in line
+    ]  # fmt: skip
+    by_status = {line.split('status="')[1].split('"')[0]: float(line.rsplit(" ", 1)[1]) for line in counted}
+    assert by_status["200"] >= len(points) + 2 and by_status["409"] == 1 and by_status["400"] >= 1, by_status
+
+
+def test_the_hot_path_keeps_the_request_limits(world):
+    headers = world.headers(world.client_key)
+    with TestClient(create_app(world.settings(max_body_bytes=2_000))) as client:
+        trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=headers).json()["trip_id"]
+        url = f"/v1/trips/{trip_id}/points"
+        big = {"points": [{"seq": i, "lon": -8.6, "lat": 41.1, "t": float(i)} for i in range(100)]}
+        too_large = client.post(url, json=big, headers=headers)
+        assert too_large.status_code == 413 and too_large.json()["code"] == "BodyTooLarge"
+        body = json.dumps({"points": [{"seq": 0, "lon": -8.6, "lat": 41.1, "t": 0.0}]})
+        as_text = client.post(url, content=body, headers={**headers, "content-type": "text/plain"})
+        assert as_text.status_code == 415
+        nul = client.post(
+            url, content=body.replace("0.0", '"\\u0000"'), headers={**headers, "content-type": "application/json"}
+        )
+        assert nul.status_code == 400 and nul.json()["code"] == "InvalidValue"
+        missing = client.post("/v1/trips/no-such-trip/points", content=body,
+                              headers={**headers, "content-type": "application/json"})  # fmt: skip
+        assert missing.status_code == 404 and missing.json()["code"] == "NotFound"
+        assert missing.json()["instance"] == "/v1/trips/no-such-trip/points"
