@@ -38,7 +38,7 @@ from app.db.generation import GenerationCache
 from app.db.tables import Network, TravelTimesRow, Trip, Weights
 from app.io.artifacts import decode_travel_times, load_network
 from app.memory import pretouch
-from app.services.times import Duration, ServedTimes
+from app.services.times import ServedTimes
 from models.errors import ProcabError
 from models.matching.cleaning import clean_path
 from models.matching.endpoints import Endpoint, EndpointRoute, best_route, endpoint_candidates
@@ -63,6 +63,7 @@ from models.network.graph import TurnGraph
 from models.network.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
 from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
+from models.timing.durations import Pace
 from models.timing.incidents import IncidentEffect, incident_effect, incident_rewards
 
 K = TypeVar("K")
@@ -249,10 +250,50 @@ class LiveState:
     matcher: OnlineMatcher
     tracker: DestinationTracker | None = None
     incidents: tuple[int, ...] = ()
+    answer: LiveAnswer | None = None  # the last update's places, guess and route sums (``LiveAnswer.serves``)
 
     @property
     def points_seen(self) -> int:
         return len(self.points)
+
+
+@dataclass(frozen=True)
+class LiveAnswer:
+    """What a live update computed from where the car is — the posterior's places and best guess, the route
+    sums to the places and the remaining route — kept with what it was computed from. A car stays on one
+    segment over several updates (stopped, or slow: 39 % of the updates of 32 Porto taxi trips at 15 s): the
+    same tracker (origin, weights, incidents) and the same current segment give the same posterior, and the
+    same band the same sums; only the pace, from the elapsed time, is new (``ServedTimes.at_pace``)."""
+
+    tracker: DestinationTracker
+    current: int
+    k: int
+    times: ServedTimes
+    band: int | None
+    planner: RoutePlanner
+    places: list[Place]
+    best_guess: tuple[float, float]
+    goals: list[int]
+    sums: NDArray[np.float64]
+    route: Route | None
+
+    def serves(
+        self,
+        tracker: DestinationTracker,
+        current: int,
+        k: int,
+        times: ServedTimes,
+        band: int | None,
+        planner: RoutePlanner,
+    ) -> bool:
+        return (
+            self.tracker is tracker
+            and self.current == current
+            and self.k == k
+            and self.times is times
+            and self.band == band
+            and self.planner is planner
+        )
 
 
 @dataclass(frozen=True)
@@ -758,46 +799,50 @@ class Predictor:
         if state.tracker is None or state.tracker.origin != origin:
             prior = self.prior(session, served, user, origin, resolved.incidents)
             state.tracker = DestinationTracker(weights.solver, prior, origin)
-        started = time.perf_counter()
-        posterior = state.tracker.probability(current)
-        result["best_guess"] = best_guess(served.segments, posterior)
-        self._on_solve("destination", time.perf_counter() - started)
-        top = places(served.segments, posterior, k)
-        result["destinations"] = top
-        started = time.perf_counter()
-        # The remaining route (to the most likely place) comes from the ETAs' own search.
-        goal = top[0].segment if top and top[0].segment != current else None
-        result["etas"], result["route"] = self._etas(
-            session, resolved, state, points, current, path, top[:ETA_PLACES], goal
+        tracker, planner = state.tracker, weights.planner
+        times = self.times(session, resolved)
+        last_t = float(points[-1][3])
+        band = times.band(last_t if last_t == last_t else time.time())
+        kept = state.answer
+        if kept is None or not kept.serves(tracker, current, k, times, band, planner):
+            started = time.perf_counter()
+            posterior = tracker.probability(current)
+            guess = best_guess(served.segments, posterior)
+            self._on_solve("destination", time.perf_counter() - started)
+            top = places(served.segments, posterior, k)
+            started = time.perf_counter()
+            # The remaining route (to the most likely place) comes from the ETAs' own search.
+            goals = [p.segment for p in top[:ETA_PLACES]]
+            goal = top[0].segment if top and top[0].segment != current else None
+            sums, route = (
+                times.remaining_sums(planner, current, goals, band, route_to=goal)
+                if goals
+                else (np.empty((0, 2)), None)
+            )
+            self._on_solve("eta", time.perf_counter() - started)
+            kept = state.answer = LiveAnswer(tracker, current, k, times, band, planner, top, guess, goals, sums, route)
+        result["best_guess"], result["destinations"], result["route"] = kept.best_guess, kept.places, kept.route
+        result["etas"] = times.at_pace(
+            current, kept.goals, band, self._pace(times, state, points, current, path, band), kept.sums
         )
-        self._on_solve("eta", time.perf_counter() - started)
         return result
 
-    def _etas(
-        self,
-        session: Session,
-        resolved: Resolved,
+    @staticmethod
+    def _pace(
+        times: ServedTimes,
         state: LiveState,
         points: Sequence[tuple[int, float, float, float]],
         current: int,
         path: NDArray[np.int64],
-        top: list[Place],
-        route_to: int | None,
-    ) -> tuple[dict[int, Duration], Route | None]:
-        """Remaining time from the current segment to each place, along the MAP route, in the band of the last
-        point, at the pace of the trip so far (its current piece: since the last break); and the MAP route to
-        ``route_to`` (one of the places) from the same search."""
-        times = self.times(session, resolved)
+        band: int | None,
+    ) -> Pace:
+        """The trip's pace so far, in the band of the last point: its current piece (since the last break)."""
         last_t = float(points[-1][3])
-        band = times.band(last_t if last_t == last_t else time.time())
         breaks = state.matcher.break_points
         first = breaks[-1].before if breaks else 0
         first_t = float(points[min(first, len(points) - 1)][3])
-        elapsed = last_t - first_t
         driven = path if path.shape[0] else np.array([current], dtype=np.int64)
-        pace = times.trip_pace(elapsed, driven, band)  # untimed (NaN): the prior pace
-        goals = [p.segment for p in top]
-        return times.remaining(resolved.weights.planner, current, goals, band, pace, route_to=route_to)
+        return times.trip_pace(last_t - first_t, driven, band)  # untimed (NaN): the prior pace
 
     def live_points(self, session: Session, trip_id: str, stored: int) -> list[tuple[int, float, float, float]]:
         """A live trip's ``stored`` points (seq, lon, lat, t; by seq): from this process's cache when it has

@@ -40,6 +40,7 @@ class ServedTimes:
     effect: IncidentEffect | None = None  # incidents in force: slower and closed segments
     _fastest: dict[int, RoutePlanner] = field(default_factory=dict, repr=False)
     _moments: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = field(default_factory=dict, repr=False)
+    _columns: dict[int, NDArray[np.float64]] = field(default_factory=dict, repr=False)  # (m, 2) moments per band
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     @property
@@ -133,9 +134,27 @@ class ServedTimes:
         ``route_to`` (one of the goals), that cheapest route too, from the same search (None out of reach)."""
         if not goals:
             return {}, None
+        sums, route = self.remaining_sums(planner, current, goals, band, route_to=route_to)
+        return self.at_pace(current, goals, band, pace, sums), route
+
+    def remaining_sums(
+        self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, *, route_to: int | None = None
+    ) -> tuple[NDArray[np.float64], Route | None]:
+        """(q, 2) the band's summed means and variances over the segments after ``current`` on ``planner``'s
+        cheapest route to each of the q ``goals`` (NaN out of reach), and the route to ``route_to``: the part of
+        ``remaining`` that depends on where the car is, not on its pace (a live trip keeps it while it stays
+        on one segment)."""
+        slot = -1 if self.model is None or band is None else band
+        columns = self._columns.get(slot)
+        if columns is None:
+            columns = self._columns[slot] = np.column_stack(self.moments(band))
+        return planner.sums_and_route(current, np.asarray(goals, dtype=np.int64), columns, route_to)
+
+    def at_pace(
+        self, current: int, goals: list[int], band: int | None, pace: Pace, sums: NDArray[np.float64]
+    ) -> dict[int, Duration]:
+        """Each goal's remaining duration at ``pace`` from its ``remaining_sums`` row (out of reach: left out)."""
         mean, var = self.moments(band)
-        columns = np.column_stack([mean, var])
-        sums, route = planner.sums_and_route(current, np.asarray(goals, dtype=np.int64), columns, route_to)
         out: dict[int, Duration] = {}
         for goal, (m, v) in zip(goals, sums, strict=True):
             if not np.isfinite(m):
@@ -151,4 +170,4 @@ class ServedTimes:
             mu, sigma = log_normal_parameters(np.array([m]), np.array([v]), pace)
             low, high = log_normal_quantiles(mu, sigma, (LOW, HIGH))[0]
             out[goal] = Duration(float(np.exp(mu[0] + sigma[0] ** 2 / 2)), (float(low), float(high)))
-        return out, route
+        return out

@@ -1,0 +1,50 @@
+"""Issue 19: a live update whose car has stayed on its segment reuses the last posterior's places, guess and
+route sums (``LiveAnswer``) and answers exactly as a server that computes everything afresh."""
+
+from __future__ import annotations
+
+from app.db.tables import Network
+from app.services.predictor import Predictor
+
+
+def _answer(update: dict) -> dict:
+    route = update["route"]
+    return {
+        "current": update["current_segment"],
+        "places": [(p.segment, round(p.probability, 12), p.lon, p.lat) for p in update["destinations"]],
+        "guess": update["best_guess"],
+        "route": None if route is None else [int(s) for s in route.segments],
+        "etas": {goal: (d.mean_s, d.interval_s) for goal, d in update["etas"].items()},
+    }
+
+
+def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh(world):
+    points = world.timed_points(world.fresh_trips[2])
+    half = points[: len(points) // 2]
+    lon, lat, t = half[-1]
+    stopped = [*half, *([lon, lat, t + 15.0 * i] for i in range(1, 6))]  # waiting at a light: five more points
+    trace = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(stopped)]
+    solves: list[str] = []
+    kept = Predictor(world.data_dir, on_solve=lambda kind, seconds: solves.append(kind))
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        resolved = kept.resolve(session, network, world.user)
+        answers = []
+        for n in range(1, len(trace) + 1):
+            before = len(solves)
+            answers.append(_answer(kept.live_update(session, resolved, world.user, "trip", trace[:n], 3)))
+            if n > len(half):  # same segment as the point before: no new posterior, no new search
+                assert answers[-1]["current"] == answers[-2]["current"]
+                assert "destination" not in solves[before:] and "eta" not in solves[before:], solves[before:]
+        assert answers[-1]["places"] and answers[-1]["etas"]
+        # Each answer as a predictor that never saw the trip gives it (its cache holds nothing to reuse).
+        for n in (len(half), len(half) + 1, len(trace)):
+            afresh = Predictor(world.data_dir)
+            fresh_resolved = afresh.resolve(session, network, world.user)
+            assert (
+                _answer(afresh.live_update(session, fresh_resolved, world.user, "trip", trace[:n], 3)) == answers[n - 1]
+            )
+        # Another k is another answer: computed, not reused.
+        before = len(solves)
+        more = _answer(kept.live_update(session, resolved, world.user, "trip", trace, 5))
+        assert "destination" in solves[before:] and len(more["places"]) >= len(answers[-1]["places"])
