@@ -67,7 +67,8 @@ class RequestLimits:
         deadline = asyncio.get_running_loop().time() + self.body_timeout_s
         while True:
             try:
-                message = await asyncio.wait_for(receive(), deadline - asyncio.get_running_loop().time())
+                async with asyncio.timeout_at(deadline):  # no task per message, as wait_for would make
+                    message = await receive()
             except TimeoutError:
                 detail = f"the body did not arrive within {self.body_timeout_s:g} s"
                 await self._refuse(scope, receive, send, 408, "RequestTimeout", detail)
