@@ -52,6 +52,13 @@ class Settings(BaseSettings):
     body_timeout_s: float = Field(
         default=30.0, gt=0, description="a request body must arrive within this many seconds (408 after)"
     )
+    request_threads: int = Field(
+        default=8,
+        ge=1,
+        le=256,
+        description="threads per `procab serve` process running requests' blocking work (database, model); "
+        "past a few they only contend for Python's interpreter lock",
+    )
     max_connections: int = Field(
         default=512, ge=1, description="connections and tasks one `procab serve` process holds at once (503 after)"
     )

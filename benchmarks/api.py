@@ -120,8 +120,17 @@ class Recorder:
 
 
 POINTS = "POST /v1/trips/{id}/points"
-#: seconds of load before anything is recorded: every car starts its trip at once, a burst no fleet sends
+#: seconds of load before anything is recorded: every car starts its trip in its first START_S seconds, a
+#: burst no fleet sends (at a few hundred cars, all in one second, its backlog outlasted the warm-up)
 WARM_UP_S = 5.0
+START_S = 4
+
+
+def _phase(i: int) -> float:
+    """Car i's start: second i mod START_S, and within it a low-discrepancy offset (cars are not in step)."""
+    return float(i % START_S) + (i * 0.6180339887498949) % 1.0
+
+
 #: new trips a second during the recorded load (each another car, streaming until the end)
 ARRIVALS_PER_S = 0.5
 FIRST_POINT = "… a trip's first point (its prior and Z(o→·))"
@@ -209,14 +218,14 @@ async def run_load(
     with_others: bool,
 ) -> Recorder:
     """``trips`` cars at 1 point/s (each alternating between ``servers``), with routes and predictions at
-    4/s and 2/s if asked, and /healthz at 4/s, for ``seconds`` after a warm-up of ``WARM_UP_S`` (all the
-    cars start their trips in its first second: not recorded); from then on a new trip starts every
+    4/s and 2/s if asked, and /healthz at 4/s, for ``seconds`` after a warm-up of ``WARM_UP_S`` (the cars
+    start their trips in its first ``START_S`` seconds: not recorded); from then on a new trip starts every
     ``1 / ARRIVALS_PER_S`` s (another car), whose first point is recorded apart."""
     rec = Recorder(after=time.perf_counter() + WARM_UP_S)
     headers = {"authorization": f"Bearer {key}"}
     stop = time.perf_counter() + WARM_UP_S + seconds
     tasks = [
-        live_trip(servers, headers, rec, traces[i % len(traces)], users[i % len(users)], 1.0, i / trips, stop)
+        live_trip(servers, headers, rec, traces[i % len(traces)], users[i % len(users)], 1.0, _phase(i), stop)
         for i in range(trips)
     ]
     arrivals = int(seconds * ARRIVALS_PER_S)

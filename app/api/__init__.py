@@ -6,6 +6,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
 
+import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from sqlalchemy import select
@@ -68,6 +69,9 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Requests' blocking work (database, model) runs on this many threads: past a few, more only queue on
+        # the interpreter lock, and a request waits longer for the lock than it would in line for a thread.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
         if settings.preload_networks:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():

@@ -69,6 +69,18 @@ class Caller:
 
 
 def caller(state: StateDep, db: SessionDep, authorization: Annotated[str | None, Header()] = None) -> Caller:
+    """The caller's key, checked in a transaction of its own: FastAPI runs the handler in another hop to the
+    thread pool, and a request waiting for a thread must not hold a pooled connection meanwhile (under load,
+    requests queued with connections held emptied the pool, and the running ones timed out waiting for one)."""
+    try:
+        return authenticate(state, db, authorization)
+    finally:
+        db.rollback()  # nothing was written: this only hands the connection back
+
+
+def authenticate(state: AppState, db: Session, authorization: str | None) -> Caller:
+    """The key in ``authorization`` (a Bearer header), its role and user, and the per-key rate limit; a 401
+    or 429 ``ApiError`` otherwise. Reads in ``db``'s transaction (the serving generation, on a miss the key)."""
     if not state.settings.require_auth:
         return Caller(None, "admin", None)
     if not authorization:

@@ -7,7 +7,7 @@ middleware, routing, dependency solver and body parsing, and more on the thread 
 wrappers — for a request whose dependencies are always the same three.
 
 ``HotPoints`` answers it with the very handler the router documents (``trips.add_points``) and the very
-dependencies (``deps.caller`` and a session), the body parsed by the same model (``LivePointsIn``), errors
+dependencies (``deps.authenticate`` and a session), the body parsed by the same model (``LivePointsIn``), errors
 written by the same functions (``errors.api_problem``/``domain_problem``), behind the same ``RequestLimits``
 and timed under the same route label — one hop to the thread pool and nothing else. A body the model
 refuses is handed, unchanged, to the FastAPI app, so an invalid request gets exactly the answer it always
@@ -26,7 +26,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from app.api.deps import AppState, caller
+from app.api.deps import AppState, authenticate
 from app.api.errors import ApiError, api_problem, domain_problem
 from app.api.limits import RequestLimits, replay_body
 from app.api.routers import trips
@@ -85,7 +85,7 @@ class HotPoints:
         state = self.state
         try:
             with state.factory() as db:
-                who = caller(state, db, authorization)
+                who = authenticate(state, db, authorization)  # and the handler, in one transaction
                 return trips.add_points(trip_id, body, state, db, who)
         except ApiError as exc:
             return api_problem(exc, path)

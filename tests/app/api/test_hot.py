@@ -119,3 +119,25 @@ def test_the_hot_path_keeps_the_request_limits(world):
                               headers={**headers, "content-type": "application/json"})  # fmt: skip
         assert missing.status_code == 404 and missing.json()["code"] == "NotFound"
         assert missing.json()["instance"] == "/v1/trips/no-such-trip/points"
+
+
+def test_the_key_check_hands_its_connection_back_and_requests_run_on_the_set_threads(world):
+    """A FastAPI handler runs in a second hop to the thread pool: between the two, a request waiting for a
+    thread must hold no pooled connection (under load, such requests emptied the pool and the running ones
+    timed out waiting for a connection: 500s). And requests run on ``request_threads`` threads."""
+    import anyio.to_thread
+
+    from app.api.deps import authenticate, caller
+
+    app = create_app(world.settings(request_threads=3))
+    state = app.state.procab
+    with state.factory() as db:
+        who = caller(state, db, f"Bearer {world.client_key}")
+        assert who.user == world.user and not db.in_transaction()
+        assert authenticate(state, db, f"Bearer {world.client_key}") == who and db.in_transaction()
+
+    async def tokens() -> float:
+        return anyio.to_thread.current_default_thread_limiter().total_tokens
+
+    with TestClient(app) as client:
+        assert client.portal.call(tokens) == 3
