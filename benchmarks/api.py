@@ -97,7 +97,7 @@ class Recorder:
         self.latency: dict[str, list[float]] = defaultdict(list)
         self.errors: dict[str, int] = defaultdict(int)
         self.refused: dict[str, int] = defaultdict(int)
-        self.answers: dict[str, Any] = {}  # a trip's last answer (two-server comparison)
+        self.answers: dict[str, Any] = {}  # a trip's (trace, user, seq, answer) at its last answer
 
     async def call(self, name: str, request: Awaitable[Answer]) -> Answer | None:
         started = time.perf_counter()
@@ -164,7 +164,7 @@ async def live_trip(
             name = POINTS if seq else FIRST_POINT
             answer = await rec.call(name, connection.request("POST", f"/v1/trips/{trip_id}/points", body))
             if answer is not None and answer.status_code == 200:
-                rec.answers[trip_id] = (seq, answer.body)
+                rec.answers[trip_id] = (trace, user, seq, answer.body)
             await asyncio.sleep(max(0.0, start + (seq + 1) * interval - time.perf_counter()))
     finally:
         for connection in connections:
@@ -373,17 +373,16 @@ def _comparable(body: bytes) -> dict[str, Any]:
     return {key: answer[key] for key in ("points", "matched", "destinations", "best_guess", "route")}
 
 
-async def replay(
-    server: tuple[str, int], key: str, traces: list[Any], users: list[str], last: list[int]
-) -> list[bytes]:
-    """Trip i's first last[i] + 1 points, one request each, to a fresh trip on one server; its last answers."""
+async def replay(server: tuple[str, int], key: str, trips: list[tuple[Any, str, int]]) -> list[bytes]:
+    """Each (trace, user, last seq) trip's points up to that seq, one request each, to a fresh trip on one
+    server; its last answers."""
     connection = Connection(*server, {"authorization": f"Bearer {key}"})
     out = []
-    for i, seq_end in enumerate(last):
-        created = await connection.request("POST", "/v1/trips", {"user_id": users[i % len(users)]})
+    for trace, user, seq_end in trips:
+        created = await connection.request("POST", "/v1/trips", {"user_id": user})
         trip_id = created.json()["trip_id"]
         answer = None
-        for seq, (lon, lat, t) in enumerate(traces[i % len(traces)].points[: seq_end + 1]):
+        for seq, (lon, lat, t) in enumerate(trace.points[: seq_end + 1]):
             body = {"points": [{"seq": seq, "lon": float(lon), "lat": float(lat), "t": float(t)}]}
             answer = await connection.request("POST", f"/v1/trips/{trip_id}/points", body)
         assert answer is not None
@@ -483,9 +482,9 @@ def two_servers(data_dir: Path, url: str, key: str, traces: list[Any], users: li
     try:
         _run(run_load(servers, key, traces, users, 8, 8.0, False))  # warm both
         rec = _run(run_load(servers, key, traces, users, 32, seconds, False))
-        trips = list(rec.answers.items())
-        alone = asyncio.run(replay(servers[0], key, traces, users, [seq for _, (seq, _) in trips]))  # type: ignore[arg-type]
-        pairs = [(_comparable(body), _comparable(other)) for (_, (_, body)), other in zip(trips, alone, strict=True)]
+        trips = list(rec.answers.values())
+        alone = asyncio.run(replay(servers[0], key, [(trace, user, seq) for trace, user, seq, _ in trips]))
+        pairs = [(_comparable(body), _comparable(other)) for (*_, body), other in zip(trips, alone, strict=True)]
         same = sum(x == y for x, y in pairs)
         differ = sorted({key for x, y in pairs for key in x if x[key] != y[key]})
         p50, p99 = rec.percentiles(POINTS)

@@ -45,8 +45,9 @@ def path_geometry(network: RoadNetwork, segments: NDArray[np.int64], fmt: Geomet
 def line_geometry(line: NDArray[np.float64], fmt: GeometryFormat) -> Any:
     """(p, 2) [lon, lat] points as a GeoJSON LineString or a polyline6 string (6 decimals: ~0.1 m); a point
     that rounds to the one before it (a projection next to a vertex) is left out, both ends always kept."""
-    rounded = [[round(float(x), 6), round(float(y), 6)] for x, y in line]
-    coordinates = [p for i, p in enumerate(rounded) if i == 0 or i == len(rounded) - 1 or p != rounded[i - 1]]
+    rounded = [[round(x, 6), round(y, 6)] for x, y in np.asarray(line, dtype=np.float64).tolist()]
+    last = len(rounded) - 1
+    coordinates = [p for i, p in enumerate(rounded) if i == 0 or i == last or p != rounded[i - 1]]
     if len(coordinates) >= 3 and coordinates[-1] == coordinates[-2]:
         del coordinates[-2]
     if fmt == "polyline6":
