@@ -28,6 +28,13 @@ class Settings(BaseSettings):
         description="memory for the solver state of weights rows per API process (~5 MB a row on Porto); the "
         "least recently used rows are dropped beyond it and rebuilt on their next request",
     )
+    live_trips_cache_mb: float = Field(
+        default=1024.0,
+        gt=0,
+        description="memory for live trips' trackers per API process (three vectors over the network's segments "
+        "a trip, ~0.9 MB on Porto); the least recently updated trips are dropped beyond it and rebuilt from "
+        "their stored points when they send again",
+    )
     pretouch: bool = Field(
         default=True,
         description="touch the memory the weights cache may take when a network is loaded (resident from the "

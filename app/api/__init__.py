@@ -57,6 +57,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     predictor = Predictor(
         settings.data_dir,
         weights_memory_mb=settings.weights_cache_mb,
+        live_memory_mb=settings.live_trips_cache_mb,
         pretouch=pretouch,
         on_cache_lookup=metrics.cache_lookup,
         on_solve=metrics.solve,

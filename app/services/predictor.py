@@ -256,6 +256,12 @@ class LiveState:
     def points_seen(self) -> int:
         return len(self.points)
 
+    @property
+    def nbytes(self) -> int:
+        """What the trip holds that grows with the network: its tracker's vectors (its points and Viterbi
+        state are small beside them)."""
+        return 0 if self.tracker is None else self.tracker.nbytes
+
 
 @dataclass(frozen=True)
 class LiveAnswer:
@@ -322,6 +328,7 @@ class Predictor:
         weights_capacity: int = 4096,
         weights_memory_mb: float = 512.0,
         trips_capacity: int = 4096,
+        live_memory_mb: float = 1024.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
         pretouch: bool = False,
@@ -336,7 +343,13 @@ class Predictor:
             max_bytes=int(weights_memory_mb * 2**20),
         )
         self._residual_graphs: LRU[tuple[int, int], TurnGraph] = LRU(8, "residual_graph", on_cache_lookup)
-        self._live: LRU[str, LiveState] = LRU(trips_capacity, "live_trip", on_cache_lookup)
+        self._live: LRU[str, LiveState] = LRU(
+            trips_capacity,
+            "live_trip",
+            on_cache_lookup,
+            weigh=lambda state: state.nbytes,
+            max_bytes=int(live_memory_mb * 2**20),
+        )
         self._ends: LRU[tuple[int, int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
@@ -799,6 +812,8 @@ class Predictor:
         if state.tracker is None or state.tracker.origin != origin:
             prior = self.prior(session, served, user, origin, resolved.incidents)
             state.tracker = DestinationTracker(weights.solver, prior, origin)
+            state.tracker.probability(current)  # its vectors, all of them, before it is weighed
+            self._live.put(trip_id, state)  # weighed again: the cache's bytes count the new tracker
         tracker, planner = state.tracker, weights.planner
         times = self.times(session, resolved)
         last_t = float(points[-1][3])
@@ -867,4 +882,7 @@ class Predictor:
 
     def cache_sizes(self) -> dict[str, tuple[int, int]]:
         """(entries, bytes) of the caches that hold solver state (bytes only where they are weighed)."""
-        return {"weights": (len(self._weights), self._weights.nbytes), "live_trip": (len(self._live), 0)}
+        return {
+            "weights": (len(self._weights), self._weights.nbytes),
+            "live_trip": (len(self._live), self._live.nbytes),
+        }

@@ -112,6 +112,13 @@ class DestinationTracker:
         self._probability: NDArray[np.float64] | None = None
 
     @property
+    def nbytes(self) -> int:
+        """Bytes of the (m,) vectors it holds now."""
+        held = (self.prior, self.z_from_origin, self._log_z_from_origin, self._log_prior, self._log_posterior,
+                self._probability)  # fmt: skip
+        return int(sum(a.nbytes for a in held if a is not None))
+
+    @property
     def log_prior(self) -> NDArray[np.float64]:
         if self._log_prior is None:
             with np.errstate(divide="ignore"):

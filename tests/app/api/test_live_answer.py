@@ -48,3 +48,35 @@ def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh
         before = len(solves)
         more = _answer(kept.live_update(session, resolved, world.user, "trip", trace, 5))
         assert "destination" in solves[before:] and len(more["places"]) >= len(answers[-1]["places"])
+
+
+def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(world):
+    """The live-trip cache weighs each trip by its tracker's vectors (three over the segments) and drops the
+    least recently updated beyond ``live_memory_mb``; a dropped trip is rebuilt from its points, alike."""
+    trips = {}
+    for name, segments in (("a", world.fresh_trips[0]), ("b", world.fresh_trips[1])):
+        points = world.timed_points(segments)
+        trips[name] = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(points[: len(points) // 2])]
+    m = world.network.n_segments
+    roomy, tight = Predictor(world.data_dir), Predictor(world.data_dir, live_memory_mb=(4 * m * 8) / 2**20)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        answers = {}
+        for predictor in (roomy, tight):
+            resolved = predictor.resolve(session, network, world.user)
+            for name, points in trips.items():
+                answers[predictor, name] = _answer(
+                    predictor.live_update(session, resolved, world.user, name, points, 3)
+                )
+        entries, held = roomy.cache_sizes()["live_trip"]
+        assert entries == 2 and held == 2 * 3 * m * 8  # prior, Z(o→·) and the posterior, per trip
+        entries, held = tight.cache_sizes()["live_trip"]
+        assert entries == 1 and held == 3 * m * 8  # room for one: trip a was dropped
+        assert answers[tight, "a"] == answers[roomy, "a"] and answers[tight, "b"] == answers[roomy, "b"]
+        resolved = tight.resolve(session, network, world.user)
+        more = trips["a"] + [(len(trips["a"]), *world.timed_points(world.fresh_trips[0])[len(trips["a"])])]
+        again = _answer(tight.live_update(session, resolved, world.user, "a", more, 3))
+        fresh = Predictor(world.data_dir)
+        assert again == _answer(
+            fresh.live_update(session, fresh.resolve(session, network, world.user), world.user, "a", more, 3)
+        )
