@@ -23,6 +23,7 @@ from typing import Any
 
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import Headers
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -35,8 +36,8 @@ from models.errors import ProcabError
 
 log = logging.getLogger(__name__)
 
-ROUTE = "/v1/trips/{trip_id}/points"
-_PREFIX, _SUFFIX = "/v1/trips/", "/points"
+_PREFIX, _SUFFIX = trips.router.prefix + "/", "/points"
+ROUTE = _PREFIX + "{trip_id}" + _SUFFIX  # the router's path: the metrics label
 
 
 def trip_of(scope: Scope) -> str | None:
@@ -72,9 +73,10 @@ class HotPoints:
         started = time.perf_counter()
         status = 500
         try:
-            path = scope["path"]
-            trip_id = path[len(_PREFIX) : -len(_SUFFIX)]
-            response = await run_in_threadpool(self._serve, path, trip_id, body, _header(scope, b"authorization"))
+            path, trip_id = scope["path"], trip_of(scope)
+            assert trip_id is not None  # only such requests are sent here
+            authorization = Headers(scope=scope).get("authorization")
+            response = await run_in_threadpool(self._serve, path, trip_id, body, authorization)
             status = response.status_code
             await response(scope, receive, send)
         finally:
@@ -94,10 +96,3 @@ class HotPoints:
         except Exception:
             log.exception("POST %s failed", path)
             return Response("Internal Server Error", status_code=500, media_type="text/plain")
-
-
-def _header(scope: Scope, name: bytes) -> str | None:
-    for key, value in scope.get("headers", ()):
-        if key.lower() == name:
-            return str(value.decode("latin-1"))
-    return None

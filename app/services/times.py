@@ -58,9 +58,13 @@ class ServedTimes:
     def incidents(self) -> bool:
         return self.effect is not None and not self.effect.empty
 
+    def _slot(self, band: int | None) -> int:
+        """The key of a band's cached arrays: −1 for posted speeds (or no band)."""
+        return -1 if self.model is None or band is None else band
+
     def moments(self, band: int | None) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(mean_s, variance_s2) (m,) of each whole segment in ``band`` (slowed by the incidents in force)."""
-        slot = -1 if self.model is None or band is None else band
+        slot = self._slot(band)
         found = self._moments.get(slot)
         if found is None:  # the model keeps its own per band; here the incidents' factors, once
             found = self._moments[slot] = self._compute_moments(band)
@@ -81,7 +85,7 @@ class ServedTimes:
         if (self.model is None or band is None) and not self.incidents:
             assert self.posted_fastest is not None
             return self.posted_fastest
-        slot = -1 if self.model is None or band is None else band
+        slot = self._slot(band)
         with self._lock:  # one build per band, whichever request asks first
             planner = self._fastest.get(slot)
             if planner is None:
@@ -119,32 +123,15 @@ class ServedTimes:
             return prior_pace(self.model.moments.tau2)
         return pace_posterior(self.model.moments.tau2, elapsed_s, expected, spread / expected**2)
 
-    def remaining(
-        self,
-        planner: RoutePlanner,
-        current: int,
-        goals: list[int],
-        band: int | None,
-        pace: Pace,
-        *,
-        route_to: int | None = None,
-    ) -> tuple[dict[int, Duration], Route | None]:
-        """From the middle of ``current`` to the middle of each goal along ``planner``'s cheapest route, at the
-        trip's pace (one search that stops at the farthest goal); goals out of reach are left out. With
-        ``route_to`` (one of the goals), that cheapest route too, from the same search (None out of reach)."""
-        if not goals:
-            return {}, None
-        sums, route = self.remaining_sums(planner, current, goals, band, route_to=route_to)
-        return self.at_pace(current, goals, band, pace, sums), route
-
     def remaining_sums(
         self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, *, route_to: int | None = None
     ) -> tuple[NDArray[np.float64], Route | None]:
         """(q, 2) the band's summed means and variances over the segments after ``current`` on ``planner``'s
-        cheapest route to each of the q ``goals`` (NaN out of reach), and the route to ``route_to``: the part of
-        ``remaining`` that depends on where the car is, not on its pace (a live trip keeps it while it stays
-        on one segment)."""
-        slot = -1 if self.model is None or band is None else band
+        cheapest route to each of the q ``goals`` (one search that stops at the farthest; NaN out of reach),
+        and the cheapest route to ``route_to`` (one of the goals; None when not asked or out of reach) from the
+        same search. What a remaining time depends on where the car is, not on its pace (a live trip keeps it
+        while it stays on one segment); ``at_pace`` turns it into durations."""
+        slot = self._slot(band)
         columns = self._columns.get(slot)
         if columns is None:
             columns = self._columns[slot] = np.column_stack(self.moments(band))
