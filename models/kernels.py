@@ -310,20 +310,28 @@ def _lower_bound(
     cost_per_metre: float,
     from_landmark: NDArray[np.float64],
     to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
 ) -> float:
     """An admissible, consistent bound on the cost s→goal: the larger of the great-circle bound and the ALT
-    landmark bounds max(d(L, g) − d(L, s), d(s, L) − d(g, L)) (triangle inequality)."""
+    landmark bound α·max_L max(d(L, g) − d(L, s), d(s, L) − d(g, L)) + φ(s) − φ(g) (triangle inequality), the
+    landmark distances d taken under other costs (``RoutePlanner.borrow_landmarks``: α = ``landmark_scale``,
+    φ = ``landmark_shift`` (m,); under the searched costs themselves α = 1, φ = 0)."""
     bound = 0.0
     if cost_per_metre > 0.0:
         bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
-    for landmark in range(from_landmark.shape[1]):
+    n_landmarks = from_landmark.shape[1]
+    if n_landmarks == 0:
+        return bound
+    landmarks = -np.inf
+    for landmark in range(n_landmarks):
         ahead = from_landmark[goal, landmark] - from_landmark[s, landmark]
-        if ahead > bound:
-            bound = ahead
+        if ahead > landmarks:
+            landmarks = ahead
         behind = to_landmark[s, landmark] - to_landmark[goal, landmark]
-        if behind > bound:
-            bound = behind
-    return bound
+        if behind > landmarks:
+            landmarks = behind
+    return max(bound, landmark_scale * landmarks + landmark_shift[s] - landmark_shift[goal])
 
 
 @njit(cache=True, nogil=True)
@@ -336,6 +344,8 @@ def astar(
     cost_per_metre: float,
     from_landmark: NDArray[np.float64],
     to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
     origin: int,
     goal: int,
     distance: NDArray[np.float64],
@@ -345,7 +355,8 @@ def astar(
 
     Bounds (see ``_lower_bound``): cost_per_metre × great-circle distance between segment ends, admissible
     when no turn costs less per metre of the segment it enters (0 disables it), and landmark distances
-    ``from_landmark``/``to_landmark`` (m, L) under the same costs (L may be 0). ``distance`` (m,) must arrive
+    ``from_landmark``/``to_landmark`` (m, L), under other costs with ``landmark_scale`` and ``landmark_shift``
+    (``_lower_bound``; L may be 0). ``distance`` (m,) must arrive
     filled with +inf and ``predecessor_turn`` (m,) with -1; on return they hold the search tree. Returns the
     number of segments settled, or -1 when the goal cannot be reached.
     """
@@ -372,7 +383,17 @@ def astar(
             if candidate < distance[t] and not settled_flag[t]:
                 distance[t] = candidate
                 predecessor_turn[t] = j
-                h = _lower_bound(t, goal, end_lon_rad, end_lat_rad, cost_per_metre, from_landmark, to_landmark)
+                h = _lower_bound(
+                    t,
+                    goal,
+                    end_lon_rad,
+                    end_lat_rad,
+                    cost_per_metre,
+                    from_landmark,
+                    to_landmark,
+                    landmark_scale,
+                    landmark_shift,
+                )
                 size = _heap_push(keys, items, size, candidate + h, t)
     return -1
 
@@ -439,6 +460,36 @@ def lu_numeric(
 
 
 @njit(cache=True, nogil=True)
+def _bound_to_set(
+    s: int,
+    floor: float,
+    to_set_from: NDArray[np.float64],
+    from_set_to: NDArray[np.float64],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+) -> float:
+    """An admissible, consistent bound on min_j (d(s, t_j) + e_j) over a set of targets with end costs e:
+    the larger of ``floor`` = min_j e_j and φ(s) + max_L max(A_L − α d(L, s), α d(s, L) − B_L), where
+    A_L = ``to_set_from[L]`` = min_j (α d(L, t_j) + e_j − φ(t_j)) and B_L = ``from_set_to[L]`` =
+    max_j (α d(t_j, L) − e_j + φ(t_j)) make ``_lower_bound``'s landmark terms hold for every j at once (a
+    minimum, and a maximum, of consistent bounds is consistent); α = ``landmark_scale``, φ = ``landmark_shift``."""
+    n_landmarks = from_landmark.shape[1]
+    if n_landmarks == 0:
+        return floor
+    landmarks = -np.inf
+    for landmark in range(n_landmarks):
+        ahead = to_set_from[landmark] - landmark_scale * from_landmark[s, landmark]
+        if ahead > landmarks:
+            landmarks = ahead
+        behind = landmark_scale * to_landmark[s, landmark] - from_set_to[landmark]
+        if behind > landmarks:
+            landmarks = behind
+    return max(floor, landmark_shift[s] + landmarks)
+
+
+@njit(cache=True, nogil=True)
 def cheapest_to_any(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
@@ -447,43 +498,57 @@ def cheapest_to_any(
     start_cost: NDArray[np.float64],
     targets: NDArray[np.int64],
     end_cost: NDArray[np.float64],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
     distance: NDArray[np.float64],
     predecessor_turn: NDArray[np.int64],
 ) -> int:
-    """Dijkstra from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
-    ``turn_cost`` (k,), until the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,)
-    is certain: it stops once the smallest key in the heap plus the least end cost of a target not yet
-    settled cannot beat the best total found. ``distance`` (m,) must arrive filled with +inf and
+    """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
+    ``turn_cost`` (k,), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
+    guided by landmark distances ``from_landmark``/``to_landmark`` (m, L), with ``landmark_scale`` and
+    ``landmark_shift`` as in ``_lower_bound`` (L may be 0: then it is Dijkstra), through ``_bound_to_set``;
+    it stops once the smallest key in the heap (distance + bound) cannot beat the best total found.
+    ``distance`` (m,) must arrive filled with +inf and
     ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
     target, or -1 when none can be reached."""
     k = turn_targets.shape[0]
     m = distance.shape[0]
+    n_landmarks = from_landmark.shape[1]
     keys = np.empty(k + sources.shape[0] + 1)
     items = np.empty(k + sources.shape[0] + 1, dtype=np.int64)
     settled_flag = np.zeros(m, dtype=np.bool_)
     target_of = np.full(m, -1, dtype=np.int64)
+    floor = np.inf
+    to_set_from = np.full(n_landmarks, np.inf)
+    from_set_to = np.full(n_landmarks, -np.inf)
     for i in range(targets.shape[0]):
         t = targets[i]
         if target_of[t] < 0 or end_cost[i] < end_cost[target_of[t]]:
             target_of[t] = i
+        floor = min(floor, end_cost[i])
+        for landmark in range(n_landmarks):
+            ahead = landmark_scale * from_landmark[t, landmark] + end_cost[i] - landmark_shift[t]
+            to_set_from[landmark] = min(to_set_from[landmark], ahead)
+            behind = landmark_scale * to_landmark[t, landmark] - end_cost[i] + landmark_shift[t]
+            from_set_to[landmark] = max(from_set_to[landmark], behind)
     size = 0
     for i in range(sources.shape[0]):
         s = sources[i]
         if start_cost[i] < distance[s]:
             distance[s] = start_cost[i]
-            size = _heap_push(keys, items, size, start_cost[i], s)
+            h = _bound_to_set(
+                s, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+            )
+            size = _heap_push(keys, items, size, start_cost[i] + h, s)
     remaining = 0
     for t in range(m):
         if target_of[t] >= 0:
             remaining += 1
     best, best_index = np.inf, -1
     while size > 0 and remaining > 0:
-        key = keys[0]
-        least_end = np.inf  # of a target not yet settled
-        for i in range(targets.shape[0]):
-            if not settled_flag[targets[i]] and end_cost[i] < least_end:
-                least_end = end_cost[i]
-        if key + least_end >= best:
+        if keys[0] >= best:
             break
         s = items[0]
         size = _heap_pop(keys, items, size)
@@ -495,9 +560,17 @@ def cheapest_to_any(
             total = distance[s] + end_cost[target_of[s]]
             if total < best:
                 best, best_index = total, target_of[s]
-        size = _relax(
-            s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, True, keys, items, size
-        )
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            candidate = d + turn_cost[j]
+            if candidate < distance[t] and not settled_flag[t]:
+                distance[t] = candidate
+                predecessor_turn[t] = j
+                h = _bound_to_set(
+                    t, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+                )
+                size = _heap_push(keys, items, size, candidate + h, t)
     return best_index
 
 

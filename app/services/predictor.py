@@ -74,6 +74,8 @@ SNAP_RADIUS_M = 200.0
 MATCHERS_PER_NETWORK = 4
 #: live trips get remaining times to this many of their top places (one route search each)
 ETA_PLACES = 5
+#: landmarks of the network's lender (``ServedNetwork.lend_landmarks``)
+LANDMARKS = 12
 
 
 class NoSegmentError(ProcabError):
@@ -166,10 +168,23 @@ class ServedNetwork:
     shortest: RoutePlanner
     travel_time_s: NDArray[np.float64]
     matchers: queue.Queue[MapMatcher] = field(repr=False)
+    #: landmarks for the personalised planners (``lend_landmarks``): built in the background on the newest
+    #: population row's costs served here (~7 MB on Porto, once per network, not per row)
+    lender: Future[RoutePlanner] | None = field(default=None, repr=False)
+    lender_row: int | None = None
 
     @property
     def network(self) -> RoadNetwork:
         return self.graph.network
+
+    def lend_landmarks(self, planner: RoutePlanner) -> None:
+        """Bound ``planner``'s searches by the lender's landmarks once they are built (a weights row's planner
+        has none of its own: they would cost every new row 24 one-to-all searches and ~7 MB; a user's,
+        group's or the population's costs are near the population's, so its landmarks, scaled to a lower
+        bound, guide all of them: ``RoutePlanner.borrow_landmarks``). Cheap after the first call per planner."""
+        lender = self.lender
+        if lender is not None and lender.done() and lender.exception() is None:
+            planner.borrow_landmarks(lender.result())
 
     @cached_property
     def per_length_features(self) -> sp.csr_matrix:
@@ -460,9 +475,12 @@ class Predictor:
             # The factorisation (compiled, without the GIL) runs beside the planner's setup and the first
             # route's search: only the route's probability waits for it.
             factorising = self._factorise.submit(self._timed_factorisation, graph.ordering, rewards)
-            # No per-θ landmark set: it cost a new row ~200 ms, and a route's search starts from every origin
-            # candidate at once (a bounded Dijkstra), which landmarks do not speed up.
+            # No landmark set per row (24 one-to-all searches, ~7 MB on Porto): the network's, built on the
+            # newest population row's costs, is lent to every row's planner (``ServedNetwork.lend_landmarks``).
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
+            if row.scope == "population" and (served.lender_row is None or row.id > served.lender_row):
+                served.lender_row = row.id
+                served.lender = self._factorise.submit(RoutePlanner, served.network, -rewards, landmarks=LANDMARKS)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.
             along = -(served.per_length_features @ theta)
@@ -547,6 +565,7 @@ class Predictor:
         weights = self.weights(served, weights_id, session)
         if not effect.empty:
             weights = self._weights_with(served, weights, effect)
+        served.lend_landmarks(weights.planner)
         return Resolved(served, weights, served_from, effect, times_id)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:

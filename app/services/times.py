@@ -95,8 +95,11 @@ class ServedTimes:
                     assert self.effect is not None
                     closed = self.effect.closed[self.network.turn_targets]
                     costs = costs + np.where(closed, CLOSED_SECONDS, 0.0)
-                # Incidents come and go: no landmarks for a planner that may live minutes.
+                # Incidents come and go: no landmarks of its own for a planner that may live minutes; the posted
+                # speeds' planner lends its own, scaled to a lower bound on these costs.
                 planner = RoutePlanner(self.network, costs, landmarks=0 if self.incidents else 12)
+                if self.incidents and self.posted_fastest is not None:
+                    planner.borrow_landmarks(self.posted_fastest)
                 self._fastest[slot] = planner
             return planner
 

@@ -39,7 +39,8 @@ class RoutePlanner:
     """Cheapest routes for one cost vector (k,) on one network: A* with landmark (ALT) and great-circle bounds.
 
     Build one per cost vector (e.g. per weights row) and reuse it: the landmark distances (2 × ``landmarks``
-    one-to-all searches) and any reweighting are computed once.
+    one-to-all searches) and any reweighting are computed once. A planner built without landmarks can borrow
+    another's (``borrow_landmarks``), scaled down to stay a lower bound on its own costs.
     """
 
     def __init__(self, network: RoadNetwork, turn_cost: NDArray[np.float64], *, landmarks: int = 12) -> None:
@@ -65,14 +66,67 @@ class RoutePlanner:
             # A* bound: no turn costs less per metre of the segment it enters.
             per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
             self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
-        self._from_landmark, self._to_landmark = _landmark_distances(network, self._search_cost, landmarks)
+        from_landmark, to_landmark = _landmark_distances(network, self._search_cost, landmarks)
+        #: (from (m, L), to (m, L), α, φ (m,)): the landmark distances its searches are bounded by, with the
+        #: scale and shift that make them a bound on its own costs (``borrow_landmarks``; its own: 1 and 0).
+        #: One tuple, so that borrowing swaps it whole.
+        shift = np.zeros(network.n_segments if landmarks > 0 else 0)
+        self._landmarks: tuple[NDArray[np.float64], NDArray[np.float64], float, NDArray[np.float64]] = (
+            from_landmark, to_landmark, 1.0, shift,
+        )  # fmt: skip
+        self._owns_landmarks = landmarks > 0
+        self._lender: RoutePlanner | None = None
 
     @property
     def nbytes(self) -> int:
-        """Bytes of this planner's own arrays (costs, reweighting, landmark distances)."""
-        arrays = (self.turn_cost, self._potential, self._from_landmark, self._to_landmark)
+        """Bytes of this planner's own arrays (costs, reweighting, its own landmark distances; borrowed ones
+        are the lender's)."""
+        arrays = [self.turn_cost, self._potential]
+        if self._owns_landmarks:
+            arrays += self._landmarks[:2]
+        arrays.append(self._landmarks[3])  # the shift is its own either way
         shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
+
+    @property
+    def n_landmarks(self) -> int:
+        """How many landmarks bound its searches (own or borrowed; 0: plain Dijkstra)."""
+        return int(self._landmarks[0].shape[1])
+
+    def borrow_landmarks(self, lender: RoutePlanner) -> float:
+        """Bound this planner's searches by ``lender``'s landmark distances (a planner with landmarks of its own,
+        on the same network). With α > 0 such that every turn costs here at least α times what it costs there
+        (c ≥ α·c', turn by turn: α at most c/c' where c' > 0, at least c/c' where c' < 0), every path does too,
+        so α·(the lender's ALT bound, on its reweighted costs) + φ(s) − φ(g), with φ = π − α·π' from the two
+        reweighting potentials, is an admissible and consistent bound on this planner's reweighted costs: the
+        same routes, found with less search the closer the two costs are (a user's weights beside the
+        population's). α is the largest such value; no-op (returns 0) when there is none (a turn that earns
+        here and costs there), when the lender has no landmarks, or when this planner has its own (returns 1).
+        Tried once per lender (a pass over every turn)."""
+        if self._owns_landmarks:
+            return 1.0
+        if lender is self._lender:
+            return self._landmarks[2] if self.n_landmarks else 0.0
+        if lender.network is not self.network:
+            raise ValueError("the lender plans on another network")
+        self._lender = lender
+        lent_from, lent_to, lent_scale, lent_shift = lender._landmarks
+        if lent_from.shape[1] == 0:
+            return 0.0
+        mine, theirs = self.turn_cost, lender.turn_cost
+        positive, negative = theirs > 0.0, theirs < 0.0
+        if (mine[~positive & ~negative] < 0.0).any():
+            return 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            upper = float((mine[positive] / theirs[positive]).min()) if positive.any() else np.inf
+            lower = float((mine[negative] / theirs[negative]).max()) if negative.any() else 0.0
+        if not (0.0 < upper < np.inf and lower <= upper):
+            return 0.0
+        # The lender's own bound may be scaled and shifted too (it borrowed): compose the two.
+        alpha = upper * lent_scale
+        shift = self._potential - upper * (lender._potential - lent_shift)
+        self._landmarks = (lent_from, lent_to, alpha, np.ascontiguousarray(shift))
+        return alpha
 
     def cheapest_between(
         self,
@@ -83,8 +137,9 @@ class RoutePlanner:
     ) -> tuple[int, int, Route] | None:
         """The cheapest pair over many starts and many ends, each priced ``start_costs[i]`` + route cost +
         ``end_costs[j]`` (prices of any sign): (i, j, the route from ``sources[i]`` to ``targets[j]``), or None
-        when no target is reachable. One compiled Dijkstra from every start at once that stops as soon as
-        the best pair is certain (``kernels.cheapest_to_any``), on the reweighted costs."""
+        when no target is reachable. One compiled A* from every start at once, guided by the landmarks towards
+        the whole set of ends, that stops as soon as the best pair is certain (``kernels.cheapest_to_any``), on
+        the reweighted costs."""
         m = self.network.n_segments
         sources = np.ascontiguousarray(sources, dtype=np.int64)
         targets = np.ascontiguousarray(targets, dtype=np.int64)
@@ -103,6 +158,7 @@ class RoutePlanner:
             np.ascontiguousarray(start_costs - self._potential[sources]),
             targets,
             np.ascontiguousarray(end_costs + self._potential[targets]),
+            *self._landmarks,
             distance,
             predecessor,
         )
@@ -190,8 +246,7 @@ class RoutePlanner:
             self._end_lon,
             self._end_lat,
             self.cost_per_metre,
-            self._from_landmark,
-            self._to_landmark,
+            *self._landmarks,
             origin,
             goal,
             distance,

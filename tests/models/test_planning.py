@@ -3,6 +3,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.csgraph import bellman_ford, dijkstra
 
+from models import kernels
 from models.errors import DivergentRewardError
 from models.network.features import travel_time_s, turn_features
 from models.network.planning import NoRouteError, RoutePlanner, profile_turn_costs
@@ -141,19 +142,21 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     assert not feasible_potential(network.turn_offsets, network.turn_targets, cost)[1]
 
 
+@pytest.mark.parametrize("landmarks", [0, 6])
 @pytest.mark.parametrize("shift", [0.0, -0.3])
-def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city, shift):
+def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city, shift, landmarks):
     """Every pair priced start + route + end (prices of both signs), against all-pairs Dijkstra; ``shift``
-    makes some turn costs negative, so the search runs on reweighted costs."""
+    makes some turn costs negative, so the search runs on reweighted costs; with landmarks it is an A*
+    towards the set of ends (the same minimum)."""
     network, cost = city
     cost = cost + shift * np.random.default_rng(3).random(cost.shape[0]) * (cost > 1.0)
-    planner = RoutePlanner(network, cost, landmarks=0)
+    planner = RoutePlanner(network, cost, landmarks=landmarks)
     if cost.min() < 0:
         distances = bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
     else:
         distances = dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
     rng = np.random.default_rng(4)
-    for _ in range(30):
+    for _ in range(60):
         sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
         targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
         starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
@@ -167,6 +170,65 @@ def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city
         np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
         assert route.cost == pytest.approx(cost[route.turns].sum())
         assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+
+
+@pytest.mark.parametrize("shift", [0.0, -0.3])
+def test_borrowed_landmarks_scale_to_a_lower_bound_and_keep_every_route(city, shift):
+    """A planner without landmarks that borrows another's (costs that differ turn by turn, as a user's
+    weights differ from the population's) bounds its searches by α times the lender's bounds (shifted by the
+    two reweighting potentials when costs have both signs), α the largest with c ≥ α·c' on every turn: its
+    routes and cheapest pairs stay the brute-force minima, and it searches less than with no landmarks. A
+    planner with a turn that earns where the lender's costs is refused."""
+    network, base = city
+    rng = np.random.default_rng(11)
+    lent = base + shift * rng.random(base.shape[0]) * (base > 1.0)  # some negative when shifted
+    cost = 0.8 * lent + rng.exponential(0.3, base.shape[0])  # ≥ 0.8 × the lender's, turn by turn
+    lender = RoutePlanner(network, lent, landmarks=8)
+    planner = RoutePlanner(network, cost, landmarks=0)
+    assert planner.n_landmarks == 0
+    alpha = planner.borrow_landmarks(lender)
+    assert alpha >= 0.8 and (cost - alpha * lent >= -1e-12).all()
+    assert (cost - alpha * (1 + 1e-6) * lent < 0).any()  # the largest such α
+    assert planner.n_landmarks == 8 and planner.nbytes < lender.nbytes  # the distances are the lender's
+    assert planner.borrow_landmarks(lender) == alpha  # once per lender
+    if cost.min() < 0:
+        distances = bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
+    else:
+        distances = dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
+    for origin, goal in rng.integers(0, network.n_segments, (40, 2)):
+        if not np.isfinite(distances[origin, goal]):
+            continue
+        route = planner.route(int(origin), int(goal))
+        assert route.cost == pytest.approx(distances[origin, goal], rel=1e-9, abs=1e-9)
+    for _ in range(40):
+        sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
+        totals = starts[:, None] + distances[np.ix_(sources, targets)] + ends[None, :]
+        found = planner.cheapest_between(sources, starts, targets, ends)
+        assert (found is None) == (not np.isfinite(totals).any())
+        if found is not None:
+            i, j, route = found
+            assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+    # It searches less: segments reached on the way, guided against unguided, over the same pairs.
+    plain = RoutePlanner(network, cost, landmarks=0)
+    reached = {}
+    for name, which in (("guided", planner), ("plain", plain)):
+        total = 0
+        for origin, goal in np.random.default_rng(5).integers(0, network.n_segments, (30, 2)):
+            distance = np.full(network.n_segments, np.inf)
+            kernels.cheapest_to_any(
+                network.turn_offsets, network.turn_targets, which._search_cost, np.array([origin]), np.zeros(1),
+                np.array([goal]), np.zeros(1), *which._landmarks, distance, np.full(network.n_segments, -1),
+            )  # fmt: skip
+            total += int(np.isfinite(distance).sum())
+        reached[name] = total
+    assert reached["guided"] < 0.8 * reached["plain"]
+    # A turn that earns here where the lender's costs: no positive α, nothing borrowed.
+    earning = cost.copy()
+    earning[np.argmax(lent > 0)] = -0.1
+    refused = RoutePlanner(network, earning, landmarks=0)
+    assert refused.borrow_landmarks(lender) == 0.0 and refused.n_landmarks == 0
 
 
 @pytest.mark.parametrize("signed", [False, True])

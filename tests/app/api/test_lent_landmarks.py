@@ -1,0 +1,48 @@
+"""Issue 19: personalised route searches are guided by the network's landmarks, built once on the population
+row's costs and lent, scaled to a lower bound, to every weights row's planner — with the same routes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.db.tables import Network
+from app.services.predictor import LANDMARKS, Predictor
+from models.network.planning import RoutePlanner
+
+
+def test_every_weights_row_borrows_the_population_rows_landmarks_and_routes_alike(world):
+    predictor = Predictor(world.data_dir)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        user = predictor.resolve(session, network, world.user)
+        assert user.served_from == "user"
+        served = user.network
+        if served.lender is None:  # the user's row came first: nothing lent until the population's is built
+            assert user.weights.planner.n_landmarks == 0
+        population = predictor.resolve(session, network, None)
+        assert population.served_from == "population" and served.lender_row == population.weights.weights_id
+        lender = served.lender.result(timeout=120)
+        assert lender.n_landmarks == LANDMARKS
+        user = predictor.resolve(session, network, world.user)  # lent at their next request
+        population = predictor.resolve(session, network, None)
+    for resolved in (user, population):
+        planner = resolved.weights.planner
+        assert planner.n_landmarks == LANDMARKS and planner._landmarks[0] is lender._landmarks[0]
+        alpha = planner._landmarks[2]
+        assert alpha > 0 and (planner.turn_cost >= alpha * lender.turn_cost - 1e-12).all()
+        plain = RoutePlanner(world.network, planner.turn_cost, landmarks=0)
+        rng = np.random.default_rng(7)
+        for _ in range(30):
+            sources = rng.integers(0, world.network.n_segments, 3)
+            targets = rng.integers(0, world.network.n_segments, 3)
+            starts, ends = rng.normal(0, 2, 3), rng.normal(0, 2, 3)
+            found, expected = (
+                planner.cheapest_between(sources, starts, targets, ends),
+                plain.cheapest_between(sources, starts, targets, ends),
+            )
+            assert (found is None) == (expected is None)
+            if found is not None:
+                total = starts[found[0]] + found[2].cost + ends[found[1]]
+                assert total == pytest.approx(starts[expected[0]] + expected[2].cost + ends[expected[1]], rel=1e-9)
+    assert population.weights.planner._landmarks[2] == pytest.approx(1.0)  # its own costs: α = 1
