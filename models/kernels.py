@@ -977,3 +977,66 @@ def pooled_median(
     for j in range(kept):
         share[j] = weight[order[j]] / held
     return weiszfeld(points, share, tol, max_iter)
+
+
+@njit(cache=True, nogil=True)
+def claim_places(
+    probability: NDArray[np.float64],
+    xy: NDArray[np.float64],
+    lonlat: NDArray[np.float64],
+    radius: float,
+    grid_origin: NDArray[np.float64],
+    grid_shape: NDArray[np.int64],
+    cell_start: NDArray[np.int64],
+    cell_items: NDArray[np.int64],
+    k: int,
+    place_of: NDArray[np.int64],
+    tops: NDArray[np.int64],
+    totals: NDArray[np.float64],
+    locations: NDArray[np.float64],
+) -> int:
+    """Greedy places: up to ``k`` times, the most probable point not yet claimed (the lowest index among
+    equals) claims every unclaimed point within ``radius`` of it — found through a grid of square cells of
+    side ``radius`` (cell c = i·ny + j of ``grid_shape`` (nx, ny) from ``grid_origin`` holds the points
+    ``cell_items[cell_start[c]:cell_start[c + 1]]``), so only the 3 × 3 cells around it are looked at. One
+    scan of the unclaimed points per place, no sort. ``place_of`` (m,) must arrive filled with −1 and gets
+    each claimed point's place; place p's head, probability mass and probability-weighted mean (lon, lat)
+    go to ``tops[p]``, ``totals[p]``, ``locations[p]`` (the head's own when the mass is 0). Returns how many
+    places were made (fewer than k only when every point is claimed)."""
+    m = probability.shape[0]
+    nx, ny = grid_shape[0], grid_shape[1]
+    r2 = radius * radius
+    found = 0
+    while found < k:
+        top, best = -1, -np.inf
+        for s in range(m):
+            if place_of[s] < 0 and probability[s] > best:
+                top, best = s, probability[s]
+        if top < 0:
+            break
+        x, y = xy[top, 0], xy[top, 1]
+        ci = int((x - grid_origin[0]) / radius)
+        cj = int((y - grid_origin[1]) / radius)
+        total, lon, lat = 0.0, 0.0, 0.0
+        for i in range(max(ci - 1, 0), min(ci + 2, nx)):
+            for j in range(max(cj - 1, 0), min(cj + 2, ny)):
+                c = i * ny + j
+                for q in range(cell_start[c], cell_start[c + 1]):
+                    s = cell_items[q]
+                    if place_of[s] >= 0:
+                        continue
+                    dx, dy = xy[s, 0] - x, xy[s, 1] - y
+                    if dx * dx + dy * dy <= r2:
+                        place_of[s] = found
+                        w = probability[s]
+                        total += w
+                        lon += w * lonlat[s, 0]
+                        lat += w * lonlat[s, 1]
+        tops[found] = top
+        totals[found] = total
+        if total > 0.0:
+            locations[found, 0], locations[found, 1] = lon / total, lat / total
+        else:
+            locations[found, 0], locations[found, 1] = lonlat[top, 0], lonlat[top, 1]
+        found += 1
+    return found

@@ -13,7 +13,7 @@ hedges between the places where the most probable one is a gamble.
 
 from __future__ import annotations
 
-from collections.abc import Hashable, Iterator, Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +48,35 @@ class SegmentIndex:
         self.tree = cKDTree(self.xy)
         #: (m,) every midpoint's 100 m cell (``point_estimate``'s pooling, asked on every live update)
         self.cells = cell_keys(self.xy, 100.0)
+        self._grids: dict[float, PointGrid] = {}
+
+    def grid(self, cell_m: float) -> PointGrid:
+        """The midpoints bucketed into square cells of side ``cell_m`` (built once per side)."""
+        found = self._grids.get(cell_m)
+        if found is None:
+            found = self._grids[cell_m] = PointGrid.build(self.xy, cell_m)
+        return found
+
+
+@dataclass(frozen=True)
+class PointGrid:
+    """(m, 2) points bucketed into square cells: cell c = i·ny + j of ``shape`` (nx, ny) from ``origin`` holds
+    the points ``items[start[c]:start[c + 1]]``."""
+
+    origin: NDArray[np.float64]  # (2,)
+    shape: NDArray[np.int64]  # (2,) nx, ny
+    start: NDArray[np.int64]  # (nx·ny + 1,)
+    items: NDArray[np.int64]  # (m,)
+
+    @classmethod
+    def build(cls, xy: NDArray[np.float64], cell_m: float) -> PointGrid:
+        origin = xy.min(axis=0) if xy.shape[0] else np.zeros(2)
+        cell = np.floor((xy - origin) / cell_m).astype(np.int64)
+        shape = cell.max(axis=0) + 1 if xy.shape[0] else np.ones(2, dtype=np.int64)
+        key = cell[:, 0] * shape[1] + cell[:, 1]
+        items = np.argsort(key, kind="stable").astype(np.int64)
+        start = np.searchsorted(key[items], np.arange(int(shape[0] * shape[1]) + 1)).astype(np.int64)
+        return cls(np.ascontiguousarray(origin, dtype=np.float64), shape.astype(np.int64), start, items)
 
 
 def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
@@ -181,43 +210,37 @@ class Place:
     segments: NDArray[np.int64]
 
 
-def _most_probable_first(probability: NDArray[np.float64], first: int) -> Iterator[int]:
-    """Segment indices by decreasing probability: the ``first`` by a partial sort, the rest (rarely needed:
-    only when the first did not make enough places) by a full one."""
-    m = probability.shape[0]
-    if first < m:
-        head = np.argpartition(-probability, first)[:first]
-        head = head[np.argsort(-probability[head], kind="stable")]
-        yield from (int(i) for i in head)
-        rest = np.ones(m, dtype=bool)
-        rest[head] = False
-        tail = np.nonzero(rest)[0]
-        yield from (int(i) for i in tail[np.argsort(-probability[tail], kind="stable")])
-        return
-    yield from (int(i) for i in np.argsort(-probability, kind="stable"))
-
-
 def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, radius_m: float = KERNEL_M) -> list[Place]:
     """The ``k`` most likely places: greedily, the most probable unclaimed segment claims every unclaimed
     segment within ``radius_m``; a place's probability is the sum over its segments, its location their
-    probability-weighted mean."""
+    probability-weighted mean. Compiled, over a grid of ``radius_m`` cells (``kernels.claim_places``: a scan
+    for each place's head instead of sorting the segments, the 3 × 3 cells around it instead of a k-d tree
+    query; the Python loop over sorted heads it replaces cost a live update ~1 ms)."""
     if k < 1:
         raise ValueError("k must be at least 1")
-    claimed = np.zeros(probability.shape[0], dtype=bool)
-    found: list[Place] = []
-    for top in _most_probable_first(probability, 64 * k):
-        if len(found) >= k:
-            break
-        if claimed[top]:
-            continue
-        near = np.asarray(index.tree.query_ball_point(index.xy[top], r=radius_m), dtype=np.int64)
-        near = near[~claimed[near]]
-        claimed[near] = True
-        weight = probability[near]
-        total = float(weight.sum())
-        location = (weight @ index.lonlat[near]) / total if total > 0 else index.lonlat[top]
-        found.append(Place(float(location[0]), float(location[1]), total, int(top), near))
-    return sorted(found, key=lambda place: -place.probability)
+    m = probability.shape[0]
+    probability = np.ascontiguousarray(probability, dtype=np.float64)
+    grid = index.grid(radius_m)
+    place_of = np.full(m, -1, dtype=np.int64)
+    tops, totals, locations = np.empty(k, dtype=np.int64), np.empty(k), np.empty((k, 2))
+    found = kernels.claim_places(
+        probability, index.xy, index.lonlat, radius_m, grid.origin, grid.shape, grid.start, grid.items,
+        k, place_of, tops, totals, locations,
+    )  # fmt: skip
+    claimed = np.flatnonzero(place_of >= 0)
+    members = claimed[np.argsort(place_of[claimed], kind="stable")]  # by place, each place's in increasing order
+    bounds = np.searchsorted(place_of[members], np.arange(found + 1))
+    out = [
+        Place(
+            float(locations[p, 0]),
+            float(locations[p, 1]),
+            float(totals[p]),
+            int(tops[p]),
+            members[bounds[p] : bounds[p + 1]].astype(np.int64),
+        )
+        for p in range(found)
+    ]
+    return sorted(out, key=lambda place: -place.probability)
 
 
 def cell_keys(xy: NDArray[np.float64], cell_m: float) -> NDArray[np.int64]:

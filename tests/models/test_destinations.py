@@ -199,17 +199,42 @@ def test_the_best_guess_is_closer_on_average_than_the_top_place(world):
     assert better == 10
 
 
-def test_segments_by_probability_partially_sorted_are_all_segments_in_order():
-    """``places`` walks segments most probable first through a partial sort: every segment once, in
-    non-increasing probability, ties included, whatever the head size; precomputed cells pool as computed."""
-    from models.maxent.destinations import _most_probable_first, cell_keys
+def test_places_are_the_greedy_walk_over_segments_sorted_by_probability():
+    """The compiled places (a scan for each head, a grid for its neighbours) against the greedy walk they
+    replaced — segments most probable first (ties: lower index), each unclaimed one claiming the unclaimed
+    within the radius by a k-d tree query — on distributions with ties, zeros and clusters; precomputed cells
+    pool as computed."""
+    from scipy.spatial import cKDTree
+
+    from models.maxent.destinations import SegmentIndex, cell_keys
 
     rng = np.random.default_rng(3)
-    for m, first in ((50, 5), (50, 60), (400, 64), (7, 0)):
+    for m, k, radius in ((50, 5, 400.0), (400, 7, 250.0), (3000, 5, 250.0), (3000, 40, 90.0), (7, 9, 250.0)):
+        xy = rng.normal(0, 1500, (m, 2))
         probability = rng.choice([0.0, 0.1, 0.25, 0.5], size=m) * rng.random(m).round(1)
-        order = list(_most_probable_first(probability, first))
-        assert sorted(order) == list(range(m))
-        assert np.all(np.diff(probability[order]) <= 0.0)
+        probability[rng.integers(m)] += 3.0  # a cluster's head
+        index = SegmentIndex.__new__(SegmentIndex)
+        index.xy, index.lonlat, index._grids = xy, xy / 1e5, {}
+        tree, claimed, expected = cKDTree(xy), np.zeros(m, dtype=bool), []
+        for top in sorted(range(m), key=lambda s: (-probability[s], s)):
+            if len(expected) == k:
+                break
+            if claimed[top]:
+                continue
+            near = np.array(sorted(i for i in tree.query_ball_point(xy[top], r=radius) if not claimed[i]))
+            claimed[near] = True
+            expected.append((top, probability[near].sum(), near))
+        found = places(index, probability, k, radius_m=radius)
+        assert len(found) == len(expected) == min(k, len(found))
+        by_head = {place.segment: place for place in found}
+        for top, total, near in expected:
+            place = by_head[top]
+            np.testing.assert_array_equal(place.segments, near)
+            assert place.probability == pytest.approx(total, abs=1e-12)
+            if total > 0:
+                np.testing.assert_allclose(
+                    (place.lon, place.lat), probability[near] @ index.lonlat[near] / total, rtol=1e-12
+                )
     xy = rng.normal(0, 2000, (300, 2))
     weights = rng.random(300)
     np.testing.assert_array_equal(point_estimate(xy, weights), point_estimate(xy, weights, cells=cell_keys(xy, 100.0)))
