@@ -164,6 +164,20 @@ def gather_log(values: NDArray[np.float64], order: NDArray[np.int64], out: NDArr
         out[order[i]] = np.log(values[i])
 
 
+@njit(cache=True, nogil=True)
+def unpermute_within(
+    values: NDArray[np.float64], order: NDArray[np.int64], low: float, high: float, out: NDArray[np.float64]
+) -> bool:
+    """out[order[i]] = values[i] while every value lies in [low, high]; False (``out`` partly written) at the
+    first that does not: undo the solver's permutation and check the linear range in one pass."""
+    for i in range(values.shape[0]):
+        v = values[i]
+        if not (v >= low and v <= high):
+            return False
+        out[order[i]] = v
+    return True
+
+
 # ---- log domain, gather form: row i of the factor collects from entries already solved ------------------
 
 
@@ -1040,3 +1054,27 @@ def claim_places(
             locations[found, 0], locations[found, 1] = lonlat[top, 0], lonlat[top, 1]
         found += 1
     return found
+
+
+@njit(cache=True, nogil=True, fastmath=True)
+def trip_length_weighted(
+    xy: NDArray[np.float64],
+    origin: int,
+    density: NDArray[np.float64],
+    bin_m: float,
+    prior: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> float:
+    """``out`` (m,) = prior · h(|xy − xy[origin]|) with h = ``density`` (n_bins,) over distance bins of ``bin_m``
+    (the last bin takes every longer distance), in one pass; returns its sum
+    (``models.maxent.destinations.TripLengthPrior``)."""
+    x0, y0 = xy[origin, 0], xy[origin, 1]
+    last = density.shape[0] - 1
+    total = 0.0
+    for i in range(prior.shape[0]):
+        dx, dy = xy[i, 0] - x0, xy[i, 1] - y0
+        b = min(int(np.sqrt(dx * dx + dy * dy) / bin_m), last)
+        value = prior[i] * density[b]
+        out[i] = value
+        total += value
+    return total

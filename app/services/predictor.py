@@ -368,6 +368,10 @@ class Predictor:
         self._ends: LRU[tuple[int, int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
         self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
+        #: users' destination priors before the trip-length term (~0.3 MB each on Porto; 32 MB in all)
+        self._priors: LRU[tuple[tuple[int, int, int, int], tuple[int, int, int, int]], NDArray[np.float64]] = LRU(
+            1024, "destination_priors", on_cache_lookup, weigh=lambda prior: prior.nbytes, max_bytes=32 * 2**20
+        )
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._times: LRU[tuple[int, int | None, tuple[int, ...]], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
         self._effects: LRU[tuple[int, ...], IncidentEffect] = LRU(16, "incidents", on_cache_lookup)
@@ -729,12 +733,13 @@ class Predictor:
         key, everyone = self._trip_ends(session, served.row_id, None, keys)
         # Everyone's smoothed trip ends are the same for every request: kept, keyed like everyone's trip ends.
         density = self._densities.get_or_create(key, lambda: kernel_density(served.segments, everyone[:, 1]))
-        prior = destination_prior(
-            served.network,
-            served.segments,
-            self._trip_ends(session, served.row_id, user, keys)[1][:, 1],
-            everyone[:, 1],
-            population_density=density,
+        user_key, own = self._trip_ends(session, served.row_id, user, keys)
+        # The user's prior changes when their trips or everyone's do: kept under both keys.
+        prior = self._priors.get_or_create(
+            (user_key, key),
+            lambda: destination_prior(
+                served.network, served.segments, own[:, 1], everyone[:, 1], population_density=density
+            ),
         )
         # Keyed like everyone's trip ends, so it is rebuilt exactly when they change.
         length = self._lengths.get_or_create(

@@ -1125,11 +1125,15 @@ class OnlineMatcher:
         """The most likely segment path of the current piece, given the points so far."""
         if not self._layers:
             return np.zeros(0, dtype=np.int64)
-        state = _RunState(stationary=self._state.stationary)
-        current = self._state.settled.get(len(self._layers) - 1)
-        if current is not None:
-            state.settled = {0: current}
-        return self.matcher._finish(self._count, [list(self._layers[-1])], state).segments
+        # The piece's path as ``_finish`` assembles it, without the per-point records of the whole trip (an
+        # update asks for the path alone: O(points since the last settling), not O(points)).
+        piece = self._layers[-1]
+        kept, chosen, _ = self.matcher._backtrack(piece, int(np.argmax(piece[-1].score)))
+        segments = self.matcher._assemble(kept, chosen)
+        prefix = self._state.settled.get(len(self._layers) - 1)
+        if prefix is not None:
+            segments = prefix.segments + segments[1:]  # the piece's first layer is the prefix's last
+        return np.array(segments, dtype=np.int64)
 
     def finish(self) -> MatchResult:
         """The match of the whole trip (identical to ``MapMatcher.match`` on the same points)."""

@@ -304,9 +304,14 @@ class TripLengthPrior:
         return self.density[np.minimum((distance / self.bin_m).astype(np.int64), self.n_bins - 1)]
 
     def apply(self, prior: NDArray[np.float64], origin: int) -> NDArray[np.float64]:
-        """(m,) P(g | o) ∝ P(g) h(|o − g|), normalised."""
-        weighted = prior * self.weights(origin)
-        return weighted / weighted.sum()
+        """(m,) P(g | o) ∝ P(g) h(|o − g|), normalised (``weights`` and the product in one compiled pass: a
+        trip's first point pays it)."""
+        out = np.empty(prior.shape[0])
+        total = kernels.trip_length_weighted(
+            self.index.xy, int(origin), self.density, self.bin_m, np.ascontiguousarray(prior, dtype=np.float64), out
+        )
+        out /= total
+        return out
 
 
 def choose_bandwidth(

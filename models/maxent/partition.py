@@ -494,11 +494,8 @@ class PartitionSolver:
         very long way to some goal; ``log_z_from`` is then exact). What a live update needs: the posterior
         is a ratio of these (``kernels.posterior_ratio``)."""
         x = self._unit_solve(origin, transpose=True)
-        if not (x.min() >= TINY and x.max() <= HUGE):
-            return None
         out = np.empty_like(x)
-        out[self.ordering.order] = x
-        return out
+        return out if kernels.unpermute_within(x, self.ordering.order, TINY, HUGE, out) else None
 
     def _log_of_unit(self, segment: int, transpose: bool) -> NDArray[np.float64]:
         m = self.n_segments

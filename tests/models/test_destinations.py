@@ -138,6 +138,9 @@ def test_trip_length_prior_favours_the_distances_trips_went(world):
     assert weights[(away > 950) & (away < 1050)].min() > 5 * weights[(away > 2500) & (away < 3000)].max()
     prior = length.apply(np.full(network.n_segments, 1.0 / network.n_segments), origin)
     assert prior.sum() == pytest.approx(1.0) and prior.min() > 0.0
+    # The compiled product is P(g) · h(|o − g|), normalised, for any prior.
+    some = rng.dirichlet(np.ones(network.n_segments))
+    np.testing.assert_allclose(length.apply(some, origin), some * weights / (some * weights).sum(), rtol=1e-12)
 
 
 def test_bandwidth_is_chosen_by_held_out_ends(world):

@@ -223,7 +223,16 @@ def test_online_matching_agrees_with_batch(city):
         noisy, _ = displace(points, 0.05, rng)
         batch = matcher.match(Trace("t", noisy))
         online = OnlineMatcher(matcher)
-        currents = [online.push(*p) for p in noisy]
+        currents = []
+        for n, p in enumerate(noisy, start=1):
+            currents.append(online.push(*p))
+            # After every point: the current piece's path, as the batch match of the points so far assembles
+            # the piece (its settled prefix and the rest), ending on the current segment.
+            path = online.path_so_far()
+            if currents[-1] is not None:
+                assert path[-1] == currents[-1]
+                so_far = matcher.match(Trace("t", noisy[:n]))
+                assert any(np.array_equal(path, piece.segments) for piece in so_far.pieces)
         assert currents[-1] is not None
         np.testing.assert_array_equal(online.path_so_far()[:1], batch.segments[:1])
         result = online.finish()
@@ -379,9 +388,13 @@ def test_settling_as_it_goes_gives_exactly_the_whole_trace_match(city):
         _same_match(eager.match(Trace("t", points)), expected)
         online = OnlineMatcher(eager)
         held = 0
-        for x, y, t in points:
+        for n, (x, y, t) in enumerate(points, start=1):
             online.push(x, y, t)
             held = max(held, len(online._layers[-1]))
+            if n % 37 == 0 or n == len(points):  # the current piece's path, settled prefix included
+                so_far = whole.match(Trace("t", points[:n]))
+                path = online.path_so_far()
+                assert path.shape[0] == 0 or any(np.array_equal(path, piece.segments) for piece in so_far.pieces)
         _same_match(online.finish(), expected)
         assert held <= 64  # settled every 4 points: only an unsettled tail is held
     assert max(t.shape[0] for t in traces) > 300
