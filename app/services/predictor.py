@@ -644,7 +644,9 @@ class Predictor:
             return [(chosen.route, 1.0)]
         if weights is None:
             return [(route, None) for route in found]
-        log_z = float(self._log_z_to(weights, goal)[origin])
+        started = time.perf_counter()
+        log_z = weights.solver.log_z_between(origin, goal)
+        self._on_solve("partition", time.perf_counter() - started)
         cost = weights.planner.turn_cost  # −rewards
         # In the planner's order: cheapest under the profile first (under the weights that is the most probable).
         return [(route, float(np.exp(-cost[route.turns].sum() - log_z))) for route in found]
@@ -675,12 +677,6 @@ class Predictor:
         )
         self._on_solve("route", time.perf_counter() - started)
         return chosen
-
-    def _log_z_to(self, weights: ServedWeights, goal: int) -> NDArray[np.float64]:
-        started = time.perf_counter()
-        out = weights.solver.log_z_to(goal)
-        self._on_solve("partition", time.perf_counter() - started)
-        return out
 
     def path_density(self, resolved: Resolved, origin: int, goal: int) -> NDArray[np.float64]:
         """(m,) expected visits of each segment on a trip origin → goal (seed Eq. 13)."""

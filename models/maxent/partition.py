@@ -508,6 +508,29 @@ class PartitionSolver:
         log_rhs[segment] = 0.0
         return self.log_solve(log_rhs, transpose=transpose)
 
+    def log_z_between(self, origin: int, goal: int) -> float:
+        """log Z(origin→goal), one entry of (I − A)⁻¹, without a dense solve: with (I − A) = L U in the
+        permuted order, Z = (U⁻ᵀ e_o) · (L⁻¹ e_g), and both are solved by columns from a unit right-hand side
+        (``kernels.forward_scatter`` only works where the vector is non-zero: the elimination-tree paths
+        from o and from g), a fraction of the dense backward triangle a whole row of Z needs. The log
+        domain (``log_z_to``) answers when the product leaves [TINY, HUGE] (−inf when goal is unreachable).
+        The entries are sums of non-negative terms (an M-matrix's factors), so nothing cancels."""
+        m = self.n_segments
+        for name, segment in (("origin", origin), ("goal", goal)):
+            if not 0 <= segment < m:
+                raise IndexError(f"{name} segment {segment} is not in 0..{m - 1}")
+        position = self.ordering.position
+        to_goal = np.zeros(m)
+        to_goal[position[goal]] = 1.0
+        kernels.forward_scatter(*self._lower_by_col, self._ones, to_goal)
+        from_origin = np.zeros(m)
+        from_origin[position[origin]] = 1.0
+        kernels.forward_scatter(*self._upper_by_row, self._inv_diag, from_origin)
+        z = float(from_origin @ to_goal)
+        if TINY <= z <= HUGE:  # not NaN, not underflowed or overflowed (nor 0: unreachable, or too far to tell)
+            return float(np.log(z))
+        return float(self.log_z_to(goal)[origin])
+
     def log_z_to(self, goal: int) -> NDArray[np.float64]:
         """(m,) log Z(s→goal) for every segment s."""
         return self._log_of_unit(goal, transpose=False)

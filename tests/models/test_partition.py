@@ -168,6 +168,9 @@ def test_long_paths_stay_exact_in_log_space():
     hops_from = (np.arange(n) - 7) % n
     np.testing.assert_allclose(solver.log_z_from(7), -c * hops_from - np.log1p(-np.exp(-c * n)), atol=1e-9)
     assert solver.z_from(7) is None  # the linear domain says it cannot, instead of answering 0
+    # One entry: exact near (the linear product) and far (the log domain takes over).
+    for origin in (1, 3, 700, 1499):
+        assert solver.log_z_between(origin, goal) == pytest.approx(expected[origin], rel=1e-12, abs=1e-9)
 
 
 def test_agrees_with_a_direct_sparse_solve_on_a_city():
@@ -188,6 +191,10 @@ def test_agrees_with_a_direct_sparse_solve_on_a_city():
         np.testing.assert_allclose(solver.log_z_to(segment), np.log(direct.solve(unit)), atol=1e-10)
         np.testing.assert_allclose(solver.log_z_from(segment), np.log(direct.solve(unit, trans="T")), atol=1e-10)
         np.testing.assert_allclose(solver.z_from(segment), direct.solve(unit, trans="T"), rtol=1e-10)
+        # Single entries Z(o→g) from two sparse triangles, as the dense row has them.
+        row = np.log(direct.solve(unit))
+        for origin in np.random.default_rng(segment).integers(0, m, 25):
+            assert solver.log_z_between(int(origin), segment) == pytest.approx(row[origin], abs=1e-10)
     many = np.zeros((m, 5))
     many[np.arange(5) * 7, np.arange(5)] = 1.0
     np.testing.assert_allclose(solver.solve(many, transpose=True), direct.solve(many, trans="T"), rtol=1e-10)
@@ -239,3 +246,21 @@ def test_the_compiled_elimination_and_superlu_give_the_same_partition_functions(
         np.testing.assert_allclose(supernodal.log_z_to(segment), compiled.log_z_to(segment), atol=1e-10)
     with pytest.raises(DivergentRewardError):
         PartitionSolver(ordering, rewards + 50.0)
+
+
+def test_a_single_partition_function_is_minus_infinity_where_no_path_leads():
+    """Z(o→g) of a one-way street: e^(−c·hops) ahead (the linear product), −inf behind (no path: the log
+    domain says so rather than a 0 from the product)."""
+    nodes = {f"n{i}": (30.0 * i, 0.0) for i in range(6)}
+    links = [(f"n{i}", f"n{i + 1}", {"way": 1, "oneway": True}) for i in range(5)]
+    network, _, _ = network_from_links(nodes, links)
+    solver = PartitionSolver(
+        TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets), np.full(network.n_turns, -0.5)
+    )
+    pairs = [(o, g) for o in range(network.n_segments) for g in range(network.n_segments)]
+    for origin, goal in pairs:
+        expected = float(solver.log_z_to(goal)[origin])
+        found = solver.log_z_between(origin, goal)
+        assert found == pytest.approx(expected, abs=1e-12) or (found == expected == -np.inf)
+    unreachable = sum(solver.log_z_between(o, g) == -np.inf for o, g in pairs)
+    assert 0 < unreachable < len(pairs)
