@@ -86,13 +86,13 @@ def endpoint_candidates(
     segments, offsets, distances, _ = index.candidates(xy, radius_m, max(4 * limit, 16))
     found: list[Endpoint] = []
     for segment, offset, distance in zip(segments, offsets, distances, strict=True):
+        if found and distance > found[0].distance_m + tolerance_m:
+            break  # the candidates come nearest first: none after this one is within the tolerance either
         point, heading = _point_and_bearing(network, int(segment), float(offset))
         if bearing is not None:
             difference = abs((heading - bearing + 180.0) % 360.0 - 180.0)
             if difference > bearing_range:
                 continue
-        if found and distance > found[0].distance_m + tolerance_m:
-            break
         found.append(
             Endpoint(int(segment), float(offset), float(distance), (float(point[0]), float(point[1])), heading)
         )
