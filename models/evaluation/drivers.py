@@ -273,8 +273,7 @@ def simulate_trips(
 
 def path_polyline(network: RoadNetwork, segments: NDArray[np.int64]) -> NDArray[np.float64]:
     """(p, 2) the geometry of a segment path as one polyline (shared junction points once)."""
-    pieces = [network.geometry(int(s)) for s in segments]
-    return np.concatenate([pieces[0], *(piece[1:] for piece in pieces[1:])])
+    return network.path_points(segments)
 
 
 def render_gps(

@@ -242,8 +242,8 @@ def trimmed_polyline(network: RoadNetwork, segments: NDArray[np.int64], start: E
     last = network.geometry(int(segments[-1]))
     head = _after(network, int(segments[0]), start.offset_m, first)
     tail = _before(network, int(segments[-1]), end.offset_m, last)
-    middle = [network.geometry(int(s))[1:] for s in segments[1:-1]]
-    return np.concatenate([head, *middle, tail[1:]])
+    middle = network.path_points(segments[:-1])[first.shape[0] :]  # the segments between, after the first
+    return np.concatenate([head, middle, tail[1:]])
 
 
 def _fractions(line: NDArray[np.float64]) -> NDArray[np.float64]:

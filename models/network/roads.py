@@ -216,6 +216,20 @@ class RoadNetwork:
         """(q, 2) polyline of one segment in driving direction."""
         return self.geometry_lonlat[self.geometry_offsets[segment] : self.geometry_offsets[segment + 1]]
 
+    def path_points(self, segments: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(p, 2) the polylines of consecutive ``segments`` (k,) as one, each junction point once (a segment's
+        first point is the one before's last): gathered in one indexing, not a slice per segment."""
+        segments = np.asarray(segments, dtype=np.int64)
+        if segments.shape[0] == 0:
+            return np.zeros((0, 2))
+        starts = self.geometry_offsets[segments].astype(np.int64)
+        starts[1:] += 1
+        stops = self.geometry_offsets[segments + 1].astype(np.int64)
+        counts = np.maximum(stops - starts, 0)
+        # Each range start..stop laid end to end: a running index, shifted at every range's first element.
+        shift = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        return self.geometry_lonlat[np.arange(int(counts.sum())) + shift]
+
     def turn_matrix(self) -> sp.csr_matrix:
         """(m, m) sparse adjacency of the turn graph; entry (s, t) holds turn id + 1."""
         data = np.arange(1, self.n_turns + 1, dtype=np.int64)

@@ -163,3 +163,18 @@ def test_weak_and_all_components_keep_roads_that_only_lead_out_and_unreachable_g
     with pytest.raises(NoRouteError):
         planner.route(origin, source)
     assert planner.route(origin, sink).segments[-1] == sink
+
+
+def test_a_paths_points_are_its_segments_polylines_with_each_junction_once():
+    from models.network.synthetic import synthetic_city
+
+    network, _ = synthetic_city(400, np.random.default_rng(6))
+    rng = np.random.default_rng(7)
+    for length in (1, 2, 3, 17):
+        segments = [int(rng.integers(network.n_segments))]
+        while len(segments) < length:
+            segments.append(int(rng.choice(network.successors(segments[-1]))))
+        pieces = [network.geometry(s) for s in segments]
+        expected = np.concatenate([pieces[0], *(piece[1:] for piece in pieces[1:])])
+        np.testing.assert_array_equal(network.path_points(np.array(segments)), expected)
+    assert network.path_points(np.zeros(0, dtype=np.int64)).shape == (0, 2)
