@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -77,8 +78,15 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
                     predictor.warm(db, row)
+        # What start-up made (modules, the ORM, schemas, the networks: ~235,000 objects) lives as long as the
+        # process: frozen out of the collector's reach, a full collection no longer walks it (~180 ms each,
+        # every time the objects kept since the last one pass a quarter of them — a live-trip load got there
+        # within 20 s) and only looks at what requests made since.
+        gc.collect()
+        gc.freeze()
         yield
         engine.dispose()
+        gc.unfreeze()  # collectable again once the app goes (tests start many in one process)
 
     app = ProcabAPI(
         title="procab",

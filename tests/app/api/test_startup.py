@@ -1,0 +1,25 @@
+"""Issue 19: what start-up made is frozen out of the cyclic collector's reach while the app serves (a full
+collection walked ~235,000 objects, ~180 ms, in the middle of a live-trip load), and handed back at shutdown."""
+
+from __future__ import annotations
+
+import gc
+import time
+
+from fastapi.testclient import TestClient
+
+from app.api import create_app
+
+
+def test_start_up_objects_are_frozen_while_serving_and_collectable_after(world):
+    gc.unfreeze()
+    app = create_app(world.settings())
+    with TestClient(app) as client:
+        assert client.get("/healthz").status_code == 200
+        frozen = gc.get_freeze_count()
+        assert frozen > 0.9 * (frozen + len(gc.get_objects()))  # nearly everything alive is frozen
+        started = time.perf_counter()
+        gc.collect()
+        walked = len(gc.get_objects())
+        assert walked < frozen / 5, (walked, frozen, time.perf_counter() - started)
+    assert gc.get_freeze_count() == 0
