@@ -81,8 +81,8 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         # What start-up made (modules, the ORM, schemas, the networks: ~235,000 objects) lives as long as the
         # process: frozen out of the collector's reach, a full collection no longer walks it (~180 ms each,
         # every time the objects kept since the last one pass a quarter of them — a live-trip load got there
-        # within 20 s) and only looks at what requests made since.
-        gc.collect()
+        # within 20 s) and only looks at what requests made since. (No collection first: it would cost every
+        # start as much, and start-up leaves little cyclic garbage to keep.)
         gc.freeze()
         yield
         engine.dispose()

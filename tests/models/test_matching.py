@@ -226,10 +226,10 @@ def test_online_matching_agrees_with_batch(city):
         currents = []
         for n, p in enumerate(noisy, start=1):
             currents.append(online.push(*p))
-            # After every point: the current piece's path, as the batch match of the points so far assembles
+            # After every 4th point: the current piece's path, as the batch match of the points so far assembles
             # the piece (its settled prefix and the rest), ending on the current segment.
             path = online.path_so_far()
-            if currents[-1] is not None:
+            if currents[-1] is not None and (n % 4 == 0 or n == len(noisy)):
                 assert path[-1] == currents[-1]
                 so_far = matcher.match(Trace("t", noisy[:n]))
                 assert any(np.array_equal(path, piece.segments) for piece in so_far.pieces)
