@@ -1020,6 +1020,17 @@ class MapMatcher:
         prefix.outliers += skipped
         del piece[:p]
 
+    def _decode_piece(
+        self, piece: list[_Layer], prefix: _Prefix | None
+    ) -> tuple[list[_Layer], list[int], int, list[int]]:
+        """A piece's best way back from its most likely last candidate: the layers kept, the candidate chosen in
+        each, the outliers skipped, and the segment path (after the settled ``prefix``'s, when there is one)."""
+        kept, chosen, skipped = self._backtrack(piece, int(np.argmax(piece[-1].score)))
+        segments = self._assemble(kept, chosen)
+        if prefix is not None:
+            segments = prefix.segments + segments[1:]  # the piece's first layer is the prefix's last
+        return kept, chosen, skipped, segments
+
     def _finish(self, n: int, layers: list[list[_Layer]], state: _RunState) -> MatchResult:
         point_segment = np.full(n, -1, dtype=np.int64)
         point_offset = np.full(n, np.nan)
@@ -1028,13 +1039,11 @@ class MapMatcher:
         pieces = []
         outliers = state.outliers
         for position, piece in enumerate(layers):
-            kept, chosen, skipped = self._backtrack(piece, int(np.argmax(piece[-1].score)))
-            outliers += skipped
-            segments = self._assemble(kept, chosen)
-            parts = [self._records(kept, chosen)]
             prefix = state.settled.get(position)
+            kept, chosen, skipped, segments = self._decode_piece(piece, prefix)
+            outliers += skipped
+            parts = [self._records(kept, chosen)]
             if prefix is not None:
-                segments = prefix.segments + segments[1:]  # the piece's first layer is the prefix's last
                 parts = [*prefix.parts, tuple(part[1:] for part in parts[0])]  # type: ignore[list-item]
                 outliers += prefix.outliers
             for index, segment, offset, xy, distance in parts:
@@ -1127,13 +1136,8 @@ class OnlineMatcher:
             return np.zeros(0, dtype=np.int64)
         # The piece's path as ``_finish`` assembles it, without the per-point records of the whole trip (an
         # update asks for the path alone: O(points since the last settling), not O(points)).
-        piece = self._layers[-1]
-        kept, chosen, _ = self.matcher._backtrack(piece, int(np.argmax(piece[-1].score)))
-        segments = self.matcher._assemble(kept, chosen)
         prefix = self._state.settled.get(len(self._layers) - 1)
-        if prefix is not None:
-            segments = prefix.segments + segments[1:]  # the piece's first layer is the prefix's last
-        return np.array(segments, dtype=np.int64)
+        return np.array(self.matcher._decode_piece(self._layers[-1], prefix)[3], dtype=np.int64)
 
     def finish(self) -> MatchResult:
         """The match of the whole trip (identical to ``MapMatcher.match`` on the same points)."""

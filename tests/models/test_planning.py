@@ -142,6 +142,32 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     assert not feasible_potential(network.turn_offsets, network.turn_targets, cost)[1]
 
 
+def all_pairs_costs(network, cost):
+    """(m, m) the cheapest route's cost between every pair (Bellman–Ford when some costs are negative)."""
+    if cost.min() < 0:
+        return bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
+    return dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
+
+
+def check_cheapest_pairs(network, planner, distances, rng, rounds):
+    """``cheapest_between`` over random starts and ends priced N(0, 5) is the brute-force minimum, with a
+    connected route between the pair it names."""
+    for _ in range(rounds):
+        sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
+        starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
+        totals = starts[:, None] + distances[np.ix_(sources, targets)] + ends[None, :]
+        found = planner.cheapest_between(sources, starts, targets, ends)
+        assert (found is None) == (not np.isfinite(totals).any())
+        if found is None:
+            continue
+        i, j, route = found
+        assert route.segments[0] == sources[i] and route.segments[-1] == targets[j]
+        np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
+        assert route.cost == pytest.approx(planner.turn_cost[route.turns].sum())
+        assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+
+
 @pytest.mark.parametrize("landmarks", [0, 6])
 @pytest.mark.parametrize("shift", [0.0, -0.3])
 def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city, shift, landmarks):
@@ -151,25 +177,7 @@ def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city
     network, cost = city
     cost = cost + shift * np.random.default_rng(3).random(cost.shape[0]) * (cost > 1.0)
     planner = RoutePlanner(network, cost, landmarks=landmarks)
-    if cost.min() < 0:
-        distances = bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
-    else:
-        distances = dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
-    rng = np.random.default_rng(4)
-    for _ in range(60):
-        sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
-        targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
-        starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
-        totals = starts[:, None] + distances[np.ix_(sources, targets)] + ends[None, :]
-        found = planner.cheapest_between(sources, starts, targets, ends)
-        if not np.isfinite(totals).any():
-            assert found is None
-            continue
-        i, j, route = found
-        assert route.segments[0] == sources[i] and route.segments[-1] == targets[j]
-        np.testing.assert_array_equal(network.path_turns(route.segments), route.turns)
-        assert route.cost == pytest.approx(cost[route.turns].sum())
-        assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+    check_cheapest_pairs(network, planner, all_pairs_costs(network, cost), np.random.default_rng(4), 60)
 
 
 @pytest.mark.parametrize("shift", [0.0, -0.3])
@@ -191,25 +199,13 @@ def test_borrowed_landmarks_scale_to_a_lower_bound_and_keep_every_route(city, sh
     assert (cost - alpha * (1 + 1e-6) * lent < 0).any()  # the largest such α
     assert planner.n_landmarks == 8 and planner.nbytes < lender.nbytes  # the distances are the lender's
     assert planner.borrow_landmarks(lender) == alpha  # once per lender
-    if cost.min() < 0:
-        distances = bellman_ford(graph(network, cost + 1e-300 * (cost == 0)), directed=True)
-    else:
-        distances = dijkstra(graph(network, cost + 1e-300 * (cost == 0)))
+    distances = all_pairs_costs(network, cost)
     for origin, goal in rng.integers(0, network.n_segments, (40, 2)):
         if not np.isfinite(distances[origin, goal]):
             continue
         route = planner.route(int(origin), int(goal))
         assert route.cost == pytest.approx(distances[origin, goal], rel=1e-9, abs=1e-9)
-    for _ in range(40):
-        sources = rng.integers(0, network.n_segments, rng.integers(1, 5))
-        targets = rng.integers(0, network.n_segments, rng.integers(1, 5))
-        starts, ends = rng.normal(0, 5, sources.shape[0]), rng.normal(0, 5, targets.shape[0])
-        totals = starts[:, None] + distances[np.ix_(sources, targets)] + ends[None, :]
-        found = planner.cheapest_between(sources, starts, targets, ends)
-        assert (found is None) == (not np.isfinite(totals).any())
-        if found is not None:
-            i, j, route = found
-            assert starts[i] + route.cost + ends[j] == pytest.approx(totals.min(), rel=1e-9, abs=1e-9)
+    check_cheapest_pairs(network, planner, distances, rng, 40)
     # It searches less: segments reached on the way, guided against unguided, over the same pairs.
     plain = RoutePlanner(network, cost, landmarks=0)
     reached = {}
