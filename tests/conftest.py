@@ -28,6 +28,30 @@ def require_shared(relative: str) -> Path:
     return path
 
 
+# -- scheduling ------------------------------------------------------------------------------------------
+# The test files that take longest (``--durations``), started first: the two xdist workers take files in
+# collection order (``--no-loadscope-reorder``), and a long file started last held CI's whole tail (xdist's
+# own order, by the number of tests in a file, ran the two one-test schemathesis files at the very end).
+SLOWEST_FIRST = (  # seconds in one run on this machine, 2026-12-21
+    "tests/app/api/test_api.py",  # 126
+    "tests/reliability/test_schemathesis_postgresql.py",  # 100
+    "tests/app/test_evaluate.py",  # 94
+    "tests/app/jobs/test_training.py",  # 88
+    "tests/app/test_cli.py",  # 82
+    "tests/reliability/test_schemathesis_sqlite.py",  # 71
+    "tests/reliability/test_crash.py",  # 51
+    "tests/web/test_map_page.py",  # 35 (and Chromium's install where it is missing)
+    "tests/models/test_learning.py",  # 34
+    "tests/models/test_stochastic.py",  # 31
+    "tests/models/test_attributes.py",  # 25
+)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))  # stable: the rest as collected
+
+
 @pytest.fixture
 def osm_fixture():
     def path(name: str) -> Path:

@@ -31,3 +31,11 @@ def test_the_check_catches_a_forbidden_import(tmp_path):
     sample = tmp_path / "sample.py"
     sample.write_text("import numpy\nfrom fastapi import FastAPI\nimport osmium.io\nfrom app.cli import main\n")
     assert imported_roots(sample) - ALLOWED == {"fastapi", "osmium", "app"}
+
+
+def test_the_slowest_first_schedule_names_test_files_that_exist():
+    from tests.conftest import REPO, SLOWEST_FIRST
+
+    missing = [name for name in SLOWEST_FIRST if not (REPO / name).is_file()]
+    assert not missing, f"tests/conftest.py's SLOWEST_FIRST names files that are gone: {missing}"
+    assert len(set(SLOWEST_FIRST)) == len(SLOWEST_FIRST)
