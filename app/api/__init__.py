@@ -46,6 +46,10 @@ class ProcabAPI(FastAPI):
         await super().__call__(scope, receive, send)
 
 
+#: pooled connections beyond one per request thread (the app's own background work)
+POOL_SPARE = 2
+
+
 def create_app(settings: Settings | None = None) -> ProcabAPI:
     """The API over the configured database and data directory (the database must be migrated)."""
     settings = settings or get_settings()
@@ -53,7 +57,10 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     # Before any request thread allocates: freed arrays stay resident in one shared heap (``app.memory``).
     pretouch = settings.pretouch and keep_freed_memory()
     url = database_url(settings)
-    engine = make_engine(url)
+    # A connection for every request thread (and two for the rest): with SQLAlchemy's default five, the threads
+    # past five opened a connection per request and closed it after (connect, SQLite's pragmas), ~13 % of the
+    # server's CPU per request under the live-trip load (benchmarks/api.py).
+    engine = make_engine(url, pool_size=settings.request_threads + POOL_SPARE)
     metrics = Metrics()
     predictor = Predictor(
         settings.data_dir,
