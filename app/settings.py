@@ -60,11 +60,12 @@ class Settings(BaseSettings):
         default=30.0, gt=0, description="a request body must arrive within this many seconds (408 after)"
     )
     request_threads: int = Field(
-        default=8,
+        default=3,
         ge=1,
         le=256,
         description="threads per `procab serve` process running requests' blocking work (database, model); "
-        "past a few they only contend for Python's interpreter lock",
+        "past a few they only contend for Python's interpreter lock (128 live trips on 2 workers: point p99 "
+        "0.45–1.6 s with 8 threads, 46–89 ms with 3)",
     )
     max_connections: int = Field(
         default=512, ge=1, description="connections and tasks one `procab serve` process holds at once (503 after)"
