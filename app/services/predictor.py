@@ -173,6 +173,15 @@ class ServedNetwork:
     lender: Future[RoutePlanner] | None = field(default=None, repr=False)
     lender_row: int | None = None
 
+    @cached_property
+    def bbox(self) -> tuple[float, float, float, float]:
+        """(west, south, east, north) of every segment's geometry, to 6 decimals (a reduction over all the
+        geometry's points: ~15 ms on Porto, once per network version)."""
+        points = self.network.geometry_lonlat
+        west, south = points.min(axis=0)
+        east, north = points.max(axis=0)
+        return (round(float(west), 6), round(float(south), 6), round(float(east), 6), round(float(north), 6))
+
     @property
     def network(self) -> RoadNetwork:
         return self.graph.network

@@ -25,13 +25,6 @@ router = APIRouter(prefix="/v1/networks", tags=["networks"])
 _PAYLOADS: LRU[tuple[str, str, str], bytes] = LRU(4, "segments_payload")
 
 
-def _bbox(served: ServedNetwork) -> tuple[float, float, float, float]:
-    points = served.network.geometry_lonlat
-    west, south = points.min(axis=0)
-    east, north = points.max(axis=0)
-    return (round(float(west), 6), round(float(south), 6), round(float(east), 6), round(float(north), 6))
-
-
 def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 string in place of the
     geometry), with its id, road class and length; coordinates to 6 decimals."""
@@ -64,7 +57,7 @@ def _encode_segments(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     body = {
         "type": "FeatureCollection",
         "features": features,
-        "properties": {"network": served.name, "version": served.version, "bbox": _bbox(served)},
+        "properties": {"network": served.name, "version": served.version, "bbox": served.bbox},
     }
     return json.dumps(body, separators=(",", ":")).encode()
 
@@ -84,7 +77,7 @@ def list_networks(state: StateDep, db: SessionDep, _: CallerDep) -> NetworksOut:
                 name=name,
                 version=row.version,
                 segments=row.n_segments,
-                bbox=_bbox(served),
+                bbox=served.bbox,
                 trained=trained is not None,
                 feature_names=list(row.feature_names),
             )
