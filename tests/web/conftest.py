@@ -114,9 +114,11 @@ def served_demo(tmp_path_factory) -> Iterator[ServedDemo]:
             server.kill()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser():
-    """A headless Chromium (Debian's) under Playwright."""
+    """A headless Chromium (Debian's) under Playwright, for one test module: Playwright's sync API keeps its
+    event loop running in the main thread while it is open, and a later test's ``asyncio.run`` in the same
+    worker would refuse to start (the slowest files run first, so others follow the map page's)."""
     from playwright.sync_api import sync_playwright
 
     executable = ensure_chromium()
