@@ -32,6 +32,7 @@ from app.api.errors import ApiError, api_problem, domain_problem
 from app.api.limits import RequestLimits, replay_body
 from app.api.routers import trips
 from app.api.schemas import LivePointsIn
+from app.db import queries
 from models.errors import ProcabError
 
 log = logging.getLogger(__name__)
@@ -87,6 +88,7 @@ class HotPoints:
         state = self.state
         try:
             with state.factory() as db:
+                queries.prefetch_live_trip(db, trip_id=trip_id)  # the serving counter and the trip: one read
                 who = authenticate(state, db, authorization)  # and the handler, in one transaction
                 return trips.add_points(trip_id, body, state, db, who)
         except ApiError as exc:

@@ -37,6 +37,12 @@ def current(session: Session) -> int:
     return int(found)
 
 
+def remember(session: Session, value: int) -> None:
+    """The counter as a statement of this transaction read it along with something else (the first read of
+    the transaction: nothing written in it yet could have raised it)."""
+    session.info.setdefault(_KEY, int(value))
+
+
 def _forget(session: Session, *_: object) -> None:
     session.info.pop(_KEY, None)
 

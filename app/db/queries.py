@@ -11,10 +11,11 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import and_, bindparam, delete, func, or_, select, update
+from sqlalchemy import and_, bindparam, delete, event, func, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.db import generation
 from app.db.base import utc_now
 from app.db.tables import (
     ActiveWeights,
@@ -23,6 +24,7 @@ from app.db.tables import (
     LivePoint,
     LiveTrip,
     Network,
+    ServingGeneration,
     TrainingJob,
     TravelTimesRow,
     Trip,
@@ -637,6 +639,7 @@ def create_live_trip(session: Session, *, trip_id: str, network_id: int, user: s
 
 
 _LIVE_TRIPS: Any = LiveTrip.__table__
+_SERVING_GENERATION: Any = ServingGeneration.__table__
 _COUNT_LIVE_POINTS = select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == bindparam("trip_id"))
 #: on the tables (Core): a live point's request reads columns, and loading ORM objects cost it more than the query
 _LIVE_TRIP = (
@@ -645,7 +648,7 @@ _LIVE_TRIP = (
         _LIVE_TRIPS.c.trip_id,
         _LIVE_TRIPS.c.network_id,
         User.__table__.c.external_id,
-        _COUNT_LIVE_POINTS.scalar_subquery(),
+        _COUNT_LIVE_POINTS.scalar_subquery().label("points"),
     )
     .join(User.__table__, User.__table__.c.id == _LIVE_TRIPS.c.user_id)
     .where(_LIVE_TRIPS.c.id == bindparam("trip_id"))
@@ -664,11 +667,41 @@ class FoundTrip:
 
 def get_live_trip(session: Session, *, trip_id: str) -> FoundTrip:
     """A live trip: its status, stored trip, network, its user's external id and its number of stored points
-    (one query)."""
-    found = session.execute(_LIVE_TRIP, {"trip_id": trip_id}).first()
+    (one query; none when ``prefetch_live_trip`` read it in this transaction)."""
+    prefetched = session.info.pop(_PREFETCHED, None)
+    found = prefetched[1] if prefetched is not None and prefetched[0] == trip_id else None
+    if prefetched is None or prefetched[0] != trip_id:
+        found = session.execute(_LIVE_TRIP, {"trip_id": trip_id}).first()
     if found is None:
         raise NotFoundError(f"trip {trip_id} does not exist")
     return FoundTrip(trip_id, str(found[0]), found[1], int(found[2]), str(found[3]), int(found[4]))
+
+
+_PREFETCHED = "procab.live_trip"
+_TRIP_ROW = _LIVE_TRIP.subquery()
+#: the serving counter and a live trip's row (NULLs when there is no such trip) in one statement
+_GENERATION_AND_LIVE_TRIP = (
+    select(_SERVING_GENERATION.c.value, *_TRIP_ROW.c)
+    .select_from(_SERVING_GENERATION.outerjoin(_TRIP_ROW, true()))
+    .where(_SERVING_GENERATION.c.id == 1)
+)
+
+
+def prefetch_live_trip(session: Session, *, trip_id: str) -> None:
+    """Read the serving counter and the live trip ``trip_id`` in one statement at the start of a transaction:
+    ``generation.current`` and the next ``get_live_trip(trip_id)`` in it then read nothing (a live-point
+    update's first two reads; what it read of the trip is only answered after the caller's key is checked)."""
+    row = session.execute(_GENERATION_AND_LIVE_TRIP, {"trip_id": trip_id}).one()
+    generation.remember(session, int(row[0]))
+    session.info[_PREFETCHED] = (trip_id, None if row[1] is None else tuple(row[1:]))
+
+
+def _forget_prefetched(session: Session, *_: object) -> None:
+    session.info.pop(_PREFETCHED, None)
+
+
+for _name in ("after_commit", "after_rollback", "after_soft_rollback"):
+    event.listen(Session, _name, _forget_prefetched)
 
 
 _LIVE_POINTS = (

@@ -89,6 +89,13 @@ def test_the_hot_path_answers_as_the_router_does(world):
         # The key before the body, on both paths: a missing key is a 401 whatever the body.
         for body in ({"points": [{"seq": 99, "lon": lon, "lat": lat, "t": t + 1e4}]}, {"points": []}):
             assert both(body, with_headers={}).status_code == 401
+        missing = [
+            client.post("/v1/trips/no-such-trip/points", json={"points": [{"seq": 0, "lon": lon, "lat": lat, "t": t}]},
+                        headers=headers)
+            for client in (hot, plain)
+        ]  # fmt: skip
+        assert missing[0].status_code == missing[1].status_code == 404
+        assert missing[0].json()["detail"] == missing[1].json()["detail"]
         other_users = world.headers(world.open_key)  # a key bound to no user may act for any
         assert both({"points": [{"seq": 99, "lon": lon, "lat": lat, "t": t + 1e4}]}, with_headers=other_users)
         metrics = hot.get("/metrics").text

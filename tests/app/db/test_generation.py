@@ -8,6 +8,7 @@ from datetime import timedelta
 from pathlib import Path
 
 import pytest
+from sqlalchemy import event as sa_event
 from sqlalchemy import inspect, text
 
 from app.db import generation, queries
@@ -152,3 +153,43 @@ def test_the_trigger_of_each_watched_table_exists(database, table):
                 assert found == 3  # insert, update, delete
     finally:
         engine.dispose()
+
+
+def test_a_prefetched_live_trip_is_what_get_live_trip_reads_and_the_counter_is_read_with_it(database):
+    """The live-point update's first read (issue 19): the counter and the trip in one statement; the next
+    ``get_live_trip`` and ``generation.current`` of the transaction read nothing more."""
+    _, factory = database
+    with transaction(factory) as session:
+        network = _network(session)
+        queries.create_live_trip(session, trip_id="t-1", network_id=network.id, user="u")
+    with transaction(factory) as session:
+        queries.add_live_points(session, trip_id="t-1", points=[(0, 1.0, 2.0, 3.0), (1, 1.5, 2.5, 4.0)])
+    with factory() as session:
+        expected, expected_value = queries.get_live_trip(session, trip_id="t-1"), generation.current(session)
+    statements: list[str] = []
+    engine = factory.kw["bind"]
+    listener = lambda *args: statements.append(args[2])  # noqa: E731
+    sa_event.listen(engine, "before_cursor_execute", listener)
+    try:
+        with factory() as session:
+            queries.prefetch_live_trip(session, trip_id="t-1")
+            assert generation.current(session) == expected_value
+            assert queries.get_live_trip(session, trip_id="t-1") == expected
+            assert len(statements) == 1
+            assert expected.points == 2 and expected.user == "u"
+            queries.get_live_trip(session, trip_id="t-1")  # used once: a second call reads again
+            assert len(statements) == 2
+        with factory() as session:  # no such trip: the counter still comes, the trip is a NotFoundError
+            queries.prefetch_live_trip(session, trip_id="t-2")
+            assert generation.current(session) == expected_value
+            with pytest.raises(queries.NotFoundError):
+                queries.get_live_trip(session, trip_id="t-2")
+            queries.prefetch_live_trip(session, trip_id="t-2")  # another trip's prefetch is not this one's
+            assert queries.get_live_trip(session, trip_id="t-1") == expected
+            queries.prefetch_live_trip(session, trip_id="t-1")
+            session.rollback()  # forgotten with its transaction
+            count = len(statements)
+            queries.get_live_trip(session, trip_id="t-1")
+            assert len(statements) == count + 1
+    finally:
+        sa_event.remove(engine, "before_cursor_execute", listener)
