@@ -43,8 +43,21 @@ def remember(session: Session, value: int) -> None:
     session.info.setdefault(_KEY, int(value))
 
 
+#: ``session.info`` keys that hold what a transaction read, dropped with it: the counter, and what
+#: ``transaction_scoped`` adds (a read made along with it, such as ``queries.prefetch_live_trip``'s trip)
+_TRANSACTION_KEYS = [_KEY]
+
+
+def transaction_scoped(key: str) -> str:
+    """Have ``session.info[key]`` forgotten whenever the counter is (a flush, a commit, a rollback)."""
+    if key not in _TRANSACTION_KEYS:
+        _TRANSACTION_KEYS.append(key)
+    return key
+
+
 def _forget(session: Session, *_: object) -> None:
-    session.info.pop(_KEY, None)
+    for key in _TRANSACTION_KEYS:
+        session.info.pop(key, None)
 
 
 for _name in ("after_flush", "after_commit", "after_rollback", "after_soft_rollback"):

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import and_, bindparam, delete, event, func, or_, select, true, update
+from sqlalchemy import and_, bindparam, delete, func, or_, select, true, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -669,15 +669,16 @@ def get_live_trip(session: Session, *, trip_id: str) -> FoundTrip:
     """A live trip: its status, stored trip, network, its user's external id and its number of stored points
     (one query; none when ``prefetch_live_trip`` read it in this transaction)."""
     prefetched = session.info.pop(_PREFETCHED, None)
-    found = prefetched[1] if prefetched is not None and prefetched[0] == trip_id else None
-    if prefetched is None or prefetched[0] != trip_id:
+    if prefetched is not None and prefetched[0] == trip_id:
+        found = prefetched[1]
+    else:
         found = session.execute(_LIVE_TRIP, {"trip_id": trip_id}).first()
     if found is None:
         raise NotFoundError(f"trip {trip_id} does not exist")
     return FoundTrip(trip_id, str(found[0]), found[1], int(found[2]), str(found[3]), int(found[4]))
 
 
-_PREFETCHED = "procab.live_trip"
+_PREFETCHED = generation.transaction_scoped("procab.live_trip")
 _TRIP_ROW = _LIVE_TRIP.subquery()
 #: the serving counter and a live trip's row (NULLs when there is no such trip) in one statement
 _GENERATION_AND_LIVE_TRIP = (
@@ -694,14 +695,6 @@ def prefetch_live_trip(session: Session, *, trip_id: str) -> None:
     row = session.execute(_GENERATION_AND_LIVE_TRIP, {"trip_id": trip_id}).one()
     generation.remember(session, int(row[0]))
     session.info[_PREFETCHED] = (trip_id, None if row[1] is None else tuple(row[1:]))
-
-
-def _forget_prefetched(session: Session, *_: object) -> None:
-    session.info.pop(_PREFETCHED, None)
-
-
-for _name in ("after_commit", "after_rollback", "after_soft_rollback"):
-    event.listen(Session, _name, _forget_prefetched)
 
 
 _LIVE_POINTS = (
