@@ -3,6 +3,7 @@ import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from models import kernels
 from models.errors import DivergentRewardError
 from models.maxent.inference import (
     destination_log_posterior,
@@ -146,6 +147,32 @@ def test_divergence_is_detected_exactly_at_spectral_radius_one(square):
         PartitionSolver(ordering, np.full(network.n_turns, 800.0))
     with pytest.raises(ValueError, match="finite"):
         PartitionSolver(ordering, np.full(network.n_turns, np.nan))
+
+
+def test_the_vectorised_logarithm_is_within_one_ulp_of_numpys():
+    rng = np.random.default_rng(3)
+    edges = np.array([1.0, 2.0, 0.5, np.sqrt(2.0), np.sqrt(0.5), 1e-280, 1e280, np.finfo(float).tiny, 3.0, 1e300])
+    values = np.concatenate(
+        [
+            np.exp(rng.uniform(-700.0, 700.0, 200_000)),  # every binary exponent a partition function can have
+            rng.uniform(0.5, 2.0, 100_000),  # around the reduction's interval [√2/2, √2)
+            1.0 + rng.uniform(-1e-9, 1e-9, 1000),  # log near 0: relative accuracy where cancellation threatens
+            np.nextafter(edges, 0.0),
+            edges,
+            np.nextafter(edges, np.inf),
+            [np.finfo(float).max],
+        ]
+    )
+    out = np.empty_like(values)
+    kernels.log_positive(values, out)
+    expected = np.log(values)
+    ulps = np.abs(out - expected) / np.spacing(np.maximum(np.abs(expected), np.finfo(float).tiny))
+    assert ulps.max() <= 1.0
+    assert np.mean(ulps > 0.5) < 0.05  # mostly correctly rounded
+    assert out[np.flatnonzero(values == 1.0)[0]] == 0.0
+    again = values.copy()
+    kernels.log_positive(again, again)  # in place, as log Z(o→·) uses it
+    np.testing.assert_array_equal(again, out)
 
 
 def test_long_paths_stay_exact_in_log_space():
