@@ -862,6 +862,31 @@ def tree_path_sums(
 
 
 @njit(cache=True, nogil=True)
+def _set_bounds(
+    targets: NDArray[np.int64],
+    open_target: NDArray[np.bool_],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+    to_set_from: NDArray[np.float64],
+    from_set_to: NDArray[np.float64],
+) -> None:
+    """``_bound_to_set``'s per-landmark terms for the targets not yet settled (end costs 0)."""
+    to_set_from[:] = np.inf
+    from_set_to[:] = -np.inf
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if not open_target[t]:
+            continue
+        for landmark in range(from_landmark.shape[1]):
+            ahead = landmark_scale * from_landmark[t, landmark] - landmark_shift[t]
+            to_set_from[landmark] = min(to_set_from[landmark], ahead)
+            behind = landmark_scale * to_landmark[t, landmark] + landmark_shift[t]
+            from_set_to[landmark] = max(from_set_to[landmark], behind)
+
+
+@njit(cache=True, nogil=True)
 def sums_to_targets(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
@@ -872,45 +897,99 @@ def sums_to_targets(
     values: NDArray[np.float64],
     out: NDArray[np.float64],
     back: NDArray[np.int64],
-) -> None:
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+) -> int:
     """In place: ``out[i]`` (q, c) = the sum of ``values`` (m, c) over the segments after ``origin`` on the
-    cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]`` — one Dijkstra that stops once every
+    cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]``, from one search that stops once every
     target is settled. Rows of targets out of reach stay as given (NaN, normally). ``back`` (m,), filled with
-    −1 by the caller: the turn into each settled segment on its cheapest route (the routes themselves)."""
+    −1 by the caller: the turn into each settled segment on its cheapest route (the routes themselves).
+
+    The search is an A* towards the targets not yet settled (``_bound_to_set`` on the landmark distances
+    ``from_landmark``/``to_landmark`` (m, L), ``landmark_scale`` and ``landmark_shift`` as in ``_lower_bound``;
+    L = 0 makes it Dijkstra's): each time a target is settled, the bound is remade for those left and the
+    heap re-keyed. A minimum of consistent bounds is consistent, and under a consistent bound a settled
+    segment's distance is final whichever bound settled it, so every route is a cheapest one; the search
+    heads for the nearest targets and settles far fewer segments than a Dijkstra out to the farthest.
+    Returns the number of segments settled."""
     k = turn_targets.shape[0]
     m = values.shape[0]
     c = values.shape[1]
+    n_landmarks = from_landmark.shape[1]
     keys = np.empty(k + 1)
     items = np.empty(k + 1, dtype=np.int64)
     distance = np.full(m, np.inf)
     settled_flag = np.zeros(m, dtype=np.bool_)
-    sums = np.zeros((m, c))
-    wanted = np.zeros(m, dtype=np.bool_)
+    sums = np.empty((m, c))
+    open_target = np.zeros(m, dtype=np.bool_)
     remaining = 0
     for i in range(targets.shape[0]):
-        if not wanted[targets[i]]:
-            wanted[targets[i]] = True
+        if not open_target[targets[i]]:
+            open_target[targets[i]] = True
             remaining += 1
+    to_set_from = np.empty(n_landmarks)
+    from_set_to = np.empty(n_landmarks)
+    _set_bounds(
+        targets, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from, from_set_to
+    )
     distance[origin] = 0.0
+    sums[origin, :] = 0.0
     size = _heap_push(keys, items, 0, 0.0, origin)
+    settled = 0
     while size > 0 and remaining > 0:
         s = items[0]
         size = _heap_pop(keys, items, size)
         if settled_flag[s]:
-            continue
+            continue  # a stale heap entry
         settled_flag[s] = True
+        settled += 1
         if back[s] >= 0:
             p = turn_sources[back[s]]
             for j in range(c):
                 sums[s, j] = sums[p, j] + values[s, j]
-        if wanted[s]:
+        if open_target[s]:
+            open_target[s] = False
             remaining -= 1
-        size = _relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, back, True, keys, items, size)
+            if remaining > 0 and n_landmarks > 0:  # aim at the targets left: re-key what is open
+                _set_bounds(
+                    targets, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+                    from_set_to,
+                )  # fmt: skip
+                kept = 0
+                for e in range(size):
+                    t = items[e]
+                    if not settled_flag[t]:  # open (a segment's stale duplicates are dropped: flagged for now)
+                        items[kept] = t
+                        kept += 1
+                        settled_flag[t] = True
+                for e in range(kept):
+                    settled_flag[items[e]] = False
+                size = 0
+                for e in range(kept):
+                    t = items[e]
+                    h = _bound_to_set(
+                        t, 0.0, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+                    )
+                    size = _heap_push(keys, items, size, distance[t] + h, t)
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            candidate = d + turn_cost[j]
+            if candidate < distance[t] and not settled_flag[t]:
+                distance[t] = candidate
+                back[t] = j
+                h = _bound_to_set(
+                    t, 0.0, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+                )
+                size = _heap_push(keys, items, size, candidate + h, t)
     for i in range(targets.shape[0]):
         t = targets[i]
         if settled_flag[t]:
             for j in range(c):
                 out[i, j] = sums[t, j]
+    return settled
 
 
 # ---- destination posterior ---------------------------------------------------------------------------------

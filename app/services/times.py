@@ -130,7 +130,7 @@ class ServedTimes:
         self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, *, route_to: int | None = None
     ) -> tuple[NDArray[np.float64], Route | None]:
         """(q, 2) the band's summed means and variances over the segments after ``current`` on ``planner``'s
-        cheapest route to each of the q ``goals`` (one search that stops at the farthest; NaN out of reach),
+        cheapest route to each of the q ``goals`` (one search, guided towards them; NaN out of reach),
         and the cheapest route to ``route_to`` (one of the goals; None when not asked or out of reach) from the
         same search. What a remaining time depends on where the car is, not on its pace (a live trip keeps it
         while it stays on one segment); ``at_pace`` turns it into durations."""

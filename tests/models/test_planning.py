@@ -228,12 +228,16 @@ def test_borrowed_landmarks_scale_to_a_lower_bound_and_keep_every_route(city, sh
 
 
 @pytest.mark.parametrize("signed", [False, True])
-def test_tree_sums_add_values_along_each_cheapest_route(city, signed):
+@pytest.mark.parametrize("landmarks", ["own", "none", "borrowed"])
+def test_tree_sums_add_values_along_each_cheapest_route(city, signed, landmarks):
     """One one-to-all search gives, for every segment, the sum over the cheapest route to it — the same as
-    routing to each goal one by one (also under costs that need reweighting)."""
+    routing to each goal one by one (also under costs that need reweighting), and the same as the search
+    towards a few targets, guided by its own landmarks, borrowed ones or none."""
     network, cost = city
     cost = cost - 0.05 if signed else cost
-    planner = RoutePlanner(network, cost)
+    planner = RoutePlanner(network, cost, landmarks=12 if landmarks == "own" else 0)
+    if landmarks == "borrowed":
+        assert planner.borrow_landmarks(RoutePlanner(network, 0.8 * cost)) > 0.0
     rng = np.random.default_rng(9)
     values = np.column_stack([network.length_m, rng.random(network.n_segments)])
     origin = int(rng.integers(network.n_segments))
@@ -255,5 +259,29 @@ def test_tree_sums_add_values_along_each_cheapest_route(city, signed):
         assert route.cost == pytest.approx(expected.cost) and route.segments[0] == origin
         assert route.segments[-1] == goal and np.array_equal(route.segments, expected.segments)
     assert planner.sums_and_route(origin, goals[:5], values, None)[1] is None
+    # Many targets, repeated ones and the origin among them: each row is its own target's.
+    many = np.concatenate([goals[:12], goals[:3], [origin]])
+    np.testing.assert_allclose(planner.sums_to(origin, many, values), sums[many], rtol=1e-9)
     with pytest.raises(ValueError, match="not among the targets"):
         planner.sums_and_route(origin, goals[:5], values, int(goals[6]))
+
+
+def test_the_search_towards_targets_settles_fewer_segments_with_landmarks(city):
+    """The guided search reaches the same targets as Dijkstra's out to the farthest of them while settling a
+    fraction of the segments (what a live update's ETAs cost)."""
+    network, cost = city
+    guided, plain = RoutePlanner(network, cost), RoutePlanner(network, cost, landmarks=0)
+    rng = np.random.default_rng(4)
+    m = network.n_segments
+    values = np.ones((m, 1))
+    ratios = []
+    for _ in range(20):
+        origin, targets = int(rng.integers(m)), rng.choice(m, 5, replace=False).astype(np.int64)
+        settled = []
+        for planner in (guided, plain):
+            out, back = np.full((5, 1), np.nan), np.full(m, -1, dtype=np.int64)
+            graph = (network.turn_offsets, network.turn_targets, network.turn_sources, planner._search_cost)
+            settled.append(kernels.sums_to_targets(*graph, origin, targets, values, out, back, *planner._landmarks))
+            np.testing.assert_allclose(out, guided.sums_to(origin, targets, values))
+        ratios.append(settled[0] / settled[1])
+    assert max(ratios) <= 1.0 and np.median(ratios) < 0.6
