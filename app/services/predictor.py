@@ -169,9 +169,11 @@ class ServedNetwork:
     travel_time_s: NDArray[np.float64]
     matchers: queue.Queue[MapMatcher] = field(repr=False)
     #: landmarks for the personalised planners (``lend_landmarks``): built in the background on the newest
-    #: population row's costs served here (~7 MB on Porto, once per network, not per row)
+    #: population row's costs served here, or until one is, on the first row's (~7 MB on Porto, once per
+    #: network, not per row)
     lender: Future[RoutePlanner] | None = field(default=None, repr=False)
     lender_row: int | None = None
+    lender_scope: str | None = None
 
     @cached_property
     def bbox(self) -> tuple[float, float, float, float]:
@@ -490,9 +492,14 @@ class Predictor:
             factorising = self._factorise.submit(self._timed_factorisation, graph.ordering, rewards)
             # No landmark set per row (24 one-to-all searches, ~7 MB on Porto): the network's, built on the
             # newest population row's costs, is lent to every row's planner (``ServedNetwork.lend_landmarks``).
+            # Until a population row is served, the first row's costs build it: a fleet whose every driver has
+            # weights of their own never asks for the population's row, and its searches went unguided.
             planner = RoutePlanner(served.network, -rewards, landmarks=0)
-            if row.scope == "population" and (served.lender_row is None or row.id > served.lender_row):
-                served.lender_row = row.id
+            newer_population = row.scope == "population" and (
+                served.lender_scope != "population" or served.lender_row is None or row.id > served.lender_row
+            )
+            if served.lender is None or newer_population:
+                served.lender_row, served.lender_scope = row.id, row.scope
                 served.lender = self._factorise.submit(RoutePlanner, served.network, -rewards, landmarks=LANDMARKS)
             # The part of a turn's cost that grows along the entered segment (features only: a residual is
             # earned by entering the segment at all), for routes that start or end part-way along one.

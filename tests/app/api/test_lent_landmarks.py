@@ -18,12 +18,19 @@ def test_every_weights_row_borrows_the_population_rows_landmarks_and_routes_alik
         user = predictor.resolve(session, network, world.user)
         assert user.served_from == "user"
         served = user.network
-        if served.lender is None:  # the user's row came first: nothing lent until the population's is built
-            assert user.weights.planner.n_landmarks == 0
+        # The user's row came first: its costs build the landmarks, until the population's row replaces them.
+        assert served.lender is not None and served.lender_row == user.weights.weights_id
+        first = served.lender.result(timeout=120)
+        assert first.n_landmarks == LANDMARKS
+        user = predictor.resolve(session, network, world.user)  # lent at the next request
+        assert user.weights.planner._landmarks[0] is first._landmarks[0]
         population = predictor.resolve(session, network, None)
         assert population.served_from == "population" and served.lender_row == population.weights.weights_id
+        assert served.lender_scope == "population"
         lender = served.lender.result(timeout=120)
-        assert lender.n_landmarks == LANDMARKS
+        assert lender.n_landmarks == LANDMARKS and lender is not first
+        predictor.resolve(session, network, world.user)  # another user row does not replace the population's
+        assert served.lender_row == population.weights.weights_id
         user = predictor.resolve(session, network, world.user)  # lent at their next request
         population = predictor.resolve(session, network, None)
     for resolved in (user, population):
