@@ -1082,6 +1082,66 @@ def posterior_ratio(
     return True
 
 
+#: log-spaced bins of ``_heaviest_holding``'s one pass (a cell's bin: how many of them below the heaviest)
+_MASS_BINS = 512
+
+
+@njit(cache=True, nogil=True)
+def _heaviest_holding(cells: NDArray[np.int64], weight: NDArray[np.float64], target: float) -> NDArray[np.int64]:
+    """The fewest of ``cells`` (n,), heaviest first by ``weight``, whose weights add up to ``target`` (all of
+    them when they cannot): the prefix of a descending sort, found without sorting them all (numba's sort of
+    5,000 cells cost half of a live update's best guess). One pass bins the cells by log weight; the bins
+    above the one where the running total reaches ``target`` are kept whole, and only that bin is sorted.
+    The cells come back as kept: whole bins in index order, then the boundary bin's, heaviest first."""
+    n = cells.shape[0]
+    if n == 0:
+        return cells
+    top = 0.0
+    bottom = np.inf
+    for j in range(n):
+        w = weight[cells[j]]
+        top = max(top, w)
+        bottom = min(bottom, w)
+    span = np.log(top) - np.log(bottom)
+    scale = (_MASS_BINS - 1) / span if span > 0.0 else 0.0
+    bins = np.empty(n, dtype=np.int64)
+    held = np.zeros(_MASS_BINS)
+    for j in range(n):
+        b = min(int((np.log(top) - np.log(weight[cells[j]])) * scale), _MASS_BINS - 1)
+        bins[j] = b
+        held[b] += weight[cells[j]]
+    cumulative = 0.0
+    boundary = _MASS_BINS - 1
+    for b in range(_MASS_BINS):
+        if cumulative + held[b] >= target:
+            boundary = b
+            break
+        cumulative += held[b]
+    out = np.empty(n, dtype=np.int64)
+    kept = 0
+    inside = 0
+    for j in range(n):
+        if bins[j] < boundary:
+            out[kept] = cells[j]
+            kept += 1
+        elif bins[j] == boundary:
+            inside += 1
+    edge = np.empty(inside, dtype=np.int64)
+    inside = 0
+    for j in range(n):
+        if bins[j] == boundary:
+            edge[inside] = cells[j]
+            inside += 1
+    edge = edge[np.argsort(-weight[edge])]
+    for j in range(edge.shape[0]):  # reach the target in the boundary bin, heaviest first
+        out[kept] = edge[j]
+        kept += 1
+        cumulative += weight[edge[j]]
+        if cumulative >= target:
+            break
+    return out[:kept]
+
+
 @njit(cache=True, nogil=True)
 def pooled_median(
     cells: NDArray[np.int64],
@@ -1118,15 +1178,8 @@ def pooled_median(
         if weight[c] > 0.0 and weight[c] >= floor:
             heavy[n] = c
             n += 1
-    heavy = heavy[:n]
-    order = heavy[np.argsort(-weight[heavy])]
-    kept = 0
-    cumulative = 0.0
-    for j in range(n):  # the first cells whose cumulative weight reaches mass·total (searchsorted, left, + 1)
-        kept = j + 1
-        cumulative += weight[order[j]]
-        if cumulative >= mass * total:
-            break
+    order = _heaviest_holding(heavy[:n], weight, mass * total)
+    kept = order.shape[0]
     points = np.empty((kept, 2))
     share = np.empty(kept)
     held = 0.0

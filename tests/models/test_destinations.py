@@ -1,6 +1,7 @@
 import numpy as np
 import pytest
 
+from models import kernels
 from models.evaluation.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
 from models.maxent.destinations import (
     DestinationTracker,
@@ -157,6 +158,30 @@ def test_bandwidth_is_chosen_by_held_out_ends(world):
 
 def _expected_distance(xy, probability, y):
     return float(probability @ np.hypot(xy[:, 0] - y[0], xy[:, 1] - y[1]))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_heaviest_cells_holding_a_mass_are_a_sorts_prefix(seed):
+    """``_heaviest_holding`` (the cells a best guess keeps) picks what a descending sort's shortest prefix
+    reaching the target picks, without the sort: the same cells, as few, holding the mass."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 6000))
+    weight = rng.random(n) ** rng.uniform(1.0, 12.0) + 1e-12  # from flat to heavy-tailed
+    cells = rng.permutation(n).astype(np.int64)[: max(1, n - 3)]
+    held = weight[cells]
+    for share in (0.5, 0.9, 0.999, 1.0, 2.0):
+        target = share * held.sum()
+        kept = kernels._heaviest_holding(cells, weight, target)
+        assert np.unique(kept).shape[0] == kept.shape[0] and set(kept.tolist()) <= set(cells.tolist())
+        left = np.setdiff1d(cells, kept)
+        # a prefix of the descending order: nothing left out is heavier than what is kept
+        assert left.size == 0 or weight[left].max() <= weight[kept].min()
+        # and the shortest one reaching the target (up to the rounding of a sum's order)
+        total, lightest = weight[kept].sum(), weight[kept].min()
+        if left.size:
+            assert total >= target * (1 - 1e-12)
+        assert total - lightest < target * (1 + 1e-12)
+    assert kernels._heaviest_holding(cells[:0], weight, 1.0).shape == (0,)
 
 
 def test_point_estimate_minimises_the_expected_distance():
