@@ -47,13 +47,59 @@ def _timeout_response(seconds: float) -> bytes:
     return head.encode("latin-1") + body
 
 
+#: a coalesced write goes out at once past this many bytes instead of waiting for the loop's next turn
+COALESCE_MAX_BYTES = 65_536
+
+
+class CoalescingTransport:
+    """A transport whose writes within one turn of the event loop leave as one ``write``: uvicorn writes an
+    answer's head and its body separately, and on loopback each write is a send that wakes the reader — the
+    client woke twice per answer, once for a head without its body. Everything else is the transport's own;
+    ``close`` sends what is pending first, ``abort`` drops it."""
+
+    def __init__(self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop) -> None:
+        self._transport, self._loop = transport, loop
+        self._pending: list[bytes] = []
+        self._size = 0
+
+    def write(self, data: bytes | bytearray | memoryview) -> None:
+        if not self._pending:
+            self._loop.call_soon(self.flush)
+        self._pending.append(bytes(data))
+        self._size += len(data)
+        if self._size > COALESCE_MAX_BYTES:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._pending:
+            data = self._pending[0] if len(self._pending) == 1 else b"".join(self._pending)
+            self._pending.clear()
+            self._size = 0
+            if not self._transport.is_closing():
+                self._transport.write(data)
+
+    def close(self) -> None:
+        self.flush()
+        self._transport.close()
+
+    def abort(self) -> None:
+        self._pending.clear()
+        self._size = 0
+        self._transport.abort()
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._transport, name)
+
+
 class HeaderDeadlineProtocol(HttpToolsProtocol):
-    """uvicorn's httptools protocol, with a deadline on each request's head (see the module)."""
+    """uvicorn's httptools protocol, with a deadline on each request's head (see the module), writing through a
+    ``CoalescingTransport``."""
 
     _head_deadline: asyncio.TimerHandle | None = None
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
+        self.transport = CoalescingTransport(transport, self.loop)  # type: ignore[assignment]
         self._arm_head_deadline()
 
     def connection_lost(self, exc: Exception | None) -> None:

@@ -3,6 +3,7 @@ lose their connection; well-behaved ones, kept alive between requests, do not no
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import threading
 import time
@@ -94,3 +95,75 @@ def test_a_kept_alive_connection_gets_a_new_deadline_for_each_request(server):
         assert _request(connection).startswith(b"HTTP/1.1 200")
         time.sleep(2 * DEADLINE_S)  # idle longer than the head's deadline, shorter than keep-alive (5 s)
         assert _request(connection).startswith(b"HTTP/1.1 200")
+
+
+class _RecordingTransport:
+    def __init__(self) -> None:
+        self.writes: list[bytes] = []
+        self.closed = self.aborted = False
+
+    def write(self, data: bytes) -> None:
+        self.writes.append(bytes(data))
+
+    def is_closing(self) -> bool:
+        return self.closed or self.aborted
+
+    def close(self) -> None:
+        self.closed = True
+
+    def abort(self) -> None:
+        self.aborted = True
+
+    def get_extra_info(self, name: str) -> str:
+        return f"info:{name}"
+
+
+def test_an_answers_head_and_body_leave_in_one_write():
+    """uvicorn writes a head and then a body; within one turn of the loop they reach the socket as one write
+    (the reader wakes once), a large answer goes at once, close sends what is pending, abort drops it."""
+    loop = asyncio.new_event_loop()
+    try:
+        real = _RecordingTransport()
+        transport = protocol.CoalescingTransport(real, loop)  # type: ignore[arg-type]
+        transport.write(b"HTTP/1.1 200 OK\r\n\r\n")
+        transport.write(memoryview(b"ok"))
+        assert real.writes == []
+        loop.run_until_complete(asyncio.sleep(0))
+        assert real.writes == [b"HTTP/1.1 200 OK\r\n\r\nok"]
+        loop.run_until_complete(asyncio.sleep(0))
+        assert len(real.writes) == 1  # nothing pending, nothing written
+        big = b"x" * (protocol.COALESCE_MAX_BYTES + 1)
+        transport.write(b"head")
+        transport.write(big)
+        assert real.writes[-1] == b"head" + big  # past the bound: at once
+        transport.write(b"last")
+        transport.close()
+        assert real.writes[-1] == b"last" and real.closed
+        loop.run_until_complete(asyncio.sleep(0))  # the scheduled flush finds nothing
+        assert real.writes[-1] == b"last"
+        assert transport.get_extra_info("peername") == "info:peername"  # the rest is the transport's
+        dropped = _RecordingTransport()
+        other = protocol.CoalescingTransport(dropped, loop)  # type: ignore[arg-type]
+        other.write(b"never")
+        other.abort()
+        loop.run_until_complete(asyncio.sleep(0))
+        assert dropped.writes == [] and dropped.aborted
+    finally:
+        loop.close()
+
+
+def test_the_served_protocol_writes_through_the_coalescing_transport(server, monkeypatch):
+    flushed: list[list[bytes]] = []
+    original = protocol.CoalescingTransport.flush
+
+    def recording(self: protocol.CoalescingTransport) -> None:
+        if self._pending:
+            flushed.append(list(self._pending))
+        original(self)
+
+    monkeypatch.setattr(protocol.CoalescingTransport, "flush", recording)
+    with socket.create_connection(("127.0.0.1", server), timeout=5) as connection:
+        answer = _request(connection)
+    assert answer.startswith(b"HTTP/1.1 200") and answer.endswith(b"\r\n\r\nok")
+    assert [len(parts) for parts in flushed] == [2]  # the head and the body, in one write
+    assert flushed[0][0].startswith(b"HTTP/1.1 200") and flushed[0][1] == b"ok"
