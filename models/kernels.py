@@ -572,6 +572,33 @@ def _bound_to_set(
 
 
 @njit(cache=True, nogil=True)
+def _set_bounds(
+    targets: NDArray[np.int64],
+    end_cost: NDArray[np.float64],
+    included: NDArray[np.bool_],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+    to_set_from: NDArray[np.float64],
+    from_set_to: NDArray[np.float64],
+) -> None:
+    """Into ``to_set_from`` and ``from_set_to`` (L,): ``_bound_to_set``'s A_L and B_L over the ``targets`` (q,)
+    with end costs ``end_cost`` (q,) whose segment is ``included`` (m,) (the targets a search still aims at)."""
+    to_set_from[:] = np.inf
+    from_set_to[:] = -np.inf
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if not included[t]:
+            continue
+        for landmark in range(from_landmark.shape[1]):
+            ahead = landmark_scale * from_landmark[t, landmark] + end_cost[i] - landmark_shift[t]
+            to_set_from[landmark] = min(to_set_from[landmark], ahead)
+            behind = landmark_scale * to_landmark[t, landmark] - end_cost[i] + landmark_shift[t]
+            from_set_to[landmark] = max(from_set_to[landmark], behind)
+
+
+@njit(cache=True, nogil=True)
 def cheapest_to_any(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
@@ -603,18 +630,17 @@ def cheapest_to_any(
     settled_flag = np.zeros(m, dtype=np.bool_)
     target_of = np.full(m, -1, dtype=np.int64)
     floor = np.inf
-    to_set_from = np.full(n_landmarks, np.inf)
-    from_set_to = np.full(n_landmarks, -np.inf)
     for i in range(targets.shape[0]):
         t = targets[i]
         if target_of[t] < 0 or end_cost[i] < end_cost[target_of[t]]:
             target_of[t] = i
         floor = min(floor, end_cost[i])
-        for landmark in range(n_landmarks):
-            ahead = landmark_scale * from_landmark[t, landmark] + end_cost[i] - landmark_shift[t]
-            to_set_from[landmark] = min(to_set_from[landmark], ahead)
-            behind = landmark_scale * to_landmark[t, landmark] - end_cost[i] + landmark_shift[t]
-            from_set_to[landmark] = max(from_set_to[landmark], behind)
+    to_set_from = np.empty(n_landmarks)
+    from_set_to = np.empty(n_landmarks)
+    _set_bounds(
+        targets, end_cost, target_of >= 0, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+        from_set_to,
+    )  # fmt: skip
     size = 0
     for i in range(sources.shape[0]):
         s = sources[i]
@@ -862,31 +888,6 @@ def tree_path_sums(
 
 
 @njit(cache=True, nogil=True)
-def _set_bounds(
-    targets: NDArray[np.int64],
-    open_target: NDArray[np.bool_],
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
-    to_set_from: NDArray[np.float64],
-    from_set_to: NDArray[np.float64],
-) -> None:
-    """``_bound_to_set``'s per-landmark terms for the targets not yet settled (end costs 0)."""
-    to_set_from[:] = np.inf
-    from_set_to[:] = -np.inf
-    for i in range(targets.shape[0]):
-        t = targets[i]
-        if not open_target[t]:
-            continue
-        for landmark in range(from_landmark.shape[1]):
-            ahead = landmark_scale * from_landmark[t, landmark] - landmark_shift[t]
-            to_set_from[landmark] = min(to_set_from[landmark], ahead)
-            behind = landmark_scale * to_landmark[t, landmark] + landmark_shift[t]
-            from_set_to[landmark] = max(from_set_to[landmark], behind)
-
-
-@njit(cache=True, nogil=True)
 def sums_to_targets(
     turn_offsets: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
@@ -929,11 +930,13 @@ def sums_to_targets(
         if not open_target[targets[i]]:
             open_target[targets[i]] = True
             remaining += 1
+    no_end_cost = np.zeros(targets.shape[0])
     to_set_from = np.empty(n_landmarks)
     from_set_to = np.empty(n_landmarks)
     _set_bounds(
-        targets, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from, from_set_to
-    )
+        targets, no_end_cost, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+        from_set_to,
+    )  # fmt: skip
     distance[origin] = 0.0
     sums[origin, :] = 0.0
     size = _heap_push(keys, items, 0, 0.0, origin)
@@ -954,8 +957,8 @@ def sums_to_targets(
             remaining -= 1
             if remaining > 0 and n_landmarks > 0:  # aim at the targets left: re-key what is open
                 _set_bounds(
-                    targets, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
-                    from_set_to,
+                    targets, no_end_cost, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift,
+                    to_set_from, from_set_to,
                 )  # fmt: skip
                 kept = 0
                 for e in range(size):
@@ -1102,12 +1105,13 @@ def _heaviest_holding(cells: NDArray[np.int64], weight: NDArray[np.float64], tar
         w = weight[cells[j]]
         top = max(top, w)
         bottom = min(bottom, w)
-    span = np.log(top) - np.log(bottom)
+    log_top = np.log(top)
+    span = log_top - np.log(bottom)
     scale = (_MASS_BINS - 1) / span if span > 0.0 else 0.0
     bins = np.empty(n, dtype=np.int64)
     held = np.zeros(_MASS_BINS)
     for j in range(n):
-        b = min(int((np.log(top) - np.log(weight[cells[j]])) * scale), _MASS_BINS - 1)
+        b = min(int((log_top - np.log(weight[cells[j]])) * scale), _MASS_BINS - 1)
         bins[j] = b
         held[b] += weight[cells[j]]
     cumulative = 0.0
