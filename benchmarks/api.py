@@ -126,9 +126,15 @@ WARM_UP_S = 5.0
 START_S = 4
 
 
+def _offset(i: int) -> float:
+    """Car i's low-discrepancy offset within a second, in [0, 1): at one point a second each, cars whose
+    offsets match post in the same instant, every second."""
+    return (i * 0.6180339887498949) % 1.0
+
+
 def _phase(i: int) -> float:
-    """Car i's start: second i mod START_S, and within it a low-discrepancy offset (cars are not in step)."""
-    return float(i % START_S) + (i * 0.6180339887498949) % 1.0
+    """Car i's start: second i mod START_S, and within it its offset (cars are not in step)."""
+    return float(i % START_S) + _offset(i)
 
 
 #: new trips a second during the recorded load (each another car, streaming until the end)
@@ -231,7 +237,7 @@ async def run_load(
     arrivals = int(seconds * ARRIVALS_PER_S)
     tasks += [
         live_trip(servers, headers, rec, traces[(trips + i) % len(traces)], users[i % len(users)], 1.0,
-                  WARM_UP_S + i / ARRIVALS_PER_S, stop)
+                  WARM_UP_S + i / ARRIVALS_PER_S + _offset(trips + i), stop)
         for i in range(arrivals)
     ]  # fmt: skip
     if with_others:
