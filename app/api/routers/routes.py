@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Query, Response
+from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
@@ -20,40 +21,59 @@ router = APIRouter(prefix="/v1", tags=["routes"])
 
 #: LON,LAT as decimal degrees (the ranges are checked too: a 400 names the coordinate)
 COORDINATE = r"^\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*,\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*$"
-Coordinate = Annotated[str, Query(description="LON,LAT", examples=["-8.6105,41.1496"], pattern=COORDINATE)]
-User = Annotated[str, Query(min_length=1, max_length=200, pattern=NO_NUL, description="the user to personalise for")]
-NetworkQuery = Annotated[str | None, Query(max_length=100, description="optional while one network is served")]
-
-
+Coordinate = Annotated[str, Field(description="LON,LAT", examples=["-8.6105,41.1496"], pattern=COORDINATE)]
 Bearing = Annotated[
     int | None,
-    Query(ge=0, le=359, description="direction of travel at this end, degrees clockwise from north (optional)"),
+    Field(ge=0, le=359, description="direction of travel at this end, degrees clockwise from north (optional)"),
 ]
-BearingRange = Annotated[int, Query(ge=1, le=180, description="how far a road's heading may differ from a bearing")]
+
+
+class TripEndsQuery(BaseModel):
+    """The query of a trip between two coordinates (``/v1/routes``, ``/v1/path-density``): one model that
+    FastAPI expands into the documented query parameters and that ``app.api.hot`` validates the same way.
+    Parameters it does not know are ignored, as they always were."""
+
+    origin: Coordinate
+    destination: Coordinate
+    user_id: Annotated[
+        str, Field(min_length=1, max_length=200, pattern=NO_NUL, description="the user to personalise for")
+    ]
+    network: Annotated[str | None, Field(max_length=100, description="optional while one network is served")] = None
+    origin_bearing: Bearing = None
+    destination_bearing: Bearing = None
+    bearing_range: Annotated[
+        int, Field(ge=1, le=180, description="how far a road's heading may differ from a bearing")
+    ] = 45
+
+
+class RoutesQuery(TripEndsQuery):
+    profile: Literal["personalized", "fastest", "shortest"] = "personalized"
+    alternatives: Annotated[int, Field(ge=1, le=5)] = 1
+    geometry: GeometryFormat = "geojson"
+    depart_at: Annotated[
+        int | None,
+        Field(ge=0, le=10**11, description="departure, epoch seconds (default: now): picks the time band"),
+    ] = None
+
+
+class PathDensityQuery(TripEndsQuery):
+    min_probability: Annotated[float, Field(ge=0.0, le=1.0, description="omit segments visited less")] = 0.01
 
 
 def _trip_ends(
-    state: AppState,
-    db: Session,
-    who: Caller,
-    origin: str,
-    destination: str,
-    user_id: str,
-    network: str | None,
-    bearings: tuple[int | None, int | None, int],
-    need_weights: bool = True,
+    state: AppState, db: Session, who: Caller, q: TripEndsQuery, need_weights: bool = True
 ) -> tuple[Resolved, list[Endpoint], list[Endpoint]]:
     """What serves the user, and where on the road the origin and destination may be (each the coordinate's
     projection onto every segment near it, filtered by the bearing when one is given)."""
-    who.act_for(user_id)
-    start, end = parse_lonlat("origin", origin), parse_lonlat("destination", destination)
-    resolved = state.predictor.resolve(db, network, user_id, need_weights=need_weights)
+    who.act_for(q.user_id)
+    start, end = parse_lonlat("origin", q.origin), parse_lonlat("destination", q.destination)
+    resolved = state.predictor.resolve(db, q.network, q.user_id, need_weights=need_weights)
     served = resolved.network
-    origin_bearing, destination_bearing, spread = bearings
+    spread = q.bearing_range
     return (
         resolved,
-        served.endpoints("origin", *start, bearing=origin_bearing, bearing_range=spread),
-        served.endpoints("destination", *end, bearing=destination_bearing, bearing_range=spread),
+        served.endpoints("origin", *start, bearing=q.origin_bearing, bearing_range=spread),
+        served.endpoints("destination", *end, bearing=q.destination_bearing, bearing_range=spread),
     )
 
 
@@ -66,25 +86,7 @@ def _waypoint(end: Endpoint) -> Waypoint:
 
 
 @router.get("/routes", response_model=RoutesOut)
-def routes(
-    state: StateDep,
-    db: SessionDep,
-    who: CallerDep,
-    origin: Coordinate,
-    destination: Coordinate,
-    user_id: User,
-    network: NetworkQuery = None,
-    profile: Literal["personalized", "fastest", "shortest"] = "personalized",
-    alternatives: Annotated[int, Query(ge=1, le=5)] = 1,
-    geometry: GeometryFormat = "geojson",
-    origin_bearing: Bearing = None,
-    destination_bearing: Bearing = None,
-    bearing_range: BearingRange = 45,
-    depart_at: Annotated[
-        int | None,
-        Query(ge=0, le=10**11, description="departure, epoch seconds (default: now): picks the time band"),
-    ] = None,
-) -> Response:
+def routes(q: Annotated[RoutesQuery, Query()], state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """The profile's best route first (personalized: the most probable under the user's weights, or the
     group's or population's, as ``weights.scope`` says; fastest, shortest: the quickest, the shortest),
     then up to ``alternatives − 1`` others, each with its probability P(route | origin, destination) under
@@ -93,20 +95,18 @@ def routes(
     parallel carriageways) is a candidate, and the profile's costs choose among them (the served weights
     also price how far each candidate lies from the coordinate); routes start and end at those points, and
     the waypoints are the points themselves."""
-    bearings = (origin_bearing, destination_bearing, bearing_range)
-    resolved, origins, destinations = _trip_ends(
-        state, db, who, origin, destination, user_id, network, bearings, need_weights=profile == "personalized"
-    )
+    profile = q.profile
+    resolved, origins, destinations = _trip_ends(state, db, who, q, need_weights=profile == "personalized")
     served = resolved.network
     times = state.predictor.times(db, resolved)
-    departure = int(time.time()) if depart_at is None else depart_at
+    departure = int(time.time()) if q.depart_at is None else q.depart_at
     band = times.band(departure)
     mean_s, variance_s2 = times.moments(band)
     # The fastest profile on the band's times (its planner is built on first use: only when asked for).
     fastest = (times.fastest(band), mean_s) if profile == "fastest" else None
     chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile, fastest)
     start, end = chosen.origin, chosen.destination
-    found = state.predictor.routes(resolved, chosen, profile, alternatives, fastest)
+    found = state.predictor.routes(resolved, chosen, profile, q.alternatives, fastest)
     net = served.network
     out = []
     for route, probability in found:
@@ -116,7 +116,7 @@ def routes(
         )
         out.append(
             RouteOut(
-                geometry=line_geometry(trimmed_polyline(net, route.segments, start, end), geometry),
+                geometry=line_geometry(trimmed_polyline(net, route.segments, start, end), q.geometry),
                 distance_m=round(trimmed_sum(net, net.length_m, route.segments, start, end), 1),
                 duration_s=round(duration.mean_s, 1),
                 duration_interval_s=None
@@ -144,28 +144,17 @@ def routes(
 
 @router.get("/path-density")
 def path_density(
-    state: StateDep,
-    db: SessionDep,
-    who: CallerDep,
-    origin: Coordinate,
-    destination: Coordinate,
-    user_id: User,
-    network: NetworkQuery = None,
-    min_probability: Annotated[float, Query(ge=0.0, le=1.0, description="omit segments visited less")] = 0.01,
-    origin_bearing: Bearing = None,
-    destination_bearing: Bearing = None,
-    bearing_range: BearingRange = 45,
+    q: Annotated[PathDensityQuery, Query()], state: StateDep, db: SessionDep, who: CallerDep
 ) -> dict[str, Any]:
     """A GeoJSON FeatureCollection of the segments a trip origin → destination is expected to visit
     (``expected_visits`` per segment, seed Eq. 13), between the points on the road that the personalised
     route takes as its ends (as for ``/v1/routes``)."""
-    bearings = (origin_bearing, destination_bearing, bearing_range)
-    resolved, origins, destinations = _trip_ends(state, db, who, origin, destination, user_id, network, bearings)
+    resolved, origins, destinations = _trip_ends(state, db, who, q)
     ends = state.predictor.choose_endpoints(resolved, origins, destinations, "personalized")
     o, g = ends.origin.segment, ends.destination.segment
     served = resolved.network
     visits = state.predictor.path_density(resolved, o, g)
-    shown = np.nonzero(visits >= max(min_probability, 1e-12))[0]
+    shown = np.nonzero(visits >= max(q.min_probability, 1e-12))[0]
     shown = shown[np.argsort(-visits[shown])]
     features = [segment_feature(served.network, int(s), {"expected_visits": round(float(visits[s]), 6)}) for s in shown]
     return {
