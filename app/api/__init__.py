@@ -15,7 +15,7 @@ from starlette.types import Receive, Scope, Send
 
 from app.api import errors
 from app.api.deps import AppState
-from app.api.hot import HotPoints, trip_of
+from app.api.hot import HotPaths, hot_route
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
@@ -35,12 +35,13 @@ Unauthorized, Forbidden, Conflict). Send `Authorization: Bearer KEY` (keys: `pro
 
 
 class ProcabAPI(FastAPI):
-    """FastAPI, with the live-point update answered before its middleware stack (``app.api.hot``)."""
+    """FastAPI, with the live-point updates, routes and predictions answered before its middleware stack
+    (``app.api.hot``)."""
 
-    hot: HotPoints | None = None
+    hot: HotPaths | None = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if self.hot is not None and trip_of(scope) is not None:
+        if self.hot is not None and hot_route(scope) is not None:
             await self.hot(scope, receive, send)
             return
         await super().__call__(scope, receive, send)
@@ -112,7 +113,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         "path_limits": {"/v1/match": settings.max_match_body_bytes},
     }
     app.add_middleware(RequestLimits, **limits)  # outermost: before any parsing
-    app.hot = HotPoints(state, super(ProcabAPI, app).__call__, limits)
+    app.hot = HotPaths(state, super(ProcabAPI, app).__call__, limits)
     for module in (routes, destinations, trips, networks, users, admin, incidents, health):
         app.include_router(module.router)
     pages.install(app)

@@ -1,17 +1,22 @@
-"""The live-point update (``POST /v1/trips/{trip_id}/points``) served without FastAPI's per-request machinery.
+"""The requests a fleet sends most, served without FastAPI's per-request machinery: the live-point update
+(``POST /v1/trips/{trip_id}/points``), routes (``GET /v1/routes``) and destination predictions
+(``POST /v1/destinations/predict``).
 
-A fleet's cars send one request a second each: it is the request the server answers most, and most of its
-cost was outside the handler. Measured on this machine (one worker, sequential updates, server CPU from
-``/proc``; py-spy): of ~7.5 ms of CPU per update, ~1.8 ms ran on the event loop in Starlette's and FastAPI's
-middleware, routing, dependency solver and body parsing, and more on the thread pool in the dependency
-wrappers — for a request whose dependencies are always the same three.
+A fleet's cars send a point a second each, and ask for routes and predictions: most of these requests' cost
+was outside their handlers. Measured on this machine (one worker, sequential requests, server CPU from
+``/proc``; py-spy): of ~7.5 ms of CPU per point update, ~1.8 ms ran on the event loop in Starlette's and
+FastAPI's middleware, routing, dependency solver and body parsing, and more on the thread pool in the
+dependency wrappers; of a route's ~5.5 ms, the handler was ~1 ms and FastAPI's dependency solver alone half
+of the event loop's share (the query's twelve parameters, the key check's own hop to the thread pool, the
+session's generator) — for requests whose dependencies are always the same three.
 
-``HotPoints`` answers it with the very handler the router documents (``trips.add_points``) and the very
-dependencies (``deps.authenticate`` and a session), the body parsed by the same model (``LivePointsIn``), errors
-written by the same functions (``errors.api_problem``/``domain_problem``), behind the same ``RequestLimits``
-and timed under the same route label — one hop to the thread pool and nothing else. A body the model
-refuses is handed, unchanged, to the FastAPI app, so an invalid request gets exactly the answer it always
-got (and, as there, a missing key is refused before the body is looked at).
+``HotPaths`` answers each with the very handler the router documents and the very dependencies
+(``deps.authenticate`` and a session), the request parsed by the same model (``LivePointsIn``,
+``RoutesQuery``, ``PredictIn``), errors written by the same functions (``errors.api_problem``/
+``domain_problem``), behind the same ``RequestLimits`` and timed under the same route label — one hop to the
+thread pool, one transaction, and nothing else. A request the model refuses is handed, unchanged, to the
+FastAPI app, so an invalid request gets exactly the answer it always got (and, as there, a missing key is
+refused before the request is looked at).
 """
 
 from __future__ import annotations
@@ -19,26 +24,30 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import Headers
+from starlette.datastructures import Headers, QueryParams
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from app.api.deps import AppState, authenticate
+from app.api.deps import AppState, Caller, authenticate
 from app.api.errors import ApiError, api_problem, domain_problem
 from app.api.limits import RequestLimits, replay_body
-from app.api.routers import trips
-from app.api.schemas import LivePointsIn
+from app.api.routers import destinations, trips
+from app.api.routers import routes as routes_router
+from app.api.routers.routes import RoutesQuery
+from app.api.schemas import LivePointsIn, PredictIn
 from app.db import queries
 from models.errors import ProcabError
 
 log = logging.getLogger(__name__)
 
 _PREFIX, _SUFFIX = trips.router.prefix + "/", "/points"
-ROUTE = _PREFIX + "{trip_id}" + _SUFFIX  # the router's path: the metrics label
 
 
 def trip_of(scope: Scope) -> str | None:
@@ -53,8 +62,84 @@ def trip_of(scope: Scope) -> str | None:
     return trip_id if trip_id and "/" not in trip_id else None
 
 
-class HotPoints:
-    """ASGI app for the live-point update; ``fallback`` (the FastAPI app) answers what it does not."""
+def _json_body(model: type[BaseModel]) -> Callable[[Scope, bytes], Any]:
+    def parse(scope: Scope, raw: bytes) -> Any:
+        return model.model_validate(json.loads(raw))  # json's errors are ValueErrors
+
+    return parse
+
+
+def _query(scope: Scope, raw: bytes) -> RoutesQuery:
+    """The query string as FastAPI hands it to a query model: a repeated parameter's last value."""
+    return RoutesQuery.model_validate(dict(QueryParams(scope["query_string"])))
+
+
+@dataclass(frozen=True)
+class HotRoute:
+    """An endpoint on the hot path: the router's path (the metrics label), what it takes from the path,
+    its request's model, and its handler called as FastAPI would call it."""
+
+    method: str
+    route: str
+    arguments: Callable[[Scope], tuple[str, ...] | None]  # the path's parameters, None: another route
+    parse: Callable[[Scope, bytes], Any]  # raises ValueError / ValidationError: FastAPI answers
+    serve: Callable[[AppState, Session, Caller, tuple[str, ...], Any], Response]
+    prefetch: Callable[[Session, tuple[str, ...]], None] | None = None  # reads made with the counter's
+
+
+def _exactly(method: str, route: str) -> Callable[[Scope], tuple[str, ...] | None]:
+    def arguments(scope: Scope) -> tuple[str, ...] | None:
+        return () if scope.get("method") == method and scope.get("path") == route else None
+
+    return arguments
+
+
+def _trip_arguments(scope: Scope) -> tuple[str, ...] | None:
+    trip_id = trip_of(scope)
+    return None if trip_id is None else (trip_id,)
+
+
+_ROUTES = routes_router.router.prefix + "/routes"
+_PREDICT = destinations.router.prefix + "/destinations/predict"
+HOT_ROUTES = (
+    HotRoute(
+        "POST",
+        _PREFIX + "{trip_id}" + _SUFFIX,
+        _trip_arguments,
+        _json_body(LivePointsIn),
+        lambda state, db, who, args, body: trips.add_points(args[0], body, state, db, who),
+        lambda db, args: queries.prefetch_live_trip(db, trip_id=args[0]),  # the counter and the trip: one read
+    ),
+    HotRoute(
+        "GET",
+        _ROUTES,
+        _exactly("GET", _ROUTES),
+        _query,
+        lambda state, db, who, args, query: routes_router.routes(query, state, db, who),
+    ),
+    HotRoute(
+        "POST",
+        _PREDICT,
+        _exactly("POST", _PREDICT),
+        _json_body(PredictIn),
+        lambda state, db, who, args, body: destinations.predict(body, state, db, who),
+    ),
+)
+
+
+def hot_route(scope: Scope) -> tuple[HotRoute, tuple[str, ...]] | None:
+    """The hot route ``scope`` asks for and its path's parameters, else None."""
+    if scope["type"] != "http":
+        return None
+    for hot in HOT_ROUTES:
+        found = hot.arguments(scope)
+        if found is not None:
+            return hot, found
+    return None
+
+
+class HotPaths:
+    """ASGI app for the hot routes; ``fallback`` (the FastAPI app) answers what they do not."""
 
     def __init__(self, state: AppState, fallback: ASGIApp, limits: dict[str, Any]) -> None:
         self.state, self.fallback = state, fallback
@@ -64,37 +149,43 @@ class HotPoints:
         await self._limited(scope, receive, send)
 
     async def _handle(self, scope: Scope, receive: Receive, send: Send) -> None:
+        found = hot_route(scope)
+        assert found is not None  # only such requests are sent here
+        hot, arguments = found
         message = await receive()  # RequestLimits hands the whole body over in one message
         raw = message.get("body", b"")
         try:
-            body = LivePointsIn.model_validate(json.loads(raw))
-        except (ValueError, ValidationError):  # json's errors are ValueErrors
+            parsed = hot.parse(scope, raw)
+        except (ValueError, ValidationError):
             await self.fallback(scope, replay_body(raw, receive), send)  # the router's own answer to it
             return
         started = time.perf_counter()
         status = 500
         try:
-            path, trip_id = scope["path"], trip_of(scope)
-            assert trip_id is not None  # only such requests are sent here
             authorization = Headers(scope=scope).get("authorization")
-            response = await run_in_threadpool(self._serve, path, trip_id, body, authorization)
+            response = await run_in_threadpool(self._serve, hot, scope["path"], arguments, parsed, authorization)
             status = response.status_code
             await response(scope, receive, send)
         finally:
-            self.state.metrics.requests.labels("POST", ROUTE, str(status)).observe(time.perf_counter() - started)
+            self.state.metrics.requests.labels(hot.method, hot.route, str(status)).observe(
+                time.perf_counter() - started
+            )
 
-    def _serve(self, path: str, trip_id: str, body: LivePointsIn, authorization: str | None) -> Response:
+    def _serve(
+        self, hot: HotRoute, path: str, arguments: tuple[str, ...], parsed: Any, authorization: str | None
+    ) -> Response:
         """On the thread pool: the key, then the handler, in one session; errors as the app writes them."""
         state = self.state
         try:
             with state.factory() as db:
-                queries.prefetch_live_trip(db, trip_id=trip_id)  # the serving counter and the trip: one read
+                if hot.prefetch is not None:
+                    hot.prefetch(db, arguments)
                 who = authenticate(state, db, authorization)  # and the handler, in one transaction
-                return trips.add_points(trip_id, body, state, db, who)
+                return hot.serve(state, db, who, arguments, parsed)
         except ApiError as exc:
             return api_problem(exc, path)
         except ProcabError as exc:
             return domain_problem(exc, path)
         except Exception:
-            log.exception("POST %s failed", path)
+            log.exception("%s %s failed", hot.method, path)
             return Response("Internal Server Error", status_code=500, media_type="text/plain")

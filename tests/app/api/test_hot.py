@@ -1,5 +1,6 @@
-"""Issue 19: the live-point update served before FastAPI's stack (``app.api.hot``) answers exactly as the
-router's own handler does — the same answers, the same errors, the same limits, the same metrics."""
+"""Issue 19: the live-point update, routes and predictions served before FastAPI's stack (``app.api.hot``)
+answer exactly as the routers' own handlers do — the same answers, the same errors, the same limits, the same
+metrics."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.api import create_app
-from app.api.hot import trip_of
+from app.api.hot import hot_route, trip_of
 
 
 def _without_hot_path(settings):
@@ -37,6 +38,99 @@ def _comparable(answer: dict) -> dict:
 def test_only_the_live_point_update_takes_the_hot_path(method, path, trip):
     scope = {"type": "http", "method": method, "path": path}
     assert trip_of(scope) == trip
+
+
+@pytest.mark.parametrize(
+    ("method", "path", "route"),
+    [
+        ("POST", "/v1/trips/abc/points", "/v1/trips/{trip_id}/points"),
+        ("GET", "/v1/routes", "/v1/routes"),
+        ("POST", "/v1/routes", None),
+        ("GET", "/v1/routes/", None),
+        ("GET", "/v1/path-density", None),
+        ("POST", "/v1/destinations/predict", "/v1/destinations/predict"),
+        ("GET", "/v1/destinations/predict", None),
+        ("POST", "/v1/destinations/predict/x", None),
+    ],
+)
+def test_the_hot_routes(method, path, route):
+    found = hot_route({"type": "http", "method": method, "path": path})
+    assert (found[0].route if found else None) == route
+    assert hot_route({"type": "websocket", "method": method, "path": path}) is None
+
+
+def _counting_hot_calls(app) -> list[str]:
+    """The paths the hot path served (its handler was called), so a test can tell it was taken."""
+    served: list[str] = []
+    original = app.hot._serve
+
+    def serve(hot, path, *args):
+        served.append(path)
+        return original(hot, path, *args)
+
+    app.hot._serve = serve
+    return served
+
+
+def test_routes_and_predictions_answer_as_the_routers_do(world):
+    """The same request to both paths: the same status, type and body, for answers and refusals alike (a
+    refusal by the model is the router's own answer; one by the handler, or by the key, the hot path's)."""
+    trip = world.timed_points(world.fresh_trips[0])
+    (lon0, lat0, _), (lon1, lat1, _) = trip[0], trip[-1]
+    ends = f"origin={lon0},{lat0}&destination={lon1},{lat1}"
+    mine, yours = f"user_id={world.user}", "user_id=someone-else"
+    headers = world.headers(world.client_key)
+    hot_app = create_app(world.settings())
+    served = _counting_hot_calls(hot_app)
+    with TestClient(hot_app) as hot, TestClient(_without_hot_path(world.settings())) as plain:
+
+        def both(method, url, *, json_body=None, raw=None, with_headers=headers):
+            answers = []
+            for client in (hot, plain):
+                if raw is not None:
+                    typed = {**with_headers, "content-type": "application/json"}
+                    answers.append(client.request(method, url, content=raw, headers=typed))
+                else:
+                    answers.append(client.request(method, url, json=json_body, headers=with_headers))
+            one, other = answers
+            assert one.status_code == other.status_code, (url, one.text, other.text)
+            assert one.headers["content-type"] == other.headers["content-type"]
+            assert one.json() == other.json(), url
+            return one.status_code
+
+        for query in (
+            f"{ends}&{mine}",
+            f"{ends}&{mine}&alternatives=3&geometry=polyline6",
+            f"{ends}&{mine}&profile=fastest&depart_at=1800000000",
+            f"{ends}&{mine}&profile=shortest&origin_bearing=90&bearing_range=180",
+            f"{ends}&{mine}&alternatives=9&alternatives=2",  # a repeated parameter: its last value
+            f"{ends}&{mine}&unknown=1",  # not a parameter: ignored
+        ):
+            assert both("GET", f"/v1/routes?{query}") == 200
+        assert len(served) == 6
+        assert both("GET", f"/v1/routes?{ends}&{yours}") == 403  # the key acts for its user only
+        assert both("GET", f"/v1/routes?origin=500,0&destination={lon1},{lat1}&{mine}") == 400  # the handler's
+        assert both("GET", f"/v1/routes?{ends}&{mine}", with_headers={}) == 401
+        assert len(served) == 9
+        for refused in (f"{ends}&{mine}&alternatives=9", f"origin={lon0},{lat0}&{mine}", f"{ends}&origin=x&{mine}"):
+            assert both("GET", f"/v1/routes?{refused}") == 400  # by the query's model: the router's answer
+            assert both("GET", f"/v1/routes?{refused}", with_headers={}) == 401  # the key first, as there
+        assert len(served) == 9
+
+        body = {"user_id": world.user, "points": trip[: max(2, len(trip) // 2)], "k": 3}
+        assert both("POST", "/v1/destinations/predict", json_body=body) == 200
+        assert both("POST", "/v1/destinations/predict", json_body={**body, "user_id": "someone-else"}) == 403
+        assert both("POST", "/v1/destinations/predict", json_body=body, with_headers={}) == 401
+        assert len(served) == 12
+        for bad in ({**body, "points": trip[:1]}, {**body, "k": 0}, {**body, "extra": 1}, [1, 2]):
+            assert both("POST", "/v1/destinations/predict", json_body=bad) == 400
+        assert both("POST", "/v1/destinations/predict", raw=b"{not json") == 400
+        assert len(served) == 12
+        metrics = hot.get("/metrics").text
+    for method, route, count in (("GET", "/v1/routes", 6), ("POST", "/v1/destinations/predict", 1)):
+        label = f'procab_request_seconds_count{{method="{method}",route="{route}",status="200"}}'
+        rows = [row for row in metrics.splitlines() if row.startswith(label)]
+        assert rows and float(rows[0].rsplit(" ", 1)[1]) == count, (label, rows)
 
 
 def test_the_hot_path_answers_as_the_router_does(world):
