@@ -404,6 +404,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--database", default=None, help="database URL (default: SQLite in the temp directory)")
     parser.add_argument("--repeats", type=int, default=3, help="steady-load runs (medians reported)")
     parser.add_argument("--ramp-seconds", type=float, default=15.0, help="length of each step of the ramp")
+    parser.add_argument("--ramp-repeats", type=int, default=1, help="runs of each step of the ramp (medians)")
     args = parser.parse_args(argv)
     trips_file = shared_data("porto/trips_2013-07-01.csv")
     if trips_file is None or shared_data("porto/porto.osm.pbf") is None:
@@ -457,13 +458,21 @@ def main(argv: list[str] | None = None) -> None:
             ramp_rows = []
             crossed: dict[float, float] = {}
             for trips in (16, 32, 64, 96, 128, 192, 256, 320, 384, 448, 512):
-                rec = _run(run_load(one, client, traces, users, trips, args.ramp_seconds, False))
-                values = np.asarray(rec.latency[POINTS] + rec.latency[FIRST_POINT])
-                rate = values.size / args.ramp_seconds
-                p99 = float(np.percentile(values, 99)) * 1000 if values.size else float("inf")
-                failed = sum(rec.errors[n] + rec.refused[n] for n in (POINTS, FIRST_POINT))
+                rates, step_p99s, failed = [], [], 0
+                for _ in range(max(args.ramp_repeats, 1)):
+                    rec = _run(run_load(one, client, traces, users, trips, args.ramp_seconds, False))
+                    values = np.asarray(rec.latency[POINTS] + rec.latency[FIRST_POINT])
+                    rates.append(values.size / args.ramp_seconds)
+                    step_p99s.append(float(np.percentile(values, 99)) * 1000 if values.size else float("inf"))
+                    failed += sum(rec.errors[n] + rec.refused[n] for n in (POINTS, FIRST_POINT))
+                rate, p99 = float(np.median(rates)), float(np.median(step_p99s))
+                spread = (
+                    f" (median of {len(step_p99s)}: {min(step_p99s):.1f}–{max(step_p99s):.1f})"
+                    if len(step_p99s) > 1
+                    else ""
+                )
                 ramp_rows.append(
-                    (f"{trips} live trips", f"{rate:6.0f} updates/s · p99 {p99:7.1f} ms · {failed} failed")
+                    (f"{trips} live trips", f"{rate:6.0f} updates/s · p99 {p99:7.1f} ms{spread} · {failed} failed")
                 )
                 for limit in (25.0, 100.0):
                     if p99 > limit and limit not in crossed:
