@@ -716,15 +716,17 @@ class Predictor:
         """The cache key (network, user id or −1 for everyone, newest trip id, the network's trip removals — a
         deletion raises it, so every process sees it) and the (n, 2) trip ends. ``keys``: already read."""
         keys = keys or queries.trip_end_keys(session, network_id=network_id, user=user)
-        query = select(Trip.segment_path).where(Trip.network_id == network_id)
         user_id, newest = -1, keys.newest  # everyone
         if user is not None:
             if keys.user_id is None:
                 return (network_id, -2, 0, 0), np.zeros((0, 2), dtype=np.int64)
             user_id, newest = keys.user_id, keys.newest_of_user
-            query = query.where(Trip.user_id == user_id)
 
         def load() -> NDArray[np.int64]:
+            # Built on a miss only: the expression alone (three comparisons) cost ~0.3 ms per prior on a hit.
+            query = select(Trip.segment_path).where(Trip.network_id == network_id)
+            if user_id >= 0:
+                query = query.where(Trip.user_id == user_id)
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
