@@ -77,7 +77,8 @@ def test_routes_and_predictions_answer_as_the_routers_do(world):
     refusal by the model is the router's own answer; one by the handler, or by the key, the hot path's)."""
     trip = world.timed_points(world.fresh_trips[0])
     (lon0, lat0, _), (lon1, lat1, _) = trip[0], trip[-1]
-    ends = f"origin={lon0},{lat0}&destination={lon1},{lat1}"
+    # A set departure: by default it is the request's second, which two requests in a row may not share.
+    ends = f"origin={lon0},{lat0}&destination={lon1},{lat1}&depart_at=1800000000"
     mine, yours = f"user_id={world.user}", "user_id=someone-else"
     headers = world.headers(world.client_key)
     hot_app = create_app(world.settings())
@@ -101,7 +102,7 @@ def test_routes_and_predictions_answer_as_the_routers_do(world):
         for query in (
             f"{ends}&{mine}",
             f"{ends}&{mine}&alternatives=3&geometry=polyline6",
-            f"{ends}&{mine}&profile=fastest&depart_at=1800000000",
+            f"{ends}&{mine}&profile=fastest",
             f"{ends}&{mine}&profile=shortest&origin_bearing=90&bearing_range=180",
             f"{ends}&{mine}&alternatives=9&alternatives=2",  # a repeated parameter: its last value
             f"{ends}&{mine}&unknown=1",  # not a parameter: ignored
