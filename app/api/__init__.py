@@ -15,7 +15,7 @@ from starlette.types import Receive, Scope, Send
 
 from app.api import errors
 from app.api.deps import AppState
-from app.api.hot import HotPaths, hot_route
+from app.api.hot import HotPaths
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
@@ -41,7 +41,7 @@ class ProcabAPI(FastAPI):
     hot: HotPaths | None = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if self.hot is not None and hot_route(scope) is not None:
+        if self.hot is not None:  # it hands every request it does not serve to FastAPI
             await self.hot(scope, receive, send)
             return
         await super().__call__(scope, receive, send)

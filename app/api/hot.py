@@ -76,22 +76,22 @@ def _query(scope: Scope, raw: bytes) -> RoutesQuery:
 
 @dataclass(frozen=True)
 class HotRoute:
-    """An endpoint on the hot path: the router's path (the metrics label), what it takes from the path,
-    its request's model, and its handler called as FastAPI would call it."""
+    """An endpoint on the hot path: the router's method and path (the metrics label), its request's model,
+    and its handler called as FastAPI would call it."""
 
     method: str
     route: str
-    arguments: Callable[[Scope], tuple[str, ...] | None]  # the path's parameters, None: another route
     parse: Callable[[Scope, bytes], Any]  # raises ValueError / ValidationError: FastAPI answers
     serve: Callable[[AppState, Session, Caller, tuple[str, ...], Any], Response]
+    #: the path's parameters when ``scope`` asks for this route, else None; by default the path must be
+    #: ``route`` itself (no parameters)
+    arguments: Callable[[Scope], tuple[str, ...] | None] | None = None
     prefetch: Callable[[Session, tuple[str, ...]], None] | None = None  # reads made with the counter's
 
-
-def _exactly(method: str, route: str) -> Callable[[Scope], tuple[str, ...] | None]:
-    def arguments(scope: Scope) -> tuple[str, ...] | None:
-        return () if scope.get("method") == method and scope.get("path") == route else None
-
-    return arguments
+    def match(self, scope: Scope) -> tuple[str, ...] | None:
+        if self.arguments is not None:
+            return self.arguments(scope)
+        return () if scope.get("method") == self.method and scope.get("path") == self.route else None
 
 
 def _trip_arguments(scope: Scope) -> tuple[str, ...] | None:
@@ -99,32 +99,31 @@ def _trip_arguments(scope: Scope) -> tuple[str, ...] | None:
     return None if trip_id is None else (trip_id,)
 
 
-_ROUTES = routes_router.router.prefix + "/routes"
-_PREDICT = destinations.router.prefix + "/destinations/predict"
 HOT_ROUTES = (
     HotRoute(
         "POST",
         _PREFIX + "{trip_id}" + _SUFFIX,
-        _trip_arguments,
         _json_body(LivePointsIn),
         lambda state, db, who, args, body: trips.add_points(args[0], body, state, db, who),
-        lambda db, args: queries.prefetch_live_trip(db, trip_id=args[0]),  # the counter and the trip: one read
+        arguments=_trip_arguments,
+        prefetch=lambda db, args: queries.prefetch_live_trip(db, trip_id=args[0]),  # the counter and the trip
     ),
     HotRoute(
         "GET",
-        _ROUTES,
-        _exactly("GET", _ROUTES),
+        routes_router.router.prefix + "/routes",
         _query,
         lambda state, db, who, args, query: routes_router.routes(query, state, db, who),
     ),
     HotRoute(
         "POST",
-        _PREDICT,
-        _exactly("POST", _PREDICT),
+        destinations.router.prefix + "/destinations/predict",
         _json_body(PredictIn),
         lambda state, db, who, args, body: destinations.predict(body, state, db, who),
     ),
 )
+
+#: the ASGI scope's key for the hot route found for it (``HotPaths`` matches each request once)
+_FOUND = "procab.hot_route"
 
 
 def hot_route(scope: Scope) -> tuple[HotRoute, tuple[str, ...]] | None:
@@ -132,26 +131,30 @@ def hot_route(scope: Scope) -> tuple[HotRoute, tuple[str, ...]] | None:
     if scope["type"] != "http":
         return None
     for hot in HOT_ROUTES:
-        found = hot.arguments(scope)
+        found = hot.match(scope)
         if found is not None:
             return hot, found
     return None
 
 
 class HotPaths:
-    """ASGI app for the hot routes; ``fallback`` (the FastAPI app) answers what they do not."""
+    """ASGI app for the hot routes; ``fallback`` (the FastAPI app) answers every other request, and those
+    whose model refuses them."""
 
     def __init__(self, state: AppState, fallback: ASGIApp, limits: dict[str, Any]) -> None:
         self.state, self.fallback = state, fallback
         self._limited = RequestLimits(self._handle, **limits)  # the same checks as every other request
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        found = hot_route(scope)
+        if found is None:
+            await self.fallback(scope, receive, send)
+            return
+        scope[_FOUND] = found
         await self._limited(scope, receive, send)
 
     async def _handle(self, scope: Scope, receive: Receive, send: Send) -> None:
-        found = hot_route(scope)
-        assert found is not None  # only such requests are sent here
-        hot, arguments = found
+        hot, arguments = scope[_FOUND]
         message = await receive()  # RequestLimits hands the whole body over in one message
         raw = message.get("body", b"")
         try:
