@@ -45,9 +45,12 @@ def path_geometry(network: RoadNetwork, segments: NDArray[np.int64], fmt: Geomet
 def line_geometry(line: NDArray[np.float64], fmt: GeometryFormat) -> Any:
     """(p, 2) [lon, lat] points as a GeoJSON LineString or a polyline6 string (6 decimals: ~0.1 m); a point
     that rounds to the one before it (a projection next to a vertex) is left out, both ends always kept."""
-    rounded = [[round(x, 6), round(y, 6)] for x, y in np.asarray(line, dtype=np.float64).tolist()]
-    last = len(rounded) - 1
-    coordinates = [p for i, p in enumerate(rounded) if i == 0 or i == last or p != rounded[i - 1]]
+    # rint(x·10⁶)/10⁶ is the double nearest the 6-decimal value (one correctly rounded division), as round(x, 6)
+    # gives, but for the whole line at once.
+    rounded = np.rint(np.asarray(line, dtype=np.float64).reshape(-1, 2) * 1e6) / 1e6
+    keep = np.ones(rounded.shape[0], dtype=np.bool_)
+    keep[1:-1] = (rounded[1:-1] != rounded[:-2]).any(axis=1)
+    coordinates = rounded[keep].tolist()
     if len(coordinates) >= 3 and coordinates[-1] == coordinates[-2]:
         del coordinates[-2]
     if fmt == "polyline6":

@@ -17,13 +17,14 @@ Positions are local metres of the matcher's ``SegmentGeometryIndex``; offsets ar
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from models.matching.hmm import SegmentGeometryIndex
-from models.network.geo import initial_bearing_deg
 from models.network.planning import NoRouteError, Route, RoutePlanner
 from models.network.roads import RoadNetwork
 
@@ -52,18 +53,83 @@ class Endpoint:
         return 1.0 - self.offset_m / length if length > 0 else 0.0
 
 
+@njit(cache=True, nogil=True)
+def _fractions_of(lonlat: NDArray[np.float64], first: int, stop: int, out: NDArray[np.float64]) -> None:
+    """``out`` (stop − first,) ← how far along the polyline ``lonlat[first:stop]`` each point lies, as a share
+    of its length (local scale, Δlon·cos(lat) against Δlat: only ratios matter); evenly spaced when it has
+    no length."""
+    n = stop - first
+    out[0] = 0.0
+    for i in range(1, n):
+        a, b = first + i - 1, first + i
+        dx = (lonlat[b, 0] - lonlat[a, 0]) * math.cos(math.radians(lonlat[a, 1]))
+        dy = lonlat[b, 1] - lonlat[a, 1]
+        out[i] = out[i - 1] + math.hypot(dx, dy)
+    total = out[n - 1]
+    for i in range(n):
+        out[i] = out[i] / total if total > 0 else i / (n - 1)
+
+
+@njit(cache=True, nogil=True)
+def _points_and_bearings(
+    geometry_offsets: NDArray[np.int64],
+    geometry_lonlat: NDArray[np.float64],
+    length_m: NDArray[np.float64],
+    segments: NDArray[np.int64],
+    offsets_m: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """For k points given as (segment, metres from its start): their (k, 2) [lon, lat] on the segment's
+    polyline and the (k,) bearing of the polyline's piece there (degrees clockwise from north, [0, 360);
+    the formula of ``models.network.geo.initial_bearing_deg``). Offsets outside the segment are clamped."""
+    k = segments.shape[0]
+    points = np.empty((k, 2))
+    bearings = np.empty(k)
+    longest = 0
+    for c in range(k):
+        longest = max(longest, geometry_offsets[segments[c] + 1] - geometry_offsets[segments[c]])
+    along = np.empty(longest)
+    for c in range(k):
+        s = segments[c]
+        first, stop = geometry_offsets[s], geometry_offsets[s + 1]
+        n = stop - first
+        _fractions_of(geometry_lonlat, first, stop, along)
+        length = length_m[s]
+        target = 0.0 if length <= 0 else min(max(offsets_m[c] / length, 0.0), 1.0)
+        piece = 0  # the last point at or before the target, at most the second to last
+        while piece + 1 < n - 1 and along[piece + 1] <= target:
+            piece += 1
+        span = along[piece + 1] - along[piece]
+        t = (target - along[piece]) / span if span > 0 else 0.0
+        a, b = first + piece, first + piece + 1
+        for j in range(2):
+            points[c, j] = geometry_lonlat[a, j] + t * (geometry_lonlat[b, j] - geometry_lonlat[a, j])
+        lon1, lat1 = math.radians(geometry_lonlat[a, 0]), math.radians(geometry_lonlat[a, 1])
+        lon2, lat2 = math.radians(geometry_lonlat[b, 0]), math.radians(geometry_lonlat[b, 1])
+        dlon = lon2 - lon1
+        x = math.sin(dlon) * math.cos(lat2)
+        y = math.cos(lat1) * math.sin(lat2) - math.sin(lat1) * math.cos(lat2) * math.cos(dlon)
+        bearings[c] = math.degrees(math.atan2(x, y)) % 360.0
+    return points, bearings
+
+
+def points_and_bearings(
+    network: RoadNetwork, segments: NDArray[np.int64], offsets_m: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(k, 2) [lon, lat] ``offsets_m`` (k,) metres along each of ``segments`` (k,), and the (k,) bearing of
+    each segment there (degrees clockwise from north). Compiled: one call for all of them."""
+    return _points_and_bearings(
+        network.geometry_offsets,
+        network.geometry_lonlat,
+        network.length_m,
+        np.ascontiguousarray(segments, dtype=np.int64),
+        np.ascontiguousarray(offsets_m, dtype=np.float64),
+    )
+
+
 def _point_and_bearing(network: RoadNetwork, segment: int, offset_m: float) -> tuple[NDArray[np.float64], float]:
     """The [lon, lat] at ``offset_m`` along a segment and the segment's bearing there."""
-    line = network.geometry(segment)
-    along = _fractions(line)
-    length = float(network.length_m[segment])
-    target = 0.0 if length <= 0 else min(max(offset_m / length, 0.0), 1.0)
-    piece = max(int(min(np.searchsorted(along, target, side="right") - 1, line.shape[0] - 2)), 0)
-    span = along[piece + 1] - along[piece]
-    t = (target - along[piece]) / span if span > 0 else 0.0
-    point = line[piece] + t * (line[piece + 1] - line[piece])
-    bearing = float(initial_bearing_deg(*line[piece], *line[piece + 1]))
-    return point, bearing
+    points, bearings = points_and_bearings(network, np.array([segment]), np.array([offset_m]))
+    return points[0], float(bearings[0])
 
 
 def endpoint_candidates(
@@ -84,18 +150,18 @@ def endpoint_candidates(
     network = index.network
     xy = index.to_xy(np.array([lon, lat], dtype=np.float64))
     segments, offsets, distances, _ = index.candidates(xy, radius_m, max(4 * limit, 16))
+    points, headings = points_and_bearings(network, segments, offsets)
     found: list[Endpoint] = []
-    for segment, offset, distance in zip(segments, offsets, distances, strict=True):
+    for segment, offset, distance, point, heading in zip(
+        segments.tolist(), offsets.tolist(), distances.tolist(), points.tolist(), headings.tolist(), strict=True
+    ):
         if found and distance > found[0].distance_m + tolerance_m:
             break  # the candidates come nearest first: none after this one is within the tolerance either
-        point, heading = _point_and_bearing(network, int(segment), float(offset))
         if bearing is not None:
             difference = abs((heading - bearing + 180.0) % 360.0 - 180.0)
             if difference > bearing_range:
                 continue
-        found.append(
-            Endpoint(int(segment), float(offset), float(distance), (float(point[0]), float(point[1])), heading)
-        )
+        found.append(Endpoint(segment, offset, distance, (point[0], point[1]), heading))
         if len(found) >= limit:
             break
     return found
@@ -247,11 +313,11 @@ def trimmed_polyline(network: RoadNetwork, segments: NDArray[np.int64], start: E
 
 
 def _fractions(line: NDArray[np.float64]) -> NDArray[np.float64]:
-    """(p,) how far along a [lon, lat] polyline each of its points lies, as a share of its length (local
-    scale: only ratios matter)."""
-    step = np.hypot(np.diff(line[:, 0]) * np.cos(np.radians(line[:-1, 1])), np.diff(line[:, 1]))
-    along = np.concatenate([[0.0], np.cumsum(step)])
-    return along / along[-1] if along[-1] > 0 else np.linspace(0.0, 1.0, line.shape[0])
+    """(p,) how far along a [lon, lat] polyline (p, 2) each of its points lies, as a share of its length
+    (``_fractions_of``: the shares ``points_and_bearings`` places its points by)."""
+    out = np.empty(line.shape[0])
+    _fractions_of(np.ascontiguousarray(line, dtype=np.float64), 0, line.shape[0], out)
+    return out
 
 
 def _after(network: RoadNetwork, segment: int, offset_m: float, line: NDArray[np.float64]) -> NDArray:

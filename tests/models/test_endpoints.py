@@ -3,9 +3,16 @@
 import numpy as np
 import pytest
 
-from models.matching.endpoints import best_route, endpoint_candidates, segment_costs, trimmed_polyline, trimmed_sum
+from models.matching.endpoints import (
+    best_route,
+    endpoint_candidates,
+    points_and_bearings,
+    segment_costs,
+    trimmed_polyline,
+    trimmed_sum,
+)
 from models.matching.hmm import SegmentGeometryIndex
-from models.network.geo import offset_lonlat
+from models.network.geo import initial_bearing_deg, offset_lonlat
 from models.network.planning import RoutePlanner, profile_turn_costs
 from tests.models.tiny import ORIGIN, network_from_links, two_way
 
@@ -113,3 +120,28 @@ def test_one_search_from_every_origin_candidate_finds_the_cheapest_pair():
                     brute = min(brute, single.cost)
             assert found.cost == pytest.approx(brute, rel=1e-9, abs=1e-9)
         assert tried >= 10
+
+
+def test_points_along_segments_interpolate_their_polylines_by_length():
+    # Against np.interp over each polyline's cumulative (locally scaled) length, on the synthetic city's bent
+    # three-point segments: offsets inside, at both ends, past them (clamped), one call for all of them.
+    from models.network.synthetic import synthetic_city
+
+    network, _ = synthetic_city(1500, np.random.default_rng(8))
+    rng = np.random.default_rng(10)
+    segments = rng.integers(0, network.n_segments, 400)
+    length = network.length_m[segments]
+    offsets = rng.uniform(0.0, 1.0, 400) * length
+    offsets[:20], offsets[20:40], offsets[40:60], offsets[60:80] = 0.0, length[20:40], -5.0, length[60:80] + 5.0
+    points, bearings = points_and_bearings(network, segments, offsets)
+    assert points.shape == (400, 2) and bearings.shape == (400,)
+    for k, (s, offset) in enumerate(zip(segments, offsets, strict=True)):
+        line = network.geometry(int(s))
+        step = np.hypot(np.diff(line[:, 0]) * np.cos(np.radians(line[:-1, 1])), np.diff(line[:, 1]))
+        along = np.concatenate([[0.0], np.cumsum(step)]) / step.sum()
+        target = min(max(offset / network.length_m[s], 0.0), 1.0)
+        expected = [np.interp(target, along, line[:, 0]), np.interp(target, along, line[:, 1])]
+        assert points[k] == pytest.approx(expected, abs=1e-12)
+        piece = min(int(np.searchsorted(along, target, side="right")) - 1, line.shape[0] - 2)
+        assert bearings[k] == pytest.approx(float(initial_bearing_deg(*line[piece], *line[piece + 1])), abs=1e-9)
+    assert points_and_bearings(network, np.zeros(0, dtype=np.int64), np.zeros(0))[0].shape == (0, 2)

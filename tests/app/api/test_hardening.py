@@ -301,3 +301,6 @@ def test_route_geometry_never_repeats_a_point_once_rounded():
     assert line_geometry(tail, "geojson")["coordinates"] == [[-8.61, 41.14], [-8.6, 41.14]]
     point = np.array([[-8.6, 41.1], [-8.6, 41.1]])
     assert len(line_geometry(point, "geojson")["coordinates"]) == 2  # a line keeps both ends
+    # Rounded at once, as Python rounds each number: the double nearest the 6-decimal value (so JSON prints it).
+    many = np.random.default_rng(5).uniform([-8.7, 41.1], [-8.5, 41.2], (2000, 2))
+    assert line_geometry(many, "geojson")["coordinates"] == [[round(x, 6), round(y, 6)] for x, y in many.tolist()]
