@@ -14,6 +14,7 @@ picked up by every process at its next request, without a restart.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -68,14 +69,22 @@ from models.timing.incidents import IncidentEffect, incident_effect, incident_re
 
 K = TypeVar("K")
 V = TypeVar("V")
+log = logging.getLogger(__name__)
 
 #: how far (m) a requested origin or destination may lie from the nearest road
 SNAP_RADIUS_M = 200.0
 MATCHERS_PER_NETWORK = 4
 #: live trips get remaining times to this many of their top places (one route search each)
 ETA_PLACES = 5
-#: landmarks of the network's lender (``ServedNetwork.lend_landmarks``)
+
+#: landmarks of the network's lender (``ServedNetwork.lend_landmarks``), and of a row that routes often
 LANDMARKS = 12
+#: searches a weights row's planner serves in a process before it builds landmarks of its own
+#: (``RoutePlanner.build_landmarks``, in the background: 2 × LANDMARKS one-to-all searches, ~0.3 s and ~7 MB on
+#: Porto). The lender's landmarks, scaled down to bound a row's costs, leave a personalised route's search several
+#: times longer at the tail (Porto, planted drivers: p99 5.3 against 1.7 ms); only the rows that route often pay
+#: for the exact bound, the rest keep the lent one.
+OWN_LANDMARKS_AFTER = 16
 
 
 class NoSegmentError(ProcabError):
@@ -250,6 +259,8 @@ class ServedWeights:
     along_cost: NDArray[np.float64]  # (m,) cost of driving each whole segment (for partial first/last ones)
     ordering: TurnGraphOrdering
     incidents: tuple[int, ...] = ()  # the incidents its costs carry (none: the row as trained)
+    searches: int = 0  # route searches its planner served here (``Predictor.search_planner``)
+    own_landmarks: Future[None] | None = field(default=None, repr=False)  # its planner's, once asked for
 
     @property
     def solver(self) -> PartitionSolver:
@@ -634,6 +645,28 @@ class Predictor:
         return self._incident_weights.get_or_create((base.weights_id, effect.key), build)
 
     # -- routes and densities --------------------------------------------------------------------------------
+    def search_planner(self, weights: ServedWeights) -> RoutePlanner:
+        """The row's planner, for one more search: the ``OWN_LANDMARKS_AFTER``-th has its own landmarks built in
+        the background (and the row weighed again in its cache once they are)."""
+        weights.searches += 1
+        if weights.own_landmarks is None and weights.searches >= OWN_LANDMARKS_AFTER:
+            weights.own_landmarks = self._factorise.submit(self._build_landmarks, weights)
+        return weights.planner
+
+    def _build_landmarks(self, weights: ServedWeights) -> None:
+        try:
+            weights.planner.build_landmarks(LANDMARKS)
+        except Exception:  # the lent bound stays: the same routes, more search
+            log.exception("landmarks of weights row %s failed", weights.weights_id)
+            return
+        # Weighed again where it is cached: its landmarks count now.
+        if weights.incidents:
+            key = (weights.weights_id, weights.incidents)
+            if self._incident_weights.get(key) is weights:
+                self._incident_weights.put(key, weights)
+        elif self._weights.get(weights.weights_id) is weights:
+            self._weights.put(weights.weights_id, weights)
+
     def routes(
         self,
         resolved: Resolved,
@@ -649,10 +682,10 @@ class Predictor:
         served, weights = resolved.network, resolved.weights_or_none
         fastest_planner = served.fastest if fastest is None else fastest[0]
         planners = {"fastest": fastest_planner, "shortest": served.shortest}
-        planner = resolved.weights.planner if profile == "personalized" else planners[profile]
         origin, goal = chosen.origin.segment, chosen.destination.segment
         found = [chosen.route]
         if alternatives > 1 and origin != goal:
+            planner = self.search_planner(resolved.weights) if profile == "personalized" else planners[profile]
             started = time.perf_counter()
             found = planner.alternatives(origin, goal, alternatives)
             self._on_solve("route", time.perf_counter() - started)
@@ -681,7 +714,7 @@ class Predictor:
         served = resolved.network
         fastest_planner, fastest_s = (served.fastest, served.travel_time_s) if fastest is None else fastest
         if profile == "personalized":
-            planner, along = resolved.weights.planner, resolved.weights.along_cost
+            planner, along = self.search_planner(resolved.weights), resolved.weights.along_cost
         else:
             planner, along = {
                 "fastest": (fastest_planner, fastest_s),
@@ -868,7 +901,7 @@ class Predictor:
             goals = [p.segment for p in top[:ETA_PLACES]]
             goal = top[0].segment if top and top[0].segment != current else None
             sums, route = (
-                times.remaining_sums(planner, current, goals, band, route_to=goal)
+                times.remaining_sums(self.search_planner(weights), current, goals, band, route_to=goal)
                 if goals
                 else (np.empty((0, 2)), None)
             )

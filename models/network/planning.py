@@ -9,6 +9,7 @@ shortest path and makes all costs non-negative — if a negative cycle exists, t
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -76,6 +77,7 @@ class RoutePlanner:
         )  # fmt: skip
         self._owns_landmarks = landmarks > 0
         self._lender: RoutePlanner | None = None
+        self._swap = threading.Lock()  # borrowing and building landmarks may run on different threads
 
     @property
     def nbytes(self) -> int:
@@ -103,6 +105,10 @@ class RoutePlanner:
         population's). α is the largest such value; no-op (returns 0) when there is none (a turn that earns
         here and costs there), when the lender has no landmarks, or when this planner has its own (returns 1).
         Tried once per lender (a pass over every turn)."""
+        with self._swap:
+            return self._borrow(lender)
+
+    def _borrow(self, lender: RoutePlanner) -> float:
         if self._owns_landmarks:
             return 1.0
         if lender is self._lender:
@@ -127,6 +133,20 @@ class RoutePlanner:
         shift = self._potential - upper * (lender._potential - lent_shift)
         self._landmarks = (lent_from, lent_to, alpha, np.ascontiguousarray(shift))
         return alpha
+
+    def build_landmarks(self, count: int) -> None:
+        """Landmarks of its own from now on (2 × ``count`` one-to-all searches on its costs, 2·m·count floats),
+        in place of borrowed ones: the exact ALT bound for its costs, not the lender's scaled down. Kept only
+        when as many of them reach every segment both ways as it borrowed. Searches running meanwhile keep the
+        bound they started with; every bound gives the same routes."""
+        if self._owns_landmarks or count <= 0:
+            return
+        from_landmark, to_landmark = _landmark_distances(self.network, self._search_cost, count)
+        with self._swap:
+            if from_landmark.shape[1] < self.n_landmarks:
+                return
+            self._landmarks = (from_landmark, to_landmark, 1.0, np.zeros(self.network.n_segments))
+            self._owns_landmarks = True
 
     def cheapest_between(
         self,

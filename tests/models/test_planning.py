@@ -180,13 +180,27 @@ def test_cheapest_pair_over_many_starts_and_ends_is_the_brute_force_minimum(city
     check_cheapest_pairs(network, planner, all_pairs_costs(network, cost), np.random.default_rng(4), 60)
 
 
+def settled(planner: RoutePlanner) -> int:
+    """Segments a planner's searches reach over 30 fixed random pairs (how much it searches)."""
+    network, total = planner.network, 0
+    for origin, goal in np.random.default_rng(5).integers(0, network.n_segments, (30, 2)):
+        distance = np.full(network.n_segments, np.inf)
+        kernels.cheapest_to_any(
+            network.turn_offsets, network.turn_targets, planner._search_cost, np.array([origin]), np.zeros(1),
+            np.array([goal]), np.zeros(1), *planner._landmarks, distance, np.full(network.n_segments, -1),
+        )  # fmt: skip
+        total += int(np.isfinite(distance).sum())
+    return total
+
+
 @pytest.mark.parametrize("shift", [0.0, -0.3])
 def test_borrowed_landmarks_scale_to_a_lower_bound_and_keep_every_route(city, shift):
     """A planner without landmarks that borrows another's (costs that differ turn by turn, as a user's
     weights differ from the population's) bounds its searches by α times the lender's bounds (shifted by the
     two reweighting potentials when costs have both signs), α the largest with c ≥ α·c' on every turn: its
-    routes and cheapest pairs stay the brute-force minima, and it searches less than with no landmarks. A
-    planner with a turn that earns where the lender's costs is refused."""
+    routes and cheapest pairs stay the brute-force minima, and it searches less than with no landmarks; with
+    landmarks of its own, built later, less still. A planner with a turn that earns where the lender's costs
+    is refused."""
     network, base = city
     rng = np.random.default_rng(11)
     lent = base + shift * rng.random(base.shape[0]) * (base > 1.0)  # some negative when shifted
@@ -208,18 +222,19 @@ def test_borrowed_landmarks_scale_to_a_lower_bound_and_keep_every_route(city, sh
     check_cheapest_pairs(network, planner, distances, rng, 40)
     # It searches less: segments reached on the way, guided against unguided, over the same pairs.
     plain = RoutePlanner(network, cost, landmarks=0)
-    reached = {}
-    for name, which in (("guided", planner), ("plain", plain)):
-        total = 0
-        for origin, goal in np.random.default_rng(5).integers(0, network.n_segments, (30, 2)):
-            distance = np.full(network.n_segments, np.inf)
-            kernels.cheapest_to_any(
-                network.turn_offsets, network.turn_targets, which._search_cost, np.array([origin]), np.zeros(1),
-                np.array([goal]), np.zeros(1), *which._landmarks, distance, np.full(network.n_segments, -1),
-            )  # fmt: skip
-            total += int(np.isfinite(distance).sum())
-        reached[name] = total
+    reached = {"guided": settled(planner), "plain": settled(plain)}
     assert reached["guided"] < 0.8 * reached["plain"]
+    # Landmarks of its own, built later in place of the borrowed ones: the same minima, less search still,
+    # and a lender offered afterwards changes nothing.
+    planner.build_landmarks(8)
+    assert planner.n_landmarks == 8 and planner._landmarks[2] == 1.0 and planner.nbytes >= lender.nbytes
+    assert planner.borrow_landmarks(lender) == 1.0 and planner._landmarks[0] is not lender._landmarks[0]
+    for origin, goal in rng.integers(0, network.n_segments, (40, 2)):
+        if np.isfinite(distances[origin, goal]):
+            route = planner.route(int(origin), int(goal))
+            assert route.cost == pytest.approx(distances[origin, goal], rel=1e-9, abs=1e-9)
+    check_cheapest_pairs(network, planner, distances, rng, 40)
+    assert settled(planner) < reached["guided"]
     # A turn that earns here where the lender's costs: no positive α, nothing borrowed.
     earning = cost.copy()
     earning[np.argmax(lent > 0)] = -0.1

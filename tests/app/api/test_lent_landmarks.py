@@ -1,5 +1,6 @@
 """Issue 19: personalised route searches are guided by the network's landmarks, built once on the population
-row's costs and lent, scaled to a lower bound, to every weights row's planner — with the same routes."""
+row's costs and lent, scaled to a lower bound, to every weights row's planner — with the same routes; a row
+that routes often builds landmarks of its own."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.db.tables import Network
-from app.services.predictor import LANDMARKS, Predictor
+from app.services.predictor import LANDMARKS, OWN_LANDMARKS_AFTER, Predictor
 from models.network.planning import RoutePlanner
 
 
@@ -53,3 +54,42 @@ def test_every_weights_row_borrows_the_population_rows_landmarks_and_routes_alik
                 total = starts[found[0]] + found[2].cost + ends[found[1]]
                 assert total == pytest.approx(starts[expected[0]] + expected[2].cost + ends[expected[1]], rel=1e-9)
     assert population.weights.planner._landmarks[2] == pytest.approx(1.0)  # its own costs: α = 1
+
+
+def test_a_row_that_routes_often_builds_landmarks_of_its_own_and_routes_alike(world):
+    predictor = Predictor(world.data_dir)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        population = predictor.resolve(session, network, None)
+        lender = population.network.lender.result(timeout=120)
+        user = predictor.resolve(session, network, world.user)
+        planner = user.weights.planner
+        assert planner._landmarks[0] is lender._landmarks[0]  # lent, scaled
+        before = predictor._weights.nbytes
+        served = user.network
+        rng = np.random.default_rng(3)
+        for _ in range(OWN_LANDMARKS_AFTER):
+            assert user.weights.own_landmarks is None  # not before the row has routed that often
+            a, b = world.network.node_lonlat[rng.integers(0, world.network.node_lonlat.shape[0], 2)]
+            origins, destinations = served.endpoints("origin", *a), served.endpoints("destination", *b)
+            predictor.choose_endpoints(user, origins, destinations, "personalized")
+        assert user.weights.searches == OWN_LANDMARKS_AFTER
+        user.weights.own_landmarks.result(timeout=120)
+        assert planner.n_landmarks == LANDMARKS and planner._landmarks[2] == 1.0
+        assert planner._landmarks[0] is not lender._landmarks[0]
+        # The cache weighs the row again: its own distances count now.
+        assert predictor._weights.nbytes >= before + planner._landmarks[0].nbytes + planner._landmarks[1].nbytes
+        predictor.resolve(session, network, world.user)  # lending again changes nothing
+        assert planner._landmarks[2] == 1.0 and planner._landmarks[0] is not lender._landmarks[0]
+        assert population.weights.own_landmarks is None  # the rows that did not route keep the lent ones
+        plain = RoutePlanner(world.network, planner.turn_cost, landmarks=0)
+        for _ in range(30):
+            sources = rng.integers(0, world.network.n_segments, 3)
+            targets = rng.integers(0, world.network.n_segments, 3)
+            starts, ends = rng.normal(0, 2, 3), rng.normal(0, 2, 3)
+            found = planner.cheapest_between(sources, starts, targets, ends)
+            expected = plain.cheapest_between(sources, starts, targets, ends)
+            assert (found is None) == (expected is None)
+            if found is not None:
+                total = starts[found[0]] + found[2].cost + ends[found[1]]
+                assert total == pytest.approx(starts[expected[0]] + expected[2].cost + ends[expected[1]], rel=1e-9)
