@@ -378,6 +378,36 @@ def _heap_pop(keys: NDArray[np.float64], items: NDArray[np.int64], size: int) ->
 
 
 @njit(cache=True, nogil=True)
+def one_to_all(
+    offsets: NDArray[np.int64],
+    targets: NDArray[np.int32],
+    cost: NDArray[np.float64],
+    source: int,
+    distance: NDArray[np.float64],
+) -> None:
+    """Dijkstra from ``source`` over a CSR graph (``offsets`` (m + 1,), ``targets`` (k,), non-negative ``cost``
+    (k,)): ``distance`` (m,) ← the cheapest cost to every vertex (+inf out of reach). Binary heap with lazy
+    deletion, without the interpreter lock (scipy's ``dijkstra`` holds it: a landmark build stalled requests)."""
+    distance[:] = np.inf
+    keys = np.empty(targets.shape[0] + 1)
+    items = np.empty(targets.shape[0] + 1, dtype=np.int64)
+    distance[source] = 0.0
+    size = _heap_push(keys, items, 0, 0.0, source)
+    while size > 0:
+        d = keys[0]
+        s = items[0]
+        size = _heap_pop(keys, items, size)
+        if d > distance[s]:
+            continue
+        for j in range(offsets[s], offsets[s + 1]):
+            t = targets[j]
+            nd = d + cost[j]
+            if nd < distance[t]:
+                distance[t] = nd
+                size = _heap_push(keys, items, size, nd, t)
+
+
+@njit(cache=True, nogil=True)
 def _haversine_rad(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
     h = np.sin((lat2 - lat1) / 2.0) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2.0) ** 2
     return 2.0 * 6_371_008.8 * np.arcsin(np.sqrt(min(h, 1.0)))

@@ -79,12 +79,20 @@ ETA_PLACES = 5
 
 #: landmarks of the network's lender (``ServedNetwork.lend_landmarks``), and of a row that routes often
 LANDMARKS = 12
-#: searches a weights row's planner serves in a process before it builds landmarks of its own
-#: (``RoutePlanner.build_landmarks``, in the background: 2 × LANDMARKS one-to-all searches, ~0.3 s and ~7 MB on
+#: route requests a weights row serves in a process before its planner builds landmarks of its own
+#: (``RoutePlanner.build_landmarks``, in the background: 2 × LANDMARKS one-to-all searches, ~0.2 s and ~7 MB on
 #: Porto). The lender's landmarks, scaled down to bound a row's costs, leave a personalised route's search several
 #: times longer at the tail (Porto, planted drivers: p99 5.3 against 1.7 ms); only the rows that route often pay
-#: for the exact bound, the rest keep the lent one.
+#: for the exact bound, the rest keep the lent one. A live trip's remaining times do not count: they search
+#: towards places near the car, and every driver on the road would hold landmarks of their own.
 OWN_LANDMARKS_AFTER = 16
+#: the share of the weights cache's bytes that rows' own landmarks may take (past it, rows keep the lent ones)
+OWN_LANDMARKS_SHARE = 0.25
+
+
+def _landmark_bytes(row: ServedWeights) -> int:
+    """What landmarks of its own take for a row (at most: from and to LANDMARKS landmarks, 8 bytes each)."""
+    return 2 * LANDMARKS * row.planner.network.n_segments * 8
 
 
 class NoSegmentError(ProcabError):
@@ -134,6 +142,11 @@ class LRU(Generic[K, V]):
     def get(self, key: K) -> V | None:
         with self._lock:
             return self._items.get(key)
+
+    def values(self) -> list[V]:
+        """The entries now, least recently used first."""
+        with self._lock:
+            return list(self._items.values())
 
     def put(self, key: K, value: V) -> None:
         size = self._weigh(value) if self._weigh is not None else 0
@@ -646,11 +659,20 @@ class Predictor:
 
     # -- routes and densities --------------------------------------------------------------------------------
     def search_planner(self, weights: ServedWeights) -> RoutePlanner:
-        """The row's planner, for one more search: the ``OWN_LANDMARKS_AFTER``-th has its own landmarks built in
-        the background (and the row weighed again in its cache once they are)."""
+        """The row's planner, for one more route request's search: at the ``OWN_LANDMARKS_AFTER``-th its own
+        landmarks are built in the background (and the row weighed again in its cache once they are), within
+        ``OWN_LANDMARKS_SHARE`` of the weights cache (else asked again after as many more)."""
         weights.searches += 1
         if weights.own_landmarks is None and weights.searches >= OWN_LANDMARKS_AFTER:
-            weights.own_landmarks = self._factorise.submit(self._build_landmarks, weights)
+            held = sum(
+                _landmark_bytes(row)
+                for row in self._weights.values() + self._incident_weights.values()
+                if row.own_landmarks is not None
+            )
+            if held + _landmark_bytes(weights) <= OWN_LANDMARKS_SHARE * (self._weights.max_bytes or 0):
+                weights.own_landmarks = self._factorise.submit(self._build_landmarks, weights)
+            else:
+                weights.searches = 0
         return weights.planner
 
     def _build_landmarks(self, weights: ServedWeights) -> None:
@@ -901,7 +923,7 @@ class Predictor:
             goals = [p.segment for p in top[:ETA_PLACES]]
             goal = top[0].segment if top and top[0].segment != current else None
             sums, route = (
-                times.remaining_sums(self.search_planner(weights), current, goals, band, route_to=goal)
+                times.remaining_sums(planner, current, goals, band, route_to=goal)
                 if goals
                 else (np.empty((0, 2)), None)
             )

@@ -323,26 +323,31 @@ def _landmark_distances(
     network: RoadNetwork, turn_cost: NDArray[np.float64], count: int
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(m, L) costs from and to L landmarks, chosen greedily far apart (each the segment farthest from those
-    already chosen), for the ALT bound. Landmarks that do not reach every segment both ways are dropped."""
+    already chosen), for the ALT bound. Landmarks that do not reach every segment both ways are dropped.
+    Compiled searches that let go of the interpreter lock (``kernels.one_to_all``): a row's landmarks are built
+    beside the requests it serves."""
     m = network.n_segments
     count = min(count, m)
     if count == 0:
         empty = np.zeros((m, 0))
         return empty, empty
-    graph = sp.csr_matrix((np.maximum(turn_cost, 1e-300), network.turn_targets, network.turn_offsets), shape=(m, m))
-    reverse = graph.T.tocsr()
+    turn_cost = np.ascontiguousarray(turn_cost, dtype=np.float64)
+    # The reverse graph, for the costs to a landmark: turns grouped by the segment they enter.
+    by_target = np.argsort(network.turn_targets, kind="stable")
+    reverse_offsets = np.concatenate([[0], np.cumsum(np.bincount(network.turn_targets, minlength=m))]).astype(np.int64)
+    reverse_targets = np.ascontiguousarray(network.turn_sources[by_target])
+    reverse_cost = np.ascontiguousarray(turn_cost[by_target])
     chosen = [int(np.argmax(network.length_m))]
-    from_rows, to_rows = [], []
+    from_landmark, to_landmark = np.empty((count, m)), np.empty((count, m))
     nearest = np.full(m, np.inf)
-    for _ in range(count):
+    for i in range(count):
         landmark = chosen[-1]
-        from_rows.append(dijkstra(graph, directed=True, indices=landmark))
-        to_rows.append(dijkstra(reverse, directed=True, indices=landmark))
-        nearest = np.minimum(nearest, np.where(np.isfinite(from_rows[-1]), from_rows[-1], 0.0))
+        kernels.one_to_all(network.turn_offsets, network.turn_targets, turn_cost, landmark, from_landmark[i])
+        kernels.one_to_all(reverse_offsets, reverse_targets, reverse_cost, landmark, to_landmark[i])
+        nearest = np.minimum(nearest, np.where(np.isfinite(from_landmark[i]), from_landmark[i], 0.0))
         if len(chosen) < count:
             chosen.append(int(np.argmax(nearest)))
-    from_landmark = np.stack(from_rows, axis=1)
-    to_landmark = np.stack(to_rows, axis=1)
+    from_landmark, to_landmark = from_landmark.T, to_landmark.T
     # A landmark bound is only valid where the landmark reaches, and is reached from, everything.
     usable = np.isfinite(from_landmark).all(axis=0) & np.isfinite(to_landmark).all(axis=0)
     return np.ascontiguousarray(from_landmark[:, usable]), np.ascontiguousarray(to_landmark[:, usable])

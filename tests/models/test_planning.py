@@ -300,3 +300,29 @@ def test_the_search_towards_targets_settles_fewer_segments_with_landmarks(city):
             np.testing.assert_allclose(out, guided.sums_to(origin, targets, values))
         ratios.append(settled[0] / settled[1])
     assert max(ratios) <= 1.0 and np.median(ratios) < 0.6
+
+
+def test_the_compiled_one_to_all_search_gives_scipys_distances(city):
+    """``kernels.one_to_all`` (the landmarks' searches, without the interpreter lock) against SciPy's Dijkstra,
+    zero-cost turns and segments out of reach included."""
+    network, cost = city
+    cost = cost.copy()
+    cost[::7] = 0.0
+    m = network.n_segments
+    graph = sp.csr_matrix((np.maximum(cost, 1e-300), network.turn_targets, network.turn_offsets), shape=(m, m))
+    cut = cost.copy()
+    out = np.empty(m)
+    for source in np.random.default_rng(6).integers(0, m, 10):
+        kernels.one_to_all(network.turn_offsets, network.turn_targets, cost, int(source), out)
+        np.testing.assert_allclose(out, dijkstra(graph, directed=True, indices=source), rtol=1e-12, atol=1e-200)
+    # A segment nothing enters any more is out of reach (+inf), as SciPy says.
+    entering = network.turn_targets == network.turn_targets[0]
+    targets = network.turn_targets.copy()
+    targets[entering] = network.turn_sources[entering]  # each of those turns now loops back instead
+    cut_graph = sp.csr_matrix((np.maximum(cut, 1e-300), targets, network.turn_offsets), shape=(m, m))
+    lonely = int(network.turn_targets[0])
+    source = (lonely + 1) % m
+    kernels.one_to_all(network.turn_offsets, targets, cut, source, out)
+    expected = dijkstra(cut_graph, directed=True, indices=source)
+    assert np.isinf(out[lonely]) and np.isinf(expected[lonely])
+    np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-200)

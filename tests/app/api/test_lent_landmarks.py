@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.db.tables import Network
-from app.services.predictor import LANDMARKS, OWN_LANDMARKS_AFTER, Predictor
+from app.services.predictor import LANDMARKS, OWN_LANDMARKS_AFTER, OWN_LANDMARKS_SHARE, Predictor
 from models.network.planning import RoutePlanner
 
 
@@ -93,3 +93,20 @@ def test_a_row_that_routes_often_builds_landmarks_of_its_own_and_routes_alike(wo
             if found is not None:
                 total = starts[found[0]] + found[2].cost + ends[found[1]]
                 assert total == pytest.approx(starts[expected[0]] + expected[2].cost + ends[expected[1]], rel=1e-9)
+
+
+def test_own_landmarks_stay_within_their_share_of_the_weights_cache(world):
+    # A cache so small that a quarter of it holds no landmark set: the row keeps the lent ones, and counts again.
+    rows = world.network.n_segments * 2 * LANDMARKS * 8 / OWN_LANDMARKS_SHARE / 2**20
+    predictor = Predictor(world.data_dir, weights_memory_mb=0.9 * rows)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        user = predictor.resolve(session, network, world.user)
+        served = user.network
+        rng = np.random.default_rng(4)
+        for _ in range(OWN_LANDMARKS_AFTER):
+            a, b = world.network.node_lonlat[rng.integers(0, world.network.node_lonlat.shape[0], 2)]
+            predictor.choose_endpoints(
+                user, served.endpoints("origin", *a), served.endpoints("destination", *b), "personalized"
+            )
+        assert user.weights.own_landmarks is None and user.weights.searches == 0
