@@ -5,6 +5,8 @@ Measured, each with a baseline in the same run:
   (``scipy.sparse.linalg.splu``) and vs ``spsolve`` per query (what the recursive-logit peer does);
 - per-θ setup (our factorisation) vs ``splu`` with its own ordering;
 - MAP route (A* with landmarks) vs a full single-source ``scipy.sparse.csgraph.dijkstra``;
+- a personalised route (planted drivers' costs) on the population's landmarks lent and scaled, as the server
+  first serves it, vs on the row's own landmarks (built once it routes often), vs no landmarks;
 - a full fit on 1,000 trips (simulated from planted weights on Porto) by Fisher scoring vs L-BFGS;
 - one destination-posterior update vs recomputing it with ``splu``.
 """
@@ -135,6 +137,52 @@ def routing_figures(name: str, graph: TurnGraph, theta: np.ndarray, queries: int
     )
 
 
+def personal_routing_figures(name: str, graph: TurnGraph, queries: int, rng: np.random.Generator) -> None:
+    """Routes on four planted drivers' costs: borrowing the population row's landmarks (scaled by α, as a row is
+    first served: ``RoutePlanner.borrow_landmarks``), then on landmarks of their own (``build_landmarks``: what
+    a row that routes often gets), and without any (Dijkstra) as the baseline. Percentiles over all drivers."""
+    network = graph.network
+    population, _, drivers = planted_drivers(graph, 2, 4, np.random.default_rng(3))
+    lender = RoutePlanner(network, -graph.rewards(population))
+    pairs = rng.integers(0, network.n_segments, (queries, 2))
+    times: dict[str, list[float]] = {"none": [], "lent": [], "own": []}
+    alphas, builds = [], []
+    for driver in drivers:
+        cost = -graph.rewards(driver.theta)
+        planners = {"none": RoutePlanner(network, cost, landmarks=0), "lent": RoutePlanner(network, cost, landmarks=0)}
+        alphas.append(planners["lent"].borrow_landmarks(lender))
+        own = RoutePlanner(network, cost, landmarks=0)
+        own.borrow_landmarks(lender)
+        started = time.perf_counter()
+        own.build_landmarks(12)
+        builds.append(time.perf_counter() - started)
+        planners["own"] = own
+        for which, planner in planners.items():
+            planner.route(int(pairs[0, 0]), int(pairs[0, 1]))  # compiled
+            for origin, goal in pairs:
+                t0 = time.perf_counter()
+                planner.route(int(origin), int(goal))
+                times[which].append(time.perf_counter() - t0)
+
+    def spread(values: list[float]) -> str:
+        return f"p50 {ms(float(np.median(values)))} · p99 {ms(float(np.percentile(values, 99)))}"
+
+    none99 = float(np.percentile(times["none"], 99))
+    report(
+        f"{name}: personalised routes, 4 planted drivers × {queries} random pairs",
+        [
+            (f"on the population's landmarks, lent (α {min(alphas):.2f}–{max(alphas):.2f})", spread(times["lent"])),
+            ("on landmarks of their own", spread(times["own"])),
+            ("   building them, per row (in the background)", ms(float(np.median(builds)))),
+            ("baseline: no landmarks (Dijkstra)", spread(times["none"])),
+            (
+                "p99 ratio to the baseline: lent · own",
+                f"{none99 / np.percentile(times['lent'], 99):.1f}x · {none99 / np.percentile(times['own'], 99):.1f}x",
+            ),
+        ],
+    )
+
+
 def learning_figures(graph: TurnGraph, theta: np.ndarray, n_trips: int, rng: np.random.Generator) -> None:
     trips = simulate_trips(graph, [Driver("u", "g", theta)], n_trips, rng, min_distance_m=1500.0)
     data = trip_data(graph, [t.segments for t in trips])
@@ -226,6 +274,7 @@ def main(argv: list[str] | None = None) -> None:
         theta = planted_theta(porto)
         partition_figures("Porto", porto, theta, args.queries, rng)
         routing_figures("Porto", porto, theta, args.queries, rng)
+        personal_routing_figures("Porto", porto, args.queries, rng)
         destination_figures(porto, theta, args.queries, rng)
         if not args.skip_fit:
             learning_figures(porto, theta, args.trips, rng)
