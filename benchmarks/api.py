@@ -57,6 +57,7 @@ def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
     from app.io.artifacts import save_network
     from app.io.osm import read_osm
     from models.evaluation.drivers import planted_drivers
+    from models.maxent.margin import spectral_radius_bound
     from models.network.features import FEATURE_SET_VERSION, turn_features
     from models.network.graph import TurnGraph
 
@@ -70,11 +71,18 @@ def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
     graph = TurnGraph(network, features)
     population, _, drivers = planted_drivers(graph, 2, 4, np.random.default_rng(3))
     users = sorted({t.user for t in traces})[:8]
+
+    def certified(theta: np.ndarray) -> dict[str, float]:
+        # What a training stores with a row (``app.jobs.train``): without it, every process would certify the
+        # margin itself at a row's first request (~0.2 s on Porto), which no trained deployment does.
+        return {"spectral_radius_bound": spectral_radius_bound(network, graph.rewards(theta), ordering=graph.ordering)}
+
     with transaction(factory) as session:
         row = register_current_network(session, data_dir, "porto")
-        rows = [queries.NewWeights("population", "", population.tolist(), {})]
+        rows = [queries.NewWeights("population", "", population.tolist(), certified(population))]
         rows += [
-            queries.NewWeights("user", user, d.theta.tolist(), {}) for user, d in zip(users, drivers, strict=False)
+            queries.NewWeights("user", user, d.theta.tolist(), certified(d.theta))
+            for user, d in zip(users, drivers, strict=False)
         ]
         queries.store_and_activate(
             session,
