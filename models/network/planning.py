@@ -137,14 +137,14 @@ class RoutePlanner:
     def build_landmarks(self, count: int) -> None:
         """Landmarks of its own from now on (2 × ``count`` one-to-all searches on its costs, 2·m·count floats),
         in place of borrowed ones: the exact ALT bound for its costs, not the lender's scaled down. Kept only
-        when as many of them reach every segment both ways as it borrowed. Searches running meanwhile keep the
+        when some, and as many as it borrowed, reach every segment both ways. Searches running meanwhile keep the
         bound they started with; every bound gives the same routes."""
         if self._owns_landmarks or count <= 0:
             return
         from_landmark, to_landmark = _landmark_distances(self.network, self._search_cost, count)
         with self._swap:
-            if from_landmark.shape[1] < self.n_landmarks:
-                return
+            if from_landmark.shape[1] == 0 or from_landmark.shape[1] < self.n_landmarks:
+                return  # none reach everything both ways, or fewer than it borrowed: it keeps what it has
             self._landmarks = (from_landmark, to_landmark, 1.0, np.zeros(self.network.n_segments))
             self._owns_landmarks = True
 

@@ -113,6 +113,11 @@ def test_unreachable_goal_raises():
     assert planner.route(seg["A", "B"], seg["B", "C"]).segments.tolist() == [0, 1]
     with pytest.raises(NoRouteError):
         planner.route(seg["B", "C"], seg["A", "B"])
+    # No landmark reaches every segment both ways here: building them keeps none, and nothing is claimed.
+    unguided = RoutePlanner(network, np.ones(network.n_turns), landmarks=0)
+    unguided.build_landmarks(4)
+    assert unguided.n_landmarks == 0 and not unguided._owns_landmarks
+    assert unguided.route(seg["A", "B"], seg["B", "C"]).segments.tolist() == [0, 1]
 
 
 def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cost_non_negative():
