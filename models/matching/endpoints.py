@@ -126,12 +126,6 @@ def points_and_bearings(
     )
 
 
-def _point_and_bearing(network: RoadNetwork, segment: int, offset_m: float) -> tuple[NDArray[np.float64], float]:
-    """The [lon, lat] at ``offset_m`` along a segment and the segment's bearing there."""
-    points, bearings = points_and_bearings(network, np.array([segment]), np.array([offset_m]))
-    return points[0], float(bearings[0])
-
-
 def endpoint_candidates(
     index: SegmentGeometryIndex,
     lon: float,
@@ -306,8 +300,13 @@ def trimmed_polyline(network: RoadNetwork, segments: NDArray[np.int64], start: E
         return np.concatenate([np.array([start.lonlat]), inside, np.array([end.lonlat])])
     first = network.geometry(int(segments[0]))
     last = network.geometry(int(segments[-1]))
-    head = _after(network, int(segments[0]), start.offset_m, first)
-    tail = _before(network, int(segments[-1]), end.offset_m, last)
+    length_first, length_last = float(network.length_m[segments[0]]), float(network.length_m[segments[-1]])
+    after = start.offset_m / length_first if length_first > 0 else 0.0
+    before = end.offset_m / length_last if length_last > 0 else 1.0
+    # From the origin's point (each endpoint holds its point: ``endpoint_candidates`` placed it at its offset)
+    # over the first segment's vertices after it, to the last segment's before the destination's point.
+    head = np.concatenate([np.array([start.lonlat]), first[_fractions(first) > after]])
+    tail = np.concatenate([last[_fractions(last) < before], np.array([end.lonlat])])
     middle = network.path_points(segments[:-1])[first.shape[0] :]  # the segments between, after the first
     return np.concatenate([head, middle, tail[1:]])
 
@@ -318,24 +317,6 @@ def _fractions(line: NDArray[np.float64]) -> NDArray[np.float64]:
     out = np.empty(line.shape[0])
     _fractions_of(np.ascontiguousarray(line, dtype=np.float64), 0, line.shape[0], out)
     return out
-
-
-def _after(network: RoadNetwork, segment: int, offset_m: float, line: NDArray[np.float64]) -> NDArray:
-    """The segment's polyline from ``offset_m`` on."""
-    length = float(network.length_m[segment])
-    share = offset_m / length if length > 0 else 0.0
-    fractions = _fractions(line)
-    point, _ = _point_and_bearing(network, segment, offset_m)
-    return np.concatenate([point[None, :], line[fractions > share]])
-
-
-def _before(network: RoadNetwork, segment: int, offset_m: float, line: NDArray[np.float64]) -> NDArray:
-    """The segment's polyline up to ``offset_m``."""
-    length = float(network.length_m[segment])
-    share = offset_m / length if length > 0 else 1.0
-    fractions = _fractions(line)
-    point, _ = _point_and_bearing(network, segment, offset_m)
-    return np.concatenate([line[fractions < share], point[None, :]])
 
 
 def trimmed_sum(
