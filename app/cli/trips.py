@@ -15,7 +15,7 @@ from app.cli.common import Stages, choice, cli, open_database, settings_of
 from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import load_network
-from app.io.traces import read_traces, summarise_errors
+from app.io.traces import FORMATS, KIND_TAG, PIECE, TRIP, read_traces, summarise_errors
 from app.matching import match_traces
 from models.errors import ProcabError
 
@@ -28,7 +28,14 @@ def trips_import(
     ctx: typer.Context,
     file: Annotated[Path, typer.Argument(help="Trace file.")],
     network: Annotated[str, typer.Option(help="Stored network to match onto.")],
-    fmt: Annotated[str, typer.Option("--format", help="porto, gpx, csv or geojson.")] = "porto",
+    fmt: Annotated[
+        str,
+        typer.Option(
+            "--format",
+            help=f"{', '.join(FORMATS)} (plain, .gz or .bz2); cabspotting: taxi fixes with an occupancy flag, "
+            "cut into occupied trips and pieces that leave the map.",
+        ),
+    ] = "porto",
     user: Annotated[str | None, typer.Option(help="User id for formats that carry none.")] = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Matching processes (default: one per core).")] = None,
 ) -> None:
@@ -39,9 +46,10 @@ def trips_import(
     factory = open_database(settings)
     artifact = load_network(settings.data_dir, network)
     stages(f"reading {file.name} as {fmt}")
-    result = read_traces(file, choice(fmt, Literal["porto", "gpx", "csv", "geojson"]), user)
+    result = read_traces(file, choice(fmt, Literal["porto", "gpx", "csv", "geojson", "cabspotting"]), user)
     stages(f"matching {len(result.traces):,} traces onto {network} ({artifact.network.n_segments:,} segments)")
-    new_trips, unmatched, unowned, whole, points = [], 0, 0, 0, 0
+    new_trips: list[queries.NewTrip] = []
+    unmatched, unowned, whole, points = 0, 0, 0, 0
     started = time.perf_counter()
     matches = tqdm(
         match_traces(artifact.network, result.traces, workers=workers),
@@ -67,6 +75,7 @@ def trips_import(
                 segment_path=[int(s) for s in matched.segments],
                 matched_share=round(float(matched.matched_share), 4),
                 breaks=matched.breaks,
+                kind=PIECE if trace.tags.get(KIND_TAG) == PIECE else TRIP,
             )
         )
     elapsed = max(time.perf_counter() - started, 1e-9)
@@ -80,6 +89,9 @@ def trips_import(
         f"{len(result.errors):,} rejected"
     )
     typer.echo(f"matched    {len(new_trips):,} trips ({whole:,} without a break), {unmatched:,} entirely off the map")
+    pieces = sum(t.kind == PIECE for t in new_trips)
+    if pieces:
+        typer.echo(f"pieces     {pieces:,} of them leave the map (stored for route learning, not as destinations)")
     if unowned:
         typer.echo(f"skipped    {unowned:,} trips without a user (give --user)")
     typer.echo(f"speed      {points:,} points in {elapsed:.1f} s = {points / elapsed:,.0f} points/s")

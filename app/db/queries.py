@@ -139,6 +139,8 @@ class NewTrip:
     segment_path: list[int]
     matched_share: float
     breaks: int
+    #: "trip" or "piece" (``app.io.traces.KIND_TAG``): a piece's ends are not an origin and a destination
+    kind: str = "trip"
 
 
 def add_trips(session: Session, *, network: Network, trips: Iterable[NewTrip]) -> tuple[int, int]:
@@ -172,6 +174,7 @@ def add_trips(session: Session, *, network: Network, trips: Iterable[NewTrip]) -
                 segment_path=trip.segment_path,
                 matched_share=trip.matched_share,
                 breaks=trip.breaks,
+                kind=trip.kind,
             )
         )
         added += 1

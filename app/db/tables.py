@@ -77,6 +77,9 @@ class Trip(Base):
     segment_path: Mapped[list[int]] = mapped_column(JSON)  # the longest matched piece
     matched_share: Mapped[float] = mapped_column(Float)
     breaks: Mapped[int] = mapped_column(Integer, default=0)
+    #: "trip" (its ends are an origin and a destination) or "piece" (seen between entering and leaving the map:
+    #: it teaches route choice only)
+    kind: Mapped[str] = mapped_column(String(10), default="trip", server_default="trip")
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utc_now)
 
 

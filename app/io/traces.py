@@ -1,4 +1,5 @@
-"""GPS trace readers: GPX (gpxpy), the Porto taxi challenge CSV, a plain CSV and GeoJSON.
+"""GPS trace readers: GPX (gpxpy), the Porto taxi challenge CSV, a plain CSV, GeoJSON and taxi fixes with an
+occupancy flag (the Cabspotting layout), each plain or compressed (gzip, bzip2: recognised by their first bytes).
 
 Every reader returns ``ReadResult``: the traces it could read and, for the rest, errors that name the file,
 the line (or feature) and the reason. One bad trip never stops the good ones from importing. Coordinates
@@ -7,7 +8,10 @@ must be finite, within [-180, 180] × [-90, 90]; times, where given, must not de
 
 from __future__ import annotations
 
+import bz2
 import csv
+import gzip
+import io
 import json
 import math
 from collections.abc import Iterable
@@ -24,7 +28,11 @@ from models.matching.trace import Trace
 
 PORTO_INTERVAL_S = 15.0
 PORTO_TAGS = ("CALL_TYPE", "ORIGIN_STAND", "DAY_TYPE")
-FORMATS = ("porto", "gpx", "csv", "geojson")
+FORMATS = ("porto", "gpx", "csv", "geojson", "cabspotting")
+#: a trace's ``kind`` tag: a whole trip (its ends are an origin and a destination) or a piece of one seen between
+#: entering and leaving the map (a route-choice demonstration whose ends are not where the trip began or ended)
+KIND_TAG = "kind"
+TRIP, PIECE = "trip", "piece"
 
 
 class TraceReadError(ProcabError):
@@ -126,7 +134,7 @@ def read_gpx(path: Path, user: str | None = None) -> ReadResult:
             document = gpxpy.parse(handle)
     except (gpxpy.gpx.GPXException, ValueError) as exc:
         raise TraceReadError(f"{path}: not a readable GPX file ({exc})") from None
-    stem = path.name.split(".")[0]
+    stem = _stem(path)
     for t, track in enumerate(document.tracks):
         for s, segment in enumerate(track.segments):
             points = np.array(
@@ -152,7 +160,7 @@ def read_csv(path: Path, user: str | None = None) -> ReadResult:
         bad_trips: set[tuple[str | None, str]] = set()
         for row in reader:
             line = reader.line_num
-            key = ((row.get("user") or "").strip() or user, (row.get("trip") or "").strip() or path.stem)
+            key = ((row.get("user") or "").strip() or user, (row.get("trip") or "").strip() or _stem(path))
             try:
                 values = [float(row["lon"]), float(row["lat"]), _parse_time(row["time"])]
             except (ValueError, TypeError) as exc:
@@ -177,6 +185,68 @@ def _parse_time(text: str) -> float:
         return _epoch(datetime.fromisoformat(text.replace("Z", "+00:00")))
 
 
+#: Cabspotting-style fixes: a passenger trip is a run of occupied fixes with at most this many seconds between two
+CAB_MAX_GAP_S = 300.0
+#: … of at least this many fixes (shorter runs are a flag's flicker or a trip too short to show a route)
+CAB_MIN_FIXES = 5
+CAB_COLUMNS = ("taxi", "time", "lon", "lat", "occupied")
+
+
+def read_cabspotting(path: Path, *, max_gap_s: float = CAB_MAX_GAP_S, min_fixes: int = CAB_MIN_FIXES) -> ReadResult:
+    """Taxi fixes with an occupancy flag, a header ``taxi,time,lon,lat,occupied`` (time epoch s or ISO 8601,
+    occupied 1/0; any row order): each taxi's occupied runs — consecutive occupied fixes at most ``max_gap_s``
+    apart, at least ``min_fixes`` of them — are its trips, the taxi the user. A run that begins right after a
+    vacant fix and ends right before one (each within ``max_gap_s``) is a whole trip, tagged ``kind=trip``;
+    one cut by a gap instead (the taxi left the file's area, or its fixes stop) is tagged ``kind=piece``: a
+    route-choice demonstration whose ends are not an origin and a destination. Trip ids are ``taxi-start``."""
+    result = ReadResult()
+    rows: dict[str, list[tuple[float, float, float, int, int]]] = {}
+    with _open_text(path) as handle:
+        reader = csv.DictReader(handle)
+        missing = set(CAB_COLUMNS) - set(reader.fieldnames or ())
+        if missing:
+            raise TraceReadError(
+                f"{path}: taxi fixes need the columns {', '.join(CAB_COLUMNS)} (missing {', '.join(sorted(missing))})"
+            )
+        for row in reader:
+            line = reader.line_num
+            taxi = (row["taxi"] or "").strip()
+            try:
+                flag = int(float(row["occupied"]))
+                if flag not in (0, 1):
+                    raise ValueError(f"occupied must be 0 or 1, not {row['occupied']!r}")
+                fix = (_parse_time(row["time"]), float(row["lon"]), float(row["lat"]), flag, line)
+            except (ValueError, TypeError) as exc:
+                result.errors.append(ReadError(str(path), line, f"taxi {taxi or '?'}: {exc}"))
+                continue
+            if not taxi:
+                result.errors.append(ReadError(str(path), line, "no taxi"))
+                continue
+            if not math.isfinite(fix[0]):
+                result.errors.append(ReadError(str(path), line, f"taxi {taxi}: no time"))
+                continue
+            rows.setdefault(taxi, []).append(fix)
+    for taxi, fixes in rows.items():
+        fixes.sort(key=lambda f: f[0])  # stable: fixes of one second keep their file order
+        table = np.array([f[:4] for f in fixes], dtype=np.float64)
+        times, occupied = table[:, 0], table[:, 3] == 1.0
+        gap = np.diff(times) > max_gap_s
+        # a run breaks where the flag changes or the fixes stop for longer than max_gap_s
+        starts_new = np.concatenate([[True], gap | (occupied[1:] != occupied[:-1])])
+        bounds = np.append(np.nonzero(starts_new)[0], times.shape[0])
+        for first, end in zip(bounds[:-1], bounds[1:], strict=True):
+            last = end - 1
+            if not occupied[first] or end - first < min_fixes:
+                continue
+            picked_up = first > 0 and not occupied[first - 1] and times[first] - times[first - 1] <= max_gap_s
+            dropped_off = end < times.shape[0] and not occupied[end] and times[end] - times[last] <= max_gap_s
+            kind = TRIP if picked_up and dropped_off else PIECE
+            points = table[first:end, [1, 2, 0]]
+            trip = f"{taxi}-{int(times[first])}"
+            _add(result, str(path), fixes[first][4], trip, np.ascontiguousarray(points), taxi, {KIND_TAG: kind})
+    return result
+
+
 def read_geojson(path: Path, user: str | None = None) -> ReadResult:
     """GeoJSON LineString / MultiPoint geometries, Features or a FeatureCollection. Times come from a third
     coordinate, or from the properties ``times`` / ``coordTimes`` (epoch seconds or ISO 8601); ``user`` and
@@ -193,7 +263,7 @@ def read_geojson(path: Path, user: str | None = None) -> ReadResult:
     for i, feature in enumerate(features):
         geometry = feature.get("geometry") or {}
         properties = feature.get("properties") or {}
-        trip = str(properties.get("trip", f"{path.stem}:{i}"))
+        trip = str(properties.get("trip", f"{_stem(path)}:{i}"))
         if geometry.get("type") not in ("LineString", "MultiPoint"):
             result.errors.append(
                 ReadError(str(path), i, f"trip {trip}: geometry {geometry.get('type')!r} is not a trace")
@@ -238,24 +308,45 @@ def _features(document: object) -> list[dict] | None:
     return None
 
 
-def _open_text(path: Path):
+def _open_text(path: Path) -> io.TextIOBase:
+    """The file as UTF-8 text, decompressed when its first bytes say gzip or bzip2 (whatever its name)."""
     if not path.is_file():
         raise TraceReadError(f"{path}: no such file")
+    with path.open("rb") as raw:
+        magic = raw.read(3)
+    if magic[:2] == b"\x1f\x8b":
+        return io.TextIOWrapper(gzip.open(path, "rb"), encoding="utf-8", newline="")
+    if magic == b"BZh":
+        return io.TextIOWrapper(bz2.open(path, "rb"), encoding="utf-8", newline="")
     return path.open(newline="", encoding="utf-8")
 
 
+def _stem(path: Path) -> str:
+    """The file's name without its format's extension and any compression's (``trips.csv.gz`` → ``trips``)."""
+    name = path.name
+    for suffix in (".gz", ".bz2"):
+        name = name.removesuffix(suffix)
+    return Path(name).stem
+
+
 def read_traces(path: str | Path, fmt: str, user: str | None = None) -> ReadResult:
-    """Read a trace file in one of ``FORMATS``."""
+    """Read a trace file in one of ``FORMATS`` (plain, gzip or bzip2)."""
     path = Path(path)
-    if fmt == "porto":
-        return read_porto(path)
-    if fmt == "gpx":
-        return read_gpx(path, user)
-    if fmt == "csv":
-        return read_csv(path, user)
-    if fmt == "geojson":
-        return read_geojson(path, user)
-    raise TraceReadError(f"unknown trace format {fmt!r}: use one of {', '.join(FORMATS)}")
+    readers = {
+        "porto": lambda: read_porto(path),
+        "gpx": lambda: read_gpx(path, user),
+        "csv": lambda: read_csv(path, user),
+        "geojson": lambda: read_geojson(path, user),
+        "cabspotting": lambda: read_cabspotting(path),
+    }
+    if fmt not in readers:
+        raise TraceReadError(f"unknown trace format {fmt!r}: use one of {', '.join(FORMATS)}")
+    try:
+        return readers[fmt]()
+    except UnicodeDecodeError as exc:
+        raise TraceReadError(f"{path}: not UTF-8 text, nor gzip or bzip2 of it ({exc.reason} at byte {exc.start})") from None
+    except (OSError, EOFError) as exc:  # a truncated or corrupt compressed file
+        raise TraceReadError(f"{path}: cannot be read ({exc})") from None
 
 
 def summarise_errors(errors: Iterable[ReadError], limit: int = 10) -> list[str]:

@@ -779,7 +779,7 @@ class Predictor:
 
         def load() -> NDArray[np.int64]:
             # Built on a miss only: the expression alone (three comparisons) cost ~0.3 ms per prior on a hit.
-            query = select(Trip.segment_path).where(Trip.network_id == network_id)
+            query = select(Trip.segment_path).where(Trip.network_id == network_id, Trip.kind == "trip")
             if user_id >= 0:
                 query = query.where(Trip.user_id == user_id)
             pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]

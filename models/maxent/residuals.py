@@ -72,9 +72,10 @@ def _objective(
     observed: NDArray[np.float64],
     l2: float,
     starts: PerronStarts,
+    prior: NDArray[np.float64] | None = None,
 ) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
-    """Penalised mean log-likelihood in δ (θ fixed), its gradient (m,) and the diagonal curvature (m,); None
-    outside the convergence margin."""
+    """Penalised mean log-likelihood in δ (θ fixed), its gradient (m,) and the diagonal curvature (m,), the
+    Gaussian prior centred on ``prior`` (m,) (default 0); None outside the convergence margin."""
     rewards = graph.features.values @ theta + delta[graph.network.turn_targets]
     barrier = segment_margin_barrier(graph.ordering, graph.network, rewards, starts=starts)
     if barrier is None:
@@ -86,8 +87,9 @@ def _objective(
     log_z, expected = entry_statistics(graph, solver, trips)
     total = float(trips.weights.sum())
     collected = trips.feature_counts @ theta + trips.entries @ delta
-    value = float(trips.weights @ (collected - log_z)) / total - 0.5 * l2 * float(delta @ delta) + barrier[0]
-    gradient = (observed - expected) / total - l2 * delta + barrier[1]
+    off = delta if prior is None else delta - prior
+    value = float(trips.weights @ (collected - log_z)) / total - 0.5 * l2 * float(off @ off) + barrier[0]
+    gradient = (observed - expected) / total - l2 * off + barrier[1]
     curvature = expected / total + l2
     return value, gradient, curvature
 
@@ -99,26 +101,34 @@ def fit_segment_rewards(
     *,
     start: NDArray[np.float64] | None = None,
     strength: float = RESIDUAL_STRENGTH,
+    prior: NDArray[np.float64] | None = None,
     max_iter: int = 20,
     tol: float = 1e-5,
     progress: Callable[[int, float], None] | None = None,
 ) -> NDArray[np.float64]:
     """(m,) residuals δ maximising the penalised likelihood of ``trips`` for fixed θ (d,) on ``graph`` (whose
-    own residuals, if any, are ignored), from ``start`` (default 0). Stops when the largest gradient entry
-    is below ``tol`` (per trip), when an iteration gains less than 1e-7 of the objective, or after
+    own residuals, if any, are ignored), δ ~ N(``prior``, I/strength) (prior default 0: a driver's residuals
+    are shrunk toward the population's), from ``start`` (default: the prior). Stops when the largest gradient
+    entry is below ``tol`` (per trip), when an iteration gains less than 1e-7 of the objective, or after
     ``max_iter`` iterations; ``progress(iteration, objective)`` after each."""
     if strength <= 0:
         raise ValueError("the residuals' strength must be positive (they need a prior)")
     m = graph.network.n_segments
+    if prior is not None:
+        prior = np.asarray(prior, dtype=np.float64)
+        if prior.shape != (m,):
+            raise ValueError(f"prior must have shape ({m},)")
+    if start is None:
+        start = prior
     delta = np.zeros(m) if start is None else np.array(start, dtype=np.float64)
     total = float(trips.weights.sum())
     observed = np.asarray(trips.weights @ trips.entries, dtype=np.float64).ravel()
     l2 = strength / total
     starts: PerronStarts = {}  # this fit's Perron vectors, carried from one evaluation to the next
-    current = _objective(graph, theta, delta, trips, observed, l2, starts)
+    current = _objective(graph, theta, delta, trips, observed, l2, starts, prior)
     if current is None:  # on the boundary (θ was fitted up to it): step inside, lowering every δ a little
         delta = delta + math.log(1.0 - 3.0 * SAFETY)
-        current = _objective(graph, theta, delta, trips, observed, l2, starts)
+        current = _objective(graph, theta, delta, trips, observed, l2, starts, prior)
     if current is None:
         raise DivergentRewardError("the starting residuals are outside the convergence margin")
     value, gradient, curvature = current
@@ -128,7 +138,7 @@ def fit_segment_rewards(
         step = gradient / curvature
         length, accepted = 1.0, None
         for _ in range(20):
-            trial = _objective(graph, theta, delta + length * step, trips, observed, l2, starts)
+            trial = _objective(graph, theta, delta + length * step, trips, observed, l2, starts, prior)
             if trial is not None and trial[0] > value:
                 accepted = trial
                 break
