@@ -23,7 +23,7 @@ from app.evaluation import (
     write_report,
 )
 from app.io.artifacts import load_network
-from app.io.traces import FORMATS, read_traces, summarise_errors
+from app.io.traces import FORMATS, KIND_TAG, PIECE, read_traces, summarise_errors
 from app.jobs.executors import LocalExecutor
 from models.errors import ProcabError
 from models.network.graph import TurnGraph
@@ -93,6 +93,17 @@ def evaluate_command(
     duration_fractions: Annotated[
         str, typer.Option(help="Timed trips: shares of each trip's time to predict its total from.")
     ] = "0.25,0.5,0.75",
+    signal_min_trips: Annotated[
+        int,
+        typer.Option(
+            min=0,
+            help="Per-driver signal test: drivers with at least this many training trips (0: no test). Each "
+            "driver's own θ and residuals against the population on their test trips.",
+        ),
+    ] = 10,
+    signal_drivers: Annotated[
+        int | None, typer.Option(min=1, help="Per-driver signal test: at most this many drivers, drawn at random.")
+    ] = None,
 ) -> None:
     """Map-match (or simulate) trips, split them, train every model on the training part and score the test
     part: route match, ≥ 90 % share, log-probability, turn accuracy, destination error by trip fraction.
@@ -117,6 +128,8 @@ def evaluate_command(
         models=chosen_models,
         timezone=time_zone(timezone).key,
         duration_fractions=_fractions(duration_fractions),
+        signal_min_trips=signal_min_trips,
+        signal_drivers=signal_drivers,
     )
     artifact = load_network(settings.data_dir, network)
     graph = TurnGraph(artifact.network, artifact.features)
@@ -127,9 +140,13 @@ def evaluate_command(
     truth = None
     if trips is not None:
         stages(f"reading {trips.name} as {fmt}")
-        read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson"]))
+        read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson", "cabspotting"]))
         for line in summarise_errors(read.errors):
             typer.echo(f"skipped    {line}", err=True)
+        pieces = [t for t in read.traces if t.tags.get(KIND_TAG) == PIECE]
+        if pieces:  # every model is scored on whole trips: a piece has no destination to predict
+            typer.echo(f"skipped    {len(pieces):,} pieces of trips that leave the map (whole trips only)", err=True)
+            read.traces[:] = [t for t in read.traces if t.tags.get(KIND_TAG) != PIECE]
         matching = Progress("matching")
         try:
             evaluation_trips, stats = trips_from_traces(

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from app.evaluation.personal import driver_signal, signal_metrics, signal_report
 from app.jobs.executors import Executor, LocalExecutor
 from app.matching import match_traces
 from models.errors import ProcabError
@@ -36,6 +37,7 @@ from models.evaluation.baselines import (
 )
 from models.evaluation.drivers import planted_attribute_drivers, planted_drivers, simulate_trips
 from models.evaluation.metrics import TRIP_FRACTIONS
+from models.evaluation.personal import DriverSignal
 from models.evaluation.predictors import (
     DestinationPredictor,
     LabelledTrips,
@@ -136,6 +138,10 @@ class EvaluationConfig:
     baseline_trips: int = 150
     #: users with at least this many training trips are summarised apart (per-user against population)
     frequent_user_trips: int = 20
+    #: the per-driver signal test (``models.evaluation.personal``) over drivers with at least this many training
+    #: trips and a test trip (0: no test), at most ``signal_drivers`` of them (None: all)
+    signal_min_trips: int = 10
+    signal_drivers: int | None = None
     fractions: tuple[float, ...] = TRIP_FRACTIONS
     models: tuple[str, ...] = DEFAULT_MODELS
     #: remove one-segment matching spurs from the training paths (``models.matching.cleaning``)
@@ -150,6 +156,8 @@ class EvaluationConfig:
             raise EvaluationError(f"unknown models {', '.join(unknown)}: choose from {', '.join(MODELS)}")
         if not self.models:
             raise EvaluationError("name at least one model to evaluate")
+        if self.signal_min_trips < 0 or (self.signal_drivers is not None and self.signal_drivers < 1):
+            raise EvaluationError("the signal test needs a non-negative trip count and at least one driver")
 
 
 # ---- trips -------------------------------------------------------------------------------------------------
@@ -324,6 +332,7 @@ class Evaluation:
     frequent: NDArray[np.bool_] | None = None  # test trips of users with many training trips
     fitted: dict[str, Any] = field(default_factory=dict)
     durations: dict[float, DurationScores] = field(default_factory=dict)  # by share of the trip seen
+    signal: DriverSignal | None = None  # the per-driver signal test, when drivers qualified
 
 
 def evaluate(
@@ -448,13 +457,23 @@ def evaluate(
         if truth is not None:
             oracle = WeightsPredictor("Oracle (true weights)", lambda user, group: truth[user])
             routes.append(oracle)
-        if on_progress is not None:  # split, fit + score per route model, then (at most 9) destination models
-            steps["total"] = steps["done"] + 2 * len(routes) + 9 + 1
+        if on_progress is not None:  # split, fit + score per route model, the signal, (at most 9) destinations
+            steps["total"] = steps["done"] + 2 * len(routes) + 1 + 9 + 1
         for model in routes:
             say(f"fitting {model.name}")
             timed(model.name, partial(model.fit, graph, train))
             say(f"scoring {model.name} on {len(test):,} trips")
             result.routes.append(timed(model.name, partial(score_routes, graph, model, test)))
+        if config.signal_min_trips and "maxent" in chosen and population.graph_ is not None:
+            assert population.theta_ is not None
+            say(f"per-driver signal: drivers with ≥ {config.signal_min_trips} training trips")
+            result.signal = timed(
+                "per-driver signal",
+                partial(
+                    driver_signal, population.graph_, population.theta_, train, test, fits_on(population.graph_),
+                    min_trips=config.signal_min_trips, max_drivers=config.signal_drivers, seed=config.seed,
+                ),
+            )  # fmt: skip
     result.fitted["population_theta"] = dict(
         zip(graph.feature_names, map(float, population.theta_ if population.theta_ is not None else []), strict=False)
     )
@@ -617,6 +636,8 @@ def metrics_of(evaluation: Evaluation) -> dict[str, Any]:
     }
     if frequent is not None and frequent.any():
         data["routes_frequent_users"] = {s.name: s.summary(frequent) for s in evaluation.routes}
+    if evaluation.signal is not None:
+        data["driver_signal"] = signal_metrics(evaluation.signal)
     if evaluation.durations:
         data["durations"] = {
             f"{fraction:g}": {
@@ -749,6 +770,8 @@ def report_markdown(data: dict[str, Any]) -> str:
             *_route_table(frequent, chosen, "Model"),
             "",
         ]
+    if "driver_signal" in data:
+        lines += signal_report(data["driver_signal"], meta["config"]["signal_min_trips"])
     destinations = data["destinations"]
     fractions = meta["config"]["fractions"]
     header = "| Model | " + " | ".join(f"{round(100 * f)}%" for f in fractions) + " |"

@@ -69,10 +69,20 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
     for name, row in destinations.items():
         if "trivial" not in name and any(v > c for v, c in zip(row["top1_km"], current, strict=True)):
             assert any(line.startswith(f"| {name} |") and "**" in line for line in report.splitlines())
+    # The per-driver signal test ran on every driver (each has ≥ 10 training trips and test trips).
+    signal = metrics["driver_signal"]
+    assert signal["drivers"] == 4 and signal["trips"] == metrics["meta"]["test_trips"]
+    candidates = {c["model"]: c for c in signal["candidates"]}
+    assert {"population", "own θ, no shrinkage", "own residuals, strength 8"} <= set(candidates)
+    for c in signal["candidates"]:
+        gain = c["log_likelihood"]
+        assert gain["low"] <= gain["per_trip"] <= gain["high"] and gain["wins"] + gain["losses"] <= 4
+    assert "## Per-driver signal (4 drivers" in report and ("No per-driver signal" in report) != signal["found"]
     second = invoke(*args, "--out", str(tmp_path / "b"), data_dir=city)
     assert second.exit_code == 0, second.output
     again = json.loads((tmp_path / "b" / "metrics.json").read_text())
     assert again["routes"] == metrics["routes"] and again["destinations"] == metrics["destinations"]
+    assert again["driver_signal"] == signal
 
 
 @pytest.mark.parametrize(

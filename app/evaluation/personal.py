@@ -1,0 +1,133 @@
+"""The per-driver signal section of ``procab evaluate``: is there anything in each driver's own trips that the
+population's model does not already say? (``models.evaluation.personal``.)"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.evaluation.personal import (
+    POPULATION,
+    RESIDUAL_STRENGTHS,
+    THETA_STRENGTHS,
+    DriverSignal,
+    DriverSignalTask,
+    model_names,
+    summarise_signal,
+)
+from models.evaluation.predictors import LabelledTrips
+from models.maxent.learning import trip_data
+from models.network.graph import TurnGraph
+
+RunMany = Callable[[Sequence[Any]], list[Any]]
+
+
+def driver_signal(
+    graph: TurnGraph,
+    population: NDArray[np.float64],
+    train: LabelledTrips,
+    test: LabelledTrips,
+    run_many: RunMany,
+    *,
+    min_trips: int,
+    max_drivers: int | None,
+    seed: int,
+) -> DriverSignal | None:
+    """The signal test over the drivers with at least ``min_trips`` training trips and a test trip (at most
+    ``max_drivers`` of them, drawn with ``seed``). ``graph`` carries the population's residuals, ``population``
+    is its θ; the drivers' fits run through ``run_many``. None when no driver qualifies."""
+    train_of: dict[Hashable, list[NDArray[np.int64]]] = defaultdict(list)
+    test_of: dict[Hashable, list[NDArray[np.int64]]] = defaultdict(list)
+    for path, user in zip(train.paths, train.users, strict=True):
+        train_of[user].append(path)
+    for path, user in zip(test.paths, test.users, strict=True):
+        test_of[user].append(path)
+    users = [u for u in train_of if len(train_of[u]) >= min_trips and test_of.get(u)]
+    if max_drivers is not None and len(users) > max_drivers:
+        chosen = np.random.default_rng(seed).choice(len(users), size=max_drivers, replace=False)
+        users = [users[i] for i in sorted(chosen)]
+    if not users:
+        return None
+    tasks = [
+        DriverSignalTask(
+            trip_data(graph, train_of[u]), trip_data(graph, test_of[u]), tuple(test_of[u]), population
+        )
+        for u in users
+    ]
+    scores = run_many(tasks)
+    names = model_names(THETA_STRENGTHS, RESIDUAL_STRENGTHS)
+    counts = [len(train_of[u]) for u in users]
+    return summarise_signal(users, counts, scores, names, np.random.default_rng(seed))
+
+
+def signal_metrics(signal: DriverSignal) -> dict[str, Any]:
+    """The section's numbers for ``metrics.json``."""
+    best = signal.best
+    return {
+        "drivers": best.log_likelihood.drivers,
+        "trips": best.log_likelihood.trips,
+        "found": signal.found,
+        "best": best.model,
+        "candidates": [asdict(c) for c in signal.candidates],
+        "by_train_trips": signal.by_trips,
+    }
+
+
+def _interval(gain: dict[str, Any], scale: float, digits: int) -> str:
+    return (
+        f"{scale * gain['per_trip']:+.{digits}f} [{scale * gain['low']:+.{digits}f}, {scale * gain['high']:+.{digits}f}]"
+    )
+
+
+def signal_report(data: dict[str, Any], min_trips: int) -> list[str]:
+    """The report's section (Markdown lines) from ``signal_metrics``."""
+    lines = [
+        f"## Per-driver signal ({data['drivers']:,} drivers with ≥ {min_trips} training trips, "
+        f"{data['trips']:,} of their test trips)",
+        "",
+        "Each driver's own model fitted on their training trips and scored on their test trips, against the "
+        "population's model on the same trips: the gain in held-out log-likelihood per trip (nats) and in route "
+        "match (points of the driven path), with 95 % intervals from resampling whole drivers; wins / losses: "
+        "drivers whose own model explains their test trips better / worse.",
+        "",
+        "| Model | Log-likelihood per trip | Gain (nats) [95 %] | Wins / losses | Route match | Gain (pp) [95 %] "
+        "| 90% Match |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for c in data["candidates"]:
+        ll, route = c["log_likelihood"], c["route_match"]
+        first = c["model"] == POPULATION
+        gain = "–" if first else _interval(ll, 1.0, 3)
+        record = "–" if first else f"{ll['wins']} / {ll['losses']}"
+        route_gain = "–" if first else _interval(route, 100.0, 2)
+        lines.append(
+            f"| {c['model']} | {c['mean_log_likelihood']:.3f} | {gain} | {record} | "
+            f"{100 * c['mean_route_match']:.2f}% | {route_gain} | {100 * c['share_90']:.2f}% |"
+        )
+    verdict = (
+        f"**A per-driver signal**: {data['best']} explains the drivers' later trips better than the population "
+        "with its interval above 0."
+        if data["found"]
+        else "**No per-driver signal**: no driver model explains the drivers' later trips better than the "
+        f"population with its interval above 0 (the closest: {data['best']})."
+    )
+    lines += ["", verdict, ""]
+    if data["by_train_trips"]:
+        lines += [
+            f"By training trips per driver ({data['best']}):",
+            "",
+            "| Training trips | Drivers | Test trips | Gain (nats) [95 %] | Route match gain (pp) [95 %] |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for row in data["by_train_trips"]:
+            lines.append(
+                f"| {row['train_trips']} | {row['drivers']} | {row['trips']} | "
+                f"{_interval(row['log_likelihood'], 1.0, 3)} | {_interval(row['route_match'], 100.0, 2)} |"
+            )
+        lines.append("")
+    return lines
