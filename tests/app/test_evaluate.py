@@ -197,3 +197,45 @@ def test_porto_trips_evaluate_end_to_end(tmp_path):
         data_dir=tmp_path,
     )  # fmt: skip
     assert "no trace has the tag 'COLOUR'" in str(unknown.exception)
+
+
+@pytest.mark.shared_data
+def test_san_francisco_taxis_import_and_evaluate_end_to_end(tmp_path):
+    """Real taxi fixes with an occupancy flag, cut to 6 taxis so that CI stays quick: cut into whole trips and
+    pieces, imported (pieces marked), and evaluated by time with the per-driver signal test."""
+    import gzip
+
+    from sqlalchemy import func, select
+
+    from app.db.engine import make_engine
+    from app.db.tables import Trip
+
+    source = require_shared("sf/cabspotting_fixes_2008-05-17_06-02.csv.gz")
+    osm = require_shared("sf/sf_mission.osm.gz")
+    taxis = {"abboip", "abcoij", "abgibo", "abmuyawm", "abniar", "abnovkak"}
+    sliced = tmp_path / "six.csv.gz"
+    with gzip.open(source, "rt", newline="") as handle, gzip.open(sliced, "wt", newline="") as out:
+        out.write(next(handle))
+        out.writelines(line for line in handle if line.split(",", 1)[0] in taxis)
+    made = invoke("network", "import", str(osm), "--name", "sf", data_dir=tmp_path)
+    assert made.exit_code == 0, made.output
+    imported = invoke("trips", "import", str(sliced), "--network", "sf", "--format", "cabspotting", data_dir=tmp_path)
+    assert imported.exit_code == 0, imported.output
+    assert "pieces " in imported.output
+    engine = make_engine(f"sqlite:///{tmp_path / 'procab.db'}")
+    with engine.connect() as connection:
+        kinds = dict(connection.execute(select(Trip.kind, func.count()).group_by(Trip.kind)).all())
+    engine.dispose()
+    assert kinds["trip"] >= 100 and kinds["piece"] >= 100
+    result = invoke(
+        "evaluate", "--network", "sf", "--trips", str(sliced), "--format", "cabspotting", "--out", str(tmp_path / "r"),
+        "--models", "fastest,maxent", *SMALL, "--timezone", "America/Los_Angeles", "--duration-fractions", "0.5",
+        data_dir=tmp_path,
+    )  # fmt: skip
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((tmp_path / "r" / "metrics.json").read_text())
+    routes = metrics["routes"]
+    assert routes["MaxEnt (population)"]["matching"] > routes["Fastest (free-flow time)"]["matching"]
+    signal = metrics["driver_signal"]
+    assert 4 <= signal["drivers"] <= 6 and signal["trips"] >= 30  # the taxis with test trips in the later part
+    assert f"## Per-driver signal ({signal['drivers']} drivers" in (tmp_path / "r" / "report.md").read_text()
