@@ -467,13 +467,17 @@ def evaluate(
         if config.signal_min_trips and "maxent" in chosen and population.graph_ is not None:
             assert population.theta_ is not None
             say(f"per-driver signal: drivers with ≥ {config.signal_min_trips} training trips")
-            result.signal = timed(
+            found = timed(
                 "per-driver signal",
                 partial(
                     driver_signal, population.graph_, population.theta_, train, test, fits_on(population.graph_),
                     min_trips=config.signal_min_trips, max_drivers=config.signal_drivers, seed=config.seed,
+                    train_starts=np.array([trips[i].start for i in train_index]),
+                    test_starts=np.array([trips[i].start for i in test_index]), timezone=config.timezone, say=say,
                 ),
             )  # fmt: skip
+            if found is not None:
+                result.signal, result.fitted["driver_signal"] = found
     result.fitted["population_theta"] = dict(
         zip(graph.feature_names, map(float, population.theta_ if population.theta_ is not None else []), strict=False)
     )

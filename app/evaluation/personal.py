@@ -21,8 +21,10 @@ from models.evaluation.personal import (
     summarise_signal,
 )
 from models.evaluation.predictors import LabelledTrips
+from models.maxent.context import fit_context_weights
 from models.maxent.learning import trip_data
 from models.network.graph import TurnGraph
+from models.timing.bands import TimeBands
 
 RunMany = Callable[[Sequence[Any]], list[Any]]
 
@@ -37,10 +39,17 @@ def driver_signal(
     min_trips: int,
     max_drivers: int | None,
     seed: int,
-) -> DriverSignal | None:
+    train_starts: NDArray[np.float64] | None = None,
+    test_starts: NDArray[np.float64] | None = None,
+    timezone: str = "UTC",
+    say: Callable[[str], None] | None = None,
+) -> tuple[DriverSignal, dict[str, Any]] | None:
     """The signal test over the drivers with at least ``min_trips`` training trips and a test trip (at most
     ``max_drivers`` of them, drawn with ``seed``). ``graph`` carries the population's residuals, ``population``
-    is its θ; the drivers' fits run through ``run_many``. None when no driver qualifies."""
+    is its θ; the drivers' fits run through ``run_many``. With the trips' start times (epoch s, NaN unknown) a θ
+    per departure band in ``timezone`` (``models.maxent.context``, fitted on every training trip) is scored on
+    the same trips. Returns the signal and what was fitted for it; None when no driver qualifies."""
+    say = say or (lambda message: None)
     train_of: dict[Hashable, list[NDArray[np.int64]]] = defaultdict(list)
     test_of: dict[Hashable, list[NDArray[np.int64]]] = defaultdict(list)
     for path, user in zip(train.paths, train.users, strict=True):
@@ -53,16 +62,42 @@ def driver_signal(
         users = [users[i] for i in sorted(chosen)]
     if not users:
         return None
+    fitted: dict[str, Any] = {}
+    context_of: dict[Hashable, tuple[tuple[str, tuple[NDArray[np.float64], ...]], ...]] = {u: () for u in users}
+    if train_starts is not None and test_starts is not None and np.isfinite(train_starts).all():
+        bands = TimeBands(timezone)
+        say(f"per-driver signal: a θ per departure band ({bands.n_bands} bands, {timezone})")
+        train_bands = bands.of(train_starts)
+        weights = fit_context_weights(
+            graph, trip_data(graph, train.paths), train_bands.tolist(), population,
+            rng=np.random.default_rng(seed), fit_many=run_many,
+        )  # fmt: skip
+        name = f"time-of-day θ (strength {weights.strength:g})"
+        fitted["time_of_day"] = {
+            "strength": weights.strength,
+            "held_out": weights.held_out,
+            "bands": {name: int((train_bands == b).sum()) for b, name in enumerate(bands.names)},
+        }
+        test_bands: dict[Hashable, list[int]] = defaultdict(list)
+        for band, user in zip(bands.of(test_starts).tolist(), test.users, strict=True):
+            test_bands[user].append(band)
+        context_of = {u: ((name, tuple(weights.for_label(b, population) for b in test_bands[u])),) for u in users}
     tasks = [
         DriverSignalTask(
-            trip_data(graph, train_of[u]), trip_data(graph, test_of[u]), tuple(test_of[u]), population
+            trip_data(graph, train_of[u]),
+            trip_data(graph, test_of[u]),
+            tuple(test_of[u]),
+            population,
+            context=context_of[u],
         )
         for u in users
     ]
+    say(f"per-driver signal: fitting {len(users):,} drivers' own models")
     scores = run_many(tasks)
-    names = model_names(THETA_STRENGTHS, RESIDUAL_STRENGTHS)
+    context_names = [name for name, _ in context_of[users[0]]]
+    names = model_names(THETA_STRENGTHS, RESIDUAL_STRENGTHS, context_names)
     counts = [len(train_of[u]) for u in users]
-    return summarise_signal(users, counts, scores, names, np.random.default_rng(seed))
+    return summarise_signal(users, counts, scores, names, np.random.default_rng(seed)), fitted
 
 
 def signal_metrics(signal: DriverSignal) -> dict[str, Any]:
@@ -79,9 +114,8 @@ def signal_metrics(signal: DriverSignal) -> dict[str, Any]:
 
 
 def _interval(gain: dict[str, Any], scale: float, digits: int) -> str:
-    return (
-        f"{scale * gain['per_trip']:+.{digits}f} [{scale * gain['low']:+.{digits}f}, {scale * gain['high']:+.{digits}f}]"
-    )
+    mean, low, high = (scale * gain[key] for key in ("per_trip", "low", "high"))
+    return f"{mean:+.{digits}f} [{low:+.{digits}f}, {high:+.{digits}f}]"
 
 
 def signal_report(data: dict[str, Any], min_trips: int) -> list[str]:

@@ -17,7 +17,9 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from itertools import pairwise
 from pathlib import Path
+from typing import IO
 
 import gpxpy
 import gpxpy.gpx
@@ -234,7 +236,7 @@ def read_cabspotting(path: Path, *, max_gap_s: float = CAB_MAX_GAP_S, min_fixes:
         # a run breaks where the flag changes or the fixes stop for longer than max_gap_s
         starts_new = np.concatenate([[True], gap | (occupied[1:] != occupied[:-1])])
         bounds = np.append(np.nonzero(starts_new)[0], times.shape[0])
-        for first, end in zip(bounds[:-1], bounds[1:], strict=True):
+        for first, end in pairwise(bounds):
             last = end - 1
             if not occupied[first] or end - first < min_fixes:
                 continue
@@ -308,7 +310,7 @@ def _features(document: object) -> list[dict] | None:
     return None
 
 
-def _open_text(path: Path) -> io.TextIOBase:
+def _open_text(path: Path) -> IO[str]:
     """The file as UTF-8 text, decompressed when its first bytes say gzip or bzip2 (whatever its name)."""
     if not path.is_file():
         raise TraceReadError(f"{path}: no such file")
@@ -344,7 +346,9 @@ def read_traces(path: str | Path, fmt: str, user: str | None = None) -> ReadResu
     try:
         return readers[fmt]()
     except UnicodeDecodeError as exc:
-        raise TraceReadError(f"{path}: not UTF-8 text, nor gzip or bzip2 of it ({exc.reason} at byte {exc.start})") from None
+        raise TraceReadError(
+            f"{path}: not UTF-8 text, nor gzip or bzip2 of it ({exc.reason} at byte {exc.start})"
+        ) from None
     except (OSError, EOFError) as exc:  # a truncated or corrupt compressed file
         raise TraceReadError(f"{path}: cannot be read ({exc})") from None
 

@@ -35,6 +35,8 @@ from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
 from models.maxent.attributes import AttributeEncoding, fit_attributes, missing_columns
 from models.maxent.driver_types import driver_log_likelihoods, fit_driver_types, type_posterior
 from models.maxent.learning import (
+    MEMBER_STRENGTHS,
+    STRENGTH_SAMPLE,
     FitTask,
     MaxEntIRL,
     Parents,
@@ -72,9 +74,9 @@ class TrainingParameters:
     #: users whose latest share of trips is held out for the metrics need at least this many trips
     min_trips_for_holdout: int = 5
     holdout_share: float = 0.2
-    strengths: tuple[float, ...] = (4.0, 16.0, 64.0)
+    strengths: tuple[float, ...] = MEMBER_STRENGTHS
     #: at most this many members choose each level's shrinkage strength
-    strength_sample: int = 40
+    strength_sample: int = STRENGTH_SAMPLE
     population_l2: float = 1.0
     #: learn one reward per segment with the population's θ (``models.maxent.residuals``), of this prior strength
     residuals: bool = True

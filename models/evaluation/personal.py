@@ -9,6 +9,8 @@ built on it, this asks the data: for every driver with enough trips, fit on the 
   per-segment residuals;
 - their own per-segment residuals ("favourite streets"; RHIP's per-edge parameters, per driver), δ_u ~
   N(δ_pop, I/s) with the population's θ (``models.maxent.residuals.fit_segment_rewards`` with a prior);
+- and, beside them, candidates fitted on everyone's trips that the same pairing scores on the same trips (a θ
+  per departure time band, ``models.maxent.context``): the levers' table;
 
 and score log P(ζ | o, g) (seed Eq. 5–6) of the driver's later trips under each. The paired difference to the
 population, summed over a driver's held-out trips and divided by all held-out trips, is the gain per trip; its
@@ -38,12 +40,14 @@ RESIDUAL_ITER = 10
 POPULATION = "population"
 
 
-def model_names(theta_strengths: Sequence[float], residual_strengths: Sequence[float]) -> list[str]:
-    """The rows of a ``DriverSignalTask``'s result, in order: the population first."""
+def model_names(
+    theta_strengths: Sequence[float], residual_strengths: Sequence[float], context: Sequence[str] = ()
+) -> list[str]:
+    """The rows of a ``DriverSignalTask``'s result, in order: the population first, ``context`` last."""
     names = [POPULATION]
     names += ["own θ, no shrinkage" if s == 0 else f"own θ, strength {s:g}" for s in theta_strengths]
     names += [f"own residuals, strength {s:g}" for s in residual_strengths]
-    return names
+    return names + list(context)
 
 
 @dataclass(frozen=True)
@@ -60,7 +64,9 @@ class DriverSignalTask:
     """One driver: fit every candidate on ``train``, score ``test`` (a ``GraphTask`` for any executor).
 
     ``graph`` (given to ``run``) carries the population's per-segment residuals δ_pop; ``population`` is its θ
-    (d,); ``test_paths`` are the held-out trips' segment paths (``test`` is their ``TripData``)."""
+    (d,); ``test_paths`` are the held-out trips' segment paths (``test`` is their ``TripData``). ``context``:
+    candidates fitted elsewhere, each a name and the θ (d,) it gives each test trip (time of day: the θ of the
+    trip's departure band), scored last."""
 
     train: TripData
     test: TripData
@@ -69,6 +75,7 @@ class DriverSignalTask:
     theta_strengths: tuple[float, ...] = THETA_STRENGTHS
     residual_strengths: tuple[float, ...] = RESIDUAL_STRENGTHS
     max_iter: int = 100
+    context: tuple[tuple[str, tuple[NDArray[np.float64], ...]], ...] = ()
 
     def run(self, graph: TurnGraph) -> DriverScores:
         population = np.asarray(self.population, dtype=np.float64)
@@ -82,12 +89,23 @@ class DriverSignalTask:
                 graph, self.train, population, strength=strength, prior=base, max_iter=RESIDUAL_ITER
             )
             candidates.append((graph.with_segment_rewards(own), population))
-        log_likelihood = np.vstack([trip_log_likelihoods(g, theta, self.test) for g, theta in candidates])
-        matches = [
-            planned_route_matches(RoutePlanner(g.network, -g.rewards(theta), landmarks=0), self.test_paths)
-            for g, theta in candidates
-        ]
-        return DriverScores(log_likelihood, np.vstack(matches))
+        rows = [self._score(g, theta, np.arange(self.test.n_trips)) for g, theta in candidates]
+        for _, thetas in self.context:
+            log_likelihood, match = np.empty(self.test.n_trips), np.empty(self.test.n_trips)
+            keys = [np.asarray(theta, dtype=np.float64).tobytes() for theta in thetas]
+            for key in dict.fromkeys(keys):  # the trips of one θ (one band) at once
+                index = np.array([i for i, k in enumerate(keys) if k == key], dtype=np.int64)
+                log_likelihood[index], match[index] = self._score(graph, np.frombuffer(key), index)
+            rows.append((log_likelihood, match))
+        return DriverScores(np.vstack([r[0] for r in rows]), np.vstack([r[1] for r in rows]))
+
+    def _score(
+        self, graph: TurnGraph, theta: NDArray[np.float64], index: NDArray[np.int64]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(len(index),) log-likelihoods and route matches of the test trips ``index`` under θ on ``graph``."""
+        log_likelihood = trip_log_likelihoods(graph, theta, self.test.subset(index))
+        planner = RoutePlanner(graph.network, -graph.rewards(theta), landmarks=0)
+        return log_likelihood, planned_route_matches(planner, [self.test_paths[i] for i in index])
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,8 @@ from models.maxent.destinations import DestinationTracker, FittedDestinationPrio
 from models.maxent.driver_types import TypeMixture, fit_driver_types
 from models.maxent.inference import path_log_probability, turn_log_probabilities
 from models.maxent.learning import (
+    MEMBER_STRENGTHS,
+    STRENGTH_SAMPLE,
     FitMany,
     HierarchicalWeights,
     MaxEntIRL,
@@ -256,8 +258,8 @@ class MaxEntPerUser(WeightsPredictor):
         self,
         name: str = "MaxEnt (per user)",
         *,
-        strengths: Sequence[float] = (4.0, 16.0, 64.0),
-        strength_sample: int | None = 40,
+        strengths: Sequence[float] = MEMBER_STRENGTHS,
+        strength_sample: int | None = STRENGTH_SAMPLE,
         max_iter: int = 100,
         seed: int = 0,
         fit_many: Callable[[TurnGraph], FitMany] | None = None,

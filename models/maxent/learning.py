@@ -42,6 +42,12 @@ from models.maxent.optimize import MinimizeResult, minimize_lbfgs
 from models.maxent.partition import HUGE, TINY, PartitionSolver
 from models.network.graph import TurnGraph
 
+#: Shrinkage strengths (in trips) a member's θ may be drawn toward its parent's with: from a few trips' worth to
+#: so many that the member's row is its parent's, so that where members do not differ the choice says so
+MEMBER_STRENGTHS = (4.0, 16.0, 64.0, 256.0, 1024.0, 4096.0)
+#: Members (drivers, groups) whose held-out trips choose each level's strength
+STRENGTH_SAMPLE = 120
+
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
 BATCH = 32
 _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
@@ -760,7 +766,7 @@ def _split(index: NDArray[np.int64], holdout: float, rng: np.random.Generator) -
     return shuffled[n_out:], shuffled[:n_out]
 
 
-def _fit_members(
+def fit_members(
     fit_many: FitMany,
     trips: TripData,
     members: Mapping[Hashable, NDArray[np.int64]],
@@ -770,6 +776,8 @@ def _fit_members(
     steps: int | None,
     fishers: Mapping[Hashable, NDArray[np.float64] | None],
 ) -> dict[Hashable, NDArray[np.float64]]:
+    """(d,) θ of every member with trips (``members``: member → trip indices), each shrunk toward its
+    ``priors`` entry with ``strength``, as ``FitTask``s through ``fit_many``."""
     keys = [key for key, index in members.items() if index.shape[0]]
     tasks = [
         FitTask(trips.subset(members[key]), priors[key], strength, max_iter, steps, fishers.get(key)) for key in keys
@@ -777,7 +785,7 @@ def _fit_members(
     return dict(zip(keys, fit_many(tasks), strict=True))
 
 
-def _choose_strength(
+def choose_strength(
     graph: TurnGraph,
     fit_many: FitMany,
     trips: TripData,
@@ -827,7 +835,7 @@ def fit_hierarchical(
     users: Sequence[Hashable],
     groups: Sequence[Hashable],
     *,
-    strengths: Sequence[float] = (1.0, 4.0, 16.0, 64.0),
+    strengths: Sequence[float] = MEMBER_STRENGTHS,
     holdout: float = 0.25,
     population_l2: float = 1.0,
     max_iter: int = 100,
@@ -880,12 +888,12 @@ def fit_hierarchical(
     population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
     group_fishers = {g: population_fisher for g in group_members}
     say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
-    group_strength, group_scores = _choose_strength(
+    group_strength, group_scores = choose_strength(
         graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
         strength_sample, group_steps, group_fishers,
     )  # fmt: skip
     say(f"groups: fitting {len(group_members)} groups", 0.3)
-    groups_theta = _fit_members(
+    groups_theta = fit_members(
         fits, trips, group_members, group_priors, group_strength, max_iter, group_steps, group_fishers
     )
 
@@ -909,14 +917,12 @@ def fit_hierarchical(
             by_parent[parent] = pooled_fisher(graph, trips.subset(index), parent_theta[parent])
     user_fishers = {u: by_parent.get(parent_of[u]) for u in user_members}
     say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
-    user_strength, user_scores = _choose_strength(
+    user_strength, user_scores = choose_strength(
         graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter,
         strength_sample, user_steps, user_fishers,
     )  # fmt: skip
     say(f"users: fitting {len(user_members)} users", 0.6)
-    users_theta = _fit_members(
-        fits, trips, user_members, user_priors, user_strength, max_iter, user_steps, user_fishers
-    )
+    users_theta = fit_members(fits, trips, user_members, user_priors, user_strength, max_iter, user_steps, user_fishers)
     say("fitted", 1.0)
     return HierarchicalWeights(
         population=population,

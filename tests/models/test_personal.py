@@ -109,7 +109,9 @@ def test_favourite_streets_show_the_signal_in_residuals(city):
         thetas.append(population)
     signal = _signal(graph, population, _drivers_trips(graph, thetas, rng, rewards_graphs=graphs))
     by_name = {c.model: c for c in signal.candidates}
-    best_residual = max((c for c in signal.candidates if "residuals" in c.model), key=lambda c: c.log_likelihood.per_trip)
+    best_residual = max(
+        (c for c in signal.candidates if "residuals" in c.model), key=lambda c: c.log_likelihood.per_trip
+    )
     assert best_residual.log_likelihood.low > 0.0
     assert best_residual.log_likelihood.per_trip > by_name["own θ, strength 4"].log_likelihood.per_trip
     assert best_residual.route_match.per_trip >= 0.0
