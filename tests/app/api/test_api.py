@@ -487,6 +487,19 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
     # Rows are (first, last) segments of each trip.
     assert refreshed.shape == (mine.shape[0] + 1, 2)
     assert sorted(map(tuple, refreshed.tolist())) == sorted([*map(tuple, mine.tolist()), (path[0], path[-1])])
+    # A piece of a trip (seen between entering and leaving the map) teaches routes, but its ends are no
+    # origin and destination: the priors never see them.
+    piece = world.fresh_trips[1].tolist()
+    with transaction(world.factory) as session:
+        network = session.get(Network, world.network_id)
+        queries.add_trips(
+            session,
+            network=network,
+            trips=[queries.NewTrip(world.user, "piece-test", "cabspotting", [], piece, 1.0, 0, kind="piece")],
+        )
+    with world.factory() as session:
+        assert np.array_equal(predictor.trip_ends(session, world.network_id, world.user), refreshed)
+        assert len(queries.training_trips(session, network_id=world.network_id, users=[world.user])) == len(mine) + 2
 
 
 def test_only_weights_inside_the_convergence_margin_are_served(world, client):
