@@ -40,7 +40,7 @@ def test_contexts_that_drive_differently_get_weights_of_their_own(city):
         k = graph.feature_names.index(feature)
         assert abs(weights.theta[label][k] - truth[label][k]) < abs(population[k] - truth[label][k])
     # and explains later trips of its context better than the population does
-    test_paths, test_labels = _trips(graph, truth, 80, rng)
+    test_paths, _ = _trips(graph, truth, 80, rng)
     held = trip_data(graph, test_paths)
     own = np.concatenate(
         [
