@@ -65,7 +65,7 @@ def _train(data_dir: Path) -> list[tuple[str, str]]:
 
     users = first(r"users: fitting ([\d,]+) users")
     scoring = first(r"scoring held-out trips")
-    groups = first(r"groups: choosing shrinkage")
+    groups = first(r"groups: |users: ")  # the population stage ends where the groups (or users) begin
     rows = [("procab train", f"{seconds:.1f} s")]
     if groups is not None:
         rows.append(("  population stage (θ and residuals)", f"{groups[0]:.1f} s"))

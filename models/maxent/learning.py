@@ -885,17 +885,21 @@ def fit_hierarchical(
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}
-    population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
-    group_fishers = {g: population_fisher for g in group_members}
-    say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
-    group_strength, group_scores = choose_strength(
-        graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
-        strength_sample, group_steps, group_fishers,
-    )  # fmt: skip
-    say(f"groups: fitting {len(group_members)} groups", 0.3)
-    groups_theta = fit_members(
-        fits, trips, group_members, group_priors, group_strength, max_iter, group_steps, group_fishers
-    )
+    if len(group_members) == 1:  # a lone group holds every trip: its weights are the population's
+        (lone,) = group_members
+        groups_theta, group_strength, group_scores = {lone: population}, float(max(strengths)), {}
+    else:
+        population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
+        group_fishers = {g: population_fisher for g in group_members}
+        say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
+        group_strength, group_scores = choose_strength(
+            graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
+            strength_sample, group_steps, group_fishers,
+        )  # fmt: skip
+        say(f"groups: fitting {len(group_members)} groups", 0.3)
+        groups_theta = fit_members(
+            fits, trips, group_members, group_priors, group_strength, max_iter, group_steps, group_fishers
+        )
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
