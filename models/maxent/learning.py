@@ -135,36 +135,77 @@ def trip_data(
     return TripData(origins, goals, counts, weights, entries)
 
 
+@dataclass(frozen=True)
+class TripPairs:
+    """The distinct (origin, goal) pairs of some trips, in batches: what every per-trip statistic depends on.
+
+    ``origins``/``goals`` (p,) the pairs, sorted origin-major (so that a batch's pairs share origins, and so
+    their forward solves); ``pair_of`` (n,) each trip's pair; ``batches``: slices of at most ``BATCH`` pairs."""
+
+    origins: NDArray[np.int64]
+    goals: NDArray[np.int64]
+    pair_of: NDArray[np.int64]
+
+    @staticmethod
+    def of(trips: TripData, n_segments: int) -> TripPairs:
+        keys = trips.origins.astype(np.int64) * n_segments + trips.goals
+        unique, pair_of = np.unique(keys, return_inverse=True)
+        return TripPairs(unique // n_segments, unique % n_segments, pair_of.reshape(-1))
+
+    @property
+    def n_pairs(self) -> int:
+        return int(self.origins.shape[0])
+
+    @property
+    def batches(self) -> list[slice]:
+        return [slice(start, min(start + BATCH, self.n_pairs)) for start in range(0, self.n_pairs, BATCH)]
+
+    def weights(self, trips: TripData) -> NDArray[np.float64]:
+        """(p,) the summed sample weights of each pair's trips."""
+        return np.bincount(self.pair_of, weights=trips.weights, minlength=self.n_pairs)
+
+
+def pair_solves(
+    solver: PartitionSolver, origins: NDArray[np.int64], goals: NDArray[np.int64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(m, p) Z(o_c→·) and (m, p) Z(·→g_c) for pairs c: one transposed solve per distinct origin and one plain
+    solve per distinct goal (many right-hand sides at once), gathered per pair."""
+    m = solver.n_segments
+    firsts, first_of = np.unique(origins, return_inverse=True)
+    lasts, last_of = np.unique(goals, return_inverse=True)
+    unit = np.zeros((m, firsts.shape[0]))
+    unit[firsts, np.arange(firsts.shape[0])] = 1.0
+    forward = solver.solve(unit, transpose=True)[:, first_of.reshape(-1)]
+    unit = np.zeros((m, lasts.shape[0]))
+    unit[lasts, np.arange(lasts.shape[0])] = 1.0
+    backward = solver.solve(unit)[:, last_of.reshape(-1)]
+    return forward, backward
+
+
 def trip_statistics(
     graph: TurnGraph, solver: PartitionSolver, rewards: NDArray[np.float64], trips: TripData
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(n,) log Z(o_i→g_i) and (n, d) expected feature counts E_i[f] of every trip (seed Eq. 13–14).
 
-    Per batch of trips, Z(o→·) comes from one transposed and Z(·→g) from one plain solve (many right-hand
-    sides at once); the expected counts Σ_turns Z(o→s) e^r Z(t→g) f / Z(o→g) are summed in a compiled loop.
-    Trips whose vectors leave the range of doubles are redone in log space.
+    Both depend on a trip's (origin, goal) only: they are computed once per distinct pair (``TripPairs``), per
+    batch of pairs from one solve per distinct origin and one per distinct goal (``pair_solves``); the expected
+    counts Σ_turns Z(o→s) e^r Z(t→g) f / Z(o→g) are summed in a compiled loop. Pairs whose vectors leave the
+    range of doubles are redone in log space.
     """
     network = graph.network
-    m = network.n_segments
     sources, targets = network.turn_sources, network.turn_targets
     turn_weight = np.exp(rewards)
     sparse = graph.sparse_features
-    log_z = np.empty(trips.n_trips)
-    expected = np.empty((trips.n_trips, graph.n_features))
+    pairs = TripPairs.of(trips, network.n_segments)
+    log_z = np.empty(pairs.n_pairs)
+    expected = np.empty((pairs.n_pairs, graph.n_features))
 
-    def process(start: int) -> None:  # fills its own rows of log_z and expected: batches run concurrently
-        batch = slice(start, min(start + BATCH, trips.n_trips))
-        origins, goals = trips.origins[batch], trips.goals[batch]
-        width = origins.shape[0]
-        columns = np.arange(width)
-        unit = np.zeros((m, width))
-        unit[origins, columns] = 1.0
-        forward = solver.solve(unit, transpose=True)  # column c: Z(o_c→·)
-        unit[:] = 0.0
-        unit[goals, columns] = 1.0
-        backward = solver.solve(unit)  # column c: Z(·→g_c)
-        z = forward[goals, columns]
+    def process(batch: slice) -> None:  # fills its own rows of log_z and expected: batches run concurrently
+        origins, goals = pairs.origins[batch], pairs.goals[batch]
+        forward, backward = pair_solves(solver, origins, goals)
+        z = forward[goals, np.arange(goals.shape[0])]
         fine = (z >= TINY) & (forward.max(axis=0) <= HUGE) & (backward.max(axis=0) <= HUGE)
+        rows = np.arange(batch.start, batch.stop)
         if fine.any():
             counts = kernels.trip_expected_features(
                 sources,
@@ -176,23 +217,23 @@ def trip_statistics(
                 *sparse,
                 graph.n_features,
             )
-            expected[batch][fine] = counts.T
-            log_z[batch][fine] = np.log(z[fine])
+            expected[rows[fine]] = counts.T
+            log_z[rows[fine]] = np.log(z[fine])
         for c in np.nonzero(~fine)[0]:
             origin, goal = int(origins[c]), int(goals[c])
             log_from = solver.log_z_from(origin)
             log_to = solver.log_z_to(goal)
-            log_z[start + c] = log_from[goal]
+            log_z[rows[c]] = log_from[goal]
             flow = np.exp(log_from[sources] + rewards + log_to[targets] - log_from[goal])
-            expected[start + c] = flow @ graph.features.values
+            expected[rows[c]] = flow @ graph.features.values
 
-    starts = range(0, trips.n_trips, BATCH)
-    if trips.n_trips > BATCH:
-        list(_POOL.map(process, starts))  # numba kernels release the GIL: two cores work
+    batches = pairs.batches
+    if len(batches) > 1:
+        list(_POOL.map(process, batches))  # numba kernels release the GIL: two cores work
     else:
-        for start in starts:
-            process(start)
-    return log_z, expected
+        for batch in batches:
+            process(batch)
+    return log_z[pairs.pair_of], expected[pairs.pair_of]
 
 
 def mean_log_likelihood(

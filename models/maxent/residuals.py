@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
-from models.maxent.learning import BATCH, MaxEntIRL, TripData
+from models.maxent.learning import MaxEntIRL, TripData, TripPairs, pair_solves
 from models.maxent.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
 from models.maxent.partition import HUGE, TINY, PartitionSolver
 from models.network.graph import TurnGraph
@@ -37,31 +37,28 @@ def entry_statistics(
     graph: TurnGraph, solver: PartitionSolver, trips: TripData
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(n,) log Z(o_i→g_i) and (m,) Σ_i w_i E_i[entries of each segment] (the weighted path densities minus
-    the origins' initial presence), by batched solves; trips out of the range of doubles in log space."""
+    the origins' initial presence), once per distinct (origin, goal) pair with the pair's summed weight
+    (``TripPairs``, ``pair_solves``); pairs out of the range of doubles in log space."""
     m = graph.network.n_segments
-    log_z = np.empty(trips.n_trips)
+    pairs = TripPairs.of(trips, m)
+    pair_weights = pairs.weights(trips)
+    log_z = np.empty(pairs.n_pairs)
     expected = np.zeros(m)
-    for start in range(0, trips.n_trips, BATCH):
-        batch = slice(start, min(start + BATCH, trips.n_trips))
-        origins, goals, weights = trips.origins[batch], trips.goals[batch], trips.weights[batch]
-        columns = np.arange(origins.shape[0])
-        unit = np.zeros((m, origins.shape[0]))
-        unit[origins, columns] = 1.0
-        forward = solver.solve(unit, transpose=True)
-        unit[:] = 0.0
-        unit[goals, columns] = 1.0
-        backward = solver.solve(unit)
-        z = forward[goals, columns]
+    for batch in pairs.batches:
+        origins, goals, weights = pairs.origins[batch], pairs.goals[batch], pair_weights[batch]
+        forward, backward = pair_solves(solver, origins, goals)
+        z = forward[goals, np.arange(goals.shape[0])]
         fine = (z >= TINY) & (forward.max(axis=0) <= HUGE) & (backward.max(axis=0) <= HUGE)
+        rows = np.arange(batch.start, batch.stop)
         if fine.any():
             expected += (forward[:, fine] * backward[:, fine]) @ (weights[fine] / z[fine])
-            log_z[batch][fine] = np.log(z[fine])
+            log_z[rows[fine]] = np.log(z[fine])
         for c in np.nonzero(~fine)[0]:
             log_from, log_to = solver.log_z_from(int(origins[c])), solver.log_z_to(int(goals[c]))
-            log_z[start + c] = log_from[goals[c]]
+            log_z[rows[c]] = log_from[goals[c]]
             expected += weights[c] * np.exp(log_from + log_to - log_from[goals[c]])
     np.subtract.at(expected, trips.origins, trips.weights)
-    return log_z, expected
+    return log_z[pairs.pair_of], expected
 
 
 def _objective(

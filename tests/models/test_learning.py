@@ -215,3 +215,33 @@ def test_one_newton_step_from_the_parent_lands_near_the_member_optimum(city_grap
         # Without the pooled curvature the first step is a line-searched iteration: it never loses ground.
         assert objective(newton_from_prior(city_graph, data, group_theta, strength)) >= at_prior
     assert np.mean(shares[1]) >= 0.6 and np.mean(shares[3]) >= 0.9, shares
+
+
+def test_trip_statistics_are_computed_once_per_origin_and_goal_pair(city_graph, planted):
+    """Trips that share an origin, a goal or both (taxis entering and leaving a map at the same places) give the
+    same log Z and expected counts as each trip computed alone, in the trips' own order."""
+    from models.maxent.learning import TripData, TripPairs, trip_statistics
+    from models.maxent.partition import PartitionSolver
+    from models.maxent.residuals import entry_statistics
+
+    population, data = planted
+    rng = np.random.default_rng(7)
+    index = np.concatenate([np.arange(40), rng.integers(0, 40, size=60)])  # 60 repeats of the first 40 trips
+    trips = data.subset(rng.permutation(index))
+    assert TripPairs.of(trips, city_graph.network.n_segments).n_pairs <= 40
+    rewards = city_graph.rewards(population)
+    solver = PartitionSolver(city_graph.ordering, rewards)
+    log_z, expected = trip_statistics(city_graph, solver, rewards, trips)
+    for i in range(0, trips.n_trips, 7):
+        alone_z, alone_expected = trip_statistics(city_graph, solver, rewards, trips.subset(np.array([i])))
+        np.testing.assert_allclose(log_z[i], alone_z[0], rtol=1e-12)
+        np.testing.assert_allclose(expected[i], alone_expected[0], rtol=1e-9, atol=1e-12)
+    # The residuals' entry counts: the repeated trips count as the distinct ones weighted by their repeats.
+    entries_z, entries = entry_statistics(city_graph, solver, trips)
+    np.testing.assert_allclose(entries_z, log_z, rtol=1e-12)
+    first = data.subset(np.arange(40))
+    repeats = np.bincount(index, minlength=40).astype(np.float64)
+    weighted = TripData(first.origins, first.goals, first.feature_counts, repeats, first.entries)
+    np.testing.assert_allclose(entries, entry_statistics(city_graph, solver, weighted)[1], rtol=1e-9, atol=1e-9)
+    one_by_one = sum(entry_statistics(city_graph, solver, first.subset(np.array([i])))[1] for i in range(40))
+    np.testing.assert_allclose(entry_statistics(city_graph, solver, first)[1], one_by_one, rtol=1e-9, atol=1e-9)
