@@ -162,7 +162,7 @@ class TripPairs:
 
     def weights(self, trips: TripData) -> NDArray[np.float64]:
         """(p,) the summed sample weights of each pair's trips."""
-        return np.bincount(self.pair_of, weights=trips.weights, minlength=self.n_pairs)
+        return np.bincount(self.pair_of, weights=trips.weights, minlength=self.n_pairs).astype(np.float64)
 
 
 def pair_solves(
@@ -926,9 +926,10 @@ def fit_hierarchical(
 
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}
+    group_scores: dict[float, float] = {}
     if len(group_members) == 1:  # a lone group holds every trip: its weights are the population's
         (lone,) = group_members
-        groups_theta, group_strength, group_scores = {lone: population}, float(max(strengths)), {}
+        groups_theta, group_strength = {lone: population}, float(max(strengths))
     else:
         population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
         group_fishers = {g: population_fisher for g in group_members}
