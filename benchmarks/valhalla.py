@@ -1,6 +1,10 @@
-"""procab's map matching beside Valhalla's (Meili) on the shared Porto trips: speed and agreement.
+"""procab's map matching beside Valhalla's (Meili) on the shared taxi trips: speed and agreement.
 
-``python -m benchmarks.valhalla --valhalla-python VENV/bin/python [--trips N]``
+``python -m benchmarks.valhalla --valhalla-python VENV/bin/python [--city porto|sf] [--trips N]``
+
+``--city sf``: San Francisco's occupied Cabspotting trips on the Mission/Potrero map, a fix a minute (Porto's are
+15 s apart): the sparse case. The map is OSM XML; Valhalla's tile builder reads PBF, so it is converted first
+(pyosmium).
 
 Valhalla is a peer, never a dependency of procab: it runs in a venv of its own (``python -m venv VENV &&
 VENV/bin/pip install pyvalhalla-weekly``), called as a subprocess that reads the traces as JSON and answers
@@ -152,16 +156,44 @@ def _pooled(rows: list[tuple[bool, int, int, float, float]], jumps: bool) -> flo
     return sum(c for j, c, *_ in rows if j == jumps) / max(sum(n for j, _, n, *_ in rows if j == jumps), 1)
 
 
-def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str = "strong", repeat: int = 3) -> None:
+#: per city: the map, the trips, their reader's format and how far apart the fixes are
+CITIES = {
+    "porto": ("porto/porto.osm.pbf", "porto/trips_2013-07-01.csv", "porto", "15 s"),
+    "sf": ("sf/sf_mission.osm.gz", "sf/cabspotting_trips_2008-05-17_06-02.csv.gz", "csv", "60 s"),
+}
+
+
+def _as_pbf(osm: Path, folder: Path) -> Path:
+    """The map as PBF (what ``valhalla_build_tiles`` reads): the file itself, or an OSM XML file rewritten."""
+    if osm.name.endswith(".pbf"):
+        return osm
+    import osmium
+
+    out = folder / "map.osm.pbf"
+    with osmium.SimpleWriter(str(out)) as writer:
+        for entity in osmium.FileProcessor(str(osm)):
+            writer.add(entity)
+    return out
+
+
+def run(
+    valhalla_python: Path,
+    trips: int,
+    tiles: Path | None,
+    components: str = "strong",
+    repeat: int = 3,
+    city: str = "porto",
+) -> None:
     from app.io.osm import read_osm
-    from app.io.traces import read_porto
+    from app.io.traces import read_traces
     from models.evaluation.drivers import path_polyline
     from models.matching.hmm import MapMatcher
     from models.network.geo import LocalProjection
 
-    osm, csv = shared_data("porto/porto.osm.pbf"), shared_data("porto/trips_2013-07-01.csv")
-    assert osm is not None and csv is not None, "needs ../shared/data/porto"
-    traces = [t for t in read_porto(csv).traces if t.n_points >= 2][:trips]
+    map_file, trips_file, fmt, interval = CITIES[city]
+    osm, csv = shared_data(map_file), shared_data(trips_file)
+    assert osm is not None and csv is not None, f"needs ../shared/data/{map_file.split('/')[0]}"
+    traces = [t for t in read_traces(csv, fmt).traces if t.n_points >= 2][:trips]
     points = int(sum(t.n_points for t in traces))
 
     with tempfile.TemporaryDirectory(prefix="procab-valhalla-") as tmp:
@@ -179,7 +211,10 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
         started = time.perf_counter()
         if not any(tile_dir.iterdir()) or tiles is None:
             subprocess.run(
-                ["valhalla_build_tiles", "-c", str(config), str(osm)], check=True, env=env, capture_output=True
+                ["valhalla_build_tiles", "-c", str(config), str(_as_pbf(osm, Path(tmp)))],
+                check=True,
+                env=env,
+                capture_output=True,
             )
         built = time.perf_counter() - started
         payload = json.dumps([t.points.tolist() for t in traces])
@@ -232,7 +267,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
     agreement = np.array(per_trace)
     inside = np.array([c / n for k, c, n in on_map if k and n]) if any(k for k, _, _ in on_map) else np.array([np.nan])
     report(
-        f"Map matching beside Valhalla on {len(traces):,} Porto trips ({points:,} points, 15 s apart; procab "
+        f"Map matching beside Valhalla on {len(traces):,} {city} trips ({points:,} points, {interval} apart; procab "
         f"keeps the {components} part of the network)",
         [
             (
@@ -281,6 +316,11 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
                 f"procab {raw_agreement['procab'][0] / max(raw_agreement['procab'][1], 1):.3f}, "
                 f"Valhalla {raw_agreement['valhalla'][0] / max(raw_agreement['valhalla'][1], 1):.3f}",
             ),
+            (
+                "procab: traces matched in one piece / share of fixes on the map",
+                f"{np.mean([r.breaks == 0 for r in results if r.pieces]):.3f} / "
+                f"{1 - sum(r.off_map for r in results) / max(points, 1):.3f}",
+            ),
             ("Valhalla tiles built", f"{built:.1f} s"),
         ],
     )
@@ -289,6 +329,7 @@ def run(valhalla_python: Path, trips: int, tiles: Path | None, components: str =
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--valhalla-python", type=Path, required=True, help="python of a venv with pyvalhalla-weekly")
+    parser.add_argument("--city", choices=sorted(CITIES), default="porto", help="whose shared trips and map")
     parser.add_argument("--trips", type=int, default=1000)
     parser.add_argument("--tiles", type=Path, help="keep Valhalla's tiles in this directory (built when empty)")
     parser.add_argument(
@@ -299,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--repeat", type=int, default=3, help="timed runs of each, alternating (medians reported)")
     args = parser.parse_args(argv)
-    run(args.valhalla_python, args.trips, args.tiles, args.keep_components, args.repeat)
+    run(args.valhalla_python, args.trips, args.tiles, args.keep_components, args.repeat, args.city)
 
 
 if __name__ == "__main__":
