@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from app.evaluation.personal import driver_signal, signal_metrics, signal_report
+from app.evaluation.personal import driver_signal, dropoff_signal, signal_metrics, signal_report
 from app.jobs.executors import Executor, LocalExecutor
 from app.matching import match_traces
 from models.errors import ProcabError
@@ -333,6 +333,7 @@ class Evaluation:
     fitted: dict[str, Any] = field(default_factory=dict)
     durations: dict[float, DurationScores] = field(default_factory=dict)  # by share of the trip seen
     signal: DriverSignal | None = None  # the per-driver signal test, when drivers qualified
+    dropoffs: list[dict[str, Any]] = field(default_factory=list)  # its drop-off habits rows
 
 
 def evaluate(
@@ -478,6 +479,11 @@ def evaluate(
             )  # fmt: skip
             if found is not None:
                 result.signal, result.fitted["driver_signal"] = found
+                say("per-driver signal: drop-off habits in the destination prior")
+                result.dropoffs = timed(
+                    "per-driver signal",
+                    partial(dropoff_signal, graph.network, train, test, result.signal.users, seed=config.seed),
+                )
     result.fitted["population_theta"] = dict(
         zip(graph.feature_names, map(float, population.theta_ if population.theta_ is not None else []), strict=False)
     )
@@ -641,7 +647,7 @@ def metrics_of(evaluation: Evaluation) -> dict[str, Any]:
     if frequent is not None and frequent.any():
         data["routes_frequent_users"] = {s.name: s.summary(frequent) for s in evaluation.routes}
     if evaluation.signal is not None:
-        data["driver_signal"] = signal_metrics(evaluation.signal)
+        data["driver_signal"] = signal_metrics(evaluation.signal, evaluation.dropoffs)
     if evaluation.durations:
         data["durations"] = {
             f"{fraction:g}": {

@@ -3,6 +3,7 @@ population's model does not already say? (``models.evaluation.personal``.)"""
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import asdict
@@ -18,12 +19,15 @@ from models.evaluation.personal import (
     DriverSignal,
     DriverSignalTask,
     model_names,
+    paired_gain,
     summarise_signal,
 )
 from models.evaluation.predictors import LabelledTrips
 from models.maxent.context import fit_context_weights
+from models.maxent.destinations import USER_TRUST_TRIPS, FittedDestinationPrior, SegmentIndex
 from models.maxent.learning import trip_data
 from models.network.graph import TurnGraph
+from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 
 RunMany = Callable[[Sequence[Any]], list[Any]]
@@ -100,7 +104,41 @@ def driver_signal(
     return summarise_signal(users, counts, scores, names, np.random.default_rng(seed)), fitted
 
 
-def signal_metrics(signal: DriverSignal) -> dict[str, Any]:
+#: how many trips' worth a driver's own past drop-offs are weighed against everyone's in their destination prior
+#: (``destination_prior``: w = n / (n + k)); ∞: everyone's alone, the baseline of the drop-off rows
+TRUST_TRIPS = (math.inf, 80.0, 20.0, USER_TRUST_TRIPS, 1.25)
+
+
+def dropoff_signal(
+    network: RoadNetwork, train: LabelledTrips, test: LabelledTrips, users: Sequence[Hashable], *, seed: int
+) -> list[dict[str, Any]]:
+    """Drop-off habits: the held-out log P(g | o, driver) of the ``users``' test trips' ends under the destination
+    prior with their own training ends weighed at each of ``TRUST_TRIPS``, paired per driver against everyone's
+    ends alone (the first). One row per weight: its mean log-probability per trip and ``PairedGain``."""
+    base = FittedDestinationPrior(network, SegmentIndex(network), train.paths, train.users, seed=seed)
+    chosen = set(users)
+    ends: dict[Hashable, list[tuple[int, int]]] = defaultdict(list)
+    for path, user in zip(test.paths, test.users, strict=True):
+        if user in chosen:
+            ends[user].append((int(path[0]), int(path[-1])))
+    order = [u for u in users if ends.get(u)]
+    counts = np.array([len(ends[u]) for u in order], dtype=np.int64)
+    sums = np.zeros((len(TRUST_TRIPS), len(order)))
+    for k, trips in enumerate(TRUST_TRIPS):
+        prior = base.with_user_trust(trips)
+        for j, user in enumerate(order):
+            sums[k, j] = sum(math.log(max(float(prior.for_trip(o, user)[g]), 1e-300)) for o, g in ends[user])
+    rng = np.random.default_rng(seed)
+    rows = []
+    for k, trips in enumerate(TRUST_TRIPS):
+        name = "everyone's ends" if not math.isfinite(trips) else f"own ends at {trips:g} trips' worth"
+        gain = paired_gain(name, sums[k] - sums[0], counts, rng)
+        rows.append({"model": name, "trust_trips": trips if math.isfinite(trips) else None,
+                     "mean_log_probability": float(sums[k].sum() / counts.sum()), "gain": asdict(gain)})  # fmt: skip
+    return rows
+
+
+def signal_metrics(signal: DriverSignal, dropoffs: list[dict[str, Any]] | None = None) -> dict[str, Any]:
     """The section's numbers for ``metrics.json``."""
     best = signal.best
     return {
@@ -110,6 +148,7 @@ def signal_metrics(signal: DriverSignal) -> dict[str, Any]:
         "best": best.model,
         "candidates": [asdict(c) for c in signal.candidates],
         "by_train_trips": signal.by_trips,
+        "dropoffs": dropoffs or [],
     }
 
 
@@ -163,5 +202,20 @@ def signal_report(data: dict[str, Any], min_trips: int) -> list[str]:
                 f"| {row['train_trips']} | {row['drivers']} | {row['trips']} | "
                 f"{_interval(row['log_likelihood'], 1.0, 3)} | {_interval(row['route_match'], 100.0, 2)} |"
             )
+        lines.append("")
+    if data.get("dropoffs"):
+        served = f"{USER_TRUST_TRIPS:g} trips' worth"
+        lines += [
+            "Drop-off habits: the log-probability of each test trip's end under the destination prior (before any "
+            "of the trip is seen), the driver's own training ends weighed against everyone's at n / (n + k) "
+            f"(the served prior: k = {served}), against everyone's ends alone:",
+            "",
+            "| Destination prior | Log P(end) per trip | Gain (nats) [95 %] | Wins / losses |",
+            "|---|---:|---:|---:|",
+        ]
+        for i, row in enumerate(data["dropoffs"]):
+            gain = row["gain"]
+            cells = ("–", "–") if i == 0 else (_interval(gain, 1.0, 3), f"{gain['wins']} / {gain['losses']}")
+            lines.append(f"| {row['model']} | {row['mean_log_probability']:.3f} | {cells[0]} | {cells[1]} |")
         lines.append("")
     return lines

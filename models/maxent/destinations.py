@@ -13,6 +13,8 @@ hedges between the places where the most probable one is a gamble.
 
 from __future__ import annotations
 
+import copy
+import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 
@@ -103,14 +105,17 @@ def destination_prior(
     bandwidth_m: float = KERNEL_M,
     open_world: float = OPEN_WORLD,
     population_density: NDArray[np.float64] | None = None,
+    user_trust_trips: float = USER_TRUST_TRIPS,
 ) -> NDArray[np.float64]:
     """(m,) P(g): (1 − open_world)·[w·K(user ends) + (1 − w)·K(population ends)] + open_world·length share,
-    with w = n_user / (n_user + USER_TRUST_TRIPS). ``population_density``: K(population ends), when the
-    caller keeps it (it is the same for every user)."""
+    with w = n_user / (n_user + ``user_trust_trips``) (∞: everyone's ends alone). ``population_density``:
+    K(population ends), when the caller keeps it (it is the same for every user)."""
     if not 0.0 <= open_world <= 1.0:
         raise ValueError("open_world must lie in [0, 1]")
+    if not user_trust_trips > 0.0:
+        raise ValueError("user_trust_trips must be positive")
     n_user = float(user_ends.shape[0])
-    trust = n_user / (n_user + USER_TRUST_TRIPS)
+    trust = n_user / (n_user + user_trust_trips) if math.isfinite(user_trust_trips) else 0.0
     seen = trust * kernel_density(index, user_ends, bandwidth_m)
     if population_density is None:
         population_density = kernel_density(index, population_ends, bandwidth_m)
@@ -351,8 +356,10 @@ class FittedDestinationPrior:
         users: Sequence[Hashable],
         *,
         seed: int = 0,
+        user_trust_trips: float = USER_TRUST_TRIPS,
     ) -> None:
         self.network, self.index = network, index
+        self.user_trust_trips = user_trust_trips
         self.origins = np.array([path[0] for path in paths], dtype=np.int64)
         self.ends = np.array([path[-1] for path in paths], dtype=np.int64)
         self.users = np.asarray(users, dtype=object)
@@ -375,8 +382,15 @@ class FittedDestinationPrior:
                 self.ends,
                 bandwidth_m=self.bandwidth_m,
                 population_density=self._population_density,
+                user_trust_trips=self.user_trust_trips,
             )
             if len(self._by_user) >= 4096:  # bounded: a long evaluation sees many users
                 self._by_user.pop(next(iter(self._by_user)))
             self._by_user[user] = prior
         return self.length.apply(prior, origin)
+
+    def with_user_trust(self, trips: float) -> FittedDestinationPrior:
+        """The same prior (bandwidth, trip lengths, ends) with a user's own ends weighted by ``trips`` instead."""
+        other = copy.copy(self)
+        other.user_trust_trips, other._by_user = trips, {}
+        return other

@@ -78,6 +78,11 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
         gain = c["log_likelihood"]
         assert gain["low"] <= gain["per_trip"] <= gain["high"] and gain["wins"] + gain["losses"] <= 4
     assert "## Per-driver signal (4 drivers" in report and ("No per-driver signal" in report) != signal["found"]
+    # Drop-off habits: the destination prior with the drivers' own ends at each weight, against everyone's.
+    assert [row["trust_trips"] for row in signal["dropoffs"]] == [None, 80.0, 20.0, 5.0, 1.25]
+    assert signal["dropoffs"][0]["gain"]["per_trip"] == 0.0
+    assert all(row["mean_log_probability"] < 0.0 for row in signal["dropoffs"])
+    assert "Drop-off habits" in report
     second = invoke(*args, "--out", str(tmp_path / "b"), data_dir=city)
     assert second.exit_code == 0, second.output
     again = json.loads((tmp_path / "b" / "metrics.json").read_text())

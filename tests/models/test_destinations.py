@@ -42,6 +42,14 @@ def test_prior_mixes_user_population_and_open_world(world):
     # A new user (no trips) gets the population's smoothed ends.
     newcomer = destination_prior(network, index, np.array([], dtype=np.int64), population_ends, open_world=0.0)
     np.testing.assert_allclose(newcomer, kernel_density(index, population_ends))
+    # The user's own ends weigh n / (n + k): k = ∞ is everyone's alone, a small k is mostly the user's.
+    alone = destination_prior(network, index, user_ends, population_ends, open_world=0.0, user_trust_trips=np.inf)
+    np.testing.assert_allclose(alone, newcomer)
+    trust = 4 / 99  # the user's 4 ends weigh 4 / (4 + 4/99) = 0.99
+    mostly = destination_prior(network, index, user_ends, population_ends, open_world=0.0, user_trust_trips=trust)
+    np.testing.assert_allclose(mostly, 0.99 * kernel_density(index, user_ends) + 0.01 * newcomer)
+    with pytest.raises(ValueError, match="positive"):
+        destination_prior(network, index, user_ends, population_ends, user_trust_trips=0.0)
 
 
 def test_tracker_caches_origin_and_solves_once_per_new_segment(world):
