@@ -236,12 +236,13 @@ class TrainingTrip:
     group: str
     started_at: datetime | None
     segment_path: list[int]
+    kind: str = "trip"  # "piece": its ends are not an origin and a destination
 
 
 def training_trips(session: Session, *, network_id: int, users: Sequence[str] | None = None) -> list[TrainingTrip]:
     """Every stored trip on the network with at least two matched segments, oldest first (untimed last)."""
     query = (
-        select(Trip.id, User.external_id, User.group_key, Trip.started_at, Trip.segment_path)
+        select(Trip.id, User.external_id, User.group_key, Trip.started_at, Trip.segment_path, Trip.kind)
         .join(User, User.id == Trip.user_id)
         .where(Trip.network_id == network_id)
         .order_by(Trip.started_at.is_(None), Trip.started_at, Trip.id)  # untimed trips last, on both backends
@@ -249,8 +250,8 @@ def training_trips(session: Session, *, network_id: int, users: Sequence[str] | 
     if users is not None:
         query = query.where(User.external_id.in_(list(users)))
     return [
-        TrainingTrip(trip_id, user, group, started, list(path))
-        for trip_id, user, group, started, path in session.execute(query)
+        TrainingTrip(trip_id, user, group, started, list(path), kind)
+        for trip_id, user, group, started, path, kind in session.execute(query)
         if len(path) >= 2
     ]
 
@@ -550,6 +551,24 @@ def active_weights_id_for_user(session: Session, *, network_id: int, user: str |
         if scope in found:
             return found[scope]
     raise NotFoundError("no trained weights for this network yet (run `procab train`)")
+
+
+#: the metric of a population row that says how much a driver's own past trip ends count in the destination prior
+USER_TRUST_METRIC = "destination_user_trust_trips"
+
+
+def destination_user_trust(session: Session, *, network_id: int) -> float | None:
+    """What the active population row's training chose for ``destination_prior``'s ``user_trust_trips``: a number
+    of trips, ∞ (everyone's ends alone), or None when the row has no choice (trained before it was made)."""
+    metrics = session.scalar(
+        select(Weights.metrics)
+        .join(ActiveWeights, ActiveWeights.weights_id == Weights.id)
+        .where(ActiveWeights.network_id == network_id, ActiveWeights.scope == "population")
+    )
+    if not metrics or USER_TRUST_METRIC not in metrics:
+        return None
+    value = metrics[USER_TRUST_METRIC]
+    return math.inf if value is None else float(value)
 
 
 def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:

@@ -342,6 +342,56 @@ def choose_bandwidth(
     return float(candidates[int(np.argmax(scores))])
 
 
+#: the weights a driver's own past ends may get against everyone's (``destination_prior``'s ``user_trust_trips``):
+#: ∞ (everyone's ends alone) … 1.25 trips' worth (a driver's own, almost at once)
+USER_TRUST_CANDIDATES: tuple[float, ...] = (math.inf, 80.0, 20.0, USER_TRUST_TRIPS, 1.25)
+
+
+def choose_user_trust(
+    network: RoadNetwork,
+    index: SegmentIndex,
+    train_ends: NDArray[np.int64],
+    train_users: Sequence[Hashable],
+    held_origins: NDArray[np.int64],
+    held_ends: NDArray[np.int64],
+    held_users: Sequence[Hashable],
+    *,
+    bandwidth_m: float = KERNEL_M,
+    length: TripLengthPrior | None = None,
+    candidates: Sequence[float] = USER_TRUST_CANDIDATES,
+) -> tuple[float, dict[float, float]]:
+    """How much a driver's own past trip ends should count (``user_trust_trips``, of ``candidates``): the one
+    under which held-out trips' ends (n,) are likeliest, log P(g | o, driver) of ``destination_prior`` over the
+    training ends (k,) times the ``length`` term when given. Drivers who return to places of their own (homes,
+    depots) want a small value; taxis, whose passengers choose the ends, ∞. Returns the choice and every
+    candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out."""
+    if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
+        return USER_TRUST_TRIPS, {}
+    train_users_arr = np.asarray(train_users, dtype=object)
+    population = kernel_density(index, train_ends, bandwidth_m)
+    own = {u: train_ends[train_users_arr == u] for u in set(held_users)}
+    scores: dict[float, float] = {}
+    for trust in candidates:
+        priors = {
+            u: destination_prior(
+                network,
+                index,
+                ends,
+                train_ends,
+                bandwidth_m=bandwidth_m,
+                population_density=population,
+                user_trust_trips=trust,
+            )
+            for u, ends in own.items()
+        }
+        total = 0.0
+        for origin, end, user in zip(held_origins, held_ends, held_users, strict=True):
+            prior = priors[user] if length is None else length.apply(priors[user], int(origin))
+            total += math.log(max(float(prior[int(end)]), 1e-300))
+        scores[float(trust)] = total / held_ends.shape[0]
+    return max(scores, key=lambda t: scores[t]), scores
+
+
 class FittedDestinationPrior:
     """The destination prior learned from training trips, as ``evaluate``'s destination models share it:
     ``destination_prior`` over the trips' ends with the bandwidth ``choose_bandwidth`` picks, times the
@@ -356,15 +406,27 @@ class FittedDestinationPrior:
         users: Sequence[Hashable],
         *,
         seed: int = 0,
-        user_trust_trips: float = USER_TRUST_TRIPS,
+        user_trust_trips: float | None = None,
     ) -> None:
         self.network, self.index = network, index
-        self.user_trust_trips = user_trust_trips
         self.origins = np.array([path[0] for path in paths], dtype=np.int64)
         self.ends = np.array([path[-1] for path in paths], dtype=np.int64)
         self.users = np.asarray(users, dtype=object)
-        self.bandwidth_m = choose_bandwidth(network, index, self.ends, np.random.default_rng(seed))
+        rng = np.random.default_rng(seed)
+        self.bandwidth_m = choose_bandwidth(network, index, self.ends, rng)
         self.length = TripLengthPrior(index, self.origins, self.ends)
+        self.user_trust_scores: dict[float, float] = {}
+        if user_trust_trips is None:  # chosen as a training job chooses it: on a held-out share of the trips
+            user_trust_trips = USER_TRUST_TRIPS
+            if self.ends.shape[0] >= 8:
+                order = rng.permutation(self.ends.shape[0])
+                held, kept = order[: max(1, self.ends.shape[0] // 4)], order[self.ends.shape[0] // 4 :]
+                user_trust_trips, self.user_trust_scores = choose_user_trust(
+                    network, index, self.ends[kept], self.users[kept].tolist(), self.origins[held], self.ends[held],
+                    self.users[held].tolist(), bandwidth_m=self.bandwidth_m,
+                    length=TripLengthPrior(index, self.origins[kept], self.ends[kept]),
+                )  # fmt: skip
+        self.user_trust_trips = user_trust_trips
         self._population_density: NDArray[np.float64] | None = None
         self._by_user: dict[Hashable, NDArray[np.float64]] = {}  # each user's P(g) before the trip length
 

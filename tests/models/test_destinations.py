@@ -323,3 +323,32 @@ def test_the_compiled_posterior_and_pooled_median_agree_with_plain_numpy():
             np.testing.assert_allclose(
                 point_estimate(xy, probability, mass=mass), reference(xy, probability, mass), atol=1e-6
             )
+
+
+def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_do_not(world):
+    """Drivers who end at three places of their own want their own ends weighed (a small ``user_trust_trips``);
+    taxi-like drivers, whose ends fall anywhere, want everyone's (own ends at 80 trips' worth or ∞)."""
+    from models.maxent.destinations import USER_TRUST_CANDIDATES, choose_user_trust
+
+    graph, _, index = world
+    network = graph.network
+    rng = np.random.default_rng(52)
+    m = network.n_segments
+    users = [f"u{k}" for k in range(12)]
+    places_of = {u: rng.choice(m, size=3, replace=False) for u in users}
+
+    def trips(n, habitual):
+        us = [users[i % len(users)] for i in range(n)]
+        ends = np.array([rng.choice(places_of[u]) if habitual else rng.integers(m) for u in us], dtype=np.int64)
+        return rng.integers(m, size=n).astype(np.int64), ends, us
+
+    for habitual, expected in ((True, lambda k: k <= 5.0), (False, lambda k: k >= 80.0)):
+        origins, ends, us = trips(240, habitual)
+        held_origins, held_ends, held_users = trips(60, habitual)
+        chosen, scores = choose_user_trust(network, index, ends, us, held_origins, held_ends, held_users)
+        assert set(scores) == set(USER_TRUST_CANDIDATES) and scores[chosen] == max(scores.values())
+        assert expected(chosen), (habitual, chosen, scores)
+        # the served default (5 trips' worth) is far from everyone's alone, one way or the other
+        assert (scores[5.0] > scores[np.inf] + 0.5) if habitual else (scores[5.0] < scores[np.inf] - 0.05)
+    empty = np.zeros(0, dtype=np.int64)
+    assert choose_user_trust(network, index, ends, us, empty, empty, []) == (5.0, {})

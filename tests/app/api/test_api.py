@@ -502,6 +502,31 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
         assert len(queries.training_trips(session, network_id=world.network_id, users=[world.user])) == len(mine) + 2
 
 
+def test_the_destination_prior_weighs_own_ends_as_training_chose(world):
+    """Serving reads how much a driver's own past ends count from the active population row (training chose it
+    on held-out ends); at ∞ a driver's prior is everyone's, as a driver without trips gets."""
+    import math
+
+    from app.db import queries
+    from app.db.tables import Network
+    from app.services.predictor import Predictor
+    from models.maxent.destinations import USER_TRUST_TRIPS
+
+    predictor = Predictor(world.data_dir)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        resolved = predictor.resolve(session, network, world.user)
+        stored = queries.destination_user_trust(session, network_id=world.network_id)
+        assert resolved.user_trust_trips == (USER_TRUST_TRIPS if stored is None else stored)
+        served = resolved.network
+        origin = int(world.fresh_trips[0][0])
+        everyone = predictor.prior(session, served, "nobody", origin, user_trust_trips=math.inf)
+        alone = predictor.prior(session, served, world.user, origin, user_trust_trips=math.inf)
+        own = predictor.prior(session, served, world.user, origin, user_trust_trips=1.0)
+    np.testing.assert_allclose(alone, everyone)
+    assert not np.allclose(own, everyone)  # the driver's own ends, weighed in
+
+
 def test_only_weights_inside_the_convergence_margin_are_served(world, client):
     # Every row training wrote certifies ρ(A) ≤ MARGIN; a row without that (e.g. written before the margin
     # existed) whose weights are too close to divergence is refused by name, never factorised and served.

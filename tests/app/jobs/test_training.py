@@ -1,3 +1,4 @@
+import math
 import os
 import signal
 import subprocess
@@ -46,6 +47,15 @@ def test_a_training_run_stores_new_rows_and_activates_them_together(training_set
     assert user.metrics["held_out_trips"] == 2 and np.isfinite(user.metrics["held_out_log_likelihood"])
     assert 0.0 <= user.metrics["route_match"] <= 1.0 and "fastest_route_match" in user.metrics
     assert population.metrics["held_out_trips"] == 8 and population.metrics["train_trips"] == 32
+    # How much a driver's own past ends count in their destination prior: chosen on the held-out ends among the
+    # candidates, and what serving reads.
+    held = population.metrics["destination_user_trust_held_out"]
+    assert set(held) == {"inf", "80", "20", "5", "1.25"}
+    chosen = population.metrics[queries.USER_TRUST_METRIC]
+    assert held["inf" if chosen is None else f"{chosen:g}"] == max(held.values())
+    with setup.factory() as session:
+        served = queries.destination_user_trust(session, network_id=setup.network_id)
+    assert served == (math.inf if chosen is None else chosen)
     # The population row carries the run's per-segment residuals; every other row names it.
     with setup.factory() as session:
         rows = [session.get(Weights, i) for i in first.values()]
