@@ -359,14 +359,20 @@ def choose_user_trust(
     bandwidth_m: float = KERNEL_M,
     length: TripLengthPrior | None = None,
     candidates: Sequence[float] = USER_TRUST_CANDIDATES,
+    max_held: int = 2000,
 ) -> tuple[float, dict[float, float]]:
     """How much a driver's own past trip ends should count (``user_trust_trips``, of ``candidates``): the one
     under which held-out trips' ends (n,) are likeliest, log P(g | o, driver) of ``destination_prior`` over the
     training ends (k,) times the ``length`` term when given. Drivers who return to places of their own (homes,
     depots) want a small value; taxis, whose passengers choose the ends, ∞. Returns the choice and every
-    candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out."""
+    candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out. At most
+    ``max_held`` held-out trips, evenly spaced, are scored (each costs a pass over the segments)."""
     if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
         return USER_TRUST_TRIPS, {}
+    if held_ends.shape[0] > max_held:
+        keep = np.unique(np.linspace(0, held_ends.shape[0] - 1, max_held).round().astype(np.int64))
+        held_origins, held_ends = held_origins[keep], held_ends[keep]
+        held_users = [held_users[i] for i in keep]
     train_users_arr = np.asarray(train_users, dtype=object)
     population = kernel_density(index, train_ends, bandwidth_m)
     own = {u: train_ends[train_users_arr == u] for u in set(held_users)}

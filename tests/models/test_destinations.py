@@ -343,7 +343,7 @@ def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_
         return rng.integers(m, size=n).astype(np.int64), ends, us
 
     for habitual, expected in ((True, lambda k: k <= 5.0), (False, lambda k: k >= 80.0)):
-        origins, ends, us = trips(240, habitual)
+        _, ends, us = trips(240, habitual)
         held_origins, held_ends, held_users = trips(60, habitual)
         chosen, scores = choose_user_trust(network, index, ends, us, held_origins, held_ends, held_users)
         assert set(scores) == set(USER_TRUST_CANDIDATES) and scores[chosen] == max(scores.values())
@@ -352,3 +352,9 @@ def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_
         assert (scores[5.0] > scores[np.inf] + 0.5) if habitual else (scores[5.0] < scores[np.inf] - 0.05)
     empty = np.zeros(0, dtype=np.int64)
     assert choose_user_trust(network, index, ends, us, empty, empty, []) == (5.0, {})
+    # a bounded share of the held-out trips is scored: 10 of 60, evenly spaced
+    _, few = choose_user_trust(network, index, ends, us, held_origins, held_ends, held_users, max_held=10)
+    _, first_ten = choose_user_trust(
+        network, index, ends, us, held_origins[::6][:10], held_ends[::6][:10], held_users[::6][:10]
+    )
+    assert set(few) == set(USER_TRUST_CANDIDATES) and len(few) == len(first_ten)
