@@ -25,15 +25,15 @@ class Settings(BaseSettings):
     weights_cache_mb: float = Field(
         default=512.0,
         gt=0,
-        description="memory for the solver state of weights rows per API process (~5 MB a row on Porto); the "
-        "least recently used rows are dropped beyond it and rebuilt on their next request",
+        description="memory for the solver state of weights rows per API process (a row holds its factorisation "
+        "and costs); the least recently used rows are dropped beyond it and rebuilt on their next request",
     )
     live_trips_cache_mb: float = Field(
         default=1024.0,
         gt=0,
         description="memory for live trips' trackers per API process (three vectors over the network's segments "
-        "a trip, ~0.9 MB on Porto); the least recently updated trips are dropped beyond it and rebuilt from "
-        "their stored points when they send again",
+        "a trip); the least recently updated trips are dropped beyond it and rebuilt from their stored points "
+        "when they send again",
     )
     pretouch: bool = Field(
         default=True,
@@ -64,8 +64,7 @@ class Settings(BaseSettings):
         ge=1,
         le=256,
         description="threads per `procab serve` process running requests' blocking work (database, model); "
-        "past a few they only contend for Python's interpreter lock (128 live trips on 2 workers: point p99 "
-        "0.45–1.6 s with 8 threads, 46–89 ms with 3)",
+        "past a few they only contend for Python's interpreter lock (docs/api.md)",
     )
     max_connections: int = Field(
         default=512, ge=1, description="connections and tasks one `procab serve` process holds at once (503 after)"
@@ -84,6 +83,17 @@ class Settings(BaseSettings):
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")
     demo_seed: int = Field(default=7, description="seed of the demo city")
+
+
+def settings_table() -> str:
+    """The README's settings table (Markdown): every field, its environment variable, default and meaning. A
+    test compares it with the README, so the table is regenerated here, never edited by hand."""
+    lines = ["| setting | environment variable | default | what it does |", "|---|---|---|---|"]
+    for name, field in Settings.model_fields.items():
+        default = field.default
+        shown = "unset" if default is None else str(default).lower() if isinstance(default, bool) else str(default)
+        lines.append(f"| {name} | `PROCAB_{name.upper()}` | {shown} | {field.description} |")
+    return "\n".join(lines)
 
 
 def get_settings(**overrides: object) -> Settings:
