@@ -24,7 +24,13 @@ from models.evaluation.personal import (
 )
 from models.evaluation.predictors import LabelledTrips
 from models.maxent.context import fit_context_weights
-from models.maxent.destinations import USER_TRUST_TRIPS, FittedDestinationPrior, SegmentIndex
+from models.maxent.destinations import (
+    USER_TRUST_CANDIDATES,
+    USER_TRUST_TRIPS,
+    FittedDestinationPrior,
+    SegmentIndex,
+    end_log_probabilities,
+)
 from models.maxent.learning import trip_data
 from models.network.graph import TurnGraph
 from models.network.roads import RoadNetwork
@@ -104,35 +110,30 @@ def driver_signal(
     return summarise_signal(users, counts, scores, names, np.random.default_rng(seed)), fitted
 
 
-#: how many trips' worth a driver's own past drop-offs are weighed against everyone's in their destination prior
-#: (``destination_prior``: w = n / (n + k)); ∞: everyone's alone, the baseline of the drop-off rows
-TRUST_TRIPS = (math.inf, 80.0, 20.0, USER_TRUST_TRIPS, 1.25)
-
-
 def dropoff_signal(
     network: RoadNetwork, train: LabelledTrips, test: LabelledTrips, users: Sequence[Hashable], *, seed: int
 ) -> list[dict[str, Any]]:
     """Drop-off habits: the held-out log P(g | o, driver) of the ``users``' test trips' ends under the destination
-    prior with their own training ends weighed at each of ``TRUST_TRIPS``, paired per driver against everyone's
-    ends alone (the first). One row per weight: its mean log-probability per trip and ``PairedGain``."""
+    prior (``FittedDestinationPrior``'s bandwidth and trip lengths) with their own training ends weighed at each
+    of ``USER_TRUST_CANDIDATES``, paired per driver against everyone's ends alone (the first). One row per weight:
+    its mean log-probability per trip and ``PairedGain``."""
     base = FittedDestinationPrior(network, SegmentIndex(network), train.paths, train.users, seed=seed)
-    chosen = set(users)
-    ends: dict[Hashable, list[tuple[int, int]]] = defaultdict(list)
-    for path, user in zip(test.paths, test.users, strict=True):
-        if user in chosen:
-            ends[user].append((int(path[0]), int(path[-1])))
-    order = [u for u in users if ends.get(u)]
-    counts = np.array([len(ends[u]) for u in order], dtype=np.int64)
-    sums = np.zeros((len(TRUST_TRIPS), len(order)))
-    for k, trips in enumerate(TRUST_TRIPS):
-        prior = base.with_user_trust(trips)
-        for j, user in enumerate(order):
-            sums[k, j] = sum(math.log(max(float(prior.for_trip(o, user)[g]), 1e-300)) for o, g in ends[user])
+    chosen = {u: j for j, u in enumerate(users)}
+    held = [(int(p[0]), int(p[-1]), u) for p, u in zip(test.paths, test.users, strict=True) if u in chosen]
+    log_p = end_log_probabilities(
+        network, base.index, base.ends, base.users.tolist(),
+        np.array([o for o, _, _ in held], dtype=np.int64), np.array([g for _, g, _ in held], dtype=np.int64),
+        [u for _, _, u in held], USER_TRUST_CANDIDATES, bandwidth_m=base.bandwidth_m, length=base.length,
+    )  # fmt: skip
+    driver = np.array([chosen[u] for _, _, u in held], dtype=np.int64)
+    counts = np.bincount(driver, minlength=len(users))
+    present = counts > 0
+    sums = np.array([np.bincount(driver, weights=row, minlength=len(users)) for row in log_p])[:, present]
     rng = np.random.default_rng(seed)
     rows = []
-    for k, trips in enumerate(TRUST_TRIPS):
+    for k, trips in enumerate(USER_TRUST_CANDIDATES):
         name = "everyone's ends" if not math.isfinite(trips) else f"own ends at {trips:g} trips' worth"
-        gain = paired_gain(name, sums[k] - sums[0], counts, rng)
+        gain = paired_gain(name, sums[k] - sums[0], counts[present], rng)
         rows.append({"model": name, "trust_trips": trips if math.isfinite(trips) else None,
                      "mean_log_probability": float(sums[k].sum() / counts.sum()), "gain": asdict(gain)})  # fmt: skip
     return rows

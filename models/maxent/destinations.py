@@ -13,7 +13,6 @@ hedges between the places where the most probable one is a gamble.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
@@ -347,6 +346,40 @@ def choose_bandwidth(
 USER_TRUST_CANDIDATES: tuple[float, ...] = (math.inf, 80.0, 20.0, USER_TRUST_TRIPS, 1.25)
 
 
+def end_log_probabilities(
+    network: RoadNetwork,
+    index: SegmentIndex,
+    train_ends: NDArray[np.int64],
+    train_users: Sequence[Hashable],
+    held_origins: NDArray[np.int64],
+    held_ends: NDArray[np.int64],
+    held_users: Sequence[Hashable],
+    trusts: Sequence[float],
+    *,
+    bandwidth_m: float = KERNEL_M,
+    length: TripLengthPrior | None = None,
+) -> NDArray[np.float64]:
+    """(k, n) log P(g_i | o_i, driver_i) of n held-out trips' ends under ``destination_prior`` over the training
+    ends (with their drivers), the driver's own ends weighed at each of the k ``trusts`` (``user_trust_trips``),
+    times the ``length`` term when given."""
+    train_users_arr = np.asarray(train_users, dtype=object)
+    population = kernel_density(index, train_ends, bandwidth_m)
+    own = {u: train_ends[train_users_arr == u] for u in set(held_users)}
+    out = np.empty((len(trusts), held_ends.shape[0]))
+    for k, trust in enumerate(trusts):
+        priors = {
+            u: destination_prior(
+                network, index, ends, train_ends, bandwidth_m=bandwidth_m, population_density=population,
+                user_trust_trips=trust,
+            )
+            for u, ends in own.items()
+        }  # fmt: skip
+        for i, (origin, end, user) in enumerate(zip(held_origins, held_ends, held_users, strict=True)):
+            prior = priors[user] if length is None else length.apply(priors[user], int(origin))
+            out[k, i] = math.log(max(float(prior[int(end)]), 1e-300))
+    return out
+
+
 def choose_user_trust(
     network: RoadNetwork,
     index: SegmentIndex,
@@ -362,10 +395,9 @@ def choose_user_trust(
     max_held: int = 2000,
 ) -> tuple[float, dict[float, float]]:
     """How much a driver's own past trip ends should count (``user_trust_trips``, of ``candidates``): the one
-    under which held-out trips' ends (n,) are likeliest, log P(g | o, driver) of ``destination_prior`` over the
-    training ends (k,) times the ``length`` term when given. Drivers who return to places of their own (homes,
-    depots) want a small value; taxis, whose passengers choose the ends, ∞. Returns the choice and every
-    candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out. At most
+    under which held-out trips' ends are likeliest (``end_log_probabilities``). Drivers who return to places of
+    their own (homes, depots) want a small value; taxis, whose passengers choose the ends, ∞. Returns the choice
+    and every candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out. At most
     ``max_held`` held-out trips, evenly spaced, are scored (each costs a pass over the segments)."""
     if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
         return USER_TRUST_TRIPS, {}
@@ -373,28 +405,11 @@ def choose_user_trust(
         keep = np.unique(np.linspace(0, held_ends.shape[0] - 1, max_held).round().astype(np.int64))
         held_origins, held_ends = held_origins[keep], held_ends[keep]
         held_users = [held_users[i] for i in keep]
-    train_users_arr = np.asarray(train_users, dtype=object)
-    population = kernel_density(index, train_ends, bandwidth_m)
-    own = {u: train_ends[train_users_arr == u] for u in set(held_users)}
-    scores: dict[float, float] = {}
-    for trust in candidates:
-        priors = {
-            u: destination_prior(
-                network,
-                index,
-                ends,
-                train_ends,
-                bandwidth_m=bandwidth_m,
-                population_density=population,
-                user_trust_trips=trust,
-            )
-            for u, ends in own.items()
-        }
-        total = 0.0
-        for origin, end, user in zip(held_origins, held_ends, held_users, strict=True):
-            prior = priors[user] if length is None else length.apply(priors[user], int(origin))
-            total += math.log(max(float(prior[int(end)]), 1e-300))
-        scores[float(trust)] = total / held_ends.shape[0]
+    log_p = end_log_probabilities(
+        network, index, train_ends, train_users, held_origins, held_ends, held_users, candidates,
+        bandwidth_m=bandwidth_m, length=length,
+    )  # fmt: skip
+    scores = {float(trust): float(row.mean()) for trust, row in zip(candidates, log_p, strict=True)}
     return max(scores, key=lambda t: scores[t]), scores
 
 
@@ -456,9 +471,3 @@ class FittedDestinationPrior:
                 self._by_user.pop(next(iter(self._by_user)))
             self._by_user[user] = prior
         return self.length.apply(prior, origin)
-
-    def with_user_trust(self, trips: float) -> FittedDestinationPrior:
-        """The same prior (bandwidth, trip lengths, ends) with a user's own ends weighted by ``trips`` instead."""
-        other = copy.copy(self)
-        other.user_trust_trips, other._by_user = trips, {}
-        return other
