@@ -33,6 +33,7 @@ from app.db.tables import (
 )
 from models.errors import ProcabError
 from models.maxent.attributes import NO_LEVELS, AttributeEncoding
+from models.maxent.destinations import PriorChoice
 
 #: a running job whose heartbeat is older than this has lost its worker
 STALE_AFTER = timedelta(seconds=60)
@@ -553,22 +554,37 @@ def active_weights_id_for_user(session: Session, *, network_id: int, user: str |
     raise NotFoundError("no trained weights for this network yet (run `procab train`)")
 
 
-#: the metric of a population row that says how much a driver's own past trip ends count in the destination prior
+#: the metrics of a population row that carry the destination prior's ``PriorChoice``: the kernel bandwidth (m)
+#: and how much a driver's own past trip ends count (a number of trips; null for ∞, everyone's ends alone)
+BANDWIDTH_METRIC = "destination_bandwidth_m"
 USER_TRUST_METRIC = "destination_user_trust_trips"
+PRIOR_HELD_OUT_METRIC = "destination_prior_held_out"
 
 
-def destination_user_trust(session: Session, *, network_id: int) -> float | None:
-    """What the active population row's training chose for ``destination_prior``'s ``user_trust_trips``: a number
-    of trips, ∞ (everyone's ends alone), or None when the row has no choice (trained before it was made)."""
+def prior_choice_metrics(choice: PriorChoice) -> dict[str, Any]:
+    """The population row's metrics that store ``choice`` (JSON: ∞ as null)."""
+    trust = choice.user_trust_trips
+    return {
+        BANDWIDTH_METRIC: choice.bandwidth_m,
+        USER_TRUST_METRIC: trust if math.isfinite(trust) else None,
+        PRIOR_HELD_OUT_METRIC: dict(choice.held_out),
+    }
+
+
+def destination_prior_choice(session: Session, *, network_id: int) -> PriorChoice:
+    """The destination prior's ``PriorChoice`` the active population row's training made; the defaults where the
+    row has none (trained before the choice was made) or no row is active."""
     metrics = session.scalar(
         select(Weights.metrics)
         .join(ActiveWeights, ActiveWeights.weights_id == Weights.id)
         .where(ActiveWeights.network_id == network_id, ActiveWeights.scope == "population")
     )
-    if not metrics or USER_TRUST_METRIC not in metrics:
-        return None
-    value = metrics[USER_TRUST_METRIC]
-    return math.inf if value is None else float(value)
+    metrics = metrics or {}
+    default = PriorChoice()
+    trust = metrics.get(USER_TRUST_METRIC, default.user_trust_trips)
+    return PriorChoice(
+        float(metrics.get(BANDWIDTH_METRIC, default.bandwidth_m)), math.inf if trust is None else float(trust)
+    )
 
 
 def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:

@@ -117,13 +117,13 @@ def dropoff_signal(
     prior (``FittedDestinationPrior``'s bandwidth and trip lengths) with their own training ends weighed at each
     of ``USER_TRUST_CANDIDATES``, paired per driver against everyone's ends alone (the first). One row per weight:
     its mean log-probability per trip and ``PairedGain``."""
-    base = FittedDestinationPrior(network, SegmentIndex(network), train.paths, train.users, seed=seed)
+    base = FittedDestinationPrior(network, SegmentIndex(network), train.paths, train.users)
     chosen = {u: j for j, u in enumerate(users)}
     held = [(int(p[0]), int(p[-1]), u) for p, u in zip(test.paths, test.users, strict=True) if u in chosen]
     log_p = end_log_probabilities(
         network, base.index, base.ends, base.users.tolist(),
         np.array([o for o, _, _ in held], dtype=np.int64), np.array([g for _, g, _ in held], dtype=np.int64),
-        [u for _, _, u in held], USER_TRUST_CANDIDATES, bandwidth_m=base.bandwidth_m, length=base.length,
+        [u for _, _, u in held], USER_TRUST_CANDIDATES, bandwidth_m=base.bandwidth_m, length=base.population.length,
     )  # fmt: skip
     driver = np.array([chosen[u] for _, _, u in held], dtype=np.int64)
     counts = np.bincount(driver, minlength=len(users))

@@ -14,7 +14,7 @@ import math
 import threading
 import traceback
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,7 +33,7 @@ from models.evaluation.scores import planned_route_matches
 from models.matching.cleaning import clean_path
 from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
 from models.maxent.attributes import AttributeEncoding, fit_attributes, missing_columns
-from models.maxent.destinations import SegmentIndex, TripLengthPrior, choose_user_trust
+from models.maxent.destinations import PriorChoice, SegmentIndex, choose_prior
 from models.maxent.driver_types import driver_log_likelihoods, fit_driver_types, type_posterior
 from models.maxent.learning import (
     MEMBER_STRENGTHS,
@@ -540,12 +540,11 @@ def _train(
         )
     heartbeat.check()
 
-    if scope == "all":  # how much a driver's own past ends count in their destination prior, chosen on held-out ends
-        trust, trust_scores = _destination_trust(graph, split)
+    if scope == "all":  # the destination prior's bandwidth and weight of a driver's own ends, on held-out ends
+        choice = destination_prior_choice(graph, split.train + split.held_out)
         for row in new:
             if row.scope == "population":
-                row.metrics[queries.USER_TRUST_METRIC] = trust if math.isfinite(trust) else None
-                row.metrics["destination_user_trust_held_out"] = {f"{k:g}": v for k, v in trust_scores.items()}
+                row.metrics.update(queries.prior_choice_metrics(choice))
     progress(0.98, "storing and activating weights")
     population_metrics = next((w.metrics for w in new if w.scope == "population"), None)
     summary = {
@@ -580,19 +579,17 @@ def _train(
     return summary
 
 
-def _destination_trust(graph: TurnGraph, split: _Split) -> tuple[float, dict[float, float]]:
-    """``destination_prior``'s ``user_trust_trips`` as serving builds the prior (everyone's stored whole trips'
-    ends, the default bandwidth, the trip-length term), chosen on the held-out whole trips' ends."""
-    train = [t for t in split.train if t.kind == "trip"]
-    held = [t for t in split.held_out if t.kind == "trip"]
-    index = SegmentIndex(graph.network)
-    origins = np.array([t.segment_path[0] for t in train], dtype=np.int64)
-    ends = np.array([t.segment_path[-1] for t in train], dtype=np.int64)
-    return choose_user_trust(
-        graph.network, index, ends, [t.user for t in train],
-        np.array([t.segment_path[0] for t in held], dtype=np.int64),
-        np.array([t.segment_path[-1] for t in held], dtype=np.int64), [t.user for t in held],
-        length=TripLengthPrior(index, origins, ends),
+def destination_prior_choice(graph: TurnGraph, trips: Sequence[queries.TrainingTrip]) -> PriorChoice:
+    """The destination prior's ``PriorChoice`` (``choose_prior``) over the whole trips among ``trips``, in the
+    order they started, as serving builds the prior from the stored whole trips and ``procab evaluate`` from
+    its training trips."""
+    whole = sorted(
+        (t for t in trips if t.kind == "trip"), key=lambda t: (t.started_at is None, t.started_at or 0, t.trip_id)
+    )
+    return choose_prior(
+        graph.network, SegmentIndex(graph.network),
+        np.array([t.segment_path[0] for t in whole], dtype=np.int64),
+        np.array([t.segment_path[-1] for t in whole], dtype=np.int64), [t.user for t in whole],
     )  # fmt: skip
 
 

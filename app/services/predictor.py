@@ -46,13 +46,11 @@ from models.matching.endpoints import Endpoint, EndpointRoute, best_route, endpo
 from models.matching.hmm import MapMatcher, MatchResult, OnlineMatcher
 from models.matching.trace import Trace
 from models.maxent.destinations import (
-    USER_TRUST_TRIPS,
     DestinationTracker,
     Place,
+    PopulationPrior,
+    PriorChoice,
     SegmentIndex,
-    TripLengthPrior,
-    destination_prior,
-    kernel_density,
     places,
     point_estimate,
 )
@@ -70,6 +68,8 @@ from models.timing.incidents import IncidentEffect, incident_effect, incident_re
 
 K = TypeVar("K")
 V = TypeVar("V")
+#: a cache key of stored trip ends: (network, user id or −1 for everyone, newest trip id, trip removals)
+EndsKey = tuple[int, int, int, int]
 log = logging.getLogger(__name__)
 
 #: how far (m) a requested origin or destination may lie from the nearest road
@@ -360,9 +360,9 @@ class Resolved:
     served_from: str  # "user", "attribute", "group" or "population" ("" without weights)
     incidents: IncidentEffect | None = None  # in force when it was resolved (already on the weights' costs)
     travel_times_id: int | None = None  # the network's active travel-time model when it was resolved (None: posted)
-    #: how much a driver's own past trip ends count in their destination prior (``destination_prior``), as the
-    #: active population row's training chose it
-    user_trust_trips: float = USER_TRUST_TRIPS
+    #: the destination prior's bandwidth and weight of a driver's own ends, as the active population row's
+    #: training chose them
+    prior_choice: PriorChoice = field(default_factory=PriorChoice)
 
     @property
     def weights(self) -> ServedWeights:
@@ -405,11 +405,12 @@ class Predictor:
             max_bytes=int(live_memory_mb * 2**20),
         )
         self._ends: LRU[tuple[int, int, int, int], NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
-        self._lengths: LRU[tuple[int, int, int, int], TripLengthPrior] = LRU(8, "trip_lengths", on_cache_lookup)
-        self._densities: LRU[tuple[int, int, int, int], NDArray[np.float64]] = LRU(8, "end_densities", on_cache_lookup)
-        #: users' destination priors before the trip-length term (~0.3 MB each on Porto; 32 MB in all)
-        self._priors: LRU[tuple[tuple[int, int, int, int], tuple[int, int, int, int], float], NDArray[np.float64]] = (
-            LRU(1024, "destination_priors", on_cache_lookup, weigh=lambda prior: prior.nbytes, max_bytes=32 * 2**20)
+        self._population_priors: LRU[tuple[EndsKey, PriorChoice], PopulationPrior] = LRU(
+            8, "population_priors", on_cache_lookup
+        )
+        #: users' destination priors before the trip-length term (one float per segment each; 32 MB in all)
+        self._priors: LRU[tuple[EndsKey, EndsKey, PriorChoice], NDArray[np.float64]] = LRU(
+            1024, "destination_priors", on_cache_lookup, weigh=lambda prior: prior.nbytes, max_bytes=32 * 2**20
         )
         self._live_locks: LRU[str, threading.Lock] = LRU(trips_capacity, "live_lock")
         self._times: LRU[tuple[int, int | None, tuple[int, ...]], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
@@ -614,10 +615,10 @@ class Predictor:
         if not effect.empty:
             weights = self._weights_with(served, weights, effect)
         served.lend_landmarks(weights.planner)
-        trust = self.serving.get(
-            session, ("user_trust", row.id), lambda: queries.destination_user_trust(session, network_id=row.id)
+        choice = self.serving.get(
+            session, ("prior_choice", row.id), lambda: queries.destination_prior_choice(session, network_id=row.id)
         )
-        return Resolved(served, weights, served_from, effect, times_id, USER_TRUST_TRIPS if trust is None else trust)
+        return Resolved(served, weights, served_from, effect, times_id, choice)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
         """The effect of the network's incidents in force now: those not yet ended are kept per serving
@@ -802,28 +803,23 @@ class Predictor:
         user: str | None,
         origin: int,
         incidents: IncidentEffect | None = None,
-        user_trust_trips: float = USER_TRUST_TRIPS,
+        choice: PriorChoice | None = None,
     ) -> NDArray[np.float64]:
-        """(m,) P(g | origin, user): past trip ends (the user's, weighed at ``user_trust_trips``, and everyone's)
-        times how far trips go; none on a segment the ``incidents`` close."""
+        """(m,) P(g | origin, user): the ``PopulationPrior`` of everyone's stored whole trips under ``choice`` (the
+        training's, ``Resolved.prior_choice``), the user's own ends added; none on a segment the ``incidents``
+        close."""
+        choice = choice or PriorChoice()
         keys = queries.trip_end_keys(session, network_id=served.row_id, user=user)  # one query for both
         key, everyone = self._trip_ends(session, served.row_id, None, keys)
-        # Everyone's smoothed trip ends are the same for every request: kept, keyed like everyone's trip ends.
-        density = self._densities.get_or_create(key, lambda: kernel_density(served.segments, everyone[:, 1]))
+        # Everyone's part is the same for every request: kept, keyed like everyone's trip ends.
+        population = self._population_priors.get_or_create(
+            (key, choice),
+            lambda: PopulationPrior(served.network, served.segments, everyone[:, 0], everyone[:, 1], choice),
+        )
         user_key, own = self._trip_ends(session, served.row_id, user, keys)
         # The user's prior changes when their trips or everyone's do: kept under both keys.
-        prior = self._priors.get_or_create(
-            (user_key, key, user_trust_trips),
-            lambda: destination_prior(
-                served.network, served.segments, own[:, 1], everyone[:, 1], population_density=density,
-                user_trust_trips=user_trust_trips,
-            ),
-        )  # fmt: skip
-        # Keyed like everyone's trip ends, so it is rebuilt exactly when they change.
-        length = self._lengths.get_or_create(
-            key, lambda: TripLengthPrior(served.segments, everyone[:, 0], everyone[:, 1])
-        )
-        out = length.apply(prior, origin)
+        prior = self._priors.get_or_create((user_key, key, choice), lambda: population.for_user(own[:, 1]))
+        out = population.for_trip(prior, origin)
         effect = incidents
         if effect is not None and not effect.empty and effect.closed.any():
             open_roads = np.where(effect.closed, 0.0, out)  # no trip ends on a closed road
@@ -845,7 +841,7 @@ class Predictor:
             raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
         started = time.perf_counter()
         origin = int(path[0])
-        prior = self.prior(session, served, user, origin, resolved.incidents, resolved.user_trust_trips)
+        prior = self.prior(session, served, user, origin, resolved.incidents, resolved.prior_choice)
         tracker = DestinationTracker(resolved.weights.solver, prior, origin)
         probability = tracker.probability(int(path[-1]))
         guess = best_guess(served.segments, probability)
@@ -912,7 +908,7 @@ class Predictor:
         # The posterior is a function of the points alone: the trip's origin is where its path starts now
         # (more points can move the matched start), so that any server, whichever points it saw, answers alike.
         if state.tracker is None or state.tracker.origin != origin:
-            prior = self.prior(session, served, user, origin, resolved.incidents, resolved.user_trust_trips)
+            prior = self.prior(session, served, user, origin, resolved.incidents, resolved.prior_choice)
             state.tracker = DestinationTracker(weights.solver, prior, origin)
             state.tracker.probability(current)  # its vectors, all of them, before it is weighed
             self._live.put(trip_id, state)  # weighed again: the cache's bytes count the new tracker

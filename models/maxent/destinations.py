@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -30,6 +30,8 @@ from models.network.roads import RoadNetwork
 USER_TRUST_TRIPS = 5.0
 OPEN_WORLD = 0.05
 KERNEL_M = 250.0
+#: the kernel bandwidths (m) ``choose_bandwidth`` picks from
+BANDWIDTH_CANDIDATES: tuple[float, ...] = (250.0, 500.0, 1000.0)
 
 
 class SegmentIndex:
@@ -115,7 +117,7 @@ def destination_prior(
         raise ValueError("user_trust_trips must be positive")
     n_user = float(user_ends.shape[0])
     trust = n_user / (n_user + user_trust_trips) if math.isfinite(user_trust_trips) else 0.0
-    seen = trust * kernel_density(index, user_ends, bandwidth_m)
+    seen = trust * kernel_density(index, user_ends, bandwidth_m) if trust > 0.0 else np.zeros(index.xy.shape[0])
     if population_density is None:
         population_density = kernel_density(index, population_ends, bandwidth_m)
     seen += (1.0 - trust) * population_density
@@ -318,27 +320,48 @@ class TripLengthPrior:
         return out
 
 
+def held_out_ends(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """(kept, held) indices of n trips in time order: every fourth trip is held out, so the held-out ends
+    spread over the whole period and over every driver with four trips or more; nothing is held out below
+    8 trips (too few to tell the candidates apart)."""
+    order = np.arange(n, dtype=np.int64)
+    if n < 8:
+        return order, order[:0]
+    held = order % 4 == 3
+    return order[~held], order[held]
+
+
+def evenly_spaced(n: int, at_most: int) -> NDArray[np.int64]:
+    """Indices of at most ``at_most`` of n items, evenly spaced (all of them when n ≤ at_most)."""
+    if n <= at_most:
+        return np.arange(n, dtype=np.int64)
+    return np.unique(np.linspace(0, n - 1, at_most).round().astype(np.int64))
+
+
 def choose_bandwidth(
     network: RoadNetwork,
     index: SegmentIndex,
-    ends: NDArray[np.int64],
-    rng: np.random.Generator,
+    train_origins: NDArray[np.int64],
+    train_ends: NDArray[np.int64],
+    held_origins: NDArray[np.int64],
+    held_ends: NDArray[np.int64],
     *,
-    candidates: tuple[float, ...] = (250.0, 500.0, 1000.0),
-    holdout: float = 0.25,
-) -> float:
-    """The kernel bandwidth (of ``candidates``) under which a held-out share of trip ends is likeliest under
-    the prior built from the rest; the smallest candidate when there are too few ends to tell."""
-    if ends.shape[0] < 8:
-        return float(candidates[0])
-    order = rng.permutation(ends.shape[0])
-    n_out = max(1, int(holdout * ends.shape[0]))
-    held, kept = ends[order[:n_out]], ends[order[n_out:]]
-    none = np.zeros(0, dtype=np.int64)
-    scores = [
-        float(np.log(destination_prior(network, index, none, kept, bandwidth_m=b)[held]).mean()) for b in candidates
-    ]
-    return float(candidates[int(np.argmax(scores))])
+    candidates: Sequence[float] = BANDWIDTH_CANDIDATES,
+) -> tuple[float, dict[float, float]]:
+    """The kernel bandwidth (of ``candidates``) under which held-out trips' ends are likeliest given their
+    origins, under everyone's training ends times the trip-length term; the smallest candidate when nothing is
+    held out. Returns the choice and every candidate's mean held-out log-probability."""
+    if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
+        return float(candidates[0]), {}
+    length = TripLengthPrior(index, train_origins, train_ends)
+    scores = {}
+    for bandwidth in candidates:
+        prior = destination_prior(network, index, train_ends[:0], train_ends, bandwidth_m=bandwidth)
+        total = 0.0
+        for origin, end in zip(held_origins, held_ends, strict=True):
+            total += math.log(max(float(length.apply(prior, int(origin))[int(end)]), 1e-300))
+        scores[float(bandwidth)] = total / held_ends.shape[0]
+    return max(scores, key=lambda b: scores[b]), scores
 
 
 #: the weights a driver's own past ends may get against everyone's (``destination_prior``'s ``user_trust_trips``):
@@ -401,10 +424,8 @@ def choose_user_trust(
     ``max_held`` held-out trips, evenly spaced, are scored (each costs a pass over the segments)."""
     if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
         return USER_TRUST_TRIPS, {}
-    if held_ends.shape[0] > max_held:
-        keep = np.unique(np.linspace(0, held_ends.shape[0] - 1, max_held).round().astype(np.int64))
-        held_origins, held_ends = held_origins[keep], held_ends[keep]
-        held_users = [held_users[i] for i in keep]
+    keep = evenly_spaced(held_ends.shape[0], max_held)
+    held_origins, held_ends, held_users = held_origins[keep], held_ends[keep], [held_users[i] for i in keep]
     log_p = end_log_probabilities(
         network, index, train_ends, train_users, held_origins, held_ends, held_users, candidates,
         bandwidth_m=bandwidth_m, length=length,
@@ -413,11 +434,85 @@ def choose_user_trust(
     return max(scores, key=lambda t: scores[t]), scores
 
 
+@dataclass(frozen=True)
+class PriorChoice:
+    """The destination prior's hyperparameters: the kernel ``bandwidth_m`` and the weight of a driver's own ends
+    (``user_trust_trips``, ∞ for everyone's alone). Chosen once, by ``choose_prior`` in the training job, and
+    stored with the population's weights row, so the server and ``procab evaluate`` build the same prior.
+    ``held_out``: the candidates' mean held-out log-probabilities, by ``"bandwidth_m=…"`` / ``"trust=…"``."""
+
+    bandwidth_m: float = KERNEL_M
+    user_trust_trips: float = USER_TRUST_TRIPS
+    held_out: dict[str, float] = field(default_factory=dict, compare=False, hash=False)
+
+
+def choose_prior(
+    network: RoadNetwork,
+    index: SegmentIndex,
+    origins: NDArray[np.int64],
+    ends: NDArray[np.int64],
+    users: Sequence[Hashable],
+    *,
+    max_held: int = 2000,
+) -> PriorChoice:
+    """The ``PriorChoice`` for trips in time order ((n,) origin and end segments, their drivers): every fourth
+    trip held out (``held_out_ends``), the bandwidth chosen on everyone's ends (``choose_bandwidth``), then
+    the weight of a driver's own ends at that bandwidth (``choose_user_trust``), both with the trip-length
+    term, as served. At most ``max_held`` held-out trips, evenly spaced, are scored (each costs a pass over
+    the segments per candidate)."""
+    kept, held = held_out_ends(ends.shape[0])
+    held = held[evenly_spaced(held.shape[0], max_held)]
+    if held.shape[0] == 0:
+        return PriorChoice()
+    users_arr = np.asarray(users, dtype=object)
+    bandwidth, by_bandwidth = choose_bandwidth(network, index, origins[kept], ends[kept], origins[held], ends[held])
+    trust, by_trust = choose_user_trust(
+        network, index, ends[kept], users_arr[kept].tolist(), origins[held], ends[held], users_arr[held].tolist(),
+        bandwidth_m=bandwidth, length=TripLengthPrior(index, origins[kept], ends[kept]),
+    )  # fmt: skip
+    held_out = {f"bandwidth_m={b:g}": v for b, v in by_bandwidth.items()}
+    held_out.update({f"trust={t:g}": v for t, v in by_trust.items()})
+    return PriorChoice(bandwidth, trust, held_out)
+
+
+class PopulationPrior:
+    """Everyone's part of the destination prior, built once from (n,) stored trips' origins and ends under a
+    ``PriorChoice``: their smoothed ends (the kernel density) and how far they went (``TripLengthPrior``).
+    ``for_user`` adds a driver's own ends; ``for_trip`` the trip-length term of one origin. The server and
+    ``procab evaluate`` both build their priors here."""
+
+    def __init__(
+        self,
+        network: RoadNetwork,
+        index: SegmentIndex,
+        origins: NDArray[np.int64],
+        ends: NDArray[np.int64],
+        choice: PriorChoice,
+    ) -> None:
+        self.network, self.index, self.ends, self.choice = network, index, ends, choice
+        self.density = kernel_density(index, ends, choice.bandwidth_m)
+        self.length = TripLengthPrior(index, origins, ends)
+
+    def for_user(self, user_ends: NDArray[np.int64]) -> NDArray[np.float64]:
+        """(m,) P(g) of a driver whose own past trips ended at ``user_ends`` (everyone's ends alone when empty)."""
+        return destination_prior(
+            self.network, self.index, user_ends, self.ends, bandwidth_m=self.choice.bandwidth_m,
+            population_density=self.density, user_trust_trips=self.choice.user_trust_trips,
+        )  # fmt: skip
+
+    def for_trip(self, user_prior: NDArray[np.float64], origin: int) -> NDArray[np.float64]:
+        """(m,) P(g | origin) ∝ P(g) h(|origin − g|) from a ``for_user`` prior."""
+        return self.length.apply(user_prior, origin)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.density.nbytes + self.length.density.nbytes + self.ends.nbytes)
+
+
 class FittedDestinationPrior:
-    """The destination prior learned from training trips, as ``evaluate``'s destination models share it:
-    ``destination_prior`` over the trips' ends with the bandwidth ``choose_bandwidth`` picks, times the
-    ``TripLengthPrior`` of their origins and ends. ``paths``: (n_i,) segment paths; ``users[i]`` owns
-    path i."""
+    """The destination prior learned from training trips, as ``evaluate``'s destination models share it: the
+    ``PopulationPrior`` of the trips under ``choose_prior``'s choice (or the one given, as a training run stored
+    it), each driver's own ends added. ``paths``: (n_i,) segment paths in time order; ``users[i]`` owns path i."""
 
     def __init__(
         self,
@@ -426,48 +521,31 @@ class FittedDestinationPrior:
         paths: Sequence[NDArray[np.int64]],
         users: Sequence[Hashable],
         *,
-        seed: int = 0,
-        user_trust_trips: float | None = None,
+        choice: PriorChoice | None = None,
     ) -> None:
-        self.network, self.index = network, index
-        self.origins = np.array([path[0] for path in paths], dtype=np.int64)
+        self.index = index
+        origins = np.array([path[0] for path in paths], dtype=np.int64)
         self.ends = np.array([path[-1] for path in paths], dtype=np.int64)
         self.users = np.asarray(users, dtype=object)
-        rng = np.random.default_rng(seed)
-        self.bandwidth_m = choose_bandwidth(network, index, self.ends, rng)
-        self.length = TripLengthPrior(index, self.origins, self.ends)
-        self.user_trust_scores: dict[float, float] = {}
-        if user_trust_trips is None:  # chosen as a training job chooses it: on a held-out share of the trips
-            user_trust_trips = USER_TRUST_TRIPS
-            if self.ends.shape[0] >= 8:
-                order = rng.permutation(self.ends.shape[0])
-                held, kept = order[: max(1, self.ends.shape[0] // 4)], order[self.ends.shape[0] // 4 :]
-                user_trust_trips, self.user_trust_scores = choose_user_trust(
-                    network, index, self.ends[kept], self.users[kept].tolist(), self.origins[held], self.ends[held],
-                    self.users[held].tolist(), bandwidth_m=self.bandwidth_m,
-                    length=TripLengthPrior(index, self.origins[kept], self.ends[kept]),
-                )  # fmt: skip
-        self.user_trust_trips = user_trust_trips
-        self._population_density: NDArray[np.float64] | None = None
+        self.choice = choice if choice is not None else choose_prior(network, index, origins, self.ends, users)
+        self.population = PopulationPrior(network, index, origins, self.ends, self.choice)
         self._by_user: dict[Hashable, NDArray[np.float64]] = {}  # each user's P(g) before the trip length
+
+    @property
+    def bandwidth_m(self) -> float:
+        return self.choice.bandwidth_m
+
+    @property
+    def user_trust_trips(self) -> float:
+        return self.choice.user_trust_trips
 
     def for_trip(self, origin: int, user: Hashable) -> NDArray[np.float64]:
         """(m,) P(g | origin, user) before any of the trip is seen."""
         prior = self._by_user.get(user)
         if prior is None:
-            if self._population_density is None:
-                self._population_density = kernel_density(self.index, self.ends, self.bandwidth_m)
             user_ends = self.ends[self.users == user] if self.users.size else self.ends[:0]
-            prior = destination_prior(
-                self.network,
-                self.index,
-                user_ends,
-                self.ends,
-                bandwidth_m=self.bandwidth_m,
-                population_density=self._population_density,
-                user_trust_trips=self.user_trust_trips,
-            )
+            prior = self.population.for_user(user_ends)
             if len(self._by_user) >= 4096:  # bounded: a long evaluation sees many users
                 self._by_user.pop(next(iter(self._by_user)))
             self._by_user[user] = prior
-        return self.length.apply(prior, origin)
+        return self.population.for_trip(prior, origin)

@@ -9,6 +9,7 @@ from models.maxent.destinations import (
     TripLengthPrior,
     choose_bandwidth,
     destination_prior,
+    held_out_ends,
     kernel_density,
     places,
     point_estimate,
@@ -156,12 +157,21 @@ def test_bandwidth_is_chosen_by_held_out_ends(world):
     graph, _, index = world
     network = graph.network
     rng = np.random.default_rng(5)
-    spread = rng.integers(0, network.n_segments, 300)  # ends all over the map: wide kernels predict better
-    assert choose_bandwidth(network, index, spread, np.random.default_rng(0)) > 250.0
+    origins = rng.integers(0, network.n_segments, 1200)
+
+    def chosen(ends):
+        kept, held = held_out_ends(ends.shape[0])
+        best, scores = choose_bandwidth(network, index, origins[kept], ends[kept], origins[held], ends[held])
+        assert not scores or scores[best] == max(scores.values())
+        return best
+
+    # Ends all over the map: wide kernels predict better (enough of them that held-out noise cannot hide it)
+    spread = rng.integers(0, network.n_segments, 1200)
+    assert chosen(spread) > 250.0
     hubs = rng.choice(network.n_segments, 4, replace=False)
-    clustered = rng.choice(hubs, 300)  # a few places over and over: narrow kernels do
-    assert choose_bandwidth(network, index, clustered, np.random.default_rng(0)) == 250.0
-    assert choose_bandwidth(network, index, clustered[:5], np.random.default_rng(0)) == 250.0
+    clustered = rng.choice(hubs, 1200)  # a few places over and over: narrow kernels do
+    assert chosen(clustered) == 250.0
+    assert chosen(clustered[:5]) == 250.0
 
 
 def _expected_distance(xy, probability, y):

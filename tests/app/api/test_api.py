@@ -510,19 +510,19 @@ def test_the_destination_prior_weighs_own_ends_as_training_chose(world):
     from app.db import queries
     from app.db.tables import Network
     from app.services.predictor import Predictor
-    from models.maxent.destinations import USER_TRUST_TRIPS
+    from models.maxent.destinations import PriorChoice
 
     predictor = Predictor(world.data_dir)
     with world.factory() as session:
         network = session.get(Network, world.network_id)
         resolved = predictor.resolve(session, network, world.user)
-        stored = queries.destination_user_trust(session, network_id=world.network_id)
-        assert resolved.user_trust_trips == (USER_TRUST_TRIPS if stored is None else stored)
+        stored = queries.destination_prior_choice(session, network_id=world.network_id)
+        assert resolved.prior_choice == stored
         served = resolved.network
         origin = int(world.fresh_trips[0][0])
-        everyone = predictor.prior(session, served, "nobody", origin, user_trust_trips=math.inf)
-        alone = predictor.prior(session, served, world.user, origin, user_trust_trips=math.inf)
-        own = predictor.prior(session, served, world.user, origin, user_trust_trips=1.0)
+        everyone = predictor.prior(session, served, "nobody", origin, choice=PriorChoice(user_trust_trips=math.inf))
+        alone = predictor.prior(session, served, world.user, origin, choice=PriorChoice(user_trust_trips=math.inf))
+        own = predictor.prior(session, served, world.user, origin, choice=PriorChoice(user_trust_trips=1.0))
     np.testing.assert_allclose(alone, everyone)
     assert not np.allclose(own, everyone)  # the driver's own ends, weighed in
 

@@ -27,6 +27,41 @@ def active_ids(setup):
         return {k: v.id for k, v in queries.active_weights(session, network_id=setup.network_id).items()}
 
 
+def test_the_server_and_evaluate_build_the_same_destination_prior(training_setup):
+    """After one training run, the destination prior the server answers with (its bandwidth and weight of a
+    driver's own ends read from the stored population row) and the one ``procab evaluate``'s destination models
+    build from the same trips (``FittedDestinationPrior``, choosing for itself) are one density."""
+    from app.db.tables import Network
+    from app.services.predictor import Predictor
+    from models.maxent.destinations import FittedDestinationPrior, SegmentIndex
+
+    setup = training_setup
+    train_now(
+        setup.factory, data_dir=setup.data_dir, network_id=setup.network_id, parameters=FAST,
+        executor=LocalExecutor(1),
+    )  # fmt: skip
+    predictor = Predictor(setup.data_dir)
+    with setup.factory() as session:
+        trips = queries.training_trips(session, network_id=setup.network_id)  # oldest first
+        network = session.get(Network, setup.network_id)
+        resolved = predictor.resolve(session, network, trips[0].user)
+        served = resolved.network
+        fitted = FittedDestinationPrior(
+            served.network, SegmentIndex(served.network), [np.asarray(t.segment_path) for t in trips],
+            [t.user for t in trips],
+        )  # fmt: skip
+        assert fitted.choice == resolved.prior_choice
+        assert fitted.choice.held_out  # chosen on held-out ends, not the defaults
+        latest = {t.user: t for t in trips}  # each driver's latest trip
+        assert len(latest) == 4
+        for trip in latest.values():
+            origin = int(trip.segment_path[0])
+            resolved = predictor.resolve(session, network, trip.user)
+            served_prior = predictor.prior(session, served, trip.user, origin, choice=resolved.prior_choice)
+            np.testing.assert_allclose(served_prior, fitted.for_trip(origin, trip.user), rtol=1e-12, atol=0.0)
+            assert served_prior.sum() == pytest.approx(1.0)
+
+
 def test_a_training_run_stores_new_rows_and_activates_them_together(training_setup):
     setup = training_setup
     job_id, result = train_now(
@@ -47,15 +82,20 @@ def test_a_training_run_stores_new_rows_and_activates_them_together(training_set
     assert user.metrics["held_out_trips"] == 2 and np.isfinite(user.metrics["held_out_log_likelihood"])
     assert 0.0 <= user.metrics["route_match"] <= 1.0 and "fastest_route_match" in user.metrics
     assert population.metrics["held_out_trips"] == 8 and population.metrics["train_trips"] == 32
-    # How much a driver's own past ends count in their destination prior: chosen on the held-out ends among the
-    # candidates, and what serving reads.
-    held = population.metrics["destination_user_trust_held_out"]
-    assert set(held) == {"inf", "80", "20", "5", "1.25"}
+    # The destination prior's bandwidth and how much a driver's own past ends count: chosen on the held-out ends
+    # among the candidates, and what serving reads.
+    held = population.metrics[queries.PRIOR_HELD_OUT_METRIC]
+    assert {k for k in held if k.startswith("trust=")} == {f"trust={t}" for t in ("inf", "80", "20", "5", "1.25")}
+    assert {k for k in held if k.startswith("bandwidth_m=")} == {f"bandwidth_m={b}" for b in (250, 500, 1000)}
     chosen = population.metrics[queries.USER_TRUST_METRIC]
-    assert held["inf" if chosen is None else f"{chosen:g}"] == max(held.values())
+    bandwidth = population.metrics[queries.BANDWIDTH_METRIC]
+    assert held["trust=inf" if chosen is None else f"trust={chosen:g}"] == max(
+        v for k, v in held.items() if k.startswith("trust=")
+    )
+    assert held[f"bandwidth_m={bandwidth:g}"] == max(v for k, v in held.items() if k.startswith("bandwidth_m="))
     with setup.factory() as session:
-        served = queries.destination_user_trust(session, network_id=setup.network_id)
-    assert served == (math.inf if chosen is None else chosen)
+        served = queries.destination_prior_choice(session, network_id=setup.network_id)
+    assert served.user_trust_trips == (math.inf if chosen is None else chosen) and served.bandwidth_m == bandwidth
     # The population row carries the run's per-segment residuals; every other row names it.
     with setup.factory() as session:
         rows = [session.get(Weights, i) for i in first.values()]
