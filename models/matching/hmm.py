@@ -26,7 +26,7 @@ from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from models.kernels import _heap_pop, _heap_push
+from models.kernels.heap import heap_pop, heap_push
 from models.matching.trace import Trace
 from models.network.geo import LocalProjection
 from models.network.roads import RoadNetwork
@@ -326,14 +326,14 @@ def _route_row(
         return
     distance[source] = start
     stamp[source] = generation
-    size = _heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
+    size = heap_push(keys, items, 0, start + _lower_bound_to_targets(source, end_xy, target_xy), source)
     farthest = 0.0  # the largest distance found so far (+inf: a target not reached yet)
     for q in range(targets.shape[0]):
         farthest = max(farthest, out[q])
     while size > 0:
         f = keys[0]
         s = items[0]
-        size = _heap_pop(keys, items, size)
+        size = heap_pop(keys, items, size)
         # Every target settled: no later way in can be shorter than the smallest key left.
         if f > horizon or f >= farthest:
             break
@@ -358,7 +358,7 @@ def _route_row(
                 stamp[t] = generation
                 distance[t] = nd
                 if nd <= bound:
-                    size = _heap_push(keys, items, size, nd + _lower_bound_to_targets(t, end_xy, target_xy), t)
+                    size = heap_push(keys, items, size, nd + _lower_bound_to_targets(t, end_xy, target_xy), t)
 
 
 @njit(cache=True, nogil=True)
@@ -541,12 +541,12 @@ def _route_path(
     distance[source] = 0.0
     stamp[source] = generation
     predecessor[source] = -1
-    size = _heap_push(keys, items, 0, 0.0, source)
+    size = heap_push(keys, items, 0, 0.0, source)
     found = False
     while size > 0:
         d = keys[0]
         s = items[0]
-        size = _heap_pop(keys, items, size)
+        size = heap_pop(keys, items, size)
         if d > distance[s]:
             continue
         if d > bound:
@@ -564,7 +564,7 @@ def _route_path(
                 stamp[t] = generation
                 distance[t] = nd
                 predecessor[t] = s
-                size = _heap_push(keys, items, size, nd, t)
+                size = heap_push(keys, items, size, nd, t)
         if done:
             break
     if not found:

@@ -189,7 +189,7 @@ def test_the_heaviest_cells_holding_a_mass_are_a_sorts_prefix(seed):
     held = weight[cells]
     for share in (0.5, 0.9, 0.999, 1.0, 2.0):
         target = share * held.sum()
-        kept = kernels._heaviest_holding(cells, weight, target)
+        kept = kernels.posterior._heaviest_holding(cells, weight, target)
         assert np.unique(kept).shape[0] == kept.shape[0] and set(kept.tolist()) <= set(cells.tolist())
         left = np.setdiff1d(cells, kept)
         # a prefix of the descending order: nothing left out is heavier than what is kept
@@ -199,7 +199,7 @@ def test_the_heaviest_cells_holding_a_mass_are_a_sorts_prefix(seed):
         if left.size:
             assert total >= target * (1 - 1e-12)
         assert total - lightest < target * (1 + 1e-12)
-    assert kernels._heaviest_holding(cells[:0], weight, 1.0).shape == (0,)
+    assert kernels.posterior._heaviest_holding(cells[:0], weight, 1.0).shape == (0,)
 
 
 def test_point_estimate_minimises_the_expected_distance():

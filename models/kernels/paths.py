@@ -1,0 +1,337 @@
+"""Shortest paths over the turn graph, compiled: Dijkstra from one segment, A* to one goal and to the
+cheapest of many targets (great-circle and ALT landmark bounds), and a feasible potential for negative costs.
+Every search shares ``heap``'s binary heap and ``relax``; the matcher's searches share the heap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from models.kernels.heap import heap_pop, heap_push
+
+
+@njit(cache=True, nogil=True)
+def relax(
+    s: int,
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    distance: NDArray[np.float64],
+    settled_flag: NDArray[np.bool_],
+    predecessor_turn: NDArray[np.int64],
+    improved: NDArray[np.int64],
+) -> int:
+    """Dijkstra's relaxation of the turns out of settled segment ``s``: a cheaper way into an unsettled segment
+    updates its ``distance`` and ``predecessor_turn`` (the turn into it) and lists it in ``improved`` (room for
+    the out-degree); returns how many were listed, for the caller to push under its own bound."""
+    d = distance[s]
+    n = 0
+    for j in range(turn_offsets[s], turn_offsets[s + 1]):
+        t = turn_targets[j]
+        candidate = d + turn_cost[j]
+        if candidate < distance[t] and not settled_flag[t]:
+            distance[t] = candidate
+            predecessor_turn[t] = j
+            improved[n] = t
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def one_to_all(
+    offsets: NDArray[np.int64],
+    targets: NDArray[np.int32],
+    cost: NDArray[np.float64],
+    source: int,
+    distance: NDArray[np.float64],
+) -> None:
+    """Dijkstra from ``source`` over a CSR graph (``offsets`` (m + 1,), ``targets`` (k,), non-negative ``cost``
+    (k,)): ``distance`` (m,) ← the cheapest cost to every vertex (+inf out of reach). Binary heap with lazy
+    deletion, without the interpreter lock (scipy's ``dijkstra`` holds it: a landmark build stalled requests)."""
+    distance[:] = np.inf
+    keys = np.empty(targets.shape[0] + 1)
+    items = np.empty(targets.shape[0] + 1, dtype=np.int64)
+    settled_flag = np.zeros(distance.shape[0], dtype=np.bool_)
+    predecessor_turn = np.empty(distance.shape[0], dtype=np.int64)
+    improved = np.empty(targets.shape[0] + 1, dtype=np.int64)
+    distance[source] = 0.0
+    size = heap_push(keys, items, 0, 0.0, source)
+    while size > 0:
+        s = items[0]
+        size = heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue  # a stale heap entry
+        settled_flag[s] = True
+        for e in range(relax(s, offsets, targets, cost, distance, settled_flag, predecessor_turn, improved)):
+            t = improved[e]
+            size = heap_push(keys, items, size, distance[t], t)
+
+
+@njit(cache=True, nogil=True)
+def _haversine_rad(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
+    h = np.sin((lat2 - lat1) / 2.0) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2.0) ** 2
+    return 2.0 * 6_371_008.8 * np.arcsin(np.sqrt(min(h, 1.0)))
+
+
+@njit(cache=True, nogil=True)
+def _lower_bound(
+    s: int,
+    goal: int,
+    end_lon_rad: NDArray[np.float64],
+    end_lat_rad: NDArray[np.float64],
+    cost_per_metre: float,
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+) -> float:
+    """An admissible, consistent bound on the cost s→goal: the larger of the great-circle bound and the ALT
+    landmark bound α·max_L max(d(L, g) − d(L, s), d(s, L) − d(g, L)) + φ(s) − φ(g) (triangle inequality), the
+    landmark distances d taken under other costs (``RoutePlanner.borrow_landmarks``: α = ``landmark_scale``,
+    φ = ``landmark_shift`` (m,); under the searched costs themselves α = 1, φ = 0)."""
+    bound = 0.0
+    if cost_per_metre > 0.0:
+        bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
+    n_landmarks = from_landmark.shape[1]
+    if n_landmarks == 0:
+        return bound
+    landmarks = -np.inf
+    for landmark in range(n_landmarks):
+        ahead = from_landmark[goal, landmark] - from_landmark[s, landmark]
+        if ahead > landmarks:
+            landmarks = ahead
+        behind = to_landmark[s, landmark] - to_landmark[goal, landmark]
+        if behind > landmarks:
+            landmarks = behind
+    return max(bound, landmark_scale * landmarks + landmark_shift[s] - landmark_shift[goal])
+
+
+@njit(cache=True, nogil=True)
+def astar(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    end_lon_rad: NDArray[np.float64],
+    end_lat_rad: NDArray[np.float64],
+    cost_per_metre: float,
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+    origin: int,
+    goal: int,
+    distance: NDArray[np.float64],
+    predecessor_turn: NDArray[np.int64],
+) -> int:
+    """A* over the turn graph from ``origin`` to ``goal`` with non-negative ``turn_cost`` (k,).
+
+    Bounds (see ``_lower_bound``): cost_per_metre × great-circle distance between segment ends, admissible
+    when no turn costs less per metre of the segment it enters (0 disables it), and landmark distances
+    ``from_landmark``/``to_landmark`` (m, L), under other costs with ``landmark_scale`` and ``landmark_shift``
+    (``_lower_bound``; L may be 0). ``distance`` (m,) must arrive
+    filled with +inf and ``predecessor_turn`` (m,) with -1; on return they hold the search tree. Returns the
+    number of segments settled, or -1 when the goal cannot be reached.
+    """
+    k = turn_targets.shape[0]
+    keys = np.empty(k + 1)
+    items = np.empty(k + 1, dtype=np.int64)
+    settled_flag = np.zeros(distance.shape[0], dtype=np.bool_)
+    improved = np.empty(k + 1, dtype=np.int64)
+    distance[origin] = 0.0
+    size = heap_push(keys, items, 0, 0.0, origin)
+    settled = 0
+    while size > 0:
+        s = items[0]
+        size = heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue  # a stale heap entry
+        settled_flag[s] = True
+        settled += 1
+        if s == goal:
+            return settled
+        for e in range(
+            relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, improved)
+        ):
+            t = improved[e]
+            h = _lower_bound(
+                t, goal, end_lon_rad, end_lat_rad, cost_per_metre, from_landmark, to_landmark, landmark_scale,
+                landmark_shift,
+            )  # fmt: skip
+            size = heap_push(keys, items, size, distance[t] + h, t)
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def bound_to_set(
+    s: int,
+    floor: float,
+    to_set_from: NDArray[np.float64],
+    from_set_to: NDArray[np.float64],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+) -> float:
+    """An admissible, consistent bound on min_j (d(s, t_j) + e_j) over a set of targets with end costs e:
+    the larger of ``floor`` = min_j e_j and φ(s) + max_L max(A_L − α d(L, s), α d(s, L) − B_L), where
+    A_L = ``to_set_from[L]`` = min_j (α d(L, t_j) + e_j − φ(t_j)) and B_L = ``from_set_to[L]`` =
+    max_j (α d(t_j, L) − e_j + φ(t_j)) make ``_lower_bound``'s landmark terms hold for every j at once (a
+    minimum, and a maximum, of consistent bounds is consistent); α = ``landmark_scale``, φ = ``landmark_shift``."""
+    n_landmarks = from_landmark.shape[1]
+    if n_landmarks == 0:
+        return floor
+    landmarks = -np.inf
+    for landmark in range(n_landmarks):
+        ahead = to_set_from[landmark] - landmark_scale * from_landmark[s, landmark]
+        if ahead > landmarks:
+            landmarks = ahead
+        behind = landmark_scale * to_landmark[s, landmark] - from_set_to[landmark]
+        if behind > landmarks:
+            landmarks = behind
+    return max(floor, landmark_shift[s] + landmarks)
+
+
+@njit(cache=True, nogil=True)
+def set_bounds(
+    targets: NDArray[np.int64],
+    end_cost: NDArray[np.float64],
+    included: NDArray[np.bool_],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+    to_set_from: NDArray[np.float64],
+    from_set_to: NDArray[np.float64],
+) -> None:
+    """Into ``to_set_from`` and ``from_set_to`` (L,): ``bound_to_set``'s A_L and B_L over the ``targets`` (q,)
+    with end costs ``end_cost`` (q,) whose segment is ``included`` (m,) (the targets a search still aims at)."""
+    to_set_from[:] = np.inf
+    from_set_to[:] = -np.inf
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if not included[t]:
+            continue
+        for landmark in range(from_landmark.shape[1]):
+            ahead = landmark_scale * from_landmark[t, landmark] + end_cost[i] - landmark_shift[t]
+            to_set_from[landmark] = min(to_set_from[landmark], ahead)
+            behind = landmark_scale * to_landmark[t, landmark] - end_cost[i] + landmark_shift[t]
+            from_set_to[landmark] = max(from_set_to[landmark], behind)
+
+
+@njit(cache=True, nogil=True)
+def cheapest_to_any(
+    turn_offsets: NDArray[np.int64],
+    turn_targets: NDArray[np.int32],
+    turn_cost: NDArray[np.float64],
+    sources: NDArray[np.int64],
+    start_cost: NDArray[np.float64],
+    targets: NDArray[np.int64],
+    end_cost: NDArray[np.float64],
+    from_landmark: NDArray[np.float64],
+    to_landmark: NDArray[np.float64],
+    landmark_scale: float,
+    landmark_shift: NDArray[np.float64],
+    distance: NDArray[np.float64],
+    predecessor_turn: NDArray[np.int64],
+) -> int:
+    """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
+    ``turn_cost`` (k,), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
+    guided by landmark distances ``from_landmark``/``to_landmark`` (m, L), with ``landmark_scale`` and
+    ``landmark_shift`` as in ``_lower_bound`` (L may be 0: then it is Dijkstra), through ``bound_to_set``;
+    it stops once the smallest key in the heap (distance + bound) cannot beat the best total found.
+    ``distance`` (m,) must arrive filled with +inf and
+    ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
+    target, or -1 when none can be reached."""
+    k = turn_targets.shape[0]
+    m = distance.shape[0]
+    n_landmarks = from_landmark.shape[1]
+    keys = np.empty(k + sources.shape[0] + 1)
+    items = np.empty(k + sources.shape[0] + 1, dtype=np.int64)
+    settled_flag = np.zeros(m, dtype=np.bool_)
+    improved = np.empty(k + 1, dtype=np.int64)
+    target_of = np.full(m, -1, dtype=np.int64)
+    floor = np.inf
+    for i in range(targets.shape[0]):
+        t = targets[i]
+        if target_of[t] < 0 or end_cost[i] < end_cost[target_of[t]]:
+            target_of[t] = i
+        floor = min(floor, end_cost[i])
+    to_set_from = np.empty(n_landmarks)
+    from_set_to = np.empty(n_landmarks)
+    set_bounds(
+        targets, end_cost, target_of >= 0, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+        from_set_to,
+    )  # fmt: skip
+    size = 0
+    for i in range(sources.shape[0]):
+        s = sources[i]
+        if start_cost[i] < distance[s]:
+            distance[s] = start_cost[i]
+            h = bound_to_set(
+                s, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+            )
+            size = heap_push(keys, items, size, start_cost[i] + h, s)
+    remaining = 0
+    for t in range(m):
+        if target_of[t] >= 0:
+            remaining += 1
+    best, best_index = np.inf, -1
+    while size > 0 and remaining > 0:
+        if keys[0] >= best:
+            break
+        s = items[0]
+        size = heap_pop(keys, items, size)
+        if settled_flag[s]:
+            continue  # a stale heap entry
+        settled_flag[s] = True
+        if target_of[s] >= 0:
+            remaining -= 1
+            total = distance[s] + end_cost[target_of[s]]
+            if total < best:
+                best, best_index = total, target_of[s]
+        for e in range(
+            relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, improved)
+        ):
+            t = improved[e]
+            h = bound_to_set(
+                t, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
+            )
+            size = heap_push(keys, items, size, distance[t] + h, t)
+    return best_index
+
+
+@njit(cache=True, nogil=True)
+def feasible_potential(
+    turn_offsets: NDArray[np.int64], turn_targets: NDArray[np.int32], turn_cost: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], bool]:
+    """(m,) π with c(s→t) + π_s − π_t ≥ 0 on every turn: shortest distances from a virtual source joined to
+    every segment at cost 0, by queue-based label correction (Bellman–Ford that only rescans segments whose
+    distance fell; on road networks with few negative costs this is a few passes, not m). Returns
+    (π, False) if a cycle of negative cost exists (a segment corrected more than m times)."""
+    m = turn_offsets.shape[0] - 1
+    distance = np.zeros(m)
+    queue = np.arange(m, dtype=np.int64)  # a ring buffer holding each segment at most once
+    queued = np.ones(m, dtype=np.bool_)
+    corrections = np.zeros(m, dtype=np.int64)
+    head, size = 0, m
+    while size > 0:
+        s = queue[head]
+        head = (head + 1) % m
+        size -= 1
+        queued[s] = False
+        d = distance[s]
+        for j in range(turn_offsets[s], turn_offsets[s + 1]):
+            t = turn_targets[j]
+            nd = d + turn_cost[j]
+            if nd < distance[t] - 1e-12 * (1.0 + abs(nd)):
+                distance[t] = nd
+                corrections[t] += 1
+                if corrections[t] > m:
+                    return distance, False
+                if not queued[t]:
+                    queue[(head + size) % m] = t
+                    size += 1
+                    queued[t] = True
+    return distance, True
