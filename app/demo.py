@@ -22,9 +22,9 @@ from app.jobs.worker import train_now
 from models.evaluation.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
 from models.evaluation.metrics import route_match
 from models.maxent.destinations import DestinationTracker, SegmentIndex, destination_prior, places
+from models.maxent.graph import TurnGraph
 from models.maxent.partition import PartitionSolver
 from models.network.features import travel_time_s
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner, profile_turn_costs
 
 #: simulated trips start on 2026-07-01 (epoch seconds), one every ten minutes

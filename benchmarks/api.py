@@ -57,9 +57,9 @@ def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
     from app.io.artifacts import save_network
     from app.io.osm import read_osm
     from models.evaluation.drivers import planted_drivers
+    from models.maxent.graph import TurnGraph
     from models.maxent.margin import spectral_radius_bound
     from models.network.features import FEATURE_SET_VERSION, turn_features
-    from models.network.graph import TurnGraph
 
     osm = shared_data("porto/porto.osm.pbf")
     assert osm is not None

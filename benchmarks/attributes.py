@@ -26,9 +26,9 @@ def run(drivers: int, new: int, trips: int, segments: int, seeds: list[int], str
     from benchmarks.types import _route_match
     from models.evaluation.drivers import planted_attribute_drivers, simulate_trips
     from models.maxent.attributes import STRENGTHS, fit_attributes
+    from models.maxent.graph import TurnGraph
     from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
     from models.network.features import turn_features
-    from models.network.graph import TurnGraph
     from models.network.synthetic import synthetic_city
 
     rows: list[tuple[str, str]] = []

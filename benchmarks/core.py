@@ -25,11 +25,11 @@ from app.io.osm import read_osm
 from benchmarks.common import median_seconds, report, shared_data
 from models.evaluation.drivers import Driver, planted_drivers, simulate_trips
 from models.maxent.destinations import DestinationTracker
+from models.maxent.graph import TurnGraph
 from models.maxent.inference import destination_log_posterior
 from models.maxent.learning import MaxEntIRL, mean_log_likelihood, trip_data
 from models.maxent.partition import PartitionSolver, TurnGraphOrdering
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner
 from models.network.synthetic import synthetic_city
 

@@ -23,6 +23,7 @@ import numpy as np
 from app.jobs.executors import DaskExecutor
 from benchmarks.common import report, shared_data
 from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import (
     FitTask,
     MaxEntIRL,
@@ -33,7 +34,6 @@ from models.maxent.learning import (
     trip_data,
 )
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

@@ -30,9 +30,9 @@ def run(n_types: int, drivers: int, trips: int, segments: int, seeds: list[int],
     from models.evaluation.drivers import planted_drivers, simulate_trips
     from models.evaluation.metrics import adjusted_rand_index
     from models.maxent.driver_types import PRIOR_STRENGTH, fit_types, initial_responsibilities
+    from models.maxent.graph import TurnGraph
     from models.maxent.learning import MaxEntIRL, trip_data
     from models.network.features import turn_features
-    from models.network.graph import TurnGraph
     from models.network.synthetic import synthetic_city
 
     rows: list[tuple[str, str]] = []
@@ -122,6 +122,7 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
     and shrunk toward the posterior mean of the types' θ. Plus the posterior probability of the true type."""
     from models.evaluation.drivers import planted_drivers, simulate_trips
     from models.maxent.driver_types import driver_log_likelihoods, fit_types, type_posterior
+    from models.maxent.graph import TurnGraph
     from models.maxent.learning import (
         MaxEntIRL,
         Parents,
@@ -132,7 +133,6 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
         trip_log_likelihoods,
     )
     from models.network.features import turn_features
-    from models.network.graph import TurnGraph
     from models.network.synthetic import synthetic_city
 
     rng = np.random.default_rng(seed)

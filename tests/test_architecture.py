@@ -39,3 +39,58 @@ def test_the_slowest_first_schedule_names_test_files_that_exist():
     missing = [name for name in SLOWEST_FIRST if not (REPO / name).is_file()]
     assert not missing, f"tests/conftest.py's SLOWEST_FIRST names files that are gone: {missing}"
     assert len(set(SLOWEST_FIRST)) == len(SLOWEST_FIRST)
+
+
+#: each package's layer: a module may import only from its own package or from a lower layer, so the tree reads
+#: as the pipeline (the numerical core under the service; storage and inputs under the services that use them;
+#: the HTTP API and the CLI on top)
+LAYERS = {
+    "models.errors": 0, "models.kernels": 1, "models.network": 2, "models.matching": 3, "models.timing": 3,
+    "models.maxent": 4, "models.evaluation": 5,
+    "app.settings": 10, "app.threads": 10, "app.memory": 10, "app.web": 10,
+    "app.db": 11, "app.io": 11, "app.matching": 11, "app.auth": 12, "app.catalog": 12,
+    "app.services": 13, "app.jobs": 13, "app.evaluation": 14, "app.api": 15, "app.demo": 16, "app.cli": 17,
+}  # fmt: skip
+
+
+def package_of(module: str) -> str:
+    parts = module.split(".")
+    return "models.kernels" if parts == ["models"] else ".".join(parts[:2])
+
+
+def upward_imports(root: Path) -> list[str]:
+    """'importer → imported' for every import of a package at the importer's layer or above."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        parts = path.relative_to(root.parent).with_suffix("").parts
+        source = package_of(".".join(p for p in parts if p != "__init__"))
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            names = []
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            elif isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            for name in names:
+                if name.split(".")[0] not in ("app", "models"):
+                    continue
+                target = package_of(name)
+                if target != source and LAYERS.get(target, 99) >= LAYERS.get(source, -1):
+                    found.append(f"{path.relative_to(root.parent)}: {source} → {target}")
+    return found
+
+
+def test_imports_point_down_the_layers():
+    for root in (MODELS, MODELS.parent / "app"):
+        packages = {package_of(".".join(p.relative_to(root.parent).with_suffix("").parts)) for p in root.rglob("*.py")}
+        unplaced = sorted(p for p in packages if p not in LAYERS and p not in ("app.__init__", "models.__init__"))
+        assert not unplaced, f"give these packages a layer in LAYERS: {unplaced}"
+        assert upward_imports(root) == []
+
+
+def test_the_layer_check_catches_an_upward_import(tmp_path):
+    network = tmp_path / "models" / "network"
+    network.mkdir(parents=True)
+    (network / "graph.py").write_text(
+        "from models.maxent.partition import PartitionSolver\nfrom models import kernels\n"
+    )
+    assert upward_imports(tmp_path / "models") == ["models/network/graph.py: models.network → models.maxent"]

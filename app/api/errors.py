@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.db.queries import NotFoundError, PointConflictError, ScopeBusyError
 from app.io.artifacts import ArtifactError
 from app.services.predictor import NoSegmentError
+from app.web.build import AssetsMissingError
 from models.errors import DivergentRewardError, ProcabError
 from models.network.planning import NoRouteError
 
@@ -99,6 +100,8 @@ def _domain(exc: ProcabError) -> tuple[int, str]:
         return 409, "PointConflict"
     if isinstance(exc, DivergentRewardError):
         return 503, "InvalidWeights"
+    if isinstance(exc, AssetsMissingError):
+        return 503, "AssetsMissing"
     return 400, "InvalidValue"
 
 

@@ -26,7 +26,7 @@ from app.io.artifacts import load_network
 from app.io.traces import FORMATS, KIND_TAG, PIECE, read_traces, summarise_errors
 from app.jobs.executors import LocalExecutor
 from models.errors import ProcabError
-from models.network.graph import TurnGraph
+from models.maxent.graph import TurnGraph
 from models.timing.bands import time_zone
 
 

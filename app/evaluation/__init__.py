@@ -55,9 +55,9 @@ from models.matching.cleaning import clean_path
 from models.matching.hmm import MatchResult, SegmentGeometryIndex
 from models.matching.trace import Trace
 from models.maxent.destinations import SegmentIndex
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import FitMany
 from models.network.features import travel_time_s
-from models.network.graph import TurnGraph
 from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 from models.timing.model import fit_travel_times

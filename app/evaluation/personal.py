@@ -31,8 +31,8 @@ from models.maxent.destinations import (
     SegmentIndex,
     end_log_probabilities,
 )
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import trip_data
-from models.network.graph import TurnGraph
 from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands
 

@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 from app.matching import default_workers
 from app.threads import single_threaded_blas
 from models.errors import ProcabError
-from models.network.graph import TurnGraph
+from models.maxent.graph import TurnGraph
 
 #: told the number of tasks finished so far, and how many there are, after each one finishes
 OnDone = Callable[[int, int], None]

@@ -35,6 +35,7 @@ from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
 from models.maxent.attributes import AttributeEncoding, fit_attributes, missing_columns
 from models.maxent.destinations import PriorChoice, SegmentIndex, choose_prior
 from models.maxent.driver_types import driver_log_likelihoods, fit_driver_types, type_posterior
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import (
     MEMBER_STRENGTHS,
     STRENGTH_SAMPLE,
@@ -49,7 +50,6 @@ from models.maxent.learning import (
 from models.maxent.margin import PerronStarts, inverse_perron, spectral_radius_bound
 from models.maxent.residuals import RESIDUAL_STRENGTH, fit_with_residuals
 from models.network.features import FEATURE_SET_VERSION, travel_time_s
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner, profile_turn_costs
 
 SCOPES = ("all", "users")

@@ -54,12 +54,12 @@ from models.maxent.destinations import (
     places,
     point_estimate,
 )
+from models.maxent.graph import TurnGraph
 from models.maxent.inference import segment_visits
 from models.maxent.learning import check_margin, trip_data, trip_log_likelihoods
 from models.maxent.margin import MARGIN
 from models.maxent.partition import PartitionSolver, TurnGraphOrdering
 from models.network.features import PER_LENGTH, travel_time_s
-from models.network.graph import TurnGraph
 from models.network.planning import NoRouteError, Route, RoutePlanner, profile_turn_costs
 from models.network.roads import RoadNetwork
 from models.timing.bands import TimeBands

@@ -9,6 +9,8 @@ import shutil
 import sys
 from pathlib import Path
 
+from models.errors import ProcabError
+
 WEB = Path(__file__).resolve().parent
 VENDOR = WEB / "static" / "vendor"
 #: (source under node_modules, destination under static/vendor)
@@ -22,6 +24,10 @@ FILES: tuple[tuple[str, str], ...] = (
     ("swagger-ui-dist/oauth2-redirect.html", "swagger-ui/oauth2-redirect.html"),
     ("swagger-ui-dist/LICENSE", "swagger-ui/LICENSE"),
 )
+
+
+class AssetsMissingError(ProcabError):
+    """The map page's front-end files are not built (``make install`` builds them)."""
 
 
 def missing() -> list[str]:

@@ -11,8 +11,7 @@ from fastapi.openapi.docs import get_swagger_ui_html, get_swagger_ui_oauth2_redi
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from app.api.errors import ApiError
-from app.web.build import WEB, missing
+from app.web.build import WEB, AssetsMissingError, missing
 
 STATIC = WEB / "static"
 
@@ -20,10 +19,8 @@ STATIC = WEB / "static"
 def _assets_ready() -> None:
     absent = missing()
     if absent:
-        raise ApiError(
-            503,
-            "AssetsMissing",
-            f"the page's front-end files are not built ({absent[0]} is missing): run `make install`",
+        raise AssetsMissingError(
+            f"the page's front-end files are not built ({absent[0]} is missing): run `make install`"
         )
 
 

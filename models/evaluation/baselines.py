@@ -41,8 +41,8 @@ from models import kernels
 from models.evaluation.metrics import route_match
 from models.evaluation.predictors import LabelledTrips
 from models.maxent.destinations import FittedDestinationPrior, SegmentIndex
+from models.maxent.graph import TurnGraph
 from models.network.features import travel_time_s
-from models.network.graph import TurnGraph
 from models.network.planning import NoRouteError, RoutePlanner
 from models.network.roads import RoadNetwork
 

@@ -17,11 +17,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
+from models.maxent.graph import TurnGraph
 from models.maxent.margin import MARGIN, spectral_radius_bound
 from models.maxent.partition import PartitionSolver
 from models.network.features import free_flow_speed_kmh
 from models.network.geo import EARTH_RADIUS_M, haversine_m
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner
 from models.network.roads import RoadNetwork
 

@@ -26,9 +26,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.evaluation.scores import planned_route_matches
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, TripData, trip_log_likelihoods
 from models.maxent.residuals import fit_segment_rewards
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner
 
 #: shrinkage strengths of a driver's own θ, in trips (0: none); wide enough that the best is interior or an end

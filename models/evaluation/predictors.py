@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 from models.maxent.attributes import fit_attributes
 from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
 from models.maxent.driver_types import TypeMixture, fit_driver_types
+from models.maxent.graph import TurnGraph
 from models.maxent.inference import path_log_probability, turn_log_probabilities
 from models.maxent.learning import (
     MEMBER_STRENGTHS,
@@ -36,7 +37,6 @@ from models.maxent.learning import (
 )
 from models.maxent.partition import PartitionSolver
 from models.maxent.residuals import fit_with_residuals
-from models.network.graph import TurnGraph
 from models.network.planning import RoutePlanner
 
 

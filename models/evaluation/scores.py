@@ -28,7 +28,7 @@ from models.evaluation.metrics import (
 )
 from models.evaluation.predictors import DestinationPredictor, LabelledTrips, RoutePredictor
 from models.maxent.destinations import SegmentIndex, places, point_estimate
-from models.network.graph import TurnGraph
+from models.maxent.graph import TurnGraph
 from models.network.planning import NoRouteError, RoutePlanner
 
 Progress = Callable[[int, int], None]

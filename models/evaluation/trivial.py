@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from models.evaluation.predictors import LabelledTrips
 from models.maxent.destinations import SegmentIndex
-from models.network.graph import TurnGraph
+from models.maxent.graph import TurnGraph
 
 #: How far back along the path the heading is taken from (metres).
 HEADING_M = 300.0

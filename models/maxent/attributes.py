@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import TripData, _likelihood_terms, _score_covariance, margin_start, trip_log_likelihoods
 from models.maxent.margin import MARGIN, SAFETY, certify_shift, within
-from models.network.graph import TurnGraph
 
 #: numeric attributes are cut into at most this many quantile bands
 BANDS = 4

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import FitMany, TripData, choose_strength, fit_members, pooled_fisher, serial_fits
-from models.network.graph import TurnGraph
 
 #: strengths (in trips) a context's θ is shrunk toward the population's with: wide, so the choice is interior
 STRENGTHS = (4.0, 16.0, 64.0, 256.0, 1024.0)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from models import kernels
 from models.errors import DivergentRewardError, ProcabError
+from models.maxent.graph import TurnGraph
 from models.maxent.margin import (
     MARGIN,
     SAFETY,
@@ -40,7 +41,6 @@ from models.maxent.margin import (
 )
 from models.maxent.optimize import MinimizeResult, minimize_lbfgs
 from models.maxent.partition import HUGE, TINY, PartitionSolver
-from models.network.graph import TurnGraph
 
 #: Shrinkage strengths (in trips) a member's θ may be drawn toward its parent's with: from a few trips' worth to
 #: so many that the member's row is its parent's, so that where members do not differ the choice says so

@@ -24,10 +24,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.errors import DivergentRewardError
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, TripData, TripPairs, pair_solves
 from models.maxent.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
 from models.maxent.partition import HUGE, TINY, PartitionSolver
-from models.network.graph import TurnGraph
 
 #: Prior precision of every residual, in trips (chosen on Porto: 2 beat 8 by 1.5 points of route match).
 RESIDUAL_STRENGTH = 2.0

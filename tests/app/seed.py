@@ -12,8 +12,8 @@ from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import save_network
 from models.evaluation.drivers import planted_drivers, simulate_trips
+from models.maxent.graph import TurnGraph
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

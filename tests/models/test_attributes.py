@@ -17,9 +17,9 @@ from models.maxent.attributes import (
     fit_attribute_weights,
     fit_encoding,
 )
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

@@ -21,8 +21,8 @@ from models.evaluation.drivers import planted_drivers, simulate_trips
 from models.evaluation.predictors import LabelledTrips
 from models.evaluation.scores import score_destinations, score_routes
 from models.maxent.destinations import SegmentIndex
+from models.maxent.graph import TurnGraph
 from models.network.features import travel_time_s, turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 from tests.models.tiny import network_from_links, two_way
 

@@ -3,9 +3,9 @@ import pytest
 
 from models.evaluation.drivers import Driver, simulate_trips
 from models.maxent.context import STRENGTHS, fit_context_weights
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

@@ -14,9 +14,9 @@ from models.maxent.destinations import (
     places,
     point_estimate,
 )
+from models.maxent.graph import TurnGraph
 from models.maxent.inference import destination_log_posterior
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

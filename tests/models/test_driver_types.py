@@ -10,9 +10,9 @@ import pytest
 from models.evaluation.drivers import planted_drivers, simulate_trips
 from models.evaluation.metrics import adjusted_rand_index
 from models.maxent.driver_types import PRIOR_STRENGTH, choose_types, driver_log_likelihoods, fit_types, type_posterior
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, TripData, trip_data, trip_log_likelihoods
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 

@@ -3,6 +3,7 @@ import pytest
 
 from models.errors import DivergentRewardError
 from models.evaluation.drivers import Driver, planted_drivers, simulate_trips
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import (
     MaxEntIRL,
     NotFittedError,
@@ -16,7 +17,6 @@ from models.maxent.learning import (
 )
 from models.maxent.margin import MARGIN, margin_barrier, spectral_radius_bound
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way

@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 
+from models.maxent.graph import TurnGraph
 from models.maxent.margin import (
     MARGIN,
     inverse_perron,
@@ -16,7 +17,6 @@ from models.maxent.margin import (
     within,
 )
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from tests.models.test_partition import LINKS, SQUARE
 from tests.models.tiny import network_from_links
 

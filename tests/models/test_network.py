@@ -130,9 +130,9 @@ def test_weak_and_all_components_keep_roads_that_only_lead_out_and_unreachable_g
     """A square with a one-way road leading out of it (a sink, as at an extract's clipped edge) and one
     leading in: "strong" drops both, "weak" and "all" keep them; on the kept network Z and the destination
     posterior stay finite — a goal out of reach has probability 0, not NaN — and a route to it is refused."""
+    from models.maxent.graph import TurnGraph
     from models.maxent.inference import destination_log_posterior
     from models.network.features import turn_features
-    from models.network.graph import TurnGraph
     from models.network.planning import NoRouteError, RoutePlanner
     from models.network.roads import keep_components
     from tests.models.test_partition import LINKS, SQUARE

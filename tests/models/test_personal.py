@@ -9,10 +9,10 @@ from models.evaluation.personal import (
     paired_gain,
     summarise_signal,
 )
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import trip_data
 from models.maxent.margin import MARGIN, spectral_radius_bound
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 
 STRENGTHS = (0.0, 4.0, 64.0)

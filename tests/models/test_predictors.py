@@ -13,8 +13,8 @@ from models.evaluation.predictors import (
 )
 from models.evaluation.scores import score_destinations, score_routes
 from models.maxent.destinations import SegmentIndex
+from models.maxent.graph import TurnGraph
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.planning import NoRouteError
 from tests.models.brute import enumerate_paths
 from tests.models.tiny import network_from_links, two_way

@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 
 from models.evaluation.drivers import Driver, planted_drivers, simulate_trips
+from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
 from models.maxent.margin import MARGIN, spectral_radius_bound
 from models.maxent.residuals import entry_statistics, fit_segment_rewards, fit_with_residuals
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from models.network.synthetic import synthetic_city
 from tests.models.brute import enumerate_paths
 from tests.models.test_partition import LINKS, SQUARE

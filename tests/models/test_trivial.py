@@ -8,8 +8,8 @@ import pytest
 from models.evaluation.predictors import LabelledTrips
 from models.evaluation.trivial import CurrentPosition, DeadReckoning
 from models.maxent.destinations import SegmentIndex
+from models.maxent.graph import TurnGraph
 from models.network.features import turn_features
-from models.network.graph import TurnGraph
 from tests.models.tiny import network_from_links, two_way
 
 # A straight street of five 200 m blocks, west to east, both ways.

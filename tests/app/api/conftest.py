@@ -19,7 +19,7 @@ from app.jobs.train import TrainingParameters
 from app.jobs.worker import train_now
 from app.settings import get_settings
 from models.evaluation.drivers import path_polyline, simulate_trips
-from models.network.graph import TurnGraph
+from models.maxent.graph import TurnGraph
 from tests.app.seed import seed_drivers
 from tests.conftest import _fresh_postgres
 

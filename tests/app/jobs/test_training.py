@@ -257,9 +257,9 @@ def test_dask_batches_many_small_fits_and_keeps_their_order():
     from distributed import Client, LocalCluster
 
     from models.evaluation.drivers import planted_drivers, simulate_trips
+    from models.maxent.graph import TurnGraph
     from models.maxent.learning import FitTask, MaxEntIRL, pooled_fisher, run_fit_task, trip_data
     from models.network.features import turn_features
-    from models.network.graph import TurnGraph
     from models.network.synthetic import synthetic_city
 
     network, _ = synthetic_city(800, np.random.default_rng(5))
