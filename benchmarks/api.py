@@ -326,12 +326,12 @@ def in_process_update(data_dir: Path, url: str, traces, user: str) -> float:  # 
     predictor = Predictor(data_dir)
     times = []
     with factory() as session:
-        resolved = predictor.resolve(session, "porto", user)
+        resolved = predictor.registry.resolve(session, "porto", user)
         for k, trace in enumerate(traces[:8]):
             points = [(i, float(x), float(y), float(t)) for i, (x, y, t) in enumerate(trace.points)]
             for n in range(2, len(points) + 1):
                 started = time.perf_counter()
-                predictor.live_update(session, resolved, user, f"bench-{k}", points[:n], 5)
+                predictor.live.update(session, resolved, user, f"bench-{k}", points[:n], 5)
                 times.append(time.perf_counter() - started)
     return float(np.median(times))
 

@@ -59,7 +59,7 @@ def run(data_dir: Path, every_trip: bool = False) -> None:
     scores: dict[str, list[float]] = {k: [] for k in keys}
     wrong_origin = wrong_destination = skipped = 0
     with factory() as session:
-        network = predictor.network_row(session, None)
+        network = predictor.registry.network_row(session, None)
         trips = training_trips(session, network_id=network.id)
         held_out = trips if every_trip else split_by_time(trips, TrainingParameters()).held_out
         wanted = select(Trip.id, Trip.points, Trip.breaks).where(Trip.id.in_([t.trip_id for t in held_out]))
@@ -70,19 +70,19 @@ def run(data_dir: Path, every_trip: bool = False) -> None:
                 continue  # matched in pieces: its GPS ends are not its path's ends
             path = np.asarray(trip.segment_path, dtype=np.int64)
             first, last = points[trip.trip_id][0], points[trip.trip_id][-1]
-            resolved = predictor.resolve(session, network, trip.user)
+            resolved = predictor.registry.resolve(session, network, trip.user)
             served = resolved.network
             try:
                 origins = served.endpoints("origin", first[0], first[1])
                 destinations = served.endpoints("destination", last[0], last[1])
-                chosen = predictor.choose_endpoints(resolved, origins, destinations, "personalized")
-                fastest = predictor.choose_endpoints(resolved, origins, destinations, "fastest")
+                chosen = predictor.routing.choose_endpoints(resolved, origins, destinations, "personalized")
+                fastest = predictor.routing.choose_endpoints(resolved, origins, destinations, "fastest")
                 between = resolved.weights.planner.route(int(path[0]), int(path[-1]))
                 # What a client with the trace knows too: the heading at each end (None while standing).
                 heading_o, heading_d = _heading(points[trip.trip_id], 1), _heading(points[trip.trip_id], -1)
                 headed_o = origins if heading_o is None else served.endpoints("origin", *first[:2], bearing=heading_o)
                 headed_d = destinations if heading_d is None else served.endpoints("d", *last[:2], bearing=heading_d)
-                headed = predictor.choose_endpoints(resolved, headed_o, headed_d, "personalized")
+                headed = predictor.routing.choose_endpoints(resolved, headed_o, headed_d, "personalized")
                 fastest_between = served.fastest.route(int(path[0]), int(path[-1]))
             except (NoSegmentError, NoRouteError):
                 skipped += 1

@@ -123,9 +123,9 @@ async def _run(data_dir: Path, users: int, rounds: int) -> None:
                     answered.append(taxi)
                 await timed_call("cached", client.get, "/v1/routes", params=route_query(taxi))
                 await timed_call("fastest", client.get, "/v1/routes", params=route_query(taxi, "fastest"))
-                rows_bytes.append(predictor._weights.nbytes // max(len(predictor._weights), 1))
+                rows_bytes.append(predictor.registry._weights.nbytes // max(len(predictor.registry._weights), 1))
             round_p99.append(_ms(timed["cold"][before:], 99))
-        still_cached = answered[max(0, len(answered) - len(predictor._weights) + 1) :]  # the most recent rows
+        still_cached = answered[max(0, len(answered) - len(predictor.registry._weights) + 1) :]  # the most recent rows
         for taxi in reversed(still_cached):
             points = by_taxi[taxi][0]
             half = points[: max(2, len(points) // 2)]

@@ -85,7 +85,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         if settings.preload_networks:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
-                    predictor.warm(db, row)
+                    predictor.registry.warm(db, row)
         # What start-up made (modules, the ORM, schemas, the networks: ~235,000 objects) lives as long as the
         # process: frozen out of the collector's reach, a full collection no longer walks it (~180 ms each,
         # every time the objects kept since the last one pass a quarter of them — a live-trip load got there

@@ -91,7 +91,7 @@ def authenticate(state: AppState, db: Session, authorization: str | None) -> Cal
     started = time.perf_counter()
     digest = digest_of(key.strip())
     # Kept per serving generation: creating or revoking any key raises it, in every process at once.
-    found = state.predictor.serving.get(
+    found = state.predictor.registry.serving.get(
         db, ("key", digest), lambda: queries.find_api_key(db, digest=digest), keep_none=False
     )
     state.metrics.stage("auth", time.perf_counter() - started)

@@ -57,7 +57,7 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
     """Queue a training job (no body: retrain everything; 409 while another runs on the scope). A worker
     runs it; without one (the embedded default) this process starts one in the background."""
     body = body or RetrainIn()
-    network = state.predictor.network_row(db, body.network)
+    network = state.predictor.registry.network_row(db, body.network)
     if body.scope == "users":
         known = set(db.scalars(select(User.external_id).where(User.external_id.in_(body.users))))
         unknown = [user for user in body.users if user not in known]

@@ -64,14 +64,14 @@ def breaks_out(found: list[Break]) -> list[MatchBreak]:
 def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """Where is this partial trip going? The top-k places, P(g | trip so far) ∝ P(g) Z(x→g) / Z(o→g)."""
     who.act_for(body.user_id)
-    resolved = state.predictor.resolve(db, body.network, body.user_id)
+    resolved = state.predictor.registry.resolve(db, body.network, body.user_id)
     trace = Trace("request", np.asarray(body.points, dtype=np.float64), body.user_id)
-    found, guess, matched = state.predictor.predict_destinations(db, resolved, body.user_id, trace, body.k)
+    found, matched = state.predictor.destinations.predict(db, resolved, body.user_id, trace, body.k)
     path = matched.segments
     return answer(
         PredictOut(
-            destinations=destinations_out(found),
-            best_guess=guess,
+            destinations=destinations_out(found.places),
+            best_guess=found.best_guess,
             matched=MatchedOut(
                 segments=[int(s) for s in path],
                 current_segment=int(path[-1]) if path.size else None,
@@ -118,7 +118,7 @@ async def match(request: Request, state: StateDep, db: SessionDep, who: CallerDe
 
 def _match(raw: bytes, state: AppState, db: Session) -> MatchOut:
     body = _parse_match(raw)
-    served = state.predictor.network(state.predictor.network_row(db, body.network))
+    served = state.predictor.registry.network(state.predictor.registry.network_row(db, body.network))
     trace = Trace("request", np.asarray(body.points, dtype=np.float64))
     with served.matcher() as matcher:
         result = matcher.match(trace)

@@ -33,7 +33,7 @@ def readyz(state: StateDep) -> JSONResponse:
         checks["networks"] = ", ".join(names) if names else "none registered"
         ready &= bool(names)
         for row in rows:
-            state.predictor.network(row)  # loads (and caches) the artifact
+            state.predictor.registry.network(row)  # loads (and caches) the artifact
     except Exception as exc:  # readiness reports every failure as not ready
         checks["error"] = f"{type(exc).__name__}: {exc}"
         ready = False

@@ -49,8 +49,8 @@ def _out(row: Incident, network: str, now: datetime) -> IncidentOut:
 def create_incident(body: IncidentIn, state: StateDep, db: SessionDep, _: AdminDep) -> IncidentOut:
     """Close or slow segments (listed, or every one whose midpoint lies in a polygon) from ``starts_at``
     (default now) until ``ends_at``; the next request is served with it."""
-    network = state.predictor.network_row(db, body.network)
-    served = state.predictor.network(network)
+    network = state.predictor.registry.network_row(db, body.network)
+    served = state.predictor.registry.network(network)
     n = served.network.n_segments
     now = utc_now()
     starts = now if body.starts_at is None else datetime.fromtimestamp(body.starts_at, UTC)

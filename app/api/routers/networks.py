@@ -70,7 +70,7 @@ def list_networks(state: StateDep, db: SessionDep, _: CallerDep) -> NetworksOut:
     out = []
     for name in names:
         row = queries.get_network(db, name=name)
-        served = state.predictor.network(row)
+        served = state.predictor.registry.network(row)
         trained = db.scalar(select(ActiveWeights.weights_id).where(ActiveWeights.network_id == row.id).limit(1))
         out.append(
             NetworkOut(
@@ -104,5 +104,5 @@ def segments(
     headers = {"ETag": etag, "Cache-Control": "private, max-age=3600"}
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers=headers)
-    payload = _segments_payload(state.predictor.network(row), geometry)
+    payload = _segments_payload(state.predictor.registry.network(row), geometry)
     return Response(payload, media_type="application/json", headers=headers)

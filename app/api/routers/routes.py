@@ -67,7 +67,7 @@ def _trip_ends(
     projection onto every segment near it, filtered by the bearing when one is given)."""
     who.act_for(q.user_id)
     start, end = parse_lonlat("origin", q.origin), parse_lonlat("destination", q.destination)
-    resolved = state.predictor.resolve(db, q.network, q.user_id, need_weights=need_weights)
+    resolved = state.predictor.registry.resolve(db, q.network, q.user_id, need_weights=need_weights)
     served = resolved.network
     spread = q.bearing_range
     return (
@@ -98,15 +98,15 @@ def routes(q: Annotated[RoutesQuery, Query()], state: StateDep, db: SessionDep, 
     profile = q.profile
     resolved, origins, destinations = _trip_ends(state, db, who, q, need_weights=profile == "personalized")
     served = resolved.network
-    times = state.predictor.times(db, resolved)
+    times = state.predictor.registry.times(db, resolved)
     departure = int(time.time()) if q.depart_at is None else q.depart_at
     band = times.band(departure)
     mean_s, variance_s2 = times.moments(band)
     # The fastest profile on the band's times (its planner is built on first use: only when asked for).
     fastest = (times.fastest(band), mean_s) if profile == "fastest" else None
-    chosen = state.predictor.choose_endpoints(resolved, origins, destinations, profile, fastest)
+    chosen = state.predictor.routing.choose_endpoints(resolved, origins, destinations, profile, fastest)
     start, end = chosen.origin, chosen.destination
-    found = state.predictor.routes(resolved, chosen, profile, q.alternatives, fastest)
+    found = state.predictor.routing.routes(resolved, chosen, profile, q.alternatives, fastest)
     net = served.network
     out = []
     for route, probability in found:
@@ -150,10 +150,10 @@ def path_density(
     (``expected_visits`` per segment, seed Eq. 13), between the points on the road that the personalised
     route takes as its ends (as for ``/v1/routes``)."""
     resolved, origins, destinations = _trip_ends(state, db, who, q)
-    ends = state.predictor.choose_endpoints(resolved, origins, destinations, "personalized")
+    ends = state.predictor.routing.choose_endpoints(resolved, origins, destinations, "personalized")
     o, g = ends.origin.segment, ends.destination.segment
     served = resolved.network
-    visits = state.predictor.path_density(resolved, o, g)
+    visits = state.predictor.routing.path_density(resolved, o, g)
     shown = np.nonzero(visits >= max(q.min_probability, 1e-12))[0]
     shown = shown[np.argsort(-visits[shown])]
     features = [segment_feature(served.network, int(s), {"expected_visits": round(float(visits[s]), 6)}) for s in shown]

@@ -23,7 +23,7 @@ from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreate
 from app.db import queries
 from app.db.base import utc_now
 from app.db.tables import LiveTrip, Network
-from app.services.predictor import Resolved
+from app.services.predictor import LiveUpdate, Resolved
 from models.matching.trace import Trace
 
 router = APIRouter(prefix="/v1/trips", tags=["live trips"])
@@ -33,7 +33,7 @@ router = APIRouter(prefix="/v1/trips", tags=["live trips"])
 def start_trip(body: TripIn, state: StateDep, db: SessionDep, who: CallerDep) -> TripCreated:
     """Start a live trip for a user; stream its points to ``/v1/trips/{trip_id}/points``."""
     who.act_for(body.user_id)
-    network = state.predictor.network_row(db, body.network)
+    network = state.predictor.registry.network_row(db, body.network)
     trip_id = str(uuid.uuid4())
     queries.create_live_trip(db, trip_id=trip_id, network_id=network.id, user=body.user_id)
     db.commit()
@@ -44,7 +44,7 @@ def _trip(state: Any, db: Any, who: Any, trip_id: str) -> tuple[queries.FoundTri
     found = queries.get_live_trip(db, trip_id=trip_id)
     if not who.may_act_for(found.user):  # answered as for a trip that does not exist: ids of others stay unknown
         raise not_found(f"trip {trip_id} does not exist")
-    return found, state.predictor.network_row_by_id(db, found.network_id)
+    return found, state.predictor.registry.network_row_by_id(db, found.network_id)
 
 
 def _state(
@@ -59,19 +59,17 @@ def _state(
     resolved: Resolved | None = None,
 ) -> TripState:
     if resolved is None:
-        resolved = state.predictor.resolve(db, network, trip.user)
+        resolved = state.predictor.registry.resolve(db, network, trip.user)
     points = queries.live_points(db, trip_id=trip.id) if points is None else points
-    update: dict[str, Any] = {"current_segment": None, "destinations": [], "best_guess": None, "route": None}
-    update["path"] = []
+    update = LiveUpdate()
     if points and trip.status == "active":
-        with state.predictor.live_lock(trip.id):
-            update = state.predictor.live_update(db, resolved, trip.user, trip.id, points, k)
-    route = update["route"]
+        with state.predictor.live.lock(trip.id):
+            update = state.predictor.live.update(db, resolved, trip.user, trip.id, points, k)
+    route = update.route
     served = resolved.network
     remaining = None
-    etas = update.get("etas", {})
     if route is not None:
-        eta = etas.get(int(route.segments[-1]))
+        eta = update.etas.get(int(route.segments[-1]))
         remaining = RemainingRoute(
             segments=[int(s) for s in route.segments],
             geometry=path_geometry(served.network, route.segments, "geojson"),
@@ -89,12 +87,10 @@ def _state(
         accepted=accepted,
         ignored=ignored,
         matched=MatchedOut(
-            segments=update["path"],
-            current_segment=update["current_segment"],
-            breaks=breaks_out(update.get("breaks", [])),
+            segments=update.path, current_segment=update.current_segment, breaks=breaks_out(update.breaks)
         ),
-        destinations=destinations_out(update["destinations"], etas, float(points[-1][3]) if points else None),
-        best_guess=update["best_guess"],
+        destinations=destinations_out(update.destinations, update.etas, float(points[-1][3]) if points else None),
+        best_guess=update.best_guess,
         route=remaining,
         weights=weights_used(resolved),
         stored_trip_id=trip.stored_trip_id,
@@ -116,8 +112,8 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
     if trip.status != "active":
         raise ApiError(409, "TripEnded", f"trip {trip_id} has ended; start a new one")
     # What serves the trip, resolved before the points are stored: a refusal stores nothing.
-    resolved = state.predictor.resolve(db, network, trip.user)
-    stored = state.predictor.live_points(db, trip_id, trip.points)
+    resolved = state.predictor.registry.resolve(db, network, trip.user)
+    stored = state.predictor.live.points(db, trip_id, trip.points)
     incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
     last = stored[-1][0] if stored else -1
     if all(point[0] > last for point in incoming):  # a car's usual request: only points after the stored ones
@@ -144,7 +140,7 @@ def get_trip(
 ) -> Response:
     """The trip's points so far, its current predictions and status."""
     trip, network = _trip(state, db, who, trip_id)
-    return answer(_state(state, db, trip, network, k, points=state.predictor.live_points(db, trip_id, trip.points)))
+    return answer(_state(state, db, trip, network, k, points=state.predictor.live.points(db, trip_id, trip.points)))
 
 
 @router.post("/{trip_id}/end", response_model=TripState)
@@ -157,7 +153,7 @@ def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who
     points = queries.live_points(db, trip_id=trip_id)
     stored_id = trip.stored_trip_id
     if body.keep and len(points) >= 2:
-        served = state.predictor.network(network)
+        served = state.predictor.registry.network(network)
         trace = Trace(trip_id, np.asarray([[lon, lat, t] for _, lon, lat, t in points], dtype=np.float64), user)
         with served.matcher() as matcher:
             matched = matcher.match(trace)
@@ -177,5 +173,5 @@ def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who
     assert row is not None
     row.status, row.ended_at, row.trip_id = "ended", utc_now(), stored_id
     db.commit()
-    state.predictor.forget_trip(trip_id)
+    state.predictor.live.forget([trip_id])
     return answer(_state(state, db, replace(trip, status="ended", stored_trip_id=stored_id), network, 5))

@@ -82,7 +82,9 @@ def list_trips(
     who.act_for(user_id)
     network_id = None if network is None else queries.get_network(db, name=network).id
     rows = queries.list_user_trips(db, user=user_id, network_id=network_id, limit=limit + 1, offset=offset)
-    served = {name: state.predictor.network(queries.get_network(db, name=name)) for name in {n for _, n in rows}}
+    served = {
+        name: state.predictor.registry.network(queries.get_network(db, name=name)) for name in {n for _, n in rows}
+    }
     return StoredTripsOut(
         trips=[StoredTripOut(**_trip_out(trip, name, served[name])) for trip, name in rows[:limit]],
         next_offset=offset + limit if len(rows) > limit else None,
@@ -100,7 +102,7 @@ def get_trip(
     """One stored trip: its recorded points and its matched path (to replay it on the map page)."""
     who.act_for(user_id)
     trip, network = queries.get_user_trip(db, user=user_id, trip_id=trip_id)
-    served = state.predictor.network(queries.get_network(db, name=network))
+    served = state.predictor.registry.network(queries.get_network(db, name=network))
     path = _valid_path(trip, served)
     coordinates = [
         (round(float(p[0]), 6), round(float(p[1]), 6), None if len(p) < 3 or p[2] is None else float(p[2]))
@@ -126,8 +128,8 @@ def explained_weights(
     each as seconds of driving per unit in words ("avoids left turns: 40 s each"): a path's probability is
     ∝ exp(θ·f), so 60 θ_k / θ_time_min is what one unit of feature k costs in seconds of driving."""
     who.act_for(user_id)
-    row = state.predictor.network_row(db, network)
-    resolved = state.predictor.resolve(db, row, user_id)
+    row = state.predictor.registry.network_row(db, network)
+    resolved = state.predictor.registry.resolve(db, row, user_id)
     population_row, _ = queries.weights_for_user(db, network_id=row.id, user=None)
     active = queries.active_weights(db, network_id=row.id)
     population = active.get(("population", ""), population_row)
@@ -167,7 +169,7 @@ def driver_type(
     now — so it follows a new driver from their first trip on, without retraining (an admin key, or the
     user's own)."""
     who.act_for(user_id)
-    row = state.predictor.network_row(db, network)
+    row = state.predictor.registry.network_row(db, network)
     active = queries.active_weights(db, network_id=row.id)
     rows = sorted((w for (scope, _), w in active.items() if scope == "type"), key=lambda w: w.scope_key)
     if not rows:
@@ -176,7 +178,9 @@ def driver_type(
     log_prior = np.log(np.array([max(float(w.metrics.get("mixing_weight", 0.0)), 1e-12) for w in rows]))
     log_prior -= np.logaddexp.reduce(log_prior)
     paths = [np.asarray(t.segment_path, dtype=np.int64) for t in stored]
-    log_likelihood = state.predictor.type_log_likelihoods(db, state.predictor.network(row), rows, paths)[None, :]
+    log_likelihood = state.predictor.registry.type_log_likelihoods(
+        db, state.predictor.registry.network(row), rows, paths
+    )[None, :]
     posterior, _ = type_posterior(log_likelihood, log_prior)
     return UserTypeOut(
         user_id=user_id,

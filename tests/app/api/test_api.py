@@ -467,12 +467,12 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
     predictor = Predictor(world.data_dir)
     other = str(world.drivers[1].user)
     with world.factory() as session:
-        mine = predictor.trip_ends(session, world.network_id, world.user)
-        theirs = predictor.trip_ends(session, world.network_id, other)
-        everyone = predictor.trip_ends(session, world.network_id, None)
-        assert predictor.trip_ends(session, world.network_id, "nobody").size == 0
+        mine = predictor.destinations.trip_ends(session, world.network_id, world.user)
+        theirs = predictor.destinations.trip_ends(session, world.network_id, other)
+        everyone = predictor.destinations.trip_ends(session, world.network_id, None)
+        assert predictor.destinations.trip_ends(session, world.network_id, "nobody").size == 0
         # An unknown user has no trips, and still gets a prior (everyone's ends).
-        assert predictor.trip_ends(session, world.network_id, "nobody").shape == (0, 2)
+        assert predictor.destinations.trip_ends(session, world.network_id, "nobody").shape == (0, 2)
     assert mine.size and theirs.size and everyone.size >= mine.size + theirs.size
     assert not np.array_equal(mine, theirs)
     path = world.fresh_trips[0].tolist()
@@ -482,8 +482,8 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
             session, network=network, trips=[queries.NewTrip(world.user, "ends-test", "simulated", [], path, 1.0, 0)]
         )
     with world.factory() as session:
-        refreshed = predictor.trip_ends(session, world.network_id, world.user)
-        assert np.array_equal(predictor.trip_ends(session, world.network_id, other), theirs)
+        refreshed = predictor.destinations.trip_ends(session, world.network_id, world.user)
+        assert np.array_equal(predictor.destinations.trip_ends(session, world.network_id, other), theirs)
     # Rows are (first, last) segments of each trip.
     assert refreshed.shape == (mine.shape[0] + 1, 2)
     assert sorted(map(tuple, refreshed.tolist())) == sorted([*map(tuple, mine.tolist()), (path[0], path[-1])])
@@ -498,7 +498,7 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
             trips=[queries.NewTrip(world.user, "piece-test", "cabspotting", [], piece, 1.0, 0, kind="piece")],
         )
     with world.factory() as session:
-        assert np.array_equal(predictor.trip_ends(session, world.network_id, world.user), refreshed)
+        assert np.array_equal(predictor.destinations.trip_ends(session, world.network_id, world.user), refreshed)
         assert len(queries.training_trips(session, network_id=world.network_id, users=[world.user])) == len(mine) + 2
 
 
@@ -515,14 +515,20 @@ def test_the_destination_prior_weighs_own_ends_as_training_chose(world):
     predictor = Predictor(world.data_dir)
     with world.factory() as session:
         network = session.get(Network, world.network_id)
-        resolved = predictor.resolve(session, network, world.user)
+        resolved = predictor.registry.resolve(session, network, world.user)
         stored = queries.destination_prior_choice(session, network_id=world.network_id)
         assert resolved.prior_choice == stored
         served = resolved.network
         origin = int(world.fresh_trips[0][0])
-        everyone = predictor.prior(session, served, "nobody", origin, choice=PriorChoice(user_trust_trips=math.inf))
-        alone = predictor.prior(session, served, world.user, origin, choice=PriorChoice(user_trust_trips=math.inf))
-        own = predictor.prior(session, served, world.user, origin, choice=PriorChoice(user_trust_trips=1.0))
+        everyone = predictor.destinations.prior(
+            session, served, "nobody", origin, choice=PriorChoice(user_trust_trips=math.inf)
+        )
+        alone = predictor.destinations.prior(
+            session, served, world.user, origin, choice=PriorChoice(user_trust_trips=math.inf)
+        )
+        own = predictor.destinations.prior(
+            session, served, world.user, origin, choice=PriorChoice(user_trust_trips=1.0)
+        )
     np.testing.assert_allclose(alone, everyone)
     assert not np.allclose(own, everyone)  # the driver's own ends, weighed in
 
@@ -592,7 +598,9 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
 
     with TestClient(create_app(world.settings())) as probe:  # how big one row is here
         route(probe, users[0])
-        cached = probe.app.state.procab.predictor._weights  # the population's row (warmed at start) and the user's
+        cached = (
+            probe.app.state.procab.predictor.registry._weights
+        )  # the population's row (warmed at start) and the user's
         row_bytes = max(cached._sizes.values())
     assert row_bytes > 0
     cap_mb = 2.5 * row_bytes / 2**20
@@ -601,11 +609,11 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
         first = route(client, users[0])
         for user in users[1:]:
             route(client, user)
-            assert predictor._weights.nbytes <= cap_mb * 2**20
-        assert len(predictor._weights) == 2  # the two most recent rows
+            assert predictor.registry._weights.nbytes <= cap_mb * 2**20
+        assert len(predictor.registry._weights) == 2  # the two most recent rows
         metrics = client.get("/metrics", headers=world.headers()).text
         reported = [line for line in metrics.splitlines() if line.startswith('procab_cache_bytes{cache="weights"}')]
-        assert reported and float(reported[0].split()[-1]) == predictor._weights.nbytes
+        assert reported and float(reported[0].split()[-1]) == predictor.registry._weights.nbytes
         again = route(client, users[0])  # dropped long ago: rebuilt, same answer
         assert again["routes"][0]["segments"] == first["routes"][0]["segments"]
         assert again["routes"][0]["probability"] == pytest.approx(first["routes"][0]["probability"], rel=1e-12)
@@ -622,14 +630,14 @@ def test_startup_warms_the_population_row_and_touches_what_the_cache_may_take_wi
     assert rows > 2
     with TestClient(create_app(world.settings())) as client:
         predictor = client.app.state.procab.predictor
-        assert len(predictor._weights) == 1  # the population's (or default group's) row, before any request
-        row_bytes = predictor._weights.nbytes
-        assert predictor.pretouched == -(-rows * row_bytes // CHUNK) * CHUNK
+        assert len(predictor.registry._weights) == 1  # the population's (or default group's) row, before any request
+        row_bytes = predictor.registry._weights.nbytes
+        assert predictor.registry.pretouched == -(-rows * row_bytes // CHUNK) * CHUNK
     cap_mb = 1.5 * row_bytes / 2**20
     with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
-        assert client.app.state.procab.predictor.pretouched == -(-int(cap_mb * 2**20) // CHUNK) * CHUNK
+        assert client.app.state.procab.predictor.registry.pretouched == -(-int(cap_mb * 2**20) // CHUNK) * CHUNK
     with TestClient(create_app(world.settings(pretouch=False))) as client:
-        assert client.app.state.procab.predictor.pretouched == 0
+        assert client.app.state.procab.predictor.registry.pretouched == 0
 
 
 def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest():

@@ -131,12 +131,16 @@ def test_bad_incidents_are_refused_by_name(world, client):
 
 
 def test_a_closure_shows_in_a_live_trip_at_its_next_answer(world, client):
-    trip = world.fresh_trips[0]
-    points = world.timed_points(trip)
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
-    half = points[: len(points) // 3]
-    payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(half)]
-    first = client.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers()).json()
+    # The first trip whose answer after a third of its points has a remaining route of a few segments (where
+    # the trip most likely ends at the car, there is no route to close).
+    for trip in world.fresh_trips:
+        points = world.timed_points(trip)
+        trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        third = points[: len(points) // 3]
+        payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(third)]
+        first = client.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers()).json()
+        if first["route"] is not None and len(first["route"]["segments"]) > 3:
+            break
     assert first["route"] is not None and len(first["route"]["segments"]) > 3
     ahead = first["route"]["segments"][2]
     incident = client.post(

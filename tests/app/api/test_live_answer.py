@@ -1,20 +1,20 @@
-"""Issue 19: a live update whose car has stayed on its segment reuses the last posterior's places, guess and
+"""A live update whose car has stayed on its segment reuses the last posterior's places, guess and
 route sums (``LiveAnswer``) and answers exactly as a server that computes everything afresh."""
 
 from __future__ import annotations
 
 from app.db.tables import Network
-from app.services.predictor import Predictor
+from app.services.predictor import LiveUpdate, Predictor
 
 
-def _answer(update: dict) -> dict:
-    route = update["route"]
+def _answer(update: LiveUpdate) -> dict:
+    route = update.route
     return {
-        "current": update["current_segment"],
-        "places": [(p.segment, round(p.probability, 12), p.lon, p.lat) for p in update["destinations"]],
-        "guess": update["best_guess"],
+        "current": update.current_segment,
+        "places": [(p.segment, round(p.probability, 12), p.lon, p.lat) for p in update.destinations],
+        "guess": update.best_guess,
         "route": None if route is None else [int(s) for s in route.segments],
-        "etas": {goal: (d.mean_s, d.interval_s) for goal, d in update["etas"].items()},
+        "etas": {goal: (d.mean_s, d.interval_s) for goal, d in update.etas.items()},
     }
 
 
@@ -28,11 +28,11 @@ def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh
     kept = Predictor(world.data_dir, on_solve=lambda kind, seconds: solves.append(kind))
     with world.factory() as session:
         network = session.get(Network, world.network_id)
-        resolved = kept.resolve(session, network, world.user)
+        resolved = kept.registry.resolve(session, network, world.user)
         answers = []
         for n in range(1, len(trace) + 1):
             before = len(solves)
-            answers.append(_answer(kept.live_update(session, resolved, world.user, "trip", trace[:n], 3)))
+            answers.append(_answer(kept.live.update(session, resolved, world.user, "trip", trace[:n], 3)))
             if n > len(half):  # same segment as the point before: no new posterior, no new search
                 assert answers[-1]["current"] == answers[-2]["current"]
                 assert "destination" not in solves[before:] and "eta" not in solves[before:], solves[before:]
@@ -40,13 +40,13 @@ def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh
         # Each answer as a predictor that never saw the trip gives it (its cache holds nothing to reuse).
         for n in (len(half), len(half) + 1, len(trace)):
             afresh = Predictor(world.data_dir)
-            fresh_resolved = afresh.resolve(session, network, world.user)
+            fresh_resolved = afresh.registry.resolve(session, network, world.user)
             assert (
-                _answer(afresh.live_update(session, fresh_resolved, world.user, "trip", trace[:n], 3)) == answers[n - 1]
+                _answer(afresh.live.update(session, fresh_resolved, world.user, "trip", trace[:n], 3)) == answers[n - 1]
             )
         # Another k is another answer: computed, not reused.
         before = len(solves)
-        more = _answer(kept.live_update(session, resolved, world.user, "trip", trace, 5))
+        more = _answer(kept.live.update(session, resolved, world.user, "trip", trace, 5))
         assert "destination" in solves[before:] and len(more["places"]) >= len(answers[-1]["places"])
 
 
@@ -63,20 +63,20 @@ def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(wo
         network = session.get(Network, world.network_id)
         answers = {}
         for predictor in (roomy, tight):
-            resolved = predictor.resolve(session, network, world.user)
+            resolved = predictor.registry.resolve(session, network, world.user)
             for name, points in trips.items():
                 answers[predictor, name] = _answer(
-                    predictor.live_update(session, resolved, world.user, name, points, 3)
+                    predictor.live.update(session, resolved, world.user, name, points, 3)
                 )
         entries, held = roomy.cache_sizes()["live_trip"]
         assert entries == 2 and held == 2 * 3 * m * 8  # prior, Z(o→·) and the posterior, per trip
         entries, held = tight.cache_sizes()["live_trip"]
         assert entries == 1 and held == 3 * m * 8  # room for one: trip a was dropped
         assert answers[tight, "a"] == answers[roomy, "a"] and answers[tight, "b"] == answers[roomy, "b"]
-        resolved = tight.resolve(session, network, world.user)
+        resolved = tight.registry.resolve(session, network, world.user)
         more = trips["a"] + [(len(trips["a"]), *world.timed_points(world.fresh_trips[0])[len(trips["a"])])]
-        again = _answer(tight.live_update(session, resolved, world.user, "a", more, 3))
+        again = _answer(tight.live.update(session, resolved, world.user, "a", more, 3))
         fresh = Predictor(world.data_dir)
         assert again == _answer(
-            fresh.live_update(session, fresh.resolve(session, network, world.user), world.user, "a", more, 3)
+            fresh.live.update(session, fresh.registry.resolve(session, network, world.user), world.user, "a", more, 3)
         )

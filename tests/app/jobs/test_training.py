@@ -44,7 +44,7 @@ def test_the_server_and_evaluate_build_the_same_destination_prior(training_setup
     with setup.factory() as session:
         trips = queries.training_trips(session, network_id=setup.network_id)  # oldest first
         network = session.get(Network, setup.network_id)
-        resolved = predictor.resolve(session, network, trips[0].user)
+        resolved = predictor.registry.resolve(session, network, trips[0].user)
         served = resolved.network
         fitted = FittedDestinationPrior(
             served.network, SegmentIndex(served.network), [np.asarray(t.segment_path) for t in trips],
@@ -56,8 +56,10 @@ def test_the_server_and_evaluate_build_the_same_destination_prior(training_setup
         assert len(latest) == 4
         for trip in latest.values():
             origin = int(trip.segment_path[0])
-            resolved = predictor.resolve(session, network, trip.user)
-            served_prior = predictor.prior(session, served, trip.user, origin, choice=resolved.prior_choice)
+            resolved = predictor.registry.resolve(session, network, trip.user)
+            served_prior = predictor.destinations.prior(
+                session, served, trip.user, origin, choice=resolved.prior_choice
+            )
             np.testing.assert_allclose(served_prior, fitted.for_trip(origin, trip.user), rtol=1e-12, atol=0.0)
             assert served_prior.sum() == pytest.approx(1.0)
 

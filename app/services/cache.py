@@ -1,0 +1,78 @@
+"""The bounded in-process cache every serving service keeps its state in."""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+K = TypeVar("K")
+V = TypeVar("V")
+
+
+class LRU(Generic[K, V]):
+    """A small thread-safe least-recently-used cache that counts hits and misses. At most ``capacity``
+    entries and, with ``weigh`` (bytes of an entry), at most ``max_bytes`` in all: the least recently used go
+    first, though the entry just added always stays."""
+
+    def __init__(
+        self,
+        capacity: int,
+        name: str,
+        on_lookup: Callable[[str, bool], None] | None = None,
+        *,
+        weigh: Callable[[V], int] | None = None,
+        max_bytes: int | None = None,
+    ) -> None:
+        self.capacity, self.name = capacity, name
+        self._items: OrderedDict[K, V] = OrderedDict()
+        self._sizes: dict[K, int] = {}
+        self._lock = threading.Lock()
+        self._on_lookup = on_lookup
+        self._weigh, self.max_bytes = weigh, max_bytes
+        self.nbytes = 0
+
+    def get_or_create(self, key: K, create: Callable[[], V]) -> V:
+        with self._lock:
+            if key in self._items:
+                self._items.move_to_end(key)
+                if self._on_lookup:
+                    self._on_lookup(self.name, True)
+                return self._items[key]
+        if self._on_lookup:
+            self._on_lookup(self.name, False)
+        value = create()  # outside the lock: a slow build must not block other keys
+        self.put(key, value)
+        return value
+
+    def get(self, key: K) -> V | None:
+        with self._lock:
+            return self._items.get(key)
+
+    def values(self) -> list[V]:
+        """The entries now, least recently used first."""
+        with self._lock:
+            return list(self._items.values())
+
+    def put(self, key: K, value: V) -> None:
+        size = self._weigh(value) if self._weigh is not None else 0
+        with self._lock:
+            self.nbytes -= self._sizes.pop(key, 0)
+            self._items[key] = value
+            self._items.move_to_end(key)
+            self._sizes[key] = size
+            self.nbytes += size
+            while len(self._items) > 1 and (
+                len(self._items) > self.capacity or (self.max_bytes is not None and self.nbytes > self.max_bytes)
+            ):
+                old, _ = self._items.popitem(last=False)
+                self.nbytes -= self._sizes.pop(old, 0)
+
+    def pop(self, key: K) -> None:
+        with self._lock:
+            self._items.pop(key, None)
+            self.nbytes -= self._sizes.pop(key, 0)
+
+    def __len__(self) -> int:
+        return len(self._items)

@@ -1,0 +1,161 @@
+"""Where a trip is going: the one destination prior the server answers with (``models.maxent.destinations.
+PopulationPrior`` over the stored whole trips, under the training's ``PriorChoice``) and the one answer of a
+posterior — its top places and best single guess — that predictions and live trips share."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.db import queries
+from app.db.tables import Trip
+from app.services.cache import LRU
+from app.services.registry import NoSegmentError, Resolved, ServedNetwork
+from models.matching.hmm import MatchResult
+from models.matching.trace import Trace
+from models.maxent.destinations import (
+    DestinationTracker,
+    Place,
+    PopulationPrior,
+    PriorChoice,
+    SegmentIndex,
+    places,
+    point_estimate,
+)
+from models.timing.incidents import IncidentEffect
+
+#: a cache key of stored trip ends: (network, user id or −1 for everyone, newest trip id, trip removals)
+EndsKey = tuple[int, int, int, int]
+
+
+def best_guess(index: SegmentIndex, probability: NDArray[np.float64]) -> tuple[float, float]:
+    """(lon, lat) of the posterior's geometric median (``point_estimate``), rounded to 6 decimals."""
+    lon, lat = index.to_lonlat(point_estimate(index.xy, probability, cells=index.cells)[None, :])[0]
+    return round(float(lon), 6), round(float(lat), 6)
+
+
+@dataclass(frozen=True)
+class DestinationAnswer:
+    """What a posterior answers: its top places and its best single guess (lon, lat)."""
+
+    places: list[Place]
+    best_guess: tuple[float, float]
+
+
+class Destinations:
+    """The destination prior (cached per network, user and stored trips) and the posterior's answer."""
+
+    def __init__(
+        self,
+        on_cache_lookup: Callable[[str, bool], None] | None = None,
+        on_solve: Callable[[str, float], None] | None = None,
+    ) -> None:
+        self._ends: LRU[EndsKey, NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._population_priors: LRU[tuple[EndsKey, PriorChoice], PopulationPrior] = LRU(
+            8, "population_priors", on_cache_lookup
+        )
+        #: users' destination priors before the trip-length term (one float per segment each; 32 MB in all)
+        self._priors: LRU[tuple[EndsKey, EndsKey, PriorChoice], NDArray[np.float64]] = LRU(
+            1024, "destination_priors", on_cache_lookup, weigh=lambda prior: prior.nbytes, max_bytes=32 * 2**20
+        )
+        self._on_solve = on_solve or (lambda kind, seconds: None)
+
+    def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
+        """(n, 2) first and last segments of the stored trips of a user (None: everyone's), cached until a
+        newer trip arrives."""
+        return self._trip_ends(session, network_id, user)[1]
+
+    def _trip_ends(
+        self, session: Session, network_id: int, user: str | None, keys: queries.TripEndKeys | None = None
+    ) -> tuple[tuple[int, int, int, int], NDArray[np.int64]]:
+        """The cache key (network, user id or −1 for everyone, newest trip id, the network's trip removals — a
+        deletion raises it, so every process sees it) and the (n, 2) trip ends. ``keys``: already read."""
+        keys = keys or queries.trip_end_keys(session, network_id=network_id, user=user)
+        user_id, newest = -1, keys.newest  # everyone
+        if user is not None:
+            if keys.user_id is None:
+                return (network_id, -2, 0, 0), np.zeros((0, 2), dtype=np.int64)
+            user_id, newest = keys.user_id, keys.newest_of_user
+
+        def load() -> NDArray[np.int64]:
+            # Built on a miss only: the expression alone (three comparisons) cost ~0.3 ms per prior on a hit.
+            query = select(Trip.segment_path).where(Trip.network_id == network_id, Trip.kind == "trip")
+            if user_id >= 0:
+                query = query.where(Trip.user_id == user_id)
+            pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
+            return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+        key = (network_id, user_id, int(newest), int(keys.removed))
+        return key, self._ends.get_or_create(key, load)
+
+    def prior(
+        self,
+        session: Session,
+        served: ServedNetwork,
+        user: str | None,
+        origin: int,
+        incidents: IncidentEffect | None = None,
+        choice: PriorChoice | None = None,
+    ) -> NDArray[np.float64]:
+        """(m,) P(g | origin, user): the ``PopulationPrior`` of everyone's stored whole trips under ``choice`` (the
+        training's, ``Resolved.prior_choice``), the user's own ends added; none on a segment the ``incidents``
+        close."""
+        choice = choice or PriorChoice()
+        keys = queries.trip_end_keys(session, network_id=served.row_id, user=user)  # one query for both
+        key, everyone = self._trip_ends(session, served.row_id, None, keys)
+        # Everyone's part is the same for every request: kept, keyed like everyone's trip ends.
+        population = self._population_priors.get_or_create(
+            (key, choice),
+            lambda: PopulationPrior(served.network, served.segments, everyone[:, 0], everyone[:, 1], choice),
+        )
+        user_key, own = self._trip_ends(session, served.row_id, user, keys)
+        # The user's prior changes when their trips or everyone's do: kept under both keys.
+        prior = self._priors.get_or_create((user_key, key, choice), lambda: population.for_user(own[:, 1]))
+        out = population.for_trip(prior, origin)
+        effect = incidents
+        if effect is not None and not effect.empty and effect.closed.any():
+            open_roads = np.where(effect.closed, 0.0, out)  # no trip ends on a closed road
+            total = open_roads.sum()
+            if total > 0:
+                out = open_roads / total
+        return out
+
+    def tracker(self, session: Session, resolved: Resolved, user: str | None, origin: int) -> DestinationTracker:
+        """The posterior of a trip that started at segment ``origin`` (Z(o→·) solved once, here), under the
+        resolved weights and the user's prior."""
+        prior = self.prior(session, resolved.network, user, origin, resolved.incidents, resolved.prior_choice)
+        return DestinationTracker(resolved.weights.solver, prior, origin)
+
+    def answer(
+        self, served: ServedNetwork, tracker: DestinationTracker, current: int, k: int, *, timed: bool = True
+    ) -> DestinationAnswer:
+        """The posterior's top-``k`` places and best guess with the car on segment ``current`` (seed Eq. 15);
+        ``timed``: reported to ``on_solve`` as a destination solve (else the caller times it)."""
+        started = time.perf_counter()
+        posterior = tracker.probability(current)
+        guess = best_guess(served.segments, posterior)
+        if timed:
+            self._on_solve("destination", time.perf_counter() - started)
+        return DestinationAnswer(places(served.segments, posterior, k), guess)
+
+    def predict(
+        self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
+    ) -> tuple[DestinationAnswer, MatchResult]:
+        """The answer for a partial trip (stateless: matched and solved from scratch), and its match."""
+        served = resolved.network
+        with served.matcher() as matcher:
+            matched = matcher.match(trace)
+        path = matched.segments
+        if path.shape[0] == 0:
+            raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
+        started = time.perf_counter()
+        tracker = self.tracker(session, resolved, user, int(path[0]))
+        found = self.answer(served, tracker, int(path[-1]), k, timed=False)
+        self._on_solve("destination", time.perf_counter() - started)
+        return found, matched

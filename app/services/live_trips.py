@@ -1,0 +1,260 @@
+"""Live trips: each trip's online matcher and destination posterior, advanced point by point, and the
+typed ``LiveUpdate`` a points request answers with.
+
+Per live trip (bounded by count and bytes; a miss rebuilds from the stored points, so any worker can serve any
+trip): its online matcher's Viterbi state and its destination tracker (Z(o→·) once per trip, one Z(x→·) per
+new segment), and the last answer, kept while the car stays on one segment.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy.orm import Session
+
+from app.db import queries
+from app.services.cache import LRU
+from app.services.destinations import Destinations
+from app.services.registry import Registry, Resolved
+from app.services.times import Duration, ServedTimes
+from models.matching.hmm import Break, OnlineMatcher
+from models.maxent.destinations import DestinationTracker, Place
+from models.network.planning import Route, RoutePlanner
+from models.timing.durations import Pace
+
+#: live trips get remaining times to this many of their top places (one route search each)
+ETA_PLACES = 5
+#: a live trip's point: (seq, lon, lat, t)
+LivePoint = tuple[int, float, float, float]
+
+
+@dataclass
+class LiveState:
+    """A live trip's cached state: the stored points it has seen (seq, lon, lat, t; by seq), its matcher and
+    tracker."""
+
+    weights_id: int
+    points: list[LivePoint]
+    matcher: OnlineMatcher
+    tracker: DestinationTracker | None = None
+    incidents: tuple[int, ...] = ()
+    answer: LiveAnswer | None = None  # the last update's places, guess and route sums (``LiveAnswer.serves``)
+
+    @property
+    def points_seen(self) -> int:
+        return len(self.points)
+
+    @property
+    def nbytes(self) -> int:
+        """What the trip holds that grows with the network: its tracker's vectors (its points and Viterbi
+        state are small beside them)."""
+        return 0 if self.tracker is None else self.tracker.nbytes
+
+
+@dataclass(frozen=True)
+class LiveAnswer:
+    """What a live update computed from where the car is — the posterior's places and best guess, the route
+    sums to the places and the remaining route — kept with what it was computed from. A car stays on one
+    segment over several updates (stopped, or slow: 39 % of the updates of 32 Porto taxi trips at 15 s): the
+    same tracker (origin, weights, incidents) and the same current segment give the same posterior, and the
+    same band the same sums; only the pace, from the elapsed time, is new (``ServedTimes.at_pace``)."""
+
+    tracker: DestinationTracker
+    current: int
+    k: int
+    times: ServedTimes
+    band: int | None
+    planner: RoutePlanner
+    places: list[Place]
+    best_guess: tuple[float, float]
+    goals: list[int]
+    sums: NDArray[np.float64]
+    route: Route | None
+
+    def serves(
+        self,
+        tracker: DestinationTracker,
+        current: int,
+        k: int,
+        times: ServedTimes,
+        band: int | None,
+        planner: RoutePlanner,
+    ) -> bool:
+        return (
+            self.tracker is tracker
+            and self.current == current
+            and self.k == k
+            and self.times is times
+            and self.band == band
+            and self.planner is planner
+        )
+
+
+@dataclass(frozen=True)
+class LiveUpdate:
+    """What a live trip's points say now: where the car is matched (``current_segment``, None before any point
+    matches), the matched ``path`` and where it broke, the top places with their remaining times (``etas``, by
+    place segment), the best single guess and the remaining route to the most likely place."""
+
+    current_segment: int | None = None
+    path: list[int] = field(default_factory=list)
+    breaks: list[Break] = field(default_factory=list)
+    destinations: list[Place] = field(default_factory=list)
+    best_guess: tuple[float, float] | None = None
+    route: Route | None = None
+    etas: dict[int, Duration] = field(default_factory=dict)
+
+
+class LiveTrips:
+    """The live trips one process has seen. Thread-safe; ``lock`` serialises the updates of one trip."""
+
+    def __init__(
+        self,
+        registry: Registry,
+        destinations: Destinations,
+        *,
+        capacity: int = 4096,
+        memory_mb: float = 1024.0,
+        on_cache_lookup: Callable[[str, bool], None] | None = None,
+        on_solve: Callable[[str, float], None] | None = None,
+    ) -> None:
+        self.registry, self.destinations = registry, destinations
+        self._live: LRU[str, LiveState] = LRU(
+            capacity, "live_trip", on_cache_lookup, weigh=lambda state: state.nbytes, max_bytes=int(memory_mb * 2**20)
+        )
+        self._locks: LRU[str, threading.Lock] = LRU(capacity, "live_lock")
+        self._on_solve = on_solve or (lambda kind, seconds: None)
+
+    @contextmanager
+    def lock(self, trip_id: str) -> Iterator[None]:
+        """Serialises updates of one live trip inside this process."""
+        lock = self._locks.get_or_create(trip_id, threading.Lock)
+        with lock:
+            yield
+
+    def update(
+        self,
+        session: Session,
+        resolved: Resolved,
+        user: str | None,
+        trip_id: str,
+        points: Sequence[LivePoint],
+        k: int,
+    ) -> LiveUpdate:
+        """Advance a live trip to all its stored ``points`` (seq, lon, lat, t), sorted by seq: only the new
+        ones are matched when the cache holds the trip, otherwise it is rebuilt from all of them."""
+        state, current, path = self._matched(resolved, trip_id, points)
+        if current is None:
+            return LiveUpdate(breaks=state.matcher.break_points)
+        served, weights = resolved.network, resolved.weights
+        origin = int(path[0]) if path.shape[0] else current
+        # The posterior is a function of the points alone: the trip's origin is where its path starts now
+        # (more points can move the matched start), so that any server, whichever points it saw, answers alike.
+        if state.tracker is None or state.tracker.origin != origin:
+            state.tracker = self.destinations.tracker(session, resolved, user, origin)
+            state.tracker.probability(current)  # its vectors, all of them, before it is weighed
+            self._live.put(trip_id, state)  # weighed again: the cache's bytes count the new tracker
+        tracker, planner = state.tracker, weights.planner
+        times = self.registry.times(session, resolved)
+        last_t = float(points[-1][3])
+        band = times.band(last_t if last_t == last_t else time.time())
+        kept = state.answer
+        if kept is None or not kept.serves(tracker, current, k, times, band, planner):
+            found = self.destinations.answer(served, tracker, current, k)
+            started = time.perf_counter()
+            # The remaining route (to the most likely place) comes from the ETAs' own search.
+            goals = [p.segment for p in found.places[:ETA_PLACES]]
+            goal = found.places[0].segment if found.places and found.places[0].segment != current else None
+            sums, route = (
+                times.remaining_sums(planner, current, goals, band, route_to=goal)
+                if goals
+                else (np.empty((0, 2)), None)
+            )
+            self._on_solve("eta", time.perf_counter() - started)
+            kept = state.answer = LiveAnswer(
+                tracker, current, k, times, band, planner, found.places, found.best_guess, goals, sums, route
+            )
+        pace = self._pace(times, state, points, current, path, band)
+        return LiveUpdate(
+            current_segment=current,
+            path=[int(s) for s in path],
+            breaks=state.matcher.break_points,
+            destinations=kept.places,
+            best_guess=kept.best_guess,
+            route=kept.route,
+            etas=times.at_pace(current, kept.goals, band, pace, kept.sums),
+        )
+
+    def _matched(
+        self, resolved: Resolved, trip_id: str, points: Sequence[LivePoint]
+    ) -> tuple[LiveState, int | None, NDArray[np.int64]]:
+        """The trip's state with every point matched, its current segment and its path so far."""
+        served, weights = resolved.network, resolved.weights
+        state = self._live.get(trip_id)
+        with served.matcher() as matcher:
+            seen = 0 if state is None else state.points_seen
+            # Points are unique by seq, sorted, and only ever added: the first ``seen`` are the ones matched
+            # exactly when the last of them is (a point that arrived out of order shifts it: matched again).
+            if (
+                state is None
+                or state.weights_id != weights.weights_id
+                or seen > len(points)
+                or (seen > 0 and points[seen - 1] != state.points[-1])
+            ):
+                state = LiveState(weights.weights_id, [], OnlineMatcher(matcher), incidents=weights.incidents)
+                self._live.put(trip_id, state)
+            elif state.incidents != weights.incidents:  # an incident began or ended: new costs, same points
+                state.tracker, state.incidents = None, weights.incidents
+            # The trip's Viterbi state is its own; the search workspaces are borrowed for this update.
+            started = time.perf_counter()
+            state.matcher.matcher = matcher
+            new = points[state.points_seen :]
+            for _seq, lon, lat, t in new:
+                state.matcher.push(lon, lat, t)
+            state.points.extend(new)
+            current = state.matcher.current_segment
+            path = state.matcher.path_so_far()
+            self._on_solve("match", time.perf_counter() - started)
+        return state, current, path
+
+    @staticmethod
+    def _pace(
+        times: ServedTimes,
+        state: LiveState,
+        points: Sequence[LivePoint],
+        current: int,
+        path: NDArray[np.int64],
+        band: int | None,
+    ) -> Pace:
+        """The trip's pace so far, in the band of the last point: its current piece (since the last break)."""
+        last_t = float(points[-1][3])
+        breaks = state.matcher.break_points
+        first = breaks[-1].before if breaks else 0
+        first_t = float(points[min(first, len(points) - 1)][3])
+        driven = path if path.shape[0] else np.array([current], dtype=np.int64)
+        return times.trip_pace(last_t - first_t, driven, band)  # untimed (NaN): the prior pace
+
+    def points(self, session: Session, trip_id: str, stored: int) -> list[LivePoint]:
+        """A live trip's ``stored`` points (seq, lon, lat, t; by seq): from this process's cache when it has
+        seen as many (points are only ever added, so the same count is the same points: the count comes with
+        the trip's row instead of reading them all), else read (another process added some, or the trip is
+        not cached)."""
+        state = self._live.get(trip_id)
+        if state is not None and stored == state.points_seen:
+            return list(state.points)
+        return queries.live_points(session, trip_id=trip_id)
+
+    def forget(self, trip_ids: Sequence[str]) -> None:
+        """Drop what this process cached of these trips (ended, or their user deleted)."""
+        for trip_id in trip_ids:
+            self._live.pop(trip_id)
+
+    def cache_sizes(self) -> dict[str, tuple[int, int]]:
+        """(entries, bytes) of the live trips' state."""
+        return {"live_trip": (len(self._live), self._live.nbytes)}
