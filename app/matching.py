@@ -43,7 +43,7 @@ def match_traces(
 
     The matcher (geometry index, workspaces) is built once here and its compiled kernels loaded by matching
     the first trace here; forked workers inherit both, so a worker starts matching at once — building a
-    matcher per worker cost ~0.2 s each on Porto, as much as matching 200 trips."""
+    matcher per worker would cost each of them as much as matching a few hundred trips."""
     traces = list(traces)
     workers = default_workers() if workers is None else workers
     if workers < 1:

@@ -1,19 +1,19 @@
 """Resident memory ahead of the request path.
 
-A weights row seen for the first time needs ~4.5 MB of new arrays on Porto (costs, factors). Where those
-pages come from decides what the row costs: on this virtual machine the first touch of a page the guest
-never used costs ~2.5 µs (the hypervisor's fault on top of the kernel's), so a row built from fresh memory
-took 12–13 ms instead of 4–5, and glibc, which serves arrays over 128 KiB from ``mmap`` and unmaps them when
-they are freed, makes even reused memory fault again (~1 µs a page).
+A weights row seen for the first time needs megabytes of new arrays (costs, factors). Where those pages come
+from decides what the row costs: on a virtual machine the first touch of a page the guest never used pays the
+hypervisor's fault on top of the kernel's, so a row built from fresh memory takes several times longer to build
+than one built in reused memory, and glibc, which serves arrays over 128 KiB from ``mmap`` and unmaps them when
+they are freed, makes even reused memory fault again.
 
 So ``procab serve`` asks glibc (``mallopt``) for one heap shared by all threads, arrays of up to 64 MiB from
-that heap and no trimming of its free top, and at startup (``Predictor.warm``) it touches as much memory as
+that heap and no trimming of its free top, and at startup (``Registry.warm``) it touches as much memory as
 the weights cache may hold for each network — its active rows times one row's size, within the cache's cap
-(``pretouch``: ~0.6 s for 512 MB here) — before any request waits on it. Rows then take resident pages, and
+(``pretouch``) — before any request waits on it. Rows then take resident pages, and
 an evicted row's pages serve the next one. The price: the process is resident at that size from the start
 (``PROCAB_PRETOUCH=false`` turns it off). Touching pages ahead in a
-background thread instead, as rows arrive, was tried: on two cores it competed with the requests (p99 of
-``/healthz`` 5 → 31 ms). Elsewhere than glibc this module does nothing.
+background thread instead, as rows arrive, was tried: on two cores it competed with the requests and made
+their tail latency worse (docs/benchmarks.md). Elsewhere than glibc this module does nothing.
 """
 
 from __future__ import annotations

@@ -59,8 +59,8 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     pretouch = settings.pretouch and keep_freed_memory()
     url = database_url(settings)
     # A connection for every request thread (and two for the rest): with SQLAlchemy's default five, the threads
-    # past five opened a connection per request and closed it after (connect, SQLite's pragmas), ~13 % of the
-    # server's CPU per request under the live-trip load (benchmarks/api.py).
+    # past five opened a connection per request and closed it after (connect, SQLite's pragmas), a large share of
+    # a request's CPU under live-trip load (benchmarks/api.py measures it).
     engine = make_engine(url, pool_size=settings.request_threads + POOL_SPARE)
     metrics = Metrics()
     predictor = Predictor(
@@ -86,10 +86,10 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
             with state.factory() as db:
                 for row in db.scalars(select(Network)).all():
                     predictor.registry.warm(db, row)
-        # What start-up made (modules, the ORM, schemas, the networks: ~235,000 objects) lives as long as the
-        # process: frozen out of the collector's reach, a full collection no longer walks it (~180 ms each,
-        # every time the objects kept since the last one pass a quarter of them — a live-trip load got there
-        # within 20 s) and only looks at what requests made since. (No collection first: it would cost every
+        # What start-up made (modules, the ORM, schemas, the networks: hundreds of thousands of objects) lives as
+        # long as the process: frozen out of the collector's reach, a full collection no longer walks it (a long
+        # pause, every time the objects kept since the last one pass a quarter of them, which a live-trip load
+        # reaches within seconds) and only looks at what requests made since. (No collection first: it would cost every
         # start as much, and start-up leaves little cyclic garbage to keep.)
         gc.freeze()
         yield

@@ -1,9 +1,9 @@
 """Dependencies of the handlers: the app state, a request-scoped session, the caller's key.
 
-FastAPI runs a sync dependency on the thread pool, one hop (~170 µs of CPU here) each, and a live-point update
-had five of them: those that do no I/O are ``async`` (opening a session touches nothing; closing one returns
-its connection, which never waits). ``caller`` stays sync: it checks a connection out of the pool, which
-waits when the pool is empty — on the event loop that wait would stop the requests that hold them."""
+FastAPI runs a sync dependency on the thread pool, one hop each, and a live-point update had five of them:
+those that do no I/O are ``async`` (opening a session touches nothing; closing one returns its connection,
+which never waits). ``caller`` stays sync: it checks a connection out of the pool, which waits when the pool
+is empty — on the event loop that wait would stop the requests that hold them."""
 
 from __future__ import annotations
 

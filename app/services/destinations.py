@@ -84,7 +84,7 @@ class Destinations:
             user_id, newest = keys.user_id, keys.newest_of_user
 
         def load() -> NDArray[np.int64]:
-            # Built on a miss only: the expression alone (three comparisons) cost ~0.3 ms per prior on a hit.
+            # Built on a miss only: building the expression (three comparisons) is not free on a hit.
             query = select(Trip.segment_path).where(Trip.network_id == network_id, Trip.kind == "trip")
             if user_id >= 0:
                 query = query.where(Trip.user_id == user_id)

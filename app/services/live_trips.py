@@ -61,7 +61,7 @@ class LiveState:
 class LiveAnswer:
     """What a live update computed from where the car is — the posterior's places and best guess, the route
     sums to the places and the remaining route — kept with what it was computed from. A car stays on one
-    segment over several updates (stopped, or slow: 39 % of the updates of 32 Porto taxi trips at 15 s): the
+    segment over several updates (stopped at a light, or slow in traffic): the
     same tracker (origin, weights, incidents) and the same current segment give the same posterior, and the
     same band the same sums; only the pace, from the elapsed time, is new (``ServedTimes.at_pace``)."""
 

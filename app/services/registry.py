@@ -63,10 +63,10 @@ MATCHERS_PER_NETWORK = 4
 #: landmarks of the network's lender (``ServedNetwork.lend_landmarks``), and of a row that routes often
 LANDMARKS = 12
 #: route requests a weights row serves in a process before its planner builds landmarks of its own
-#: (``RoutePlanner.build_landmarks``, in the background: 2 × LANDMARKS one-to-all searches, ~0.2 s and ~7 MB on
-#: Porto). The lender's landmarks, scaled down to bound a row's costs, leave a personalised route's search several
-#: times longer at the tail (Porto, planted drivers: p99 5.3 against 1.7 ms); only the rows that route often pay
-#: for the exact bound, the rest keep the lent one. A live trip's remaining times do not count: they search
+#: (``RoutePlanner.build_landmarks``, in the background: 2 × LANDMARKS one-to-all searches and their distances'
+#: memory). The lender's landmarks, scaled down to bound a row's costs, are a looser bound, so a personalised
+#: route's search settles more segments; only the rows that route often pay for the exact bound, the rest keep
+#: the lent one. A live trip's remaining times do not count: they search
 #: towards places near the car, and every driver on the road would hold landmarks of their own.
 OWN_LANDMARKS_AFTER = 16
 #: the share of the weights cache's bytes that rows' own landmarks may take (past it, rows keep the lent ones)
@@ -101,8 +101,7 @@ class ServedNetwork:
     travel_time_s: NDArray[np.float64]
     matchers: queue.Queue[MapMatcher] = field(repr=False)
     #: landmarks for the personalised planners (``lend_landmarks``): built in the background on the newest
-    #: population row's costs served here, or until one is, on the first row's (~7 MB on Porto, once per
-    #: network, not per row)
+    #: population row's costs served here, or until one is, on the first row's (once per network, not per row)
     lender: Future[RoutePlanner] | None = field(default=None, repr=False)
     lender_row: int | None = None
     lender_scope: str | None = None
@@ -110,7 +109,7 @@ class ServedNetwork:
     @cached_property
     def bbox(self) -> tuple[float, float, float, float]:
         """(west, south, east, north) of every segment's geometry, to 6 decimals (a reduction over all the
-        geometry's points: ~15 ms on Porto, once per network version)."""
+        geometry's points, once per network version)."""
         points = self.network.geometry_lonlat
         west, south = points.min(axis=0)
         east, north = points.max(axis=0)
@@ -122,7 +121,7 @@ class ServedNetwork:
 
     def lend_landmarks(self, planner: RoutePlanner) -> None:
         """Bound ``planner``'s searches by the lender's landmarks once they are built (a weights row's planner
-        has none of its own: they would cost every new row 24 one-to-all searches and ~7 MB; a user's,
+        has none of its own: they would cost every new row 2 × LANDMARKS one-to-all searches and their memory; a user's,
         group's or the population's costs are near the population's, so its landmarks, scaled to a lower
         bound, guide all of them: ``RoutePlanner.borrow_landmarks``). Cheap after the first call per planner."""
         lender = self.lender
@@ -192,7 +191,7 @@ class ServedWeights:
 
     @property
     def nbytes(self) -> int:
-        """What this row holds in memory (~5 MB on Porto: the factors, the costs; the network's share of it —
+        """What this row holds in memory (the factors, the costs; the network's share of it —
         ordering, factor pattern, features — is counted once with the network, not here)."""
         arrays = (self.theta, self.along_cost)
         done = self.factorising.done() and self.factorising.exception() is None
@@ -348,7 +347,7 @@ class Registry:
             # The factorisation (compiled, without the GIL) runs beside the planner's setup and the first
             # route's search: only the route's probability waits for it.
             factorising = self._factorise.submit(self._timed_factorisation, graph.ordering, rewards)
-            # No landmark set per row (24 one-to-all searches, ~7 MB on Porto): the network's, built on the
+            # No landmark set per row (2 × LANDMARKS one-to-all searches each): the network's, built on the
             # newest population row's costs, is lent to every row's planner (``ServedNetwork.lend_landmarks``).
             # Until a population row is served, the first row's costs build it: a fleet whose every driver has
             # weights of their own never asks for the population's row, and its searches went unguided.

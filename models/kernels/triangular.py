@@ -46,8 +46,8 @@ def backward_gather(
     x: NDArray[np.float64],
 ) -> None:
     """In place: solve T y = x for upper-triangular T given by rows (CSR), entries right of the diagonal.
-    (``backward_gather_rows`` over all rows, without the row list: 14 % faster on the hot path; a row's start
-    is the next row's end, read once: another ~10 % on Porto's short rows.)"""
+    (``backward_gather_rows`` over all rows, without the row list; a row's start is the next row's end, read
+    once, which matters on road networks' short rows.)"""
     end = indptr[x.shape[0]]
     for i in range(x.shape[0] - 1, -1, -1):
         start = indptr[i]

@@ -31,7 +31,7 @@ from models.matching.trace import Trace
 from models.network.geo import LocalProjection
 from models.network.roads import RoadNetwork
 
-# Defaults chosen on the Porto taxi trips (15 s sampling, urban canyons): see the issue note.
+# Defaults chosen on the Porto taxi trips (15 s sampling, urban canyons; docs/evaluation.md).
 SIGMA_M = 10.0
 BETA_M = 50.0
 RADIUS_M = 50.0

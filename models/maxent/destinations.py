@@ -221,7 +221,7 @@ def places(index: SegmentIndex, probability: NDArray[np.float64], k: int, *, rad
     segment within ``radius_m``; a place's probability is the sum over its segments, its location their
     probability-weighted mean. Compiled, over a grid of ``radius_m`` cells (``kernels.claim_places``: a scan
     for each place's head instead of sorting the segments, the 3 × 3 cells around it instead of a k-d tree
-    query; the Python loop over sorted heads it replaces cost a live update ~1 ms)."""
+    query)."""
     if k < 1:
         raise ValueError("k must be at least 1")
     m = probability.shape[0]

@@ -279,9 +279,8 @@ def two_thread_rows(
 
 
 #: Above this many multiply-adds per elimination SuperLU's dense supernodes are used instead of the compiled
-#: loop. Its numeric phase alone is faster on big factors (a 300k-segment city, 1.2·10⁹: 0.9 s against the
-#: loop's 1.8 s), but laying its factors out for the solves costs another second there, so the loop wins on
-#: every network measured (Porto, 0.8·10⁶: 4.5 ms against SuperLU's 40 ms) and this bound is past them.
+#: loop. Its numeric phase alone is faster on big factors, but laying its factors out for the solves costs as
+#: much again, so the loop wins on every network measured (``benchmarks.core``) and this bound is past them.
 SUPERNODAL_FLOPS = 5_000_000_000
 
 

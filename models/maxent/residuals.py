@@ -29,7 +29,7 @@ from models.maxent.learning import MaxEntIRL, TripData, TripPairs, pair_solves
 from models.maxent.margin import SAFETY, PerronStarts, certify_shift, segment_margin_barrier
 from models.maxent.partition import HUGE, TINY, PartitionSolver
 
-#: Prior precision of every residual, in trips (chosen on Porto: 2 beat 8 by 1.5 points of route match).
+#: Prior precision of every residual, in trips (chosen on held-out Porto route match; docs/benchmarks.md).
 RESIDUAL_STRENGTH = 2.0
 
 

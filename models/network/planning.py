@@ -216,8 +216,8 @@ class RoutePlanner:
         """(q, c): for each of ``targets`` (q,), the sum of ``values`` (m, c) over the segments after ``origin``
         on the cheapest route to it (as ``tree_sums``, NaN out of reach), by one search that stops once every
         target is reached, guided towards those not yet reached by the planner's landmarks (its own or
-        borrowed; ``kernels.sums_to_targets``) — for a few targets, far less work than the whole tree (Porto,
-        five goals 0.5–6 km away: 2.5–3.1 ms against 5.9–7.6 for a Dijkstra out to the farthest)."""
+        borrowed; ``kernels.sums_to_targets``) — for a few targets, far less work than the whole tree (a
+        Dijkstra out to the farthest; ``benchmarks.core`` compares them)."""
         return self.sums_and_route(origin, targets, values, None)[0]
 
     def sums_and_route(
@@ -355,7 +355,7 @@ def _landmark_distances(
 
 def _johnson_potential(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
     """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (distances from a virtual source joined to all; compiled
-    label correction — SciPy's Bellman–Ford took 14 s on Porto even without a negative cost)."""
+    label correction: SciPy's Bellman–Ford relaxes every turn m times even without a negative cost)."""
     potential, feasible = kernels.feasible_potential(
         network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64)
     )

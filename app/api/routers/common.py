@@ -11,7 +11,7 @@ from app.services.predictor import Resolved
 
 def answer(model: BaseModel) -> Response:
     """``model`` written as the JSON answer here. Given the model itself, FastAPI validates a sync handler's
-    return value against the response model once more — on the thread pool, one more hop (~170 µs of CPU) —
+    return value against the response model once more — on the thread pool, one more hop —
     before writing the same JSON. The decorator's ``response_model`` still documents the answer."""
     return Response(model.model_dump_json(), media_type="application/json")
 
