@@ -89,8 +89,8 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         # What start-up made (modules, the ORM, schemas, the networks: hundreds of thousands of objects) lives as
         # long as the process: frozen out of the collector's reach, a full collection no longer walks it (a long
         # pause, every time the objects kept since the last one pass a quarter of them, which a live-trip load
-        # reaches within seconds) and only looks at what requests made since. (No collection first: it would cost every
-        # start as much, and start-up leaves little cyclic garbage to keep.)
+        # reaches within seconds) and only looks at what requests made since. (No collection first: it would
+        # cost every start as much, and start-up leaves little cyclic garbage to keep.)
         gc.freeze()
         yield
         engine.dispose()
@@ -113,9 +113,11 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         "path_limits": {"/v1/match": settings.max_match_body_bytes},
     }
     app.add_middleware(RequestLimits, **limits)  # outermost: before any parsing
-    app.hot = HotPaths(state, super(ProcabAPI, app).__call__, limits)
-    for module in (routes, destinations, trips, networks, users, admin, incidents, health):
-        app.include_router(module.router)
+    routers = [module.router for module in (routes, destinations, trips, networks, users, admin, incidents, health)]
+    for router in routers:
+        app.include_router(router)
+    # The routers' routes marked ``fast_path`` (their paths carry the routers' prefixes).
+    app.hot = HotPaths(state, super(ProcabAPI, app).__call__, limits, [r for router in routers for r in router.routes])
     pages.install(app)
 
     def openapi() -> dict[str, Any]:

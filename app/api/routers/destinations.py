@@ -14,6 +14,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, CallerDep, SessionDep, StateDep
 from app.api.geometry import path_geometry, significant
+from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used
 from app.api.schemas import (
     DestinationOut,
@@ -61,6 +62,7 @@ def breaks_out(found: list[Break]) -> list[MatchBreak]:
 
 
 @router.post("/destinations/predict", response_model=PredictOut)
+@fast_path()
 def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """Where is this partial trip going? The top-k places, P(g | trip so far) ∝ P(g) Z(x→g) / Z(o→g)."""
     who.act_for(body.user_id)

@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature, significant
+from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used, weights_used_if_any
 from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
@@ -86,6 +87,7 @@ def _waypoint(end: Endpoint) -> Waypoint:
 
 
 @router.get("/routes", response_model=RoutesOut)
+@fast_path()
 def routes(q: Annotated[RoutesQuery, Query()], state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """The profile's best route first (personalized: the most probable under the user's weights, or the
     group's or population's, as ``weights.scope`` says; fastest, shortest: the quickest, the shortest),

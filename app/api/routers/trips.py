@@ -17,6 +17,7 @@ from fastapi import APIRouter, Query, Response, status
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, invalid, not_found
 from app.api.geometry import path_geometry
+from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used
 from app.api.routers.destinations import breaks_out, destinations_out
 from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreated, TripEndIn, TripIn, TripState
@@ -105,6 +106,7 @@ def _check_times(points: list[tuple[int, float, float, float]]) -> None:
 
 
 @router.post("/{trip_id}/points", response_model=TripState)
+@fast_path(prefetch=lambda db, path: queries.prefetch_live_trip(db, trip_id=path["trip_id"]))  # counter and trip
 def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """Add points (any order, by ``seq``); answers with the top-k destinations and the most likely remaining
     route. Points are stored before the answer is computed; a repeated ``seq`` is ignored."""

@@ -1,5 +1,5 @@
-"""Issue 19: the live-point update, routes and predictions served before FastAPI's stack (``app.api.hot``)
-answer exactly as the routers' own handlers do — the same answers, the same errors, the same limits, the same
+"""The live-point update, routes and predictions served before FastAPI's stack (``app.api.hot``) answer
+exactly as the routers' own handlers do — the same answers, the same errors, the same limits, the same
 metrics."""
 
 from __future__ import annotations
@@ -10,7 +10,15 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.api import create_app
-from app.api.hot import hot_route, trip_of
+
+
+@pytest.fixture(scope="module")
+def hot_paths(tmp_path_factory):
+    """The fast path of an app over an empty data directory (matching needs no database)."""
+    from app.settings import Settings
+
+    data_dir = tmp_path_factory.mktemp("hot")
+    return create_app(Settings(data_dir=data_dir)).hot
 
 
 def _without_hot_path(settings):
@@ -35,9 +43,10 @@ def _comparable(answer: dict) -> dict:
         ("POST", "/v1/trips/abc/end", None),
     ],
 )
-def test_only_the_live_point_update_takes_the_hot_path(method, path, trip):
-    scope = {"type": "http", "method": method, "path": path}
-    assert trip_of(scope) == trip
+def test_only_the_live_point_update_takes_the_hot_path(method, path, trip, hot_paths):
+    found = hot_paths.find({"type": "http", "method": method, "path": path})
+    points = found is not None and found[0].path == "/v1/trips/{trip_id}/points"
+    assert (found[1]["trip_id"] if points else None) == trip
 
 
 @pytest.mark.parametrize(
@@ -53,10 +62,35 @@ def test_only_the_live_point_update_takes_the_hot_path(method, path, trip):
         ("POST", "/v1/destinations/predict/x", None),
     ],
 )
-def test_the_hot_routes(method, path, route):
-    found = hot_route({"type": "http", "method": method, "path": path})
-    assert (found[0].route if found else None) == route
-    assert hot_route({"type": "websocket", "method": method, "path": path}) is None
+def test_the_hot_routes(method, path, route, hot_paths):
+    found = hot_paths.find({"type": "http", "method": method, "path": path})
+    assert (found[0].path if found else None) == route
+    assert hot_paths.find({"type": "websocket", "method": method, "path": path}) is None
+
+
+def test_the_hot_routes_are_the_routers_marked_ones(hot_paths):
+    """The fast path is derived from the routers: exactly the handlers marked ``fast_path``, each called with
+    the model of its own signature."""
+    from app.api.routers import destinations, routes, trips
+
+    found = {(hot.method, hot.path): hot for hot in hot_paths.routes}
+    assert set(found) == {
+        ("POST", "/v1/trips/{trip_id}/points"), ("GET", "/v1/routes"), ("POST", "/v1/destinations/predict"),
+    }  # fmt: skip
+    assert found["POST", "/v1/trips/{trip_id}/points"].route.endpoint is trips.add_points
+    assert found["GET", "/v1/routes"].fast.source == "query" and found["GET", "/v1/routes"].fast.param == "q"
+    assert found["GET", "/v1/routes"].route.endpoint is routes.routes
+    assert found["POST", "/v1/destinations/predict"].fast.model.__name__ == "PredictIn"
+    assert found["POST", "/v1/destinations/predict"].route.endpoint is destinations.predict
+
+
+def test_a_handler_the_fast_path_cannot_call_is_refused_at_import():
+    from app.api.hot import fast_path
+
+    async def not_sync(body: dict) -> None: ...
+
+    with pytest.raises(TypeError, match="one request model"):
+        fast_path()(not_sync)
 
 
 def _counting_hot_calls(app) -> list[str]:
