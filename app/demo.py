@@ -17,7 +17,7 @@ from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor
-from app.jobs.train import TrainingParameters
+from app.jobs.training import TrainingParameters
 from app.jobs.worker import train_now
 from models.evaluation.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
 from models.evaluation.metrics import route_match

@@ -73,7 +73,7 @@ def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
     users = sorted({t.user for t in traces})[:8]
 
     def certified(theta: np.ndarray) -> dict[str, float]:
-        # What a training stores with a row (``app.jobs.train``): without it, every process would certify the
+        # What a training stores with a row (``app.jobs.training``): without it, every process would certify the
         # margin itself at a row's first request (~0.2 s on Porto), which no trained deployment does.
         return {"spectral_radius_bound": spectral_radius_bound(network, graph.rewards(theta), ordering=graph.ordering)}
 

@@ -46,7 +46,7 @@ def run(data_dir: Path, every_trip: bool = False) -> None:
     from app.db.engine import database_url, make_engine, session_factory
     from app.db.queries import training_trips
     from app.db.tables import Trip
-    from app.jobs.train import TrainingParameters, split_by_time
+    from app.jobs.training import TrainingParameters, split_by_time
     from app.services.predictor import NoSegmentError, Predictor
     from app.settings import Settings
     from models.evaluation.metrics import route_match, share_at_least

@@ -18,7 +18,7 @@ from app.db.engine import database_url, make_engine, transaction
 from app.db.migrate import current_revision, downgrade, head_revision, upgrade
 from app.db.tables import Network, TrainingJob
 from app.jobs.executors import executor_from
-from app.jobs.train import TrainingParameters
+from app.jobs.training import TrainingParameters
 from app.jobs.worker import run_worker, train_now
 from app.settings import Settings
 from models.errors import ProcabError

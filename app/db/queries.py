@@ -375,8 +375,9 @@ class NewWeights:
     metrics: dict[str, Any]
     #: (m,) per-segment residuals this row carries (the population row of a run with residuals)
     segment_rewards: NDArray[np.float64] | None = None
-    #: the stored row whose residuals θ was fitted on top of: "run" for the row in this run that carries them
-    residuals_from: int | str | None = None
+    #: the stored row whose residuals θ was fitted on top of (in a run whose own row carries residuals, every
+    #: other row of the run was fitted on top of that one: ``store_and_activate`` points them at it)
+    residuals_from: int | None = None
 
 
 def store_and_activate(
@@ -401,7 +402,7 @@ def store_and_activate(
             metrics=w.metrics,
             job_id=job_id,
             segment_rewards=None if w.segment_rewards is None else np.asarray(w.segment_rewards, "<f8").tobytes(),
-            residuals_from=w.residuals_from if isinstance(w.residuals_from, int) else None,
+            residuals_from=w.residuals_from,
         )
         for w in weights
     ]
@@ -416,9 +417,10 @@ def store_and_activate(
     session.add_all(rows)
     session.flush()
     carrier = next((row.id for row, w in zip(rows, weights, strict=True) if w.segment_rewards is not None), None)
-    for row, w in zip(rows, weights, strict=True):
-        if w.residuals_from == "run":
-            row.residuals_from = carrier
+    if carrier is not None:
+        for row, w in zip(rows, weights, strict=True):
+            if w.segment_rewards is None:
+                row.residuals_from = carrier
     for row in rows:
         _point_at(session, row)
     session.flush()

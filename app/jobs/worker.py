@@ -17,7 +17,7 @@ from app.db import queries
 from app.db.engine import transaction
 from app.db.queries import STALE_AFTER
 from app.jobs.executors import Executor
-from app.jobs.train import TrainingParameters, run_job
+from app.jobs.training import TrainingParameters, run_job
 
 
 def worker_name() -> str:

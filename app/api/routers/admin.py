@@ -13,7 +13,7 @@ from app.api.schemas import JobCreated, JobOut, JobsOut, NetworkName, RetrainIn,
 from app.db import queries
 from app.db.tables import Network, TrainingJob, User, Weights
 from app.jobs.background import ensure_worker
-from app.jobs.train import TrainingParameters
+from app.jobs.training import TrainingParameters
 from models.maxent.attributes import missing_columns
 
 #: a stored row's id, within the range both databases hold (PostgreSQL's integer is 32-bit)

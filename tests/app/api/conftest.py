@@ -15,7 +15,7 @@ from app.auth import new_key
 from app.db.engine import make_engine, session_factory, transaction
 from app.db.migrate import upgrade
 from app.jobs.executors import LocalExecutor
-from app.jobs.train import TrainingParameters
+from app.jobs.training import TrainingParameters
 from app.jobs.worker import train_now
 from app.settings import get_settings
 from models.evaluation.drivers import path_polyline, simulate_trips

@@ -851,7 +851,7 @@ def test_a_training_with_latent_types_serves_each_users_type_posterior(world, cl
     posterior in the job's result; ``GET /v1/users/{id}/type`` recomputes a user's posterior from their
     stored trips against the active types."""
     from app.jobs.executors import LocalExecutor
-    from app.jobs.train import TrainingParameters
+    from app.jobs.training import TrainingParameters
     from app.jobs.worker import train_now
 
     before = client.get(f"/v1/users/{world.user}/type", headers=world.headers())

@@ -15,7 +15,7 @@ from app.db import queries
 from app.db.engine import transaction
 from app.db.tables import TrainingJob, Weights
 from app.jobs.executors import DaskExecutor, LocalExecutor
-from app.jobs.train import TrainingParameters
+from app.jobs.training import TrainingParameters
 from app.jobs.worker import run_worker, train_now
 from tests.conftest import REPO
 
@@ -248,7 +248,7 @@ def test_a_dask_local_cluster_fits_what_the_local_pool_fits(training_setup):
     ],
 )
 def test_training_parameters_name_what_is_wrong(bad, message):
-    from app.jobs.train import TrainingError
+    from app.jobs.training import TrainingError
 
     with pytest.raises(TrainingError, match=message):
         TrainingParameters.from_json(bad)
@@ -294,7 +294,7 @@ def test_a_training_with_attributes_serves_drivers_without_trips_from_their_attr
     stores a weights row per combination of levels the known users have — users without trips included —
     which serves any of them without their own row; users' own rows shrink toward their combination's; a
     full run without attributes takes the combinations out of service; a column nobody has fails the job."""
-    from app.jobs.train import TrainingError
+    from app.jobs.training import TrainingError
 
     setup = training_setup
     vehicles = {str(d.user): ("car" if i % 2 else "van") for i, d in enumerate(setup.drivers)}
