@@ -4,7 +4,7 @@ shortest routes, and the destination as each trip unfolds)."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -15,13 +15,14 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.catalog import register_current_network
 from app.db import queries
 from app.db.engine import transaction
+from app.db.tables import Weights
 from app.io.artifacts import load_network
 from app.jobs.executors import Executor
 from app.jobs.training import TrainingParameters
 from app.jobs.worker import train_now
 from models.evaluation.drivers import POPULATION_WEIGHTS, habitual_trips, path_polyline, planted_drivers
 from models.evaluation.metrics import route_match
-from models.maxent.destinations import DestinationTracker, SegmentIndex, destination_prior, places
+from models.maxent.destinations import DestinationTracker, PopulationPrior, PriorChoice, SegmentIndex, places
 from models.maxent.graph import TurnGraph
 from models.maxent.partition import PartitionSolver
 from models.network.features import travel_time_s
@@ -64,6 +65,48 @@ class DemoReport:
 
 def _cosine(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+
+def _score_held_out(
+    graph: TurnGraph,
+    drivers: Sequence[Any],
+    stored: Sequence[Any],
+    held_out: Sequence[Any],
+    weights_of: dict[Any, Weights],
+    choice: PriorChoice,
+) -> tuple[dict[str, list[float]], dict[float, list[float]], dict[float, list[bool]]]:
+    """Each held-out trip's route match under the driver's served weights, fastest and shortest, and the
+    destination posterior's mass near the true end and whether it is among the top 3 places as the trip
+    unfolds, from the prior the server answers with (``PopulationPrior`` under the training's ``choice``)."""
+    network = graph.network
+    fastest = RoutePlanner(network, profile_turn_costs(network, "fastest", travel_time_s(network)))
+    shortest = RoutePlanner(network, profile_turn_costs(network, "shortest", network.length_m))
+    index = SegmentIndex(network)
+    everyone = PopulationPrior(
+        network, index, np.array([t.segments[0] for t in stored], dtype=np.int64),
+        np.array([t.segments[-1] for t in stored], dtype=np.int64), choice,
+    )  # fmt: skip
+    matches: dict[str, list[float]] = {"personalised": [], "fastest": [], "shortest": []}
+    probability: dict[float, list[float]] = {f: [] for f in FRACTIONS}
+    top3: dict[float, list[bool]] = {f: [] for f in FRACTIONS}
+    for driver in drivers:
+        rewards = graph.rewards(np.asarray(weights_of[driver.user].theta))
+        personal, solver = RoutePlanner(network, -rewards), PartitionSolver(graph.ordering, rewards)
+        own = everyone.for_user(np.array([t.segments[-1] for t in stored if t.user == driver.user], dtype=np.int64))
+        for trip in (t for t in held_out if t.user == driver.user):
+            path = trip.segments
+            origin, goal = int(path[0]), int(path[-1])
+            for name, planner in (("personalised", personal), ("fastest", fastest), ("shortest", shortest)):
+                matches[name].append(route_match(network.length_m, path, planner.route(origin, goal).segments))
+            prior = everyone.for_trip(own, origin)
+            tracker = DestinationTracker(solver, prior, origin)
+            near = np.asarray(index.tree.query_ball_point(index.xy[goal], r=NEAR_M), dtype=np.int64)
+            for fraction in FRACTIONS:
+                at = int(path[int(fraction * (path.shape[0] - 1))])
+                posterior = prior / prior.sum() if fraction == 0.0 else tracker.probability(at)
+                probability[fraction].append(float(posterior[near].sum()))
+                top3[fraction].append(any(goal in place.segments for place in places(index, posterior, 3)))
+    return matches, probability, top3
 
 
 def run_demo(
@@ -125,36 +168,14 @@ def run_demo(
         served = {
             d.user: queries.weights_for_user(session, network_id=network_id, user=f"driver-{d.user}") for d in drivers
         }
+        choice = queries.destination_prior_choice(session, network_id=network_id)
     user_cosines = [
         _cosine(np.asarray(active[("user", f"driver-{d.user}")].theta), d.theta)
         for d in drivers
         if ("user", f"driver-{d.user}") in active
     ]
-    fastest = RoutePlanner(network, profile_turn_costs(network, "fastest", travel_time_s(network)))
-    shortest = RoutePlanner(network, profile_turn_costs(network, "shortest", network.length_m))
-    index = SegmentIndex(network)
-    all_ends = np.array([t.segments[-1] for t in stored], dtype=np.int64)
-    matches: dict[str, list[float]] = {"personalised": [], "fastest": [], "shortest": []}
-    probability: dict[float, list[float]] = {f: [] for f in FRACTIONS}
-    top3: dict[float, list[bool]] = {f: [] for f in FRACTIONS}
-    for driver in drivers:
-        weights, _ = served[driver.user]
-        rewards = graph.rewards(np.asarray(weights.theta))
-        personal, solver = RoutePlanner(network, -rewards), PartitionSolver(graph.ordering, rewards)
-        past_ends = np.array([t.segments[-1] for t in stored if t.user == driver.user], dtype=np.int64)
-        prior = destination_prior(network, index, past_ends, all_ends)
-        for trip in (t for t in held_out if t.user == driver.user):
-            path = trip.segments
-            origin, goal = int(path[0]), int(path[-1])
-            for name, planner in (("personalised", personal), ("fastest", fastest), ("shortest", shortest)):
-                matches[name].append(route_match(network.length_m, path, planner.route(origin, goal).segments))
-            tracker = DestinationTracker(solver, prior, origin)
-            near = np.asarray(index.tree.query_ball_point(index.xy[goal], r=NEAR_M), dtype=np.int64)
-            for fraction in FRACTIONS:
-                at = int(path[int(fraction * (path.shape[0] - 1))])
-                posterior = prior / prior.sum() if fraction == 0.0 else tracker.probability(at)
-                probability[fraction].append(float(posterior[near].sum()))
-                top3[fraction].append(any(goal in place.segments for place in places(index, posterior, 3)))
+    scores = _score_held_out(graph, drivers, stored, held_out, {u: w for u, (w, _) in served.items()}, choice)
+    matches, probability, top3 = scores
     example = held_out[0].segments
     served_from = served[drivers[0].user][1]
     return DemoReport(

@@ -36,7 +36,8 @@ def run(timezone: str) -> None:
     from app.io.traces import read_porto
     from models.evaluation.predictors import MaxEntPopulation
     from models.maxent.graph import TurnGraph
-    from models.maxent.learning import fit_hierarchical, trip_data, trip_log_likelihoods
+    from models.maxent.hierarchy import fit_hierarchical
+    from models.maxent.learning import trip_data, trip_log_likelihoods
     from models.network.features import FEATURE_NAMES, TurnFeatures, turn_features
     from models.timing.bands import TimeBands
     from models.timing.model import fit_travel_times

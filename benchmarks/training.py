@@ -24,15 +24,8 @@ from app.jobs.executors import DaskExecutor
 from benchmarks.common import report, shared_data
 from models.evaluation.drivers import planted_drivers, simulate_trips
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import (
-    FitTask,
-    MaxEntIRL,
-    TripData,
-    newton_from_prior,
-    pooled_fisher,
-    run_fit_task,
-    trip_data,
-)
+from models.maxent.hierarchy import FitTask, newton_from_prior, pooled_fisher, run_fit_task
+from models.maxent.learning import MaxEntIRL, TripData, trip_data
 from models.network.features import turn_features
 from models.network.synthetic import synthetic_city
 

@@ -123,15 +123,8 @@ def run_new_drivers(n_types: int, drivers: int, trips: int, segments: int, seed:
     from models.evaluation.drivers import planted_drivers, simulate_trips
     from models.maxent.driver_types import driver_log_likelihoods, fit_types, type_posterior
     from models.maxent.graph import TurnGraph
-    from models.maxent.learning import (
-        MaxEntIRL,
-        Parents,
-        fit_hierarchical,
-        newton_from_prior,
-        pooled_fisher,
-        trip_data,
-        trip_log_likelihoods,
-    )
+    from models.maxent.hierarchy import Parents, fit_hierarchical, newton_from_prior, pooled_fisher
+    from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
     from models.network.features import turn_features
     from models.network.synthetic import synthetic_city
 

@@ -94,3 +94,36 @@ def test_the_layer_check_catches_an_upward_import(tmp_path):
         "from models.maxent.partition import PartitionSolver\nfrom models import kernels\n"
     )
     assert upward_imports(tmp_path / "models") == ["models/network/graph.py: models.network → models.maxent"]
+
+
+#: functions allowed past ``MAX_FUNCTION_LINES``, with why: one compiled search loop, whose state (heap, bounds,
+#: sums) would otherwise pass through a call on every settled segment
+LONG_KERNELS = {"models/kernels/trees.py:sums_to_targets"}
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 800, 100
+
+
+def oversized(root: Path) -> list[str]:
+    """Modules over ``MAX_MODULE_LINES`` and functions over ``MAX_FUNCTION_LINES`` lines below ``root``."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        name = str(path.relative_to(root.parent))
+        text = path.read_text()
+        if len(text.splitlines()) > MAX_MODULE_LINES:
+            found.append(f"{name}: {len(text.splitlines())} lines")
+        for node in ast.walk(ast.parse(text, filename=name)):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                length = (node.end_lineno or node.lineno) - node.lineno + 1
+                if length > MAX_FUNCTION_LINES and f"{name}:{node.name}" not in LONG_KERNELS:
+                    found.append(f"{name}:{node.name}: {length} lines")
+    return found
+
+
+def test_no_room_is_too_big_to_know_what_you_may_touch():
+    assert [*oversized(MODELS), *oversized(MODELS.parent / "app")] == []
+
+
+def test_the_size_check_catches_a_long_function(tmp_path):
+    package = tmp_path / "models"
+    package.mkdir()
+    (package / "long.py").write_text("def f():\n" + "    x = 1\n" * MAX_FUNCTION_LINES)
+    assert oversized(package) == [f"models/long.py:f: {MAX_FUNCTION_LINES + 1} lines"]

@@ -17,6 +17,7 @@ from app.evaluation import (
     POPULATIONS,
     SPLITS,
     EvaluationConfig,
+    EvaluationTrip,
     evaluate,
     planted_trips,
     trips_from_traces,
@@ -48,6 +49,35 @@ def _fractions(text: str) -> tuple[float, ...]:
     if not all(0.0 < f < 1.0 for f in fractions):
         raise ProcabError("--duration-fractions must lie strictly between 0 and 1")
     return fractions
+
+
+def _models(models: str, kind: str) -> tuple[str, ...]:
+    """The comma-separated models, with the one a planted population of types or attributes needs."""
+    chosen = tuple(part.strip() for part in models.split(",") if part.strip())
+    extra = {"types": "maxent-types", "attributes": "maxent-attributes"}.get(kind)
+    return (*chosen, extra) if extra is not None and extra not in chosen else chosen
+
+
+def _gps_trips(
+    graph: TurnGraph, trips: Path, fmt: str, group_by: str | None, workers: int | None, stages: Stages
+) -> tuple[list[EvaluationTrip], dict[str, Any]]:
+    """The whole trips of a GPS file, map-matched, and what the report says of them."""
+    stages(f"reading {trips.name} as {fmt}")
+    read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson", "cabspotting"]))
+    for line in summarise_errors(read.errors):
+        typer.echo(f"skipped    {line}", err=True)
+    pieces = [t for t in read.traces if t.tags.get(KIND_TAG) == PIECE]
+    if pieces:  # every model is scored on whole trips: a piece has no destination to predict
+        typer.echo(f"skipped    {len(pieces):,} pieces of trips that leave the map (whole trips only)", err=True)
+        read.traces[:] = [t for t in read.traces if t.tags.get(KIND_TAG) != PIECE]
+    matching = Progress("matching")
+    try:
+        found, stats = trips_from_traces(
+            graph.network, read.traces, group_by=group_by, workers=workers, say=stages, on_progress=matching
+        )
+    finally:
+        matching.close()
+    return found, {"source": trips.name, "matching": stats, "rejected_rows": len(read.errors)}
 
 
 @cli.command("evaluate")
@@ -112,25 +142,15 @@ def evaluate_command(
     stages = Stages()
     if (trips is None) == (planted is None):
         raise ProcabError("give exactly one of --trips FILE or --planted GENERATOR")
-    chosen_models = tuple(part.strip() for part in models.split(",") if part.strip())
     kind = choice(population, Literal["groups", "types", "attributes"])
     if planted is None and kind != "groups":
         raise ProcabError("--population plants drivers: it goes with --planted")
-    extra = {"types": "maxent-types", "attributes": "maxent-attributes"}.get(kind)
-    if extra is not None and extra not in chosen_models:
-        chosen_models += (extra,)
     config = EvaluationConfig(
-        split=choice(split, Literal["time", "user", "random"]),
-        seed=seed,
-        test_share=test_share,
-        markov_grids=_grids(markov_grids),
-        baseline_trips=baseline_trips,
-        models=chosen_models,
-        timezone=time_zone(timezone).key,
-        duration_fractions=_fractions(duration_fractions),
-        signal_min_trips=signal_min_trips,
-        signal_drivers=signal_drivers,
-    )
+        split=choice(split, Literal["time", "user", "random"]), seed=seed, test_share=test_share,
+        markov_grids=_grids(markov_grids), baseline_trips=baseline_trips, models=_models(models, kind),
+        timezone=time_zone(timezone).key, duration_fractions=_fractions(duration_fractions),
+        signal_min_trips=signal_min_trips, signal_drivers=signal_drivers,
+    )  # fmt: skip
     artifact = load_network(settings.data_dir, network)
     graph = TurnGraph(artifact.network, artifact.features)
     meta: dict[str, Any] = {
@@ -139,22 +159,7 @@ def evaluate_command(
     }
     truth = None
     if trips is not None:
-        stages(f"reading {trips.name} as {fmt}")
-        read = read_traces(trips, choice(fmt, Literal["porto", "gpx", "csv", "geojson", "cabspotting"]))
-        for line in summarise_errors(read.errors):
-            typer.echo(f"skipped    {line}", err=True)
-        pieces = [t for t in read.traces if t.tags.get(KIND_TAG) == PIECE]
-        if pieces:  # every model is scored on whole trips: a piece has no destination to predict
-            typer.echo(f"skipped    {len(pieces):,} pieces of trips that leave the map (whole trips only)", err=True)
-            read.traces[:] = [t for t in read.traces if t.tags.get(KIND_TAG) != PIECE]
-        matching = Progress("matching")
-        try:
-            evaluation_trips, stats = trips_from_traces(
-                graph.network, read.traces, group_by=group_by, workers=workers, say=stages, on_progress=matching
-            )
-        finally:
-            matching.close()
-        meta |= {"source": trips.name, "matching": stats, "rejected_rows": len(read.errors)}
+        evaluation_trips, source = _gps_trips(graph, trips, fmt, group_by, workers, stages)
     else:
         generator = choice(planted or "", Literal["maxent", "noisy_cost"])
         stages(f"simulating {groups * drivers_per_group} drivers × {trips_per_driver} trips ({generator})")
@@ -162,11 +167,9 @@ def evaluate_command(
             graph, generator, seed, groups=groups, users_per_group=drivers_per_group, trips_per_user=trips_per_driver,
             population=kind,
         )  # fmt: skip
-        meta |= {
-            "source": f"planted drivers ({generator} generator, {kind})",
-            "generator": generator,
-            "population": kind,
-        }
+        source = {"source": f"planted drivers ({generator} generator, {kind})", "generator": generator}
+        source["population"] = kind
+    meta |= source
     show = Progress("evaluating")
     try:
         result = evaluate(

@@ -37,7 +37,7 @@ def observed_traversals(
     network: RoadNetwork, traces: list[Trace], *, workers: int | None, progress: Callable[[float, str], None]
 ) -> Traversals:
     """Every traversal of a whole segment in the traces (numbered by their order), plausible ones only."""
-    from models.matching.hmm import SegmentGeometryIndex
+    from models.matching.candidates import SegmentGeometryIndex
 
     index = SegmentGeometryIndex(network)
     parts = []

@@ -23,18 +23,16 @@ from models.maxent.attributes import fit_attributes
 from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
 from models.maxent.driver_types import TypeMixture, fit_driver_types
 from models.maxent.graph import TurnGraph
-from models.maxent.inference import path_log_probability, turn_log_probabilities
-from models.maxent.learning import (
+from models.maxent.hierarchy import (
     MEMBER_STRENGTHS,
     STRENGTH_SAMPLE,
     FitMany,
     HierarchicalWeights,
-    MaxEntIRL,
     Parents,
-    TripData,
     fit_hierarchical,
-    trip_data,
 )
+from models.maxent.inference import path_log_probability, turn_log_probabilities
+from models.maxent.learning import MaxEntIRL, TripData, trip_data
 from models.maxent.partition import PartitionSolver
 from models.maxent.residuals import fit_with_residuals
 from models.network.planning import RoutePlanner

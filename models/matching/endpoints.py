@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from models.matching.hmm import SegmentGeometryIndex
+from models.matching.candidates import SegmentGeometryIndex
 from models.network.planning import NoRouteError, Route, RoutePlanner
 from models.network.roads import RoadNetwork
 

@@ -31,7 +31,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import TripData, _likelihood_terms, _score_covariance, margin_start, trip_log_likelihoods
+from models.maxent.learning import score_covariance
+from models.maxent.likelihood import TripData, likelihood_terms, margin_start, trip_log_likelihoods
 from models.maxent.margin import MARGIN, SAFETY, certify_shift, within
 
 #: numeric attributes are cut into at most this many quantile bands
@@ -266,7 +267,7 @@ class _Objective:
             if not within(self.graph.ordering, self.graph.rewards(theta), MARGIN * (1.0 - SAFETY)):
                 return None
             own = self.trips.subset(index)
-            mean, residuals = _likelihood_terms(self.graph, theta, own)
+            mean, residuals = likelihood_terms(self.graph, theta, own)
             if residuals is None or not math.isfinite(mean):
                 return None
             value += mean * float(own.weights.sum()) / float(self.trips.weights.sum())
@@ -318,7 +319,7 @@ def fit_attribute_weights(
         if float(np.max(np.abs(gradient))) <= tol:
             converged, iteration = True, iteration - 1
             break
-        fisher = _score_covariance(scores, objective.weights)
+        fisher = score_covariance(scores, objective.weights)
         curvature = fisher + np.diag(objective.penalty + 1e-10)
         if damping is None:  # on the likelihood's scale (a strong prior's curvature would freeze every step)
             damping = 0.1 * float(np.trace(fisher)) / phi.shape[0]

@@ -15,7 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import FitMany, TripData, choose_strength, fit_members, pooled_fisher, serial_fits
+from models.maxent.hierarchy import FitMany, choose_strength, fit_members, pooled_fisher, serial_fits
+from models.maxent.learning import TripData
 
 #: strengths (in trips) a context's θ is shrunk toward the population's with: wide, so the choice is interior
 STRENGTHS = (4.0, 16.0, 64.0, 256.0, 1024.0)

@@ -28,7 +28,8 @@ from scipy.cluster.vq import kmeans2
 from scipy.special import logsumexp
 
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import MaxEntIRL, TripData, newton_from_prior, pooled_fisher, trip_log_likelihoods
+from models.maxent.hierarchy import newton_from_prior, pooled_fisher
+from models.maxent.learning import MaxEntIRL, TripData, trip_log_likelihoods
 
 #: trips whose driver holds less than this posterior mass on a type do not enter its M-step fit
 MIN_WEIGHT = 1e-4

@@ -398,6 +398,41 @@ def polyline_lengths_m(geometry_offsets: NDArray[np.int64], geometry_lonlat: NDA
     return cumulative[geometry_offsets[1:] - 1] - cumulative[geometry_offsets[:-1]]
 
 
+def _apply_restrictions(
+    restrictions: list[TurnRestriction],
+    counts: NDArray[np.int64],
+    way: NDArray[np.int64],
+    end: NDArray[np.int64],
+    targets: NDArray[np.int64],
+    keep: NDArray[np.bool_],
+) -> tuple[int, int, int]:
+    """Clears ``keep`` (k,) for the candidate turns the restrictions forbid (``counts`` (m,) candidate turns per
+    segment, in order; ``targets`` (k,) their segments): a "no" bans turns from ``from_way`` at ``via_node`` into
+    ``to_way``, an "only" every other. Returns (restrictions applied, restrictions matching no turn, turns
+    removed)."""
+    applied = unmatched = restricted = 0
+    if not restrictions:
+        return applied, unmatched, restricted
+    first_turn = np.concatenate([[0], np.cumsum(counts)])
+    ending: dict[tuple[int, int], list[int]] = {}
+    for s, (w, e) in enumerate(zip(way.tolist(), end.tolist(), strict=True)):
+        ending.setdefault((w, e), []).append(s)
+    for r in restrictions:
+        matched = False
+        for s in ending.get((r.from_way, r.via_node), []):
+            span = slice(first_turn[s], first_turn[s + 1])
+            into_to_way = way[targets[span]] == r.to_way
+            if not into_to_way.any():
+                continue
+            matched = True
+            banned = into_to_way if r.kind == "no" else ~into_to_way
+            restricted += int((keep[span] & banned).sum())
+            keep[span] &= ~banned
+        applied += matched
+        unmatched += not matched
+    return applied, unmatched, restricted
+
+
 def build_road_network(
     *,
     node_lonlat: NDArray[np.float64],
@@ -458,27 +493,7 @@ def build_road_network(
         keep &= ~is_u | (other_ways_on[sources] == 0)
     u_dropped = int((~keep).sum())
 
-    applied = unmatched = restricted = 0
-    restrictions = list(restrictions)
-    if restrictions:
-        first_turn = np.concatenate([[0], np.cumsum(counts)])
-        ending: dict[tuple[int, int], list[int]] = {}
-        for s, (w, e) in enumerate(zip(way.tolist(), end.tolist(), strict=True)):
-            ending.setdefault((w, e), []).append(s)
-        for r in restrictions:
-            from_segments = ending.get((r.from_way, r.via_node), [])
-            matched = False
-            for s in from_segments:
-                span = slice(first_turn[s], first_turn[s + 1])
-                into_to_way = way[targets[span]] == r.to_way
-                if not into_to_way.any():
-                    continue
-                matched = True
-                banned = into_to_way if r.kind == "no" else ~into_to_way
-                restricted += int((keep[span] & banned).sum())
-                keep[span] &= ~banned
-            applied += matched
-            unmatched += not matched
+    applied, unmatched, restricted = _apply_restrictions(list(restrictions), counts, way, end, targets, keep)
 
     sources = sources[keep]
     targets = targets[keep]

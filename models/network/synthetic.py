@@ -143,10 +143,37 @@ def _draw_city(
     u_turns: UTurnPolicy,
     driving_side: DrivingSide,
 ) -> tuple[RoadNetwork, CityLayout]:
+    """The city: a street grid with arterials, a motorway ring around it and an interchange at each arterial's
+    ends (the random draws in that order, so a seed gives one city)."""
     arterial_every = 8 if grid >= 40 else 4
-    half = (grid - 1) / 2.0
+    streets = _Streets()
+    node_xy, arterial = _street_grid(grid, rng, block_m, oneway_share, arterial_every, streets)
+    ring = _motorway_ring(grid, rng, block_m, node_xy, streets, next_node=grid * grid, next_way=1 + 2 * grid)
+    interchanges = _interchanges(grid, rng, block_m, arterial, node_xy, streets, ring)
+    network, layout_component = _assemble(streets.arrays(), np.concatenate(node_xy), centre, rng, u_turns, driving_side)
+    layout = CityLayout(
+        grid_size=grid,
+        block_m=block_m,
+        arterial_every=arterial_every,
+        ring_nodes=2 * ring.count,
+        interchanges=interchanges,
+        component=layout_component,
+    )
+    return network, layout
 
-    # Junctions: a perturbed grid (metres east/north of the centre).
+
+def _street_grid(
+    grid: int,
+    rng: np.random.Generator,
+    block_m: float,
+    oneway_share: float,
+    arterial_every: int,
+    streets: _Streets,
+) -> tuple[list[NDArray[np.float64]], NDArray[np.bool_]]:
+    """Junctions on a perturbed grid (metres east/north of the centre) and its streets into ``streets``: locals,
+    collectors and arterials with posted speeds and lanes that vary street by street, some one-way, a few links
+    missing. Returns the junctions' positions and which grid lines are arterials."""
+    half = (grid - 1) / 2.0
     ii, jj = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
     east = (jj.ravel() - half) * block_m + rng.normal(0.0, 0.1 * block_m, grid * grid)
     north = (ii.ravel() - half) * block_m + rng.normal(0.0, 0.1 * block_m, grid * grid)
@@ -175,7 +202,6 @@ def _draw_city(
     line_oneway = (line_rank == _LOCAL) & (rng.random(grid) < oneway_share)
     line_direction = np.where(line_oneway, np.where(line % 2 == 0, 1, -1), 0)
 
-    streets = _Streets()
     for axis in (0, 1):  # 0: east-west streets (rows), 1: north-south streets (columns)
         street_grid, step_grid = np.meshgrid(line, np.arange(grid - 1), indexing="ij")
         street, step = street_grid.ravel(), step_grid.ravel()
@@ -199,10 +225,31 @@ def _draw_city(
             line_lanes[street][keep],
             line_rank[street][keep],
         )
+    return node_xy, arterial
 
-    # Motorway ring: an octagon around the grid, two one-way carriageways, spurs to each arterial's ends.
-    next_node = grid * grid
-    next_way = 1 + 2 * grid
+
+@dataclass
+class _Ring:
+    """The motorway ring as drawn: its carriageways' junctions, its half-width, and the next free node and way ids."""
+
+    ids: list[NDArray[np.int64]]
+    count: int
+    half: float
+    next_node: int
+    next_way: int
+
+
+def _motorway_ring(
+    grid: int,
+    rng: np.random.Generator,
+    block_m: float,
+    node_xy: list[NDArray[np.float64]],
+    streets: _Streets,
+    *,
+    next_node: int,
+    next_way: int,
+) -> _Ring:
+    """An octagon around the grid: two one-way carriageways (the outer clockwise, the inner counter-clockwise)."""
     side = (grid - 1) * block_m
     ring_half = side / 2.0 + max(400.0, 3 * block_m)
     corner = 0.3 * ring_half
@@ -244,7 +291,22 @@ def _draw_city(
         )
         next_way += 1
         ring_ids.append(ids)
+    return _Ring(ring_ids, ring_count, ring_half, next_node, next_way)
 
+
+def _interchanges(
+    grid: int,
+    rng: np.random.Generator,
+    block_m: float,
+    arterial: NDArray[np.bool_],
+    node_xy: list[NDArray[np.float64]],
+    streets: _Streets,
+    ring: _Ring,
+) -> int:
+    """A trunk spur from each arterial's ends to an interchange, joined to both carriageways by ramps; returns
+    how many."""
+    side = (grid - 1) * block_m
+    next_node, next_way = ring.next_node, ring.next_way
     ends = []
     for index in np.nonzero(arterial)[0]:
         ends += [
@@ -257,7 +319,7 @@ def _draw_city(
     for boundary, (dx, dy) in ends:
         interchange = next_node
         next_node += 1
-        position = all_xy[boundary] + np.array([dx, dy]) * (ring_half - side / 2.0 - 100.0)
+        position = all_xy[boundary] + np.array([dx, dy]) * (ring.half - side / 2.0 - 100.0)
         node_xy.append(position[None, :])
         streets.add(
             boundary,
@@ -270,8 +332,8 @@ def _draw_city(
             _ARTERIAL,
         )
         next_way += 1
-        for ring in ring_ids:
-            nearest = ring[np.argmin(np.linalg.norm(all_xy[ring] - position, axis=1))]
+        for carriageway in ring.ids:
+            nearest = carriageway[np.argmin(np.linalg.norm(all_xy[carriageway] - position, axis=1))]
             for ramp_start, ramp_end in ((interchange, nearest), (nearest, interchange)):
                 streets.add(
                     ramp_start,
@@ -284,17 +346,7 @@ def _draw_city(
                     _ARTERIAL,
                 )
                 next_way += 1
-
-    network, layout_component = _assemble(streets.arrays(), np.concatenate(node_xy), centre, rng, u_turns, driving_side)
-    layout = CityLayout(
-        grid_size=grid,
-        block_m=block_m,
-        arterial_every=arterial_every,
-        ring_nodes=2 * ring_count,
-        interchanges=len(ends),
-        component=layout_component,
-    )
-    return network, layout
+    return len(ends)
 
 
 def _assemble(

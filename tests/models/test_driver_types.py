@@ -102,7 +102,7 @@ def test_few_trip_drivers_are_served_better_from_their_type_than_from_their_grou
     better than shrunk toward a demographic group that cuts across the types; and with a prior far stronger
     than their trips, a driver's weights are their type's θ exactly (the parent is really the type)."""
     from models.evaluation.drivers import Driver
-    from models.maxent.learning import Parents, fit_hierarchical
+    from models.maxent.hierarchy import Parents, fit_hierarchical
 
     graph, data, owner, _, planted, pooled, _ = typed_city
     rng = np.random.default_rng(11)

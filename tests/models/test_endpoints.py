@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from models.matching.candidates import SegmentGeometryIndex
 from models.matching.endpoints import (
     best_route,
     endpoint_candidates,
@@ -11,7 +12,6 @@ from models.matching.endpoints import (
     trimmed_polyline,
     trimmed_sum,
 )
-from models.matching.hmm import SegmentGeometryIndex
 from models.network.geo import initial_bearing_deg, offset_lonlat
 from models.network.planning import RoutePlanner, profile_turn_costs
 from tests.models.tiny import ORIGIN, network_from_links, two_way

@@ -4,14 +4,12 @@ import pytest
 from models.errors import DivergentRewardError
 from models.evaluation.drivers import Driver, planted_drivers, simulate_trips
 from models.maxent.graph import TurnGraph
+from models.maxent.hierarchy import fit_hierarchical, newton_from_prior, pooled_fisher
 from models.maxent.learning import (
     MaxEntIRL,
     NotFittedError,
     check_margin,
-    fit_hierarchical,
     mean_log_likelihood,
-    newton_from_prior,
-    pooled_fisher,
     trip_data,
     trip_log_likelihoods,
 )

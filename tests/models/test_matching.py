@@ -269,7 +269,8 @@ def test_online_and_batch_agree_on_porto_trips():
 def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
     """The compiled step bounds each source's search by what it could still win; the result must be the
     argmax over the complete (p, c) matrix of route distances."""
-    from models.matching.hmm import _route_row, _viterbi_step
+    from models.matching.viterbi import route_row as _route_row
+    from models.matching.viterbi import viterbi_step as _viterbi_step
 
     network, matcher = city
     rng = np.random.default_rng(5)

@@ -16,7 +16,8 @@ from models.maxent.attributes import STRENGTHS as ATTRIBUTE_STRENGTHS
 from models.maxent.attributes import AttributeEncoding, fit_attributes, missing_columns
 from models.maxent.driver_types import driver_log_likelihoods, fit_driver_types, type_posterior
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import FitTask, TripData
+from models.maxent.hierarchy import FitTask
+from models.maxent.learning import TripData
 
 
 @dataclass(frozen=True)

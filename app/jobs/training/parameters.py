@@ -9,7 +9,7 @@ from typing import Any
 
 from app.db import queries
 from models.errors import ProcabError
-from models.maxent.learning import MEMBER_STRENGTHS, STRENGTH_SAMPLE
+from models.maxent.hierarchy import MEMBER_STRENGTHS, STRENGTH_SAMPLE
 from models.maxent.residuals import RESIDUAL_STRENGTH
 
 SCOPES = ("all", "users")

@@ -52,7 +52,8 @@ from models.errors import ProcabError
 from models.matching.cleaning import clean_path
 from models.maxent.destinations import PriorChoice, SegmentIndex, choose_prior
 from models.maxent.graph import TurnGraph
-from models.maxent.learning import MaxEntIRL, Parents, TripData, fit_hierarchical, trip_data
+from models.maxent.hierarchy import Parents, fit_hierarchical
+from models.maxent.learning import MaxEntIRL, TripData, trip_data
 from models.maxent.residuals import fit_with_residuals
 from models.network.features import FEATURE_SET_VERSION
 

@@ -260,7 +260,8 @@ def test_dask_batches_many_small_fits_and_keeps_their_order():
 
     from models.evaluation.drivers import planted_drivers, simulate_trips
     from models.maxent.graph import TurnGraph
-    from models.maxent.learning import FitTask, MaxEntIRL, pooled_fisher, run_fit_task, trip_data
+    from models.maxent.hierarchy import FitTask, pooled_fisher, run_fit_task
+    from models.maxent.learning import MaxEntIRL, trip_data
     from models.network.features import turn_features
     from models.network.synthetic import synthetic_city
 
