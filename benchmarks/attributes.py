@@ -1,4 +1,4 @@
-"""Attribute features on planted drivers (issue 18, seed 3.5): is a driver with no trips predicted better from
+"""Attribute features on planted drivers (seed 3.5): is a driver with no trips predicted better from
 their attributes than by the population's weights — and no worse when the attributes say nothing?
 
 ``python -m benchmarks.attributes [--drivers 60] [--new 30] [--trips 15] [--segments 2000] [--seeds 0,1,2]``

@@ -1,4 +1,4 @@
-"""Latent driver types by EM on planted drivers (issue 18): are the types and their weights recovered?
+"""Latent driver types by EM on planted drivers: are the types and their weights recovered?
 
 ``python -m benchmarks.types [--types 3] [--drivers 30] [--trips 30] [--segments 2000] [--seeds 0,1,2]``
 

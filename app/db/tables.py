@@ -25,7 +25,7 @@ from sqlalchemy.orm import Mapped, mapped_column
 
 from app.db.base import Base, UTCDateTime, utc_now
 
-# "type": latent driver types; "attribute": drivers described by their attributes (issue 18)
+# "type": latent driver types; "attribute": drivers described by their attributes
 SCOPES = ("population", "group", "user", "type", "attribute")
 JOB_STATUSES = ("queued", "running", "succeeded", "failed")
 ROLES = ("admin", "client")

@@ -101,7 +101,7 @@ def test_demo_builds_stores_trains_and_predicts(tmp_path):
     assert (tmp_path / "networks" / "demo" / "CURRENT").is_file()
     assert "9 rows active: population, 2 groups, 6 users" in result.output
     assert "cosine(population θ, planted)" in result.output
-    # What the demo is for (issue 17): personalised routes clearly beat fastest, the destination narrows.
+    # What the demo is for: personalised routes clearly beat fastest, the destination narrows.
     routes = re.search(
         r"personalised route covers (\d+)% of the driven one, fastest (\d+)%, shortest (\d+)%", result.output
     )

@@ -97,7 +97,7 @@ def test_planted_report_has_the_tables_plots_and_oracle_and_reruns_identically(c
 def test_planted_types_and_attributes_have_their_rows_and_beat_group_shrinkage(
     city, tmp_path, population, split, model, drivers, trips
 ):
-    """Issue 18: ``--population types`` plants latent types and hides their labels (every trip's group is
+    """``--population types`` plants latent types and hides their labels (every trip's group is
     "default"), ``--population attributes`` drivers whose age and vehicle drive their weights; each adds its
     model's rows (routes and destinations), and that model explains the test trips better than group
     shrinkage — for attributes on drivers it has never seen (split by user)."""

@@ -1,4 +1,4 @@
-"""Attribute features (issue 18, seed 3.5): the encoding, the objective against finite differences, the fit
+"""Attribute features (seed 3.5): the encoding, the objective against finite differences, the fit
 against the plain MaxEnt fit it reduces to, and planted attributes that do and do not drive preferences."""
 
 from __future__ import annotations

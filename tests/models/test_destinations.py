@@ -287,7 +287,7 @@ def test_places_are_the_greedy_walk_over_segments_sorted_by_probability():
 
 
 def test_the_compiled_posterior_and_pooled_median_agree_with_plain_numpy():
-    """Issue 19's compiled pieces of a live update against the numpy they replaced: the posterior's
+    """The compiled pieces of a live update against the numpy they replaced: the posterior's
     probabilities (unreachable goals and goals without prior mass get 0), the best guess with its mass cut
     (only points heavier than (1 − mass)·total / n are sorted: the same points are kept)."""
     from models import kernels

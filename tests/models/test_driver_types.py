@@ -1,4 +1,4 @@
-"""Latent driver types by EM (issue 18): the pieces against brute force, and planted types recovered."""
+"""Latent driver types by EM: the pieces against brute force, and planted types recovered."""
 
 from __future__ import annotations
 
@@ -97,7 +97,7 @@ def test_bic_prefers_the_planted_number_of_types(typed_city):
 
 
 def test_few_trip_drivers_are_served_better_from_their_type_than_from_their_group(typed_city):
-    """Issue 18: a new driver with 2 trips, shrunk toward the type those trips make most probable
+    """A new driver with 2 trips, shrunk toward the type those trips make most probable
     (``fit_hierarchical(user_parents=…)``, what a training with types serves), predicts their next trips
     better than shrunk toward a demographic group that cuts across the types; and with a prior far stronger
     than their trips, a driver's weights are their type's θ exactly (the parent is really the type)."""

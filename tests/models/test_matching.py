@@ -315,7 +315,7 @@ def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
 
 def drive_with_drifting_stops(network, path, rng, *, stops=3, sigma_m=4.0):
     """(n, 3) 1 Hz GPS points of a drive along ``path`` that stops ``stops`` times, each for 10–60 s, while its
-    GPS drifts 10–40 m backwards along the segment it stands on and comes back (issue 15), and the offsets of
+    GPS drifts 10–40 m backwards along the segment it stands on and comes back, and the offsets of
     the stops on their segments are at least the drift, so the true position never leaves the segment."""
     line = path_polyline(network, path)
     step = haversine_m(line[:-1, 0], line[:-1, 1], line[1:, 0], line[1:, 1])

@@ -1,4 +1,4 @@
-"""The API against its own OpenAPI document (issue 14): the check the two ``test_schemathesis_*`` files run,
+"""The API against its own OpenAPI document: the check the two ``test_schemathesis_*`` files run,
 one per backend, so that pytest-xdist runs the backends side by side (each takes ~4 min).
 
 Generated requests (valid and invalid, ``PROCAB_SCHEMATHESIS_EXAMPLES`` per operation) go to the app in

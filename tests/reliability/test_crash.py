@@ -1,5 +1,5 @@
 """Kill -9 the server under 32 streaming live trips, twice, on both backends: every point the server
-acknowledged is stored exactly once, with what was sent (issue 14)."""
+acknowledged is stored exactly once, with what was sent."""
 
 from __future__ import annotations
 

@@ -338,7 +338,7 @@ def test_metrics_and_readiness(world, client):
     text = client.get("/metrics").text
     assert 'procab_request_seconds_bucket{le="0.01",method="GET",route="/v1/routes"' in text
     assert "procab_cache_lookups_total" in text and "procab_solve_seconds" in text
-    # Server-side stages (issue 19): every SQL statement, the key lookup, and a live update's parts.
+    # Server-side stages: every SQL statement, the key lookup, and a live update's parts.
     assert 'procab_stage_seconds_count{stage="db"}' in text and 'procab_stage_seconds_count{stage="auth"}' in text
     assert 'procab_solve_seconds_count{kind="match"}' in text and 'procab_solve_seconds_count{kind="eta"}' in text
     assert f'procab_process{{pid="{os.getpid()}"}} 1.0' in text
@@ -375,7 +375,7 @@ def test_live_trips_are_not_in_memory_only(world):
 
 
 def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
-    """Issue 19: two API processes (each with its own caches) behind a client that alternates between them,
+    """Two API processes (each with its own caches) behind a client that alternates between them,
     one point per request — each must notice the points the other stored (its cached points are checked
     against the database's count) — answer at the end as a server that saw every point; a point that
     arrives out of order (a lower seq, later) is matched in its place, not after the others."""
@@ -407,7 +407,7 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
 
 
 def test_a_key_revoked_elsewhere_is_refused_at_the_next_request_of_a_server_that_had_it_cached(world):
-    """Issue 19: servers keep key lookups per serving generation; a revocation by another process (here the
+    """Servers keep key lookups per serving generation; a revocation by another process (here the
     CLI's query, in its own transaction) raises it, so the key fails at once, not after a cache's lifetime."""
     from fastapi.testclient import TestClient
 
@@ -707,7 +707,7 @@ def _decimals(value: float) -> int:
 
 @pytest.mark.parametrize("profile", ["personalized", "fastest", "shortest"])
 def test_the_profiles_best_route_comes_first_with_rounded_numbers_and_waypoints_on_it(world, client, profile):
-    """Issue 17: with alternatives, the fastest route is first for profile=fastest (not the most probable),
+    """With alternatives, the fastest route is first for profile=fastest (not the most probable),
     the shortest for shortest; metres and seconds to 0.1, coordinates to 6 decimals, waypoints where the
     geometry starts and ends."""
     _, origin, destination = od(world, 1)
@@ -847,7 +847,7 @@ def test_users_their_stored_trips_and_their_weights_in_words(world, client):
 
 
 def test_a_training_with_latent_types_serves_each_users_type_posterior(world, client):
-    """Issue 18: ``types`` in a training stores one weights row per type (scope "type") and every user's
+    """``types`` in a training stores one weights row per type (scope "type") and every user's
     posterior in the job's result; ``GET /v1/users/{id}/type`` recomputes a user's posterior from their
     stored trips against the active types."""
     from app.jobs.executors import LocalExecutor
@@ -901,7 +901,7 @@ def test_a_training_with_latent_types_serves_each_users_type_posterior(world, cl
 
 
 def test_retrain_with_attributes_names_what_is_wrong(world, client):
-    """Issue 18: attribute features are asked for by column; a column no user has, a users-scope request and
+    """Attribute features are asked for by column; a column no user has, a users-scope request and
     an unknown road feature are 400s naming the field, and nothing is queued."""
     from app.db.tables import TrainingJob
 

@@ -1,4 +1,4 @@
-"""Inputs that once gave 500s or leaked, answered with a clear 4xx on both backends (issue 14)."""
+"""Inputs that once gave 500s or leaked, answered with a clear 4xx on both backends."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 19: personalised route searches are guided by the network's landmarks, built once on the population
+"""Personalised route searches are guided by the network's landmarks, built once on the population
 row's costs and lent, scaled to a lower bound, to every weights row's planner — with the same routes; a row
 that routes often builds landmarks of its own."""
 

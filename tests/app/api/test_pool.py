@@ -1,4 +1,4 @@
-"""Issue 19: every request thread keeps a pooled connection; none is opened and closed per request (with
+"""Every request thread keeps a pooled connection; none is opened and closed per request (with
 SQLAlchemy's default pool of five, the threads past five did so on every request: connect and SQLite's pragmas,
 ~13 % of the server's CPU per request under the live-trip load)."""
 

@@ -1,4 +1,4 @@
-"""A request's head has a deadline (app.api.protocol, issue 14): trickling or silent clients get a 408 and
+"""A request's head has a deadline (app.api.protocol): trickling or silent clients get a 408 and
 lose their connection; well-behaved ones, kept alive between requests, do not notice."""
 
 from __future__ import annotations
@@ -119,7 +119,7 @@ class _RecordingTransport:
 
 
 def test_an_answers_head_and_body_leave_in_one_write():
-    """uvicorn writes a head and then a body; within one turn of the loop they reach the socket as one write
+    """Uvicorn writes a head and then a body; within one turn of the loop they reach the socket as one write
     (the reader wakes once), a large answer goes at once, close sends what is pending, abort drops it."""
     loop = asyncio.new_event_loop()
     try:

@@ -1,4 +1,4 @@
-"""Issue 19: what start-up made is frozen out of the cyclic collector's reach while the app serves (a full
+"""What start-up made is frozen out of the cyclic collector's reach while the app serves (a full
 collection walked ~235,000 objects, ~180 ms, in the middle of a live-trip load), and handed back at shutdown."""
 
 from __future__ import annotations

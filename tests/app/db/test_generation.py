@@ -1,4 +1,4 @@
-"""The serving generation (issue 19): every write to what a request is resolved from raises one counter, in the
+"""The serving generation: every write to what a request is resolved from raises one counter, in the
 writer's transaction, whoever writes it; lookups kept per value are dropped when it moves."""
 
 from __future__ import annotations
@@ -156,7 +156,7 @@ def test_the_trigger_of_each_watched_table_exists(database, table):
 
 
 def test_a_prefetched_live_trip_is_what_get_live_trip_reads_and_the_counter_is_read_with_it(database):
-    """The live-point update's first read (issue 19): the counter and the trip in one statement; the next
+    """The live-point update's first read: the counter and the trip in one statement; the next
     ``get_live_trip`` and ``generation.current`` of the transaction read nothing more."""
     _, factory = database
     with transaction(factory) as session:

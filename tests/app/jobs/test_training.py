@@ -291,7 +291,7 @@ def test_dask_batches_many_small_fits_and_keeps_their_order():
 
 
 def test_a_training_with_attributes_serves_drivers_without_trips_from_their_attributes(training_setup):
-    """Issue 18 (seed 3.5): ``attributes`` learns the effects of users' attributes from everybody's trips and
+    """``attributes`` learns the effects of users' attributes from everybody's trips and
     stores a weights row per combination of levels the known users have — users without trips included —
     which serves any of them without their own row; users' own rows shrink toward their combination's; a
     full run without attributes takes the combinations out of service; a column nobody has fails the job."""
