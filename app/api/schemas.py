@@ -6,7 +6,10 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
-from models.matching.hmm import BreakReason
+from app.api.geometry import significant
+from app.services.times import Duration
+from models.matching.hmm import Break, BreakReason
+from models.maxent.destinations import Place
 
 
 def _json_integer(value: Any) -> Any:
@@ -429,3 +432,30 @@ class UserTypeOut(BaseModel):
     trips: int = Field(description="the user's stored trips the posterior is computed from")
     most_probable: str | None = Field(description="the type of highest posterior (null with no trips: the prior)")
     types: list[DriverTypeOut]
+
+
+# -- serialisers: domain answers as the schemas above ------------------------------------------------------
+def destinations_out(
+    found: list[Place], etas: dict[int, Duration] | None = None, now: float | None = None
+) -> list[DestinationOut]:
+    """The places as the API shows them; with ``etas`` (by place segment), the remaining time to each and,
+    with ``now`` (the last point's time), the arrival time."""
+    out = []
+    for p in found:
+        eta = (etas or {}).get(p.segment)
+        interval = None if eta is None or eta.interval_s is None else tuple(round(v, 1) for v in eta.interval_s)
+        out.append(
+            DestinationOut(
+                location=(round(p.lon, 6), round(p.lat, 6)),
+                probability=significant(p.probability),
+                segment_id=p.segment,
+                remaining_s=None if eta is None else round(eta.mean_s, 1),
+                remaining_interval_s=interval,  # type: ignore[arg-type]
+                arrival_at=None if eta is None or now is None or now != now else round(now + eta.mean_s, 1),
+            )
+        )
+    return out
+
+
+def breaks_out(found: list[Break]) -> list[MatchBreak]:
+    return [MatchBreak(after_point=b.after, before_point=b.before, reason=b.reason) for b in found]

@@ -13,17 +13,21 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from itertools import pairwise
 
 import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
 from app.db import queries
+from app.db.tables import Network
 from app.services.cache import LRU
 from app.services.destinations import Destinations
-from app.services.registry import Registry, Resolved
+from app.services.registry import Registry, Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
+from models.errors import ProcabError
 from models.matching.hmm import Break, OnlineMatcher
+from models.matching.trace import Trace
 from models.maxent.destinations import DestinationTracker, Place
 from models.network.planning import Route, RoutePlanner
 from models.timing.durations import Pace
@@ -32,6 +36,40 @@ from models.timing.durations import Pace
 ETA_PLACES = 5
 #: a live trip's point: (seq, lon, lat, t)
 LivePoint = tuple[int, float, float, float]
+
+
+class PointsOutOfOrderError(ProcabError):
+    """A point's time is earlier than the time of a point before it (by seq)."""
+
+    field = "points"
+
+
+def merge_points(stored: Sequence[LivePoint], incoming: Sequence[LivePoint]) -> list[LivePoint]:
+    """A trip's points after a request: the stored ones and the new ones (a repeated seq keeps the stored
+    point, or the request's first), by seq. Times must not decrease with seq: ``PointsOutOfOrderError`` names
+    the first point that goes back."""
+    last = stored[-1][0] if stored else -1
+    if all(point[0] > last for point in incoming):  # a car's usual request: only points after the stored ones
+        fresh: dict[int, LivePoint] = {}
+        for point in incoming:
+            fresh.setdefault(point[0], point)
+        ordered = [*stored[-1:], *(fresh[seq] for seq in sorted(fresh))]  # only these can be out of time order
+        _check_times(ordered)
+        return [*stored, *ordered[1 if stored else 0 :]]
+    merged = {point[0]: point for point in stored}
+    for point in incoming:
+        merged.setdefault(point[0], point)
+    ordered = [merged[seq] for seq in sorted(merged)]
+    _check_times(ordered)
+    return ordered
+
+
+def _check_times(points: Sequence[LivePoint]) -> None:
+    for before, after in pairwise(points):
+        if after[3] < before[3]:
+            raise PointsOutOfOrderError(
+                f"points: point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}"
+            )
 
 
 @dataclass
@@ -249,6 +287,35 @@ class LiveTrips:
         if state is not None and stored == state.points_seen:
             return list(state.points)
         return queries.live_points(session, trip_id=trip_id)
+
+    def end(
+        self, session: Session, served: ServedNetwork, network: Network, trip: queries.FoundTrip, *, keep: bool
+    ) -> int | None:
+        """End a live trip in the caller's transaction: with ``keep``, its points map-matched as a whole and stored
+        as a trip for training (when they match two segments or more). Returns the stored trip's id."""
+        points = queries.live_points(session, trip_id=trip.id)
+        stored_id = trip.stored_trip_id
+        if keep and len(points) >= 2:
+            lonlat_t = np.asarray([[lon, lat, t] for _, lon, lat, t in points], dtype=np.float64)
+            trace = Trace(trip.id, lonlat_t, trip.user)
+            with served.matcher() as matcher:
+                matched = matcher.match(trace)
+            if matched.segments.shape[0] >= 2:
+                external_id = f"live-{trip.id}"
+                stored = queries.NewTrip(
+                    user=trip.user,
+                    external_id=external_id,
+                    source="live",
+                    points=[[float(x), float(y), float(t)] for x, y, t in trace.points],
+                    segment_path=[int(s) for s in matched.segments],
+                    matched_share=round(float(matched.matched_share), 4),
+                    breaks=matched.breaks,
+                )
+                queries.add_trips(session, network=network, trips=[stored])
+                stored_id = queries.trip_id_of(session, network_id=network.id, user=trip.user, external_id=external_id)
+        queries.end_live_trip(session, trip_id=trip.id, stored_trip_id=stored_id)
+        self.forget([trip.id])
+        return stored_id
 
     def forget(self, trip_ids: Sequence[str]) -> None:
         """Drop what this process cached of these trips (ended, or their user deleted)."""

@@ -13,12 +13,10 @@ from pydantic import ValidationError
 from sqlalchemy.orm import Session
 
 from app.api.deps import AppState, CallerDep, SessionDep, StateDep
-from app.api.geometry import path_geometry, significant
+from app.api.geometry import path_geometry
 from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used
 from app.api.schemas import (
-    DestinationOut,
-    MatchBreak,
     MatchedOut,
     MatchedPoint,
     MatchIn,
@@ -26,39 +24,12 @@ from app.api.schemas import (
     MatchPiece,
     PredictIn,
     PredictOut,
+    breaks_out,
+    destinations_out,
 )
-from app.services.times import Duration
-from models.matching.hmm import Break
 from models.matching.trace import Trace
-from models.maxent.destinations import Place
 
 router = APIRouter(prefix="/v1", tags=["destinations"])
-
-
-def destinations_out(
-    found: list[Place], etas: dict[int, Duration] | None = None, now: float | None = None
-) -> list[DestinationOut]:
-    """The places as the API shows them; with ``etas`` (by place segment), the remaining time to each and,
-    with ``now`` (the last point's time), the arrival time."""
-    out = []
-    for p in found:
-        eta = (etas or {}).get(p.segment)
-        interval = None if eta is None or eta.interval_s is None else tuple(round(v, 1) for v in eta.interval_s)
-        out.append(
-            DestinationOut(
-                location=(round(p.lon, 6), round(p.lat, 6)),
-                probability=significant(p.probability),
-                segment_id=p.segment,
-                remaining_s=None if eta is None else round(eta.mean_s, 1),
-                remaining_interval_s=interval,  # type: ignore[arg-type]
-                arrival_at=None if eta is None or now is None or now != now else round(now + eta.mean_s, 1),
-            )
-        )
-    return out
-
-
-def breaks_out(found: list[Break]) -> list[MatchBreak]:
-    return [MatchBreak(after_point=b.after, before_point=b.before, reason=b.reason) for b in found]
 
 
 @router.post("/destinations/predict", response_model=PredictOut)

@@ -8,24 +8,30 @@ from __future__ import annotations
 
 import uuid
 from dataclasses import replace
-from itertools import pairwise
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, Query, Response, status
 
 from app.api.deps import CallerDep, SessionDep, StateDep
-from app.api.errors import ApiError, invalid, not_found
+from app.api.errors import ApiError, not_found
 from app.api.geometry import path_geometry
 from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used
-from app.api.routers.destinations import breaks_out, destinations_out
-from app.api.schemas import LivePointsIn, MatchedOut, RemainingRoute, TripCreated, TripEndIn, TripIn, TripState
+from app.api.schemas import (
+    LivePointsIn,
+    MatchedOut,
+    RemainingRoute,
+    TripCreated,
+    TripEndIn,
+    TripIn,
+    TripState,
+    breaks_out,
+    destinations_out,
+)
 from app.db import queries
-from app.db.base import utc_now
-from app.db.tables import LiveTrip, Network
+from app.db.tables import Network
+from app.services.live_trips import merge_points
 from app.services.predictor import LiveUpdate, Resolved
-from models.matching.trace import Trace
 
 router = APIRouter(prefix="/v1/trips", tags=["live trips"])
 
@@ -98,13 +104,6 @@ def _state(
     )
 
 
-def _check_times(points: list[tuple[int, float, float, float]]) -> None:
-    """Times must not decrease with seq (a 400 naming the first point that goes back)."""
-    for before, after in pairwise(points):
-        if after[3] < before[3]:
-            raise invalid("points", f"point seq {after[0]} (t={after[3]:g}) is earlier than seq {before[0]}")
-
-
 @router.post("/{trip_id}/points", response_model=TripState)
 @fast_path(prefetch=lambda db, path: queries.prefetch_live_trip(db, trip_id=path["trip_id"]))  # counter and trip
 def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
@@ -117,20 +116,7 @@ def add_points(trip_id: str, body: LivePointsIn, state: StateDep, db: SessionDep
     resolved = state.predictor.registry.resolve(db, network, trip.user)
     stored = state.predictor.live.points(db, trip_id, trip.points)
     incoming = [(p.seq, p.lon, p.lat, p.t) for p in body.points]
-    last = stored[-1][0] if stored else -1
-    if all(point[0] > last for point in incoming):  # a car's usual request: only points after the stored ones
-        fresh: dict[int, tuple[int, float, float, float]] = {}
-        for point in incoming:
-            fresh.setdefault(point[0], point)
-        ordered = stored[-1:] + [fresh[seq] for seq in sorted(fresh)]  # only these can be out of time order
-        _check_times(ordered)
-        ordered = stored + ordered[1 if stored else 0 :]
-    else:
-        merged = {point[0]: point for point in stored}
-        for point in incoming:
-            merged.setdefault(point[0], point)
-        ordered = [merged[seq] for seq in sorted(merged)]
-        _check_times(ordered)
+    ordered = merge_points(stored, incoming)  # refused (400) before anything is stored
     accepted, ignored = queries.add_live_points(db, trip_id=trip_id, points=incoming)
     db.commit()  # stored before the answer: a retry after a lost answer changes nothing
     return answer(_state(state, db, trip, network, body.k, accepted, ignored, ordered, resolved))
@@ -149,31 +135,8 @@ def get_trip(
 def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
     """End the trip; with ``keep`` (default) it is map-matched as a whole and stored for training."""
     trip, network = _trip(state, db, who, trip_id)
-    user = trip.user
     if trip.status == "ended":
         return answer(_state(state, db, trip, network, 5))
-    points = queries.live_points(db, trip_id=trip_id)
-    stored_id = trip.stored_trip_id
-    if body.keep and len(points) >= 2:
-        served = state.predictor.registry.network(network)
-        trace = Trace(trip_id, np.asarray([[lon, lat, t] for _, lon, lat, t in points], dtype=np.float64), user)
-        with served.matcher() as matcher:
-            matched = matcher.match(trace)
-        if matched.segments.shape[0] >= 2:
-            stored = queries.NewTrip(
-                user=user,
-                external_id=f"live-{trip_id}",
-                source="live",
-                points=[[float(x), float(y), float(t)] for x, y, t in trace.points],
-                segment_path=[int(s) for s in matched.segments],
-                matched_share=round(float(matched.matched_share), 4),
-                breaks=matched.breaks,
-            )
-            queries.add_trips(db, network=network, trips=[stored])
-            stored_id = queries.trip_id_of(db, network_id=network.id, user=user, external_id=f"live-{trip_id}")
-    row = db.get(LiveTrip, trip_id)
-    assert row is not None
-    row.status, row.ended_at, row.trip_id = "ended", utc_now(), stored_id
+    stored_id = state.predictor.live.end(db, state.predictor.registry.network(network), network, trip, keep=body.keep)
     db.commit()
-    state.predictor.live.forget([trip_id])
     return answer(_state(state, db, replace(trip, status="ended", stored_trip_id=stored_id), network, 5))

@@ -29,6 +29,14 @@ def create_live_trip(session: Session, *, trip_id: str, network_id: int, user: s
     return row
 
 
+def end_live_trip(session: Session, *, trip_id: str, stored_trip_id: int | None) -> None:
+    """Mark a live trip ended, pointing at the trip stored from it (if any)."""
+    row = session.get(LiveTrip, trip_id)
+    if row is None:
+        raise NotFoundError(f"trip {trip_id} does not exist")
+    row.status, row.ended_at, row.trip_id = "ended", utc_now(), stored_trip_id
+
+
 _LIVE_TRIPS: Any = LiveTrip.__table__
 _SERVING_GENERATION: Any = ServingGeneration.__table__
 _COUNT_LIVE_POINTS = select(func.count()).select_from(LivePoint).where(LivePoint.trip_id == bindparam("trip_id"))
