@@ -256,6 +256,14 @@ class _Run:
                 "above_0.1": int((np.abs(residuals) > 0.1).sum()),
                 "max_abs": float(np.abs(residuals).max()),
             }
+        choice = population.prior_choice
+        if choice is not None:  # as a training run chooses and stores it for serving
+            trust = choice.user_trust_trips
+            fitted["destination_prior"] = {
+                "bandwidth_m": choice.bandwidth_m,
+                "user_trust_trips": trust if np.isfinite(trust) else None,
+                "held_out": dict(choice.held_out),
+            }
         if self.per_user.weights_ is not None:
             fitted["user_strength"] = self.per_user.weights_.user_strength
             fitted["group_strength"] = self.per_user.weights_.group_strength

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.maxent.attributes import fit_attributes
-from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, SegmentIndex
+from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, PriorChoice, SegmentIndex
 from models.maxent.driver_types import TypeMixture, fit_driver_types
 from models.maxent.graph import TurnGraph
 from models.maxent.hierarchy import (
@@ -192,6 +192,11 @@ class WeightsPredictor:
         self._cache = _SolverCache(graph)
         self._trips = trips
         self._prior = FittedDestinationPrior(graph.network, SegmentIndex(graph.network), trips.paths, trips.users)
+
+    @property
+    def prior_choice(self) -> PriorChoice | None:
+        """The destination prior's bandwidth and weight of a driver's own ends, once fitted."""
+        return None if self._prior is None else self._prior.choice
 
     def destination_prior(self, origin: int, user: Hashable) -> NDArray[np.float64]:
         """(m,) P(g | origin, user) before the trip is seen."""
