@@ -82,6 +82,10 @@ class PointGrid:
         return cls(np.ascontiguousarray(origin, dtype=np.float64), shape.astype(np.int64), start, items)
 
 
+#: trip-end segments whose neighbourhoods ``kernel_density`` asks the k-d tree for at once
+_DENSITY_CHUNK = 256
+
+
 def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
     """(m,) probabilities: past trip-end segments smoothed by a Gaussian kernel of ``bandwidth_m`` over
     segment midpoints (cut at 3 bandwidths), normalised. Uniform when there are no ends."""
@@ -89,11 +93,17 @@ def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: fl
     if ends.shape[0] == 0:
         return np.full(m, 1.0 / m)
     density = np.zeros(m)
-    neighbours = index.tree.query_ball_point(index.xy[ends], r=3.0 * bandwidth_m)
-    for end, near in zip(ends, neighbours, strict=True):
-        near = np.asarray(near, dtype=np.int64)
-        squared = np.sum((index.xy[near] - index.xy[end]) ** 2, axis=1)
-        density[near] += np.exp(-0.5 * squared / bandwidth_m**2)
+    # Each distinct end once, weighted by how often trips ended there, and its neighbourhood asked for a chunk
+    # of ends at a time: a wide kernel's neighbourhoods hold much of the map, and all of them at once would not
+    # fit in memory.
+    distinct, counts = np.unique(ends, return_counts=True)
+    for start in range(0, distinct.shape[0], _DENSITY_CHUNK):
+        chunk = slice(start, start + _DENSITY_CHUNK)
+        pairs = cKDTree(index.xy[distinct[chunk]]).sparse_distance_matrix(
+            index.tree, 3.0 * bandwidth_m, output_type="coo_matrix"
+        )
+        weight = counts[chunk][pairs.row] * np.exp(-0.5 * (pairs.data / bandwidth_m) ** 2)
+        density += np.bincount(pairs.col, weights=weight, minlength=m)
     return density / density.sum()
 
 

@@ -368,3 +368,15 @@ def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_
         network, index, ends, us, held_origins[::6][:10], held_ends[::6][:10], held_users[::6][:10]
     )
     assert set(few) == set(USER_TRUST_CANDIDATES) and len(few) == len(first_ten)
+
+
+def test_kernel_density_is_the_gaussian_sum_over_ends_cut_at_three_bandwidths(world):
+    """Against the sum written out: every end (repeats counted) adds exp(−d²/2h²) to each segment within 3h."""
+    _, _, index = world
+    rng = np.random.default_rng(61)
+    ends = rng.integers(0, index.xy.shape[0], 700)
+    ends[:50] = ends[0]  # a place many trips end at
+    for bandwidth in (250.0, 1000.0):
+        distance = np.hypot(*(index.xy[:, None, :] - index.xy[None, ends, :]).transpose(2, 0, 1))
+        expected = np.where(distance <= 3.0 * bandwidth, np.exp(-0.5 * (distance / bandwidth) ** 2), 0.0).sum(axis=1)
+        np.testing.assert_allclose(kernel_density(index, ends, bandwidth), expected / expected.sum(), rtol=1e-10)
