@@ -32,6 +32,7 @@ MODELS = (
     "maxent-features",
     "maxent-user",
     "predestination",
+    "maxent-progress",
     "maxent-types",
     "maxent-attributes",
 )

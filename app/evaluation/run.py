@@ -42,6 +42,7 @@ from models.evaluation.predictors import (
     MaxEntPerUser,
     MaxEntPopulation,
     MaxEntTypes,
+    ProgressAwareDestinations,
     RoutePredictor,
     WeightsPredictor,
 )
@@ -281,6 +282,8 @@ class _Run:
             ("maxent-user", MaxEntDestinations(self.per_user)),
         ]
         candidates += [(key, MaxEntDestinations(model)) for key, model in self.latent if key in self.chosen]
+        if "maxent" in self.chosen:  # the population's posterior, knowing how far the trip has come
+            candidates.append(("maxent-progress", ProgressAwareDestinations(MaxEntDestinations(self.population))))
         models = [model for key, model in candidates if key in self.chosen or key == "trivial"]
         if self.oracle is not None:
             models.append(MaxEntDestinations(self.oracle))

@@ -34,6 +34,7 @@ from models.maxent.hierarchy import (
 from models.maxent.inference import path_log_probability, turn_log_probabilities
 from models.maxent.learning import MaxEntIRL, TripData, trip_data
 from models.maxent.partition import PartitionSolver
+from models.maxent.progress import TripProgress, toward_car
 from models.maxent.residuals import fit_with_residuals
 from models.network.planning import RoutePlanner
 
@@ -394,3 +395,35 @@ class MaxEntDestinations:
 
     def for_trip(self, origin: int, user: Hashable, group: Hashable) -> MaxEntTripDestinations:
         return self.routes.destinations_for_trip(origin, user, group)
+
+
+class ProgressAwareDestinations:
+    """A destination predictor whose posterior also knows how far the trip has come (``TripProgress``): the
+    chance it ends within the next ``stretch_m``, from the training trips' driven lengths, mixed in as a point
+    mass at the car (``toward_car``)."""
+
+    def __init__(self, base: DestinationPredictor, *, stretch_m: float = 500.0) -> None:
+        self.base, self.stretch_m = base, stretch_m
+        self.name = f"{base.name} + trip progress"
+        self.progress_: TripProgress | None = None
+        self._length: NDArray[np.float64] | None = None
+
+    def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
+        self.base.fit(graph, trips)
+        self._length = graph.network.length_m
+        driven = [float(self._length[np.asarray(p, dtype=np.int64)].sum()) for p in trips.paths]
+        self.progress_ = TripProgress(np.array(driven), stretch_m=self.stretch_m)
+
+    def for_trip(self, origin: int, user: Hashable, group: Hashable) -> TripDestinations:
+        if self.progress_ is None or self._length is None:
+            raise RuntimeError(f"{self.name} is not fitted")
+        return _ProgressAwareTrip(self.base.for_trip(origin, user, group), self.progress_, self._length)
+
+
+class _ProgressAwareTrip:
+    def __init__(self, base: TripDestinations, progress: TripProgress, length_m: NDArray[np.float64]) -> None:
+        self.base, self.progress, self.length_m = base, progress, length_m
+
+    def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
+        driven = float(self.length_m[path].sum())
+        return toward_car(self.base.posterior(path), int(path[-1]), self.progress.ending_soon(driven))
