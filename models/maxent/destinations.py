@@ -357,20 +357,23 @@ def choose_bandwidth(
     held_ends: NDArray[np.int64],
     *,
     candidates: Sequence[float] = BANDWIDTH_CANDIDATES,
+    length: TripLengthPrior | None = None,
 ) -> tuple[float, dict[float, float]]:
     """The kernel bandwidth (of ``candidates``) under which held-out trips' ends are likeliest given their
-    origins, under everyone's training ends times the trip-length term; the smallest candidate when nothing is
-    held out. Returns the choice and every candidate's mean held-out log-probability."""
+    origins (``end_log_probabilities`` with everyone's training ends alone), times the trip-length term
+    (``length``, else built from the training trips); the smallest candidate when nothing is held out. Returns
+    the choice and every candidate's mean held-out log-probability."""
     if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
         return float(candidates[0]), {}
-    length = TripLengthPrior(index, train_origins, train_ends)
+    length = length or TripLengthPrior(index, train_origins, train_ends)
+    nobody_train, nobody_held = [None] * train_ends.shape[0], [None] * held_ends.shape[0]  # own ends do not count
     scores = {}
     for bandwidth in candidates:
-        prior = destination_prior(network, index, train_ends[:0], train_ends, bandwidth_m=bandwidth)
-        total = 0.0
-        for origin, end in zip(held_origins, held_ends, strict=True):
-            total += math.log(max(float(length.apply(prior, int(origin))[int(end)]), 1e-300))
-        scores[float(bandwidth)] = total / held_ends.shape[0]
+        log_p = end_log_probabilities(
+            network, index, train_ends, nobody_train, held_origins, held_ends, nobody_held, (math.inf,),
+            bandwidth_m=bandwidth, length=length,
+        )  # fmt: skip
+        scores[float(bandwidth)] = float(log_p.mean())
     return max(scores, key=lambda b: scores[b]), scores
 
 
@@ -475,10 +478,13 @@ def choose_prior(
     if held.shape[0] == 0:
         return PriorChoice()
     users_arr = np.asarray(users, dtype=object)
-    bandwidth, by_bandwidth = choose_bandwidth(network, index, origins[kept], ends[kept], origins[held], ends[held])
+    length = TripLengthPrior(index, origins[kept], ends[kept])  # the training trips': both choices use it
+    bandwidth, by_bandwidth = choose_bandwidth(
+        network, index, origins[kept], ends[kept], origins[held], ends[held], length=length
+    )
     trust, by_trust = choose_user_trust(
         network, index, ends[kept], users_arr[kept].tolist(), origins[held], ends[held], users_arr[held].tolist(),
-        bandwidth_m=bandwidth, length=TripLengthPrior(index, origins[kept], ends[kept]),
+        bandwidth_m=bandwidth, length=length,
     )  # fmt: skip
     held_out = {f"bandwidth_m={b:g}": v for b, v in by_bandwidth.items()}
     held_out.update({f"trust={t:g}": v for t, v in by_trust.items()})
