@@ -1,5 +1,6 @@
 """The numerical core stays pure: models/ imports only numpy, scipy, networkx, numba (compiled loops), pymetis,
-the standard library and itself."""
+the standard library and itself; the peer baselines (``PEERS``) may also import the libraries their published
+method is built on (optional: ``procab[peers]``)."""
 
 import ast
 import sys
@@ -7,6 +8,8 @@ from pathlib import Path
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 ALLOWED = {"numpy", "scipy", "networkx", "numba", "pymetis", "models"} | set(sys.stdlib_module_names)
+#: peer baselines and what else they may import: the ECML 2015 winner's MLP (PyTorch, scikit-learn's mean-shift)
+PEERS = {"models/evaluation/ecml.py": {"torch", "sklearn"}}
 
 
 def imported_roots(path: Path) -> set[str]:
@@ -22,7 +25,10 @@ def imported_roots(path: Path) -> set[str]:
 def test_models_imports_nothing_but_the_numerical_stack():
     files = sorted(MODELS.rglob("*.py"))
     assert files, "models/ has no modules"
-    offenders = {str(path.relative_to(MODELS.parent)): sorted(imported_roots(path) - ALLOWED) for path in files}
+    offenders = {}
+    for path in files:
+        name = str(path.relative_to(MODELS.parent))
+        offenders[name] = sorted(imported_roots(path) - ALLOWED - PEERS.get(name, set()))
     offenders = {path: names for path, names in offenders.items() if names}
     assert offenders == {}, f"models/ must not import these: {offenders}"
 

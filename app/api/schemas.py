@@ -7,6 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from app.api.geometry import significant
+from app.services.destinations import EndingChance
 from app.services.times import Duration
 from models.matching.hmm import Break, BreakReason
 from models.maxent.destinations import Place
@@ -113,11 +114,22 @@ class PredictIn(Strict):
 
 BEST_GUESS = Field(
     default=None,
-    description="the single point (lon, lat) that minimises the expected distance to the destination (the"
-    " posterior's geometric median): the answer to give when one point is scored by its distance to where"
-    " the trip ends; it hedges between the places, and early in a trip it is closer on average than the top"
-    " place",
+    description="the single point (lon, lat) to give when one point is scored by its distance to where the trip"
+    " ends: the posterior's geometric median (the point that minimises the expected distance), pulled toward the"
+    " car by the chance that the trip ends soon (``ending_soon``); it hedges between the places, and early in a"
+    " trip it is closer on average than the top place",
 )
+
+
+class EndingSoonOut(BaseModel):
+    within_m: float = Field(description="the stretch of driving ahead the chance is about (m)")
+    probability: float = Field(
+        description="the chance that the trip ends within that stretch, from how far it has driven (learned from"
+        " the training trips); the best guess is pulled this share of the way toward the car"
+    )
+
+
+ENDING_SOON = Field(default=None, description="how likely the trip is to end soon (absent before training)")
 
 
 class DestinationOut(BaseModel):
@@ -152,6 +164,7 @@ class MatchedOut(BaseModel):
 class PredictOut(BaseModel):
     destinations: list[DestinationOut]
     best_guess: tuple[float, float] | None = BEST_GUESS
+    ending_soon: EndingSoonOut | None = ENDING_SOON
     matched: MatchedOut
     weights: WeightsUsed
 
@@ -201,6 +214,7 @@ class TripState(BaseModel):
     matched: MatchedOut
     destinations: list[DestinationOut]
     best_guess: tuple[float, float] | None = BEST_GUESS
+    ending_soon: EndingSoonOut | None = ENDING_SOON
     route: RemainingRoute | None = Field(description="the most likely remaining route to the top destination")
     weights: WeightsUsed
     stored_trip_id: int | None = None
@@ -435,6 +449,11 @@ class UserTypeOut(BaseModel):
 
 
 # -- serialisers: domain answers as the schemas above ------------------------------------------------------
+def ending_out(chance: EndingChance | None) -> EndingSoonOut | None:
+    """The chance the trip ends soon as the API shows it."""
+    return None if chance is None else EndingSoonOut(within_m=chance.within_m, probability=chance.probability)
+
+
 def destinations_out(
     found: list[Place], etas: dict[int, Duration] | None = None, now: float | None = None
 ) -> list[DestinationOut]:

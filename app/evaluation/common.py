@@ -33,6 +33,7 @@ MODELS = (
     "maxent-user",
     "predestination",
     "maxent-progress",
+    "mlp",
     "maxent-types",
     "maxent-attributes",
 )

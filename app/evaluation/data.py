@@ -176,7 +176,9 @@ def split_trips(
 
 def labelled(trips: Sequence[EvaluationTrip], index: Iterable[int]) -> LabelledTrips:
     chosen = [trips[i] for i in index]
-    return LabelledTrips([t.path for t in chosen], [t.user for t in chosen], [t.group for t in chosen])
+    return LabelledTrips(
+        [t.path for t in chosen], [t.user for t in chosen], [t.group for t in chosen], [t.start for t in chosen]
+    )
 
 
 # ---- models and scoring ----------------------------------------------------------------------------------

@@ -13,6 +13,8 @@ import numpy as np
 
 from app.evaluation.common import Evaluation
 from app.evaluation.personal import signal_metrics, signal_report
+from models.evaluation.scores import CALIBRATION_RADII_M, DestinationScores
+from models.maxent.progress import CONFIDENCE
 from models.timing.scoring import METHODS as DURATION_METHODS
 
 
@@ -133,7 +135,13 @@ def _destination_tables(destinations: dict[str, dict[str, Any]], fractions: list
     rule = "|---|" + "---:|" * len(fractions)
     tables = (
         ("top1_km", "Destination prediction error (km, top-1 place)", True, 2),
-        ("point_km", "Destination prediction error (km, best single point: the posterior's geometric median)", True, 2),
+        (
+            "point_km",
+            "Destination prediction error (km, best single point: the posterior's geometric median; "
+            "with trip progress pulled toward the car, as served)",
+            True,
+            2,
+        ),
         ("expected_km", "Destination prediction error (km, probability-weighted)", True, 2),
         ("top1_within_0.5km", "Share of trips whose top-1 place is within 0.5 km of the true end", False, 2),
         ("top1_within_1km", "Share of trips whose top-1 place is within 1 km of the true end", False, 2),
@@ -149,6 +157,45 @@ def _destination_tables(destinations: dict[str, dict[str, Any]], fractions: list
             "",
         ]
     return lines
+
+
+def _calibration_tables(destinations: dict[str, dict[str, Any]], fractions: list[float]) -> list[str]:
+    """Per radius: the posterior's mean mass within it of the best point against the share of test trips that
+    end there, per fraction (models only: a trivial answer puts all its mass on one point)."""
+    models = {name: row for name, row in destinations.items() if name not in TRIVIAL_DESTINATIONS}
+    if not models:
+        return []
+    lines: list[str] = []
+    for radius in next(iter(models.values()))["calibration"]:
+        lines += [
+            f"## Calibration within {float(radius):g} m of the best single point: the posterior's mass there / "
+            "the share of trips that end there",
+            "",
+            "| Model | " + " | ".join(f"{round(100 * f)}%" for f in fractions) + " |",
+            "|---|" + "---:|" * len(fractions),
+        ]
+        for name, row in models.items():
+            pairs = zip(row["calibration"][radius]["predicted"], row["calibration"][radius]["observed"], strict=True)
+            lines.append(f"| {name} | " + " | ".join(f"{100 * p:.0f} / {100 * o:.0f} %" for p, o in pairs) + " |")
+        lines.append("")
+    return [*lines, "![calibration](calibration.png)", ""]
+
+
+def _progress_lines(fitted: dict[str, Any]) -> list[str]:
+    """How the trip-progress row's pull was chosen, when it ran."""
+    progress = fitted.get("trip_progress")
+    if not progress:
+        return []
+    held = progress["held_out"]
+    stretches = [key[len("worst_at_") : -len("_m")] for key in held if key.startswith("worst_at_")]
+    tried = ", ".join(f"{s} m: {held[f'worst_at_{s}_m']:.2f} (bound {held[f'bound_at_{s}_m']:.2f})" for s in stretches)
+    return [
+        "Trip progress: the best guess moves toward the car by q(d), the chance that the trip ends within "
+        f"**{progress['stretch_m']:g} m** more after d metres; the stretch is chosen on held-out training trips "
+        "as the shortest whose worst ratio to the current position's error over the fractions stays ≤ 1 with "
+        f"{CONFIDENCE:.0%} confidence (a bootstrap of the held-out trips). Worst ratio per stretch tried: {tried}.",
+        "",
+    ]
 
 
 def _duration_table(durations: dict[str, Any]) -> list[str]:
@@ -198,6 +245,7 @@ def report_markdown(data: dict[str, Any]) -> str:
         f"trips ({meta['train_users']:,} drivers), {meta['test_trips']:,} test trips ({meta['test_users']:,} drivers)",
         _period_line(meta),
         f"- Written by `{meta.get('command', 'procab evaluate')}`",
+        *(f"- Left out: {line}" for line in meta.get("skipped", [])),
         "- **Bold**: a model that does worse than a trivial answer (the fastest route; the current position or "
         "dead reckoning for destinations) on that measure.",
         "",
@@ -231,6 +279,8 @@ def report_markdown(data: dict[str, Any]) -> str:
     if "driver_signal" in data:
         lines += signal_report(data["driver_signal"], meta["config"]["signal_min_trips"])
     lines += _destination_tables(data["destinations"], meta["config"]["fractions"])
+    lines += _progress_lines(data.get("fitted") or {})
+    lines += _calibration_tables(data["destinations"], meta["config"]["fractions"])
     lines += _duration_table(data.get("durations") or {})
     lines += [
         "![destination error](destination_error.png)",
@@ -273,6 +323,10 @@ def write_plots(evaluation: Evaluation, out: Path) -> list[Path]:
     plt.close(figure)
     written.append(path)
 
+    models = [d for d in evaluation.destinations if d.name not in TRIVIAL_DESTINATIONS]
+    if models:
+        written.append(_reliability_plot(plt, models, out))
+
     figure, axis = plt.subplots(figsize=(7.5, 4.5))
     thresholds = np.linspace(0.0, 1.0, 101)
     for scores in evaluation.routes:
@@ -291,6 +345,28 @@ def write_plots(evaluation: Evaluation, out: Path) -> list[Path]:
     plt.close(figure)
     written.append(path)
     return written
+
+
+def _reliability_plot(plt: Any, models: list[DestinationScores], out: Path) -> Path:
+    """``calibration.png``: per radius, the share of trips ending within it of the best point against the
+    posterior's mass there, in bins of that mass (pooled over fractions); the diagonal is perfect."""
+    figure, axes = plt.subplots(1, len(CALIBRATION_RADII_M), figsize=(5 * len(CALIBRATION_RADII_M), 4.4))
+    for r, (axis, radius) in enumerate(zip(np.atleast_1d(axes), CALIBRATION_RADII_M, strict=True)):
+        axis.plot([0, 100], [0, 100], color="0.6", linestyle="--", linewidth=1)
+        for scores in models:
+            mean, share, count = scores.reliability(r)
+            used = count >= 10
+            axis.plot(100 * mean[used], 100 * share[used], marker="o", label=scores.name)
+        axis.set_title(f"Within {radius:g} m of the best point")
+        axis.set_xlabel("posterior's mass there (%)")
+        axis.set_ylabel("trips that end there (%)")
+        axis.grid(alpha=0.3)
+    np.atleast_1d(axes)[-1].legend(fontsize=7)
+    figure.tight_layout()
+    path = out / "calibration.png"
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+    return path
 
 
 def write_report(evaluation: Evaluation, out: Path) -> list[Path]:

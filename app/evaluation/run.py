@@ -34,6 +34,7 @@ from models.evaluation.baselines import (
     MaxMarginPlanning,
     Predestination,
 )
+from models.evaluation.ecml import PeersMissingError, WinnerMLP
 from models.evaluation.predictors import (
     DestinationPredictor,
     LabelledTrips,
@@ -114,11 +115,13 @@ class _Run:
         self.graph, self.trips, self.config, self.steps = graph, trips, config, steps
         self.executor, self.stack = executor, stack
         self.chosen = set(config.models)
+        self.destination_models: list[DestinationPredictor] = []
         self._bound: dict[int, FitMany] = {}
         self.train_index, self.test_index = split_trips(trips, config.split, config.seed, config.test_share)
         train, test = labelled(trips, self.train_index), labelled(trips, self.test_index)
         if config.clean:  # every model learns from training paths without matching spurs; test paths stay as matched
-            train = LabelledTrips([clean_path(graph.network, p) for p in train.paths], train.users, train.groups)
+            cleaned = [clean_path(graph.network, p) for p in train.paths]
+            train = LabelledTrips(cleaned, train.users, train.groups, train.starts)
         self.train, self.test = train, test
 
     def start(self, meta: dict[str, Any] | None) -> Evaluation:
@@ -265,6 +268,10 @@ class _Run:
                 "user_trust_trips": trust if np.isfinite(trust) else None,
                 "held_out": dict(choice.held_out),
             }
+        progress = next((m for m in self.destination_models if isinstance(m, ProgressAwareDestinations)), None)
+        if progress is not None and progress.ending_ is not None:  # as a training run chooses it for serving
+            ending = progress.ending_
+            fitted["trip_progress"] = {"stretch_m": ending.stretch_m, "held_out": dict(ending.held_out)}
         if self.per_user.weights_ is not None:
             fitted["user_strength"] = self.per_user.weights_.user_strength
             fitted["group_strength"] = self.per_user.weights_.group_strength
@@ -283,16 +290,24 @@ class _Run:
         ]
         candidates += [(key, MaxEntDestinations(model)) for key, model in self.latent if key in self.chosen]
         if "maxent" in self.chosen:  # the population's posterior, knowing how far the trip has come
-            candidates.append(("maxent-progress", ProgressAwareDestinations(MaxEntDestinations(self.population))))
+            candidates.append(("maxent-progress", ProgressAwareDestinations(self.population)))
+        if "mlp" in self.chosen:  # the ECML 2015 winner's model, a peer
+            candidates.append(("mlp", WinnerMLP(timezone=self.config.timezone, seed=self.config.seed)))
         models = [model for key, model in candidates if key in self.chosen or key == "trivial"]
         if self.oracle is not None:
             models.append(MaxEntDestinations(self.oracle))
+        self.destination_models = models
         self.steps.expect(len(models) + 1)  # one step per destination model, and the durations
         index = SegmentIndex(self.graph.network)
         for model in models:
             name = f"{model.name} (destinations)"
             self.steps.say(f"fitting and scoring {name}")
-            self.timed(name, partial(model.fit, self.graph, self.train))
+            try:
+                self.timed(name, partial(model.fit, self.graph, self.train))
+            except PeersMissingError as missing:  # an optional peer: the report says it was left out
+                self.steps.say(f"skipped {model.name}: {missing}")
+                self.result.meta.setdefault("skipped", []).append(f"{model.name}: {missing}")
+                continue
             scoring = partial(score_destinations, self.graph, index, model, self.test, fractions=self.config.fractions)
             self.result.destinations.append(self.timed(name, scoring))
 
@@ -333,8 +348,8 @@ def evaluate(
         run.route_models()
         run.score_routes(truth)
         run.driver_signal()
-    run.fitted_summary()
     run.score_destinations()
+    run.fitted_summary()
     run.score_durations()
     return result
 

@@ -28,24 +28,49 @@ from models.maxent.destinations import (
     places,
     point_estimate,
 )
+from models.maxent.progress import EndingSoon, pulled_guess
 from models.timing.incidents import IncidentEffect
 
 #: a cache key of stored trip ends: (network, user id or −1 for everyone, newest trip id, trip removals)
 EndsKey = tuple[int, int, int, int]
 
 
-def best_guess(index: SegmentIndex, probability: NDArray[np.float64]) -> tuple[float, float]:
-    """(lon, lat) of the posterior's geometric median (``point_estimate``), rounded to 6 decimals."""
-    lon, lat = index.to_lonlat(point_estimate(index.xy, probability, cells=index.cells)[None, :])[0]
-    return round(float(lon), 6), round(float(lat), 6)
+@dataclass(frozen=True)
+class EndingChance:
+    """The chance that the trip ends within ``within_m`` more metres of driving (``EndingSoon``)."""
+
+    within_m: float
+    probability: float
+
+
+def best_guess(
+    index: SegmentIndex,
+    probability: NDArray[np.float64],
+    current: int | None = None,
+    ending: EndingSoon | None = None,
+    driven_m: float = 0.0,
+) -> tuple[tuple[float, float], EndingChance | None]:
+    """(lon, lat) of the posterior's geometric median (``point_estimate``), rounded to 6 decimals; with the
+    training's ``ending`` and the car on segment ``current`` after ``driven_m`` metres, pulled toward the car by
+    the chance the trip ends within the stretch (``pulled_guess``), and that chance."""
+    guess = point_estimate(index.xy, probability, cells=index.cells)
+    chance = None
+    if ending is not None and current is not None:
+        q = float(ending.probability(driven_m))
+        guess = pulled_guess(index.xy[current], guess, q)
+        chance = EndingChance(ending.stretch_m, round(q, 4))
+    lon, lat = index.to_lonlat(guess[None, :])[0]
+    return (round(float(lon), 6), round(float(lat), 6)), chance
 
 
 @dataclass(frozen=True)
 class DestinationAnswer:
-    """What a posterior answers: its top places and its best single guess (lon, lat)."""
+    """What a posterior answers: its top places, its best single guess (lon, lat) and the chance the trip
+    ends soon that pulled it toward the car (None without a trained ``EndingSoon``)."""
 
     places: list[Place]
     best_guess: tuple[float, float]
+    ending_soon: EndingChance | None = None
 
 
 class Destinations:
@@ -133,16 +158,25 @@ class Destinations:
         return DestinationTracker(resolved.weights.solver, prior, origin)
 
     def answer(
-        self, served: ServedNetwork, tracker: DestinationTracker, current: int, k: int, *, timed: bool = True
+        self,
+        served: ServedNetwork,
+        tracker: DestinationTracker,
+        current: int,
+        k: int,
+        *,
+        ending: EndingSoon | None = None,
+        driven_m: float = 0.0,
+        timed: bool = True,
     ) -> DestinationAnswer:
-        """The posterior's top-``k`` places and best guess with the car on segment ``current`` (seed Eq. 15);
-        ``timed``: reported to ``on_solve`` as a destination solve (else the caller times it)."""
+        """The posterior's top-``k`` places and best guess with the car on segment ``current`` after ``driven_m``
+        metres (seed Eq. 15; the guess follows the trip's progress with the training's ``ending``); ``timed``:
+        reported to ``on_solve`` as a destination solve (else the caller times it)."""
         started = time.perf_counter()
         posterior = tracker.probability(current)
-        guess = best_guess(served.segments, posterior)
+        guess, chance = best_guess(served.segments, posterior, current, ending, driven_m)
         if timed:
             self._on_solve("destination", time.perf_counter() - started)
-        return DestinationAnswer(places(served.segments, posterior, k), guess)
+        return DestinationAnswer(places(served.segments, posterior, k), guess, chance)
 
     def predict(
         self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
@@ -156,6 +190,7 @@ class Destinations:
             raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
         started = time.perf_counter()
         tracker = self.tracker(session, resolved, user, int(path[0]))
-        found = self.answer(served, tracker, int(path[-1]), k, timed=False)
+        driven = float(served.network.length_m[path].sum())
+        found = self.answer(served, tracker, int(path[-1]), k, ending=resolved.ending, driven_m=driven, timed=False)
         self._on_solve("destination", time.perf_counter() - started)
         return found, matched

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Network
 from app.services.cache import LRU
-from app.services.destinations import Destinations
+from app.services.destinations import Destinations, EndingChance
 from app.services.registry import Registry, Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
 from models.errors import ProcabError
@@ -111,6 +111,8 @@ class LiveAnswer:
     planner: RoutePlanner
     places: list[Place]
     best_guess: tuple[float, float]
+    ending_soon: EndingChance | None
+    driven_m: float
     goals: list[int]
     sums: NDArray[np.float64]
     route: Route | None
@@ -123,10 +125,12 @@ class LiveAnswer:
         times: ServedTimes,
         band: int | None,
         planner: RoutePlanner,
+        driven_m: float,
     ) -> bool:
         return (
             self.tracker is tracker
             and self.current == current
+            and self.driven_m == driven_m
             and self.k == k
             and self.times is times
             and self.band == band
@@ -145,6 +149,7 @@ class LiveUpdate:
     breaks: list[Break] = field(default_factory=list)
     destinations: list[Place] = field(default_factory=list)
     best_guess: tuple[float, float] | None = None
+    ending_soon: EndingChance | None = None
     route: Route | None = None
     etas: dict[int, Duration] = field(default_factory=dict)
 
@@ -203,8 +208,9 @@ class LiveTrips:
         last_t = float(points[-1][3])
         band = times.band(last_t if last_t == last_t else time.time())
         kept = state.answer
-        if kept is None or not kept.serves(tracker, current, k, times, band, planner):
-            found = self.destinations.answer(served, tracker, current, k)
+        driven = float(served.network.length_m[path].sum()) if path.shape[0] else 0.0
+        if kept is None or not kept.serves(tracker, current, k, times, band, planner, driven):
+            found = self.destinations.answer(served, tracker, current, k, ending=resolved.ending, driven_m=driven)
             started = time.perf_counter()
             # The remaining route (to the most likely place) comes from the ETAs' own search.
             goals = [p.segment for p in found.places[:ETA_PLACES]]
@@ -216,8 +222,9 @@ class LiveTrips:
             )
             self._on_solve("eta", time.perf_counter() - started)
             kept = state.answer = LiveAnswer(
-                tracker, current, k, times, band, planner, found.places, found.best_guess, goals, sums, route
-            )
+                tracker, current, k, times, band, planner, found.places, found.best_guess, found.ending_soon, driven,
+                goals, sums, route,
+            )  # fmt: skip
         pace = self._pace(times, state, points, current, path, band)
         return LiveUpdate(
             current_segment=current,
@@ -225,6 +232,7 @@ class LiveTrips:
             breaks=state.matcher.break_points,
             destinations=kept.places,
             best_guess=kept.best_guess,
+            ending_soon=kept.ending_soon,
             route=kept.route,
             etas=times.at_pace(current, kept.goals, band, pace, kept.sums),
         )

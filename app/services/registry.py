@@ -48,6 +48,7 @@ from models.maxent.graph import TurnGraph
 from models.maxent.learning import check_margin, trip_data, trip_log_likelihoods
 from models.maxent.margin import MARGIN
 from models.maxent.partition import PartitionSolver, TurnGraphOrdering
+from models.maxent.progress import EndingSoon
 from models.network.features import PER_LENGTH, travel_time_s
 from models.network.planning import RoutePlanner, profile_turn_costs
 from models.network.roads import RoadNetwork
@@ -209,6 +210,8 @@ class Resolved:
     #: the destination prior's bandwidth and weight of a driver's own ends, as the active population row's
     #: training chose them
     prior_choice: PriorChoice = field(default_factory=PriorChoice)
+    #: how far the best guess follows the trip's progress toward the car (None: trained before it was chosen)
+    ending: EndingSoon | None = None
 
     @property
     def weights(self) -> ServedWeights:
@@ -446,7 +449,10 @@ class Registry:
         choice = self.serving.get(
             session, ("prior_choice", row.id), lambda: queries.destination_prior_choice(session, network_id=row.id)
         )
-        return Resolved(served, weights, served_from, effect, times_id, choice)
+        ending = self.serving.get(
+            session, ("ending", row.id), lambda: queries.destination_ending(session, network_id=row.id)
+        )
+        return Resolved(served, weights, served_from, effect, times_id, choice, ending)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
         """The effect of the network's incidents in force now: those not yet ended are kept per serving

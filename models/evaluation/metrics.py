@@ -9,8 +9,9 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-#: the trip fractions at which destination predictions are scored (seed Fig. 4)
-TRIP_FRACTIONS: tuple[float, ...] = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+# the fractions a trip is seen at and where it is then: shared with the served best guess
+from models.maxent.progress import TRIP_FRACTIONS as TRIP_FRACTIONS
+from models.maxent.progress import prefix_end as prefix_end
 
 
 def route_match(length_m: NDArray[np.float64], true_path: NDArray[np.int64], predicted: NDArray[np.int64]) -> float:
@@ -40,18 +41,6 @@ def mean_log_probability(log_probabilities: NDArray[np.float64]) -> float:
     if values.size == 0 or np.isnan(values).any():
         return float("nan")
     return float(values.mean())
-
-
-def prefix_end(length_m: NDArray[np.float64], path: NDArray[np.int64], fraction: float) -> int:
-    """Index into ``path`` of the segment the driver is on after covering ``fraction`` of the trip's length
-    (the first segment whose end reaches it). 0 ≤ index ≤ n − 1; fraction 0 gives the origin."""
-    if not 0.0 <= fraction <= 1.0:
-        raise ValueError("fraction must lie in [0, 1]")
-    ends = np.cumsum(length_m[path])
-    total = float(ends[-1])
-    if fraction == 0.0 or total <= 0.0:
-        return 0
-    return int(min(np.searchsorted(ends, fraction * total - 1e-9), path.shape[0] - 1))
 
 
 def destination_errors_km(

@@ -20,7 +20,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.maxent.attributes import fit_attributes
-from models.maxent.destinations import DestinationTracker, FittedDestinationPrior, PriorChoice, SegmentIndex
+from models.maxent.destinations import (
+    DestinationTracker,
+    FittedDestinationPrior,
+    PriorChoice,
+    SegmentIndex,
+    point_estimate,
+)
 from models.maxent.driver_types import TypeMixture, fit_driver_types
 from models.maxent.graph import TurnGraph
 from models.maxent.hierarchy import (
@@ -34,22 +40,26 @@ from models.maxent.hierarchy import (
 from models.maxent.inference import path_log_probability, turn_log_probabilities
 from models.maxent.learning import MaxEntIRL, TripData, trip_data
 from models.maxent.partition import PartitionSolver
-from models.maxent.progress import TripProgress, toward_car
+from models.maxent.progress import EndingSoon, held_out_ending, pulled_guess
 from models.maxent.residuals import fit_with_residuals
 from models.network.planning import RoutePlanner
 
 
 @dataclass(frozen=True, eq=False)
 class LabelledTrips:
-    """Trips to learn from: (n_i,) segment paths with each trip's user and group."""
+    """Trips to learn from: (n_i,) segment paths with each trip's user and group, and (n,) start times
+    (epoch seconds, NaN unknown) where the data has them."""
 
     paths: Sequence[NDArray[np.int64]]
     users: Sequence[Hashable]
     groups: Sequence[Hashable]
+    starts: Sequence[float] | None = None
 
     def __post_init__(self) -> None:
         if not len(self.paths) == len(self.users) == len(self.groups):
             raise ValueError("one user and one group per trip")
+        if self.starts is not None and len(self.starts) != len(self.paths):
+            raise ValueError("one start time per trip")
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -398,32 +408,44 @@ class MaxEntDestinations:
 
 
 class ProgressAwareDestinations:
-    """A destination predictor whose posterior also knows how far the trip has come (``TripProgress``): the
-    chance it ends within the next ``stretch_m``, from the training trips' driven lengths, mixed in as a point
-    mass at the car (``toward_car``)."""
+    """The population's destination posterior (seed Eq. 15, unchanged) whose best guess is pulled toward the
+    car by the chance the trip ends within the next stretch (``models.maxent.progress``), the stretch chosen on
+    held-out training trips (``held_out_ending``) as a training run chooses it for serving."""
 
-    def __init__(self, base: DestinationPredictor, *, stretch_m: float = 500.0) -> None:
-        self.base, self.stretch_m = base, stretch_m
-        self.name = f"{base.name} + trip progress"
-        self.progress_: TripProgress | None = None
+    def __init__(self, routes: MaxEntPopulation) -> None:
+        self.routes = routes
+        self.name = f"{routes.name} + trip progress"
+        self.ending_: EndingSoon | None = None
+        self._index: SegmentIndex | None = None
         self._length: NDArray[np.float64] | None = None
 
     def fit(self, graph: TurnGraph, trips: LabelledTrips) -> None:
-        self.base.fit(graph, trips)
-        self._length = graph.network.length_m
-        driven = [float(self._length[np.asarray(p, dtype=np.int64)].sum()) for p in trips.paths]
-        self.progress_ = TripProgress(np.array(driven), stretch_m=self.stretch_m)
+        """Chooses the stretch (the wrapped population model is fitted once for both; its θ starts the
+        held-out fit)."""
+        network = graph.network
+        self._index, self._length = SegmentIndex(network), network.length_m
+        choice, theta = self.routes.prior_choice, self.routes.theta_
+        assert choice is not None and theta is not None, "the population model is fitted first"
+        self.ending_ = held_out_ending(graph, trips.paths, trips.users, choice, theta_start=theta, l2=self.routes.l2)
 
-    def for_trip(self, origin: int, user: Hashable, group: Hashable) -> TripDestinations:
-        if self.progress_ is None or self._length is None:
+    def for_trip(self, origin: int, user: Hashable, group: Hashable) -> _ProgressAwareTrip:
+        if self.ending_ is None or self._index is None or self._length is None:
             raise RuntimeError(f"{self.name} is not fitted")
-        return _ProgressAwareTrip(self.base.for_trip(origin, user, group), self.progress_, self._length)
+        base = self.routes.destinations_for_trip(origin, user, group)
+        return _ProgressAwareTrip(base, self.ending_, self._index, self._length)
 
 
 class _ProgressAwareTrip:
-    def __init__(self, base: TripDestinations, progress: TripProgress, length_m: NDArray[np.float64]) -> None:
-        self.base, self.progress, self.length_m = base, progress, length_m
+    def __init__(
+        self, base: TripDestinations, ending: EndingSoon, index: SegmentIndex, length_m: NDArray[np.float64]
+    ) -> None:
+        self.base, self.ending, self.index, self.length_m = base, ending, index, length_m
 
     def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
-        driven = float(self.length_m[path].sum())
-        return toward_car(self.base.posterior(path), int(path[-1]), self.progress.ending_soon(driven))
+        return self.base.posterior(path)
+
+    def best_point(self, path: NDArray[np.int64], posterior: NDArray[np.float64]) -> NDArray[np.float64]:
+        """(2,) the posterior's geometric median pulled toward the car by q(driven length)."""
+        median = point_estimate(self.index.xy, posterior, cells=self.index.cells)
+        q = self.ending.probability(float(self.length_m[path].sum()))
+        return pulled_guess(self.index.xy[int(path[-1])], median, q)

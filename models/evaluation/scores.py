@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +33,10 @@ from models.maxent.graph import TurnGraph
 from models.network.planning import NoRouteError, RoutePlanner
 
 Progress = Callable[[int, int], None]
+
+#: radii (m) around the best single point at which the posterior's own mass is checked against how often the
+#: trip really ends there (calibration)
+CALIBRATION_RADII_M: tuple[float, ...] = (300.0, 1000.0)
 
 
 @dataclass(frozen=True)
@@ -110,27 +115,51 @@ def score_routes(
 @dataclass(frozen=True)
 class DestinationScores:
     """(n, F) destination errors in km at each trip fraction: from the top place, from the best single point
-    (the guess that minimises the expected distance) and probability-weighted."""
+    (the guess that minimises the expected distance; a model may pull it, ``best_point``) and
+    probability-weighted; and the posterior's mass near the best point, for calibration."""
 
     name: str
     fractions: tuple[float, ...]
     top1_km: NDArray[np.float64]
     expected_km: NDArray[np.float64]
     point_km: NDArray[np.float64]
+    #: (n, F, R) the posterior's mass within each of ``CALIBRATION_RADII_M`` of the best single point
+    mass_near_point: NDArray[np.float64]
 
-    def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, list[float]]:
-        """Per fraction, over all trips or a boolean ``subset``: the mean errors, and the shares of trips whose
-        top place lies within 0.5 km and 1 km of the true end."""
+    def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, Any]:
+        """Per fraction, over all trips or a boolean ``subset``: the mean errors, the shares of trips whose
+        top place lies within 0.5 km and 1 km of the true end, and the calibration: per radius the
+        posterior's mean mass within it of the best point against the share of trips that end there."""
         keep = np.ones(self.top1_km.shape[0], dtype=bool) if subset is None else subset
-        top1 = self.top1_km[keep]
+        top1, point = self.top1_km[keep], self.point_km[keep]
         return {
             "fractions": list(self.fractions),
             "top1_km": [float(v) for v in top1.mean(axis=0)],
             "expected_km": [float(v) for v in self.expected_km[keep].mean(axis=0)],
-            "point_km": [float(v) for v in self.point_km[keep].mean(axis=0)],
+            "point_km": [float(v) for v in point.mean(axis=0)],
             "top1_within_0.5km": [float(v) for v in (top1 <= 0.5).mean(axis=0)],
             "top1_within_1km": [float(v) for v in (top1 <= 1.0).mean(axis=0)],
+            "calibration": {
+                f"{radius:g}": {
+                    "predicted": [float(v) for v in self.mass_near_point[keep][:, :, r].mean(axis=0)],
+                    "observed": [float(v) for v in (point <= radius / 1000.0).mean(axis=0)],
+                }
+                for r, radius in enumerate(CALIBRATION_RADII_M)
+            },
         }
+
+    def reliability(self, r: int, bins: int = 10) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+        """(bins,) for radius ``CALIBRATION_RADII_M[r]``, pooled over fractions: the mean predicted mass, the
+        share of trips that end within the radius of the best point, and the prefixes, per bin of equal width
+        of predicted mass (NaN where a bin is empty)."""
+        predicted = self.mass_near_point[:, :, r].ravel()
+        hit = (self.point_km <= CALIBRATION_RADII_M[r] / 1000.0).ravel()
+        which = np.minimum((predicted * bins).astype(np.int64), bins - 1)
+        count = np.bincount(which, minlength=bins)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.bincount(which, predicted, minlength=bins) / count
+            share = np.bincount(which, hit.astype(np.float64), minlength=bins) / count
+        return mean, share, count
 
 
 def score_destinations(
@@ -150,9 +179,14 @@ def score_destinations(
     top1 = np.zeros((n, len(fractions)))
     expected = np.zeros((n, len(fractions)))
     point = np.zeros((n, len(fractions)))
+    mass = np.zeros((n, len(fractions), len(CALIBRATION_RADII_M)))
     for i, (path, user, group) in enumerate(zip(trips.paths, trips.users, trips.groups, strict=True)):
         path = np.asarray(path, dtype=np.int64)
-        view = predictor.for_trip(int(path[0]), user, group)
+        if getattr(predictor, "takes_start", False):  # a model of the trip's metadata: its start time too
+            start = trips.starts[i] if trips.starts is not None else float("nan")
+            view = predictor.for_trip(int(path[0]), user, group, start=start)  # type: ignore[call-arg]
+        else:
+            view = predictor.for_trip(int(path[0]), user, group)
         true_xy = index.xy[path[-1]]
         for c, fraction in enumerate(fractions):
             seen = path[: prefix_end(length, path, fraction) + 1]
@@ -160,7 +194,12 @@ def score_destinations(
             top = places(index, posterior, 1)[0]
             top_xy = index.to_xy(np.array([[top.lon, top.lat]]))[0]
             top1[i, c], expected[i, c] = destination_errors_km(index.xy, posterior, top_xy, true_xy)
-            point[i, c] = float(np.hypot(*(point_estimate(index.xy, posterior, cells=index.cells) - true_xy))) / 1000.0
+            guess = getattr(view, "best_point", None)  # a model with its own best guess (else the median)
+            best = guess(seen, posterior) if guess else point_estimate(index.xy, posterior, cells=index.cells)
+            point[i, c] = float(np.hypot(*(best - true_xy))) / 1000.0
+            around = np.tile(best, (len(CALIBRATION_RADII_M), 1))
+            for r, near in enumerate(index.tree.query_ball_point(around, CALIBRATION_RADII_M)):
+                mass[i, c, r] = float(posterior[near].sum())
         if progress is not None:
             progress(i + 1, n)
-    return DestinationScores(predictor.name, tuple(fractions), top1, expected, point)
+    return DestinationScores(predictor.name, tuple(fractions), top1, expected, point, mass)

@@ -11,7 +11,7 @@ from models.evaluation.predictors import (
     MaxEntPopulation,
     WeightsPredictor,
 )
-from models.evaluation.scores import score_destinations, score_routes
+from models.evaluation.scores import DestinationScores, score_destinations, score_routes
 from models.maxent.destinations import SegmentIndex
 from models.maxent.graph import TurnGraph
 from models.network.features import turn_features
@@ -132,3 +132,28 @@ def test_destination_scoring_has_one_error_per_trip_and_fraction(ring):
     scores = score_destinations(graph, SegmentIndex(graph.network), MaxEntDestinations(model), trips)
     assert scores.top1_km.shape == (2, 9) and scores.expected_km.shape == (2, 9)
     assert np.all(scores.expected_km >= 0) and np.all(np.isfinite(scores.top1_km))
+    # Calibration: the posterior's mass near the best point is a probability, more within the larger radius,
+    # and the summary sets it beside the share of trips that end there.
+    mass = scores.mass_near_point
+    assert mass.shape == (2, 9, 2) and np.all((mass >= 0) & (mass <= 1 + 1e-9))
+    assert np.all(mass[:, :, 1] >= mass[:, :, 0] - 1e-12)
+    calibration = scores.summary()["calibration"]
+    assert set(calibration) == {"300", "1000"}
+    for r, radius in enumerate(("300", "1000")):
+        np.testing.assert_allclose(calibration[radius]["predicted"], mass[:, :, r].mean(axis=0))
+        observed = (scores.point_km <= int(radius) / 1000).mean(axis=0)
+        np.testing.assert_allclose(calibration[radius]["observed"], observed)
+
+
+def test_reliability_bins_pool_the_fractions_by_predicted_mass():
+    fractions = (0.1, 0.9)
+    point_km = np.array([[0.1, 2.0], [0.5, 0.2], [3.0, 0.25]])
+    mass = np.zeros((3, 2, 2))
+    mass[:, :, 0] = [[0.05, 0.95], [0.15, 0.12], [0.91, 0.99]]
+    scores = DestinationScores("m", fractions, point_km, point_km, point_km, mass)
+    mean, share, count = scores.reliability(0, bins=10)
+    assert count.sum() == 6 and count[0] == 1 and count[1] == 2 and count[9] == 3
+    assert mean[1] == pytest.approx(0.135) and share[1] == 0.5  # 0.5 km and 0.2 km: one within 300 m
+    assert share[0] == 1.0  # 0.1 km
+    assert share[9] == pytest.approx(1 / 3)  # 2.0, 0.25 (within) and 3.0 km
+    assert np.isnan(mean[5]) and np.isnan(share[5])

@@ -26,6 +26,7 @@ from app.api.schemas import (
     PredictOut,
     breaks_out,
     destinations_out,
+    ending_out,
 )
 from models.matching.trace import Trace
 
@@ -45,6 +46,7 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
         PredictOut(
             destinations=destinations_out(found.places),
             best_guess=found.best_guess,
+            ending_soon=ending_out(found.ending_soon),
             matched=MatchedOut(
                 segments=[int(s) for s in path],
                 current_segment=int(path[-1]) if path.size else None,

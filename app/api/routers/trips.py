@@ -27,6 +27,7 @@ from app.api.schemas import (
     TripState,
     breaks_out,
     destinations_out,
+    ending_out,
 )
 from app.db import queries
 from app.db.tables import Network
@@ -98,6 +99,7 @@ def _state(
         ),
         destinations=destinations_out(update.destinations, update.etas, float(points[-1][3]) if points else None),
         best_guess=update.best_guess,
+        ending_soon=ending_out(update.ending_soon),
         route=remaining,
         weights=weights_used(resolved),
         stored_trip_id=trip.stored_trip_id,

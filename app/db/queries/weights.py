@@ -23,6 +23,7 @@ from app.db.tables import (
 )
 from models.maxent.attributes import NO_LEVELS, AttributeEncoding
 from models.maxent.destinations import PriorChoice
+from models.maxent.progress import EndingSoon
 
 
 @dataclass(frozen=True)
@@ -245,6 +246,40 @@ def destination_prior_choice(session: Session, *, network_id: int) -> PriorChoic
     return PriorChoice(
         float(metrics.get(BANDWIDTH_METRIC, default.bandwidth_m)), math.inf if trust is None else float(trust)
     )
+
+
+#: the metrics of a population row that carry the served best guess's ``EndingSoon``: the stretch (m), q(d) on
+#: ``models.maxent.progress.DRIVEN_GRID_M``, and each candidate stretch's held-out worst ratio to the current
+#: position with its bound
+ENDING_STRETCH_METRIC = "destination_ending_stretch_m"
+ENDING_TABLE_METRIC = "destination_ending_table"
+ENDING_HELD_OUT_METRIC = "destination_ending_held_out"
+
+
+def ending_metrics(ending: EndingSoon) -> dict[str, Any]:
+    """The population row's metrics that store ``ending``."""
+    return {
+        ENDING_STRETCH_METRIC: ending.stretch_m,
+        ENDING_TABLE_METRIC: list(ending.table),
+        ENDING_HELD_OUT_METRIC: dict(ending.held_out),
+    }
+
+
+def destination_ending(session: Session, *, network_id: int) -> EndingSoon | None:
+    """The ``EndingSoon`` the active population row's training chose; None where the row has none (trained
+    before it was chosen: the best guess is then the posterior's median, unpulled) or no row is active."""
+    metrics = session.scalar(
+        select(Weights.metrics)
+        .join(ActiveWeights, ActiveWeights.weights_id == Weights.id)
+        .where(ActiveWeights.network_id == network_id, ActiveWeights.scope == "population")
+    )
+    metrics = metrics or {}
+    if ENDING_STRETCH_METRIC not in metrics or ENDING_TABLE_METRIC not in metrics:
+        return None
+    try:
+        return EndingSoon(float(metrics[ENDING_STRETCH_METRIC]), tuple(float(v) for v in metrics[ENDING_TABLE_METRIC]))
+    except (TypeError, ValueError):  # written by another version: serve the plain median
+        return None
 
 
 def weights_for_user(session: Session, *, network_id: int, user: str | None) -> tuple[Weights, str]:

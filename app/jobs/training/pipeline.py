@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.db import queries
@@ -54,6 +55,7 @@ from models.maxent.destinations import PriorChoice, SegmentIndex, choose_prior
 from models.maxent.graph import TurnGraph
 from models.maxent.hierarchy import Parents, fit_hierarchical
 from models.maxent.learning import MaxEntIRL, TripData, trip_data
+from models.maxent.progress import EndingSoon, held_out_ending
 from models.maxent.residuals import fit_with_residuals
 from models.network.features import FEATURE_SET_VERSION
 
@@ -168,6 +170,25 @@ def destination_prior_choice(graph: TurnGraph, trips: Sequence[queries.TrainingT
         np.array([t.segment_path[0] for t in whole], dtype=np.int64),
         np.array([t.segment_path[-1] for t in whole], dtype=np.int64), [t.user for t in whole],
     )  # fmt: skip
+
+
+def destination_ending(
+    graph: TurnGraph,
+    theta: NDArray[np.float64],
+    trips: Sequence[queries.TrainingTrip],
+    choice: PriorChoice,
+    parameters: TrainingParameters,
+) -> EndingSoon:
+    """How much the served best guess is pulled toward the car (``held_out_ending``): chosen on the whole trips
+    among ``trips`` in the order they started, on ``graph`` (no residuals) from the population's ``theta``,
+    under the destination prior's ``choice``, as ``procab evaluate``'s trip-progress row does."""
+    whole = sorted(
+        (t for t in trips if t.kind == "trip"), key=lambda t: (t.started_at is None, t.started_at or 0, t.trip_id)
+    )
+    # Without matching spurs, as θ is learned (``_train``).
+    paths = [clean_path(graph.network, np.asarray(t.segment_path, dtype=np.int64)) for t in whole]
+    users = [t.user for t in whole]
+    return held_out_ending(graph, paths, users, choice, theta_start=theta, l2=parameters.population_l2)
 
 
 @dataclass(frozen=True)
@@ -388,6 +409,7 @@ def weights_rows(
     scores: dict[RowKey, dict[str, Any]],
     residuals: Residuals,
     prior_choice: PriorChoice | None,
+    ending: EndingSoon | None = None,
 ) -> list[queries.NewWeights]:
     """The rows to store: θ, metrics (held-out scores, training trips, strengths, priors, the destination prior's
     choice on the population row) and where their residuals live."""
@@ -416,6 +438,8 @@ def weights_rows(
             metrics["drivers"] = sum(1 for t in type_of.values() if t == key)
         if level == "population" and prior_choice is not None:
             metrics.update(queries.prior_choice_metrics(prior_choice))
+        if level == "population" and ending is not None:
+            metrics.update(queries.ending_metrics(ending))
         carries = level == "population" and residuals.learned
         new.append(
             queries.NewWeights(
@@ -490,7 +514,12 @@ def _train(
     heartbeat.check()
     # The destination prior's bandwidth and weight of a driver's own ends, chosen on held-out ends.
     choice = destination_prior_choice(graph, split.train + split.held_out) if scope == "all" else None
-    new = weights_rows(split, fitted, scores, residuals, choice)
+    ending = None
+    if choice is not None:  # and how far the served best guess is pulled toward the car, on held-out trips
+        report(0.93, "choosing how the best guess follows the trip's progress (held-out trips)")
+        theta = fitted.thetas[("population", "")]
+        ending = destination_ending(inputs.graph, theta, split.train + split.held_out, choice, parameters)
+    new = weights_rows(split, fitted, scores, residuals, choice, ending)
     report(0.98, "storing and activating weights")
     summary: dict[str, Any] = {
         "weights": len(new),

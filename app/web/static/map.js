@@ -298,6 +298,11 @@ function drawTripState(trip, sent) {
       radius: 5 + 28 * Math.sqrt(place.probability), color: "#e8590c", weight: 1.5, fillColor: "#ffa94d", fillOpacity: 0.45, pane: "trip", renderer: renderers.trip,
     }).bindTooltip(`${i + 1}. ${percent(place.probability)}`, { permanent: i < 3, direction: "right", className: "place-label" }).addTo(layers.trip);
   });
+  if (trip.best_guess) {
+    const [lon, lat] = trip.best_guess;
+    L.circleMarker([lat, lon], { radius: 8, color: "#0b7285", weight: 3, fill: false, pane: "trip", renderer: renderers.trip })
+      .bindTooltip("best single guess: the one point closest on average to where the trip ends").addTo(layers.trip);
+  }
   $("places").innerHTML = trip.destinations.map((place) => `<li>${percent(place.probability)}${place.remaining_s != null ? ` · ${minutes(place.remaining_s)} away` : ""}</li>`).join("");
   state.updates += 1;
   state.posteriors.push(trip.destinations.map((place) => place.probability));
@@ -339,7 +344,8 @@ async function tick() {
     const answer = await api(`/v1/trips/${live.id}/points`, { method: "POST", body: { points: batch, k: 5 } });
     live.next = upto;
     drawTripState(answer, live.points.slice(0, upto));
-    $("trip-status").textContent = `Point ${upto} of ${live.points.length}; top place ${percent(answer.destinations[0] && answer.destinations[0].probability)}.`;
+    const ending = answer.ending_soon ? ` Ends within ${km(answer.ending_soon.within_m)}: ${percent(answer.ending_soon.probability)}.` : "";
+    $("trip-status").textContent = `Point ${upto} of ${live.points.length}; top place ${percent(answer.destinations[0] && answer.destinations[0].probability)}.${ending}`;
   } catch (error) {
     stopTrip();
     $("trip-status").textContent = `Stopped: ${error.message}`;

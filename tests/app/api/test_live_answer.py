@@ -13,6 +13,7 @@ def _answer(update: LiveUpdate) -> dict:
         "current": update.current_segment,
         "places": [(p.segment, round(p.probability, 12), p.lon, p.lat) for p in update.destinations],
         "guess": update.best_guess,
+        "ending": update.ending_soon,
         "route": None if route is None else [int(s) for s in route.segments],
         "etas": {goal: (d.mean_s, d.interval_s) for goal, d in update.etas.items()},
     }

@@ -1,0 +1,71 @@
+"""The served best guess follows the trip's progress: training stores how far it is pulled toward the car
+(``EndingSoon``, chosen on held-out trips), and predictions and live trips move the posterior's median toward
+the car by the chance that the trip ends within the stretch, and say that chance."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from app.db import queries
+from app.db.tables import Network
+from app.services.predictor import Predictor
+from models.matching.trace import Trace
+from models.maxent.progress import DRIVEN_GRID_M, STRETCH_CANDIDATES_M, EndingSoon
+
+
+def _table(value: float) -> tuple[float, ...]:
+    return tuple(np.full(DRIVEN_GRID_M.shape[0], value))
+
+
+def test_training_stores_the_pull_and_predictions_apply_it(world):
+    points = np.asarray(world.timed_points(world.fresh_trips[2]), dtype=np.float64)
+    trace = Trace("request", points[: len(points) * 2 // 3], world.user)
+    predictor = Predictor(world.data_dir)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        resolved = predictor.registry.resolve(session, network, world.user)
+        stored = queries.destination_ending(session, network_id=world.network_id)
+        assert stored is not None and resolved.ending == stored
+        assert stored.stretch_m in STRETCH_CANDIDATES_M
+        found, matched = predictor.destinations.predict(session, resolved, world.user, trace, 3)
+        driven = float(world.network.length_m[matched.segments].sum())
+        assert found.ending_soon is not None and found.ending_soon.within_m == stored.stretch_m
+        assert found.ending_soon.probability == pytest.approx(float(stored.probability(driven)), abs=1e-4)
+        # The pull, exactly: none, all the way to the car, half way.
+        index = resolved.network.segments
+        car = index.xy[int(matched.segments[-1])]
+
+        def guess_xy(value: float | None) -> np.ndarray:
+            ending = None if value is None else EndingSoon(1000.0, _table(value))
+            answer, _ = predictor.destinations.predict(
+                session, dataclasses.replace(resolved, ending=ending), world.user, trace, 3
+            )
+            return index.to_xy(np.array([answer.best_guess]))[0]
+
+        median = guess_xy(None)
+        assert np.hypot(*(guess_xy(0.0) - median)) < 0.5  # metres (lon/lat rounded to 6 decimals)
+        assert np.hypot(*(guess_xy(1.0) - car)) < 0.5
+        assert np.hypot(*(guess_xy(0.5) - (car + median) / 2)) < 0.5
+        assert np.hypot(*(median - car)) > 50.0  # the pull is visible on this trip
+
+
+def test_a_live_trip_says_how_likely_it_is_to_end_soon(world, client):
+    points = world.timed_points(world.fresh_trips[0])
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers(world.client_key)).json()[
+        "trip_id"
+    ]
+    chances = []
+    for seq, (lon, lat, t) in enumerate(points):
+        body = client.post(
+            f"/v1/trips/{trip_id}/points",
+            json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": 3},
+            headers=world.headers(world.client_key),
+        ).json()
+        if body["destinations"]:
+            assert set(body["ending_soon"]) == {"within_m", "probability"}
+            chances.append(body["ending_soon"]["probability"])
+    assert chances and all(0.0 <= c <= 1.0 for c in chances)
+    assert chances[-1] > chances[0]  # the further the trip has come, the likelier it ends soon
