@@ -7,7 +7,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, model_validator
 
 from app.api.geometry import significant
-from app.services.destinations import EndingChance
+from app.services.destinations import EndingChance, NextTurns
 from app.services.times import Duration
 from models.matching.hmm import Break, BreakReason
 from models.maxent.destinations import Place
@@ -129,6 +129,22 @@ class EndingSoonOut(BaseModel):
     )
 
 
+class NextTurnOut(BaseModel):
+    segment_id: int
+    location: tuple[float, float] = Field(description="the midpoint (lon, lat) of the segment the turn leads to")
+    probability: float
+
+
+class NextTurnsOut(BaseModel):
+    turns: list[NextTurnOut] = Field(description="the ways on from the car's segment, most likely first")
+    ends_here: float = Field(description="the chance that the trip ends on the car's segment instead")
+
+
+NEXT_TURNS = Field(
+    default=None,
+    description="the next turn at the car's segment, marginal over where the trip may be going (absent before"
+    " training)",
+)
 ENDING_SOON = Field(default=None, description="how likely the trip is to end soon (absent before training)")
 
 
@@ -165,6 +181,7 @@ class PredictOut(BaseModel):
     destinations: list[DestinationOut]
     best_guess: tuple[float, float] | None = BEST_GUESS
     ending_soon: EndingSoonOut | None = ENDING_SOON
+    next_turns: NextTurnsOut | None = NEXT_TURNS
     matched: MatchedOut
     weights: WeightsUsed
 
@@ -215,6 +232,7 @@ class TripState(BaseModel):
     destinations: list[DestinationOut]
     best_guess: tuple[float, float] | None = BEST_GUESS
     ending_soon: EndingSoonOut | None = ENDING_SOON
+    next_turns: NextTurnsOut | None = NEXT_TURNS
     route: RemainingRoute | None = Field(description="the most likely remaining route to the top destination")
     weights: WeightsUsed
     stored_trip_id: int | None = None
@@ -449,6 +467,14 @@ class UserTypeOut(BaseModel):
 
 
 # -- serialisers: domain answers as the schemas above ------------------------------------------------------
+def next_turns_out(turns: NextTurns | None) -> NextTurnsOut | None:
+    """The next turn's distribution as the API shows it."""
+    if turns is None:
+        return None
+    out = [NextTurnOut(segment_id=t.segment, location=(t.lon, t.lat), probability=t.probability) for t in turns.turns]
+    return NextTurnsOut(turns=out, ends_here=turns.ends_here)
+
+
 def ending_out(chance: EndingChance | None) -> EndingSoonOut | None:
     """The chance the trip ends soon as the API shows it."""
     return None if chance is None else EndingSoonOut(within_m=chance.within_m, probability=chance.probability)

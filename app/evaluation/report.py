@@ -181,6 +181,25 @@ def _calibration_tables(destinations: dict[str, dict[str, Any]], fractions: list
     return [*lines, "![calibration](calibration.png)", ""]
 
 
+def _next_turn_lines(destinations: dict[str, dict[str, Any]]) -> list[str]:
+    """Next-turn accuracy with the destination unknown (what predictions and live trips serve), per model that
+    predicts turns; Table 2's turn accuracy knows the destination."""
+    rows = [(name, row["turn_accuracy"]) for name, row in destinations.items() if row.get("turn_accuracy") is not None]
+    if not rows:
+        return []
+    return [
+        "## Next turn with the destination unknown",
+        "",
+        "At every junction of a test trip with a choice, the most likely next segment given the trip so far, "
+        "marginal over the destination posterior (as predictions and live trips serve it).",
+        "",
+        "| Model | Turn accuracy |",
+        "|---|---:|",
+        *(f"| {name} | {_percent(value)} |" for name, value in rows),
+        "",
+    ]
+
+
 def _progress_lines(fitted: dict[str, Any]) -> list[str]:
     """How the trip-progress row's pull was chosen, when it ran."""
     progress = fitted.get("trip_progress")
@@ -281,6 +300,7 @@ def report_markdown(data: dict[str, Any]) -> str:
     lines += _destination_tables(data["destinations"], meta["config"]["fractions"])
     lines += _progress_lines(data.get("fitted") or {})
     lines += _calibration_tables(data["destinations"], meta["config"]["fractions"])
+    lines += _next_turn_lines(data["destinations"])
     lines += _duration_table(data.get("durations") or {})
     lines += [
         "![destination error](destination_error.png)",

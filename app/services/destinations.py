@@ -64,13 +64,49 @@ def best_guess(
 
 
 @dataclass(frozen=True)
+class NextTurn:
+    """One way on from the car's segment: the segment it leads to, its midpoint (lon, lat) and P(it is next)."""
+
+    segment: int
+    lon: float
+    lat: float
+    probability: float
+
+
+@dataclass(frozen=True)
+class NextTurns:
+    """The next turn's distribution at the car's segment, marginal over the destination posterior, most likely
+    first, and the chance that the trip ends on this segment instead."""
+
+    turns: list[NextTurn]
+    ends_here: float
+
+
+def next_turns(
+    served: ServedNetwork, tracker: DestinationTracker, current: int, turn_cost: NDArray[np.float64]
+) -> NextTurns:
+    """``DestinationTracker.next_turns`` at segment ``current`` with the served planner's turn costs (−θ·f)."""
+    network = served.network
+    start, end = int(network.turn_offsets[current]), int(network.turn_offsets[current + 1])
+    targets = network.turn_targets[start:end].astype(np.int64)
+    chance, stop = tracker.next_turns(current, targets, -turn_cost[start:end])
+    lonlat = served.segments.lonlat
+    turns = [
+        NextTurn(int(t), round(float(lonlat[t, 0]), 6), round(float(lonlat[t, 1]), 6), round(float(p), 4))
+        for t, p in zip(targets, chance, strict=True)
+    ]
+    return NextTurns(sorted(turns, key=lambda turn: -turn.probability), round(stop, 4))
+
+
+@dataclass(frozen=True)
 class DestinationAnswer:
-    """What a posterior answers: its top places, its best single guess (lon, lat) and the chance the trip
-    ends soon that pulled it toward the car (None without a trained ``EndingSoon``)."""
+    """What a posterior answers: its top places, its best single guess (lon, lat), the chance the trip ends
+    soon that pulled it toward the car (None without a trained ``EndingSoon``) and the next turn."""
 
     places: list[Place]
     best_guess: tuple[float, float]
     ending_soon: EndingChance | None = None
+    next_turns: NextTurns | None = None
 
 
 class Destinations:
@@ -166,17 +202,20 @@ class Destinations:
         *,
         ending: EndingSoon | None = None,
         driven_m: float = 0.0,
+        turn_cost: NDArray[np.float64] | None = None,
         timed: bool = True,
     ) -> DestinationAnswer:
         """The posterior's top-``k`` places and best guess with the car on segment ``current`` after ``driven_m``
-        metres (seed Eq. 15; the guess follows the trip's progress with the training's ``ending``); ``timed``:
-        reported to ``on_solve`` as a destination solve (else the caller times it)."""
+        metres (seed Eq. 15; the guess follows the trip's progress with the training's ``ending``), and with the
+        weights' ``turn_cost`` the next turn; ``timed``: reported to ``on_solve`` as a destination solve (else the
+        caller times it)."""
         started = time.perf_counter()
         posterior = tracker.probability(current)
         guess, chance = best_guess(served.segments, posterior, current, ending, driven_m)
+        turns = None if turn_cost is None else next_turns(served, tracker, current, turn_cost)
         if timed:
             self._on_solve("destination", time.perf_counter() - started)
-        return DestinationAnswer(places(served.segments, posterior, k), guess, chance)
+        return DestinationAnswer(places(served.segments, posterior, k), guess, chance, turns)
 
     def predict(
         self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
@@ -191,6 +230,9 @@ class Destinations:
         started = time.perf_counter()
         tracker = self.tracker(session, resolved, user, int(path[0]))
         driven = float(served.network.length_m[path].sum())
-        found = self.answer(served, tracker, int(path[-1]), k, ending=resolved.ending, driven_m=driven, timed=False)
+        found = self.answer(
+            served, tracker, int(path[-1]), k, ending=resolved.ending, driven_m=driven,
+            turn_cost=resolved.weights.planner.turn_cost, timed=False,
+        )  # fmt: skip
         self._on_solve("destination", time.perf_counter() - started)
         return found, matched

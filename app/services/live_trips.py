@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Network
 from app.services.cache import LRU
-from app.services.destinations import Destinations, EndingChance
+from app.services.destinations import Destinations, EndingChance, NextTurns
 from app.services.registry import Registry, Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
 from models.errors import ProcabError
@@ -112,6 +112,7 @@ class LiveAnswer:
     places: list[Place]
     best_guess: tuple[float, float]
     ending_soon: EndingChance | None
+    next_turns: NextTurns | None
     driven_m: float
     goals: list[int]
     sums: NDArray[np.float64]
@@ -150,6 +151,7 @@ class LiveUpdate:
     destinations: list[Place] = field(default_factory=list)
     best_guess: tuple[float, float] | None = None
     ending_soon: EndingChance | None = None
+    next_turns: NextTurns | None = None
     route: Route | None = None
     etas: dict[int, Duration] = field(default_factory=dict)
 
@@ -202,6 +204,7 @@ class LiveTrips:
         if state.tracker is None or state.tracker.origin != origin:
             state.tracker = self.destinations.tracker(session, resolved, user, origin)
             state.tracker.probability(current)  # its vectors, all of them, before it is weighed
+            state.tracker.prepare_turns()
             self._live.put(trip_id, state)  # weighed again: the cache's bytes count the new tracker
         tracker, planner = state.tracker, weights.planner
         times = self.registry.times(session, resolved)
@@ -210,7 +213,9 @@ class LiveTrips:
         kept = state.answer
         driven = float(served.network.length_m[path].sum()) if path.shape[0] else 0.0
         if kept is None or not kept.serves(tracker, current, k, times, band, planner, driven):
-            found = self.destinations.answer(served, tracker, current, k, ending=resolved.ending, driven_m=driven)
+            found = self.destinations.answer(
+                served, tracker, current, k, ending=resolved.ending, driven_m=driven, turn_cost=planner.turn_cost
+            )
             started = time.perf_counter()
             # The remaining route (to the most likely place) comes from the ETAs' own search.
             goals = [p.segment for p in found.places[:ETA_PLACES]]
@@ -222,8 +227,8 @@ class LiveTrips:
             )
             self._on_solve("eta", time.perf_counter() - started)
             kept = state.answer = LiveAnswer(
-                tracker, current, k, times, band, planner, found.places, found.best_guess, found.ending_soon, driven,
-                goals, sums, route,
+                tracker, current, k, times, band, planner, found.places, found.best_guess, found.ending_soon,
+                found.next_turns, driven, goals, sums, route,
             )  # fmt: skip
         pace = self._pace(times, state, points, current, path, band)
         return LiveUpdate(
@@ -233,6 +238,7 @@ class LiveTrips:
             destinations=kept.places,
             best_guess=kept.best_guess,
             ending_soon=kept.ending_soon,
+            next_turns=kept.next_turns,
             route=kept.route,
             etas=times.at_pace(current, kept.goals, band, pace, kept.sums),
         )

@@ -161,13 +161,30 @@ class MaxEntTripRoutes:
 
 
 class MaxEntTripDestinations:
-    """P(g | o→…→x) ∝ P(g) Z(x→g) / Z(o→g) (seed Eq. 15), with Z(o→·) once per trip."""
+    """P(g | o→…→x) ∝ P(g) Z(x→g) / Z(o→g) (seed Eq. 15), with Z(o→·) once per trip; the next turn marginal
+    over it (``DestinationTracker.next_turns``) with the (k,) turn ``rewards`` and the network's turns."""
 
-    def __init__(self, solver: PartitionSolver, prior: NDArray[np.float64], origin: int) -> None:
+    def __init__(
+        self,
+        solver: PartitionSolver,
+        prior: NDArray[np.float64],
+        origin: int,
+        rewards: NDArray[np.float64],
+        turn_offsets: NDArray[np.int64],
+        turn_targets: NDArray[np.int32],
+    ) -> None:
         self.tracker = DestinationTracker(solver, prior, origin)
+        self.rewards, self.turn_offsets, self.turn_targets = rewards, turn_offsets, turn_targets
 
     def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
         return self.tracker.probability(int(path[-1]))
+
+    def next_turns(self, path: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The segments the turns out of ``path[-1]`` lead to (network order) and P(each is next | path)."""
+        current = int(path[-1])
+        start, end = int(self.turn_offsets[current]), int(self.turn_offsets[current + 1])
+        targets = self.turn_targets[start:end].astype(np.int64)
+        return targets, self.tracker.next_turns(current, targets, self.rewards[start:end])[0]
 
 
 class WeightsPredictor:
@@ -229,8 +246,11 @@ class WeightsPredictor:
         return MaxEntTripRoutes(self._graph, rewards, solver, planner, origin, goal)
 
     def destinations_for_trip(self, origin: int, user: Hashable, group: Hashable) -> MaxEntTripDestinations:
-        _, solver, _ = self._entry(user, group)
-        return MaxEntTripDestinations(solver, self.destination_prior(origin, user), origin)
+        assert self._graph is not None
+        rewards, solver, _ = self._entry(user, group)
+        network = self._graph.network
+        prior = self.destination_prior(origin, user)
+        return MaxEntTripDestinations(solver, prior, origin, rewards, network.turn_offsets, network.turn_targets)
 
 
 class MaxEntPopulation(WeightsPredictor):
@@ -437,12 +457,16 @@ class ProgressAwareDestinations:
 
 class _ProgressAwareTrip:
     def __init__(
-        self, base: TripDestinations, ending: EndingSoon, index: SegmentIndex, length_m: NDArray[np.float64]
+        self, base: MaxEntTripDestinations, ending: EndingSoon, index: SegmentIndex, length_m: NDArray[np.float64]
     ) -> None:
         self.base, self.ending, self.index, self.length_m = base, ending, index, length_m
 
     def posterior(self, path: NDArray[np.int64]) -> NDArray[np.float64]:
         return self.base.posterior(path)
+
+    def next_turns(self, path: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """The same posterior's next turn (the pull moves the best point only)."""
+        return self.base.next_turns(path)
 
     def best_point(self, path: NDArray[np.int64], posterior: NDArray[np.float64]) -> NDArray[np.float64]:
         """(2,) the posterior's geometric median pulled toward the car by q(driven length)."""

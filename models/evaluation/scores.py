@@ -125,6 +125,10 @@ class DestinationScores:
     point_km: NDArray[np.float64]
     #: (n, F, R) the posterior's mass within each of ``CALIBRATION_RADII_M`` of the best single point
     mass_near_point: NDArray[np.float64]
+    #: (n,) decisions along each test path, and how many of them the model's most likely next turn got right
+    #: with the destination unknown (0 and 0 for a model that does not predict turns)
+    decisions: NDArray[np.int64] | None = None
+    correct_turns: NDArray[np.int64] | None = None
 
     def summary(self, subset: NDArray[np.bool_] | None = None) -> dict[str, Any]:
         """Per fraction, over all trips or a boolean ``subset``: the mean errors, the shares of trips whose
@@ -139,6 +143,7 @@ class DestinationScores:
             "point_km": [float(v) for v in point.mean(axis=0)],
             "top1_within_0.5km": [float(v) for v in (top1 <= 0.5).mean(axis=0)],
             "top1_within_1km": [float(v) for v in (top1 <= 1.0).mean(axis=0)],
+            "turn_accuracy": _turn_accuracy(self.decisions, self.correct_turns, keep),
             "calibration": {
                 f"{radius:g}": {
                     "predicted": [float(v) for v in self.mass_near_point[keep][:, :, r].mean(axis=0)],
@@ -162,6 +167,15 @@ class DestinationScores:
         return mean, share, count
 
 
+def _turn_accuracy(
+    decisions: NDArray[np.int64] | None, correct: NDArray[np.int64] | None, keep: NDArray[np.bool_]
+) -> float | None:
+    """Correct next turns over decisions, pooled over the kept trips; None when the model predicts no turns."""
+    if decisions is None or correct is None or int(decisions[keep].sum()) == 0:
+        return None
+    return float(correct[keep].sum()) / float(decisions[keep].sum())
+
+
 def score_destinations(
     graph: TurnGraph,
     index: SegmentIndex,
@@ -180,6 +194,7 @@ def score_destinations(
     expected = np.zeros((n, len(fractions)))
     point = np.zeros((n, len(fractions)))
     mass = np.zeros((n, len(fractions), len(CALIBRATION_RADII_M)))
+    decisions, correct = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
     for i, (path, user, group) in enumerate(zip(trips.paths, trips.users, trips.groups, strict=True)):
         path = np.asarray(path, dtype=np.int64)
         if getattr(predictor, "takes_start", False):  # a model of the trip's metadata: its start time too
@@ -200,6 +215,16 @@ def score_destinations(
             around = np.tile(best, (len(CALIBRATION_RADII_M), 1))
             for r, near in enumerate(index.tree.query_ball_point(around, CALIBRATION_RADII_M)):
                 mass[i, c, r] = float(posterior[near].sum())
+        next_turns = getattr(view, "next_turns", None)  # the next turn, destination unknown
+        if next_turns is not None:
+            for step in decision_steps(graph.network.turn_offsets, path):
+                targets, chance = next_turns(path[: step + 1])
+                decisions[i] += 1
+                correct[i] += int(targets[int(np.argmax(chance))] == path[step + 1])
         if progress is not None:
             progress(i + 1, n)
-    return DestinationScores(predictor.name, tuple(fractions), top1, expected, point, mass)
+    turns = decisions.sum() > 0
+    return DestinationScores(
+        predictor.name, tuple(fractions), top1, expected, point, mass, decisions if turns else None,
+        correct if turns else None,
+    )  # fmt: skip

@@ -155,12 +155,14 @@ class DestinationTracker:
         # Computed when first asked (a live trip asks for probabilities, never for this log form).
         self._log_posterior: NDArray[np.float64] | None = None
         self._probability: NDArray[np.float64] | None = None
+        # log Σ_g w_g Z(·→g) with w_g = P(g) / Z(o→g), once the next turn is asked for
+        self._log_toward: NDArray[np.float64] | None = None
 
     @property
     def nbytes(self) -> int:
         """Bytes of the (m,) vectors it holds now."""
         held = (self.prior, self.z_from_origin, self._log_z_from_origin, self._log_prior, self._log_posterior,
-                self._probability)  # fmt: skip
+                self._probability, self._log_toward)  # fmt: skip
         return int(sum(a.nbytes for a in held if a is not None))
 
     @property
@@ -178,6 +180,13 @@ class DestinationTracker:
             self._log_z_from_origin = np.log(self.z_from_origin)
         return self._log_z_from_origin
 
+    def _log_z_origin_at(self, segment: int) -> float:
+        """log Z(o→segment), from whichever form the tracker holds."""
+        if self._log_z_from_origin is not None:
+            return float(self._log_z_from_origin[segment])
+        assert self.z_from_origin is not None
+        return float(np.log(self.z_from_origin[segment])) if self.z_from_origin[segment] > 0 else -np.inf
+
     def _log_z_from(self, current: int) -> NDArray[np.float64]:
         return self.log_z_from_origin if current == self.origin else self.solver.log_z_from(current)
 
@@ -188,6 +197,42 @@ class DestinationTracker:
             self.current, self._probability = current, None
             self._log_posterior = destination_log_posterior(self.log_prior, self.log_z_from_origin, log_z_from_current)
         return self._log_posterior
+
+    def prepare_turns(self) -> None:
+        """Solve for Σ_g w_g Z(·→g) (``next_turns``) now: one vector more for the trip (the weights w are not
+        kept), e.g. before the trip is weighed for a cache."""
+        if self._log_toward is not None:
+            return
+        with np.errstate(divide="ignore"):
+            if self._log_z_from_origin is not None:
+                log_z = self._log_z_from_origin
+            else:
+                assert self.z_from_origin is not None
+                log_z = np.log(self.z_from_origin)
+            self._log_toward = self.solver.log_solve(np.log(self.prior) - log_z)
+
+    def next_turns(
+        self, current: int, targets: NDArray[np.int64], turn_rewards: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], float]:
+        """(j,) P(the next segment is each of ``targets``, the j segments the turns out of ``current`` lead
+        to | the trip so far), marginal over the destination posterior (seed Eq. 8 weighted by Eq. 15), and
+        P(the trip ends on ``current``); together they sum to 1. With w_g = P(g) / Z(o→g):
+
+            P(s→t | trip) ∝ exp(r_{s→t}) Σ_g w_g Z(t→g),    P(end on s) ∝ w_s
+
+        (Z(s→g) = δ_sg + Σ_t exp(r_{s→t}) Z(t→g) splits the posterior's normaliser so). Σ_g w_g Z(·→g) is
+        one solve per trip, (I − A) v = w in the log domain, kept; ``turn_rewards`` (j,) are r_{s→t}."""
+        self.prepare_turns()
+        assert self._log_toward is not None
+        with np.errstate(divide="ignore"):
+            log_stop = float(np.log(self.prior[current]) - self._log_z_origin_at(current))
+        logits = np.append(np.asarray(turn_rewards, dtype=np.float64) + self._log_toward[targets], log_stop)
+        top = float(logits.max())
+        if not np.isfinite(top):
+            return np.zeros(len(targets)), 1.0
+        p = np.exp(logits - top)
+        p /= p.sum()
+        return p[:-1], float(p[-1])
 
     def probability(self, current: int) -> NDArray[np.float64]:
         """(m,) P(g | trip so far) after reaching segment ``current`` — ``exp(update(current))`` — in one

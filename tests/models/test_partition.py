@@ -5,6 +5,7 @@ import scipy.sparse.linalg as spla
 
 from models import kernels
 from models.errors import DivergentRewardError
+from models.maxent.destinations import DestinationTracker
 from models.maxent.inference import (
     destination_log_posterior,
     expected_features,
@@ -127,6 +128,36 @@ def test_destination_posterior_matches_enumeration(square):
     expected /= expected.sum()
     np.testing.assert_allclose(posterior, expected, rtol=1e-9)
     assert posterior.sum() == pytest.approx(1.0, abs=1e-12)
+
+
+def test_the_next_turn_marginal_over_destinations_matches_enumeration(square):
+    """P(next segment | trip so far) = Σ_g P(g | trip) P(next | here, g): counted over every enumerated path
+    that extends the prefix, each weighing P(g) exp(r(ζ)) / Z(o→g); the prefix's own end is the trip ending."""
+    network, rewards, solver, brute = square
+    rng = np.random.default_rng(11)
+    prior = rng.dirichlet(np.ones(network.n_segments))
+    origin = 0
+    enumerated = brute[origin]
+    z_origin = {g: brute_z(enumerated, g) for g in range(network.n_segments)}
+    tracker = DestinationTracker(solver, prior, origin)
+    for prefix in [p for p in enumerated.paths if len(p) in (1, 2, 3)][:12]:
+        current, start = prefix[-1], network.turn_offsets[prefix[-1]]
+        targets = network.turn_targets[start : network.turn_offsets[current + 1]].astype(np.int64)
+        weight = {int(t): 0.0 for t in targets}
+        ends = 0.0
+        for path, w in zip(enumerated.paths, enumerated.weights, strict=True):
+            if path[: len(prefix)] != prefix:
+                continue
+            share = prior[path[-1]] * w / z_origin[path[-1]]
+            if len(path) == len(prefix):
+                ends += share
+            else:
+                weight[path[len(prefix)]] += share
+        total = ends + sum(weight.values())
+        turns, stop = tracker.next_turns(current, targets, rewards[start : start + targets.shape[0]])
+        np.testing.assert_allclose(turns, [weight[int(t)] / total for t in targets], rtol=1e-8)
+        assert stop == pytest.approx(ends / total, rel=1e-8)
+        assert turns.sum() + stop == pytest.approx(1.0, abs=1e-12)
 
 
 def spectral_radius(network, rewards):

@@ -27,6 +27,7 @@ from app.api.schemas import (
     breaks_out,
     destinations_out,
     ending_out,
+    next_turns_out,
 )
 from models.matching.trace import Trace
 
@@ -47,6 +48,7 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
             destinations=destinations_out(found.places),
             best_guess=found.best_guess,
             ending_soon=ending_out(found.ending_soon),
+            next_turns=next_turns_out(found.next_turns),
             matched=MatchedOut(
                 segments=[int(s) for s in path],
                 current_segment=int(path[-1]) if path.size else None,

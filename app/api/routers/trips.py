@@ -28,6 +28,7 @@ from app.api.schemas import (
     breaks_out,
     destinations_out,
     ending_out,
+    next_turns_out,
 )
 from app.db import queries
 from app.db.tables import Network
@@ -100,6 +101,7 @@ def _state(
         destinations=destinations_out(update.destinations, update.etas, float(points[-1][3]) if points else None),
         best_guess=update.best_guess,
         ending_soon=ending_out(update.ending_soon),
+        next_turns=next_turns_out(update.next_turns),
         route=remaining,
         weights=weights_used(resolved),
         stored_trip_id=trip.stored_trip_id,

@@ -298,6 +298,13 @@ function drawTripState(trip, sent) {
       radius: 5 + 28 * Math.sqrt(place.probability), color: "#e8590c", weight: 1.5, fillColor: "#ffa94d", fillOpacity: 0.45, pane: "trip", renderer: renderers.trip,
     }).bindTooltip(`${i + 1}. ${percent(place.probability)}`, { permanent: i < 3, direction: "right", className: "place-label" }).addTo(layers.trip);
   });
+  if (trip.next_turns) {
+    trip.next_turns.turns.filter((turn) => turn.probability >= 0.05).forEach((turn) => {
+      const [lon, lat] = turn.location;
+      L.circleMarker([lat, lon], { radius: 3 + 9 * turn.probability, color: "#2b8a3e", weight: 2, fillColor: "#8ce99a", fillOpacity: 0.8, pane: "trip", renderer: renderers.trip })
+        .bindTooltip(`next turn: ${percent(turn.probability)}`).addTo(layers.trip);
+    });
+  }
   if (trip.best_guess) {
     const [lon, lat] = trip.best_guess;
     L.circleMarker([lat, lon], { radius: 8, color: "#0b7285", weight: 3, fill: false, pane: "trip", renderer: renderers.trip })

@@ -52,14 +52,14 @@ def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh
 
 
 def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(world):
-    """The live-trip cache weighs each trip by its tracker's vectors (three over the segments) and drops the
+    """The live-trip cache weighs each trip by its tracker's vectors (four over the segments) and drops the
     least recently updated beyond ``live_memory_mb``; a dropped trip is rebuilt from its points, alike."""
     trips = {}
     for name, segments in (("a", world.fresh_trips[0]), ("b", world.fresh_trips[1])):
         points = world.timed_points(segments)
         trips[name] = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(points[: len(points) // 2])]
     m = world.network.n_segments
-    roomy, tight = Predictor(world.data_dir), Predictor(world.data_dir, live_memory_mb=(4 * m * 8) / 2**20)
+    roomy, tight = Predictor(world.data_dir), Predictor(world.data_dir, live_memory_mb=(5 * m * 8) / 2**20)
     with world.factory() as session:
         network = session.get(Network, world.network_id)
         answers = {}
@@ -70,9 +70,9 @@ def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(wo
                     predictor.live.update(session, resolved, world.user, name, points, 3)
                 )
         entries, held = roomy.cache_sizes()["live_trip"]
-        assert entries == 2 and held == 2 * 3 * m * 8  # prior, Z(o→·) and the posterior, per trip
+        assert entries == 2 and held == 2 * 4 * m * 8  # prior, Z(o→·), the posterior and the next turns' sums
         entries, held = tight.cache_sizes()["live_trip"]
-        assert entries == 1 and held == 3 * m * 8  # room for one: trip a was dropped
+        assert entries == 1 and held == 4 * m * 8  # room for one: trip a was dropped
         assert answers[tight, "a"] == answers[roomy, "a"] and answers[tight, "b"] == answers[roomy, "b"]
         resolved = tight.registry.resolve(session, network, world.user)
         more = trips["a"] + [(len(trips["a"]), *world.timed_points(world.fresh_trips[0])[len(trips["a"])])]
