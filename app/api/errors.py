@@ -48,6 +48,21 @@ def too_many(detail: str, retry_after_s: float) -> ApiError:
     return ApiError(429, "TooManyRequests", f"{detail}; retry in {seconds} s", headers={"Retry-After": str(seconds)})
 
 
+def too_deep(path: str) -> JSONResponse:
+    """The answer to a JSON body nested deeper than the parser goes."""
+    detail = "request: the JSON body is nested too deeply (points are [lon, lat, t] arrays inside one list)"
+    return problem(400, "InvalidValue", detail, instance=path, errors=[{"field": "request", "message": detail}])
+
+
+def _message(error: dict[str, Any]) -> str:
+    """A validation error's message in words: JSON syntax errors by line and column, no library prefixes."""
+    if error.get("type") == "json_invalid":
+        cause = (error.get("ctx") or {}).get("error") or "a syntax error"
+        at = [part for part in error.get("loc", ()) if isinstance(part, int)]
+        return f"the body is not valid JSON: {cause}" + (f" at character {at[0] + 1}" if at else "")
+    return str(error.get("msg", "invalid")).removeprefix("Value error, ")
+
+
 def not_found(detail: str) -> ApiError:
     return ApiError(404, "NotFound", detail)
 
@@ -135,12 +150,16 @@ def install(app: FastAPI) -> None:
         errors = []
         for error in exc.errors():
             location = [str(part) for part in error.get("loc", ()) if part not in ("body", "query", "path")]
-            errors.append({"field": ".".join(location) or "request", "message": error.get("msg", "invalid")})
+            if error.get("type") == "json_invalid":  # its location is a character offset, not a field
+                location = []
+            errors.append({"field": ".".join(location) or "request", "message": _message(error)})
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
         return problem(400, "InvalidValue", detail, instance=request.url.path, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if isinstance(exc.__cause__, RecursionError):  # FastAPI's "error parsing the body" of a too-deep JSON
+            return too_deep(request.url.path)
         code = {404: "NotFound", 405: "MethodNotAllowed", 401: "Unauthorized", 403: "Forbidden"}.get(
             exc.status_code, "Error"
         )

@@ -33,7 +33,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api.deps import AppState, authenticate
-from app.api.errors import ApiError, api_problem, domain_problem
+from app.api.errors import ApiError, api_problem, domain_problem, too_deep
 from app.api.limits import RequestLimits, replay_body
 from models.errors import ProcabError
 
@@ -158,6 +158,9 @@ class HotPaths:
             parsed = hot.fast.parse(scope, raw)
         except (ValueError, ValidationError):
             await self.fallback(scope, replay_body(raw, receive), send)  # the router's own answer to it
+            return
+        except RecursionError:  # JSON nested deeper than the parser goes
+            await too_deep(scope["path"])(scope, receive, send)
             return
         started = time.perf_counter()
         status = 500

@@ -74,7 +74,11 @@ def _parse_match(raw: bytes) -> MatchIn:
         document = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise RequestValidationError(
-            [{"type": "json_invalid", "loc": ("body",), "msg": f"the body is not valid JSON ({exc})"}]
+            [{"type": "json_invalid", "loc": ("body",), "msg": "JSON", "ctx": {"error": str(exc)}}]
+        ) from None
+    except RecursionError:
+        raise RequestValidationError(
+            [{"type": "too_deep", "loc": ("body",), "msg": "the JSON body is nested too deeply"}]
         ) from None
     try:
         return MatchIn.model_validate(document)

@@ -304,3 +304,27 @@ def test_route_geometry_never_repeats_a_point_once_rounded():
     # Rounded at once, as Python rounds each number: the double nearest the 6-decimal value (so JSON prints it).
     many = np.random.default_rng(5).uniform([-8.7, 41.1], [-8.5, 41.2], (2000, 2))
     assert line_geometry(many, "geojson")["coordinates"] == [[round(x, 6), round(y, 6)] for x, y in many.tolist()]
+
+
+def test_a_body_nested_too_deeply_is_a_400_on_every_path(world, client):
+    deep = b"[" * 10_000 + b"]" * 10_000
+    for path in ("/v1/destinations/predict", "/v1/trips", "/v1/match"):
+        body = b'{"user_id": "' + world.user.encode() + b'", "points": ' + deep + b"}"
+        response = client.post(path, content=body, headers={**world.headers(), "content-type": "application/json"})
+        assert response.status_code == 400, (path, response.status_code, response.text[:200])
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert "nested too deeply" in response.json()["detail"] or "not valid JSON" in response.json()["detail"]
+
+
+def test_malformed_json_names_the_problem_not_a_character_as_a_field(world, client):
+    for path in ("/v1/destinations/predict", "/v1/trips"):
+        response = client.post(
+            path,
+            content=b'{"user_id": "u", "points": [1, }',
+            headers={**world.headers(), "content-type": "application/json"},
+        )
+        assert response.status_code == 400, response.text
+        body = response.json()
+        assert body["errors"][0]["field"] == "request", body
+        assert body["detail"].startswith("request: the body is not valid JSON"), body
+        assert "at character" in body["detail"]
