@@ -14,7 +14,7 @@ from sqlalchemy import select
 from starlette.types import Receive, Scope, Send
 
 from app.api import errors
-from app.api.deps import AppState
+from app.api.deps import AppState, document_security
 from app.api.hot import HotPaths
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
@@ -125,7 +125,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
             generated = get_openapi(
                 title=app.title, version=app.version, description=app.description, routes=app.routes
             )
-            app.openapi_schema = errors.document_problems(generated)
+            app.openapi_schema = document_security(errors.document_problems(generated))
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]

@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Header, Request
 from sqlalchemy.orm import Session, sessionmaker
@@ -114,3 +114,28 @@ async def admin(who: CallerDep) -> Caller:
 
 
 AdminDep = Annotated[Caller, Depends(admin)]
+
+
+#: operations anyone may call, without a key
+OPEN_PATHS = frozenset({"/healthz", "/readyz", "/metrics"})
+
+
+def document_security(schema: dict[str, Any]) -> dict[str, Any]:
+    """The OpenAPI document's bearer scheme (the /docs Authorize button): every operation but the open ones
+    requires it, and the ``authorization`` header is no longer listed as a parameter of its own."""
+    schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+    schemes["apiKey"] = {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "an API key (`procab keys create`): sent as `Authorization: Bearer <key>`",
+    }
+    for path, operations in schema.get("paths", {}).items():
+        for operation in operations.values():
+            parameters = [p for p in operation.get("parameters", []) if p.get("name", "").lower() != "authorization"]
+            if parameters:
+                operation["parameters"] = parameters
+            else:
+                operation.pop("parameters", None)
+            if path not in OPEN_PATHS and path.startswith("/v1/"):
+                operation["security"] = [{"apiKey": []}]
+    return schema

@@ -106,6 +106,15 @@ class RoutesOut(BaseModel):
 
 
 class PredictIn(Strict):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"user_id": "u1", "points": [[-8.61, 41.15, 1782900000], [-8.611, 41.151, 1782900015]], "k": 5}
+            ]
+        },
+    )
+
     user_id: UserId
     network: NetworkName | None = None
     points: TimedPoints = Field(min_length=2, max_length=MAX_POINTS)
@@ -187,6 +196,8 @@ class PredictOut(BaseModel):
 
 
 class TripIn(Strict):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"user_id": "u1"}]})
+
     user_id: UserId
     network: NetworkName | None = None
 
@@ -203,6 +214,11 @@ class LivePointIn(Strict):
 
 
 class LivePointsIn(Strict):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"points": [{"seq": 0, "lon": -8.61, "lat": 41.15, "t": 1782900000}], "k": 5}]},
+    )
+
     points: list[LivePointIn] = Field(min_length=1, max_length=MAX_LIVE_POINTS)
     k: JsonInt = Field(default=5, ge=1, le=50)
 
@@ -239,10 +255,17 @@ class TripState(BaseModel):
 
 
 class TripEndIn(Strict):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"keep": True}]})
+
     keep: bool = Field(default=True, description="store the trip for training", strict=True)
 
 
 class MatchIn(Strict):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"points": [[-8.61, 41.15, 1782900000], [-8.611, 41.151, 1782900015]]}]},
+    )
+
     network: NetworkName | None = None
     points: TimedPoints = Field(min_length=1, max_length=MAX_MATCH_POINTS)
 
@@ -272,6 +295,8 @@ class MatchOut(BaseModel):
 
 
 class RetrainIn(Strict):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"scope": "all"}]})
+
     scope: Literal["all", "users"] = "all"
     network: NetworkName | None = None
     users: list[UserId] = Field(default_factory=list, max_length=10_000)
@@ -357,10 +382,29 @@ class _IncidentBody(Strict):
 
 
 class ClosureIn(_IncidentBody):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"kind": "closed", "where": {"segments": [12, 13]}, "ends_at": 1782990000}]},
+    )
+
     kind: Literal["closed"]
 
 
 class SlowdownIn(_IncidentBody):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "kind": "slow",
+                    "factor": 2.0,
+                    "where": {"polygon": [[-8.62, 41.14], [-8.60, 41.14], [-8.61, 41.16]]},
+                    "ends_at": 1782990000,
+                }
+            ]
+        },
+    )
+
     kind: Literal["slow"]
     factor: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False)] = Field(description="travel times × factor")
 

@@ -1,12 +1,14 @@
 """The API as users meet it: a real `procab serve --workers 2` process over HTTP, and the published
 OpenAPI document."""
 
+import json
 import os
 import signal
 import socket
 import subprocess
 import sys
 import time
+from unittest.mock import ANY
 
 import httpx
 import numpy as np
@@ -25,6 +27,36 @@ def free_port() -> int:
 def test_openapi_document_is_up_to_date():
     published = (REPO / "openapi" / "openapi.json").read_text()
     assert published == render(), "openapi/openapi.json is stale: run `make openapi`"
+
+
+def test_docs_have_an_authorize_button_and_an_example_for_every_body():
+    document = json.loads((REPO / "openapi" / "openapi.json").read_text())
+    assert document["components"]["securitySchemes"]["apiKey"] == {
+        "type": "http", "scheme": "bearer", "description": ANY,
+    }  # fmt: skip
+    schemas = document["components"]["schemas"]
+    bodies = 0
+    for path, operations in document["paths"].items():
+        for method, operation in operations.items():
+            names = [p["name"].lower() for p in operation.get("parameters", [])]
+            assert "authorization" not in names, (method, path)  # the Authorize button sends it
+            if path.startswith("/v1/"):
+                assert operation.get("security") == [{"apiKey": []}], (method, path)
+            else:
+                assert "security" not in operation, (method, path)
+            body = operation.get("requestBody", {}).get("content", {}).get("application/json", {}).get("schema")
+            if body is None:
+                continue
+            bodies += 1
+            if "examples" in body:  # written out in place (/v1/match)
+                continue
+            refs = [body] if "$ref" in body else body.get("oneOf", body.get("anyOf", []))
+            refs = [ref for ref in refs if "$ref" in ref]
+            assert refs, (method, path)
+            for ref in refs:
+                component = schemas[ref["$ref"].rsplit("/", 1)[-1]]
+                assert component.get("examples"), (method, path, ref)
+    assert bodies >= 7
 
 
 def test_two_uvicorn_workers_serve_a_live_trip_point_by_point(tmp_path):
