@@ -31,7 +31,7 @@ class Settings(BaseSettings):
     live_trips_cache_mb: float = Field(
         default=1024.0,
         gt=0,
-        description="memory for live trips' trackers per API process (three vectors over the network's segments "
+        description="memory for live trips' trackers per API process (four vectors over the network's segments "
         "a trip); the least recently updated trips are dropped beyond it and rebuilt from their stored points "
         "when they send again",
     )
@@ -55,6 +55,11 @@ class Settings(BaseSettings):
         default=1_048_576,
         ge=1024,
         description="largest request body accepted (413 beyond it); ~0.5 MB is a 10,000-point prediction",
+    )
+    cors_origins: list[str] = Field(
+        default_factory=list,
+        description='origins whose pages may call the API from a browser (CORS), a JSON list such as '
+        '["https://app.example.com"] (["*"]: any); empty: none',
     )
     body_timeout_s: float = Field(
         default=30.0, gt=0, description="a request body must arrive within this many seconds (408 after)"
@@ -90,7 +95,7 @@ def settings_table() -> str:
     test compares it with the README, so the table is regenerated here, never edited by hand."""
     lines = ["| setting | environment variable | default | what it does |", "|---|---|---|---|"]
     for name, field in Settings.model_fields.items():
-        default = field.default
+        default = field.get_default(call_default_factory=True)
         shown = "unset" if default is None else str(default).lower() if isinstance(default, bool) else str(default)
         lines.append(f"| {name} | `PROCAB_{name.upper()}` | {shown} | {field.description} |")
     return "\n".join(lines)

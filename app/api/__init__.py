@@ -11,7 +11,8 @@ import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 from sqlalchemy import select
-from starlette.types import Receive, Scope, Send
+from starlette.middleware.cors import CORSMiddleware
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api import errors
 from app.api.deps import AppState, document_security
@@ -39,8 +40,16 @@ class ProcabAPI(FastAPI):
     (``app.api.hot``)."""
 
     hot: HotPaths | None = None
+    #: in front of everything when browsers of other origins may call (``Settings.cors_origins``)
+    cors: ASGIApp | None = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if self.cors is not None:
+            await self.cors(scope, receive, send)
+            return
+        await self.dispatch(scope, receive, send)
+
+    async def dispatch(self, scope: Scope, receive: Receive, send: Send) -> None:
         if self.hot is not None:  # it hands every request it does not serve to FastAPI
             await self.hot(scope, receive, send)
             return
@@ -119,6 +128,12 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     # The routers' routes marked ``fast_path`` (their paths carry the routers' prefixes).
     app.hot = HotPaths(state, super(ProcabAPI, app).__call__, limits, [r for router in routers for r in router.routes])
     pages.install(app)
+    if settings.cors_origins:  # the fast path's answers too: outside it
+        app.cors = CORSMiddleware(
+            app.dispatch, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type"], expose_headers=["Location", "Retry-After", "ETag"],
+            max_age=600,
+        )  # fmt: skip
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

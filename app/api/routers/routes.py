@@ -48,7 +48,9 @@ class TripEndsQuery(BaseModel):
 
 
 class RoutesQuery(TripEndsQuery):
-    profile: Literal["personalized", "fastest", "shortest"] = "personalized"
+    profile: Literal["personalized", "personalised", "fastest", "shortest"] = Field(
+        default="personalized", description="personalized (or personalised), fastest or shortest"
+    )
     alternatives: Annotated[int, Field(ge=1, le=5)] = 1
     geometry: GeometryFormat = "geojson"
     depart_at: Annotated[
@@ -97,7 +99,7 @@ def routes(q: Annotated[RoutesQuery, Query()], state: StateDep, db: SessionDep, 
     parallel carriageways) is a candidate, and the profile's costs choose among them (the served weights
     also price how far each candidate lies from the coordinate); routes start and end at those points, and
     the waypoints are the points themselves."""
-    profile = q.profile
+    profile = "personalized" if q.profile == "personalised" else q.profile
     resolved, origins, destinations = _trip_ends(state, db, who, q, need_weights=profile == "personalized")
     served = resolved.network
     times = state.predictor.registry.times(db, resolved)

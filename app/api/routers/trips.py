@@ -10,7 +10,7 @@ import uuid
 from dataclasses import replace
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Body, Query, Response, status
 
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, not_found
@@ -136,8 +136,12 @@ def get_trip(
 
 
 @router.post("/{trip_id}/end", response_model=TripState)
-def end_trip(trip_id: str, body: TripEndIn, state: StateDep, db: SessionDep, who: CallerDep) -> Response:
-    """End the trip; with ``keep`` (default) it is map-matched as a whole and stored for training."""
+def end_trip(
+    trip_id: str, state: StateDep, db: SessionDep, who: CallerDep, body: Annotated[TripEndIn | None, Body()] = None
+) -> Response:
+    """End the trip; with ``keep`` (default, also without a body) it is map-matched as a whole and stored for
+    training."""
+    body = body or TripEndIn()
     trip, network = _trip(state, db, who, trip_id)
     if trip.status == "ended":
         return answer(_state(state, db, trip, network, 5))

@@ -328,3 +328,46 @@ def test_malformed_json_names_the_problem_not_a_character_as_a_field(world, clie
         assert body["errors"][0]["field"] == "request", body
         assert body["detail"].startswith("request: the body is not valid JSON"), body
         assert "at character" in body["detail"]
+
+
+def test_cors_is_off_by_default_and_answers_allowed_origins_on_every_path(world, client):
+    from fastapi.testclient import TestClient
+
+    from app.api import create_app
+
+    preflight = {"Origin": "https://app.example.com", "Access-Control-Request-Method": "POST",
+                 "Access-Control-Request-Headers": "authorization,content-type"}  # fmt: skip
+    off = client.options("/v1/destinations/predict", headers=preflight)
+    assert "access-control-allow-origin" not in off.headers
+    trip = world.fresh_trips[2]
+    points = world.timed_points(trip[: len(trip) // 2])
+    body = {"user_id": world.user, "points": points, "k": 2}
+    with TestClient(create_app(world.settings(cors_origins=["https://app.example.com"]))) as allowed:
+        answer = allowed.options("/v1/destinations/predict", headers=preflight)
+        assert answer.status_code == 200, answer.text
+        assert answer.headers["access-control-allow-origin"] == "https://app.example.com"
+        assert "authorization" in answer.headers["access-control-allow-headers"].lower()
+        # The fast path's answers carry the header too, and an unlisted origin gets none.
+        origin = {"Origin": "https://app.example.com", **world.headers(world.client_key)}
+        predicted = allowed.post("/v1/destinations/predict", json=body, headers=origin)
+        assert predicted.status_code == 200 and predicted.headers["access-control-allow-origin"] == origin["Origin"]
+        other = allowed.post(
+            "/v1/destinations/predict", json=body, headers={**origin, "Origin": "https://elsewhere.example"}
+        )
+        assert "access-control-allow-origin" not in other.headers
+
+
+def test_ending_a_trip_needs_no_body_and_both_spellings_of_personalised_route(world, client):
+    headers = world.headers(world.client_key)
+    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=headers).json()["trip_id"]
+    ended = client.post(f"/v1/trips/{trip_id}/end", headers=headers)
+    assert ended.status_code == 200, ended.text
+    assert ended.json()["status"] == "ended"
+    _, origin, destination = _od(world)
+    for profile in ("personalized", "personalised"):
+        response = client.get(
+            "/v1/routes", params={"origin": origin, "destination": destination, "user_id": world.user,
+                                  "profile": profile}, headers=headers,
+        )  # fmt: skip
+        assert response.status_code == 200, (profile, response.text)
+        assert response.json()["weights"] is not None
