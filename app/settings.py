@@ -58,7 +58,7 @@ class Settings(BaseSettings):
     )
     cors_origins: list[str] = Field(
         default_factory=list,
-        description='origins whose pages may call the API from a browser (CORS), a JSON list such as '
+        description="origins whose pages may call the API from a browser (CORS), a JSON list such as "
         '["https://app.example.com"] (["*"]: any); empty: none',
     )
     body_timeout_s: float = Field(

@@ -60,6 +60,12 @@ def _message(error: dict[str, Any]) -> str:
         cause = (error.get("ctx") or {}).get("error") or "a syntax error"
         at = [part for part in error.get("loc", ()) if isinstance(part, int)]
         return f"the body is not valid JSON: {cause}" + (f" at character {at[0] + 1}" if at else "")
+    if error.get("type") == "string_pattern_mismatch":
+        from app.api.schemas import PATTERN_WORDS  # the schemas name their patterns
+
+        words = PATTERN_WORDS.get((error.get("ctx") or {}).get("pattern", ""))
+        if words:
+            return words
     return str(error.get("msg", "invalid")).removeprefix("Value error, ")
 
 

@@ -32,8 +32,17 @@ Latitude = Annotated[float, Field(ge=-90.0, le=90.0, allow_inf_nan=False, strict
 EpochSeconds = Annotated[float, Field(ge=0.0, le=1e11, allow_inf_nan=False, strict=True)]
 #: no NUL character (PostgreSQL cannot store one; the server refuses any request holding one)
 NO_NUL = r"^[^\x00]*$"
+NETWORK_NAME = r"^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+#: a query coordinate: LON,LAT in degrees
+COORDINATE = r"^\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*,\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*$"
+#: what each pattern asks for, in words (validation errors say this instead of the regular expression)
+PATTERN_WORDS = {
+    NO_NUL: "must not contain NUL characters",
+    NETWORK_NAME: "a network name: a letter or digit, then letters, digits, '_', '.' or '-'",
+    COORDINATE: "expected LON,LAT in degrees, e.g. -8.6109,41.1496 (one point: use separate parameters for others)",
+}
 UserId = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_NUL)]
-NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")]
+NetworkName = Annotated[str, Field(min_length=1, max_length=100, pattern=NETWORK_NAME)]
 AttributeName = Annotated[str, Field(min_length=1, max_length=200, pattern=NO_NUL)]
 
 #: the most points one request may carry

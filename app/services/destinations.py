@@ -226,7 +226,9 @@ class Destinations:
             matched = matcher.match(trace)
         path = matched.segments
         if path.shape[0] == 0:
-            raise NoSegmentError("points", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0)
+            raise NoSegmentError(
+                "points.0", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0, extent=served.network.bbox
+            )
         started = time.perf_counter()
         tracker = self.tracker(session, resolved, user, int(path[0]))
         driven = float(served.network.length_m[path].sum())

@@ -82,9 +82,26 @@ def _landmark_bytes(row: ServedWeights) -> int:
 class NoSegmentError(ProcabError):
     """A coordinate is too far from any road of the network."""
 
-    def __init__(self, field: str, lon: float, lat: float, radius_m: float, *, heading: bool = False) -> None:
+    def __init__(
+        self,
+        field: str,
+        lon: float,
+        lat: float,
+        radius_m: float,
+        *,
+        heading: bool = False,
+        extent: tuple[float, float, float, float] | None = None,
+    ) -> None:
         which = "any road heading that way" if heading else "any road"
-        super().__init__(f"{field} [{lon}, {lat}] is more than {radius_m:g} m from {which}")
+        message = f"{field} [{lon}, {lat}] is more than {radius_m:g} m from {which}"
+        if extent is not None:
+            west, south, east, north = extent
+            inside = west <= lon <= east and south <= lat <= north
+            if not inside and west <= lat <= east and south <= lon <= north:
+                message += f": it looks like [lat, lon]; coordinates are [lon, lat], here [{lat}, {lon}]"
+            elif not inside:
+                message += f": the network spans lon {west:.4f}…{east:.4f}, lat {south:.4f}…{north:.4f}"
+        super().__init__(message)
         self.field = field
 
 
@@ -165,7 +182,7 @@ class ServedNetwork:
         with self.matcher() as matcher:
             found = endpoint_candidates(matcher.index, lon, lat, radius_m, bearing=bearing, bearing_range=bearing_range)
         if not found:
-            raise NoSegmentError(field, lon, lat, radius_m, heading=bearing is not None)
+            raise NoSegmentError(field, lon, lat, radius_m, heading=bearing is not None, extent=self.network.bbox)
         return found
 
 

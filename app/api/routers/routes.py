@@ -14,14 +14,13 @@ from app.api.deps import AppState, Caller, CallerDep, SessionDep, StateDep
 from app.api.geometry import GeometryFormat, line_geometry, parse_lonlat, segment_feature, significant
 from app.api.hot import fast_path
 from app.api.routers.common import answer, weights_used, weights_used_if_any
-from app.api.schemas import NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
+from app.api.schemas import COORDINATE, NO_NUL, DurationsUsed, RouteOut, RoutesOut, Waypoint
 from app.services.predictor import Resolved
 from models.matching.endpoints import Endpoint, trimmed_polyline, trimmed_sum
 
 router = APIRouter(prefix="/v1", tags=["routes"])
 
 #: LON,LAT as decimal degrees (the ranges are checked too: a 400 names the coordinate)
-COORDINATE = r"^\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*,\s*[-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?\s*$"
 Coordinate = Annotated[str, Field(description="LON,LAT", examples=["-8.6105,41.1496"], pattern=COORDINATE)]
 Bearing = Annotated[
     int | None,

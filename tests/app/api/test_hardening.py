@@ -371,3 +371,42 @@ def test_ending_a_trip_needs_no_body_and_both_spellings_of_personalised_route(wo
         )  # fmt: skip
         assert response.status_code == 200, (profile, response.text)
         assert response.json()["weights"] is not None
+
+
+def test_coordinate_errors_say_what_to_fix(world, client):
+    headers = world.headers(world.client_key)
+    _, origin, destination = _od(world)
+    lon, lat = (float(v) for v in origin.split(","))
+    for bad in ("nan,41.1", "-8.61;41.15", "-8.61"):
+        response = client.get(
+            "/v1/routes", params={"origin": bad, "destination": destination, "user_id": world.user}, headers=headers
+        )
+        assert response.status_code == 400, response.text
+        assert response.json()["errors"][0] == {"field": "origin", "message": ANY_LONLAT}, response.json()
+    swapped = client.get(
+        "/v1/routes", params={"origin": f"{lat},{lon}", "destination": destination, "user_id": world.user},
+        headers=headers,
+    )  # fmt: skip
+    assert swapped.status_code == 400 and swapped.json()["code"] == "NoSegment"
+    assert "it looks like [lat, lon]" in swapped.json()["detail"], swapped.json()
+    far = client.get(
+        "/v1/routes", params={"origin": "10.0,10.0", "destination": destination, "user_id": world.user},
+        headers=headers,
+    )  # fmt: skip
+    assert far.status_code == 400 and "the network spans lon" in far.json()["detail"], far.json()
+    off_map = client.post(
+        "/v1/destinations/predict",
+        json={"user_id": world.user, "points": [[lat, lon, 0.0], [lat, lon + 0.0001, 15.0]]}, headers=headers,
+    )  # fmt: skip
+    assert off_map.status_code == 400, off_map.text
+    assert off_map.json()["detail"].startswith("points.0 [") and "[lat, lon]" in off_map.json()["detail"]
+
+
+class _LonLatMessage(str):
+    def __eq__(self, other):
+        return isinstance(other, str) and other.startswith("expected LON,LAT in degrees")
+
+    __hash__ = str.__hash__
+
+
+ANY_LONLAT = _LonLatMessage()
