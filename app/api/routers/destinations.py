@@ -29,6 +29,7 @@ from app.api.schemas import (
     ending_out,
     next_turns_out,
 )
+from app.services.registry import NoSegmentError
 from models.matching.trace import Trace
 
 router = APIRouter(prefix="/v1", tags=["destinations"])
@@ -103,6 +104,10 @@ def _match(raw: bytes, state: AppState, db: Session) -> MatchOut:
     trace = Trace("request", np.asarray(body.points, dtype=np.float64))
     with served.matcher() as matcher:
         result = matcher.match(trace)
+    if not result.pieces:  # no point near any road: as predict answers it
+        raise NoSegmentError(
+            "points.0", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0, extent=served.network.bbox
+        )
     points: list[MatchedPoint | None] = []
     for i in range(trace.n_points):
         segment = int(result.point_segment[i])

@@ -410,3 +410,12 @@ class _LonLatMessage(str):
 
 
 ANY_LONLAT = _LonLatMessage()
+
+
+def test_matching_a_trace_that_is_nowhere_near_a_road_is_a_400_as_predict_answers_it(world, client):
+    response = client.post(
+        "/v1/match", json={"points": [[10.0, 10.0, 0.0], [10.0001, 10.0, 15.0]]}, headers=world.headers()
+    )
+    assert response.status_code == 400, response.text
+    assert response.json()["code"] == "NoSegment" and response.json()["errors"][0]["field"] == "points.0"
+    assert "the network spans lon" in response.json()["detail"]
