@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Path, Query, status
+from fastapi import APIRouter, Path, Query, Response, status
 from sqlalchemy import select
 
 from app.api.deps import AdminDep, SessionDep, StateDep
@@ -53,9 +53,12 @@ def _weights_out(row: Weights, network: str, active: bool) -> WeightsOut:
 
 
 @router.post("/retrain", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated)
-def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None = None) -> JobCreated:
+def retrain(
+    response: Response, state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None = None
+) -> JobCreated:
     """Queue a training job (no body: retrain everything; 409 while another runs on the scope). A worker
-    runs it; without one (the embedded default) this process starts one in the background."""
+    runs it; without one (the embedded default) this process starts one in the background. ``Location``
+    names the job to poll."""
     body = body or RetrainIn()
     network = state.predictor.registry.network_row(db, body.network)
     if body.scope == "users":
@@ -96,6 +99,7 @@ def retrain(state: StateDep, db: SessionDep, _: AdminDep, body: RetrainIn | None
     db.commit()
     if state.settings.embedded_worker:
         ensure_worker(state.settings, state.database_url)
+    response.headers["Location"] = f"/v1/admin/jobs/{job.id}"
     return JobCreated(job_id=job.id, status=job.status)
 
 

@@ -317,6 +317,7 @@ def test_retraining_activates_new_weights_that_are_served_at_once_and_rollback(w
     response = client.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers())
     assert response.status_code == 202, response.text
     job_id = response.json()["job_id"]
+    assert response.headers["location"] == f"/v1/admin/jobs/{job_id}"  # where to poll
     busy = client.post("/v1/admin/retrain", json={"scope": "all"}, headers=world.headers())
     assert busy.status_code == 409 and busy.json()["code"] == "Conflict"
     assert run_worker(world.factory, data_dir=world.data_dir, once=True, say=lambda m: None) == 1
