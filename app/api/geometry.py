@@ -1,4 +1,5 @@
-"""Geometry in the formats clients know: GeoJSON LineStrings ([lon, lat]) and polyline6 strings."""
+"""Geometry in the formats clients know: GeoJSON LineStrings ([lon, lat]), polyline6 strings and polyline
+(precision 5, OSRM's and Google's default)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from app.api.errors import invalid
 from models.evaluation.drivers import path_polyline
 from models.network.roads import RoadNetwork
 
-GeometryFormat = Literal["geojson", "polyline6"]
+GeometryFormat = Literal["geojson", "polyline6", "polyline"]
 
 
 def significant(value: float, digits: int = 6) -> float:
@@ -43,18 +44,20 @@ def path_geometry(network: RoadNetwork, segments: NDArray[np.int64], fmt: Geomet
 
 
 def line_geometry(line: NDArray[np.float64], fmt: GeometryFormat) -> Any:
-    """(p, 2) [lon, lat] points as a GeoJSON LineString or a polyline6 string (6 decimals: ~0.1 m); a point
-    that rounds to the one before it (a projection next to a vertex) is left out, both ends always kept."""
-    # rint(x·10⁶)/10⁶ is the double nearest the 6-decimal value (one correctly rounded division), as round(x, 6)
+    """(p, 2) [lon, lat] points as a GeoJSON LineString, a polyline6 string (6 decimals: ~0.1 m) or a polyline
+    one (5 decimals: ~1 m); a point that rounds to the one before it (a projection next to a vertex) is left
+    out, both ends always kept."""
+    # rint(x·10^k)/10^k is the double nearest the k-decimal value (one correctly rounded division), as round(x, k)
     # gives, but for the whole line at once.
-    rounded = np.rint(np.asarray(line, dtype=np.float64).reshape(-1, 2) * 1e6) / 1e6
+    scale = 1e5 if fmt == "polyline" else 1e6
+    rounded = np.rint(np.asarray(line, dtype=np.float64).reshape(-1, 2) * scale) / scale
     keep = np.ones(rounded.shape[0], dtype=np.bool_)
     keep[1:-1] = (rounded[1:-1] != rounded[:-2]).any(axis=1)
     coordinates = rounded[keep].tolist()
     if len(coordinates) >= 3 and coordinates[-1] == coordinates[-2]:
         del coordinates[-2]
-    if fmt == "polyline6":
-        return polyline.encode([(lat, lon) for lon, lat in coordinates], 6)
+    if fmt in ("polyline6", "polyline"):
+        return polyline.encode([(lat, lon) for lon, lat in coordinates], 6 if fmt == "polyline6" else 5)
     return {"type": "LineString", "coordinates": coordinates}
 
 

@@ -26,8 +26,8 @@ _PAYLOADS: LRU[tuple[str, str, str], bytes] = LRU(4, "segments_payload")
 
 
 def _segments_payload(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
-    """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 string in place of the
-    geometry), with its id, road class and length; coordinates to 6 decimals."""
+    """A GeoJSON FeatureCollection of every segment (a LineString, or its polyline6 / polyline string in place
+    of the geometry), with its id, road class and length; coordinates to 6 decimals (polyline: 5)."""
     return _PAYLOADS.get_or_create((served.name, served.version, fmt), lambda: _encode_segments(served, fmt))
 
 
@@ -39,8 +39,8 @@ def _encode_segments(served: ServedNetwork, fmt: GeometryFormat) -> bytes:
     for s in range(network.n_segments):
         line = rounded[offsets[s] : offsets[s + 1]]
         geometry: object
-        if fmt == "polyline6":
-            geometry = polyline.encode([(lat, lon) for lon, lat in line.tolist()], 6)
+        if fmt in ("polyline6", "polyline"):
+            geometry = polyline.encode([(lat, lon) for lon, lat in line.tolist()], 6 if fmt == "polyline6" else 5)
         else:
             geometry = {"type": "LineString", "coordinates": line.tolist()}
         features.append(
@@ -95,7 +95,9 @@ def segments(
     state: StateDep,
     db: SessionDep,
     _: CallerDep,
-    geometry: Annotated[GeometryFormat, Query(description="geojson LineStrings or polyline6 strings")] = "geojson",
+    geometry: Annotated[
+        GeometryFormat, Query(description="geojson LineStrings, polyline6 or polyline (precision 5) strings")
+    ] = "geojson",
 ) -> Response:
     """Every road segment of a network as a GeoJSON FeatureCollection (``segment_id``, ``road_class``,
     ``length_m``) — the base layer of the map page. Cached by the client by its ETag (the network version)."""

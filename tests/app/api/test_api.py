@@ -62,6 +62,15 @@ def test_routes_are_connected_most_probable_first_and_personalised(world, client
     ).json()["routes"][0]
     decoded = polyline.decode(encoded["geometry"], 6)
     assert np.allclose([(lon, lat) for lat, lon in decoded], routes[0]["geometry"]["coordinates"], atol=2e-6)
+    five = client.get(
+        "/v1/routes",
+        params={"origin": origin, "destination": destination, "user_id": world.user, "geometry": "polyline"},
+        headers=world.headers(),
+    ).json()["routes"][0]
+    decoded = np.array([(lon, lat) for lat, lon in polyline.decode(five["geometry"], 5)])
+    line = np.array(routes[0]["geometry"]["coordinates"])
+    assert decoded[0] == pytest.approx(line[0], abs=6e-6) and decoded[-1] == pytest.approx(line[-1], abs=6e-6)
+    assert len(decoded) <= len(line)  # points that round to the one before at 5 decimals are left out
     fastest = client.get(
         "/v1/routes",
         params={"origin": origin, "destination": destination, "user_id": world.user, "profile": "fastest"},
