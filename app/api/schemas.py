@@ -67,8 +67,25 @@ def _ordered_points(points: list[tuple[float, float, float]]) -> list[tuple[floa
     return points
 
 
-#: [[lon, lat, t], …] with times that do not decrease
-TimedPoints = Annotated[list[tuple[Longitude, Latitude, EpochSeconds]], AfterValidator(_ordered_points)]
+class PointObject(Strict):
+    """A point as an object, as live trips send them (``seq`` is accepted and not needed here)."""
+
+    lon: Longitude
+    lat: Latitude
+    t: EpochSeconds
+    seq: Annotated[int, Field(ge=0, le=10_000_000), BeforeValidator(_json_integer)] | None = None
+
+
+def _as_arrays(points: list[Any]) -> list[tuple[float, float, float]]:
+    return [(p.lon, p.lat, p.t) if isinstance(p, PointObject) else p for p in points]
+
+
+#: [[lon, lat, t], …] or [{lon, lat, t}, …] (the live trips' shape), with times that do not decrease
+TimedPoints = Annotated[
+    list[tuple[Longitude, Latitude, EpochSeconds] | PointObject],
+    AfterValidator(_as_arrays),
+    AfterValidator(_ordered_points),
+]
 
 
 class WeightsUsed(BaseModel):

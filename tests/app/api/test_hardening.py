@@ -419,3 +419,23 @@ def test_matching_a_trace_that_is_nowhere_near_a_road_is_a_400_as_predict_answer
     assert response.status_code == 400, response.text
     assert response.json()["code"] == "NoSegment" and response.json()["errors"][0]["field"] == "points.0"
     assert "the network spans lon" in response.json()["detail"]
+
+
+def test_points_may_be_arrays_or_objects_in_predict_and_match_alike(world, client):
+    trip = world.fresh_trips[2]
+    points = world.timed_points(trip[: len(trip) * 2 // 3])
+    objects = [{"lon": lon, "lat": lat, "t": t, "seq": i} for i, (lon, lat, t) in enumerate(points)]
+    headers = world.headers(world.client_key)
+    as_arrays = client.post("/v1/destinations/predict", json={"user_id": world.user, "points": points}, headers=headers)
+    as_objects = client.post(
+        "/v1/destinations/predict", json={"user_id": world.user, "points": objects}, headers=headers
+    )
+    assert as_arrays.status_code == as_objects.status_code == 200, as_objects.text
+    assert as_arrays.json() == as_objects.json()
+    matched = [client.post("/v1/match", json={"points": p}, headers=headers) for p in (points, objects)]
+    assert matched[0].status_code == matched[1].status_code == 200 and matched[0].json() == matched[1].json()
+    wrong = client.post(
+        "/v1/destinations/predict", json={"user_id": world.user, "points": [{"lon": 1.0, "lat": 2.0}] * 2},
+        headers=headers,
+    )  # fmt: skip
+    assert wrong.status_code == 400
