@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import errno
 import os
+import socket
 from typing import Annotated
 
 import typer
@@ -15,6 +17,7 @@ from app.cli.common import cli, open_database, print_table, settings_of
 from app.db import queries
 from app.db.engine import database_url, transaction
 from app.db.tables import ApiKey, User
+from models.errors import ProcabError
 
 keys_cli = typer.Typer(no_args_is_help=True, help="API keys: create, list, revoke.")
 cli.add_typer(keys_cli, name="keys")
@@ -33,6 +36,7 @@ def serve(
     """Serve the HTTP API (see /docs). Any worker process answers any request: trip state lives in the
     database."""
     settings = settings_of(ctx)
+    _check_listen(host, port)  # before anything starts: one line, not a traceback after "startup complete"
     open_database(settings)  # migrates the embedded SQLite file, or checks the server's revision
     # Worker processes build the app from the environment: hand them this command's settings.
     os.environ["PROCAB_DATA_DIR"] = str(settings.data_dir)
@@ -53,6 +57,27 @@ def serve(
         limit_concurrency=settings.max_connections,  # beyond it, 503 at once
         http=HeaderDeadlineProtocol,  # a request's head within PROCAB_HEADER_TIMEOUT_S, or 408
     )
+
+
+def _check_listen(host: str, port: int) -> None:
+    """A ``ProcabError`` naming the address when ``host:port`` cannot be listened on (taken, or not this
+    machine's), with uvicorn's own socket options."""
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as exc:
+        raise ProcabError(f"cannot listen on {host}:{port}: {exc.strerror} (--host)") from None
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            hint = (
+                "another server listens there: stop it or pick another --port"
+                if exc.errno == errno.EADDRINUSE
+                else "--host"
+            )
+            raise ProcabError(f"cannot listen on {host}:{port}: {exc.strerror} ({hint})") from None
 
 
 @keys_cli.command("create")

@@ -236,6 +236,28 @@ def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
         assert "Traceback" not in done.stdout + done.stderr
 
 
+def test_serve_on_a_taken_port_fails_in_one_line_before_starting(tmp_path):
+    import socket
+
+    from tests.conftest import REPO
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [sys.executable, "-c", "from app.cli import main; main()", "--data-dir", str(tmp_path), "serve",
+             "--port", str(port)],
+            cwd=REPO, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines() == [
+        f"error: cannot listen on 127.0.0.1:{port}: Address already in use (another server listens there: stop it "
+        "or pick another --port)"
+    ]
+    assert "startup complete" not in done.stdout + done.stderr and not (tmp_path / "procab.db").exists()
+
+
 def test_progress_prints_one_line_per_stage_and_counted_stages_with_an_eta(monkeypatch, capsys) -> None:
     """Without a terminal: a line when a stage starts, iterations and counts at most every ``every_s`` (the
     counts with a rate and an ETA), and a closing line with the stage's time."""
