@@ -24,6 +24,7 @@ COPY app ./app
 COPY models ./models
 COPY migrations ./migrations
 COPY alembic.ini ./
+COPY docker/entrypoint.sh /usr/local/bin/procab-entrypoint
 COPY --from=web /web/node_modules ./app/web/node_modules
 RUN python -m app.web.build && rm -rf app/web/node_modules \
     && pip install -e . \
@@ -34,6 +35,7 @@ USER procab
 VOLUME ["/var/lib/procab"]
 EXPOSE 8000
 
-# An editable install keeps app/, models/ and migrations/ side by side, as procab expects.
-ENTRYPOINT ["procab"]
-CMD ["demo"]
+# An editable install keeps app/, models/ and migrations/ side by side, as procab expects. With no command the
+# container builds the demo once and serves it on 0.0.0.0:8000; any command is procab's (docker/entrypoint.sh).
+ENTRYPOINT ["procab-entrypoint"]
+CMD []

@@ -1,6 +1,8 @@
-# PostgreSQL + migrations + the API + a training worker, all from one image.
-# `serve` arrives with the HTTP API work; `docker compose run --rm worker demo` builds the demo (network,
-# simulated trips, a training job) into the shared volume and database.
+# PostgreSQL + migrations + the API + a training worker, all from one image (docker/entrypoint.sh).
+#   docker compose up -d                                    # the database, its migration, the API and a worker
+#   docker compose run --rm api keys create --role admin    # an API key (printed once)
+#   docker compose run --rm -v "$PWD/city.osm.pbf:/in.osm.pbf:ro" api network import /in.osm.pbf --name city
+#   docker compose run --rm api demo                        # or: the embedded demo city, its trips and training
 name: procab
 
 x-procab: &procab

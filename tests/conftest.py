@@ -44,6 +44,7 @@ SLOWEST_FIRST = (  # seconds in one run on this machine, 2026-12-21
     "tests/models/test_learning.py",  # 34
     "tests/models/test_stochastic.py",  # 31
     "tests/models/test_attributes.py",  # 25
+    "tests/app/test_docker.py",  # 30 (the demo, built and served by the image's entrypoint)
 )
 
 
