@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from models import kernels
 from models.maxent.inference import destination_log_posterior
-from models.maxent.partition import PartitionSolver
+from models.maxent.partition import HUGE, TINY, PartitionSolver
 from models.network.geo import LocalProjection
 from models.network.roads import RoadNetwork
 
@@ -203,12 +203,22 @@ class DestinationTracker:
         kept), e.g. before the trip is weighed for a cache."""
         if self._log_toward is not None:
             return
+        z_origin = self.z_from_origin
+        if z_origin is not None:  # linear, scaled to its largest weight, while the solution stays in range
+            with np.errstate(divide="ignore", invalid="ignore"):
+                weight = np.where(self.prior > 0, self.prior / z_origin, 0.0)
+            top = float(weight.max())
+            if np.isfinite(top) and top > 0:
+                toward = self.solver.solve(weight / top)
+                if toward.min() >= TINY and toward.max() <= HUGE:
+                    self._log_toward = np.log(toward) + np.log(top)
+                    return
         with np.errstate(divide="ignore"):
             if self._log_z_from_origin is not None:
                 log_z = self._log_z_from_origin
             else:
-                assert self.z_from_origin is not None
-                log_z = np.log(self.z_from_origin)
+                assert z_origin is not None
+                log_z = np.log(z_origin)
             self._log_toward = self.solver.log_solve(np.log(self.prior) - log_z)
 
     def next_turns(

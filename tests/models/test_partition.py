@@ -322,3 +322,19 @@ def test_a_single_partition_function_is_minus_infinity_where_no_path_leads():
         assert found == pytest.approx(expected, abs=1e-12) or (found == expected == -np.inf)
     unreachable = sum(solver.log_z_between(o, g) == -np.inf for o, g in pairs)
     assert 0 < unreachable < len(pairs)
+
+
+def test_the_next_turns_linear_solve_and_its_log_domain_fallback_agree(square):
+    network, rewards, solver, _ = square
+    prior = np.random.default_rng(12).dirichlet(np.ones(network.n_segments))
+    linear = DestinationTracker(solver, prior, 0)
+    assert linear.z_from_origin is not None  # this graph stays in the linear range
+    logged = DestinationTracker(solver, prior, 0)
+    logged._log_z_from_origin, logged.z_from_origin = np.log(linear.z_from_origin), None  # as for a far origin
+    for current in range(network.n_segments):
+        start, end = network.turn_offsets[current], network.turn_offsets[current + 1]
+        targets = network.turn_targets[start:end].astype(np.int64)
+        a, stop_a = linear.next_turns(current, targets, rewards[start:end])
+        b, stop_b = logged.next_turns(current, targets, rewards[start:end])
+        np.testing.assert_allclose(a, b, rtol=1e-10)
+        assert stop_a == pytest.approx(stop_b, rel=1e-10)
