@@ -31,8 +31,8 @@ from app.web import pages
 API_VERSION = "1.0.0"
 DESCRIPTION = """procab learns how people drive (maximum-entropy inverse optimal control) and predicts their
 routes and destinations. Coordinates are [lon, lat]; distances metres; durations seconds; times epoch
-seconds. Errors are RFC 9457 problem+json with a `code` (NoRoute, NoSegment, InvalidValue, NotFound,
-Unauthorized, Forbidden, Conflict). Send `Authorization: Bearer KEY` (keys: `procab keys create`)."""
+seconds. Errors are RFC 9457 problem+json with a `code` (the Problem schema lists every one and its
+meaning). Send `Authorization: Bearer KEY` (keys: `procab keys create`; the Authorize button here)."""
 
 
 class ProcabAPI(FastAPI):

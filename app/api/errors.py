@@ -19,6 +19,27 @@ from models.network.planning import NoRouteError
 
 PROBLEM = "application/problem+json"
 
+#: every ``code`` a problem+json answer may carry, and what it means (the OpenAPI document lists them)
+ERROR_CODES: dict[str, str] = {
+    "InvalidValue": "400: an input is wrong; `errors` names the field and says what to fix",
+    "NoSegment": "400: a coordinate is too far from every road (the detail says where the network lies)",
+    "NoRoute": "400: no road route joins the two points",
+    "Unauthorized": "401: no API key, or an unknown one",
+    "Forbidden": "403: the key may not do this (another user's data, or an admin route)",
+    "NotFound": "404: what the request names does not exist (a network, a trip, a job, weights, a path)",
+    "MethodNotAllowed": "405: the path exists, not with this method (`Allow` lists the ones it takes)",
+    "RequestTimeout": "408: the request's head or body did not arrive in time",
+    "Conflict": "409: the request conflicts with the stored state (e.g. a job already runs on the scope)",
+    "PointConflict": "409: a point's seq is stored with other coordinates (nothing was stored)",
+    "TripEnded": "409: the live trip has ended and takes no more points",
+    "BodyTooLarge": "413: the body is larger than the server accepts",
+    "UnsupportedMediaType": "415: the body is not JSON",
+    "TooManyRequests": "429: this key sent too many requests; retry after `Retry-After` seconds",
+    "InvalidWeights": "503: the weights serving this user are outside the convergence margin",
+    "AssetsMissing": "503: the map page's front-end files were not built (`make install`)",
+    "Error": "any other HTTP error (the status says which)",
+}
+
 
 class ApiError(Exception):
     """An error with its HTTP status and code; ``field`` names the offending input when there is one."""
@@ -166,9 +187,10 @@ def install(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         if isinstance(exc.__cause__, RecursionError):  # FastAPI's "error parsing the body" of a too-deep JSON
             return too_deep(request.url.path)
-        code = {404: "NotFound", 405: "MethodNotAllowed", 401: "Unauthorized", 403: "Forbidden"}.get(
-            exc.status_code, "Error"
-        )
+        code = {
+            400: "InvalidValue", 401: "Unauthorized", 403: "Forbidden", 404: "NotFound", 405: "MethodNotAllowed",
+            413: "BodyTooLarge", 415: "UnsupportedMediaType",
+        }.get(exc.status_code, "Error")  # fmt: skip
         response = problem(exc.status_code, code, str(exc.detail), instance=request.url.path)
         for name, value in (exc.headers or {}).items():  # e.g. Allow on a 405
             response.headers[name] = value
@@ -203,7 +225,12 @@ def document_problems(schema: dict[str, Any]) -> dict[str, Any]:
             "type": {"type": "string"},
             "title": {"type": "string"},
             "status": {"type": "integer"},
-            "code": {"type": "string", "description": "machine-readable, e.g. InvalidValue, NoRoute, NotFound"},
+            "code": {
+                "type": "string",
+                "enum": list(ERROR_CODES),
+                "description": "machine-readable: "
+                + "; ".join(f"{code} ({meaning})" for code, meaning in ERROR_CODES.items()),
+            },
             "detail": {"type": "string"},
             "instance": {"type": "string"},
             "errors": {

@@ -103,3 +103,22 @@ def test_two_uvicorn_workers_serve_a_live_trip_point_by_point(tmp_path):
             server.wait(timeout=20)
         except subprocess.TimeoutExpired:
             os.killpg(server.pid, signal.SIGKILL)
+
+
+def test_every_error_code_the_server_sends_is_documented_with_its_meaning():
+    import re
+
+    from app.api.errors import ERROR_CODES
+
+    sent = set()
+    for path in (REPO / "app").rglob("*.py"):
+        text = path.read_text()
+        sent |= set(re.findall(r'ApiError\(\s*\d{3},\s*"([A-Za-z]+)"', text))
+        sent |= set(re.findall(r'return \d{3}, "([A-Za-z]+)"', text))
+        sent |= set(re.findall(r'_refuse\(scope, receive, send, \d{3}, "([A-Za-z]+)"', text))
+        sent |= set(re.findall(r'\d{3}: "([A-Z][A-Za-z]+)"', text)) & {"MethodNotAllowed", "NotFound", "Unauthorized"}
+        sent |= set(re.findall(r'"code": "([A-Za-z]+)"', text))
+    assert sent and sent <= set(ERROR_CODES), sorted(sent - set(ERROR_CODES))
+    document = json.loads((REPO / "openapi" / "openapi.json").read_text())
+    code = document["components"]["schemas"]["Problem"]["properties"]["code"]
+    assert code["enum"] == list(ERROR_CODES) and "TripEnded (409" in code["description"]
