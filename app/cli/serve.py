@@ -124,7 +124,10 @@ def keys_list(ctx: typer.Context) -> None:
 
 
 @keys_cli.command("revoke")
-def keys_revoke(ctx: typer.Context, key_id: Annotated[int, typer.Argument()]) -> None:
+def keys_revoke(
+    ctx: typer.Context, key_id: Annotated[int, typer.Argument(help="The key's id (`procab keys list`).")]
+) -> None:
+    """Revoke an API key: requests that send it are refused (401) from then on."""
     factory = open_database(settings_of(ctx))
     with transaction(factory) as session:
         queries.revoke_api_key(session, key_id=key_id)

@@ -287,3 +287,21 @@ def test_progress_prints_one_line_per_stage_and_counted_stages_with_an_eta(monke
     done = int(middle[0].split("(", 1)[1].split("/", 1)[0])
     assert eta == 100 - done  # one fit per second left to do
     assert len(lines) == 1 + len(counted)
+
+
+def test_every_command_says_what_it_does_in_its_help():
+    import click
+    from typer.main import get_command
+
+    from app.cli import cli
+
+    def commands(group: click.Group, path: tuple[str, ...] = ()):
+        for name, command in group.commands.items():
+            if hasattr(command, "commands"):  # a group (typer's own class in this version)
+                yield from commands(command, (*path, name))
+            else:
+                yield " ".join((*path, name)), (command.help or "").strip()
+
+    found = dict(commands(get_command(cli)))
+    assert len(found) >= 20
+    assert [name for name, text in found.items() if not text] == []
