@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Trip
 from app.services.cache import LRU
-from app.services.registry import NoSegmentError, Resolved, ServedNetwork
+from app.services.registry import Resolved, ServedNetwork
 from models.matching.hmm import MatchResult
 from models.matching.trace import Trace
 from models.maxent.destinations import (
@@ -222,13 +222,8 @@ class Destinations:
     ) -> tuple[DestinationAnswer, MatchResult]:
         """The answer for a partial trip (stateless: matched and solved from scratch), and its match."""
         served = resolved.network
-        with served.matcher() as matcher:
-            matched = matcher.match(trace)
+        matched = served.match_trace(trace)
         path = matched.segments
-        if path.shape[0] == 0:
-            raise NoSegmentError(
-                "points.0", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0, extent=served.network.bbox
-            )
         started = time.perf_counter()
         tracker = self.tracker(session, resolved, user, int(path[0]))
         driven = float(served.network.length_m[path].sum())

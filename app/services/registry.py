@@ -42,7 +42,8 @@ from app.services.times import ServedTimes
 from models.errors import ProcabError
 from models.matching.cleaning import clean_path
 from models.matching.endpoints import Endpoint, endpoint_candidates
-from models.matching.hmm import MapMatcher
+from models.matching.hmm import MapMatcher, MatchResult
+from models.matching.trace import Trace
 from models.maxent.destinations import PriorChoice, SegmentIndex
 from models.maxent.graph import TurnGraph
 from models.maxent.learning import check_margin, trip_data, trip_log_likelihoods
@@ -165,6 +166,16 @@ class ServedNetwork:
             yield matcher
         finally:
             self.matchers.put(matcher)
+
+    def match_trace(self, trace: Trace) -> MatchResult:
+        """``trace`` map-matched; a ``NoSegmentError`` naming its first point (and where the network lies) when no
+        point comes near a road — what predictions and /v1/match answer alike."""
+        with self.matcher() as matcher:
+            result = matcher.match(trace)
+        if not result.pieces:
+            lon, lat = float(trace.points[0, 0]), float(trace.points[0, 1])
+            raise NoSegmentError("points.0", lon, lat, 50.0, extent=self.network.bbox)
+        return result
 
     def endpoints(
         self,

@@ -29,7 +29,6 @@ from app.api.schemas import (
     ending_out,
     next_turns_out,
 )
-from app.services.registry import NoSegmentError
 from models.matching.trace import Trace
 
 router = APIRouter(prefix="/v1", tags=["destinations"])
@@ -102,12 +101,7 @@ def _match(raw: bytes, state: AppState, db: Session) -> MatchOut:
     body = _parse_match(raw)
     served = state.predictor.registry.network(state.predictor.registry.network_row(db, body.network))
     trace = Trace("request", np.asarray(body.points, dtype=np.float64))
-    with served.matcher() as matcher:
-        result = matcher.match(trace)
-    if not result.pieces:  # no point near any road: as predict answers it
-        raise NoSegmentError(
-            "points.0", float(trace.points[0, 0]), float(trace.points[0, 1]), 50.0, extent=served.network.bbox
-        )
+    result = served.match_trace(trace)  # no point near any road: a 400, as predict answers it
     points: list[MatchedPoint | None] = []
     for i in range(trace.n_points):
         segment = int(result.point_segment[i])
