@@ -90,8 +90,16 @@ TimedPoints = Annotated[
 
 class WeightsUsed(BaseModel):
     id: int
-    scope: Literal["user", "attribute", "group", "population"]
-    key: str
+    scope: Literal["user", "attribute", "group", "population"] = Field(
+        description="whose weights these are: the user's own, their attribute combination's, group's or everyone's"
+    )
+    key: str = Field(description="the user id, attribute combination or group they belong to ('' for population)")
+    fallback: Literal["unknown_user", "not_trained"] | None = Field(
+        default=None,
+        description="set when the requested user_id is not served weights of their own: unknown_user — no such "
+        "user in the database (a typo? served the default group's or everyone's weights); not_trained — the user "
+        "is known but no training has learned their weights yet. Null when their own served (or no user asked).",
+    )
 
 
 class Waypoint(BaseModel):
@@ -278,6 +286,12 @@ class TripState(BaseModel):
     route: RemainingRoute | None = Field(description="the most likely remaining route to the top destination")
     weights: WeightsUsed
     stored_trip_id: int | None = None
+    stored_trip: StoredTripOut | None = Field(
+        default=None,
+        description="once ended: the trip stored for training (its matched path is in matched; GET "
+        "/v1/users/{user_id}/trips/{trip_id} replays it); null while active, with keep false, or when its points "
+        "matched fewer than two segments",
+    )
 
 
 class TripEndIn(Strict):

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +17,7 @@ from app.db import queries
 from app.db.tables import Trip
 from app.services.cache import LRU
 from app.services.registry import Resolved, ServedNetwork
+from app.services.times import Duration, ServedTimes
 from models.matching.hmm import MatchResult
 from models.matching.trace import Trace
 from models.maxent.destinations import (
@@ -31,6 +32,8 @@ from models.maxent.destinations import (
 from models.maxent.progress import EndingSoon, pulled_guess
 from models.timing.incidents import IncidentEffect
 
+#: predictions and live trips give remaining times to this many of their top places (one route search each)
+ETA_PLACES = 5
 #: a cache key of stored trip ends: (network, user id or −1 for everyone, newest trip id, trip removals)
 EndsKey = tuple[int, int, int, int]
 
@@ -107,6 +110,8 @@ class DestinationAnswer:
     best_guess: tuple[float, float]
     ending_soon: EndingChance | None = None
     next_turns: NextTurns | None = None
+    #: remaining time to the top places, by place segment (predictions; live trips keep their own)
+    etas: dict[int, Duration] = field(default_factory=dict)
 
 
 class Destinations:
@@ -218,12 +223,21 @@ class Destinations:
         return DestinationAnswer(places(served.segments, posterior, k), guess, chance, turns)
 
     def predict(
-        self, session: Session, resolved: Resolved, user: str | None, trace: Trace, k: int
+        self,
+        session: Session,
+        resolved: Resolved,
+        user: str | None,
+        trace: Trace,
+        k: int,
+        times: ServedTimes | None = None,
     ) -> tuple[DestinationAnswer, MatchResult]:
-        """The answer for a partial trip (stateless: matched and solved from scratch), and its match."""
+        """The answer for a partial trip (stateless: matched and solved from scratch), and its match. The car is
+        where the trace's last piece ends and the trip began where that piece began (a live trip with the same
+        points answers alike); with ``times``, the remaining time to the top ``ETA_PLACES`` places at the
+        piece's pace, in the band of the last point's time."""
         served = resolved.network
         matched = served.match_trace(trace)
-        path = matched.segments
+        path = matched.pieces[-1].segments
         started = time.perf_counter()
         tracker = self.tracker(session, resolved, user, int(path[0]))
         driven = float(served.network.length_m[path].sum())
@@ -232,4 +246,14 @@ class Destinations:
             turn_cost=resolved.weights.planner.turn_cost, timed=False,
         )  # fmt: skip
         self._on_solve("destination", time.perf_counter() - started)
-        return found, matched
+        if times is None:
+            return found, matched
+        started = time.perf_counter()
+        first_t, last_t = float(trace.points[matched.pieces[-1].point_indices[0], 2]), float(trace.points[-1, 2])
+        band = times.band(last_t if last_t == last_t else time.time())
+        current = int(path[-1])
+        pace = times.piece_pace(last_t - first_t, path, current, band)
+        goals = [p.segment for p in found.places[:ETA_PLACES]]
+        etas = times.remaining(resolved.weights.planner, current, goals, band, pace)
+        self._on_solve("eta", time.perf_counter() - started)
+        return replace(found, etas=etas), matched

@@ -22,7 +22,7 @@ from sqlalchemy.orm import Session
 from app.db import queries
 from app.db.tables import Network
 from app.services.cache import LRU
-from app.services.destinations import Destinations, EndingChance, NextTurns
+from app.services.destinations import ETA_PLACES, Destinations, EndingChance, NextTurns
 from app.services.registry import Registry, Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
 from models.errors import ProcabError
@@ -32,8 +32,6 @@ from models.maxent.destinations import DestinationTracker, Place
 from models.network.planning import Route, RoutePlanner
 from models.timing.durations import Pace
 
-#: live trips get remaining times to this many of their top places (one route search each)
-ETA_PLACES = 5
 #: a live trip's point: (seq, lon, lat, t)
 LivePoint = tuple[int, float, float, float]
 
@@ -285,12 +283,10 @@ class LiveTrips:
         band: int | None,
     ) -> Pace:
         """The trip's pace so far, in the band of the last point: its current piece (since the last break)."""
-        last_t = float(points[-1][3])
         breaks = state.matcher.break_points
         first = breaks[-1].before if breaks else 0
-        first_t = float(points[min(first, len(points) - 1)][3])
-        driven = path if path.shape[0] else np.array([current], dtype=np.int64)
-        return times.trip_pace(last_t - first_t, driven, band)  # untimed (NaN): the prior pace
+        elapsed = float(points[-1][3]) - float(points[min(first, len(points) - 1)][3])
+        return times.piece_pace(elapsed, path, current, band)
 
     def points(self, session: Session, trip_id: str, stored: int) -> list[LivePoint]:
         """A live trip's ``stored`` points (seq, lon, lat, t; by seq): from this process's cache when it has

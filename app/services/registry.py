@@ -240,6 +240,9 @@ class Resolved:
     prior_choice: PriorChoice = field(default_factory=PriorChoice)
     #: how far the best guess follows the trip's progress toward the car (None: trained before it was chosen)
     ending: EndingSoon | None = None
+    #: why the requested user is served weights that are not their own: "unknown_user" (no such user in the
+    #: database), "not_trained" (no weights of their own yet); None when they are (or no user was asked)
+    fallback: str | None = None
 
     @property
     def weights(self) -> ServedWeights:
@@ -247,6 +250,15 @@ class Resolved:
         if self.weights_or_none is None:
             raise queries.NotFoundError("no trained weights for this network yet (run `procab train`)")
         return self.weights_or_none
+
+
+def _weights_for(session: Session, network_id: int, user: str | None) -> tuple[int, str, str, str | None]:
+    """``queries.active_weights_id_for_user`` and the ``Resolved.fallback`` it implies."""
+    weights_id, scope, key = queries.active_weights_id_for_user(session, network_id=network_id, user=user)
+    fallback = None
+    if user is not None and scope != "user":
+        fallback = "not_trained" if queries.user_known(session, external_id=user) else "unknown_user"
+    return weights_id, scope, key, fallback
 
 
 class Registry:
@@ -461,10 +473,8 @@ class Registry:
             session, ("travel_times", row.id), lambda: queries.active_travel_times_id(session, network_id=row.id)
         )
         try:
-            weights_id, served_from, _ = self.serving.get(
-                session,
-                ("weights", row.id, user),
-                lambda: queries.active_weights_id_for_user(session, network_id=row.id, user=user),
+            weights_id, served_from, _, fallback = self.serving.get(
+                session, ("weights", row.id, user), lambda: _weights_for(session, row.id, user)
             )
         except queries.NotFoundError:
             if need_weights:
@@ -480,7 +490,7 @@ class Registry:
         ending = self.serving.get(
             session, ("ending", row.id), lambda: queries.destination_ending(session, network_id=row.id)
         )
-        return Resolved(served, weights, served_from, effect, times_id, choice, ending)
+        return Resolved(served, weights, served_from, effect, times_id, choice, ending, fallback)
 
     def incidents(self, session: Session, served: ServedNetwork) -> IncidentEffect:
         """The effect of the network's incidents in force now: those not yet ended are kept per serving

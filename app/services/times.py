@@ -126,6 +126,21 @@ class ServedTimes:
             return prior_pace(self.model.moments.tau2)
         return pace_posterior(self.model.moments.tau2, elapsed_s, expected, spread / expected**2)
 
+    def piece_pace(self, elapsed_s: float, driven: NDArray[np.int64], current: int, band: int | None) -> Pace:
+        """The pace of a trip's current piece: ``elapsed_s`` from its first point to its last (NaN untimed: the
+        prior pace) over its segments ``driven`` (just ``current`` when none is settled yet)."""
+        return self.trip_pace(elapsed_s, driven if driven.shape[0] else np.array([current], dtype=np.int64), band)
+
+    def remaining(
+        self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, pace: Pace
+    ) -> dict[int, Duration]:
+        """Each goal's remaining duration from segment ``current`` at ``pace`` (``remaining_sums`` then
+        ``at_pace``: one search); goals out of reach are left out."""
+        if not goals:
+            return {}
+        sums, _ = self.remaining_sums(planner, current, goals, band)
+        return self.at_pace(current, goals, band, pace, sums)
+
     def remaining_sums(
         self, planner: RoutePlanner, current: int, goals: list[int], band: int | None, *, route_to: int | None = None
     ) -> tuple[NDArray[np.float64], Route | None]:

@@ -41,11 +41,13 @@ def predict(body: PredictIn, state: StateDep, db: SessionDep, who: CallerDep) ->
     who.act_for(body.user_id)
     resolved = state.predictor.registry.resolve(db, body.network, body.user_id)
     trace = Trace("request", np.asarray(body.points, dtype=np.float64), body.user_id)
-    found, matched = state.predictor.destinations.predict(db, resolved, body.user_id, trace, body.k)
-    path = matched.segments
+    times = state.predictor.registry.times(db, resolved)
+    found, matched = state.predictor.destinations.predict(db, resolved, body.user_id, trace, body.k, times)
+    path = matched.pieces[-1].segments
+    last_t = float(trace.points[-1, 2])
     return answer(
         PredictOut(
-            destinations=destinations_out(found.places),
+            destinations=destinations_out(found.places, found.etas, last_t),
             best_guess=found.best_guess,
             ending_soon=ending_out(found.ending_soon),
             next_turns=next_turns_out(found.next_turns),

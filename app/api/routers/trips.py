@@ -16,11 +16,12 @@ from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import ApiError, not_found
 from app.api.geometry import path_geometry
 from app.api.hot import fast_path
-from app.api.routers.common import answer, weights_used
+from app.api.routers.common import answer, stored_trip_out, valid_path, weights_used
 from app.api.schemas import (
     LivePointsIn,
     MatchedOut,
     RemainingRoute,
+    StoredTripOut,
     TripCreated,
     TripEndIn,
     TripIn,
@@ -87,6 +88,13 @@ def _state(
             if eta is not None
             else round(float(served.travel_time_s[route.segments].sum()), 1),
         )
+    stored_trip = None
+    if trip.status == "ended" and trip.stored_trip_id is not None:
+        # What the end stored: the whole trip's match, shown in place of the live match.
+        stored, name = queries.get_user_trip(db, user=trip.user, trip_id=trip.stored_trip_id)
+        stored_trip = StoredTripOut(**stored_trip_out(stored, name, served))
+        path = [int(s) for s in valid_path(stored, served)]
+        update = replace(update, path=path, current_segment=path[-1] if path else None)
     return TripState(
         trip_id=trip.id,
         user_id=trip.user,
@@ -105,6 +113,7 @@ def _state(
         route=remaining,
         weights=weights_used(resolved),
         stored_trip_id=trip.stored_trip_id,
+        stored_trip=stored_trip,
     )
 
 

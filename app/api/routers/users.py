@@ -7,12 +7,11 @@ from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Path, Query
-from numpy.typing import NDArray
 
 from app.api.deps import CallerDep, SessionDep, StateDep
 from app.api.errors import not_found
 from app.api.geometry import path_geometry, significant
-from app.api.routers.common import weights_used
+from app.api.routers.common import stored_trip_out, valid_path, weights_used
 from app.api.schemas import (
     DriverTypeOut,
     FeatureWeight,
@@ -26,9 +25,7 @@ from app.api.schemas import (
     WeightsExplainedOut,
 )
 from app.db import queries
-from app.db.tables import Trip
 from app.services.explain import explain
-from app.services.predictor import ServedNetwork
 from models.maxent.driver_types import type_posterior
 
 router = APIRouter(prefix="/v1/users", tags=["users"])
@@ -50,24 +47,6 @@ def list_users(db: SessionDep, who: CallerDep, limit: Limit = 100, offset: Offse
     )
 
 
-def _valid_path(trip: Trip, served: ServedNetwork) -> NDArray[np.int64]:
-    """The trip's matched path, without segments the served version lacks (one matched on an older one)."""
-    path = np.asarray(trip.segment_path, dtype=np.int64)
-    return path[(path >= 0) & (path < served.network.n_segments)]
-
-
-def _trip_out(trip: Trip, network: str, served: ServedNetwork) -> dict[str, Any]:
-    return {
-        "trip_id": trip.id,
-        "network": network,
-        "external_id": trip.external_id,
-        "source": trip.source,
-        "started_at": trip.started_at.timestamp() if trip.started_at else None,
-        "points": len(trip.points),
-        "distance_m": round(float(served.network.length_m[_valid_path(trip, served)].sum()), 1),
-    }
-
-
 @router.get("/{user_id}/trips", response_model=StoredTripsOut)
 def list_trips(
     user_id: UserPath,
@@ -86,7 +65,7 @@ def list_trips(
         name: state.predictor.registry.network(queries.get_network(db, name=name)) for name in {n for _, n in rows}
     }
     return StoredTripsOut(
-        trips=[StoredTripOut(**_trip_out(trip, name, served[name])) for trip, name in rows[:limit]],
+        trips=[StoredTripOut(**stored_trip_out(trip, name, served[name])) for trip, name in rows[:limit]],
         next_offset=offset + limit if len(rows) > limit else None,
     )
 
@@ -103,13 +82,13 @@ def get_trip(
     who.act_for(user_id)
     trip, network = queries.get_user_trip(db, user=user_id, trip_id=trip_id)
     served = state.predictor.registry.network(queries.get_network(db, name=network))
-    path = _valid_path(trip, served)
+    path = valid_path(trip, served)
     coordinates = [
         (round(float(p[0]), 6), round(float(p[1]), 6), None if len(p) < 3 or p[2] is None else float(p[2]))
         for p in trip.points
     ]
     return StoredTripDetail(
-        **_trip_out(trip, network, served),
+        **stored_trip_out(trip, network, served),
         coordinates=coordinates,
         segments=[int(s) for s in path],
         geometry=path_geometry(served.network, path, "geojson"),

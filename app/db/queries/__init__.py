@@ -68,6 +68,7 @@ from app.db.queries.users import (
     upsert_users,
     user_attributes,
     user_groups,
+    user_known,
 )
 from app.db.queries.weights import (
     BANDWIDTH_METRIC,
@@ -152,5 +153,6 @@ __all__ = [
     "upsert_users",
     "user_attributes",
     "user_groups",
+    "user_known",
     "weights_for_user",
 ]

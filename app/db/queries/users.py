@@ -23,6 +23,11 @@ def ensure_user(session: Session, *, external_id: str) -> User:
     return row
 
 
+def user_known(session: Session, *, external_id: str) -> bool:
+    """Whether the database has a user with this external id (their trips, live trips, keys or attributes)."""
+    return session.scalar(select(User.id).where(User.external_id == external_id)) is not None
+
+
 def upsert_users(session: Session, *, rows: Iterable[tuple[str, str, dict[str, Any]]]) -> tuple[int, int]:
     """(external id, group key, attributes) per user: created or updated. Returns (created, updated)."""
     created = updated = 0

@@ -126,6 +126,29 @@ def test_destination_prediction_returns_a_distribution_over_places(world, client
     assert network_lon.min() <= guess[0] <= network_lon.max() and network_lat.min() <= guess[1] <= network_lat.max()
 
 
+def test_an_unknown_user_is_served_everyones_weights_with_a_marker(world, client):
+    """A user_id the database has never seen (a typo?) is answered, with ``weights.fallback`` saying so; the
+    trained user is served their own weights with no marker."""
+    _, origin, destination = od(world)
+    trip = world.fresh_trips[2]
+    points = world.timed_points(trip[: len(trip) * 2 // 3])
+    answers = {}
+    for user in (world.user, "nobody-of-that-name"):
+        route = client.get(
+            "/v1/routes", params={"origin": origin, "destination": destination, "user_id": user},
+            headers=world.headers(),
+        )  # fmt: skip
+        predicted = client.post(
+            "/v1/destinations/predict", json={"user_id": user, "points": points}, headers=world.headers()
+        )
+        assert (route.status_code, predicted.status_code) == (200, 200), (route.text, predicted.text)
+        assert route.json()["weights"] == predicted.json()["weights"]
+        answers[user] = route.json()["weights"]
+    assert answers[world.user]["scope"] == "user" and answers[world.user]["fallback"] is None
+    unknown = answers["nobody-of-that-name"]
+    assert unknown["scope"] in ("group", "population") and unknown["fallback"] == "unknown_user"
+
+
 def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client):
     trip = world.fresh_trips[0]
     points = world.timed_points(trip)
@@ -165,6 +188,19 @@ def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client
         stored = session.get(Trip, stored_id)
         assert stored.source == "live"
         assert route_match(world.network.length_m, trip, np.asarray(stored.segment_path)) > 0.95
+        # The answer shows what was stored: the whole trip's match, and the stored trip itself.
+        assert ended.json()["matched"]["segments"] == stored.segment_path
+        assert ended.json()["matched"]["current_segment"] == stored.segment_path[-1]
+        assert ended.json()["stored_trip"]["trip_id"] == stored_id
+        assert ended.json()["stored_trip"]["points"] == len(points) and ended.json()["stored_trip"]["source"] == "live"
+        stored_length = float(world.network.length_m[stored.segment_path].sum())
+        assert ended.json()["stored_trip"]["distance_m"] == round(stored_length, 1)
+    # Asked again, the ended trip answers the same.
+    again = client.get(f"/v1/trips/{trip_id}", headers=world.headers(world.client_key))
+    assert (
+        again.json()["matched"] == ended.json()["matched"]
+        and again.json()["stored_trip"] == ended.json()["stored_trip"]
+    )
     late = client.post(
         f"/v1/trips/{trip_id}/points", json={"points": [{"seq": 999, "lon": lon, "lat": lat, "t": t + 1e4}]},
         headers=world.headers(world.client_key),

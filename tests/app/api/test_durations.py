@@ -119,3 +119,12 @@ def test_live_trips_give_remaining_times_and_arrivals(world, client):
         low, high = place["remaining_interval_s"]
         assert 0.0 <= low <= place["remaining_s"] <= high
         assert place["arrival_at"] == round(half[-1][2] + place["remaining_s"], 1)
+    # A prediction from the same points answers the same places, remaining times and arrivals.
+    predicted = client.post(
+        "/v1/destinations/predict",
+        json={"user_id": world.user, "points": [list(p) for p in half], "k": 3},
+        headers=world.headers(world.client_key),
+    )
+    assert predicted.status_code == 200, predicted.text
+    assert predicted.json()["destinations"] == body["destinations"]
+    assert predicted.json()["matched"] == body["matched"]
