@@ -24,7 +24,7 @@ def main() -> None:
 
     single_threaded_blas()
     try:
-        status = cli(standalone_mode=False)
+        status = cli(standalone_mode=False, prog_name="procab")
     except ProcabError as exc:
         typer.echo(f"error: {exc}", err=True)
         sys.exit(2)
@@ -37,7 +37,13 @@ def main() -> None:
     except (TyperException, click.ClickException) as exc:  # typer vendors its own click: both kinds
         format_message = getattr(exc, "format_message", None)
         message = format_message() if callable(format_message) else str(exc)
-        typer.echo(f"error: {message} (see procab --help)", err=True)
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a group run bare: its help (printed already, or here)
+            if message.strip():
+                typer.echo(message, err=True)
+            sys.exit(2)
+        context = getattr(exc, "ctx", None)  # a usage mistake knows the (sub)command it was made in
+        where = getattr(context, "command_path", None) or "procab"
+        typer.echo(f"error: {message} (see {where} --help)", err=True)
         sys.exit(2)
     if isinstance(status, int) and status:  # typer.Exit(code) inside a command
         sys.exit(status)

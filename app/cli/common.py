@@ -17,7 +17,28 @@ from app.db.migrate import is_current, upgrade
 from app.settings import Settings, get_settings
 from models.errors import ProcabError
 
-cli = typer.Typer(no_args_is_help=True, add_completion=False, help="procab: learn how people drive.")
+cli = typer.Typer(no_args_is_help=True, add_completion=False, help="Procab: learn how people drive.")
+
+
+def _flags_without_a_type() -> None:
+    """Help that does not show a flag as taking a value: typer's rich help (0.29) prints ``--queue <bool>``
+    for flags, which take none (its plain help already leaves the type out). A no-op where typer lacks the
+    method."""
+    import typer.core
+
+    option = getattr(typer.core, "TyperOption", None)
+    shown = getattr(option, "display_type_rich", None)
+    if option is None or shown is None or getattr(shown, "procab_flags", False):
+        return
+
+    def display_type_rich(self: Any, ctx: Any) -> str | None:
+        return None if getattr(self, "is_flag", False) or getattr(self, "count", False) else shown(self, ctx)
+
+    display_type_rich.procab_flags = True  # type: ignore[attr-defined]
+    option.display_type_rich = display_type_rich
+
+
+_flags_without_a_type()
 
 
 class Stages:

@@ -45,7 +45,7 @@ def db_upgrade(ctx: typer.Context, revision: Annotated[str, typer.Argument(help=
 def db_downgrade(
     ctx: typer.Context, revision: Annotated[str, typer.Argument(help="Target revision, or base.")]
 ) -> None:
-    """Migrate the database down to a revision (``base`` removes every table)."""
+    """Migrate the database down to a revision (base removes every table)."""
     url = database_url(settings_of(ctx))
     downgrade(url, revision)
     typer.echo(f"database at revision {current_revision(make_engine(url)) or 'base'}")
@@ -77,8 +77,8 @@ def users_import(
         str | None, typer.Option(help="Comma-separated attribute columns whose values form the group key.")
     ] = None,
 ) -> None:
-    """Import users' demographic attributes. The group key is the ``group`` column, else the values of the
-    ``--group-by`` columns joined by '/', else 'default'. All rows or none are stored."""
+    """Import users' demographic attributes. The group key is the 'group' column, else the values of the
+    --group-by columns joined by '/', else 'default'. All rows or none are stored."""
     rows = _read_users(file, [c.strip() for c in group_by.split(",")] if group_by else [])
     factory = open_database(settings_of(ctx))
     with transaction(factory) as session:
@@ -127,9 +127,10 @@ def train(
         str | None, typer.Option(help="Comma-separated user ids: refit only them, toward their groups.")
     ] = None,
     executor: Annotated[
-        str | None, typer.Option(help="local, local:N (processes) or dask://HOST:PORT (default: local).")
+        str | None,
+        typer.Option(help="Where the fits run: local, local:N (N processes) or dask://HOST:PORT (default: local)."),
     ] = None,
-    queue: Annotated[bool, typer.Option("--queue", help="Only queue the job for `procab worker`.")] = False,
+    queue: Annotated[bool, typer.Option("--queue", help="Only queue the job, for a procab worker to run.")] = False,
     seed: Annotated[int, typer.Option(help="Seed of the shrinkage-strength sampling.")] = 0,
     max_iter: Annotated[int, typer.Option(min=1, help="Iteration budget per fit.")] = 100,
     types: Annotated[
@@ -137,7 +138,10 @@ def train(
     ] = "0",
     attributes: Annotated[
         str | None,
-        typer.Option(help="Comma-separated `users import` columns to learn preferences from (age, vehicle, …)."),
+        typer.Option(
+            help="Comma-separated columns of the users file (procab users import) to learn preferences from "
+            "(age, vehicle, …)."
+        ),
     ] = None,
     attribute_features: Annotated[
         str | None,
@@ -222,7 +226,9 @@ def print_training_result(result: dict[str, Any]) -> None:
 @cli.command("worker")
 def worker(
     ctx: typer.Context,
-    executor: Annotated[str | None, typer.Option(help="local, local:N or dask://HOST:PORT.")] = None,
+    executor: Annotated[
+        str | None, typer.Option(help="Where the fits run: local, local:N (N processes) or dask://HOST:PORT.")
+    ] = None,
     once: Annotated[bool, typer.Option("--once", help="Stop when the queue is empty.")] = False,
     poll: Annotated[float, typer.Option(min=0.1, help="Seconds between looks at an empty queue.")] = 2.0,
 ) -> None:
@@ -247,7 +253,9 @@ def _retention(settings: Settings) -> timedelta | None:
 
 
 @jobs_cli.command("list")
-def jobs_list(ctx: typer.Context, limit: Annotated[int, typer.Option(min=1)] = 20) -> None:
+def jobs_list(
+    ctx: typer.Context, limit: Annotated[int, typer.Option(min=1, help="How many, newest first.")] = 20
+) -> None:
     """Newest training jobs first."""
     factory = open_database(settings_of(ctx))
     with factory() as session:
@@ -277,7 +285,9 @@ def jobs_list(ctx: typer.Context, limit: Annotated[int, typer.Option(min=1)] = 2
 
 
 @jobs_cli.command("show")
-def jobs_show(ctx: typer.Context, job_id: Annotated[int, typer.Argument()]) -> None:
+def jobs_show(
+    ctx: typer.Context, job_id: Annotated[int, typer.Argument(help="The job's id, as procab jobs list shows it.")]
+) -> None:
     """One job: status, progress, parameters, result or error."""
     factory = open_database(settings_of(ctx))
     with factory() as session:
@@ -290,7 +300,7 @@ def jobs_show(ctx: typer.Context, job_id: Annotated[int, typer.Argument()]) -> N
 def weights_list(
     ctx: typer.Context,
     network: Annotated[str | None, typer.Option(help="Only this network.")] = None,
-    limit: Annotated[int, typer.Option(min=1)] = 50,
+    limit: Annotated[int, typer.Option(min=1, help="How many, newest first.")] = 50,
 ) -> None:
     """Stored weights, newest first; * marks the active ones."""
     settings = settings_of(ctx)
@@ -329,7 +339,10 @@ def weights_list(
 
 
 @weights_cli.command("activate")
-def weights_activate(ctx: typer.Context, weights_id: Annotated[int, typer.Argument()]) -> None:
+def weights_activate(
+    ctx: typer.Context,
+    weights_id: Annotated[int, typer.Argument(help="The weights' id, as procab weights list shows it.")],
+) -> None:
     """Serve this weights row for its scope again (roll back to an earlier training)."""
     factory = open_database(settings_of(ctx))
     with transaction(factory) as session:

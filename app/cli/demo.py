@@ -18,8 +18,8 @@ from app.jobs.executors import LocalExecutor
 @cli.command("demo")
 def demo(
     ctx: typer.Context,
-    host: Annotated[str, typer.Option(help="where the API will serve (for the addresses printed)")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=1, max=65535, help="the API's port (for the addresses printed)")] = 8000,
+    host: Annotated[str, typer.Option(help="Where the API will serve (for the addresses printed).")] = "127.0.0.1",
+    port: Annotated[int, typer.Option(min=1, max=65535, help="The API's port (for the addresses printed).")] = 8000,
 ) -> None:
     """Build the embedded demo: a synthetic city, simulated drivers in the database, a training job, and
     predictions for new trips from the active weights (routes against fastest and shortest, destinations

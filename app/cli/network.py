@@ -66,14 +66,17 @@ def register(settings: Settings, name: str, factory: Any) -> None:
 @network_cli.command("import")
 def network_import(
     ctx: typer.Context,
-    file: Annotated[Path, typer.Argument(help="OSM file: .osm.pbf, .osm, .osm.gz or .osm.bz2")],
+    file: Annotated[Path, typer.Argument(help="OSM file: .osm.pbf, .osm, .osm.gz or .osm.bz2.")],
     name: Annotated[str, typer.Option(help="Name to store the network under.")],
     u_turns: Annotated[str, typer.Option(help="U-turns: all, dead_ends or none.")] = "all",
-    driving_side: Annotated[str, typer.Option(help="right or left")] = "right",
+    driving_side: Annotated[
+        str, typer.Option(help="Which side of the road traffic drives on: right or left.")
+    ] = "right",
     keep_components: Annotated[
         str,
         typer.Option(
-            help="strong: the largest strongly connected part (routes between any two segments); weak: the "
+            help="Which roads to keep. strong: the largest strongly connected part (routes between any two "
+            "segments); weak: the "
             "largest weakly connected one (also roads that only lead out or in, e.g. one-way roads cut at the "
             "extract's edge); all: every road."
         ),

@@ -27,8 +27,8 @@ cli.add_typer(keys_cli, name="keys")
 def serve(
     ctx: typer.Context,
     host: Annotated[str, typer.Option(help="Interface to listen on.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(min=1, max=65535)] = 8000,
-    workers: Annotated[int, typer.Option(min=1, help="uvicorn worker processes.")] = 1,
+    port: Annotated[int, typer.Option(min=1, max=65535, help="Port to listen on.")] = 8000,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes (uvicorn's), each answering any request.")] = 1,
     access_log: Annotated[
         bool, typer.Option(help="A log line per request (off by default: /metrics counts requests).")
     ] = False,
@@ -83,7 +83,12 @@ def _check_listen(host: str, port: int) -> None:
 @keys_cli.command("create")
 def keys_create(
     ctx: typer.Context,
-    role: Annotated[str, typer.Option(help="admin or client.")] = "client",
+    role: Annotated[
+        str,
+        typer.Option(
+            help="The key's role: admin (training, incidents, every user) or client (predictions, live trips)."
+        ),
+    ] = "client",
     user: Annotated[str | None, typer.Option(help="Bind a client key to this user (it may act only for them).")] = None,
     name: Annotated[str, typer.Option(help="A note to recognise the key by.")] = "",
 ) -> None:
@@ -125,7 +130,7 @@ def keys_list(ctx: typer.Context) -> None:
 
 @keys_cli.command("revoke")
 def keys_revoke(
-    ctx: typer.Context, key_id: Annotated[int, typer.Argument(help="The key's id (`procab keys list`).")]
+    ctx: typer.Context, key_id: Annotated[int, typer.Argument(help="The key's id, as procab keys list shows it.")]
 ) -> None:
     """Revoke an API key: requests that send it are refused (401) from then on."""
     factory = open_database(settings_of(ctx))

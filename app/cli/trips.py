@@ -32,7 +32,8 @@ def trips_import(
         str,
         typer.Option(
             "--format",
-            help=f"{', '.join(FORMATS)} (plain, .gz or .bz2); cabspotting: taxi fixes with an occupancy flag, "
+            help=f"Trace file format: {', '.join(FORMATS)} (plain, .gz or .bz2); cabspotting: taxi fixes with an "
+            "occupancy flag, "
             "cut into occupied trips and pieces that leave the map.",
         ),
     ] = "porto",

@@ -1,4 +1,5 @@
 import json
+import os
 import re
 import subprocess
 import sys
@@ -7,6 +8,9 @@ import numpy as np
 from typer.testing import CliRunner
 
 from app.cli import cli
+
+#: the procab command as the console script runs it
+PROCAB = [sys.executable, "-c", "from app.cli import main; main()"]
 
 runner = CliRunner()
 
@@ -289,19 +293,44 @@ def test_progress_prints_one_line_per_stage_and_counted_stages_with_an_eta(monke
     assert len(lines) == 1 + len(counted)
 
 
-def test_every_command_says_what_it_does_in_its_help():
-    import click
+def _commands():
+    """(command path, command) of every procab command, groups included."""
     from typer.main import get_command
 
     from app.cli import cli
 
-    def commands(group: click.Group, path: tuple[str, ...] = ()):
-        for name, command in group.commands.items():
-            if hasattr(command, "commands"):  # a group (typer's own class in this version)
-                yield from commands(command, (*path, name))
-            else:
-                yield " ".join((*path, name)), (command.help or "").strip()
+    def walk(command, path):
+        yield path, command
+        for name, sub in getattr(command, "commands", {}).items():  # a group (typer's own class in this version)
+            yield from walk(sub, (*path, name))
 
-    found = dict(commands(get_command(cli)))
-    assert len(found) >= 20
-    assert [name for name, text in found.items() if not text] == []
+    return [(" ".join(path), command) for path, command in walk(get_command(cli), ("procab",))]
+
+
+def test_every_command_says_what_it_does_in_its_help():
+    found = _commands()
+    assert len([c for _, c in found if not hasattr(c, "commands")]) >= 20
+    assert [name for name, c in found if not (c.help or "").strip()] == []
+    # Every option and argument is explained in a sentence: capitalised, without Markdown backticks (the
+    # help shows them literally).
+    texts = [(f"{name} {p.name}", (getattr(p, "help", None) or "").strip()) for name, c in found for p in c.params]
+    texts += [(name, (c.help or "").strip()) for name, c in found]
+    assert [where for where, text in texts if not text and not where.endswith(" help")] == []
+    assert [where for where, text in texts if "`" in text] == []
+    assert [where for where, text in texts if text and not text[0].isupper()] == []
+
+
+def test_help_shows_no_value_for_a_flag_and_usage_errors_point_to_the_subcommand(tmp_path):
+    env = {**os.environ, "COLUMNS": "120", "PROCAB_DATA_DIR": str(tmp_path)}
+    shown = subprocess.run([*PROCAB, "train", "--help"], capture_output=True, text=True, env=env, check=True).stdout
+    queue = next(line for line in shown.splitlines() if "--queue" in line)
+    assert "<bool>" not in queue and "<bool>" not in shown
+    assert "<str>" in next(line for line in shown.splitlines() if "--network" in line)  # options with values do
+    missing = subprocess.run([*PROCAB, "train"], capture_output=True, text=True, env=env)
+    assert missing.returncode == 2 and missing.stderr.strip().splitlines() == [
+        "error: Missing option '--network'. (see procab train --help)"
+    ]
+    typo = subprocess.run([*PROCAB, "trips", "import", "--bogus"], capture_output=True, text=True, env=env)
+    assert typo.returncode == 2 and "(see procab trips import --help)" in typo.stderr
+    bare = subprocess.run([*PROCAB, "trips"], capture_output=True, text=True, env=env)
+    assert bare.returncode == 2 and "import" in bare.stdout + bare.stderr and "error:" not in bare.stderr
