@@ -4,6 +4,8 @@ shortest routes, and the destination as each trip unfolds)."""
 
 from __future__ import annotations
 
+import json
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,6 +14,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.auth import digest_of, new_key
 from app.catalog import register_current_network
 from app.db import queries
 from app.db.engine import transaction
@@ -26,6 +29,7 @@ from models.maxent.destinations import DestinationTracker, PopulationPrior, Prio
 from models.maxent.graph import TurnGraph
 from models.maxent.partition import PartitionSolver
 from models.network.features import travel_time_s
+from models.network.geo import haversine_m
 from models.network.planning import RoutePlanner, profile_turn_costs
 
 #: simulated trips start on 2026-07-01 (epoch seconds), one every ten minutes
@@ -40,6 +44,7 @@ TRIPS_PER_DRIVER = 25  # stored, for training
 HELD_OUT_PER_DRIVER = 5  # simulated after them, not stored: what the demo scores
 #: fractions of a held-out trip after which its destination is predicted
 FRACTIONS = (0.0, 0.25, 0.5, 0.75)
+PLACES_APART_M = 1500.0  # a driver's places are at least this far apart (a quarter of the city's diagonal at most)
 NEAR_M = 300.0  # "the true destination" is every segment within this of its end
 #: the demo trains without per-segment residuals (simulated drivers have none) and over two strengths
 DEMO_TRAINING = TrainingParameters(residuals=False, strengths=(8.0, 32.0))
@@ -129,7 +134,11 @@ def run_demo(
     say(f"simulating 2 groups × 3 drivers × {total} trips between places of their own, from planted weights")
     base = {name: DEMO_SCALE * value for name, value in POPULATION_WEIGHTS.items() if name in graph.feature_names}
     population, _, drivers = planted_drivers(graph, 2, 3, rng, base=base, group_spread=DEMO_GROUP_SPREAD)
-    trips, _ = habitual_trips(graph, drivers, total, rng)
+    # Places 1,500 m apart in the default city; a smaller one (PROCAB_DEMO_SEGMENTS) gets them closer together.
+    west, south = network.node_lonlat.min(axis=0)
+    east, north = network.node_lonlat.max(axis=0)
+    diagonal = float(haversine_m(west, south, east, north))
+    trips, _ = habitual_trips(graph, drivers, total, rng, min_distance_m=min(PLACES_APART_M, diagonal / 4))
     stored = [t for k, t in enumerate(trips) if k % total < TRIPS_PER_DRIVER]
     held_out = [t for k, t in enumerate(trips) if k % total >= TRIPS_PER_DRIVER]
     new_trips = []
@@ -194,3 +203,45 @@ def run_demo(
         example_origin=tuple(float(v) for v in network.geometry(int(example[0]))[0]),  # type: ignore[arg-type]
         example_destination=tuple(float(v) for v in network.geometry(int(example[-1]))[-1]),  # type: ignore[arg-type]
     )
+
+
+#: the demo's keys, kept in the data directory (owner-only) so that every ``make run`` prints the same ones
+DEMO_KEYS_FILE = "demo-keys.json"
+DEMO_KEY_NAMES = {"client": "demo client", "admin": "demo admin"}
+
+
+@dataclass(frozen=True)
+class DemoKeys:
+    client: str  # acts for ``user``
+    admin: str
+    reused: bool  # the keys of an earlier run, still live
+
+
+def demo_keys(factory: sessionmaker[Session], data_dir: Path, user: str) -> DemoKeys:
+    """The demo's client key (for ``user``) and admin key: an earlier run's when both are still live in this
+    database (``DEMO_KEYS_FILE`` in the data directory), else new ones — and every earlier demo key revoked, so
+    reruns do not pile up keys nobody holds."""
+    path = data_dir / DEMO_KEYS_FILE
+    try:
+        kept = json.loads(path.read_text())
+        client, admin = str(kept["client"]), str(kept["admin"])
+    except (OSError, ValueError, KeyError, TypeError):
+        client = admin = ""
+    with transaction(factory) as session:
+        live = [queries.find_api_key(session, digest=digest_of(key)) if key else None for key in (client, admin)]
+        if (
+            live[0] is not None
+            and live[1] is not None
+            and live[0][0].role == "client"
+            and live[0][1] == user
+            and live[1][0].role == "admin"
+        ):
+            return DemoKeys(client, admin, reused=True)
+        queries.revoke_keys_named(session, names=list(DEMO_KEY_NAMES.values()))
+        client, _ = new_key(session, role="client", user=user, name=DEMO_KEY_NAMES["client"])
+        admin, _ = new_key(session, role="admin", name=DEMO_KEY_NAMES["admin"])
+    temporary = path.with_suffix(".tmp")
+    with os.fdopen(os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as out:
+        json.dump({"client": client, "admin": admin, "user": user}, out)
+    os.replace(temporary, path)
+    return DemoKeys(client, admin, reused=False)

@@ -41,11 +41,15 @@ def _flags_without_a_type() -> None:
 _flags_without_a_type()
 
 
+#: when the command began: every progress line of one command counts from it, so its lines come in time order
+COMMAND_STARTED = time.perf_counter()
+
+
 class Stages:
-    """Prints each stage of a long command with the time elapsed, so the user sees progress."""
+    """Prints each stage of a long command with the time elapsed since the command began."""
 
     def __init__(self) -> None:
-        self.started = time.perf_counter()
+        self.started = COMMAND_STARTED
 
     def __call__(self, message: str) -> None:
         typer.echo(f"[{time.perf_counter() - self.started:6.1f}s] {message}", err=True)
@@ -62,11 +66,11 @@ class Progress:
     an ETA, for iterative fits the latest iteration (for logs and CI)."""
 
     def __init__(self, label: str, *, every_s: float = 15.0) -> None:
-        self.started = time.perf_counter()
+        self.started = COMMAND_STARTED  # the lines' clock, shared with ``Stages``
         self.label = label
         self.every_s = every_s
         self.stage = ""
-        self.stage_started = self.last_line = self.started
+        self.stage_started = self.last_line = time.perf_counter()
         self.bar = (
             tqdm(total=100, bar_format=f"{label} {{bar}}| {{n:.0f}}% {{postfix}}", leave=False)
             if sys.stderr.isatty()

@@ -6,12 +6,11 @@ from typing import Annotated
 
 import typer
 
-from app.auth import new_key
 from app.cli.common import Progress, Stages, cli, open_database, settings_of
 from app.cli.data import print_training_result
 from app.cli.network import print_summary, synthesise
-from app.db.engine import database_url, transaction
-from app.demo import run_demo
+from app.db.engine import database_url
+from app.demo import DEMO_KEYS_FILE, demo_keys, run_demo
 from app.jobs.executors import LocalExecutor
 
 
@@ -60,12 +59,15 @@ def demo(
     typer.echo(
         "             in the top 3 places: " + " → ".join(f"{share:.0%}" for share in result.destination_top3.values())
     )
-    with transaction(factory) as session:
-        client_key, _ = new_key(session, role="client", user=result.example_user, name="demo client")
-        admin_key, _ = new_key(session, role="admin", name="demo admin")
+    keys = demo_keys(factory, settings.data_dir, result.example_user)
+    client_key, admin_key = keys.client, keys.admin
     origin, destination = result.example_origin, result.example_destination
     typer.echo("")
     typer.echo(f"Data under {settings.data_dir}; database {database_url(settings)}.")
+    if keys.reused:
+        typer.echo(f"The demo's keys, as before (kept in {settings.data_dir / DEMO_KEYS_FILE}):")
+    else:
+        typer.echo(f"New demo keys (kept in {settings.data_dir / DEMO_KEYS_FILE}; earlier demo keys revoked):")
     typer.echo(f"A client key for {result.example_user}: {client_key}")
     typer.echo(f"An admin key:                    {admin_key}")
     base = f"http://{host}:{port}"

@@ -128,6 +128,22 @@ def test_demo_builds_stores_trains_and_predicts(tmp_path):
     assert again.exit_code == 0, again.output
     assert "job 2 on" in again.output
     assert "http://127.0.0.1:8101/map#key=pk_" in again.output and ":8000" not in again.output
+    # ... and prints the same keys, which still work; without the keys file, new ones and the old revoked.
+    keys = re.compile(r"(?:client key for \S+|admin key:)\s+(pk_\S+)")
+    first, second = keys.findall(result.output), keys.findall(again.output)
+    assert len(first) == 2 and first == second and "as before" in again.output
+    (tmp_path / "demo-keys.json").unlink()
+    third = invoke("demo", data_dir=tmp_path)
+    new = keys.findall(third.output)
+    assert len(new) == 2 and not set(new) & set(first) and "earlier demo keys revoked" in third.output
+    from app.auth import digest_of
+    from app.db.tables import ApiKey
+
+    engine = create_engine(f"sqlite:///{tmp_path / 'procab.db'}")
+    with engine.connect() as connection:
+        live = connection.execute(select(ApiKey.digest).where(ApiKey.revoked_at.is_(None))).scalars().all()
+    engine.dispose()
+    assert sorted(live) == sorted(digest_of(key) for key in new)
 
 
 def test_trips_import_matches_and_stores(tmp_path):

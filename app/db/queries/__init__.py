@@ -26,6 +26,7 @@ from app.db.queries.keys import (
     create_api_key,
     find_api_key,
     revoke_api_key,
+    revoke_keys_named,
 )
 from app.db.queries.live import (
     FoundTrip,
@@ -143,6 +144,7 @@ __all__ = [
     "register_network",
     "report_progress",
     "revoke_api_key",
+    "revoke_keys_named",
     "segment_rewards_of",
     "store_and_activate",
     "store_travel_times",

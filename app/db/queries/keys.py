@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from sqlalchemy import bindparam, select
@@ -52,3 +53,13 @@ def revoke_api_key(session: Session, *, key_id: int) -> None:
     if row is None:
         raise NotFoundError(f"key {key_id} does not exist")
     row.revoked_at = utc_now()
+
+
+def revoke_keys_named(session: Session, *, names: Sequence[str]) -> int:
+    """Revoke every live key with one of these names; returns how many."""
+    rows = session.scalars(select(ApiKey).where(ApiKey.name.in_(list(names)), ApiKey.revoked_at.is_(None))).all()
+    now = utc_now()
+    for row in rows:
+        row.revoked_at = now
+    session.flush()
+    return len(rows)

@@ -246,7 +246,7 @@ class _Progress:
 
     def scores_done(self, finished: int, total: int) -> None:
         stage = f"scoring held-out trips of {total} weights rows ({finished}/{total} rows)"
-        self.report(0.86 + 0.12 * finished / total, stage)
+        self.report(0.86 + 0.06 * finished / total, stage)
 
 
 def load(
@@ -513,10 +513,12 @@ def _train(
     scores = score(graph, split, fitted, executor, progress)
     heartbeat.check()
     # The destination prior's bandwidth and weight of a driver's own ends, chosen on held-out ends.
+    if scope == "all":
+        report(0.92, "choosing the destination prior (held-out trip ends)")
     choice = destination_prior_choice(graph, split.train + split.held_out) if scope == "all" else None
     ending = None
     if choice is not None:  # and how far the served best guess is pulled toward the car, on held-out trips
-        report(0.93, "choosing how the best guess follows the trip's progress (held-out trips)")
+        report(0.94, "choosing how the best guess follows the trip's progress (held-out trips)")
         theta = fitted.thetas[("population", "")]
         ending = destination_ending(inputs.graph, theta, split.train + split.held_out, choice, parameters)
     new = weights_rows(split, fitted, scores, residuals, choice, ending)
