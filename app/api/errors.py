@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -75,12 +76,13 @@ def too_deep(path: str) -> JSONResponse:
     return problem(400, "InvalidValue", detail, instance=path, errors=[{"field": "request", "message": detail}])
 
 
-def _message(error: dict[str, Any]) -> str:
-    """A validation error's message in words: JSON syntax errors by line and column, no library prefixes."""
+def _message(error: dict[str, Any], document: Any = None) -> str:
+    """A validation error's message in words: JSON syntax errors by line and column of ``document`` (the body
+    as received), no library prefixes."""
     if error.get("type") == "json_invalid":
         cause = (error.get("ctx") or {}).get("error") or "a syntax error"
         at = [part for part in error.get("loc", ()) if isinstance(part, int)]
-        return f"the body is not valid JSON: {cause}" + (f" at character {at[0] + 1}" if at else "")
+        return f"the body is not valid JSON: {cause}" + (_json_position(document, at[0]) if at else "")
     if error.get("type") == "string_pattern_mismatch":
         from app.api.schemas import PATTERN_WORDS  # the schemas name their patterns
 
@@ -88,6 +90,92 @@ def _message(error: dict[str, Any]) -> str:
         if words:
             return words
     return str(error.get("msg", "invalid")).removeprefix("Value error, ")
+
+
+def _json_position(document: Any, position: int) -> str:
+    """ " at line L, column C" of character ``position`` in ``document`` (as json.JSONDecodeError counts them),
+    or " at character N" when the document is not at hand."""
+    if isinstance(document, bytes):
+        document = document.decode("utf-8", "replace")
+    if not isinstance(document, str) or not 0 <= position <= len(document):
+        return f" at character {position + 1}"
+    line = document.count("\n", 0, position) + 1
+    column = position - document.rfind("\n", 0, position)
+    return f" at line {line}, column {column}"
+
+
+#: a point's coordinates by their index in [lon, lat, t]
+_POINT_PARTS = ("longitude", "latitude", "time t")
+#: validation errors that say a value has the wrong shape for one member of a union
+_SHAPE_ERRORS = {"model_type", "model_attributes_type", "dict_type", "tuple_type", "list_type"}
+_POINT_SHAPE = 'a point is [lon, lat, t] or {"lon": …, "lat": …, "t": …}'
+
+
+def _union_tag(part: Any) -> bool:
+    """Whether a location part names a member of a union (pydantic's "tuple[…]" or a model's class name)
+    rather than a field: fields are snake_case."""
+    return isinstance(part, str) and ("[" in part or part[:1].isupper())
+
+
+def _bound_words(error: dict[str, Any]) -> str | None:
+    """A bound or type error in words ("must be at most 90"), None for any other kind."""
+    ctx, kind = error.get("ctx") or {}, error.get("type")
+
+    def bound(name: str) -> str:
+        value = ctx.get(name)
+        return f"{value:g}" if isinstance(value, int | float) else str(value)
+
+    return {
+        "less_than_equal": f"must be at most {bound('le')}",
+        "less_than": f"must be less than {bound('lt')}",
+        "greater_than_equal": f"must be at least {bound('ge')}",
+        "greater_than": f"must be more than {bound('gt')}",
+        "missing": "is missing",
+        "float_type": "must be a number",
+        "float_parsing": "must be a number",
+        "finite_number": "must be a finite number",
+    }.get(str(kind))
+
+
+def field_errors(errors: Sequence[dict[str, Any]], document: Any = None) -> list[dict[str, str]]:
+    """Pydantic's errors as ``{"field", "message"}`` a user can act on: a union's members (a point given as an
+    array or an object) answered by the member the value was meant for, a point's coordinate named (points.3:
+    latitude must be at most 90, got 95), JSON syntax errors by line and column of ``document``."""
+    groups: dict[tuple[Any, ...], list[tuple[tuple[Any, ...], dict[str, Any]]]] = {}
+    plain: list[tuple[tuple[Any, ...], dict[str, Any]]] = []
+    for error in errors:
+        loc = tuple(part for part in error.get("loc", ()) if part not in ("body", "query", "path"))
+        if error.get("type") == "json_invalid":  # its location is a character offset, not a field
+            plain.append(((), error))
+            continue
+        tags = [k for k, part in enumerate(loc) if _union_tag(part)]
+        if not tags:
+            plain.append((loc, error))
+            continue
+        prefix = loc[: tags[0]]
+        groups.setdefault(prefix, []).append((tuple(p for p in loc if not _union_tag(p)), error))
+    out = [{"field": ".".join(map(str, loc)) or "request", "message": _message(e, document)} for loc, e in plain]
+    for prefix, members in groups.items():
+        meant = [(loc, e) for loc, e in members if not (e.get("type") in _SHAPE_ERRORS and loc == prefix)]
+        is_point = len(prefix) == 2 and prefix[0] == "points"
+        field = ".".join(map(str, prefix))
+        if not meant:  # the value fits no member: say what the members are
+            got = members[0][1].get("input")
+            shape = _POINT_SHAPE if is_point else "its shape is not one the schema allows"
+            out.append({"field": field, "message": f"{shape} (got {got!r})"[:300]})
+            continue
+        for loc, error in meant:
+            rest = loc[len(prefix) :]
+            words = _bound_words(error)
+            if is_point and rest and words is not None:
+                part = rest[0]
+                names = dict(enumerate(_POINT_PARTS)) | dict(zip(("lon", "lat", "t"), _POINT_PARTS, strict=True))
+                name = names.get(part, str(part))
+                got = "" if error.get("type") == "missing" else f" (got {error.get('input')!r})"
+                out.append({"field": field, "message": f"{name} {words}{got}; {_POINT_SHAPE}"})
+            else:
+                out.append({"field": ".".join(map(str, loc)), "message": _message(error, document)})
+    return out
 
 
 def not_found(detail: str) -> ApiError:
@@ -174,12 +262,7 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = []
-        for error in exc.errors():
-            location = [str(part) for part in error.get("loc", ()) if part not in ("body", "query", "path")]
-            if error.get("type") == "json_invalid":  # its location is a character offset, not a field
-                location = []
-            errors.append({"field": ".".join(location) or "request", "message": _message(error)})
+        errors = field_errors(exc.errors(), exc.body)
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
         return problem(400, "InvalidValue", detail, instance=request.url.path, errors=errors)
 

@@ -74,9 +74,14 @@ def _parse_match(raw: bytes) -> MatchIn:
     """The request body as ``MatchIn``, validated as FastAPI validates bodies (400s name the field)."""
     try:
         document = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except json.JSONDecodeError as exc:
         raise RequestValidationError(
-            [{"type": "json_invalid", "loc": ("body",), "msg": "JSON", "ctx": {"error": str(exc)}}]
+            [{"type": "json_invalid", "loc": ("body", exc.pos), "msg": "JSON", "ctx": {"error": exc.msg}}], body=exc.doc
+        ) from None
+    except UnicodeDecodeError as exc:
+        cause = f"byte {exc.start + 1} is not UTF-8"
+        raise RequestValidationError(
+            [{"type": "json_invalid", "loc": ("body",), "msg": "JSON", "ctx": {"error": cause}}]
         ) from None
     except RecursionError:
         raise RequestValidationError(

@@ -317,17 +317,17 @@ def test_a_body_nested_too_deeply_is_a_400_on_every_path(world, client):
 
 
 def test_malformed_json_names_the_problem_not_a_character_as_a_field(world, client):
-    for path in ("/v1/destinations/predict", "/v1/trips"):
+    for path in ("/v1/destinations/predict", "/v1/trips", "/v1/match"):
         response = client.post(
             path,
-            content=b'{"user_id": "u", "points": [1, }',
+            content=b'{"user_id": "u",\n "points": [1, }',
             headers={**world.headers(), "content-type": "application/json"},
         )
         assert response.status_code == 400, response.text
         body = response.json()
         assert body["errors"][0]["field"] == "request", body
         assert body["detail"].startswith("request: the body is not valid JSON"), body
-        assert "at character" in body["detail"]
+        assert "at line 2, column 16" in body["detail"], body  # the "}" where a value was expected
 
 
 def test_cors_is_off_by_default_and_answers_allowed_origins_on_every_path(world, client):
