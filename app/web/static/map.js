@@ -5,16 +5,32 @@
 
 const $ = (id) => document.getElementById(id);
 
+// Roads in greys (darker and wider for bigger roads), so that routes, the density and trips keep the colours.
 const CLASS_STYLE = {
-  motorway: ["#e8590c", 3.2], motorway_link: ["#f08c00", 2.0], trunk: ["#f59f00", 3.0], trunk_link: ["#f59f00", 1.8],
-  primary: ["#e0a800", 2.6], primary_link: ["#e0a800", 1.6], secondary: ["#82b536", 2.2], secondary_link: ["#82b536", 1.4],
-  tertiary: ["#8d99a6", 1.8], tertiary_link: ["#8d99a6", 1.2], unclassified: ["#a9b3bd", 1.2], residential: ["#a9b3bd", 1.2],
-  living_street: ["#c7ced5", 1.0], service: ["#c7ced5", 0.8], road: ["#a9b3bd", 1.0],
+  motorway: ["#5c636a", 3.2], motorway_link: ["#5c636a", 2.0], trunk: ["#5c636a", 3.0], trunk_link: ["#5c636a", 1.8],
+  primary: ["#7b838b", 2.6], primary_link: ["#7b838b", 1.6], secondary: ["#939ba3", 2.2], secondary_link: ["#939ba3", 1.4],
+  tertiary: ["#a9b1b9", 1.8], tertiary_link: ["#a9b1b9", 1.2], unclassified: ["#bcc3ca", 1.2], residential: ["#bcc3ca", 1.2],
+  road: ["#bcc3ca", 1.0], living_street: ["#d3d8dd", 1.0], service: ["#d3d8dd", 0.8],
 };
+const OTHER_ROAD = ["#bcc3ca", 1.0];
+// The legend's road rows: classes drawn alike share a row, in this order.
+const ROAD_ROWS = [
+  ["motorway, trunk", ["motorway", "motorway_link", "trunk", "trunk_link"]],
+  ["primary", ["primary", "primary_link"]],
+  ["secondary", ["secondary", "secondary_link"]],
+  ["tertiary", ["tertiary", "tertiary_link"]],
+  ["residential, unclassified", ["residential", "unclassified", "road"]],
+  ["living street, service", ["living_street", "service"]],
+];
 const PROFILE_STYLE = {
-  personalized: { color: "#2f6fde", weight: 6, label: "personalised" },
+  personalized: { color: "#1971c2", weight: 6, label: "personalised" },
   fastest: { color: "#e8590c", weight: 4, label: "fastest", dashArray: "8 6" },
-  shortest: { color: "#2b8a3e", weight: 4, label: "shortest", dashArray: "2 6" },
+  shortest: { color: "#2f9e44", weight: 4, label: "shortest", dashArray: "2 6" },
+};
+// Alternatives of the chosen profile, each its own colour (none of the profiles', the density's or the roads').
+const ALTERNATIVE_COLORS = ["#3bc9db", "#c2255c", "#94d82d", "#212529"];
+const TRIP_STYLE = {
+  car: "#1d2733", route: "#f783ac", place: "#fd7e14", turn: "#40c057", guess: "#0b7285", truth: "#c92a2a",
 };
 const PROFILES = ["personalized", "fastest", "shortest"];
 
@@ -39,6 +55,57 @@ const state = {
   live: null, timer: null, busy: false, updates: 0, posteriors: [], segments: 0,
 };
 window.procab = { map, layers, state };
+
+// -- the legend: what each colour on the map means, for what is drawn now -----------------------------------
+const legend = L.control({ position: "bottomright" });
+legend.onAdd = () => {
+  const box = L.DomUtil.create("div", "legend-box");
+  box.id = "legend";
+  L.DomEvent.disableClickPropagation(box);
+  L.DomEvent.disableScrollPropagation(box);
+  return box;
+};
+legend.addTo(map);
+const legendParts = { roads: "", routes: "", density: "", trip: "" };
+
+function swatch(color, weight, dash) {
+  const w = Math.max(1, Math.min(weight, 8));
+  return `<svg class="legend-line" width="28" height="10" aria-hidden="true"><line x1="1" y1="5" x2="27" y2="5" stroke="${color}" stroke-width="${w}" stroke-linecap="round"${dash ? ` stroke-dasharray="${dash}"` : ""}/></svg>`;
+}
+function dot(color, filled = true) {
+  return `<svg class="legend-line" width="28" height="12" aria-hidden="true"><circle cx="14" cy="6" r="5" stroke="${filled ? "#fff" : color}" stroke-width="${filled ? 1.5 : 2.5}" fill="${filled ? color : "none"}"/></svg>`;
+}
+const legendRow = (kind, color, mark, label) => `<div class="legend-row" data-kind="${kind}" data-color="${color}">${mark}<span>${label}</span></div>`;
+
+function setLegend(part, html) {
+  legendParts[part] = html;
+  const box = $("legend");
+  box.innerHTML = Object.values(legendParts).join("");
+  box.hidden = !box.innerHTML;
+}
+
+function roadLegend(classes) {
+  const rows = ROAD_ROWS.filter(([, members]) => members.some((c) => classes.has(c)))
+    .map(([label, members]) => { const [color, weight] = CLASS_STYLE[members[0]]; return legendRow("road", color, swatch(color, weight), label); });
+  if ([...classes].some((c) => !(c in CLASS_STYLE))) rows.push(legendRow("road", OTHER_ROAD[0], swatch(...OTHER_ROAD), "other roads"));
+  return rows.length ? `<h3>Roads</h3>${rows.join("")}` : "";
+}
+
+function densityLegend() {
+  const ramp = [0, 0.25, 0.5, 0.75, 1].map(heat).join(", ");
+  return `<h3>Path density</h3><div class="legend-row" data-kind="density"><div class="ramp" style="background:linear-gradient(to right, ${ramp})"></div></div>`
+    + `<div class="ramp-words"><span>rarely visited</span><span>surely</span></div>`;
+}
+
+function tripLegend(trip) {
+  const rows = [legendRow("trip", TRIP_STYLE.car, swatch(TRIP_STYLE.car, 3), "the trip so far, the car at its end")];
+  if (trip.route) rows.push(legendRow("trip", TRIP_STYLE.route, swatch(TRIP_STYLE.route, 4, "6 6"), "predicted rest of the trip"));
+  if (trip.destinations.length) rows.push(legendRow("trip", TRIP_STYLE.place, dot(TRIP_STYLE.place), "likely ends (bigger: likelier)"));
+  if (trip.next_turns) rows.push(legendRow("trip", TRIP_STYLE.turn, dot(TRIP_STYLE.turn), "next turns (bigger: likelier)"));
+  if (trip.best_guess) rows.push(legendRow("trip", TRIP_STYLE.guess, dot(TRIP_STYLE.guess, false), "best single guess of the end"));
+  if (state.live && state.live.truth) rows.push(legendRow("trip", TRIP_STYLE.truth, dot(TRIP_STYLE.truth, false), "where the trip really ended"));
+  return `<h3>Trip</h3>${rows.join("")}`;
+}
 
 function setStatus(text, isError = false) {
   const el = $("status");
@@ -83,8 +150,8 @@ const km = (m) => (m < 1000 ? `${Math.round(m)} m` : `${(m / 1000).toFixed(2)} k
 const percent = (p) => (p == null ? "no probability (untrained)" : p < 1e-4 ? "< 0.01 %" : `${(100 * p).toFixed(p < 0.01 ? 2 : 1)} %`);
 
 function heat(v) {
-  // expected visits 0 → 1: yellow → red → dark red
-  const stops = [[0, [255, 212, 59]], [0.5, [232, 89, 12]], [1, [130, 14, 14]]];
+  // expected visits 0 → 1: light orchid → grape → deep purple (no road's, route's or trip's colour)
+  const stops = [[0, [229, 153, 247]], [0.5, [156, 54, 181]], [1, [74, 15, 92]]];
   const x = Math.max(0, Math.min(1, v));
   for (let i = 1; i < stops.length; i++) {
     if (x <= stops[i][0]) {
@@ -93,7 +160,7 @@ function heat(v) {
       return `rgb(${ca.map((c, k) => Math.round(c + t * (cb[k] - c))).join(",")})`;
     }
   }
-  return "rgb(130,14,14)";
+  return "rgb(74,15,92)";
 }
 
 // -- start: key, networks, users ----------------------------------------------------------------------------
@@ -112,7 +179,7 @@ async function start() {
   try {
     const { networks } = await api("/v1/networks");
     if (!networks.length) { setStatus("No network is served yet: procab network import …", true); return; }
-    $("network").innerHTML = networks.map((n) => `<option value="${n.name}">${n.name} (${n.segments.toLocaleString()} segments${n.trained ? "" : ", untrained"})</option>`).join("");
+    $("network").innerHTML = networks.map((n) => `<option value="${n.name}">${n.name} · ${n.segments.toLocaleString()} segments${n.trained ? "" : " · untrained"}</option>`).join("");
     await loadNetwork(networks[0]);
     const { users } = await api("/v1/users?limit=500");
     $("user").innerHTML = users.map((u) => `<option value="${u.user_id}">${u.user_id} · ${u.group} · ${u.trips} trips</option>`).join("");
@@ -128,13 +195,16 @@ async function loadNetwork(network) {
   const collection = await api(`/v1/networks/${encodeURIComponent(network.name)}/segments?geometry=polyline6`);
   layers.network.clearLayers();
   for (const feature of collection.features) {
-    const [color, weight] = CLASS_STYLE[feature.properties.road_class] || ["#a9b3bd", 1];
+    const [color, weight] = CLASS_STYLE[feature.properties.road_class] || OTHER_ROAD;
     L.polyline(decodePolyline6(feature.geometry), { color, weight, renderer: renderers.network, pane: "network", interactive: false })
       .addTo(layers.network);
   }
   state.segments = collection.features.length;
+  setLegend("roads", roadLegend(new Set(collection.features.map((f) => f.properties.road_class))));
   const [west, south, east, north] = network.bbox;
-  map.fitBounds([[south, west], [north, east]], { padding: [10, 10] });
+  // the whole network beside the legend, so that no road is under it
+  const aside = $("legend").offsetWidth + 20;
+  map.fitBounds([[south, west], [north, east]], { paddingTopLeft: [10, 10], paddingBottomRight: [aside, 10] });
   document.body.dataset.network = "ready";
   setStatus(`${network.name}: ${state.segments.toLocaleString()} segments. Click an origin, then a destination.`);
 }
@@ -167,6 +237,7 @@ map.on("click", (event) => {
   if (!state.origin || state.destination) {
     state.origin = event.latlng; state.destination = null; state.routes = {}; state.density = null;
     layers.routes.clearLayers(); layers.density.clearLayers(); $("routes").innerHTML = ""; $("density-summary").textContent = "";
+    $("routes-note").hidden = true; setLegend("routes", ""); setLegend("density", "");
     $("route-hint").textContent = "Now click the destination.";
     placeMarkers();
   } else {
@@ -183,7 +254,8 @@ async function computeRoutes() {
   const answers = await Promise.allSettled(PROFILES.map((p) => api(routeQuery(p, p === chosen ? alternatives : 1))));
   layers.routes.clearLayers();
   state.routes = {};
-  const items = [];
+  const items = [], legendRows = [];
+  let spare = 0;  // the next alternative colour
   // The chosen profile is drawn last, on top.
   const order = PROFILES.filter((p) => p !== chosen).concat([chosen]);
   for (const profile of order) {
@@ -198,21 +270,26 @@ async function computeRoutes() {
     body.routes.forEach((route, i) => {
       const latlngs = route.geometry.coordinates.map(lonlatToLatLng);
       const alternative = i > 0;
-      L.polyline(latlngs, {
-        color: style.color, weight: alternative ? 3 : style.weight, opacity: alternative ? 0.55 : 0.9,
-        dashArray: alternative ? "4 8" : style.dashArray, renderer: renderers.routes, pane: "routes",
-      }).bindTooltip(`${style.label}${alternative ? ` alternative ${i + 1}` : ""}: ${percent(route.probability)}, ${minutes(route.duration_s)}`)
+      const color = alternative ? ALTERNATIVE_COLORS[spare++ % ALTERNATIVE_COLORS.length] : style.color;
+      const weight = alternative ? 4 : style.weight, dash = alternative ? "10 5" : style.dashArray;
+      const name = alternative ? `${style.label}, alternative ${i + 1}` : style.label;
+      L.polyline(latlngs, { color, weight, opacity: 0.9, dashArray: dash, renderer: renderers.routes, pane: "routes" })
+        .bindTooltip(`${name}: ${percent(route.probability)} chance this driver takes it, ${minutes(route.duration_s)}`)
         .addTo(layers.routes);
-      const name = alternative ? `${style.label} — alternative ${i + 1}` : style.label;
+      legendRows.push({ profile, i, html: legendRow("route", color, swatch(color, weight, dash), name) });
       items.push({
-        profile,
-        html: `<li data-profile="${profile}" data-rank="${i}"><span class="swatch" style="background:${style.color}"></span><b>${name}</b>: ${percent(route.probability)} · ${minutes(route.duration_s)} · ${km(route.distance_m)}</li>`,
+        profile, i,
+        html: `<li data-profile="${profile}" data-rank="${i}" data-color="${color}"><span class="swatch" style="background:${color}"></span><b>${name}</b>: <span class="chance" title="the chance this driver takes this route between the two points">${percent(route.probability)}</span> · ${minutes(route.duration_s)} · ${km(route.distance_m)}</li>`,
       });
     });
   }
   const rank = (p) => (p === chosen ? 0 : 1 + PROFILES.indexOf(p));
-  items.sort((a, b) => rank(a.profile) - rank(b.profile));
+  const byRank = (a, b) => rank(a.profile) - rank(b.profile) || a.i - b.i;
+  items.sort(byRank);
+  legendRows.sort(byRank);
   $("routes").innerHTML = items.map((item) => item.html).join("");
+  $("routes-note").hidden = !legendRows.length;
+  setLegend("routes", legendRows.length ? `<h3>Routes</h3>${legendRows.map((row) => row.html).join("")}` : "");
   const best = state.routes[chosen];
   if (best) {
     state.origin = L.latLng(lonlatToLatLng(best.waypoints[0].location));
@@ -241,6 +318,7 @@ async function loadDensity() {
   } catch (error) {
     state.density = null;
     layers.density.clearLayers();
+    setLegend("density", "");
     $("density-summary").textContent = `No density: ${error.message}`;
   }
 }
@@ -249,7 +327,7 @@ function drawDensity() {
   layers.density.clearLayers();
   const threshold = Number($("density-threshold").value);
   $("density-threshold-value").textContent = threshold.toFixed(3);
-  if (!state.density || !$("density-on").checked) { document.body.dataset.density = "0"; return; }
+  if (!state.density || !$("density-on").checked) { document.body.dataset.density = "0"; setLegend("density", ""); return; }
   const shown = state.density.features.filter((f) => f.properties.expected_visits >= threshold);
   for (const feature of shown) {
     const v = feature.properties.expected_visits;
@@ -258,7 +336,8 @@ function drawDensity() {
     }).addTo(layers.density);
   }
   document.body.dataset.density = String(shown.length);
-  $("density-summary").textContent = `${shown.length} segments expected to be visited with probability ≥ ${threshold.toFixed(3)} (yellow: rarely, dark red: surely).`;
+  setLegend("density", densityLegend());
+  $("density-summary").textContent = `${shown.length} segments this driver passes with probability ≥ ${threshold.toFixed(3)} on the way (light: rarely, dark purple: surely).`;
 }
 
 // -- trips: replay a stored one, or watch a live one -------------------------------------------------------
@@ -280,40 +359,50 @@ function stopTrip() {
 function drawTripState(trip, sent) {
   layers.trip.clearLayers();
   if (sent && sent.length) {
-    L.polyline(sent.map(([lon, lat]) => [lat, lon]), { color: "#1d2733", weight: 3, opacity: 0.7, renderer: renderers.trip, pane: "trip" }).addTo(layers.trip);
+    L.polyline(sent.map(([lon, lat]) => [lat, lon]), { color: TRIP_STYLE.car, weight: 3, opacity: 0.7, renderer: renderers.trip, pane: "trip" }).addTo(layers.trip);
     const [lon, lat] = sent[sent.length - 1];
-    L.circleMarker([lat, lon], { radius: 6, color: "#fff", weight: 2, fillColor: "#1d2733", fillOpacity: 1, pane: "trip", renderer: renderers.trip }).bindTooltip("the car").addTo(layers.trip);
+    L.circleMarker([lat, lon], { radius: 6, color: "#fff", weight: 2, fillColor: TRIP_STYLE.car, fillOpacity: 1, pane: "trip", renderer: renderers.trip }).bindTooltip("the car").addTo(layers.trip);
   }
   if (trip.route) {
-    L.polyline(trip.route.geometry.coordinates.map(lonlatToLatLng), { color: "#862e9c", weight: 4, dashArray: "6 6", renderer: renderers.trip, pane: "trip" })
+    L.polyline(trip.route.geometry.coordinates.map(lonlatToLatLng), { color: TRIP_STYLE.route, weight: 4, dashArray: "6 6", renderer: renderers.trip, pane: "trip" })
       .bindTooltip(`predicted remaining route: ${km(trip.route.distance_m)}, ${minutes(trip.route.duration_s)}`).addTo(layers.trip);
   }
   if (state.live && state.live.truth) {
     const [lon, lat] = state.live.truth;
-    L.circleMarker([lat, lon], { radius: 5, color: "#c92a2a", weight: 2, fill: false, pane: "trip", renderer: renderers.trip }).bindTooltip("where this trip really ended").addTo(layers.trip);
+    L.circleMarker([lat, lon], { radius: 5, color: TRIP_STYLE.truth, weight: 2, fill: false, pane: "trip", renderer: renderers.trip }).bindTooltip("where this trip really ended").addTo(layers.trip);
   }
   trip.destinations.forEach((place, i) => {
     const [lon, lat] = place.location;
     L.circleMarker([lat, lon], {
-      radius: 5 + 28 * Math.sqrt(place.probability), color: "#e8590c", weight: 1.5, fillColor: "#ffa94d", fillOpacity: 0.45, pane: "trip", renderer: renderers.trip,
-    }).bindTooltip(`${i + 1}. ${percent(place.probability)}`, { permanent: i < 3, direction: "right", className: "place-label" }).addTo(layers.trip);
+      radius: 5 + 28 * Math.sqrt(place.probability), color: TRIP_STYLE.place, weight: 1.5, fillColor: TRIP_STYLE.place, fillOpacity: 0.35, pane: "trip", renderer: renderers.trip,
+    }).bindTooltip(`${i + 1}. ${percent(place.probability)}`, { permanent: i < 3, direction: "auto", className: "place-label" }).addTo(layers.trip);
   });
   if (trip.next_turns) {
     trip.next_turns.turns.filter((turn) => turn.probability >= 0.05).forEach((turn) => {
       const [lon, lat] = turn.location;
-      L.circleMarker([lat, lon], { radius: 3 + 9 * turn.probability, color: "#2b8a3e", weight: 2, fillColor: "#8ce99a", fillOpacity: 0.8, pane: "trip", renderer: renderers.trip })
+      L.circleMarker([lat, lon], { radius: 3 + 9 * turn.probability, color: TRIP_STYLE.turn, weight: 2, fillColor: TRIP_STYLE.turn, fillOpacity: 0.6, pane: "trip", renderer: renderers.trip })
         .bindTooltip(`next turn: ${percent(turn.probability)}`).addTo(layers.trip);
     });
   }
   if (trip.best_guess) {
     const [lon, lat] = trip.best_guess;
-    L.circleMarker([lat, lon], { radius: 8, color: "#0b7285", weight: 3, fill: false, pane: "trip", renderer: renderers.trip })
+    L.circleMarker([lat, lon], { radius: 8, color: TRIP_STYLE.guess, weight: 3, fill: false, pane: "trip", renderer: renderers.trip })
       .bindTooltip("best single guess: the one point closest on average to where the trip ends").addTo(layers.trip);
   }
-  $("places").innerHTML = trip.destinations.map((place) => `<li>${percent(place.probability)}${place.remaining_s != null ? ` · ${minutes(place.remaining_s)} away` : ""}</li>`).join("");
+  setLegend("trip", tripLegend(trip));
+  $("places-note").hidden = !trip.destinations.length;
+  $("places").innerHTML = trip.destinations.map((place) => `<li><span class="chance" title="the chance the trip ends at this place">${percent(place.probability)}</span>${place.remaining_s != null ? ` · ${minutes(place.remaining_s)} away` : ""}</li>`).join("");
   state.updates += 1;
   state.posteriors.push(trip.destinations.map((place) => place.probability));
   document.body.dataset.updates = String(state.updates);
+}
+
+function clearRoutes() {
+  layers.routes.clearLayers(); layers.density.clearLayers(); layers.markers.clearLayers();
+  state.origin = null; state.destination = null; state.routes = {}; state.density = null;
+  $("routes").innerHTML = ""; $("routes-note").hidden = true; $("density-summary").textContent = "";
+  document.body.dataset.density = "0";
+  setLegend("routes", ""); setLegend("density", "");
 }
 
 async function replay() {
@@ -328,7 +417,7 @@ async function replay() {
   const updates = Math.min(40, points.length);
   const created = await api("/v1/trips", { method: "POST", body: { user_id: state.user, network: state.network } });
   state.live = { id: created.trip_id, points, next: 0, updates, truth: points[points.length - 1] };
-  layers.routes.clearLayers(); layers.density.clearLayers(); layers.markers.clearLayers();
+  clearRoutes();
   state.posteriors = [];
   $("stop").disabled = false;
   $("trip-status").textContent = `Replaying trip #${tripId} as live trip ${created.trip_id}…`;
@@ -366,6 +455,7 @@ async function watch() {
   const id = $("live-id").value.trim();
   if (!id) return;
   state.live = { id, truth: null };
+  clearRoutes();
   state.posteriors = [];
   $("stop").disabled = false;
   const poll = async () => {
