@@ -1,4 +1,5 @@
 # PostgreSQL + migrations + the API + a training worker, all from one image (docker/entrypoint.sh).
+#   docker/deploy.sh city.osm.pbf city                      # all of the steps below, in order, for your map
 #   docker compose up -d                                    # the database, its migration, the API and a worker
 #   docker compose run --rm api keys create --role admin    # an API key (printed once)
 #   docker compose run --rm -v "$PWD/city.osm.pbf:/in.osm.pbf:ro" api network import /in.osm.pbf --name city
@@ -49,6 +50,12 @@ services:
     command: ["serve", "--host", "0.0.0.0", "--port", "8000"]
     ports:
       - "8000:8000"
+    healthcheck:  # ready once its networks are servable (docker compose up --wait waits for it)
+      test: ["CMD", "python", "-c", "import urllib.request as r; r.urlopen('http://127.0.0.1:8000/readyz', timeout=3)"]
+      interval: 5s
+      timeout: 5s
+      retries: 60
+      start_period: 10s
 
   worker:
     <<: *procab
