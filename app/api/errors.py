@@ -76,6 +76,15 @@ def too_deep(path: str) -> JSONResponse:
     return problem(400, "InvalidValue", detail, instance=path, errors=[{"field": "request", "message": detail}])
 
 
+def unparsable_body(cause: ValueError) -> str:
+    """Why a body could not be read, in words: bytes that are not UTF-8, or an integer too long to read."""
+    if isinstance(cause, UnicodeDecodeError):
+        return f"the body is not valid JSON: byte {cause.start + 1} is not UTF-8 (send the body in UTF-8)"
+    if "digits" in str(cause):  # Python's int-from-string limit
+        return "the body is not valid JSON: a number has more digits than the server reads"
+    return f"the body is not valid JSON: {cause}"
+
+
 def _message(error: dict[str, Any], document: Any = None) -> str:
     """A validation error's message in words: JSON syntax errors by line and column of ``document`` (the body
     as received), no library prefixes."""
@@ -270,6 +279,10 @@ def install(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         if isinstance(exc.__cause__, RecursionError):  # FastAPI's "error parsing the body" of a too-deep JSON
             return too_deep(request.url.path)
+        if exc.status_code == 400 and isinstance(exc.__cause__, ValueError):  # the body's bytes or numbers
+            detail = f"request: {unparsable_body(exc.__cause__)}"
+            errors = [{"field": "request", "message": detail.removeprefix("request: ")}]
+            return problem(400, "InvalidValue", detail, instance=request.url.path, errors=errors)
         code = {
             400: "InvalidValue", 401: "Unauthorized", 403: "Forbidden", 404: "NotFound", 405: "MethodNotAllowed",
             413: "BodyTooLarge", 415: "UnsupportedMediaType",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.constants import REF_TEMPLATE
@@ -78,11 +78,8 @@ def _parse_match(raw: bytes) -> MatchIn:
         raise RequestValidationError(
             [{"type": "json_invalid", "loc": ("body", exc.pos), "msg": "JSON", "ctx": {"error": exc.msg}}], body=exc.doc
         ) from None
-    except UnicodeDecodeError as exc:
-        cause = f"byte {exc.start + 1} is not UTF-8"
-        raise RequestValidationError(
-            [{"type": "json_invalid", "loc": ("body",), "msg": "JSON", "ctx": {"error": cause}}]
-        ) from None
+    except ValueError as exc:  # bytes that are not UTF-8, a number too long to read: the other paths' answer
+        raise HTTPException(400, "There was an error parsing the body") from exc
     except RecursionError:
         raise RequestValidationError(
             [{"type": "too_deep", "loc": ("body",), "msg": "the JSON body is nested too deeply"}]

@@ -439,3 +439,22 @@ def test_points_may_be_arrays_or_objects_in_predict_and_match_alike(world, clien
         headers=headers,
     )  # fmt: skip
     assert wrong.status_code == 400
+
+
+def test_huge_numbers_and_odd_encodings_are_400s_naming_the_problem(world, client):
+    """A number past JSON's float range, an integer of thousands of digits, a body in Latin-1: each a 400 that
+    says what is wrong, on every body path (never a 500)."""
+    headers = {**world.headers(), "content-type": "application/json"}
+    huge_float = b'{"user_id": "u", "points": [[1e400, 41.15, 0], [-8.61, 41.15, 15]]}'
+    huge_int = b'{"user_id": "u", "k": ' + b"9" * 5000 + b', "points": [[-8.61, 41.15, 0]]}'
+    latin1 = '{"user_id": "Jos\u00e9", "points": [[-8.61, 41.15, 0]]}'.encode("latin-1")
+    cases = [(path, huge_float, "finite") for path in ("/v1/destinations/predict", "/v1/match")] + [
+        (path, body, words)
+        for path in ("/v1/destinations/predict", "/v1/match", "/v1/trips")
+        for body, words in ((huge_int, "digits"), (latin1, "not UTF-8"))
+    ]
+    for path, body, words in cases:
+        response = client.post(path, content=body, headers=headers)
+        assert response.status_code == 400, (path, body[:40], response.text)
+        assert response.headers["content-type"].startswith("application/problem+json")
+        assert words in response.json()["detail"], (path, body[:40], response.json()["detail"])
