@@ -76,3 +76,52 @@ def pretouch(nbytes: int) -> int:
     touched = len(chunks) * CHUNK
     del chunks  # back to the heap, resident
     return touched
+
+
+def array_bytes(root: object, *, max_depth: int = 8) -> int:
+    """The bytes of the numpy arrays (and scipy sparse matrices' arrays) reachable from ``root`` through
+    attributes, dataclass fields, containers and queues, each array's memory counted once (a view counts
+    its base); what a served network holds is nearly all arrays. Futures count their result once done."""
+    import queue
+    from concurrent.futures import Future
+
+    seen: set[int] = set()
+    total = 0
+    stack: list[tuple[object, int]] = [(root, 0)]
+    while stack:
+        obj, depth = stack.pop()
+        if id(obj) in seen or depth > max_depth:
+            continue
+        seen.add(id(obj))
+        if isinstance(obj, np.ndarray):
+            base = obj
+            while isinstance(base.base, np.ndarray):
+                base = base.base
+            if base is obj or id(base) not in seen:
+                seen.add(id(base))
+                total += base.nbytes
+            continue
+        if isinstance(obj, str | bytes | int | float | bool | type(None) | type):
+            continue
+        if isinstance(obj, Future):
+            if obj.done() and not obj.cancelled() and obj.exception() is None:
+                stack.append((obj.result(), depth + 1))
+            continue
+        if isinstance(obj, queue.Queue):
+            stack.extend((item, depth + 1) for item in list(obj.queue))
+            continue
+        if isinstance(obj, dict):
+            stack.extend((value, depth + 1) for value in obj.values())
+            continue
+        if isinstance(obj, list | tuple | set | frozenset):
+            stack.extend((item, depth + 1) for item in obj)
+            continue
+        if type(obj).__module__.split(".")[0] in ("builtins", "threading", "logging", "sqlalchemy"):
+            continue
+        attributes = getattr(obj, "__dict__", None)
+        if attributes is not None:
+            stack.extend((value, depth + 1) for value in attributes.values())
+        for slot in getattr(type(obj), "__slots__", ()):
+            if hasattr(obj, slot):
+                stack.append((getattr(obj, slot), depth + 1))
+    return total

@@ -28,6 +28,24 @@ class Settings(BaseSettings):
         description="memory for the solver state of weights rows per API process (a row holds its factorisation "
         "and costs); the least recently used rows are dropped beyond it and rebuilt on their next request",
     )
+    networks_cache_mb: float = Field(
+        default=2048.0,
+        gt=0,
+        description="memory for loaded road networks per API process (graph, planners, matchers); a network "
+        "idle for a minute makes room for another, and one that does not fit beside those in use is refused "
+        "with 503 NetworkCapacity",
+    )
+    network_load_wait_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="how long a request waits for its network to load (once per process, in the background) "
+        "before 503 NetworkLoading with Retry-After",
+    )
+    shutdown_timeout_s: int = Field(
+        default=8,
+        ge=1,
+        description="on SIGTERM, how long `procab serve` lets in-flight requests finish before it exits",
+    )
     live_trips_cache_mb: float = Field(
         default=1024.0,
         gt=0,
@@ -84,7 +102,11 @@ class Settings(BaseSettings):
         default=50.0, gt=0, description="requests per second one API key may send, on average (429 beyond)"
     )
     rate_limit_burst: float = Field(default=100.0, ge=1, description="requests one API key may send at once")
-    preload_networks: bool = Field(default=True, description="load every registered network when the API starts")
+    preload_networks: bool = Field(
+        default=True,
+        description="load and warm every registered network in the background when the API starts (/readyz "
+        "says ready once they are); off: each loads at its first request",
+    )
     demo_network: str = Field(default="demo", description="name of the embedded synthetic demo network")
     demo_segments: int = Field(default=4000, ge=100, description="size of the demo city in directed segments")
     demo_seed: int = Field(default=7, description="seed of the demo city")

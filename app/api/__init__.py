@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -10,7 +11,6 @@ from typing import Any
 import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
-from sqlalchemy import select
 from starlette.middleware.cors import CORSMiddleware
 from starlette.types import ASGIApp, Receive, Scope, Send
 
@@ -21,12 +21,14 @@ from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
 from app.db.engine import database_url, make_engine, session_factory
-from app.db.tables import Network
 from app.memory import keep_freed_memory
 from app.services.predictor import Predictor
+from app.services.warmup import Warmup
 from app.settings import Settings, get_settings
 from app.threads import single_threaded_blas
 from app.web import pages
+
+log = logging.getLogger(__name__)
 
 API_VERSION = "1.0.0"
 DESCRIPTION = """procab learns how people drive (maximum-entropy inverse optimal control) and predicts their
@@ -75,6 +77,8 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     predictor = Predictor(
         settings.data_dir,
         weights_memory_mb=settings.weights_cache_mb,
+        networks_memory_mb=settings.networks_cache_mb,
+        network_wait_s=settings.network_load_wait_s,
         live_memory_mb=settings.live_trips_cache_mb,
         pretouch=pretouch,
         on_cache_lookup=metrics.cache_lookup,
@@ -84,24 +88,30 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     metrics.watch_gc()
     metrics.watch_database(engine)
     limiter = RateLimiter(settings.rate_limit_per_s, settings.rate_limit_burst)
-    state = AppState(settings, session_factory(engine), predictor, metrics, url, limiter)
+    factory = session_factory(engine)
+    # What start-up made (modules, the ORM, schemas, the networks: hundreds of thousands of objects) lives as long
+    # as the process: frozen out of the collector's reach once the warm-up is done, a full collection no longer
+    # walks it (a long pause, every time the objects kept since the last one pass a quarter of them, which a
+    # live-trip load reaches within seconds) and only looks at what requests made since.
+    warmup = Warmup(predictor, factory, on_done=gc.freeze, on_network=metrics.network_warmed)
+    metrics.watch_startup(warmup, predictor.registry.networks)
+    state = AppState(settings, factory, predictor, metrics, url, limiter, warmup)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Requests' blocking work (database, model) runs on this many threads: past a few, more only queue on
         # the interpreter lock, and a request waits longer for the lock than it would in line for a thread.
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
+        # Networks load and warm in the background: /healthz answers at once, /readyz says how far it is.
         if settings.preload_networks:
-            with state.factory() as db:
-                for row in db.scalars(select(Network)).all():
-                    predictor.registry.warm(db, row)
-        # What start-up made (modules, the ORM, schemas, the networks: hundreds of thousands of objects) lives as
-        # long as the process: frozen out of the collector's reach, a full collection no longer walks it (a long
-        # pause, every time the objects kept since the last one pass a quarter of them, which a live-trip load
-        # reaches within seconds) and only looks at what requests made since. (No collection first: it would
-        # cost every start as much, and start-up leaves little cyclic garbage to keep.)
-        gc.freeze()
+            warmup.start()
+        else:
+            warmup.status.finished = True
+            gc.freeze()
         yield
+        log.info("stopping: background work is dropped")
+        warmup.stop()
+        predictor.shutdown()
         engine.dispose()
         gc.unfreeze()  # collectable again once the app goes (tests start many in one process)
 

@@ -21,6 +21,7 @@ from app.api.metrics import Metrics
 from app.auth import digest_of
 from app.db import queries
 from app.services.predictor import Predictor
+from app.services.warmup import Warmup
 from app.settings import Settings
 
 
@@ -32,6 +33,7 @@ class AppState:
     metrics: Metrics
     database_url: str
     limiter: RateLimiter
+    warmup: Warmup
 
 
 async def app_state(request: Request) -> AppState:

@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.db.queries import NotFoundError, PointConflictError, ScopeBusyError
 from app.io.artifacts import ArtifactError
+from app.services.networks import NetworkCapacityError, NetworkLoadingError
 from app.services.predictor import NoSegmentError
 from app.web.build import AssetsMissingError
 from models.errors import DivergentRewardError, ProcabError
@@ -38,6 +39,9 @@ ERROR_CODES: dict[str, str] = {
     "TooManyRequests": "429: this key sent too many requests; retry after `Retry-After` seconds",
     "InvalidWeights": "503: the weights serving this user are outside the convergence margin",
     "AssetsMissing": "503: the map page's front-end files were not built (`make install`)",
+    "NetworkLoading": "503: the network is still loading in this process; retry after `Retry-After` seconds",
+    "NetworkCapacity": "503: the network does not fit in this process's network memory (the detail names the "
+    "setting) beside the networks in use; retry after `Retry-After` seconds",
     "Error": "any other HTTP error (the status says which)",
 }
 
@@ -241,6 +245,10 @@ def _domain(exc: ProcabError) -> tuple[int, str]:
         return 503, "InvalidWeights"
     if isinstance(exc, AssetsMissingError):
         return 503, "AssetsMissing"
+    if isinstance(exc, NetworkLoadingError):
+        return 503, "NetworkLoading"
+    if isinstance(exc, NetworkCapacityError):
+        return 503, "NetworkCapacity"
     return 400, "InvalidValue"
 
 
@@ -257,7 +265,11 @@ def domain_problem(exc: ProcabError, path: str) -> JSONResponse:
     status, code = _domain(exc)
     field = getattr(exc, "field", None)
     errors = [{"field": field, "message": str(exc)}] if field else None
-    return problem(status, code, str(exc), instance=path, errors=errors)
+    response = problem(status, code, str(exc), instance=path, errors=errors)
+    retry = getattr(exc, "retry_after_s", None)
+    if retry is not None:
+        response.headers["Retry-After"] = str(max(1, math.ceil(retry)))
+    return response
 
 
 def install(app: FastAPI) -> None:
@@ -303,7 +315,8 @@ _PROBLEM_STATUSES = {
     413: "the body is larger than the server accepts",
     415: "the body is not JSON",
     429: "this key sent too many requests: retry after `Retry-After` seconds",
-    503: "the weights serving this user are outside the convergence margin",
+    503: "not servable now: the weights are outside the convergence margin, or the network is loading or "
+    "does not fit (see `code`; `Retry-After` when retrying helps)",
 }
 _CONFLICTS = {("post", "/v1/admin/retrain"), ("post", "/v1/trips/{trip_id}/points")}
 _MODEL_ROUTES = ("/v1/routes", "/v1/path-density", "/v1/destinations/predict", "/v1/trips")

@@ -65,6 +65,43 @@ class Metrics:
         self.cache_bytes = Gauge(
             "procab_cache_bytes", "Memory held by the predictor's weighed caches", ["cache"], registry=self.registry
         )
+        self.warmup = Gauge(
+            "procab_warmup_networks", "Start-up's networks: total, done, skipped (over the memory cap), failed",
+            ["state"], registry=self.registry,
+        )  # fmt: skip
+        self.warmup_finished = Gauge(
+            "procab_warmup_finished", "1 once start-up's background warm-up is over", registry=self.registry
+        )
+        self.network_warmup = Histogram(
+            "procab_network_warmup_seconds", "Loading and warming one network at start-up",
+            buckets=(0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0), registry=self.registry,
+        )  # fmt: skip
+        self.network_pool = Gauge(
+            "procab_networks", "Networks of this process: loaded, loading; evicted and refused since start",
+            ["state"], registry=self.registry,
+        )  # fmt: skip
+
+    def network_warmed(self, name: str, seconds: float) -> None:
+        """A network loaded and warmed at start-up, in ``seconds``."""
+        self.network_warmup.observe(seconds)
+
+    def watch_startup(self, warmup: Any, pool: Any) -> None:
+        """Report the start-up's progress (``app.services.warmup``) and the network pool's (``app.services.
+        networks``) at every scrape."""
+        status = warmup.status
+        readings = {
+            "total": lambda: float(status.total),
+            "done": lambda: float(status.done),
+            "skipped": lambda: float(len(status.skipped)),
+            "failed": lambda: float(len(status.failed)),
+        }
+        for name, read in readings.items():
+            self.warmup.labels(name).set_function(read)
+        self.warmup_finished.set_function(lambda: float(status.finished))
+        self.network_pool.labels("loaded").set_function(lambda: float(len(pool.status().loaded)))
+        self.network_pool.labels("loading").set_function(lambda: float(len(pool.status().loading)))
+        self.network_pool.labels("evicted").set_function(lambda: float(pool.evictions))
+        self.network_pool.labels("refused").set_function(lambda: float(pool.refusals))
 
     def watch_gc(self) -> None:
         """Observe every collection's pause (the callback goes when these metrics do)."""

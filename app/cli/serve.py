@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import copy
 import errno
+import logging
 import os
 import socket
-from typing import Annotated
+import sys
+from typing import Annotated, Any
 
 import typer
 import uvicorn
+import uvicorn.config
 from sqlalchemy import select
 
 from app.api.protocol import HeaderDeadlineProtocol
@@ -50,13 +54,34 @@ def serve(
         workers=workers,
         log_level="info",
         access_log=access_log,
-        # A worker loads the networks before it answers: on a busy machine that takes longer than uvicorn's
-        # default health check allows, and the supervisor would kill it as dead at every start.
+        # A worker's start (imports, the app) on a busy machine can take longer than uvicorn's default health
+        # check allows, and the supervisor would kill it as dead at every start.
         timeout_worker_healthcheck=120,
+        # On SIGTERM in-flight requests get this long, then uvicorn cancels them and the process exits.
+        timeout_graceful_shutdown=settings.shutdown_timeout_s,
         timeout_keep_alive=5,  # idle keep-alive connections are closed after 5 s
         limit_concurrency=settings.max_connections,  # beyond it, 503 at once
         http=HeaderDeadlineProtocol,  # a request's head within PROCAB_HEADER_TIMEOUT_S, or 408
+        log_config=_log_config(),
     )
+    # Background work still running (a network loading, a factorisation: compiled code that cannot be
+    # interrupted) is not waited for: the server has stopped answering, so nothing needs it.
+    _exit_now()
+
+
+def _log_config() -> dict[str, Any]:
+    """uvicorn's logging, with procab's own loggers (start-up progress, networks loaded and evicted) beside it."""
+    config = copy.deepcopy(uvicorn.config.LOGGING_CONFIG)
+    for name in ("app", "models"):
+        config["loggers"][name] = {"handlers": ["default"], "level": "INFO", "propagate": False}
+    return config
+
+
+def _exit_now() -> None:
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(0)
 
 
 def _check_listen(host: str, port: int) -> None:

@@ -74,5 +74,14 @@ class LRU(Generic[K, V]):
             self._items.pop(key, None)
             self.nbytes -= self._sizes.pop(key, 0)
 
+    def pop_where(self, predicate: Callable[[V], bool]) -> int:
+        """Drop every entry whose value satisfies ``predicate``; returns how many went."""
+        with self._lock:
+            gone = [key for key, value in self._items.items() if predicate(value)]
+            for key in gone:
+                del self._items[key]
+                self.nbytes -= self._sizes.pop(key, 0)
+        return len(gone)
+
     def __len__(self) -> int:
         return len(self._items)

@@ -33,6 +33,8 @@ class Predictor:
         *,
         weights_capacity: int = 4096,
         weights_memory_mb: float = 512.0,
+        networks_memory_mb: float = 2048.0,
+        network_wait_s: float = 30.0,
         trips_capacity: int = 4096,
         live_memory_mb: float = 1024.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
@@ -43,6 +45,8 @@ class Predictor:
             data_dir,
             weights_capacity=weights_capacity,
             weights_memory_mb=weights_memory_mb,
+            networks_memory_mb=networks_memory_mb,
+            network_wait_s=network_wait_s,
             on_cache_lookup=on_cache_lookup,
             on_solve=on_solve,
             pretouch=pretouch,
@@ -63,6 +67,11 @@ class Predictor:
         priors need nothing: the deletion moved their key)."""
         self.registry.forget_weights(weights_ids)
         self.live.forget(live_trip_ids)
+
+    def shutdown(self) -> None:
+        """Stop background work: queued network loads and factorisations are dropped (a process that is
+        stopping does not wait for them)."""
+        self.registry.shutdown()
 
     def cache_sizes(self) -> dict[str, tuple[int, int]]:
         """(entries, bytes) of the caches that hold solver state (bytes only where they are weighed)."""

@@ -35,9 +35,10 @@ from app.db import queries
 from app.db.base import utc_now
 from app.db.generation import GenerationCache
 from app.db.tables import Network, TravelTimesRow, Weights
-from app.io.artifacts import decode_travel_times, load_network
+from app.io.artifacts import decode_travel_times, load_network, read_metadata
 from app.memory import pretouch
 from app.services.cache import LRU
+from app.services.networks import NetworkPool
 from app.services.times import ServedTimes
 from models.errors import ProcabError
 from models.matching.cleaning import clean_path
@@ -271,12 +272,24 @@ class Registry:
         *,
         weights_capacity: int = 4096,
         weights_memory_mb: float = 512.0,
+        networks_memory_mb: float = 2048.0,
+        network_wait_s: float = 30.0,
+        network_idle_s: float = 60.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
         pretouch: bool = False,
     ) -> None:
         self.data_dir = data_dir
-        self._networks: LRU[int, ServedNetwork] = LRU(8, "network", on_cache_lookup)
+        self._on_lookup = on_cache_lookup or (lambda name, hit: None)
+        #: loaded once per version, off the request threads, within ``networks_memory_mb`` (``app.services.networks``)
+        self.networks = NetworkPool(
+            self._load_network,
+            max_bytes=int(networks_memory_mb * 2**20),
+            wait_s=network_wait_s,
+            idle_s=network_idle_s,
+            on_evict=self._forget_network,
+        )
+        self._extents: dict[int, tuple[float, float, float, float]] = {}
         self._weights: LRU[int, ServedWeights] = LRU(
             weights_capacity,
             "weights",
@@ -326,7 +339,35 @@ class Registry:
         return queries.get_network(session, name=names[0])
 
     def network(self, row: Network) -> ServedNetwork:
-        return self._networks.get_or_create(row.id, lambda: self._load_network(row))
+        """The served network of ``row``: loaded once on the pool's loader thread (a request waits for it up to
+        the pool's wait, then answers 503 NetworkLoading; one that does not fit, 503 NetworkCapacity)."""
+        loaded = self.networks.loaded(row.id)
+        self._on_lookup("network", loaded is not None)
+        if loaded is not None:
+            self.networks.request(row)  # marks it used
+            return loaded  # type: ignore[return-value]
+        return self.networks.get(row)  # type: ignore[return-value]
+
+    def extent(self, row: Network) -> tuple[float, float, float, float]:
+        """(west, south, east, north) of a network's geometry, to 6 decimals, from its artifact's metadata
+        (kept per version: listing networks loads none of them)."""
+        found = self._extents.get(row.id)
+        if found is None:
+            bbox = read_metadata(self.data_dir, row.name, row.version).get("bbox")
+            found = tuple(round(float(v), 6) for v in bbox) if bbox else self.network(row).bbox  # type: ignore[assignment]
+            self._extents[row.id] = found  # type: ignore[assignment]
+        return found  # type: ignore[return-value]
+
+    def _forget_network(self, row_id: int, served: object) -> None:
+        """What this process keeps of an evicted network: its weights rows' solver state (their planners hold
+        the network), residual graphs and travel times."""
+        if not isinstance(served, ServedNetwork):
+            return
+        network = served.network
+        for cache in (self._weights, self._incident_weights):
+            cache.pop_where(lambda row: row.planner.network is network)
+        self._residual_graphs.pop_where(lambda graph: graph.network is network)
+        self._times.pop_where(lambda times: times.network is network)
 
     def _load_network(self, row: Network) -> ServedNetwork:
         artifact = load_network(self.data_dir, row.name, row.version)
@@ -574,5 +615,10 @@ class Registry:
             self._weights.pop(weights_id)
 
     def cache_sizes(self) -> dict[str, tuple[int, int]]:
-        """(entries, bytes) of the weights rows' solver state."""
-        return {"weights": (len(self._weights), self._weights.nbytes)}
+        """(entries, bytes) of the loaded networks and of the weights rows' solver state."""
+        status = self.networks.status()
+        return {"networks": (len(status.loaded), status.nbytes), "weights": (len(self._weights), self._weights.nbytes)}
+
+    def shutdown(self) -> None:
+        self.networks.shutdown()
+        self._factorise.shutdown(wait=False, cancel_futures=True)

@@ -70,14 +70,13 @@ def list_networks(state: StateDep, db: SessionDep, _: CallerDep) -> NetworksOut:
     out = []
     for name in names:
         row = queries.get_network(db, name=name)
-        served = state.predictor.registry.network(row)
         trained = db.scalar(select(ActiveWeights.weights_id).where(ActiveWeights.network_id == row.id).limit(1))
         out.append(
             NetworkOut(
                 name=name,
                 version=row.version,
                 segments=row.n_segments,
-                bbox=served.bbox,
+                bbox=state.predictor.registry.extent(row),
                 trained=trained is not None,
                 feature_names=list(row.feature_names),
             )

@@ -675,14 +675,17 @@ def test_startup_warms_the_population_row_and_touches_what_the_cache_may_take_wi
         rows = count_active_weights(db, network_id=world.network_id)
     assert rows > 2
     with TestClient(create_app(world.settings())) as client:
+        client.app.state.procab.warmup.join(120)
         predictor = client.app.state.procab.predictor
         assert len(predictor.registry._weights) == 1  # the population's (or default group's) row, before any request
         row_bytes = predictor.registry._weights.nbytes
         assert predictor.registry.pretouched == -(-rows * row_bytes // CHUNK) * CHUNK
     cap_mb = 1.5 * row_bytes / 2**20
     with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
+        client.app.state.procab.warmup.join(120)
         assert client.app.state.procab.predictor.registry.pretouched == -(-int(cap_mb * 2**20) // CHUNK) * CHUNK
     with TestClient(create_app(world.settings(pretouch=False))) as client:
+        client.app.state.procab.warmup.join(120)
         assert client.app.state.procab.predictor.registry.pretouched == 0
 
 

@@ -1,5 +1,5 @@
-"""What start-up made is frozen out of the cyclic collector's reach while the app serves (a full
-collection walked ~235,000 objects, ~180 ms, in the middle of a live-trip load), and handed back at shutdown."""
+"""What start-up made is frozen out of the cyclic collector's reach once the app is ready (a full collection
+walked ~235,000 objects, ~180 ms, in the middle of a live-trip load), and handed back at shutdown."""
 
 from __future__ import annotations
 
@@ -16,6 +16,9 @@ def test_start_up_objects_are_frozen_while_serving_and_collectable_after(world):
     app = create_app(world.settings())
     with TestClient(app) as client:
         assert client.get("/healthz").status_code == 200
+        deadline = time.monotonic() + 120
+        while client.get("/readyz").status_code != 200 and time.monotonic() < deadline:
+            time.sleep(0.1)
         frozen = gc.get_freeze_count()
         assert frozen > 0.9 * (frozen + len(gc.get_objects()))  # nearly everything alive is frozen
         started = time.perf_counter()
