@@ -20,6 +20,7 @@ from app.api.hot import HotPaths
 from app.api.limits import RateLimiter, RequestLimits
 from app.api.metrics import Metrics
 from app.api.routers import admin, destinations, health, incidents, networks, routes, trips, users
+from app.api.warm import warm_handlers
 from app.db.engine import database_url, make_engine, session_factory
 from app.memory import keep_freed_memory
 from app.services.predictor import Predictor
@@ -96,6 +97,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     warmup = Warmup(predictor, factory, on_done=gc.freeze, on_network=metrics.network_warmed)
     metrics.watch_startup(warmup, predictor.registry.networks)
     state = AppState(settings, factory, predictor, metrics, url, limiter, warmup)
+    warmup.also = warm_handlers(state)  # the API layer's first calls too
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -20,7 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.db import queries
 from app.db.tables import Network
 from app.services.networks import NetworkCapacityError
-from app.services.predictor import Predictor
+from app.services.predictor import Predictor, ServedNetwork
 from models.matching.trace import Trace
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,18 @@ class WarmupStatus:
     seconds: float = 0.0
 
 
+def warm_points(served: ServedNetwork) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Two points on roads of ``served``: the segment starts nearest a quarter and three quarters across it."""
+    starts = served.network.geometry_lonlat[served.network.geometry_offsets[:-1]]
+    west, south, east, north = served.bbox
+    out = []
+    for f in (0.25, 0.75):
+        lon, lat = west + f * (east - west), south + f * (north - south)
+        k = int(np.argmin(np.hypot(starts[:, 0] - lon, starts[:, 1] - lat)))
+        out.append((float(starts[k, 0]), float(starts[k, 1])))
+    return out[0], out[1]
+
+
 def exercise(predictor: Predictor, session: Session, row: Network) -> None:
     """One of each answer on ``row``'s network, in-process: routes of each profile between two points a quarter
     and three quarters across it, the path density, a prediction and a live trip's first answer along the
@@ -51,12 +63,9 @@ def exercise(predictor: Predictor, session: Session, row: Network) -> None:
     registry = predictor.registry
     resolved = registry.resolve(session, row, None, need_weights=False)
     served, trained = resolved.network, resolved.weights_or_none is not None
-    starts = served.network.geometry_lonlat[served.network.geometry_offsets[:-1]]
-    west, south, east, north = served.bbox
-    near = [np.argmin(np.hypot(starts[:, 0] - (west + f * (east - west)), starts[:, 1] - (south + f * (north - south))))
-            for f in (0.25, 0.75)]  # fmt: skip
-    origins = served.endpoints("origin", *map(float, starts[near[0]]))
-    destinations = served.endpoints("destination", *map(float, starts[near[1]]))
+    start, end = warm_points(served)
+    origins = served.endpoints("origin", *start)
+    destinations = served.endpoints("destination", *end)
     times = registry.times(session, resolved)
     band = times.band(time.time())
     times.moments(band)
@@ -95,8 +104,11 @@ class Warmup:
         *,
         on_done: Callable[[], None] | None = None,
         on_network: Callable[[str, float], None] | None = None,
+        also: Callable[[Session, Network], None] | None = None,
     ) -> None:
         self.predictor, self.factory = predictor, factory
+        #: a last step for each network (the API's handlers: ``app.api.warm``)
+        self.also = also
         self.status = WarmupStatus()
         self._on_done = on_done or (lambda: None)
         self._on_network = on_network or (lambda name, seconds: None)
@@ -144,14 +156,21 @@ class Warmup:
         registry = self.predictor.registry
         try:
             registry.networks.request(row).result()  # loaded on the pool's thread, waited for here
-            with self.factory() as session:
-                registry.warm(session, row)
-                exercise(self.predictor, session, row)
         except NetworkCapacityError as exc:
             self.status.skipped[row.name] = str(exc)
-        except Exception as exc:
-            log.exception("warming network %s failed", row.name)
+        except Exception as exc:  # not servable: readiness says so
+            log.exception("loading network %s failed", row.name)
             self.status.failed[row.name] = f"{type(exc).__name__}: {exc}"
+        else:
+            # Warming is an optimisation: a network whose first calls fail here is still served (and its
+            # requests answer whatever the failure was), so it only leaves a warning.
+            steps = [registry.warm, lambda s, r: exercise(self.predictor, s, r), *([self.also] if self.also else [])]
+            for step in steps:
+                try:
+                    with self.factory() as session:
+                        step(session, row)
+                except Exception as exc:
+                    log.warning("warming network %s: %s: %s", row.name, type(exc).__name__, exc)
         seconds = time.perf_counter() - began
         self.status.done += 1
         self._on_network(row.name, seconds)
