@@ -9,6 +9,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from sqlalchemy import exc as sa_exc
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.db.queries import NotFoundError, PointConflictError, ScopeBusyError
@@ -39,6 +40,8 @@ ERROR_CODES: dict[str, str] = {
     "TooManyRequests": "429: this key sent too many requests; retry after `Retry-After` seconds",
     "InvalidWeights": "503: the weights serving this user are outside the convergence margin",
     "AssetsMissing": "503: the map page's front-end files were not built (`make install`)",
+    "DatabaseUnavailable": "503: the database cannot be reached or cannot write now (restarting, a full disk); "
+    "nothing was half-stored; retry after `Retry-After` seconds",
     "NetworkLoading": "503: the network is still loading in this process; retry after `Retry-After` seconds",
     "NetworkCapacity": "503: the network does not fit in this process's network memory (the detail names the "
     "setting) beside the networks in use; retry after `Retry-After` seconds",
@@ -252,6 +255,33 @@ def _domain(exc: ProcabError) -> tuple[int, str]:
     return 400, "InvalidValue"
 
 
+#: seconds a client should wait before retrying when the database is unavailable
+DATABASE_RETRY_S = 2
+
+
+def database_problem(exc: BaseException, path: str) -> JSONResponse | None:
+    """A 503 ``DatabaseUnavailable`` for an error that says the database cannot be used now (a connection
+    refused or lost, the pool exhausted, SQLite's locked file or full disk), else None. The transaction was
+    rolled back: nothing it wrote is stored."""
+    if isinstance(exc, sa_exc.TimeoutError):
+        detail = "the database is busy: no connection became free in time"
+    elif isinstance(exc, sa_exc.OperationalError | sa_exc.InterfaceError | sa_exc.DisconnectionError) or (
+        isinstance(exc, sa_exc.DBAPIError) and exc.connection_invalidated
+    ):
+        cause = str(getattr(exc, "orig", exc)).lower()
+        if "disk is full" in cause or "no space left" in cause:
+            detail = "the database cannot store more: its disk is full"
+        elif "locked" in cause:
+            detail = "the database is busy (locked by another writer)"
+        else:
+            detail = "the database is unavailable (restarting or unreachable)"
+    else:
+        return None
+    response = problem(503, "DatabaseUnavailable", f"{detail}; nothing was stored, retry shortly", instance=path)
+    response.headers["Retry-After"] = str(DATABASE_RETRY_S)
+    return response
+
+
 def api_problem(exc: ApiError, path: str) -> JSONResponse:
     """The answer to an ``ApiError`` raised while serving ``path``."""
     errors = [{"field": exc.field, "message": exc.detail}] if exc.field else None
@@ -280,6 +310,13 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ProcabError)
     async def domain_error(request: Request, exc: ProcabError) -> JSONResponse:
         return domain_problem(exc, request.url.path)
+
+    @app.exception_handler(sa_exc.SQLAlchemyError)
+    async def database_error(request: Request, exc: sa_exc.SQLAlchemyError) -> JSONResponse:
+        answer = database_problem(exc, request.url.path)
+        if answer is None:
+            raise exc  # any other database error is a defect: the server's 500
+        return answer
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:

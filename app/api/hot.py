@@ -33,7 +33,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from app.api.deps import AppState, authenticate
-from app.api.errors import ApiError, api_problem, domain_problem, too_deep
+from app.api.errors import ApiError, api_problem, database_problem, domain_problem, too_deep
 from app.api.limits import RequestLimits, replay_body
 from models.errors import ProcabError
 
@@ -187,6 +187,9 @@ class HotPaths:
             return api_problem(exc, path)
         except ProcabError as exc:
             return domain_problem(exc, path)
-        except Exception:
+        except Exception as exc:
+            answer = database_problem(exc, path)
+            if answer is not None:
+                return answer
             log.exception("%s %s failed", hot.method, path)
             return Response("Internal Server Error", status_code=500, media_type="text/plain")

@@ -45,7 +45,10 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30}, **kwargs)
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
-    return create_engine(url, pool_pre_ping=True, **kwargs)
+    # A server that went away is noticed at checkout (pre-ping) and a new connection tried; one that does not
+    # answer fails the request within seconds instead of hanging it (503 DatabaseUnavailable).
+    options: dict[str, Any] = {"pool_pre_ping": True, "pool_timeout": 10, "connect_args": {"connect_timeout": 5}}
+    return create_engine(url, **{**options, **kwargs})
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
