@@ -23,7 +23,7 @@ from app.jobs.worker import run_worker, train_now
 from app.settings import Settings
 from models.errors import ProcabError
 
-db_cli = typer.Typer(no_args_is_help=True, help="The database: migrations.")
+db_cli = typer.Typer(no_args_is_help=True, help="The database: migrations, backup and restore.")
 users_cli = typer.Typer(no_args_is_help=True, help="Users and their demographic groups.")
 jobs_cli = typer.Typer(no_args_is_help=True, help="Training jobs.")
 weights_cli = typer.Typer(no_args_is_help=True, help="Learned weights: list, activate (roll back).")
@@ -56,6 +56,35 @@ def db_current(ctx: typer.Context) -> None:
     """Show the database's revision and the newest one."""
     url = database_url(settings_of(ctx))
     typer.echo(f"database {current_revision(make_engine(url)) or 'base'} · newest {head_revision()}")
+
+
+@db_cli.command("backup")
+def db_backup(
+    ctx: typer.Context, file: Annotated[Path, typer.Argument(help="The backup file to write (a tar).")]
+) -> None:
+    """Back up the deployment: every table's rows from one consistent snapshot and the network artifacts, in
+    one file (SQLite's and PostgreSQL's alike; restore it with procab db restore)."""
+    from app.db.backup import backup
+
+    settings = settings_of(ctx)
+    url = database_url(settings)
+    if url.startswith("sqlite"):
+        upgrade(url)
+    backup(url, settings.data_dir, file, say=typer.echo)
+
+
+@db_cli.command("restore")
+def db_restore(
+    ctx: typer.Context, file: Annotated[Path, typer.Argument(help="A backup written by procab db backup.")]
+) -> None:
+    """Restore a backup into a new or empty database and data directory (all rows in one transaction; a
+    database that holds rows already is refused)."""
+    from app.db.backup import restore
+
+    if not file.is_file():
+        raise ProcabError(f"{file}: no such backup file")
+    settings = settings_of(ctx)
+    restore(database_url(settings), settings.data_dir, file, say=typer.echo)
 
 
 @users_cli.command("delete")
