@@ -34,6 +34,7 @@ def require_shared(relative: str) -> Path:
 # own order, by the number of tests in a file, ran the two one-test schemathesis files at the very end).
 SLOWEST_FIRST = (  # seconds in one run on this machine, 2026-12-21
     "tests/reliability/test_soak.py",  # 150 (two minutes of load by the clock, whatever else runs)
+    "tests/app/db/test_upgrade_while_serving.py",  # 90 (the previous release's demo, on both backends)
     "tests/app/api/test_api.py",  # 126
     "tests/reliability/test_schemathesis_postgresql.py",  # 100
     "tests/app/test_evaluate.py",  # 94

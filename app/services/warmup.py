@@ -166,6 +166,8 @@ class Warmup:
             # requests answer whatever the failure was), so it only leaves a warning.
             steps = [registry.warm, lambda s, r: exercise(self.predictor, s, r), *([self.also] if self.also else [])]
             for step in steps:
+                if self._stop.is_set():  # the server is stopping: its executors are gone
+                    break
                 try:
                     with self.factory() as session:
                         step(session, row)

@@ -17,6 +17,7 @@ def test_request_threads_reuse_their_pooled_connections(world):
     app = create_app(world.settings(request_threads=threads))
     with TestClient(app):
         state = app.state.procab
+        state.warmup.join(120)  # its own connection is not a request thread's
         engine = state.factory.kw["bind"]
         opened = []
         event.listen(engine, "connect", lambda *_: opened.append(1))
