@@ -70,6 +70,12 @@ def _check_times(points: Sequence[LivePoint]) -> None:
             )
 
 
+#: seconds without an update after which a live trip's state leaves this process's cache
+IDLE_S = 300.0
+#: how often the cache is swept for idle trips
+SWEEP_EVERY_S = 30.0
+
+
 @dataclass
 class LiveState:
     """A live trip's cached state: the stored points it has seen (seq, lon, lat, t; by seq), its matcher and
@@ -81,6 +87,7 @@ class LiveState:
     tracker: DestinationTracker | None = None
     incidents: tuple[int, ...] = ()
     answer: LiveAnswer | None = None  # the last update's places, guess and route sums (``LiveAnswer.serves``)
+    touched: float = field(default_factory=time.monotonic)  # its last update here (``LiveTrips.idle_s``)
 
     @property
     def points_seen(self) -> int:
@@ -166,8 +173,13 @@ class LiveTrips:
         memory_mb: float = 1024.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
+        idle_s: float = IDLE_S,
     ) -> None:
         self.registry, self.destinations = registry, destinations
+        #: a trip not updated here for this long leaves the cache: one that ended in another process, or went
+        #: quiet (its points are stored: it is rebuilt from them if it sends again)
+        self.idle_s = idle_s
+        self._swept = time.monotonic()
         self._live: LRU[str, LiveState] = LRU(
             capacity, "live_trip", on_cache_lookup, weigh=lambda state: state.nbytes, max_bytes=int(memory_mb * 2**20)
         )
@@ -246,6 +258,8 @@ class LiveTrips:
     ) -> tuple[LiveState, int | None, NDArray[np.int64]]:
         """The trip's state with every point matched, its current segment and its path so far."""
         served, weights = resolved.network, resolved.weights
+        now = time.monotonic()
+        self._sweep(now)
         state = self._live.get(trip_id)
         with served.matcher() as matcher:
             seen = 0 if state is None else state.points_seen
@@ -271,6 +285,7 @@ class LiveTrips:
             current = state.matcher.current_segment
             path = state.matcher.path_so_far()
             self._on_solve("match", time.perf_counter() - started)
+        state.touched = now
         return state, current, path
 
     @staticmethod
@@ -326,6 +341,13 @@ class LiveTrips:
         queries.end_live_trip(session, trip_id=trip.id, stored_trip_id=stored_id)
         self.forget([trip.id])
         return stored_id
+
+    def _sweep(self, now: float) -> None:
+        """Drop the trips idle for ``idle_s`` (at most every ``SWEEP_EVERY_S``)."""
+        if now - self._swept < SWEEP_EVERY_S:
+            return
+        self._swept = now
+        self._live.pop_where(lambda state: now - state.touched > self.idle_s)
 
     def forget(self, trip_ids: Sequence[str]) -> None:
         """Drop what this process cached of these trips (ended, or their user deleted)."""

@@ -81,3 +81,30 @@ def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(wo
         assert again == _answer(
             fresh.live.update(session, fresh.registry.resolve(session, network, world.user), world.user, "a", more, 3)
         )
+
+
+def test_a_live_trip_idle_past_its_time_leaves_the_cache_and_is_rebuilt_alike(world, monkeypatch):
+    """A trip not updated in this process for ``idle_s`` (ended in another process, or gone quiet) is swept out
+    at a later update of any trip; when it sends again it is rebuilt from its points, with the same answer."""
+    import app.services.live_trips as live_trips
+
+    clock = [1000.0]
+    monkeypatch.setattr(live_trips.time, "monotonic", lambda: clock[0])
+    trips = {}
+    for name, segments in (("a", world.fresh_trips[0]), ("b", world.fresh_trips[1])):
+        points = world.timed_points(segments)
+        trips[name] = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(points[: len(points) // 2])]
+    predictor = Predictor(world.data_dir)
+    with world.factory() as session:
+        network = session.get(Network, world.network_id)
+        resolved = predictor.registry.resolve(session, network, world.user)
+        first = _answer(predictor.live.update(session, resolved, world.user, "a", trips["a"], 3))
+        clock[0] += live_trips.IDLE_S / 2
+        predictor.live.update(session, resolved, world.user, "b", trips["b"], 3)
+        assert predictor.cache_sizes()["live_trip"][0] == 2  # a is idle for half the time: kept
+        clock[0] += live_trips.IDLE_S / 2 + 1
+        predictor.live.update(session, resolved, world.user, "b", trips["b"], 3)
+        assert predictor.cache_sizes()["live_trip"][0] == 1, "a, idle past its time, was swept"
+        again = _answer(predictor.live.update(session, resolved, world.user, "a", trips["a"], 3))
+        assert again == first
+        assert predictor.cache_sizes()["live_trip"][0] == 2
