@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from collections.abc import Callable
-from typing import Generic, TypeVar
+from collections.abc import Callable, Hashable
+from typing import Any, Generic, TypeVar
 
 K = TypeVar("K")
 V = TypeVar("V")
@@ -44,6 +44,23 @@ class LRU(Generic[K, V]):
             self._on_lookup(self.name, False)
         value = create()  # outside the lock: a slow build must not block other keys
         self.put(key, value)
+        return value
+
+    def get_current(self, key: K, version: Hashable, create: Callable[[], Any]) -> Any:
+        """For a cache of ``(version, value)`` entries: the value of ``key`` when it is at ``version``, else
+        ``create()`` stored in its place. A key keeps one version (a newer one replaces it), so entries that
+        newer data superseded do not accumulate until the cache is full."""
+        with self._lock:
+            held = self._items.get(key)
+            if held is not None and held[0] == version:  # type: ignore[index]
+                self._items.move_to_end(key)
+                if self._on_lookup:
+                    self._on_lookup(self.name, True)
+                return held[1]  # type: ignore[index]
+        if self._on_lookup:
+            self._on_lookup(self.name, False)
+        value = create()
+        self.put(key, (version, value))  # type: ignore[arg-type]
         return value
 
     def get(self, key: K) -> V | None:

@@ -122,13 +122,15 @@ class Destinations:
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
     ) -> None:
-        self._ends: LRU[EndsKey, NDArray[np.int64]] = LRU(1024, "trip_ends", on_cache_lookup)
-        self._population_priors: LRU[tuple[EndsKey, PriorChoice], PopulationPrior] = LRU(
+        # Each cache holds one version per network and user (and prior choice): a newer trip replaces what the
+        # older ones made, so superseded entries do not pile up to the caps as trips keep arriving.
+        self._ends: LRU[tuple[int, int], tuple[EndsKey, NDArray[np.int64]]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._population_priors: LRU[tuple[int, PriorChoice], tuple[EndsKey, PopulationPrior]] = LRU(
             8, "population_priors", on_cache_lookup
         )
         #: users' destination priors before the trip-length term (one float per segment each; 32 MB in all)
-        self._priors: LRU[tuple[EndsKey, EndsKey, PriorChoice], NDArray[np.float64]] = LRU(
-            1024, "destination_priors", on_cache_lookup, weigh=lambda prior: prior.nbytes, max_bytes=32 * 2**20
+        self._priors: LRU[tuple[int, int, PriorChoice], tuple[tuple[EndsKey, EndsKey], NDArray[np.float64]]] = LRU(
+            1024, "destination_priors", on_cache_lookup, weigh=lambda held: held[1].nbytes, max_bytes=32 * 2**20
         )
         self._on_solve = on_solve or (lambda kind, seconds: None)
 
@@ -158,7 +160,7 @@ class Destinations:
             return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
         key = (network_id, user_id, int(newest), int(keys.removed))
-        return key, self._ends.get_or_create(key, load)
+        return key, self._ends.get_current((network_id, user_id), key, load)
 
     def prior(
         self,
@@ -176,13 +178,16 @@ class Destinations:
         keys = queries.trip_end_keys(session, network_id=served.row_id, user=user)  # one query for both
         key, everyone = self._trip_ends(session, served.row_id, None, keys)
         # Everyone's part is the same for every request: kept, keyed like everyone's trip ends.
-        population = self._population_priors.get_or_create(
-            (key, choice),
+        population: PopulationPrior = self._population_priors.get_current(
+            (served.row_id, choice),
+            key,
             lambda: PopulationPrior(served.network, served.segments, everyone[:, 0], everyone[:, 1], choice),
         )
         user_key, own = self._trip_ends(session, served.row_id, user, keys)
-        # The user's prior changes when their trips or everyone's do: kept under both keys.
-        prior = self._priors.get_or_create((user_key, key, choice), lambda: population.for_user(own[:, 1]))
+        # The user's prior changes when their trips or everyone's do: kept at both keys.
+        prior: NDArray[np.float64] = self._priors.get_current(
+            (served.row_id, user_key[1], choice), (user_key, key), lambda: population.for_user(own[:, 1])
+        )
         out = population.for_trip(prior, origin)
         effect = incidents
         if effect is not None and not effect.empty and effect.closed.any():

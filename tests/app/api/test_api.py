@@ -546,6 +546,8 @@ def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
     with world.factory() as session:
         assert np.array_equal(predictor.destinations.trip_ends(session, world.network_id, world.user), refreshed)
         assert len(queries.training_trips(session, network_id=world.network_id, users=[world.user])) == len(mine) + 2
+    # One entry per user (and everyone's): a newer trip replaces the older ends instead of piling up beside them.
+    assert len(predictor.destinations._ends) == 3
 
 
 def test_the_destination_prior_weighs_own_ends_as_training_chose(world):
