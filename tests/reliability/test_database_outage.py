@@ -2,12 +2,15 @@
 problem+json (never a 500, never a hang), the server recovers by itself within seconds of the database's
 return, and every point it acknowledged is stored. The outage is a TCP proxy between procab and the test's
 PostgreSQL that drops every connection and refuses new ones, as a restarting server does (restarting the
-shared server itself would disturb the other tests). SQLite whose disk fills up: a 503 that says so, nothing
+shared server itself would disturb the other tests; ``PROCAB_OUTAGE_STOP`` and ``PROCAB_OUTAGE_START``, e.g.
+``pg_ctlcluster 15 main stop`` / ``start``, run the same test against the real server, by hand). SQLite whose disk
+fills up: a 503 that says so, nothing
 half-stored, the file intact, and writes again once there is room."""
 
 from __future__ import annotations
 
 import os
+import shlex
 import socket
 import subprocess
 import sys
@@ -177,11 +180,18 @@ def test_requests_fail_fast_with_503_while_the_database_is_away_and_recover_with
         for thread in threads:
             thread.start()
         time.sleep(2.0)
-        proxy.cut()
+        stop_server, start_server = os.environ.get("PROCAB_OUTAGE_STOP"), os.environ.get("PROCAB_OUTAGE_START")
+        if stop_server and start_server:  # the real server stopped and started (by hand: it is shared)
+            subprocess.run(shlex.split(stop_server), check=True)
+        else:
+            proxy.cut()
         time.sleep(OUTAGE_S)
         with lock:
             during = dict(statuses)
-        proxy.restore()
+        if stop_server and start_server:
+            subprocess.run(shlex.split(start_server), check=True)
+        else:
+            proxy.restore()
         back = time.monotonic()
         while time.monotonic() - back < 15.0:
             with lock:
