@@ -46,9 +46,16 @@ class LRU(Generic[K, V]):
         self.put(key, value)
         return value
 
-    def get_current(self, key: K, version: Hashable, create: Callable[[], Any]) -> Any:
+    def get_current(
+        self,
+        key: K,
+        version: Hashable,
+        create: Callable[[], Any],
+        refresh: Callable[[Any, Any], Any] | None = None,
+    ) -> Any:
         """For a cache of ``(version, value)`` entries: the value of ``key`` when it is at ``version``, else
-        ``create()`` stored in its place. A key keeps one version (a newer one replaces it), so entries that
+        ``refresh(held version, held value)`` when an older one is held and that gives a value (not None), else
+        ``create()``, stored in its place. A key keeps one version (a newer one replaces it), so entries that
         newer data superseded do not accumulate until the cache is full."""
         with self._lock:
             held = self._items.get(key)
@@ -59,7 +66,9 @@ class LRU(Generic[K, V]):
                 return held[1]  # type: ignore[index]
         if self._on_lookup:
             self._on_lookup(self.name, False)
-        value = create()
+        value = refresh(*held) if refresh is not None and held is not None else None  # type: ignore[misc]
+        if value is None:
+            value = create()
         self.put(key, (version, value))  # type: ignore[arg-type]
         return value
 

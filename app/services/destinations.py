@@ -10,11 +10,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.db import queries
-from app.db.tables import Trip
 from app.services.cache import LRU
 from app.services.registry import Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
@@ -36,6 +34,14 @@ from models.timing.incidents import IncidentEffect
 ETA_PLACES = 5
 #: a cache key of stored trip ends: (network, user id or −1 for everyone, newest trip id, trip removals)
 EndsKey = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class _HeldEnds:
+    """Cached trip ends: how many whole trips they were read of (empty paths too) and their (n, 2) ends."""
+
+    stored: int
+    ends: NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -124,7 +130,7 @@ class Destinations:
     ) -> None:
         # Each cache holds one version per network and user (and prior choice): a newer trip replaces what the
         # older ones made, so superseded entries do not pile up to the caps as trips keep arriving.
-        self._ends: LRU[tuple[int, int], tuple[EndsKey, NDArray[np.int64]]] = LRU(1024, "trip_ends", on_cache_lookup)
+        self._ends: LRU[tuple[int, int], tuple[EndsKey, _HeldEnds]] = LRU(1024, "trip_ends", on_cache_lookup)
         self._population_priors: LRU[tuple[int, PriorChoice], tuple[EndsKey, PopulationPrior]] = LRU(
             8, "population_priors", on_cache_lookup
         )
@@ -141,26 +147,34 @@ class Destinations:
 
     def _trip_ends(
         self, session: Session, network_id: int, user: str | None, keys: queries.TripEndKeys | None = None
-    ) -> tuple[tuple[int, int, int, int], NDArray[np.int64]]:
+    ) -> tuple[EndsKey, NDArray[np.int64]]:
         """The cache key (network, user id or −1 for everyone, newest trip id, the network's trip removals — a
-        deletion raises it, so every process sees it) and the (n, 2) trip ends. ``keys``: already read."""
+        deletion raises it, so every process sees it) and the (n, 2) trip ends in id order. ``keys``: already
+        read. A newer trip reads the trips after those held, not all of them again."""
         keys = keys or queries.trip_end_keys(session, network_id=network_id, user=user)
         user_id, newest = -1, keys.newest  # everyone
         if user is not None:
             if keys.user_id is None:
                 return (network_id, -2, 0, 0), np.zeros((0, 2), dtype=np.int64)
             user_id, newest = keys.user_id, keys.newest_of_user
-
-        def load() -> NDArray[np.int64]:
-            # Built on a miss only: building the expression (three comparisons) is not free on a hit.
-            query = select(Trip.segment_path).where(Trip.network_id == network_id, Trip.kind == "trip")
-            if user_id >= 0:
-                query = query.where(Trip.user_id == user_id)
-            pairs = [(path[0], path[-1]) for path in session.scalars(query) if path]
-            return np.array(pairs, dtype=np.int64).reshape(-1, 2)
-
         key = (network_id, user_id, int(newest), int(keys.removed))
-        return key, self._ends.get_current((network_id, user_id), key, load)
+        owner = user_id if user_id >= 0 else None
+
+        def load() -> _HeldEnds:
+            found = queries.whole_trip_ends(session, network_id=network_id, user_id=owner, upto=key[2])
+            return _HeldEnds(found.stored, found.ends)
+
+        def extend(held_key: EndsKey, held: _HeldEnds) -> _HeldEnds | None:
+            if held_key[3] != key[3] or held_key[2] > key[2]:
+                return None  # a trip removed (or an older reading): read them all
+            found = queries.whole_trip_ends(
+                session, network_id=network_id, user_id=owner, after=held_key[2], upto=key[2]
+            )
+            if found.stored != held.stored + found.read:
+                return None  # a trip with a lower id committed after those held were read: read them all
+            return _HeldEnds(found.stored, np.concatenate([held.ends, found.ends]))
+
+        return key, self._ends.get_current((network_id, user_id), key, load, extend).ends
 
     def prior(
         self,
@@ -177,11 +191,21 @@ class Destinations:
         choice = choice or PriorChoice()
         keys = queries.trip_end_keys(session, network_id=served.row_id, user=user)  # one query for both
         key, everyone = self._trip_ends(session, served.row_id, None, keys)
+
         # Everyone's part is the same for every request: kept, keyed like everyone's trip ends.
+        def extend(_: EndsKey, held: PopulationPrior) -> PopulationPrior | None:
+            n = held.ends.shape[0]
+            if everyone.shape[0] < n or not np.array_equal(everyone[:n, 1], held.ends):
+                return None
+            if not np.array_equal(everyone[:n, 0], held.origins):
+                return None
+            return held.extended(everyone[n:, 0], everyone[n:, 1])  # the trips held and the new ones after
+
         population: PopulationPrior = self._population_priors.get_current(
             (served.row_id, choice),
             key,
             lambda: PopulationPrior(served.network, served.segments, everyone[:, 0], everyone[:, 1], choice),
+            extend,
         )
         user_key, own = self._trip_ends(session, served.row_id, user, keys)
         # The user's prior changes when their trips or everyone's do: kept at both keys.

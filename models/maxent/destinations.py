@@ -13,6 +13,7 @@ hedges between the places where the most probable one is a gamble.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
@@ -86,13 +87,11 @@ class PointGrid:
 _DENSITY_CHUNK = 256
 
 
-def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
-    """(m,) probabilities: past trip-end segments smoothed by a Gaussian kernel of ``bandwidth_m`` over
-    segment midpoints (cut at 3 bandwidths), normalised. Uniform when there are no ends."""
+def kernel_mass(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
+    """(m,) the unnormalised Gaussian kernel sum of ``bandwidth_m`` over segment midpoints (cut at 3 bandwidths)
+    of (n,) past trip-end segments: additive, so the mass of more ends is this plus theirs."""
     m = index.xy.shape[0]
-    if ends.shape[0] == 0:
-        return np.full(m, 1.0 / m)
-    density = np.zeros(m)
+    mass = np.zeros(m)
     # Each distinct end once, weighted by how often trips ended there, and its neighbourhood asked for a chunk
     # of ends at a time: a wide kernel's neighbourhoods hold much of the map, and all of them at once would not
     # fit in memory.
@@ -103,8 +102,20 @@ def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: fl
             index.tree, 3.0 * bandwidth_m, output_type="coo_matrix"
         )
         weight = counts[chunk][pairs.row] * np.exp(-0.5 * (pairs.data / bandwidth_m) ** 2)
-        density += np.bincount(pairs.col, weights=weight, minlength=m)
-    return density / density.sum()
+        mass += np.bincount(pairs.col, weights=weight, minlength=m)
+    return mass
+
+
+def normalised_mass(mass: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(m,) a ``kernel_mass`` as probabilities; uniform when it holds no end."""
+    total = mass.sum()
+    return mass / total if total > 0 else np.full(mass.shape[0], 1.0 / mass.shape[0])
+
+
+def kernel_density(index: SegmentIndex, ends: NDArray[np.int64], bandwidth_m: float = KERNEL_M) -> NDArray:
+    """(m,) probabilities: past trip-end segments smoothed by a Gaussian kernel of ``bandwidth_m`` over
+    segment midpoints (cut at 3 bandwidths), normalised. Uniform when there are no ends."""
+    return normalised_mass(kernel_mass(index, ends, bandwidth_m))
 
 
 def destination_prior(
@@ -363,11 +374,27 @@ class TripLengthPrior:
         self.index, self.bin_m = index, bin_m
         span = float(np.hypot(*(index.xy.max(axis=0) - index.xy.min(axis=0))))
         self.n_bins = max(1, int(np.ceil(span / bin_m)) + 1)
-        distance = np.hypot(*(index.xy[origins] - index.xy[ends]).T) if origins.size else np.zeros(0)
-        counts = np.bincount(np.minimum((distance / bin_m).astype(np.int64), self.n_bins - 1), minlength=self.n_bins)
+        self.counts = self._counts(origins, ends)
+        self.density = self._density()
+
+    def _counts(self, origins: NDArray[np.int64], ends: NDArray[np.int64]) -> NDArray[np.int64]:
+        """(n_bins,) how many of the (n,) trips went each bin's straight-line distance."""
+        xy = self.index.xy
+        distance = np.hypot(*(xy[origins] - xy[ends]).T) if origins.size else np.zeros(0)
+        bins = np.minimum((distance / self.bin_m).astype(np.int64), self.n_bins - 1)
+        return np.bincount(bins, minlength=self.n_bins)
+
+    def _density(self) -> NDArray[np.float64]:
         # Per unit of area: a ring of radius r holds ~r of the segments, so divide the counts by the ring's size.
         ring = np.maximum(np.arange(self.n_bins) + 0.5, 0.5)
-        self.density = (counts + 1.0) / ring
+        return (self.counts + 1.0) / ring
+
+    def extended(self, origins: NDArray[np.int64], ends: NDArray[np.int64]) -> TripLengthPrior:
+        """The prior of these (n,) trips and those this one was made of (exactly as if built of all)."""
+        out = copy.copy(self)
+        out.counts = self.counts + self._counts(origins, ends)
+        out.density = out._density()
+        return out
 
     def weights(self, origin: int) -> NDArray[np.float64]:
         """(m,) h(|origin − g|) for every segment g (unnormalised)."""
@@ -560,9 +587,21 @@ class PopulationPrior:
         ends: NDArray[np.int64],
         choice: PriorChoice,
     ) -> None:
-        self.network, self.index, self.ends, self.choice = network, index, ends, choice
-        self.density = kernel_density(index, ends, choice.bandwidth_m)
+        self.network, self.index, self.origins, self.ends, self.choice = network, index, origins, ends, choice
+        self._mass = kernel_mass(index, ends, choice.bandwidth_m)
+        self.density = normalised_mass(self._mass)
         self.length = TripLengthPrior(index, origins, ends)
+
+    def extended(self, origins: NDArray[np.int64], ends: NDArray[np.int64]) -> PopulationPrior:
+        """The prior of everyone's trips this one was made of and (n,) more: the new trips' kernel mass and
+        lengths added to the held ones, so a server follows a growing set of stored trips at the cost of the
+        new ones alone (the same as building it of all the trips, up to rounding)."""
+        out = copy.copy(self)
+        out.origins, out.ends = np.concatenate([self.origins, origins]), np.concatenate([self.ends, ends])
+        out._mass = self._mass + kernel_mass(self.index, ends, self.choice.bandwidth_m)
+        out.density = normalised_mass(out._mass)
+        out.length = self.length.extended(origins, ends)
+        return out
 
     def for_user(self, user_ends: NDArray[np.int64]) -> NDArray[np.float64]:
         """(m,) P(g) of a driver whose own past trips ended at ``user_ends`` (everyone's ends alone when empty)."""
@@ -577,7 +616,7 @@ class PopulationPrior:
 
     @property
     def nbytes(self) -> int:
-        return int(self.density.nbytes + self.length.density.nbytes + self.ends.nbytes)
+        return int(self._mass.nbytes + self.density.nbytes + self.length.density.nbytes + self.ends.nbytes * 2)
 
 
 class FittedDestinationPrior:

@@ -5,6 +5,8 @@ from models import kernels
 from models.evaluation.drivers import planted_drivers, sample_maxent_path, sample_od_pairs
 from models.maxent.destinations import (
     DestinationTracker,
+    PopulationPrior,
+    PriorChoice,
     SegmentIndex,
     TripLengthPrior,
     choose_bandwidth,
@@ -151,6 +153,36 @@ def test_trip_length_prior_favours_the_distances_trips_went(world):
     # The compiled product is P(g) · h(|o − g|), normalised, for any prior.
     some = rng.dirichlet(np.ones(network.n_segments))
     np.testing.assert_allclose(length.apply(some, origin), some * weights / (some * weights).sum(), rtol=1e-12)
+
+
+def test_a_population_prior_extended_by_new_trips_is_the_one_built_of_all(world):
+    """A server follows a growing set of stored trips by adding the new trips' kernel mass and lengths:
+    the same prior, to rounding, as building it of every trip, for any driver and origin."""
+    graph, _, index = world
+    network = graph.network
+    rng = np.random.default_rng(8)
+    origins, ends = rng.integers(0, network.n_segments, (2, 300))
+    for choice in (PriorChoice(), PriorChoice(bandwidth_m=1000.0, user_trust_trips=1.0)):
+        whole = PopulationPrior(network, index, origins, ends, choice)
+        grown = PopulationPrior(network, index, origins[:0], ends[:0], choice)  # none at first: uniform
+        np.testing.assert_allclose(grown.density, 1.0 / network.n_segments)
+        for start, stop in ((0, 1), (1, 120), (120, 121), (121, 300)):
+            grown = grown.extended(origins[start:stop], ends[start:stop])
+        np.testing.assert_array_equal(grown.ends, ends)
+        np.testing.assert_array_equal(grown.origins, origins)
+        np.testing.assert_allclose(grown.density, whole.density, rtol=1e-12)
+        np.testing.assert_array_equal(grown.length.density, whole.length.density)
+        user = ends[:7]
+        for origin in (int(origins[0]), int(ends[-1])):
+            np.testing.assert_allclose(
+                grown.for_trip(grown.for_user(user), origin), whole.for_trip(whole.for_user(user), origin), rtol=1e-10
+            )
+    # The prior extended is a new one: the one it came from is unchanged.
+    before = PopulationPrior(network, index, origins[:10], ends[:10], PriorChoice())
+    held = before.density.copy()
+    before.extended(origins[10:], ends[10:])
+    np.testing.assert_array_equal(before.density, held)
+    assert before.ends.shape == (10,)
 
 
 def test_bandwidth_is_chosen_by_held_out_ends(world):

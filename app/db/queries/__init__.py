@@ -56,6 +56,7 @@ from app.db.queries.trips import (
     NewTrip,
     TrainingTrip,
     TripEndKeys,
+    WholeTripEnds,
     add_trips,
     get_user_trip,
     list_user_trips,
@@ -63,6 +64,7 @@ from app.db.queries.trips import (
     training_trips,
     trip_end_keys,
     trip_id_of,
+    whole_trip_ends,
 )
 from app.db.queries.users import (
     ensure_user,
@@ -104,6 +106,7 @@ __all__ = [
     "ScopeBusyError",
     "TrainingTrip",
     "TripEndKeys",
+    "WholeTripEnds",
     "activate_weights",
     "active_travel_times_id",
     "active_weights",
@@ -157,4 +160,5 @@ __all__ = [
     "user_groups",
     "user_known",
     "weights_for_user",
+    "whole_trip_ends",
 ]

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
 from sqlalchemy import bindparam, func, select
 from sqlalchemy.orm import Session
 
@@ -180,3 +182,28 @@ def trip_end_keys(session: Session, *, network_id: int, user: str | None) -> Tri
     return TripEndKeys(
         user_id, int(found[1] or 0) if user_id is not None else 0, int(found[2] or 0), int(found[3] or 0)
     )
+
+
+@dataclass(frozen=True)
+class WholeTripEnds:
+    """``whole_trip_ends``' answer."""
+
+    stored: int  # whole trips of the network (of the user) stored now
+    read: int  # of them, those with an id above ``after``
+    ends: NDArray[np.int64]  # (n, 2) their first and last segments, in id order (empty paths left out)
+
+
+def whole_trip_ends(
+    session: Session, *, network_id: int, user_id: int | None = None, after: int = 0, upto: int
+) -> WholeTripEnds:
+    """The ends of the whole trips of a network (of one user when ``user_id``) with ``after`` < id ≤ ``upto``,
+    and how many with id ≤ ``upto`` are stored: a caller holding the ends up to ``after`` has them all when
+    ``stored`` is what it held plus ``read`` (a trip given a lower id can commit later, on PostgreSQL)."""
+    where = [_TRIPS.c.network_id == network_id, _TRIPS.c.kind == "trip", _TRIPS.c.id <= upto]
+    if user_id is not None:
+        where.append(_TRIPS.c.user_id == user_id)
+    stored = int(session.execute(select(func.count()).select_from(_TRIPS).where(*where)).scalar_one())
+    query = select(_TRIPS.c.segment_path).where(*where, _TRIPS.c.id > after).order_by(_TRIPS.c.id)
+    paths = list(session.scalars(query))
+    pairs = [(path[0], path[-1]) for path in paths if path]
+    return WholeTripEnds(stored, len(paths), np.array(pairs, dtype=np.int64).reshape(-1, 2))

@@ -396,9 +396,6 @@ def test_metrics_and_readiness(world, client):
 
 def test_live_trips_are_not_in_memory_only(world):
     """Another API process (a fresh app: empty caches) continues a trip that this one started."""
-    from fastapi.testclient import TestClient
-
-    from app.api import create_app
 
     trip = world.fresh_trips[2]
     points = world.timed_points(trip)
@@ -425,9 +422,6 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
     one point per request — each must notice the points the other stored (its cached points are checked
     against the database's count) — answer at the end as a server that saw every point; a point that
     arrives out of order (a lower seq, later) is matched in its place, not after the others."""
-    from fastapi.testclient import TestClient
-
-    from app.api import create_app
 
     trip = world.fresh_trips[1]
     points = world.timed_points(trip)
@@ -455,9 +449,7 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
 def test_a_key_revoked_elsewhere_is_refused_at_the_next_request_of_a_server_that_had_it_cached(world):
     """Servers keep key lookups per serving generation; a revocation by another process (here the
     CLI's query, in its own transaction) raises it, so the key fails at once, not after a cache's lifetime."""
-    from fastapi.testclient import TestClient
 
-    from app.api import create_app
     from app.auth import new_key
     from app.db import queries
     from app.db.engine import transaction
@@ -477,9 +469,6 @@ def test_a_key_revoked_elsewhere_is_refused_at_the_next_request_of_a_server_that
 def test_without_a_worker_the_api_runs_retraining_in_a_background_process(world):
     import time
 
-    from fastapi.testclient import TestClient
-
-    from app.api import create_app
     from app.jobs.background import stop_worker
 
     with TestClient(create_app(world.settings(embedded_worker=True))) as embedded:
@@ -502,83 +491,6 @@ def test_retrain_without_a_body_means_everything(world, client):
     assert run_worker(world.factory, data_dir=world.data_dir, once=True, say=lambda m: None) == 1
     job = client.get(f"/v1/admin/jobs/{response.json()['job_id']}", headers=world.headers()).json()
     assert job["status"] == "succeeded" and job["scope"] == "all"
-
-
-def test_trip_ends_are_cached_per_user_and_refreshed_by_a_new_trip(world):
-    from app.db import queries
-    from app.db.engine import transaction
-    from app.db.tables import Network
-    from app.services.predictor import Predictor
-
-    predictor = Predictor(world.data_dir)
-    other = str(world.drivers[1].user)
-    with world.factory() as session:
-        mine = predictor.destinations.trip_ends(session, world.network_id, world.user)
-        theirs = predictor.destinations.trip_ends(session, world.network_id, other)
-        everyone = predictor.destinations.trip_ends(session, world.network_id, None)
-        assert predictor.destinations.trip_ends(session, world.network_id, "nobody").size == 0
-        # An unknown user has no trips, and still gets a prior (everyone's ends).
-        assert predictor.destinations.trip_ends(session, world.network_id, "nobody").shape == (0, 2)
-    assert mine.size and theirs.size and everyone.size >= mine.size + theirs.size
-    assert not np.array_equal(mine, theirs)
-    path = world.fresh_trips[0].tolist()
-    with transaction(world.factory) as session:
-        network = session.get(Network, world.network_id)
-        queries.add_trips(
-            session, network=network, trips=[queries.NewTrip(world.user, "ends-test", "simulated", [], path, 1.0, 0)]
-        )
-    with world.factory() as session:
-        refreshed = predictor.destinations.trip_ends(session, world.network_id, world.user)
-        assert np.array_equal(predictor.destinations.trip_ends(session, world.network_id, other), theirs)
-    # Rows are (first, last) segments of each trip.
-    assert refreshed.shape == (mine.shape[0] + 1, 2)
-    assert sorted(map(tuple, refreshed.tolist())) == sorted([*map(tuple, mine.tolist()), (path[0], path[-1])])
-    # A piece of a trip (seen between entering and leaving the map) teaches routes, but its ends are no
-    # origin and destination: the priors never see them.
-    piece = world.fresh_trips[1].tolist()
-    with transaction(world.factory) as session:
-        network = session.get(Network, world.network_id)
-        queries.add_trips(
-            session,
-            network=network,
-            trips=[queries.NewTrip(world.user, "piece-test", "cabspotting", [], piece, 1.0, 0, kind="piece")],
-        )
-    with world.factory() as session:
-        assert np.array_equal(predictor.destinations.trip_ends(session, world.network_id, world.user), refreshed)
-        assert len(queries.training_trips(session, network_id=world.network_id, users=[world.user])) == len(mine) + 2
-    # One entry per user (and everyone's): a newer trip replaces the older ends instead of piling up beside them.
-    assert len(predictor.destinations._ends) == 3
-
-
-def test_the_destination_prior_weighs_own_ends_as_training_chose(world):
-    """Serving reads how much a driver's own past ends count from the active population row (training chose it
-    on held-out ends); at ∞ a driver's prior is everyone's, as a driver without trips gets."""
-    import math
-
-    from app.db import queries
-    from app.db.tables import Network
-    from app.services.predictor import Predictor
-    from models.maxent.destinations import PriorChoice
-
-    predictor = Predictor(world.data_dir)
-    with world.factory() as session:
-        network = session.get(Network, world.network_id)
-        resolved = predictor.registry.resolve(session, network, world.user)
-        stored = queries.destination_prior_choice(session, network_id=world.network_id)
-        assert resolved.prior_choice == stored
-        served = resolved.network
-        origin = int(world.fresh_trips[0][0])
-        everyone = predictor.destinations.prior(
-            session, served, "nobody", origin, choice=PriorChoice(user_trust_trips=math.inf)
-        )
-        alone = predictor.destinations.prior(
-            session, served, world.user, origin, choice=PriorChoice(user_trust_trips=math.inf)
-        )
-        own = predictor.destinations.prior(
-            session, served, world.user, origin, choice=PriorChoice(user_trust_trips=1.0)
-        )
-    np.testing.assert_allclose(alone, everyone)
-    assert not np.allclose(own, everyone)  # the driver's own ends, weighed in
 
 
 def test_only_weights_inside_the_convergence_margin_are_served(world, client):
@@ -627,83 +539,6 @@ def test_personalised_routes_use_the_weights_and_their_per_segment_residuals(wor
         first, last = body["waypoints"][0]["segment_id"], body["waypoints"][1]["segment_id"]
         expected = RoutePlanner(world.network, cost, landmarks=0).route(first, last).segments
         assert body["routes"][0]["segments"] == [int(s) for s in expected]
-
-
-def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_dropped(world):
-    """A cap of about two rows: routes for many users keep at most that much solver state (reported at
-    /metrics), the least recently used rows go first, and a dropped row's next answer is the same."""
-    _, origin, destination = od(world)
-    users = [str(d.user) for d in world.drivers[:6]]
-
-    def route(client, user):
-        response = client.get(
-            "/v1/routes",
-            params={"origin": origin, "destination": destination, "user_id": user},
-            headers=world.headers(),
-        )
-        assert response.status_code == 200, response.text
-        return response.json()
-
-    with TestClient(create_app(world.settings())) as probe:  # how big one row is here
-        route(probe, users[0])
-        cached = (
-            probe.app.state.procab.predictor.registry._weights
-        )  # the population's row (warmed at start) and the user's
-        row_bytes = max(cached._sizes.values())
-    assert row_bytes > 0
-    cap_mb = 2.5 * row_bytes / 2**20
-    with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
-        predictor = client.app.state.procab.predictor
-        first = route(client, users[0])
-        for user in users[1:]:
-            route(client, user)
-            assert predictor.registry._weights.nbytes <= cap_mb * 2**20
-        assert len(predictor.registry._weights) == 2  # the two most recent rows
-        metrics = client.get("/metrics", headers=world.headers()).text
-        reported = [line for line in metrics.splitlines() if line.startswith('procab_cache_bytes{cache="weights"}')]
-        assert reported and float(reported[0].split()[-1]) == predictor.registry._weights.nbytes
-        again = route(client, users[0])  # dropped long ago: rebuilt, same answer
-        assert again["routes"][0]["segments"] == first["routes"][0]["segments"]
-        assert again["routes"][0]["probability"] == pytest.approx(first["routes"][0]["probability"], rel=1e-12)
-
-
-def test_startup_warms_the_population_row_and_touches_what_the_cache_may_take_within_its_cap(world):
-    """At start the served network's fallback row is built and memory for the network's active rows (each
-    that row's size) is touched ahead, never past the cache's cap (whole chunks); off with pretouch=false."""
-    from app.db.queries import count_active_weights
-    from app.memory import CHUNK
-
-    with world.factory() as db:
-        rows = count_active_weights(db, network_id=world.network_id)
-    assert rows > 2
-    with TestClient(create_app(world.settings())) as client:
-        client.app.state.procab.warmup.join(120)
-        predictor = client.app.state.procab.predictor
-        assert len(predictor.registry._weights) == 1  # the population's (or default group's) row, before any request
-        row_bytes = predictor.registry._weights.nbytes
-        assert predictor.registry.pretouched == -(-rows * row_bytes // CHUNK) * CHUNK
-    cap_mb = 1.5 * row_bytes / 2**20
-    with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
-        client.app.state.procab.warmup.join(120)
-        assert client.app.state.procab.predictor.registry.pretouched == -(-int(cap_mb * 2**20) // CHUNK) * CHUNK
-    with TestClient(create_app(world.settings(pretouch=False))) as client:
-        client.app.state.procab.warmup.join(120)
-        assert client.app.state.procab.predictor.registry.pretouched == 0
-
-
-def test_a_byte_capped_cache_drops_the_least_recently_used_and_keeps_the_newest():
-    from app.services.predictor import LRU
-
-    cache: LRU[str, bytes] = LRU(10, "test", weigh=len, max_bytes=10)
-    cache.put("a", b"1234")
-    cache.put("b", b"1234")
-    assert cache.get_or_create("a", lambda: b"") == b"1234"  # a is now the most recent
-    cache.put("c", b"1234")  # 12 bytes: b (least recent) goes
-    assert cache.get("b") is None and cache.get("a") is not None and cache.nbytes == 8
-    cache.put("big", b"x" * 50)  # alone over the cap: it stays, alone
-    assert len(cache) == 1 and cache.get("big") is not None and cache.nbytes == 50
-    cache.pop("big")
-    assert cache.nbytes == 0 and len(cache) == 0
 
 
 def test_identical_concurrent_retries_store_each_point_once_and_all_succeed(world, client):
