@@ -22,6 +22,13 @@ class Settings(BaseSettings):
     embedded_worker: bool = Field(
         default=True, description="the API starts a background worker for jobs it queues (off when workers run)"
     )
+    worker_nice: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="how much lower than the API's the CPU priority of `procab worker` and its fits is (POSIX "
+        "niceness), so training on the API's machine leaves the requests their CPU; 0: the same",
+    )
     weights_cache_mb: float = Field(
         default=512.0,
         gt=0,

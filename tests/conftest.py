@@ -9,6 +9,9 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).resolve().parent / "fixtures"
+# ``procab worker`` lowers its own CPU priority: run in process by a test it would lower the test worker's
+# for the rest of the session (tests/app/test_cli.py checks the setting itself).
+os.environ.setdefault("PROCAB_WORKER_NICE", "0")
 
 
 def shared_data_dir() -> Path:
@@ -36,6 +39,7 @@ SLOWEST_FIRST = (  # seconds in one run on this machine, 2026-12-21
     "tests/reliability/test_soak.py",  # 150 (two minutes of load by the clock, whatever else runs)
     "tests/app/db/test_upgrade_while_serving.py",  # 90 (the previous release's demo, on both backends)
     "tests/app/api/test_api.py",  # 126
+    "tests/app/api/test_serving_caches.py",  # 60 (two servers' caches, on both backends)
     "tests/reliability/test_schemathesis_postgresql.py",  # 100
     "tests/app/test_evaluate.py",  # 94
     "tests/app/jobs/test_training.py",  # 88

@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 from typing import Annotated, Any
 
+import pydantic
 import typer
 from sqlalchemy.orm import Session, sessionmaker
 from tqdm import tqdm
@@ -154,7 +155,13 @@ def _root(
         overrides["data_dir"] = data_dir
     if database is not None:
         overrides["database_url"] = database
-    ctx.obj = get_settings(**overrides)
+    try:
+        ctx.obj = get_settings(**overrides)
+    except pydantic.ValidationError as exc:  # a bad PROCAB_* variable: say which and why, no traceback
+        problems = "; ".join(
+            f"PROCAB_{str(error['loc'][0]).upper()}={error.get('input')!s}: {error['msg']}" for error in exc.errors()
+        )
+        raise typer.BadParameter(problems, ctx=ctx, param_hint="the environment") from None
 
 
 def open_database(settings: Settings) -> sessionmaker[Session]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from datetime import timedelta
 from pathlib import Path
 from typing import Annotated, Any
@@ -263,6 +264,8 @@ def worker(
 ) -> None:
     """Run queued training jobs (each claimed by exactly one worker; several workers may run)."""
     settings = settings_of(ctx)
+    if settings.worker_nice and hasattr(os, "nice"):
+        os.nice(settings.worker_nice)  # before the executor starts: its processes inherit it
     factory = open_database(settings)
     ran = run_worker(
         factory,

@@ -232,6 +232,24 @@ def test_users_train_jobs_and_weights_commands(tmp_path, monkeypatch):
     assert worker.exit_code == 0 and "worker ran 1 jobs" in worker.output
 
 
+def test_the_worker_lowers_its_cpu_priority_as_set(tmp_path, monkeypatch):
+    """``procab worker`` (and the fits it starts) runs ``worker_nice`` below the API; 0 leaves it alone."""
+    import os
+
+    calls: list[int] = []
+    monkeypatch.setattr(os, "nice", lambda n: calls.append(n) or n)
+    monkeypatch.delenv("PROCAB_WORKER_NICE")
+    assert invoke("worker", "--once", data_dir=tmp_path).exit_code == 0
+    assert calls == [10]
+    monkeypatch.setenv("PROCAB_WORKER_NICE", "0")
+    assert invoke("worker", "--once", data_dir=tmp_path).exit_code == 0
+    assert calls == [10]
+    monkeypatch.setenv("PROCAB_WORKER_NICE", "25")
+    refused = invoke("worker", "--once", data_dir=tmp_path)
+    assert refused.exit_code == 2 and "worker_nice" in refused.output.lower(), refused.output
+    assert calls == [10]
+
+
 def test_usage_mistakes_print_one_error_line_and_exit_2(tmp_path):
     from tests.conftest import REPO
 
