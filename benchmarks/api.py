@@ -24,7 +24,6 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -38,13 +37,8 @@ import httpx
 import numpy as np
 
 from benchmarks.common import REPO, report, shared_data
+from benchmarks.servers import NotReady, free_port, wait_until_ok
 from benchmarks.wire import Answer, Connection, WireError
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def build(data_dir: Path, url: str, traces: list) -> tuple[str, str, list[str]]:
@@ -339,7 +333,7 @@ def in_process_update(data_dir: Path, url: str, traces, user: str) -> float:  # 
 def start_server(data_dir: Path, url: str, workers: int) -> tuple[subprocess.Popen[bytes], int]:
     """``procab serve`` on a free port, once it answers /readyz. One API key serves every car here, so the
     per-key rate limit is lifted (a deployment gives each car its own key)."""
-    port = _free_port()
+    port = free_port()
     env = {
         **os.environ,
         "PROCAB_EMBEDDED_WORKER": "false",
@@ -351,17 +345,12 @@ def start_server(data_dir: Path, url: str, workers: int) -> tuple[subprocess.Pop
          "serve", "--port", str(port), "--workers", str(workers)],
         cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
     )  # fmt: skip
-    deadline = time.monotonic() + 120
-    while True:
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=5).status_code == 200:
-                return server, port
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline or server.poll() is not None:
-            stop_server(server)
-            raise SystemExit("the server did not come up")
-        time.sleep(0.5)
+    try:
+        wait_until_ok(f"http://127.0.0.1:{port}/readyz", server, 120, poll_s=0.5)
+    except NotReady as exc:
+        stop_server(server)
+        raise SystemExit(f"the server did not come up: {exc}") from None
+    return server, port
 
 
 def stop_server(server: subprocess.Popen[bytes]) -> None:

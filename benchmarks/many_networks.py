@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -30,12 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import report
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from benchmarks.servers import free_port
 
 
 def build(data_dir: Path, url: str, count: int) -> tuple[str, list[list[list[float]]]]:
@@ -107,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
         started = time.perf_counter()
         key, traces = build(data_dir, url, args.networks)
         built_s = time.perf_counter() - started
-        port = _free_port()
+        port = free_port()
         base = f"http://127.0.0.1:{port}"
         spawned = time.perf_counter()
         server = subprocess.Popen(

@@ -23,7 +23,6 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,16 +36,11 @@ import httpx
 import numpy as np
 
 from benchmarks.common import report
+from benchmarks.servers import free_port, wait_until_ok
 
 RSS_GROWTH = 0.05
 P99_RATIO = 1.5
 RETRAIN_EVERY_S = 1800.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -198,22 +192,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             if not admin or not client:
                 raise SystemExit("the demo printed no keys")
             key, user = admin.group(1), client.group(1).rstrip(":")
-            ports = [_free_port(), _free_port()]
+            ports = [free_port(), free_port()]
             bases = [f"http://127.0.0.1:{p}" for p in ports]
             for port in ports:
                 servers.append(subprocess.Popen([*run, "serve", "--port", str(port)], env=env,
                                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))  # fmt: skip
-            for base in bases:
-                deadline = time.monotonic() + 300
-                while True:
-                    try:
-                        if httpx.get(f"{base}/readyz", timeout=5).status_code == 200:
-                            break
-                    except httpx.TransportError:
-                        pass
-                    if time.monotonic() > deadline:
-                        raise SystemExit(f"{base} not ready")
-                    time.sleep(0.5)
+            for base, server in zip(bases, servers, strict=True):
+                wait_until_ok(f"{base}/readyz", server, 300, poll_s=0.5)
             traces = _trips(bases[0], key, user)
             record, stop = Record(), threading.Event()
             workers = [threading.Thread(target=live_driver, args=(bases, key, user, traces, record, stop, i),

@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import re
-import socket
 import statistics
 import subprocess
 import sys
@@ -27,14 +26,9 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.common import report
+from benchmarks.servers import free_port, wait_until_ok
 
 FIRST_WITHIN = 3.0
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _procab(*args: str, env: dict[str, str], **kwargs: Any) -> subprocess.CompletedProcess[str]:
@@ -53,32 +47,17 @@ def _call(url: str, key: str, body: Any = None) -> float:
     return time.perf_counter() - started
 
 
-def _wait(url: str, deadline_s: float, process: subprocess.Popen) -> float:
-    started = time.perf_counter()
-    while time.perf_counter() - started < deadline_s:
-        if process.poll() is not None:
-            raise RuntimeError(f"the server exited with {process.returncode}")
-        try:
-            with urllib.request.urlopen(url, timeout=2) as answer:
-                if answer.status == 200:
-                    return time.perf_counter() - started
-        except (urllib.error.URLError, OSError):
-            pass
-        time.sleep(0.05)
-    raise RuntimeError(f"{url} not ready in {deadline_s} s")
-
-
 def one_start(data_dir: Path, key: str, user: str, example: dict[str, Any], repeats: int) -> dict[str, Any]:
-    port = _free_port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
     env = {**os.environ, "PROCAB_DATA_DIR": str(data_dir)}
     spawned = time.perf_counter()
     server = subprocess.Popen([sys.executable, "-c", "from app.cli import main; main()", "serve", "--port", str(port)],
                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
     try:
-        _wait(f"{base}/healthz", 120, server)
+        wait_until_ok(f"{base}/healthz", server, 120, poll_s=0.05)
         healthz = time.perf_counter() - spawned
-        _wait(f"{base}/readyz", 600, server)
+        wait_until_ok(f"{base}/readyz", server, 600, poll_s=0.05)
         ready = time.perf_counter() - spawned
         route_url = f"{base}/v1/routes?{example['route']}"
         predict = {"user_id": user, "points": example["points"]}

@@ -23,7 +23,7 @@ from app.api.routers import admin, destinations, health, incidents, networks, ro
 from app.api.warm import warm_handlers
 from app.db.engine import database_url, make_engine, session_factory
 from app.memory import keep_freed_memory
-from app.services.predictor import Predictor
+from app.services.predictor import CacheLimits, Predictor
 from app.services.warmup import Warmup
 from app.settings import Settings, get_settings
 from app.threads import single_threaded_blas
@@ -75,16 +75,14 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     # a request's CPU under live-trip load (benchmarks/api.py measures it).
     engine = make_engine(url, pool_size=settings.request_threads + POOL_SPARE)
     metrics = Metrics()
-    predictor = Predictor(
-        settings.data_dir,
+    limits = CacheLimits(
         weights_memory_mb=settings.weights_cache_mb,
         networks_memory_mb=settings.networks_cache_mb,
         network_wait_s=settings.network_load_wait_s,
         live_memory_mb=settings.live_trips_cache_mb,
         pretouch=pretouch,
-        on_cache_lookup=metrics.cache_lookup,
-        on_solve=metrics.solve,
     )
+    predictor = Predictor(settings.data_dir, limits, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
     metrics.watch_caches(predictor.cache_sizes)
     metrics.watch_gc()
     metrics.watch_database(engine)

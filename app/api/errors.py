@@ -233,25 +233,25 @@ def problem(
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
+#: each domain error's status and problem code, most specific first (the first match wins); any other
+#: ``ProcabError`` is a 400 InvalidValue
+_DOMAIN_PROBLEMS: tuple[tuple[type[ProcabError] | tuple[type[ProcabError], ...], int, str], ...] = (
+    (NoRouteError, 400, "NoRoute"),
+    (NoSegmentError, 400, "NoSegment"),
+    ((NotFoundError, ArtifactError), 404, "NotFound"),
+    (ScopeBusyError, 409, "Conflict"),
+    (PointConflictError, 409, "PointConflict"),
+    (DivergentRewardError, 503, "InvalidWeights"),
+    (AssetsMissingError, 503, "AssetsMissing"),
+    (NetworkLoadingError, 503, "NetworkLoading"),
+    (NetworkCapacityError, 503, "NetworkCapacity"),
+)
+
+
 def _domain(exc: ProcabError) -> tuple[int, str]:
-    if isinstance(exc, NoRouteError):
-        return 400, "NoRoute"
-    if isinstance(exc, NoSegmentError):
-        return 400, "NoSegment"
-    if isinstance(exc, NotFoundError | ArtifactError):
-        return 404, "NotFound"
-    if isinstance(exc, ScopeBusyError):
-        return 409, "Conflict"
-    if isinstance(exc, PointConflictError):
-        return 409, "PointConflict"
-    if isinstance(exc, DivergentRewardError):
-        return 503, "InvalidWeights"
-    if isinstance(exc, AssetsMissingError):
-        return 503, "AssetsMissing"
-    if isinstance(exc, NetworkLoadingError):
-        return 503, "NetworkLoading"
-    if isinstance(exc, NetworkCapacityError):
-        return 503, "NetworkCapacity"
+    for kinds, status, code in _DOMAIN_PROBLEMS:
+        if isinstance(exc, kinds):
+            return status, code
     return 400, "InvalidValue"
 
 

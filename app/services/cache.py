@@ -5,10 +5,27 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable
+from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
 K = TypeVar("K")
 V = TypeVar("V")
+
+
+@dataclass(frozen=True)
+class CacheLimits:
+    """How much solver state one API process keeps, and how long a request waits for a network to load (the
+    ``*_cache_mb`` and ``network_load_wait_s`` settings; ``pretouch``: touch the weights cache's memory up front,
+    ``app.memory``)."""
+
+    weights_capacity: int = 4096
+    weights_memory_mb: float = 512.0
+    networks_memory_mb: float = 2048.0
+    network_wait_s: float = 30.0
+    network_idle_s: float = 60.0
+    trips_capacity: int = 4096
+    live_memory_mb: float = 1024.0
+    pretouch: bool = False
 
 
 class LRU(Generic[K, V]):

@@ -13,14 +13,15 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from app.services.cache import LRU
+from app.services.cache import LRU, CacheLimits
 from app.services.destinations import Destinations
 from app.services.live_trips import LiveTrips, LiveUpdate
 from app.services.registry import NoSegmentError, Registry, Resolved, ServedNetwork, ServedWeights
 from app.services.routing import Routing
 
 __all__ = [
-    "LRU", "LiveUpdate", "NoSegmentError", "Predictor", "Registry", "Resolved", "ServedNetwork", "ServedWeights",
+    "LRU", "CacheLimits", "LiveUpdate", "NoSegmentError", "Predictor", "Registry", "Resolved", "ServedNetwork",
+    "ServedWeights",
 ]  # fmt: skip
 
 
@@ -30,34 +31,20 @@ class Predictor:
     def __init__(
         self,
         data_dir: Path,
+        limits: CacheLimits | None = None,
         *,
-        weights_capacity: int = 4096,
-        weights_memory_mb: float = 512.0,
-        networks_memory_mb: float = 2048.0,
-        network_wait_s: float = 30.0,
-        trips_capacity: int = 4096,
-        live_memory_mb: float = 1024.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
-        pretouch: bool = False,
     ) -> None:
-        self.registry = Registry(
-            data_dir,
-            weights_capacity=weights_capacity,
-            weights_memory_mb=weights_memory_mb,
-            networks_memory_mb=networks_memory_mb,
-            network_wait_s=network_wait_s,
-            on_cache_lookup=on_cache_lookup,
-            on_solve=on_solve,
-            pretouch=pretouch,
-        )
+        limits = limits or CacheLimits()
+        self.registry = Registry(data_dir, limits, on_cache_lookup=on_cache_lookup, on_solve=on_solve)
         self.routing = Routing(self.registry, on_solve)
         self.destinations = Destinations(on_cache_lookup, on_solve)
         self.live = LiveTrips(
             self.registry,
             self.destinations,
-            capacity=trips_capacity,
-            memory_mb=live_memory_mb,
+            capacity=limits.trips_capacity,
+            memory_mb=limits.live_memory_mb,
             on_cache_lookup=on_cache_lookup,
             on_solve=on_solve,
         )

@@ -37,7 +37,7 @@ from app.db.generation import GenerationCache
 from app.db.tables import Network, TravelTimesRow, Weights
 from app.io.artifacts import decode_travel_times, load_network, read_metadata
 from app.memory import pretouch
-from app.services.cache import LRU
+from app.services.cache import LRU, CacheLimits
 from app.services.networks import NetworkPool
 from app.services.times import ServedTimes
 from models.errors import ProcabError
@@ -269,33 +269,29 @@ class Registry:
     def __init__(
         self,
         data_dir: Path,
+        limits: CacheLimits | None = None,
         *,
-        weights_capacity: int = 4096,
-        weights_memory_mb: float = 512.0,
-        networks_memory_mb: float = 2048.0,
-        network_wait_s: float = 30.0,
-        network_idle_s: float = 60.0,
         on_cache_lookup: Callable[[str, bool], None] | None = None,
         on_solve: Callable[[str, float], None] | None = None,
-        pretouch: bool = False,
     ) -> None:
+        limits = limits or CacheLimits()
         self.data_dir = data_dir
         self._on_lookup = on_cache_lookup or (lambda name, hit: None)
         #: loaded once per version, off the request threads, within ``networks_memory_mb`` (``app.services.networks``)
         self.networks = NetworkPool(
             self._load_network,
-            max_bytes=int(networks_memory_mb * 2**20),
-            wait_s=network_wait_s,
-            idle_s=network_idle_s,
+            max_bytes=int(limits.networks_memory_mb * 2**20),
+            wait_s=limits.network_wait_s,
+            idle_s=limits.network_idle_s,
             on_evict=self._forget_network,
         )
         self._extents: dict[int, tuple[float, float, float, float]] = {}
         self._weights: LRU[int, ServedWeights] = LRU(
-            weights_capacity,
+            limits.weights_capacity,
             "weights",
             on_cache_lookup,
             weigh=lambda row: row.nbytes,
-            max_bytes=int(weights_memory_mb * 2**20),
+            max_bytes=int(limits.weights_memory_mb * 2**20),
         )
         self._residual_graphs: LRU[tuple[int, int], TurnGraph] = LRU(8, "residual_graph", on_cache_lookup)
         self._times: LRU[tuple[int, int | None, tuple[int, ...]], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
@@ -305,11 +301,11 @@ class Registry:
             "incident_weights",
             on_cache_lookup,
             weigh=lambda row: row.nbytes,
-            max_bytes=int(weights_memory_mb * 2**19),
+            max_bytes=int(limits.weights_memory_mb * 2**19),
         )
         self._on_solve = on_solve or (lambda kind, seconds: None)
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
-        self._pretouch, self.pretouched = pretouch, 0
+        self._pretouch, self.pretouched = limits.pretouch, 0
         #: lookups from the tables the serving generation watches (keys, weights pointers, travel times, incidents)
         self.serving = GenerationCache()
 

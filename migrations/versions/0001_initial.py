@@ -1,19 +1,9 @@
-"""initial tables
-
-Revision ID: 0001
-Revises:
-Create Date: 2026-12-13
-"""
-
-from __future__ import annotations
+"""Initial tables (revision 0001, the first; 2026-12-13)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0001"
-down_revision = None
-branch_labels = None
-depends_on = None
+revision, down_revision = "0001", None
 
 
 def upgrade() -> None:

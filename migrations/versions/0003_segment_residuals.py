@@ -1,19 +1,9 @@
-"""per-segment residual rewards on weights rows
-
-Revision ID: 0003
-Revises: 0002
-Create Date: 2026-12-15
-"""
-
-from __future__ import annotations
+"""Per-segment residual rewards on weights rows (revision 0003, after 0002; 2026-12-15)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0003"
-down_revision = "0002"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0003", "0002"
 
 
 def upgrade() -> None:

@@ -1,19 +1,9 @@
-"""count of trip removals per network
-
-Revision ID: 0004
-Revises: 0003
-Create Date: 2026-12-15
-"""
-
-from __future__ import annotations
+"""Count of trip removals per network (revision 0004, after 0003; 2026-12-15)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0004"
-down_revision = "0003"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0004", "0003"
 
 
 def upgrade() -> None:

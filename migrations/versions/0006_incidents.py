@@ -1,19 +1,9 @@
-"""incidents: closures and slowdowns served without retraining
-
-Revision ID: 0006
-Revises: 0005
-Create Date: 2026-12-17
-"""
-
-from __future__ import annotations
+"""Incidents: closures and slowdowns served without retraining (revision 0006, after 0005; 2026-12-17)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0006"
-down_revision = "0005"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0006", "0005"
 
 
 def upgrade() -> None:

@@ -1,19 +1,9 @@
-"""weights of latent driver types: scope "type"
-
-Revision ID: 0007
-Revises: 0006
-Create Date: 2026-12-17
-"""
-
-from __future__ import annotations
+"""Weights of latent driver types: scope "type" (revision 0007, after 0006; 2026-12-17)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0007"
-down_revision = "0006"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0007", "0006"
 
 
 def upgrade() -> None:

@@ -1,19 +1,9 @@
-"""weights of drivers described by their attributes: scope "attribute"
-
-Revision ID: 0008
-Revises: 0007
-Create Date: 2026-12-17
-"""
-
-from __future__ import annotations
+"""Weights of drivers described by their attributes: scope "attribute" (revision 0008, after 0007; 2026-12-17)."""
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0008"
-down_revision = "0007"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0008", "0007"
 
 
 def upgrade() -> None:

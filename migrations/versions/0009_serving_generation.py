@@ -1,8 +1,5 @@
-"""serving_generation: one counter that every write to what serving resolves from raises
-
-Revision ID: 0009
-Revises: 0008
-Create Date: 2026-12-17
+"""serving_generation: one counter that every write to what serving resolves from raises (revision 0009,
+after 0008; 2026-12-17).
 
 API processes cache their key lookups, weights pointers, travel-time and incident rows, and check one counter
 per request instead of querying each (issue 19). Triggers raise it on every insert, update and delete of the
@@ -11,15 +8,10 @@ transaction. On SQLite a batch migration that recreates one of these tables drop
 migration must create them again (``tests/app/db/test_migrations.py`` checks that every table has them).
 """
 
-from __future__ import annotations
-
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0009"
-down_revision = "0008"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0009", "0008"
 
 #: the tables serving resolves a request from (the key, the user's weights, durations, incidents, networks)
 WATCHED = ("api_keys", "users", "active_weights", "travel_times", "incidents", "networks")

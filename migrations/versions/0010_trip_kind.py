@@ -1,19 +1,11 @@
-"""a trip's kind: a whole trip, or a piece of one seen between entering and leaving the map
-
-Revision ID: 0010
-Revises: 0009
-Create Date: 2026-12-24
+"""A trip's kind: a whole trip, or a piece of one seen between entering and leaving the map
+(revision 0010, after 0009; 2026-12-24).
 """
-
-from __future__ import annotations
 
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0010"
-down_revision = "0009"
-branch_labels = None
-depends_on = None
+revision, down_revision = "0010", "0009"
 
 
 def upgrade() -> None:

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -14,15 +13,10 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.servers import free_port
 from tests.conftest import REPO
 
 ENTRYPOINT = REPO / "docker" / "entrypoint.sh"
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _environment(data_dir: Path, port: int) -> dict[str, str]:
@@ -33,7 +27,7 @@ def _environment(data_dir: Path, port: int) -> dict[str, str]:
 
 @pytest.mark.skipif(shutil.which("sh") is None, reason="the entrypoint is a POSIX shell script")
 def test_with_no_command_the_image_builds_the_demo_once_and_serves_it(tmp_path):
-    port = _free_port()
+    port = free_port()
     env = _environment(tmp_path, port)
     server = subprocess.Popen(["sh", str(ENTRYPOINT)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -86,7 +80,7 @@ def test_the_deploy_script_brings_up_a_city_with_its_key_as_compose_would(tmp_pa
     from tests.conftest import _fresh_postgres
 
     url, drop = _fresh_postgres(base)
-    port, pids = _free_port(), tmp_path / "pids"
+    port, pids = free_port(), tmp_path / "pids"
     shim = REPO / "tests" / "app" / "compose_outside_docker.py"
     env = {**_environment(tmp_path / "data", port), "PROCAB_COMPOSE": f"{sys.executable} {shim}",
            "SHIM_DATABASE_URL": url, "SHIM_DATA_DIR": str(tmp_path / "data"), "SHIM_PORT": str(port),

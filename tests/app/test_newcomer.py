@@ -11,7 +11,6 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -19,19 +18,12 @@ from typing import Any
 
 import pytest
 
+from benchmarks.servers import free_port, wait_until_ok
 from tests.conftest import REPO
 
 pytestmark = pytest.mark.skipif(
     shutil.which("bash") is None or shutil.which("curl") is None, reason="the README's calls are curl in a shell"
 )
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def readme_calls() -> tuple[str, list[str]]:
@@ -78,7 +70,7 @@ class Newcomer:
 @pytest.fixture(scope="module")
 def newcomer(tmp_path_factory):
     data_dir: Path = tmp_path_factory.mktemp("newcomer")
-    port = _free_port()
+    port = free_port()
     path = f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"  # the venv's procab
     env = {**os.environ, "PATH": path, "PROCAB_DATA_DIR": str(data_dir)}
     demo = subprocess.run(["procab", "demo", "--port", str(port)], env=env, capture_output=True, text=True,
@@ -90,17 +82,7 @@ def newcomer(tmp_path_factory):
         ["procab", "serve", "--port", str(port)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
     try:
-        deadline = time.monotonic() + 240
-        while True:
-            assert server.poll() is None, server.stderr.read().decode() if server.stderr else "the server exited"
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/readyz", timeout=5) as answer:
-                    if answer.status == 200:
-                        break
-            except OSError:
-                pass
-            assert time.monotonic() < deadline, "not ready in 240 s"
-            time.sleep(0.5)
+        wait_until_ok(f"http://127.0.0.1:{port}/readyz", server, 240, poll_s=0.5)
         yield Newcomer(port, admin.group(1), env)
     finally:
         server.terminate()

@@ -24,9 +24,10 @@ from sqlalchemy import create_engine, select
 from sqlalchemy.engine import make_url
 
 from app.db.tables import LivePoint
+from benchmarks.servers import free_port, wait_until_ok
 from tests.app.api.conftest import build_world
-from tests.app.api.test_served import free_port
 from tests.conftest import REPO, _fresh_postgres
+from tests.reliability.streams import PointStreams
 
 TRIPS = 4
 OUTAGE_S = 4.0
@@ -121,48 +122,25 @@ def test_requests_fail_fast_with_503_while_the_database_is_away_and_recover_with
     )  # fmt: skip
     statuses: Counter[tuple[int, str]] = Counter()
     slowest = [0.0]
-    acknowledged: dict[str, dict[int, tuple[float, float, float]]] = {}
     successes: list[float] = []  # monotonic times of 2xx answers
-    lock, stop = threading.Lock(), threading.Event()
+    lock = threading.Lock()
 
-    def record(response: httpx.Response, took: float) -> None:
-        code = response.json().get("code", "") if response.status_code >= 400 else ""
+    def record(response: httpx.Response | None, took: float) -> None:
+        status = 0 if response is None else response.status_code  # 0: the connection failed
+        code = response.json().get("code", "") if response is not None and status >= 400 else ""
         with lock:
-            statuses[(response.status_code, code)] += 1
+            statuses[(status, code)] += 1
             slowest[0] = max(slowest[0], took)
-            if response.status_code < 300:
+            if 200 <= status < 300:
                 successes.append(time.monotonic())
 
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert server.poll() is None and time.monotonic() < deadline, "the server did not become ready"
-            time.sleep(0.2)
-        with httpx.Client(base_url=base, headers=world.headers(), timeout=30) as http:
-            trip_ids = [http.post("/v1/trips", json={"user_id": world.user}).json()["trip_id"] for _ in range(TRIPS)]
-        points = world.timed_points(world.fresh_trips[0])
+    points = world.timed_points(world.fresh_trips[0])
+    streams = PointStreams(base, world.headers(), world.user, points, on_answer=record)
+    stop = streams.stop
 
-        def stream(trip_id: str) -> None:
-            with httpx.Client(base_url=base, headers=world.headers(), timeout=30) as http:
-                seq = 0
-                while not stop.is_set():
-                    lon, lat, t = points[seq % len(points)]
-                    point = (lon, lat, t + 15.0 * len(points) * (seq // len(points)))
-                    body = {"points": [{"seq": seq, "lon": point[0], "lat": point[1], "t": point[2]}]}
-                    began = time.perf_counter()
-                    response = http.post(f"/v1/trips/{trip_id}/points", json=body)
-                    record(response, time.perf_counter() - began)
-                    if response.status_code == 200:
-                        with lock:
-                            acknowledged.setdefault(trip_id, {})[seq] = point
-                        seq += 1
-                    else:  # not acknowledged: the same point again, after a moment
-                        time.sleep(0.2)
+    try:
+        wait_until_ok(f"{base}/readyz", server, 120, poll_s=0.2)
+        streams.start(TRIPS)
 
         def routes() -> None:
             segments = world.fresh_trips[1]
@@ -175,8 +153,7 @@ def test_requests_fail_fast_with_503_while_the_database_is_away_and_recover_with
                     record(http.get("/v1/routes", params=params), time.perf_counter() - began)
                     time.sleep(0.05)
 
-        threads = [threading.Thread(target=stream, args=(t,), daemon=True) for t in trip_ids]
-        threads.append(threading.Thread(target=routes, daemon=True))
+        threads = [threading.Thread(target=routes, daemon=True)]
         for thread in threads:
             thread.start()
         time.sleep(2.0)
@@ -201,11 +178,11 @@ def test_requests_fail_fast_with_503_while_the_database_is_away_and_recover_with
         with lock:
             recovered = next((t for t in successes if t > back), None)
         time.sleep(2.0)
-        stop.set()
+        streams.finish()
         for thread in threads:
             thread.join(timeout=30)
     finally:
-        stop.set()
+        streams.finish()
         proxy.restore()
         server.terminate()
         server.wait(timeout=30)
@@ -218,17 +195,10 @@ def test_requests_fail_fast_with_503_while_the_database_is_away_and_recover_with
     engine = create_engine(direct)
     try:
         with engine.connect() as connection:
-            for trip_id, sent in acknowledged.items():
-                rows = connection.execute(
-                    select(LivePoint.seq, LivePoint.lon, LivePoint.lat, LivePoint.t).where(LivePoint.trip_id == trip_id)
-                ).all()
-                stored = {seq: (lon, lat, t) for seq, lon, lat, t in rows}
-                assert len(rows) == len(stored)
-                for seq, point in sent.items():
-                    assert stored.get(seq) == point, (trip_id, seq)
+            streams.assert_all_stored(connection)
     finally:
         engine.dispose()
-    assert sum(len(v) for v in acknowledged.values()) > TRIPS * 5
+    assert streams.total > TRIPS * 5
 
 
 def test_a_full_disk_on_sqlite_is_a_503_that_says_so_and_the_database_stays_intact(tmp_path):

@@ -11,16 +11,15 @@ import fcntl
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+
+from benchmarks.servers import free_port, wait_until_ok
 
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(os.environ.get("PROCAB_TEST_ARTIFACTS", REPO / "test-artifacts"))
@@ -52,12 +51,6 @@ def ensure_chromium() -> str:
     return found
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _procab(*args: str, env: dict[str, str], **kwargs) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-c", "from app.cli import main; main()", *args], env=env, text=True, **kwargs
@@ -78,7 +71,7 @@ def served_demo(tmp_path_factory) -> Iterator[ServedDemo]:
     """What ``make run`` does: ``procab demo`` into a fresh data directory, then ``procab serve`` on a free
     port, as real processes; the page address and the example trip are read from what the demo printed."""
     data_dir = tmp_path_factory.mktemp("demo")
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "PROCAB_DATA_DIR": str(data_dir)}
     demo = _procab("demo", "--port", str(port), env=env, capture_output=True, timeout=600)
     assert demo.returncode == 0, demo.stderr[-2000:]
@@ -94,16 +87,7 @@ def served_demo(tmp_path_factory) -> Iterator[ServedDemo]:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                with urllib.request.urlopen(f"{base}/healthz", timeout=2):
-                    break
-            except OSError:
-                if server.poll() is not None or time.monotonic() > deadline:
-                    said = server.stderr.read() if server.stderr else ""
-                    raise AssertionError(f"procab serve did not start: {said}") from None
-                time.sleep(0.3)
+        wait_until_ok(f"{base}/healthz", server, 60, poll_s=0.3)
         values = [float(v) for v in example.groups()]
         yield ServedDemo(base, address.group(1), (values[0], values[1]), (values[2], values[3]), demo.stdout)
     finally:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from app.db.tables import Network
-from app.services.predictor import Predictor
+from app.services.predictor import CacheLimits, Predictor
 from app.services.registry import LANDMARKS, OWN_LANDMARKS_AFTER, OWN_LANDMARKS_SHARE
 from models.network.planning import RoutePlanner
 
@@ -101,7 +101,7 @@ def test_a_row_that_routes_often_builds_landmarks_of_its_own_and_routes_alike(wo
 def test_own_landmarks_stay_within_their_share_of_the_weights_cache(world):
     # A cache so small that a quarter of it holds no landmark set: the row keeps the lent ones, and counts again.
     rows = world.network.n_segments * 2 * LANDMARKS * 8 / OWN_LANDMARKS_SHARE / 2**20
-    predictor = Predictor(world.data_dir, weights_memory_mb=0.9 * rows)
+    predictor = Predictor(world.data_dir, CacheLimits(weights_memory_mb=0.9 * rows))
     with world.factory() as session:
         network = session.get(Network, world.network_id)
         user = predictor.registry.resolve(session, network, world.user)

@@ -4,7 +4,7 @@ route sums (``LiveAnswer``) and answers exactly as a server that computes everyt
 from __future__ import annotations
 
 from app.db.tables import Network
-from app.services.predictor import LiveUpdate, Predictor
+from app.services.predictor import CacheLimits, LiveUpdate, Predictor
 
 
 def _answer(update: LiveUpdate) -> dict:
@@ -59,7 +59,7 @@ def test_live_trips_are_held_within_their_memory_cap_and_rebuilt_when_dropped(wo
         points = world.timed_points(segments)
         trips[name] = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(points[: len(points) // 2])]
     m = world.network.n_segments
-    roomy, tight = Predictor(world.data_dir), Predictor(world.data_dir, live_memory_mb=(5 * m * 8) / 2**20)
+    roomy, tight = Predictor(world.data_dir), Predictor(world.data_dir, CacheLimits(live_memory_mb=(5 * m * 8) / 2**20))
     with world.factory() as session:
         network = session.get(Network, world.network_id)
         answers = {}

@@ -13,7 +13,7 @@ import pytest
 import uvicorn
 
 from app.api import protocol
-from tests.app.api.test_served import free_port
+from benchmarks.servers import free_port
 
 DEADLINE_S = 0.5
 

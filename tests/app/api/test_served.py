@@ -4,24 +4,17 @@ OpenAPI document."""
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
-import time
 from unittest.mock import ANY
 
 import httpx
 import numpy as np
 
 from app.api.openapi import render
+from benchmarks.servers import free_port, wait_until_ok
 from tests.app.api.conftest import build_world
 from tests.conftest import REPO
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_openapi_document_is_up_to_date():
@@ -70,15 +63,7 @@ def test_two_uvicorn_workers_serve_a_live_trip_point_by_point(tmp_path):
     base = f"http://127.0.0.1:{port}"
     try:
         with httpx.Client(base_url=base, headers=world.headers(world.client_key), timeout=30) as http:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if http.get("/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                assert server.poll() is None and time.monotonic() < deadline, "the server did not come up"
-                time.sleep(0.2)
+            wait_until_ok(f"{base}/readyz", server, 60, poll_s=0.2)
             trip = world.fresh_trips[0]
             points = world.timed_points(trip)
             trip_id = http.post("/v1/trips", json={"user_id": world.user}).json()["trip_id"]

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -18,6 +17,7 @@ from pathlib import Path
 import httpx
 import pytest
 
+from benchmarks.servers import free_port, wait_until_ok
 from tests.conftest import REPO, _fresh_postgres
 
 RUN = [sys.executable, "-c", "from app.cli import main; main()"]
@@ -42,26 +42,13 @@ def previous_release(tmp_path_factory):
         subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(folder)], capture_output=True)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _serve(cwd: Path, env: dict[str, str]) -> tuple[subprocess.Popen, str]:
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([*RUN, "serve", "--port", str(port)], cwd=cwd, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)  # fmt: skip
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 180
-    while True:
-        try:
-            if httpx.get(f"{base}/readyz", timeout=5).status_code == 200:
-                return server, base
-        except httpx.TransportError:
-            pass
-        assert server.poll() is None and time.monotonic() < deadline, "the server did not become ready"
-        time.sleep(0.3)
+    wait_until_ok(f"{base}/readyz", server, 180, poll_s=0.3)
+    return server, base
 
 
 @pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
