@@ -75,14 +75,14 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
     # a request's CPU under live-trip load (benchmarks/api.py measures it).
     engine = make_engine(url, pool_size=settings.request_threads + POOL_SPARE)
     metrics = Metrics()
-    limits = CacheLimits(
+    cache_limits = CacheLimits(
         weights_memory_mb=settings.weights_cache_mb,
         networks_memory_mb=settings.networks_cache_mb,
         network_wait_s=settings.network_load_wait_s,
         live_memory_mb=settings.live_trips_cache_mb,
         pretouch=pretouch,
     )
-    predictor = Predictor(settings.data_dir, limits, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
+    predictor = Predictor(settings.data_dir, cache_limits, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
     metrics.watch_caches(predictor.cache_sizes)
     metrics.watch_gc()
     metrics.watch_database(engine)
