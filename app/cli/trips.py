@@ -16,7 +16,7 @@ from app.db import queries
 from app.db.engine import transaction
 from app.io.artifacts import load_network
 from app.io.traces import FORMATS, KIND_TAG, PIECE, TRIP, read_traces, summarise_errors
-from app.matching import match_traces
+from app.matching import match_traces, trips_to_store
 from models.errors import ProcabError
 
 trips_cli = typer.Typer(no_args_is_help=True, help="GPS trips: read, map-match, store.")
@@ -50,7 +50,7 @@ def trips_import(
     result = read_traces(file, choice(fmt, Literal["porto", "gpx", "csv", "geojson", "cabspotting"]), user)
     stages(f"matching {len(result.traces):,} traces onto {network} ({artifact.network.n_segments:,} segments)")
     new_trips: list[queries.NewTrip] = []
-    unmatched, unowned, whole, points = 0, 0, 0, 0
+    unmatched, unowned, whole, points, matched_traces, broken_off = 0, 0, 0, 0, 0, 0
     started = time.perf_counter()
     matches = tqdm(
         match_traces(artifact.network, result.traces, workers=workers),
@@ -67,18 +67,11 @@ def trips_import(
             unowned += 1
             continue
         whole += matched.breaks == 0
-        new_trips.append(
-            queries.NewTrip(
-                user=trace.user,
-                external_id=trace.trip,
-                source=fmt,
-                points=[[float(x), float(y), None if t != t else float(t)] for x, y, t in trace.points],
-                segment_path=[int(s) for s in matched.segments],
-                matched_share=round(float(matched.matched_share), 4),
-                breaks=matched.breaks,
-                kind=PIECE if trace.tags.get(KIND_TAG) == PIECE else TRIP,
-            )
-        )
+        kind = PIECE if trace.tags.get(KIND_TAG) == PIECE else TRIP
+        stored = trips_to_store(trace, matched, user=trace.user, external_id=trace.trip, source=fmt, kind=kind)
+        matched_traces += bool(stored)
+        broken_off += max(len(stored) - 1, 0)
+        new_trips.extend(stored)
     elapsed = max(time.perf_counter() - started, 1e-9)
     stages("storing")
     with transaction(factory) as session:
@@ -89,8 +82,10 @@ def trips_import(
         f"read       {len(result.traces) + len(result.errors):,} trips: {len(result.traces):,} readable, "
         f"{len(result.errors):,} rejected"
     )
-    typer.echo(f"matched    {len(new_trips):,} trips ({whole:,} without a break), {unmatched:,} entirely off the map")
-    pieces = sum(t.kind == PIECE for t in new_trips)
+    typer.echo(f"matched    {matched_traces:,} trips ({whole:,} without a break), {unmatched:,} entirely off the map")
+    pieces = sum(t.kind == PIECE for t in new_trips) - broken_off
+    if broken_off:
+        typer.echo(f"broken     {broken_off:,} more pieces where traces break (stored for route learning only)")
     if pieces:
         typer.echo(f"pieces     {pieces:,} of them leave the map (stored for route learning, not as destinations)")
     if unowned:

@@ -21,6 +21,8 @@ from sqlalchemy.orm import Session
 
 from app.db import queries
 from app.db.tables import Network
+from app.io.traces import TRIP
+from app.matching import trips_to_store
 from app.services.cache import LRU
 from app.services.destinations import ETA_PLACES, Destinations, EndingChance, NextTurns
 from app.services.registry import Registry, Resolved, ServedNetwork
@@ -317,7 +319,8 @@ class LiveTrips:
         self, session: Session, served: ServedNetwork, network: Network, trip: queries.FoundTrip, *, keep: bool
     ) -> int | None:
         """End a live trip in the caller's transaction: with ``keep``, its points map-matched as a whole and stored
-        as a trip for training (when they match two segments or more). Returns the stored trip's id."""
+        as a trip for training (when they match two segments or more; the pieces of a trace that broke as
+        pieces, ``app.matching.trips_to_store``). Returns the stored trip's id."""
         points = queries.live_points(session, trip_id=trip.id)
         stored_id = trip.stored_trip_id
         if keep and len(points) >= 2:
@@ -327,16 +330,8 @@ class LiveTrips:
                 matched = matcher.match(trace)
             if matched.segments.shape[0] >= 2:
                 external_id = f"live-{trip.id}"
-                stored = queries.NewTrip(
-                    user=trip.user,
-                    external_id=external_id,
-                    source="live",
-                    points=[[float(x), float(y), float(t)] for x, y, t in trace.points],
-                    segment_path=[int(s) for s in matched.segments],
-                    matched_share=round(float(matched.matched_share), 4),
-                    breaks=matched.breaks,
-                )
-                queries.add_trips(session, network=network, trips=[stored])
+                kept = trips_to_store(trace, matched, user=trip.user, external_id=external_id, source="live", kind=TRIP)
+                queries.add_trips(session, network=network, trips=kept)
                 stored_id = queries.trip_id_of(session, network_id=network.id, user=trip.user, external_id=external_id)
         queries.end_live_trip(session, trip_id=trip.id, stored_trip_id=stored_id)
         self.forget([trip.id])

@@ -7,10 +7,13 @@ distance| between consecutive points (β = ``beta_m``), with route distances fro
 searches on the turn graph (compiled). Viterbi picks the most likely sequence.
 
 What real traces do is handled: points closer than 2σ to the last kept point are dropped (standing still,
-as Newson & Krumm do); points with no candidate (off the map, outliers beyond the radius) are skipped; a
+as Newson & Krumm do); a stop — timed fixes that stay near their mean for a while, however the parked phone's
+fix drifts and jumps — is one place on the route, its fixes standing still until the trace leaves it
+(``MapMatcher._in_stop``); points with no candidate (off the map, outliers beyond the radius) are skipped; a
 point no previous state can reach is first tried as an outlier (the next point must then connect to the
-state before it), and otherwise the trace is split into pieces there; U-turns inside a segment go round
-through the turn graph. ``OnlineMatcher`` runs the same recursion one point at a time (bounded work per
+state before it), and points out of reach are held until a later point rejoins the piece — the trace breaks
+only where they go on far away, or leave the map far away; U-turns inside a segment go round through the
+turn graph. ``OnlineMatcher`` runs the same recursion one point at a time (bounded work per
 point) and agrees with the batch result when the trip ends.
 """
 
@@ -52,15 +55,28 @@ class MatcherConfig:
     #: a point up to this far *behind* the previous one on the same segment is the same place (a stopped
     #: car's GPS drifting back), reached by a route of 0 m, not by a loop round the block
     backtrack_m: float = 50.0
-    #: a trace that runs off the map for at least ``off_map_break_points`` points in a row and farther than
-    #: ``off_map_break_m`` along them breaks there, instead of being glued by whatever route joins its ends
-    #: on the roads the extract has (a point or two off the map is an outlier, not a run)
+    #: a trace that runs off the map for at least ``off_map_break_points`` points in a row and reaches farther
+    #: than ``off_map_break_m`` from the last point matched breaks there, instead of being glued by whatever
+    #: route joins its ends on the roads the extract has; a run that stays nearer (a car park, a lane the map
+    #: lacks, the fix wandering off the road) rejoins the piece where the trace comes back
     off_map_break_m: float = 400.0
     off_map_break_points: int = 3
-    #: up to this many points in a row that no state can reach are held as outliers: a GPS glitch that jumps
-    #: kilometres away and back (the point after them is out of a car's reach from them, but reachable from
-    #: before them). Points out of reach that go on together (a gap in the data) break the trace.
+    #: up to this many points in a row that no state can reach are outliers whatever follows: a GPS glitch
+    #: that jumps kilometres away and back. Beyond it, points out of reach are held while a later point may
+    #: still rejoin the piece; the trace breaks when they go on together farther than ``off_map_break_m``
+    #: from the last point matched (a gap in the data), or when more than ``max_held_points`` are held.
     max_outlier_run: int = 3
+    max_held_points: int = 120
+    #: held points that no later point rejoins from the last one matched may rejoin from up to this many
+    #: matched points back, those becoming outliers (fixes in a car park beside another road, snapped to it)
+    rewind_layers: int = 8
+    #: a stop: timed fixes that stay within ``stop_radius_m`` of their mean for ``stop_after_s`` are one place
+    #: (the stop's first matched point), and its fixes stand still until the trace leaves — fixes outside the
+    #: radius for ``stop_leave_s``, or one farther than three radii. Multipath jumps shorter than that, and
+    #: a car park off the map within the radius, stay part of the stop.
+    stop_radius_m: float = 60.0
+    stop_after_s: float = 30.0
+    stop_leave_s: float = 10.0
     #: once a piece holds this many points, the start that every way back agrees on is decoded and its
     #: Viterbi layers are dropped (exact: see ``MapMatcher._settle``), so memory stays bounded on any length
     settle_after: int = 256
@@ -266,45 +282,62 @@ class MapMatcher:
         state = _RunState()
         for i in range(trace.n_points):
             self._feed(i, xy[i], times[i], state, layers)
-        if len(state.pending) >= 2:  # the trace ends on points out of reach of the rest: a piece of their own
-            self._flush_pending(state, layers)
+        self._end(state, layers)
         return self._finish(trace.n_points, layers, state)
+
+    def _end(self, state: _RunState, layers: list[list[_Layer]]) -> None:
+        """The trace ends: fixes held in a stop stood still; points out of reach that went on far away are a
+        piece of their own, nearer ones outliers."""
+        state.stationary += len(state.held)
+        state.held = []
+        last = state.last
+        if len(state.pending) >= 2 and last is not None and self._far(state.pending[-1], last):
+            self._flush_pending(state, layers)
+
+    def _far(self, layer: _Layer, last: _Layer) -> bool:
+        """Whether a point out of reach is too far from the last point matched to be a detour from it."""
+        return _distance_xy(layer.point_xy, last.point_xy) > self.config.off_map_break_m
 
     def _feed(self, i: int, point_xy: list[float], time: float, state: _RunState, layers: list[list[_Layer]]) -> None:
         """Process point i (batch and online matching share this): bounded work — at most
-        2 × max_candidates bounded searches."""
+        2 × max_candidates bounded searches, and a stop's held fixes once when the trace leaves it."""
+        if time == time and state.last is not None and self._in_stop(i, point_xy, time, state, layers):
+            return
         cfg = self.config
         last = state.last
         if last is not None and _distance_xy(point_xy, last.point_xy) < 2.0 * cfg.sigma_m:
             state.stationary += 1
             return
-        step = _distance_xy(point_xy, state.last_xy) if state.last_xy is not None else 0.0
-        state.last_xy = point_xy
         layer = self._layer(i, point_xy, time)
         if layer is None:
             state.off_map += 1
             state.off_map_points.append(i)
-            state.off_map_run_m += step
             state.off_map_run_points += 1
+            if last is not None:
+                state.off_map_reach_m = max(state.off_map_reach_m, _distance_xy(point_xy, last.point_xy))
             return
-        off_map_run = state.off_map_run_m + step if state.off_map_run_points >= cfg.off_map_break_points else 0.0
-        state.off_map_run_m, state.off_map_run_points = 0.0, 0
+        off_map_far = (
+            state.off_map_run_points >= cfg.off_map_break_points and state.off_map_reach_m > cfg.off_map_break_m
+        )
+        state.off_map_reach_m, state.off_map_run_points = 0.0, 0
         if last is None:
             layers.append([layer])
             state.last = layer
             return
-        if off_map_run > cfg.off_map_break_m:
-            # Back on the map after a long way off it: a new piece, not a guessed route between the two.
+        if off_map_far:
+            # Back on the map after going far off it: a new piece, not a guessed route between the two.
             state.pending.clear()  # stay counted as outliers
             self._break(state, last, layer)
             layers.append([layer])
             state.last = layer
             return
-        if len(state.pending) >= 2 and self._continues(state.pending[-1], layer):
-            # The points out of reach go on together: a relocation (a gap in the data), not a glitch.
-            state.pending.append(layer)
+        pending = state.pending
+        if len(pending) >= 2 and self._far(pending[-1], last) and self._continues(pending[-1], layer):
+            # The points out of reach go on together far away: a relocation (a gap in the data), not a detour
+            # to come back from (however long ago the last point matched, and so however far a car could go).
+            pending.append(layer)
             state.outliers += 1
-            if len(state.pending) > cfg.max_outlier_run:
+            if len(pending) > cfg.max_outlier_run:
                 self._flush_pending(state, layers)
             return
         piece = layers[-1]
@@ -320,11 +353,33 @@ class MapMatcher:
             if len(piece) >= self.config.settle_after:
                 self._settle(state, layers)
             return
-        # Unreachable from the last points: an outlier unless the points after it cannot reach them either.
-        state.pending.append(layer)
+        # Unreachable from the last points: an outlier unless the points after it go on far away from them.
+        pending.append(layer)
         state.outliers += 1
-        if len(state.pending) > cfg.max_outlier_run:
-            self._flush_pending(state, layers)
+        if len(pending) > cfg.max_outlier_run:
+            if self._far(layer, last) or len(pending) > cfg.max_held_points:
+                self._flush_pending(state, layers)
+            else:
+                self._rewind(state, layers, layer)
+
+    def _rewind(self, state: _RunState, layers: list[list[_Layer]], layer: _Layer) -> bool:
+        """Points out of reach that stay near: rejoin ``layer`` (the latest of them) from up to
+        ``rewind_layers`` matched points back, those points and the other held ones becoming outliers; True if
+        it rejoined. The piece's last layers are dropped (exact, as for a stop) — never past a settled start
+        (``_settle`` keeps that many)."""
+        piece = layers[-1]
+        for k in range(1, min(self.config.rewind_layers, len(piece) - 1) + 1):
+            earlier = piece[-k - 1]
+            if self.step(earlier, layer, _distance_xy(layer.point_xy, earlier.point_xy)):
+                del piece[-k:]
+                state.outliers += k - 1  # the k dropped become outliers; ``layer`` is not one any more
+                piece.append(layer)
+                state.last = layer
+                state.pending.clear()
+                if len(piece) >= self.config.settle_after:
+                    self._settle(state, layers)
+                return True
+        return False
 
     def _continues(self, previous: _Layer, current: _Layer) -> bool:
         """Whether a car could drive from one point to the next in the time between (untimed: yes)."""
@@ -332,6 +387,79 @@ class MapMatcher:
         if elapsed != elapsed:
             return True
         return _distance_xy(current.point_xy, previous.point_xy) <= self.config.max_speed_mps * max(elapsed, 1.0)
+
+    def _in_stop(self, i: int, xy: list[float], time: float, state: _RunState, layers: list[list[_Layer]]) -> bool:
+        """Follow the stop the trace may be making; True when fix i stands still in one (or is held while the
+        trace may be leaving it), False when it is to be matched as usual.
+
+        A candidate stop is the mean of the fixes since it began. Fixes within ``stop_radius_m`` of it join
+        it; once it has lasted ``stop_after_s`` (three fixes at least) it is a stop (``_begin_stop``), and the
+        fixes within the radius after that stand still. The trace has left a candidate when it has been
+        outside the radius for ``stop_leave_s`` or is three radii away (a new candidate starts there, or
+        where it comes back); in a stop, the fixes outside are held until then, and stand still too if the
+        trace comes back sooner (a multipath jump), or are matched as usual if it has left."""
+        cfg = self.config
+        stop = state.stop
+        if stop is None:
+            state.stop = _Stop(i, time, xy)
+            return False
+        distance = _distance_xy(xy, stop.centre)
+        if distance <= cfg.stop_radius_m:
+            if not stop.dwelling and time - stop.outside_since >= cfg.stop_leave_s:
+                state.stop = _Stop(i, time, xy)  # the trace went away and came back: a new candidate
+                return False
+            stop.add(xy)
+            stop.outside_since = math.nan
+            if stop.dwelling:
+                state.stationary += 1 + len(state.held)  # the held fixes came back: the phone's jumps
+                state.held = []
+                return True
+            if stop.n >= 3 and time - stop.first_time >= cfg.stop_after_s:
+                self._begin_stop(stop, state, layers)
+                state.stationary += 1
+                return True
+            return False
+        if stop.outside_since != stop.outside_since:
+            stop.outside_since = time
+        left = distance > 3.0 * cfg.stop_radius_m or time - stop.outside_since >= cfg.stop_leave_s
+        if not stop.dwelling:
+            if left:
+                state.stop = _Stop(i, time, xy)
+            return False
+        if not left:
+            state.held.append((i, xy, time))
+            return True
+        # The trace has left the stop: the held fixes and this one are matched as usual, in order.
+        held, state.held, state.stop = [*state.held, (i, xy, time)], [], None
+        for j, point_xy, t in held:
+            self._feed(j, point_xy, t, state, layers)
+        return True
+
+    def _begin_stop(self, stop: _Stop, state: _RunState, layers: list[list[_Layer]]) -> None:
+        """The candidate is a stop: of its points matched so far, the one nearest its mean stands for it, and
+        what was kept of the stop after that one — matched points (the phone's drift and jumps), points held
+        out of reach, points off the map — stood still (dropping the last layers of a piece is exact:
+        Viterbi's forward pass never looked back at them)."""
+        stop.dwelling = True
+        first = stop.first_index
+        if layers:
+            piece = layers[-1]
+            inside = [k for k, layer in enumerate(piece) if layer.index >= first]
+            centre = stop.centre
+            place = min(inside, key=lambda k: _distance_xy(piece[k].point_xy, centre)) if inside else len(piece) - 1
+            state.stationary += len(piece) - place - 1
+            del piece[place + 1 :]
+            state.last = piece[place]
+        held = sum(1 for layer in state.pending if layer.index >= first)
+        state.outliers -= held
+        state.stationary += held
+        state.pending = [layer for layer in state.pending if layer.index < first]
+        off = len(state.off_map_points) - bisect.bisect_left(state.off_map_points, first)
+        if off:
+            del state.off_map_points[-off:]
+            state.off_map -= off
+            state.stationary += off
+            state.off_map_reach_m, state.off_map_run_points = 0.0, 0
 
     def _flush_pending(self, state: _RunState, layers: list[list[_Layer]]) -> None:
         """The held points out of reach were not a glitch (more of them in a row than ``max_outlier_run``, or
@@ -447,8 +575,15 @@ class MapMatcher:
         if not chains:
             return
         ((p, c),) = chains
+        # Keep ``rewind_layers`` layers after the settled start (``_rewind`` may drop them): walk back the chain.
+        while p > last - self.config.rewind_layers and p > 0:
+            layer = piece[p]
+            p, c = p - (2 if layer.back_skip[c] else 1), int(layer.back[c])
         if p <= 0:
             return
+        stop = state.stop
+        if stop is not None and not stop.dwelling and piece[p].index >= stop.first_index:
+            return  # the candidate stop may still become one and drop the layers after its place: later
         kept, chosen, skipped = self._backtrack(piece[: p + 1], c)
         prefix = state.settled.setdefault(len(layers) - 1, _Prefix())
         segments = self._assemble(kept, chosen)
@@ -537,10 +672,28 @@ class _RunState:
     breaks: int = 0
     break_points: list[Break] = field(default_factory=list)
     off_map_points: list[int] = field(default_factory=list)  # indices, ascending
-    last_xy: list[float] | None = None  # the previous point that was not standing still
-    off_map_run_m: float = 0.0  # metres along the trace through the points off the map since one on it
+    off_map_reach_m: float = 0.0  # farthest the points off the map since one on it are from the last matched
     off_map_run_points: int = 0  # how many points that run has
     settled: dict[int, _Prefix] = field(default_factory=dict)  # by piece position in the layers
+    stop: _Stop | None = None  # the stop the trace may be making (``MapMatcher._in_stop``)
+    held: list[tuple[int, list[float], float]] = field(default_factory=list)  # (index, xy, time) outside a stop
+
+
+class _Stop:
+    """A candidate stop: the mean of its fixes, when and where it began, since when the trace is outside it."""
+
+    __slots__ = ("centre", "dwelling", "first_index", "first_time", "n", "outside_since")
+
+    def __init__(self, index: int, time: float, xy: list[float]) -> None:
+        self.first_index, self.first_time = index, time
+        self.centre, self.n = list(xy), 1
+        self.outside_since = math.nan
+        self.dwelling = False
+
+    def add(self, xy: list[float]) -> None:
+        self.n += 1
+        self.centre[0] += (xy[0] - self.centre[0]) / self.n
+        self.centre[1] += (xy[1] - self.centre[1]) / self.n
 
 
 class OnlineMatcher:
@@ -592,8 +745,8 @@ class OnlineMatcher:
             settled=self._state.settled,
             last=self._state.last,
             pending=list(self._state.pending),
+            held=list(self._state.held),
         )
         layers = [list(piece) for piece in self._layers]
-        if len(state.pending) >= 2:  # as MapMatcher.match does at the end of a trace
-            self.matcher._flush_pending(state, layers)
+        self.matcher._end(state, layers)  # as MapMatcher.match does at the end of a trace
         return self.matcher._finish(self._count, layers, state)
