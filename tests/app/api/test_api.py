@@ -26,15 +26,21 @@ def od(world, k=0):
     return trip, lonlat(world, trip[0]), lonlat(world, trip[-1], end=True)
 
 
-def test_routes_are_connected_most_probable_first_and_personalised(world, client):
+def routes_between(world, client, **params):
+    """``GET /v1/routes`` between the first fresh trip's ends for the world's user (a 200): the answer."""
     _, origin, destination = od(world)
     response = client.get(
         "/v1/routes",
-        params={"origin": origin, "destination": destination, "user_id": world.user, "alternatives": 3},
+        params={"origin": origin, "destination": destination, "user_id": world.user, **params},
         headers=world.headers(world.client_key),
     )
     assert response.status_code == 200, response.text
-    body = response.json()
+    return response.json()
+
+
+def test_routes_are_connected_most_probable_first_and_personalised(world, client):
+    _, origin, destination = od(world)
+    body = routes_between(world, client, alternatives=3)
     assert body["weights"]["scope"] == "user" and body["weights"]["key"] == world.user
     routes = body["routes"]
     probabilities = [r["probability"] for r in routes]

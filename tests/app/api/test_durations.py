@@ -14,7 +14,7 @@ from models.timing.bands import TimeBands
 from models.timing.durations import DurationMoments, duration_features
 from models.timing.model import TravelTimes
 from models.timing.profiles import SpeedProfile
-from tests.app.api.test_api import od
+from tests.app.api.test_api import routes_between
 
 #: 2027-01-05 (a Tuesday) 08:00 and 03:00 UTC
 MORNING, NIGHT = 1799136000, 1799118000
@@ -50,19 +50,8 @@ def _store(world, moving_s):
         return row.id
 
 
-def _route(world, client, **params):
-    _, origin, destination = od(world)
-    response = client.get(
-        "/v1/routes",
-        params={"origin": origin, "destination": destination, "user_id": world.user, **params},
-        headers=world.headers(world.client_key),
-    )
-    assert response.status_code == 200, response.text
-    return response.json()
-
-
 def test_durations_are_posted_then_learned_by_band_with_intervals(world, client):
-    posted = _route(world, client, profile="fastest", depart_at=MORNING)
+    posted = routes_between(world, client, profile="fastest", depart_at=MORNING)
     assert posted["durations"] == {"source": "posted", "travel_times_id": None, "band": None, "depart_at": MORNING}
     (fast,) = posted["routes"]
     assert fast["duration_interval_s"] is None
@@ -76,7 +65,7 @@ def test_durations_are_posted_then_learned_by_band_with_intervals(world, client)
     inner = np.asarray(fast["segments"][1:-1])
     moving[inner, morning] *= 10.0
     row_id = _store(world, moving)
-    night = _route(world, client, profile="fastest", depart_at=NIGHT)
+    night = routes_between(world, client, profile="fastest", depart_at=NIGHT)
     assert night["durations"] == {
         "source": "learned",
         "travel_times_id": row_id,
@@ -88,13 +77,13 @@ def test_durations_are_posted_then_learned_by_band_with_intervals(world, client)
     assert abs(at_night["duration_s"] - fast["duration_s"]) <= 0.2 + 1e-6 * fast["duration_s"]
     low, high = at_night["duration_interval_s"]
     assert low < at_night["duration_s"] < high
-    later = _route(world, client, profile="fastest", depart_at=MORNING)
+    later = routes_between(world, client, profile="fastest", depart_at=MORNING)
     assert later["durations"]["band"] == "weekday morning"
     (in_morning,) = later["routes"]
     assert in_morning["segments"] != fast["segments"] and not set(in_morning["segments"][1:-1]) & set(inner.tolist())
     # Its duration is its own route's learned morning time: at least twice the posted one.
     assert in_morning["duration_s"] > 1.5 * fast["duration_s"]
-    personal = _route(world, client, depart_at=MORNING)
+    personal = routes_between(world, client, depart_at=MORNING)
     (route,) = personal["routes"]
     assert route["duration_interval_s"][0] < route["duration_s"] < route["duration_interval_s"][1]
 

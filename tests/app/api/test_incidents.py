@@ -8,18 +8,7 @@ import time
 import numpy as np
 
 from models.maxent.destinations import SegmentIndex
-from tests.app.api.test_api import od
-
-
-def _routes(world, client, **params):
-    _, origin, destination = od(world)
-    response = client.get(
-        "/v1/routes",
-        params={"origin": origin, "destination": destination, "user_id": world.user, **params},
-        headers=world.headers(world.client_key),
-    )
-    assert response.status_code == 200, response.text
-    return response.json()["routes"][0]
+from tests.app.api.test_api import od, routes_between
 
 
 def _busiest(world, client, route):
@@ -36,8 +25,8 @@ def _busiest(world, client, route):
 
 
 def test_a_closure_reroutes_at_once_and_its_expiry_restores(world, client):
-    before = _routes(world, client)
-    fastest_before = _routes(world, client, profile="fastest")
+    before = routes_between(world, client)["routes"][0]
+    fastest_before = routes_between(world, client, profile="fastest")["routes"][0]
     busiest = _busiest(world, client, before)
     ends = time.time() + 4.0
     created = client.post(
@@ -48,14 +37,14 @@ def test_a_closure_reroutes_at_once_and_its_expiry_restores(world, client):
     assert created.status_code == 201, created.text
     incident = created.json()
     assert incident["active"] and incident["segments"] == [busiest] and incident["kind"] == "closed"
-    during = _routes(world, client)
+    during = routes_between(world, client)["routes"][0]
     assert busiest not in during["segments"] and during["segments"] != before["segments"]
     if busiest in fastest_before["segments"]:
-        assert busiest not in _routes(world, client, profile="fastest")["segments"]
+        assert busiest not in routes_between(world, client, profile="fastest")["routes"][0]["segments"]
     listed = client.get("/v1/admin/incidents", headers=world.headers()).json()["incidents"]
     assert [i["id"] for i in listed if i["active"]] == [incident["id"]]
     time.sleep(max(ends - time.time(), 0.0) + 0.3)
-    after = _routes(world, client)
+    after = routes_between(world, client)["routes"][0]
     assert after["segments"] == before["segments"]
     assert client.get("/v1/admin/incidents", headers=world.headers()).json()["incidents"] == []
     ended = client.get("/v1/admin/incidents", params={"include_ended": True}, headers=world.headers()).json()
@@ -63,21 +52,21 @@ def test_a_closure_reroutes_at_once_and_its_expiry_restores(world, client):
 
 
 def test_a_slowdown_lengthens_durations_and_deleting_it_restores(world, client):
-    before = _routes(world, client, profile="fastest")
+    before = routes_between(world, client, profile="fastest")["routes"][0]
     inner = before["segments"][1:-1]
     created = client.post(
         "/v1/admin/incidents",
         json={"kind": "slow", "factor": 3.0, "where": {"segments": inner}, "ends_at": time.time() + 600},
         headers=world.headers(),
     ).json()
-    during = _routes(world, client, profile="fastest")
+    during = routes_between(world, client, profile="fastest")["routes"][0]
     if during["segments"] == before["segments"]:
         assert during["duration_s"] > 1.5 * before["duration_s"]
     else:  # another way became faster: still slower than before, faster than staying
         assert before["duration_s"] < during["duration_s"]
     assert client.delete(f"/v1/admin/incidents/{created['id']}", headers=world.headers()).status_code == 204
     assert client.get(f"/v1/admin/incidents/{created['id']}", headers=world.headers()).status_code == 404
-    again = _routes(world, client, profile="fastest")
+    again = routes_between(world, client, profile="fastest")["routes"][0]
     assert again["segments"] == before["segments"] and again["duration_s"] == before["duration_s"]
 
 
