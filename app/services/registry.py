@@ -293,6 +293,8 @@ class Registry:
             weigh=lambda row: row.nbytes,
             max_bytes=int(limits.weights_memory_mb * 2**20),
         )
+        #: the weights row served for each (network, scope, key): the row a retraining replaced is dropped
+        self._current_rows: dict[tuple[int, str, str], int] = {}
         self._residual_graphs: LRU[tuple[int, int], TurnGraph] = LRU(8, "residual_graph", on_cache_lookup)
         self._times: LRU[tuple[int, int | None, tuple[int, ...]], ServedTimes] = LRU(8, "travel_times", on_cache_lookup)
         self._effects: LRU[tuple[int, ...], IncidentEffect] = LRU(16, "incidents", on_cache_lookup)
@@ -443,7 +445,22 @@ class Registry:
             along = -(served.per_length_features @ theta)
             return ServedWeights(row.id, row.scope, row.scope_key, theta, factorising, planner, along, graph.ordering)
 
-        return self._weights.get_or_create(weights_id, build)
+        weights = self._weights.get_or_create(weights_id, build)
+        self._supersede(served, weights)
+        return weights
+
+    def _supersede(self, served: ServedNetwork, weights: ServedWeights) -> None:
+        """One version of each scope and key per network: once a retraining's row is served, the row it replaced
+        leaves this process's caches (with its incident variants; a request still holding it finishes with it),
+        instead of ageing out of the weights cache one retraining after another."""
+        key = (served.row_id, weights.scope, weights.scope_key)
+        previous = self._current_rows.get(key)
+        if previous == weights.weights_id:
+            return
+        self._current_rows[key] = weights.weights_id
+        if previous is not None:
+            self._weights.pop(previous)
+            self._incident_weights.pop_where(lambda row: row.weights_id == previous)
 
     def _row_graph(self, served: ServedNetwork, row: Weights, session: Session) -> TurnGraph:
         """The graph a weights row's θ goes with: the network's, with the per-segment residuals it was fitted on

@@ -235,3 +235,30 @@ def test_the_prior_follows_new_trips_by_reading_only_them_and_equals_a_fresh_bui
     assert reads[1::2] == [0, 0] and min(reads[::2]) > 0
     same_as_a_fresh_server()
     assert early > late
+
+
+def test_a_retrained_row_replaces_the_one_it_superseded_in_the_weights_cache(tmp_path):
+    """Once a retraining's rows are served, the rows they replaced leave the process's weights cache (one version
+    per scope and key), instead of ageing out of it one retraining after another."""
+    from app.jobs.executors import LocalExecutor
+    from app.jobs.worker import train_now
+    from tests.app.api.conftest import FAST, build_world
+
+    world = build_world(f"sqlite:///{tmp_path / 'procab.db'}", tmp_path)
+    predictor = Predictor(world.data_dir)
+
+    def served() -> tuple[int, int]:
+        with world.factory() as session:
+            network = session.get(Network, world.network_id)
+            own = predictor.registry.resolve(session, network, world.user).weights
+            everyone = predictor.registry.resolve(session, network, None).weights
+            assert own.scope == "user" and everyone.scope != "user"
+            return own.weights_id, everyone.weights_id
+
+    before = served()
+    train_now(world.factory, data_dir=world.data_dir, network_id=world.network_id, parameters=FAST,
+              executor=LocalExecutor(1))  # fmt: skip
+    after = served()
+    assert set(before).isdisjoint(after)
+    cached = set(predictor.registry._weights._items)
+    assert set(after) <= cached and cached.isdisjoint(before)
