@@ -54,7 +54,7 @@ LAYERS = {
     "models.errors": 0, "models.kernels": 1, "models.network": 2, "models.matching": 3, "models.timing": 3,
     "models.maxent": 4, "models.evaluation": 5,
     "app.settings": 10, "app.threads": 10, "app.memory": 10, "app.web": 10,
-    "app.db": 11, "app.io": 11, "app.matching": 11, "app.auth": 12, "app.catalog": 12,
+    "app.db": 11, "app.io": 11, "app.matching": 12, "app.auth": 12, "app.catalog": 12,
     "app.services": 13, "app.jobs": 13, "app.evaluation": 14, "app.api": 15, "app.demo": 16, "app.cli": 17,
 }  # fmt: skip
 
