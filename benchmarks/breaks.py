@@ -24,13 +24,10 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import REPO, report, shared_data
-from models.evaluation.drivers import sample_od_pairs
 from models.evaluation.metrics import route_match
-from models.evaluation.stops import Detour, Stop, drive_with_stops
+from models.evaluation.stops import Detour, Stop, drive_with_stops, drives_without_u_turns
 from models.matching.hmm import MapMatcher, MatcherConfig
 from models.matching.trace import Trace
-from models.network.features import travel_time_s
-from models.network.planning import RoutePlanner
 from models.network.roads import RoadNetwork
 from models.network.synthetic import synthetic_city
 
@@ -57,19 +54,6 @@ def _without_stops(network: RoadNetwork) -> MapMatcher:
     return MapMatcher(network, MatcherConfig(stop_after_s=float("inf"), max_held_points=default.max_outlier_run))
 
 
-def _drives(network: RoadNetwork, n: int, rng: np.random.Generator) -> list[np.ndarray]:
-    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
-    start, end = network.segment_start_node, network.segment_end_node
-    out = []
-    for origin, goal in sample_od_pairs(network, 4 * n, rng, min_distance_m=2500.0):
-        path = planner.route(int(origin), int(goal)).segments
-        if not np.any((start[path[1:]] == end[path[:-1]]) & (end[path[1:]] == start[path[:-1]])):  # no U-turn
-            out.append(path)
-        if len(out) == n:
-            break
-    return out
-
-
 def synthetic(matchers: dict[str, Matcher], drives: int) -> list[tuple[str, str]]:
     towns = {name: synthetic_city(2500, np.random.default_rng(41), block_m=b)[0]
              for name, b in (("dense", 110.0), ("sparse", 400.0))}  # fmt: skip
@@ -78,7 +62,8 @@ def synthetic(matchers: dict[str, Matcher], drives: int) -> list[tuple[str, str]
     for k, (title, town, events) in enumerate(CASES):
         network = towns[town]
         rng = np.random.default_rng(1000 + k)
-        traces = [(path, drive_with_stops(network, path, rng, **events)) for path in _drives(network, drives, rng)]
+        paths = drives_without_u_turns(network, drives, rng)
+        traces = [(path, drive_with_stops(network, path, rng, **events)) for path in paths]
         cells = []
         for label in matchers:
             matcher = built[(town, label)]

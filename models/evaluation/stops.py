@@ -19,7 +19,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from models.evaluation.drivers import sample_od_pairs
+from models.network.features import travel_time_s
 from models.network.geo import EARTH_RADIUS_M, haversine_m
+from models.network.planning import RoutePlanner
 from models.network.roads import RoadNetwork
 
 
@@ -43,6 +46,24 @@ class Detour:
 DRIFT_AR, DRIFT_STEP_M = 0.97, 2.0
 #: multipath: chance per second that a jump starts, its length (s) and its distance (m)
 JUMP_RATE, JUMP_SECONDS, JUMP_M = 0.03, (1, 8), (20.0, 80.0)
+
+
+def drives_without_u_turns(
+    network: RoadNetwork, n: int, rng: np.random.Generator, *, min_distance_m: float = 2500.0
+) -> list[NDArray[np.int64]]:
+    """Up to ``n`` fastest segment paths between random places at least ``min_distance_m`` apart, none turning
+    back on itself (at 1 Hz a U-turn's fixes out and back lie on each other: which carriageway a fix is on is a
+    guess, with or without a stop)."""
+    planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
+    start, end = network.segment_start_node, network.segment_end_node
+    out: list[NDArray[np.int64]] = []
+    for origin, goal in sample_od_pairs(network, 4 * n, rng, min_distance_m=min_distance_m):
+        path = planner.route(int(origin), int(goal)).segments
+        if not np.any((start[path[1:]] == end[path[:-1]]) & (end[path[1:]] == start[path[:-1]])):
+            out.append(path)
+            if len(out) == n:
+                break
+    return out
 
 
 def _parked_gps(n: int, rng: np.random.Generator) -> NDArray[np.float64]:

@@ -347,11 +347,7 @@ class MapMatcher:
         if self.step(last, layer, great_circle, before, great_circle_before) or (
             before is not None and self.step(last, layer, great_circle, before, great_circle_before, force_skip=True)
         ):
-            piece.append(layer)
-            state.last = layer
-            state.pending.clear()  # a burst of glitches that the trace came back from: outliers
-            if len(piece) >= self.config.settle_after:
-                self._settle(state, layers)
+            self._extend(state, layers, layer)  # a burst of glitches the trace came back from: outliers
             return
         # Unreachable from the last points: an outlier unless the points after it go on far away from them.
         pending.append(layer)
@@ -362,24 +358,29 @@ class MapMatcher:
             else:
                 self._rewind(state, layers, layer)
 
-    def _rewind(self, state: _RunState, layers: list[list[_Layer]], layer: _Layer) -> bool:
+    def _extend(self, state: _RunState, layers: list[list[_Layer]], layer: _Layer) -> None:
+        """``layer`` joins the current piece (its recursion step done): the points held out of reach before it
+        stay outliers, and the piece's agreed start is settled once it is long."""
+        piece = layers[-1]
+        piece.append(layer)
+        state.last = layer
+        state.pending.clear()
+        if len(piece) >= self.config.settle_after:
+            self._settle(state, layers)
+
+    def _rewind(self, state: _RunState, layers: list[list[_Layer]], layer: _Layer) -> None:
         """Points out of reach that stay near: rejoin ``layer`` (the latest of them) from up to
-        ``rewind_layers`` matched points back, those points and the other held ones becoming outliers; True if
-        it rejoined. The piece's last layers are dropped (exact, as for a stop) — never past a settled start
-        (``_settle`` keeps that many)."""
+        ``rewind_layers`` matched points back, those points and the other held ones becoming outliers. The
+        piece's last layers are dropped (exact, as for a stop) — never past a settled start (``_settle`` keeps
+        that many)."""
         piece = layers[-1]
         for k in range(1, min(self.config.rewind_layers, len(piece) - 1) + 1):
             earlier = piece[-k - 1]
             if self.step(earlier, layer, _distance_xy(layer.point_xy, earlier.point_xy)):
                 del piece[-k:]
                 state.outliers += k - 1  # the k dropped become outliers; ``layer`` is not one any more
-                piece.append(layer)
-                state.last = layer
-                state.pending.clear()
-                if len(piece) >= self.config.settle_after:
-                    self._settle(state, layers)
-                return True
-        return False
+                self._extend(state, layers, layer)
+                return
 
     def _continues(self, previous: _Layer, current: _Layer) -> bool:
         """Whether a car could drive from one point to the next in the time between (untimed: yes)."""

@@ -7,13 +7,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.evaluation.drivers import sample_od_pairs
 from models.evaluation.metrics import route_match
-from models.evaluation.stops import Detour, Stop, drive_with_stops
+from models.evaluation.stops import Detour, Stop, drive_with_stops, drives_without_u_turns
 from models.matching.hmm import MapMatcher, OnlineMatcher
 from models.matching.trace import Trace
-from models.network.features import travel_time_s
-from models.network.planning import RoutePlanner
 from models.network.synthetic import synthetic_city
 
 #: (town, what happens on the way): stops of 5, 15 and 45 minutes standing on the road in the default city (110 m
@@ -26,27 +23,12 @@ CASES = [
 ]
 
 
-def _drives(network, planner, n, rng):
-    """``n`` fastest paths of at least 2.5 km without a U-turn (at 1 Hz a U-turn's fixes out and back lie on
-    each other: which of the two carriageways a point is on is a guess, with or without a stop)."""
-    start, end = network.segment_start_node, network.segment_end_node
-    for origin, goal in sample_od_pairs(network, 4 * n, rng, min_distance_m=2500.0):
-        path = planner.route(int(origin), int(goal)).segments
-        if np.any((start[path[1:]] == end[path[:-1]]) & (end[path[1:]] == start[path[:-1]])):
-            continue
-        yield path
-        n -= 1
-        if n == 0:
-            return
-
-
 @pytest.fixture(scope="module")
 def towns():
     out = {}
     for name, block in (("dense", 110.0), ("sparse", 400.0)):
         network, _ = synthetic_city(2500, np.random.default_rng(41), block_m=block)
-        planner = RoutePlanner(network, travel_time_s(network)[network.turn_targets])
-        out[name] = (network, MapMatcher(network), planner)
+        out[name] = (network, MapMatcher(network))
     return out
 
 
@@ -56,10 +38,10 @@ def towns():
 def test_a_drive_through_a_long_stop_or_an_off_map_detour_is_one_piece_with_its_whole_path(towns, town, events):
     """One piece, batch and online identical, ≥ 99 % of the path's length on average, and on every drive as
     much of it as the same drive without the stop or detour recovers (the drive's ends are matched alike)."""
-    network, matcher, planner = towns[town]
+    network, matcher = towns[town]
     rng = np.random.default_rng(len(CASES) * 7 + CASES.index((town, events)))
     recovered = []
-    for path in _drives(network, planner, 4, rng):
+    for path in drives_without_u_turns(network, 4, rng):
         points = drive_with_stops(network, path, rng, **events)
         result = matcher.match(Trace("drive", points))
         assert result.breaks == 0 and len(result.pieces) == 1, result.break_points
