@@ -29,7 +29,7 @@ from numpy.typing import NDArray
 
 from models.matching.candidates import SegmentGeometryIndex
 from models.matching.trace import Trace
-from models.matching.viterbi import extend_layer, glue_path
+from models.matching.viterbi import Candidates, Roads, extend_layer, glue_path, workspace
 from models.network.roads import RoadNetwork
 
 # Defaults chosen on the Porto taxi trips (15 s sampling, urban canyons; docs/evaluation.md).
@@ -170,6 +170,10 @@ class _Layer:
         self.time = time
         self.point_xy = point_xy  # [x, y] local metres (Python floats: distances between points are scalar work)
 
+    def candidates(self) -> Candidates:
+        """The layer's candidates and their current scores, as the compiled Viterbi step takes them."""
+        return Candidates(self.segments, self.offsets, self.projected, self.score)
+
 
 _NO_BACK = np.zeros(0, dtype=np.int64)
 _NO_SKIP = np.zeros(0, dtype=bool)
@@ -183,15 +187,9 @@ class MapMatcher:
         self.network = network
         self.config = config or MatcherConfig()
         self.index = SegmentGeometryIndex(network)
-        m = network.n_segments
-        self._distance = np.zeros(m)
-        self._stamp = np.zeros(m, dtype=np.int64)
-        self._target_of = np.zeros(m, dtype=np.int64)
-        self._predecessor = np.zeros(m, dtype=np.int64)
-        self._end_xy = np.ascontiguousarray(self.index.to_xy(network.node_lonlat[network.segment_end_node]))
-        self._heap_keys = np.empty(network.n_turns + 1)
-        self._heap_items = np.empty(network.n_turns + 1, dtype=np.int64)
-        self._generation = 0
+        end_xy = np.ascontiguousarray(self.index.to_xy(network.node_lonlat[network.segment_end_node]))
+        self._roads = Roads(network.turn_offsets, network.turn_targets, network.length_m, end_xy)
+        self._work = workspace(network.n_segments, network.n_turns)
 
     # -- the HMM pieces -------------------------------------------------------------------------------------
     def _bound(self, previous: _Layer, current: _Layer, great_circle: float) -> float:
@@ -234,21 +232,12 @@ class MapMatcher:
             return True
         use_before = before is not None and (previous.suspicious or force_skip)
         skipped = before if use_before and before is not None else _NO_LAYER
-        score, back, back_skip, incoming, feasible, self._generation = extend_layer(
-            self.network.turn_offsets,
-            self.network.turn_targets,
-            self.network.length_m,
-            self._end_xy,
-            previous.segments,
-            previous.offsets,
-            previous.score,
-            skipped.segments,
-            skipped.offsets,
-            skipped.score,
-            current.segments,
-            current.offsets,
-            current.projected,
-            current.score,
+        score, back, back_skip, incoming, feasible = extend_layer(
+            self._roads,
+            self._work,
+            previous.candidates(),
+            skipped.candidates(),
+            current.candidates(),
             great_circle,
             self._bound(previous, current, great_circle),
             great_circle_before,
@@ -256,12 +245,6 @@ class MapMatcher:
             self.config.beta_m,
             self.config.backtrack_m,
             self.config.outlier_log_penalty,
-            self._distance,
-            self._stamp,
-            self._target_of,
-            self._heap_keys,
-            self._heap_items,
-            self._generation,
         )
         if not feasible:
             return False
@@ -517,22 +500,15 @@ class MapMatcher:
         """The connected segment path through the chosen candidates of kept layers (``glue_path``; the
         route bound gets 10 km of slack: these points are known to connect)."""
         cfg = self.config
-        path, self._generation = glue_path(
-            self.network.turn_offsets,
-            self.network.turn_targets,
-            self.network.length_m,
+        path = glue_path(
+            self._roads,
+            self._work,
             np.array([layer.segments[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.int64),
             np.array([layer.offsets[c] for layer, c in zip(piece, chosen, strict=True)], dtype=np.float64),
             np.array([layer.point_xy for layer in piece], dtype=np.float64).reshape(-1, 2),
             cfg.route_factor,
             cfg.route_slack_m + 1e4,
             cfg.backtrack_m,
-            self._distance,
-            self._stamp,
-            self._predecessor,
-            self._heap_keys,
-            self._heap_items,
-            self._generation,
         )
         return path.tolist()
 

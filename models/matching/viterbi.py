@@ -1,14 +1,66 @@
 """The matcher's compiled searches and Viterbi recursion: bounded route distances between candidates, one
 Viterbi step, extending a layer, and gluing matched points into a connected path (one shared heap,
-``models.kernels.heap``)."""
+``models.kernels.heap``). Every search takes the road graph (``Roads``) and one reusable workspace
+(``Workspace``) whole."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
 from models.kernels.heap import heap_pop, heap_push
+
+
+class Roads(NamedTuple):
+    """The road graph the matcher searches, by segment: ``turn_offsets`` (m + 1,) and ``turn_targets`` (k,)
+    the turns out of each segment (CSR), ``length_m`` (m,) and ``end_xy`` (m, 2) each segment's end in the
+    local metric projection."""
+
+    turn_offsets: NDArray[np.int64]
+    turn_targets: NDArray[np.int32]
+    length_m: NDArray[np.float64]
+    end_xy: NDArray[np.float64]
+
+
+class Workspace(NamedTuple):
+    """One reusable search workspace (allocating it per search costs more than searching): ``distance``,
+    ``stamp``, ``tag`` and ``predecessor`` (m,), valid for a segment only where its stamp equals the current
+    search's number ``generation[0]`` (each search takes the next one), and the heap's ``keys``/``items``
+    (k + 1,). ``tag`` marks the target segments of ``route_row``; ``predecessor`` is ``route_path``'s tree."""
+
+    distance: NDArray[np.float64]
+    stamp: NDArray[np.int64]
+    tag: NDArray[np.int64]
+    predecessor: NDArray[np.int64]
+    keys: NDArray[np.float64]
+    items: NDArray[np.int64]
+    generation: NDArray[np.int64]
+
+
+def workspace(n_segments: int, n_turns: int) -> Workspace:
+    """A fresh ``Workspace`` for a graph of ``n_segments`` segments and ``n_turns`` turns."""
+    return Workspace(
+        np.zeros(n_segments),
+        np.zeros(n_segments, dtype=np.int64),
+        np.zeros(n_segments, dtype=np.int64),
+        np.zeros(n_segments, dtype=np.int64),
+        np.empty(n_turns + 1),
+        np.empty(n_turns + 1, dtype=np.int64),
+        np.zeros(1, dtype=np.int64),
+    )
+
+
+class Candidates(NamedTuple):
+    """A point's candidate positions (c,): ``segments``, ``offsets`` along them (m), ``xy`` (c, 2) the
+    projected points, and ``score`` (a source layer's Viterbi scores, a new layer's emission log-likelihoods)."""
+
+    segments: NDArray[np.int64]
+    offsets: NDArray[np.float64]
+    xy: NDArray[np.float64]
+    score: NDArray[np.float64]
 
 
 @njit(cache=True, nogil=True)
@@ -28,44 +80,37 @@ TAGS = 1 << 16  # more candidates per point than a target tag can tell apart (``
 
 @njit(cache=True, nogil=True)
 def route_row(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    length_m: NDArray[np.float64],
-    end_xy: NDArray[np.float64],
+    roads: Roads,
+    work: Workspace,
     source: int,
     source_offset: float,
-    targets: NDArray[np.int64],
-    target_offsets: NDArray[np.float64],
-    target_xy: NDArray[np.float64],
+    targets: Candidates,
     bound: float,
     backtrack: float,
     out: NDArray[np.float64],
-    distance: NDArray[np.float64],
-    stamp: NDArray[np.int64],
-    target_of: NDArray[np.int64],
-    keys: NDArray[np.float64],
-    items: NDArray[np.int64],
-    generation: int,
 ) -> None:
-    """Driving distances (into ``out`` (t,), +inf where none) from a position (segment, offset) to target
-    positions: exact for every route that ends within ``bound`` of a target segment's start; a target on the
-    source segment ahead of it, or behind it by at most ``backtrack`` metres (GPS drift while standing), is
-    0 m or the metres ahead, with no turn. One A* over
-    segment ends, aimed at the nearest target point and stopped once every target is settled.
-    ``distance``/``stamp`` are a reusable workspace (an entry is valid only when its stamp equals
-    ``generation``), and so are the heap arrays ``keys``/``items`` (k + 1,) — allocating them per search
-    costs more than searching — and ``target_of`` (m,): generation × (t + 1) + q on target q's segment (the
-    candidates of a point are distinct segments, fewer than ``TAGS``), so a turn learns in O(1) whether it
-    enters a target."""
-    for j in range(targets.shape[0]):
-        target_of[targets[j]] = generation * TAGS + j
+    """Driving distances (into ``out`` (t,), +inf where none) from a position (segment, offset) to the
+    ``targets``' positions: exact for every route that ends within ``bound`` of a target segment's start; a
+    target on the source segment ahead of it, or behind it by at most ``backtrack`` metres (GPS drift while
+    standing), is 0 m or the metres ahead, with no turn. One A* over segment ends, aimed at the nearest
+    target point and stopped once every target is settled. ``work.tag`` holds generation × ``TAGS`` + q on
+    target q's segment (a point's candidates are distinct segments, fewer than ``TAGS``), so a turn learns
+    in O(1) whether it enters a target."""
+    turn_offsets, turn_targets, length_m, end_xy = roads
+    distance, stamp, target_of, keys, items = work.distance, work.stamp, work.tag, work.keys, work.items
+    work.generation[0] += 1
+    generation = work.generation[0]
+    segments, offsets, target_xy = targets.segments, targets.offsets, targets.xy
+    t_count = segments.shape[0]
+    for j in range(t_count):
+        target_of[segments[j]] = generation * TAGS + j
         out[j] = np.inf
         # Same segment, ahead of the start or drifted back a little: no turn needed.
-        if targets[j] == source and target_offsets[j] >= source_offset - backtrack:
-            out[j] = max(target_offsets[j] - source_offset, 0.0)
+        if segments[j] == source and offsets[j] >= source_offset - backtrack:
+            out[j] = max(offsets[j] - source_offset, 0.0)
     # Segment ends farther than ``bound`` are not explored; a target is then reached from an explored end,
     # so a distance can exceed ``bound`` by up to its offset, and no key beyond this can improve one.
-    horizon = bound + (np.max(target_offsets) if target_offsets.shape[0] else 0.0)
+    horizon = bound + (np.max(offsets) if t_count else 0.0)
     # distance[s] = metres to the *end* of segment s.
     start = length_m[source] - source_offset
     if start > bound:
@@ -74,7 +119,7 @@ def route_row(
     stamp[source] = generation
     size = heap_push(keys, items, 0, start + lower_bound_to_targets(source, end_xy, target_xy), source)
     farthest = 0.0  # the largest distance found so far (+inf: a target not reached yet)
-    for q in range(targets.shape[0]):
+    for q in range(t_count):
         farthest = max(farthest, out[q])
     while size > 0:
         f = keys[0]
@@ -91,12 +136,12 @@ def route_row(
             t = turn_targets[j]
             # Reaching a target segment: its start plus the target offset.
             tag = target_of[t] - generation * TAGS
-            if 0 <= tag < targets.shape[0]:
-                candidate = d + target_offsets[tag]
+            if 0 <= tag < t_count:
+                candidate = d + offsets[tag]
                 if candidate < out[tag]:
                     out[tag] = candidate
                     farthest = 0.0
-                    for q in range(targets.shape[0]):
+                    for q in range(t_count):
                         if out[q] > farthest:
                             farthest = out[q]
             nd = d + length_m[t]
@@ -109,37 +154,26 @@ def route_row(
 
 @njit(cache=True, nogil=True)
 def viterbi_step(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    length_m: NDArray[np.float64],
-    end_xy: NDArray[np.float64],
-    sources: NDArray[np.int64],
-    source_offsets: NDArray[np.float64],
-    source_score: NDArray[np.float64],
-    targets: NDArray[np.int64],
-    target_offsets: NDArray[np.float64],
-    target_xy: NDArray[np.float64],
+    roads: Roads,
+    work: Workspace,
+    sources: Candidates,
+    targets: Candidates,
     great_circle: float,
     bound: float,
     beta: float,
     backtrack: float,
     floor: NDArray[np.float64],
-    distance: NDArray[np.float64],
-    stamp: NDArray[np.int64],
-    target_of: NDArray[np.int64],
-    keys: NDArray[np.float64],
-    items: NDArray[np.int64],
-    generation: int,
-) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64], int]:
+) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """One Viterbi step: for each target candidate j (t,), the best source i (p,) by
     score[i] + log P(route i→j), with log P = −|route − great_circle| / β − log β (Newson & Krumm).
 
-    Returns (best source (t,), its total, its log transition, generation); a total that does not beat
-    ``floor[j]`` counts as none (−inf, source 0). Exact, but most searches are cut short: sources go best
-    score first, and a source can only win target j with a route shorter than
-    great_circle + β (score[i] − log β − best_j), so its search is bounded by the largest of these (and
-    skipped when none is positive) — usually far below ``bound``."""
-    p, t = sources.shape[0], targets.shape[0]
+    Returns (best source (t,), its total, its log transition); a total that does not beat ``floor[j]``
+    counts as none (−inf, source 0). Exact, but most searches are cut short: sources go best score first,
+    and a source can only win target j with a route shorter than great_circle + β (score[i] − log β −
+    best_j), so its search is bounded by the largest of these (and skipped when none is positive) —
+    usually far below ``bound``."""
+    p, t = sources.segments.shape[0], targets.segments.shape[0]
+    source_score = sources.score
     log_beta = np.log(beta)
     best = np.zeros(t, dtype=np.int64)
     best_total = floor.copy()
@@ -159,27 +193,7 @@ def viterbi_step(
                 limit = slack
         if limit < 0.0:
             continue
-        generation += 1
-        route_row(
-            turn_offsets,
-            turn_targets,
-            length_m,
-            end_xy,
-            sources[i],
-            source_offsets[i],
-            targets,
-            target_offsets,
-            target_xy,
-            min(bound, limit),
-            backtrack,
-            row,
-            distance,
-            stamp,
-            target_of,
-            keys,
-            items,
-            generation,
-        )
+        route_row(roads, work, sources.segments[i], sources.offsets[i], targets, min(bound, limit), backtrack, row)
         for j in range(t):
             if row[j] == np.inf:
                 continue
@@ -194,25 +208,16 @@ def viterbi_step(
     for j in range(t):
         if not won[j]:
             best_total[j] = -np.inf
-    return best, best_total, best_transition, generation
+    return best, best_total, best_transition
 
 
 @njit(cache=True, nogil=True)
 def extend_layer(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    length_m: NDArray[np.float64],
-    end_xy: NDArray[np.float64],
-    previous_segments: NDArray[np.int64],
-    previous_offsets: NDArray[np.float64],
-    previous_score: NDArray[np.float64],
-    before_segments: NDArray[np.int64],
-    before_offsets: NDArray[np.float64],
-    before_score: NDArray[np.float64],
-    segments: NDArray[np.int64],
-    offsets: NDArray[np.float64],
-    projected: NDArray[np.float64],
-    emission: NDArray[np.float64],
+    roads: Roads,
+    work: Workspace,
+    previous: Candidates,
+    before: Candidates,
+    current: Candidates,
     great_circle: float,
     bound: float,
     great_circle_before: float,
@@ -220,70 +225,51 @@ def extend_layer(
     beta: float,
     backtrack: float,
     outlier_log_penalty: float,
-    distance: NDArray[np.float64],
-    stamp: NDArray[np.int64],
-    target_of: NDArray[np.int64],
-    keys: NDArray[np.float64],
-    items: NDArray[np.int64],
-    generation: int,
-) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], float, bool, int]:
-    """``MapMatcher.step`` compiled: the new layer's (c,) scores, back-pointers (−2: unreachable) and
-    skip flags, the best log transition into it, and whether any candidate is reachable. The way in that
-    skips the previous point comes from the ``before_*`` layer (empty: not considered)."""
-    best, best_score, transition, generation = viterbi_step(
-        turn_offsets, turn_targets, length_m, end_xy,
-        previous_segments, previous_offsets, previous_score,
-        segments, offsets, projected, great_circle, bound, beta, backtrack,
-        np.full(segments.shape[0], -np.inf), distance, stamp, target_of, keys, items, generation,
-    )  # fmt: skip
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], float, bool]:
+    """``MapMatcher.step`` compiled: the ``current`` layer's (c,) scores (its ``score`` holds the emission
+    log-likelihoods), back-pointers (−2: unreachable) and skip flags, the best log transition into it, and
+    whether any candidate is reachable. The way in that skips the ``previous`` point comes from the
+    ``before`` layer (empty: not considered) at ``outlier_log_penalty``."""
+    c = current.segments.shape[0]
+    best, best_score, transition = viterbi_step(
+        roads, work, previous, current, great_circle, bound, beta, backtrack, np.full(c, -np.inf)
+    )
     incoming = -np.inf
-    for j in range(segments.shape[0]):
+    for j in range(c):
         if transition[j] > incoming:
             incoming = transition[j]
-    skip = np.zeros(segments.shape[0], dtype=np.bool_)
-    if before_segments.shape[0] > 0:
-        skip_best, skip_score, _, generation = viterbi_step(
-            turn_offsets, turn_targets, length_m, end_xy,
-            before_segments, before_offsets, before_score,
-            segments, offsets, projected, great_circle_before, bound_before, beta, backtrack,
-            best_score - outlier_log_penalty, distance, stamp, target_of, keys, items, generation,
+    skip = np.zeros(c, dtype=np.bool_)
+    if before.segments.shape[0] > 0:
+        skip_best, skip_score, _ = viterbi_step(
+            roads, work, before, current, great_circle_before, bound_before, beta, backtrack,
+            best_score - outlier_log_penalty,
         )  # fmt: skip
-        for j in range(segments.shape[0]):
+        for j in range(c):
             if skip_score[j] + outlier_log_penalty > best_score[j]:
                 skip[j] = True
                 best[j] = skip_best[j]
                 best_score[j] = skip_score[j] + outlier_log_penalty
     feasible = False
-    score = np.empty(segments.shape[0])
-    for j in range(segments.shape[0]):
+    score = np.empty(c)
+    for j in range(c):
         if best_score[j] == -np.inf:
             score[j] = -np.inf
             best[j] = -2
             skip[j] = False
         else:
             feasible = True
-            score[j] = emission[j] + best_score[j]
-    return score, best, skip, incoming, feasible, generation
+            score[j] = current.score[j] + best_score[j]
+    return score, best, skip, incoming, feasible
 
 
 @njit(cache=True, nogil=True)
-def route_path(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    length_m: NDArray[np.float64],
-    source: int,
-    target: int,
-    bound: float,
-    distance: NDArray[np.float64],
-    stamp: NDArray[np.int64],
-    predecessor: NDArray[np.int64],
-    keys: NDArray[np.float64],
-    items: NDArray[np.int64],
-    generation: int,
-) -> tuple[NDArray[np.int64], int]:
+def route_path(roads: Roads, work: Workspace, source: int, target: int, bound: float) -> NDArray[np.int64]:
     """Segments strictly between ``source`` and ``target`` on the shortest way (by entered length), for
     gluing matched points into a connected path; empty if none within ``bound``."""
-    generation += 1
+    turn_offsets, turn_targets, length_m = roads.turn_offsets, roads.turn_targets, roads.length_m
+    distance, stamp, predecessor, keys, items = work.distance, work.stamp, work.predecessor, work.keys, work.items
+    work.generation[0] += 1
+    generation = work.generation[0]
     distance[source] = 0.0
     stamp[source] = generation
     predecessor[source] = -1
@@ -314,7 +300,7 @@ def route_path(
         if done:
             break
     if not found:
-        return np.zeros(0, dtype=np.int64), generation
+        return np.zeros(0, dtype=np.int64)
     chain = []
     at = predecessor_of_target
     while at != source:
@@ -323,27 +309,20 @@ def route_path(
     out = np.empty(len(chain), dtype=np.int64)
     for i in range(len(chain)):
         out[i] = chain[len(chain) - 1 - i]
-    return out, generation
+    return out
 
 
 @njit(cache=True, nogil=True)
 def glue_path(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    length_m: NDArray[np.float64],
+    roads: Roads,
+    work: Workspace,
     segments: NDArray[np.int64],
     offsets: NDArray[np.float64],
     xy: NDArray[np.float64],
     route_factor: float,
     route_slack: float,
     backtrack: float,
-    distance: NDArray[np.float64],
-    stamp: NDArray[np.int64],
-    predecessor: NDArray[np.int64],
-    keys: NDArray[np.float64],
-    items: NDArray[np.int64],
-    generation: int,
-) -> tuple[NDArray[np.int64], int]:
+) -> NDArray[np.int64]:
     """The connected segment path through matched positions (segment, offset) of consecutive kept points
     (n,), with their local xy (n, 2): a point ahead on the same segment, or drifted back within
     ``backtrack`` metres, stays there; otherwise the shortest way from the last segment to the point's
@@ -357,14 +336,10 @@ def glue_path(
         if segment == path[-1] and offsets[k] >= offsets[k - 1] - backtrack:
             continue
         gc = np.sqrt((xy[k, 0] - xy[k - 1, 0]) ** 2 + (xy[k, 1] - xy[k - 1, 1]) ** 2)
-        between, generation = route_path(
-            turn_offsets, turn_targets, length_m, int(path[-1]), int(segment), route_factor * gc + route_slack,
-            distance, stamp, predecessor, keys, items, generation,
-        )  # fmt: skip
-        for s in between:
+        for s in route_path(roads, work, int(path[-1]), int(segment), route_factor * gc + route_slack):
             path.append(s)
         path.append(segment)
     out = np.empty(len(path), dtype=np.int64)
     for i in range(len(path)):
         out[i] = path[i]
-    return out, generation
+    return out

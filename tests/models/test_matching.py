@@ -269,40 +269,32 @@ def test_online_and_batch_agree_on_porto_trips():
 def test_pruned_viterbi_step_equals_the_full_transition_matrix(city):
     """The compiled step bounds each source's search by what it could still win; the result must be the
     argmax over the complete (p, c) matrix of route distances."""
-    from models.matching.viterbi import route_row as _route_row
-    from models.matching.viterbi import viterbi_step as _viterbi_step
+    from models.matching.viterbi import Candidates, route_row, viterbi_step
 
     network, matcher = city
     rng = np.random.default_rng(5)
     index = matcher.index
-    work = (matcher._distance, matcher._stamp, matcher._target_of, matcher._heap_keys, matcher._heap_items)
     checked = 0
     for _ in range(60):
         a = index.to_xy(network.geometry(int(rng.integers(network.n_segments))))[0] + rng.normal(0, 10, 2)
         b = a + rng.normal(0, 120, 2)
-        sources, source_offsets, _, _ = index.candidates(a, 50.0, 8)
+        sources, source_offsets, _, source_xy = index.candidates(a, 50.0, 8)
         targets, target_offsets, _, target_xy = index.candidates(b, 50.0, 8)
         if sources.size == 0 or targets.size == 0:
             continue
         score = rng.normal(-20, 4, sources.size)
         score[rng.random(sources.size) < 0.2] = -np.inf
         gc, bound, beta, backtrack = float(np.linalg.norm(b - a)), 600.0, 50.0, matcher.config.backtrack_m
+        to = Candidates(targets, target_offsets, target_xy, np.zeros(targets.size))
         full = np.empty((sources.size, targets.size))
-        generation = matcher._generation
         for i in range(sources.size):
-            generation += 1
-            row = np.empty(targets.size)
-            _route_row(
-                network.turn_offsets, network.turn_targets, network.length_m, matcher._end_xy,
-                int(sources[i]), float(source_offsets[i]), targets, target_offsets, target_xy, bound, backtrack,
-                row, *work, generation,
-            )  # fmt: skip
-            full[i] = row
+            route_row(
+                matcher._roads, matcher._work, int(sources[i]), float(source_offsets[i]), to, bound, backtrack, full[i]
+            )
         total = score[:, None] - np.abs(full - gc) / beta - np.log(beta)
-        best, best_total, _, matcher._generation = _viterbi_step(
-            network.turn_offsets, network.turn_targets, network.length_m, matcher._end_xy,
-            sources, source_offsets, score, targets, target_offsets, target_xy, gc, bound, beta, backtrack,
-            np.full(targets.size, -np.inf), *work, generation,
+        best, best_total, _ = viterbi_step(
+            matcher._roads, matcher._work, Candidates(sources, source_offsets, source_xy, score), to, gc, bound, beta,
+            backtrack, np.full(targets.size, -np.inf),
         )  # fmt: skip
         expected = total.max(axis=0)
         reachable = np.isfinite(expected)
