@@ -6,7 +6,17 @@ meaning lives with its caller in ``models.maxent``, ``models.network`` or ``mode
 
 from models.kernels.heap import heap_pop, heap_push
 from models.kernels.logs import gather_log, log_positive, unpermute_within
-from models.kernels.paths import astar, bound_to_set, cheapest_to_any, feasible_potential, one_to_all, relax, set_bounds
+from models.kernels.paths import (
+    Landmarks,
+    astar,
+    bound_to_set,
+    cheapest_to_any,
+    feasible_potential,
+    one_to_all,
+    relax,
+    search_arrays,
+    set_bounds,
+)
 from models.kernels.posterior import (
     claim_places,
     pooled_median,
@@ -32,11 +42,11 @@ from models.kernels.triangular import (
 from models.kernels.turns import reweighted_costs, trip_expected_features, turn_rewards
 
 __all__ = [
-    "astar", "backward_gather", "backward_gather_log", "backward_gather_many_rows", "backward_gather_rows",
-    "bound_to_set", "cheapest_to_any", "claim_places", "feasible_potential", "forward_gather_log", "forward_scatter",
-    "forward_scatter_many", "gather_log", "heap_pop", "heap_push", "inherit_labels", "log_positive", "lu_numeric",
-    "one_to_all", "pooled_median", "posterior_probability", "posterior_ratio", "power_bound", "relax",
-    "reweighted_costs", "set_bounds", "subtree_sizes", "sums_to_targets", "tree_feature_sums", "tree_path_sums",
-    "trip_expected_features", "trip_length_weighted", "turn_matrix_data", "turn_rewards", "unpermute_within",
-    "weiszfeld",
+    "Landmarks", "astar", "backward_gather", "backward_gather_log", "backward_gather_many_rows",
+    "backward_gather_rows", "bound_to_set", "cheapest_to_any", "claim_places", "feasible_potential",
+    "forward_gather_log", "forward_scatter", "forward_scatter_many", "gather_log", "heap_pop", "heap_push",
+    "inherit_labels", "log_positive", "lu_numeric", "one_to_all", "pooled_median", "posterior_probability",
+    "posterior_ratio", "power_bound", "relax", "reweighted_costs", "search_arrays", "set_bounds", "subtree_sizes",
+    "sums_to_targets", "tree_feature_sums", "tree_path_sums", "trip_expected_features", "trip_length_weighted",
+    "turn_matrix_data", "turn_rewards", "unpermute_within", "weiszfeld",
 ]  # fmt: skip

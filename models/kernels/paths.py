@@ -5,11 +5,37 @@ Every search shares ``heap``'s binary heap and ``relax``; the matcher's searches
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
 from models.kernels.heap import heap_pop, heap_push
+
+
+class Landmarks(NamedTuple):
+    """The ALT landmark distances a search is bounded by: ``source`` (m, L) d(L, s) from each landmark to every
+    segment, ``target`` (m, L) d(s, L) from every segment to it (L may be 0: no landmark bound), taken under
+    other costs when borrowed (``RoutePlanner.borrow_landmarks``): then α = ``scale`` and φ = ``shift`` (m,)
+    make α·d + φ(s) − φ(g) a bound on the searched costs (their own: α = 1, φ = 0)."""
+
+    source: NDArray[np.float64]
+    target: NDArray[np.float64]
+    scale: float
+    shift: NDArray[np.float64]
+
+
+@njit(cache=True, nogil=True)
+def search_arrays(
+    m: int, k: int, extra: int
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.bool_], NDArray[np.int64]]:
+    """A search's own arrays on a graph of m segments and k turns: the heap's keys and items (room for every
+    turn and ``extra`` starts), the settled flags (m,), and ``relax``'s list of improved segments (k + 1,)."""
+    heap = k + extra + 1
+    keys = np.empty(heap)
+    items = np.empty(heap, dtype=np.int64)
+    return keys, items, np.zeros(m, dtype=np.bool_), np.empty(k + 1, dtype=np.int64)
 
 
 @njit(cache=True, nogil=True)
@@ -51,11 +77,8 @@ def one_to_all(
     (k,)): ``distance`` (m,) ← the cheapest cost to every vertex (+inf out of reach). Binary heap with lazy
     deletion, without the interpreter lock (scipy's ``dijkstra`` holds it: a landmark build stalled requests)."""
     distance[:] = np.inf
-    keys = np.empty(targets.shape[0] + 1)
-    items = np.empty(targets.shape[0] + 1, dtype=np.int64)
-    settled_flag = np.zeros(distance.shape[0], dtype=np.bool_)
+    keys, items, settled_flag, improved = search_arrays(distance.shape[0], targets.shape[0], 0)
     predecessor_turn = np.empty(distance.shape[0], dtype=np.int64)
-    improved = np.empty(targets.shape[0] + 1, dtype=np.int64)
     distance[source] = 0.0
     size = heap_push(keys, items, 0, 0.0, source)
     while size > 0:
@@ -82,30 +105,27 @@ def _lower_bound(
     end_lon_rad: NDArray[np.float64],
     end_lat_rad: NDArray[np.float64],
     cost_per_metre: float,
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
 ) -> float:
     """An admissible, consistent bound on the cost s→goal: the larger of the great-circle bound and the ALT
     landmark bound α·max_L max(d(L, g) − d(L, s), d(s, L) − d(g, L)) + φ(s) − φ(g) (triangle inequality), the
-    landmark distances d taken under other costs (``RoutePlanner.borrow_landmarks``: α = ``landmark_scale``,
-    φ = ``landmark_shift`` (m,); under the searched costs themselves α = 1, φ = 0)."""
+    ``landmarks``' distances d, their scale α and shift φ (``Landmarks``)."""
+    from_landmark, to_landmark, landmark_scale, landmark_shift = landmarks
     bound = 0.0
     if cost_per_metre > 0.0:
         bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
-    n_landmarks = from_landmark.shape[1]
+    n_landmarks = landmarks.source.shape[1]
     if n_landmarks == 0:
         return bound
-    landmarks = -np.inf
+    alt = -np.inf
     for landmark in range(n_landmarks):
         ahead = from_landmark[goal, landmark] - from_landmark[s, landmark]
-        if ahead > landmarks:
-            landmarks = ahead
+        if ahead > alt:
+            alt = ahead
         behind = to_landmark[s, landmark] - to_landmark[goal, landmark]
-        if behind > landmarks:
-            landmarks = behind
-    return max(bound, landmark_scale * landmarks + landmark_shift[s] - landmark_shift[goal])
+        if behind > alt:
+            alt = behind
+    return max(bound, landmark_scale * alt + landmark_shift[s] - landmark_shift[goal])
 
 
 @njit(cache=True, nogil=True)
@@ -116,10 +136,7 @@ def astar(
     end_lon_rad: NDArray[np.float64],
     end_lat_rad: NDArray[np.float64],
     cost_per_metre: float,
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
     origin: int,
     goal: int,
     distance: NDArray[np.float64],
@@ -128,17 +145,11 @@ def astar(
     """A* over the turn graph from ``origin`` to ``goal`` with non-negative ``turn_cost`` (k,).
 
     Bounds (see ``_lower_bound``): cost_per_metre × great-circle distance between segment ends, admissible
-    when no turn costs less per metre of the segment it enters (0 disables it), and landmark distances
-    ``from_landmark``/``to_landmark`` (m, L), under other costs with ``landmark_scale`` and ``landmark_shift``
-    (``_lower_bound``; L may be 0). ``distance`` (m,) must arrive
-    filled with +inf and ``predecessor_turn`` (m,) with -1; on return they hold the search tree. Returns the
-    number of segments settled, or -1 when the goal cannot be reached.
+    when no turn costs less per metre of the segment it enters (0 disables it), and the ``landmarks``' (L may
+    be 0). ``distance`` (m,) must arrive filled with +inf and ``predecessor_turn`` (m,) with -1; on return
+    they hold the search tree. Returns the number of segments settled, or -1 when the goal cannot be reached.
     """
-    k = turn_targets.shape[0]
-    keys = np.empty(k + 1)
-    items = np.empty(k + 1, dtype=np.int64)
-    settled_flag = np.zeros(distance.shape[0], dtype=np.bool_)
-    improved = np.empty(k + 1, dtype=np.int64)
+    keys, items, settled_flag, improved = search_arrays(distance.shape[0], turn_targets.shape[0], 0)
     distance[origin] = 0.0
     size = heap_push(keys, items, 0, 0.0, origin)
     settled = 0
@@ -156,8 +167,7 @@ def astar(
         ):
             t = improved[e]
             h = _lower_bound(
-                t, goal, end_lon_rad, end_lat_rad, cost_per_metre, from_landmark, to_landmark, landmark_scale,
-                landmark_shift,
+                t, goal, end_lon_rad, end_lat_rad, cost_per_metre, landmarks,
             )  # fmt: skip
             size = heap_push(keys, items, size, distance[t] + h, t)
     return -1
@@ -169,28 +179,26 @@ def bound_to_set(
     floor: float,
     to_set_from: NDArray[np.float64],
     from_set_to: NDArray[np.float64],
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
 ) -> float:
     """An admissible, consistent bound on min_j (d(s, t_j) + e_j) over a set of targets with end costs e:
     the larger of ``floor`` = min_j e_j and φ(s) + max_L max(A_L − α d(L, s), α d(s, L) − B_L), where
     A_L = ``to_set_from[L]`` = min_j (α d(L, t_j) + e_j − φ(t_j)) and B_L = ``from_set_to[L]`` =
     max_j (α d(t_j, L) − e_j + φ(t_j)) make ``_lower_bound``'s landmark terms hold for every j at once (a
-    minimum, and a maximum, of consistent bounds is consistent); α = ``landmark_scale``, φ = ``landmark_shift``."""
-    n_landmarks = from_landmark.shape[1]
+    minimum, and a maximum, of consistent bounds is consistent); α and φ are the ``landmarks``' scale and shift."""
+    from_landmark, to_landmark, landmark_scale, landmark_shift = landmarks
+    n_landmarks = landmarks.source.shape[1]
     if n_landmarks == 0:
         return floor
-    landmarks = -np.inf
+    alt = -np.inf
     for landmark in range(n_landmarks):
         ahead = to_set_from[landmark] - landmark_scale * from_landmark[s, landmark]
-        if ahead > landmarks:
-            landmarks = ahead
+        if ahead > alt:
+            alt = ahead
         behind = landmark_scale * to_landmark[s, landmark] - from_set_to[landmark]
-        if behind > landmarks:
-            landmarks = behind
-    return max(floor, landmark_shift[s] + landmarks)
+        if behind > alt:
+            alt = behind
+    return max(floor, landmark_shift[s] + alt)
 
 
 @njit(cache=True, nogil=True)
@@ -198,15 +206,13 @@ def set_bounds(
     targets: NDArray[np.int64],
     end_cost: NDArray[np.float64],
     included: NDArray[np.bool_],
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
     to_set_from: NDArray[np.float64],
     from_set_to: NDArray[np.float64],
 ) -> None:
     """Into ``to_set_from`` and ``from_set_to`` (L,): ``bound_to_set``'s A_L and B_L over the ``targets`` (q,)
     with end costs ``end_cost`` (q,) whose segment is ``included`` (m,) (the targets a search still aims at)."""
+    from_landmark, to_landmark, landmark_scale, landmark_shift = landmarks
     to_set_from[:] = np.inf
     from_set_to[:] = -np.inf
     for i in range(targets.shape[0]):
@@ -229,28 +235,20 @@ def cheapest_to_any(
     start_cost: NDArray[np.float64],
     targets: NDArray[np.int64],
     end_cost: NDArray[np.float64],
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
     distance: NDArray[np.float64],
     predecessor_turn: NDArray[np.int64],
 ) -> int:
     """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
     ``turn_cost`` (k,), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
-    guided by landmark distances ``from_landmark``/``to_landmark`` (m, L), with ``landmark_scale`` and
-    ``landmark_shift`` as in ``_lower_bound`` (L may be 0: then it is Dijkstra), through ``bound_to_set``;
+    guided by the ``landmarks`` (L may be 0: then it is Dijkstra) through ``bound_to_set``;
     it stops once the smallest key in the heap (distance + bound) cannot beat the best total found.
     ``distance`` (m,) must arrive filled with +inf and
     ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
     target, or -1 when none can be reached."""
-    k = turn_targets.shape[0]
     m = distance.shape[0]
-    n_landmarks = from_landmark.shape[1]
-    keys = np.empty(k + sources.shape[0] + 1)
-    items = np.empty(k + sources.shape[0] + 1, dtype=np.int64)
-    settled_flag = np.zeros(m, dtype=np.bool_)
-    improved = np.empty(k + 1, dtype=np.int64)
+    n_landmarks = landmarks.source.shape[1]
+    keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], sources.shape[0])
     target_of = np.full(m, -1, dtype=np.int64)
     floor = np.inf
     for i in range(targets.shape[0]):
@@ -261,7 +259,7 @@ def cheapest_to_any(
     to_set_from = np.empty(n_landmarks)
     from_set_to = np.empty(n_landmarks)
     set_bounds(
-        targets, end_cost, target_of >= 0, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+        targets, end_cost, target_of >= 0, landmarks, to_set_from,
         from_set_to,
     )  # fmt: skip
     size = 0
@@ -269,9 +267,7 @@ def cheapest_to_any(
         s = sources[i]
         if start_cost[i] < distance[s]:
             distance[s] = start_cost[i]
-            h = bound_to_set(
-                s, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
-            )
+            h = bound_to_set(s, floor, to_set_from, from_set_to, landmarks)
             size = heap_push(keys, items, size, start_cost[i] + h, s)
     remaining = 0
     for t in range(m):
@@ -295,9 +291,7 @@ def cheapest_to_any(
             relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, improved)
         ):
             t = improved[e]
-            h = bound_to_set(
-                t, floor, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
-            )
+            h = bound_to_set(t, floor, to_set_from, from_set_to, landmarks)
             size = heap_push(keys, items, size, distance[t] + h, t)
     return best_index
 

@@ -8,7 +8,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from models.kernels.heap import heap_pop, heap_push
-from models.kernels.paths import bound_to_set, relax, set_bounds
+from models.kernels.paths import Landmarks, bound_to_set, relax, search_arrays, set_bounds
 
 
 @njit(cache=True, nogil=True)
@@ -120,32 +120,24 @@ def sums_to_targets(
     values: NDArray[np.float64],
     out: NDArray[np.float64],
     back: NDArray[np.int64],
-    from_landmark: NDArray[np.float64],
-    to_landmark: NDArray[np.float64],
-    landmark_scale: float,
-    landmark_shift: NDArray[np.float64],
+    landmarks: Landmarks,
 ) -> int:
     """In place: ``out[i]`` (q, c) = the sum of ``values`` (m, c) over the segments after ``origin`` on the
     cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]``, from one search that stops once every
     target is settled. Rows of targets out of reach stay as given (NaN, normally). ``back`` (m,), filled with
     −1 by the caller: the turn into each settled segment on its cheapest route (the routes themselves).
 
-    The search is an A* towards the targets not yet settled (``bound_to_set`` on the landmark distances
-    ``from_landmark``/``to_landmark`` (m, L), ``landmark_scale`` and ``landmark_shift`` as in ``_lower_bound``;
-    L = 0 makes it Dijkstra's): each time a target is settled, the bound is remade for those left and the
+    The search is an A* towards the targets not yet settled (``bound_to_set`` on the ``landmarks``; L = 0
+    makes it Dijkstra's): each time a target is settled, the bound is remade for those left and the
     heap re-keyed. A minimum of consistent bounds is consistent, and under a consistent bound a settled
     segment's distance is final whichever bound settled it, so every route is a cheapest one; the search
     heads for the nearest targets and settles far fewer segments than a Dijkstra out to the farthest.
     Returns the number of segments settled."""
-    k = turn_targets.shape[0]
     m = values.shape[0]
     c = values.shape[1]
-    n_landmarks = from_landmark.shape[1]
-    keys = np.empty(k + 1)
-    items = np.empty(k + 1, dtype=np.int64)
+    n_landmarks = landmarks.source.shape[1]
+    keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], 0)
     distance = np.full(m, np.inf)
-    settled_flag = np.zeros(m, dtype=np.bool_)
-    improved = np.empty(k + 1, dtype=np.int64)
     sums = np.empty((m, c))
     open_target = np.zeros(m, dtype=np.bool_)
     remaining = 0
@@ -157,7 +149,7 @@ def sums_to_targets(
     to_set_from = np.empty(n_landmarks)
     from_set_to = np.empty(n_landmarks)
     set_bounds(
-        targets, no_end_cost, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift, to_set_from,
+        targets, no_end_cost, open_target, landmarks, to_set_from,
         from_set_to,
     )  # fmt: skip
     distance[origin] = 0.0
@@ -180,7 +172,7 @@ def sums_to_targets(
             remaining -= 1
             if remaining > 0 and n_landmarks > 0:  # aim at the targets left: re-key what is open
                 set_bounds(
-                    targets, no_end_cost, open_target, from_landmark, to_landmark, landmark_scale, landmark_shift,
+                    targets, no_end_cost, open_target, landmarks,
                     to_set_from, from_set_to,
                 )  # fmt: skip
                 kept = 0
@@ -195,15 +187,11 @@ def sums_to_targets(
                 size = 0
                 for e in range(kept):
                     t = items[e]
-                    h = bound_to_set(
-                        t, 0.0, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
-                    )
+                    h = bound_to_set(t, 0.0, to_set_from, from_set_to, landmarks)
                     size = heap_push(keys, items, size, distance[t] + h, t)
         for e in range(relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, back, improved)):
             t = improved[e]
-            h = bound_to_set(
-                t, 0.0, to_set_from, from_set_to, from_landmark, to_landmark, landmark_scale, landmark_shift
-            )
+            h = bound_to_set(t, 0.0, to_set_from, from_set_to, landmarks)
             size = heap_push(keys, items, size, distance[t] + h, t)
     for i in range(targets.shape[0]):
         t = targets[i]

@@ -68,13 +68,10 @@ class RoutePlanner:
             per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
             self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
         from_landmark, to_landmark = _landmark_distances(network, self._search_cost, landmarks)
-        #: (from (m, L), to (m, L), α, φ (m,)): the landmark distances its searches are bounded by, with the
-        #: scale and shift that make them a bound on its own costs (``borrow_landmarks``; its own: 1 and 0).
-        #: One tuple, so that borrowing swaps it whole.
+        #: the landmark distances its searches are bounded by, with the scale and shift that make them a bound
+        #: on its own costs (``borrow_landmarks``; its own: 1 and 0). One tuple, so that borrowing swaps it whole.
         shift = np.zeros(network.n_segments if landmarks > 0 else 0)
-        self._landmarks: tuple[NDArray[np.float64], NDArray[np.float64], float, NDArray[np.float64]] = (
-            from_landmark, to_landmark, 1.0, shift,
-        )  # fmt: skip
+        self._landmarks = kernels.Landmarks(from_landmark, to_landmark, 1.0, shift)
         self._owns_landmarks = landmarks > 0
         self._lender: RoutePlanner | None = None
         self._swap = threading.Lock()  # borrowing and building landmarks may run on different threads
@@ -85,15 +82,15 @@ class RoutePlanner:
         are the lender's)."""
         arrays = [self.turn_cost, self._potential]
         if self._owns_landmarks:
-            arrays += self._landmarks[:2]
-        arrays.append(self._landmarks[3])  # the shift is its own either way
+            arrays += [self._landmarks.source, self._landmarks.target]
+        arrays.append(self._landmarks.shift)  # the shift is its own either way
         shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
 
     @property
     def n_landmarks(self) -> int:
         """How many landmarks bound its searches (own or borrowed; 0: plain Dijkstra)."""
-        return int(self._landmarks[0].shape[1])
+        return int(self._landmarks.source.shape[1])
 
     def borrow_landmarks(self, lender: RoutePlanner) -> float:
         """Bound this planner's searches by ``lender``'s landmark distances (a planner with landmarks of its own,
@@ -112,7 +109,7 @@ class RoutePlanner:
         if self._owns_landmarks:
             return 1.0
         if lender is self._lender:
-            return self._landmarks[2] if self.n_landmarks else 0.0
+            return self._landmarks.scale if self.n_landmarks else 0.0
         if lender.network is not self.network:
             raise ValueError("the lender plans on another network")
         self._lender = lender
@@ -131,7 +128,7 @@ class RoutePlanner:
         # The lender's own bound may be scaled and shifted too (it borrowed): compose the two.
         alpha = upper * lent_scale
         shift = self._potential - upper * (lender._potential - lent_shift)
-        self._landmarks = (lent_from, lent_to, alpha, np.ascontiguousarray(shift))
+        self._landmarks = kernels.Landmarks(lent_from, lent_to, alpha, np.ascontiguousarray(shift))
         return alpha
 
     def build_landmarks(self, count: int) -> None:
@@ -145,7 +142,7 @@ class RoutePlanner:
         with self._swap:
             if from_landmark.shape[1] == 0 or from_landmark.shape[1] < self.n_landmarks:
                 return  # none reach everything both ways, or fewer than it borrowed: it keeps what it has
-            self._landmarks = (from_landmark, to_landmark, 1.0, np.zeros(self.network.n_segments))
+            self._landmarks = kernels.Landmarks(from_landmark, to_landmark, 1.0, np.zeros(self.network.n_segments))
             self._owns_landmarks = True
 
     def cheapest_between(
@@ -178,7 +175,7 @@ class RoutePlanner:
             np.ascontiguousarray(start_costs - self._potential[sources]),
             targets,
             np.ascontiguousarray(end_costs + self._potential[targets]),
-            *self._landmarks,
+            self._landmarks,
             distance,
             predecessor,
         )
@@ -237,7 +234,7 @@ class RoutePlanner:
         network = self.network
         kernels.sums_to_targets(
             network.turn_offsets, network.turn_targets, network.turn_sources, self._search_cost, origin, targets,
-            values, out, back, *self._landmarks,
+            values, out, back, self._landmarks,
         )  # fmt: skip
         if goal is None or (goal != origin and back[goal] < 0):
             return out, None
@@ -268,7 +265,7 @@ class RoutePlanner:
             self._end_lon,
             self._end_lat,
             self.cost_per_metre,
-            *self._landmarks,
+            self._landmarks,
             origin,
             goal,
             distance,

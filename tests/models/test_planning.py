@@ -192,7 +192,7 @@ def settled(planner: RoutePlanner) -> int:
         distance = np.full(network.n_segments, np.inf)
         kernels.cheapest_to_any(
             network.turn_offsets, network.turn_targets, planner._search_cost, np.array([origin]), np.zeros(1),
-            np.array([goal]), np.zeros(1), *planner._landmarks, distance, np.full(network.n_segments, -1),
+            np.array([goal]), np.zeros(1), planner._landmarks, distance, np.full(network.n_segments, -1),
         )  # fmt: skip
         total += int(np.isfinite(distance).sum())
     return total
@@ -301,7 +301,7 @@ def test_the_search_towards_targets_settles_fewer_segments_with_landmarks(city):
         for planner in (guided, plain):
             out, back = np.full((5, 1), np.nan), np.full(m, -1, dtype=np.int64)
             graph = (network.turn_offsets, network.turn_targets, network.turn_sources, planner._search_cost)
-            settled.append(kernels.sums_to_targets(*graph, origin, targets, values, out, back, *planner._landmarks))
+            settled.append(kernels.sums_to_targets(*graph, origin, targets, values, out, back, planner._landmarks))
             np.testing.assert_allclose(out, guided.sums_to(origin, targets, values))
         ratios.append(settled[0] / settled[1])
     assert max(ratios) <= 1.0 and np.median(ratios) < 0.6
