@@ -29,6 +29,7 @@ from models.maxent.destinations import (
     USER_TRUST_TRIPS,
     FittedDestinationPrior,
     SegmentIndex,
+    TripEnds,
     end_log_probabilities,
 )
 from models.maxent.graph import TurnGraph
@@ -120,10 +121,15 @@ def dropoff_signal(
     base = FittedDestinationPrior(network, SegmentIndex(network), train.paths, train.users)
     chosen = {u: j for j, u in enumerate(users)}
     held = [(int(p[0]), int(p[-1]), u) for p, u in zip(test.paths, test.users, strict=True) if u in chosen]
+    train_ends = TripEnds(base.population.origins, base.ends, base.users.tolist())
+    held_ends = TripEnds(
+        np.array([o for o, _, _ in held], dtype=np.int64),
+        np.array([g for _, g, _ in held], dtype=np.int64),
+        [u for _, _, u in held],
+    )
     log_p = end_log_probabilities(
-        network, base.index, base.ends, base.users.tolist(),
-        np.array([o for o, _, _ in held], dtype=np.int64), np.array([g for _, g, _ in held], dtype=np.int64),
-        [u for _, _, u in held], USER_TRUST_CANDIDATES, bandwidth_m=base.bandwidth_m, length=base.population.length,
+        network, base.index, train_ends, held_ends, USER_TRUST_CANDIDATES, bandwidth_m=base.bandwidth_m,
+        length=base.population.length,
     )  # fmt: skip
     driver = np.array([chosen[u] for _, _, u in held], dtype=np.int64)
     counts = np.bincount(driver, minlength=len(users))

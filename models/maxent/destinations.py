@@ -423,6 +423,27 @@ def held_out_ends(n: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
     return order[~held], order[held]
 
 
+@dataclass(frozen=True)
+class TripEnds:
+    """(n,) trips' ``origins`` and ``ends`` (segments) and their drivers ``users`` — the training or the held-out
+    side of a choice of the destination prior's hyperparameters."""
+
+    origins: NDArray[np.int64]
+    ends: NDArray[np.int64]
+    users: Sequence[Hashable]
+
+    def __len__(self) -> int:
+        return int(self.ends.shape[0])
+
+    def subset(self, index: NDArray[np.int64]) -> TripEnds:
+        """The trips at ``index`` (k,), in that order."""
+        return TripEnds(self.origins[index], self.ends[index], [self.users[int(i)] for i in index])
+
+    def anonymous(self) -> TripEnds:
+        """The same trips without their drivers (nobody's own ends count)."""
+        return TripEnds(self.origins, self.ends, [None] * len(self))
+
+
 def evenly_spaced(n: int, at_most: int) -> NDArray[np.int64]:
     """Indices of at most ``at_most`` of n items, evenly spaced (all of them when n ≤ at_most)."""
     if n <= at_most:
@@ -433,28 +454,23 @@ def evenly_spaced(n: int, at_most: int) -> NDArray[np.int64]:
 def choose_bandwidth(
     network: RoadNetwork,
     index: SegmentIndex,
-    train_origins: NDArray[np.int64],
-    train_ends: NDArray[np.int64],
-    held_origins: NDArray[np.int64],
-    held_ends: NDArray[np.int64],
+    train: TripEnds,
+    held: TripEnds,
     *,
     candidates: Sequence[float] = BANDWIDTH_CANDIDATES,
     length: TripLengthPrior | None = None,
 ) -> tuple[float, dict[float, float]]:
-    """The kernel bandwidth (of ``candidates``) under which held-out trips' ends are likeliest given their
-    origins (``end_log_probabilities`` with everyone's training ends alone), times the trip-length term
+    """The kernel bandwidth (of ``candidates``) under which the ``held`` trips' ends are likeliest given their
+    origins (``end_log_probabilities`` with everyone's ``train`` ends alone), times the trip-length term
     (``length``, else built from the training trips); the smallest candidate when nothing is held out. Returns
     the choice and every candidate's mean held-out log-probability."""
-    if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
+    if len(held) == 0 or len(train) == 0:
         return float(candidates[0]), {}
-    length = length or TripLengthPrior(index, train_origins, train_ends)
-    nobody_train, nobody_held = [None] * train_ends.shape[0], [None] * held_ends.shape[0]  # own ends do not count
+    length = length or TripLengthPrior(index, train.origins, train.ends)
+    train, held = train.anonymous(), held.anonymous()  # own ends do not count
     scores = {}
     for bandwidth in candidates:
-        log_p = end_log_probabilities(
-            network, index, train_ends, nobody_train, held_origins, held_ends, nobody_held, (math.inf,),
-            bandwidth_m=bandwidth, length=length,
-        )  # fmt: skip
+        log_p = end_log_probabilities(network, index, train, held, (math.inf,), bandwidth_m=bandwidth, length=length)
         scores[float(bandwidth)] = float(log_p.mean())
     return max(scores, key=lambda b: scores[b]), scores
 
@@ -467,23 +483,20 @@ USER_TRUST_CANDIDATES: tuple[float, ...] = (math.inf, 80.0, 20.0, USER_TRUST_TRI
 def end_log_probabilities(
     network: RoadNetwork,
     index: SegmentIndex,
-    train_ends: NDArray[np.int64],
-    train_users: Sequence[Hashable],
-    held_origins: NDArray[np.int64],
-    held_ends: NDArray[np.int64],
-    held_users: Sequence[Hashable],
+    train: TripEnds,
+    held: TripEnds,
     trusts: Sequence[float],
     *,
     bandwidth_m: float = KERNEL_M,
     length: TripLengthPrior | None = None,
 ) -> NDArray[np.float64]:
-    """(k, n) log P(g_i | o_i, driver_i) of n held-out trips' ends under ``destination_prior`` over the training
-    ends (with their drivers), the driver's own ends weighed at each of the k ``trusts`` (``user_trust_trips``),
-    times the ``length`` term when given."""
-    train_users_arr = np.asarray(train_users, dtype=object)
+    """(k, n) log P(g_i | o_i, driver_i) of the n ``held`` trips' ends under ``destination_prior`` over the
+    ``train`` ends (with their drivers), the driver's own ends weighed at each of the k ``trusts``
+    (``user_trust_trips``), times the ``length`` term when given."""
+    train_ends, train_users = train.ends, np.asarray(train.users, dtype=object)
     population = kernel_density(index, train_ends, bandwidth_m)
-    own = {u: train_ends[train_users_arr == u] for u in set(held_users)}
-    out = np.empty((len(trusts), held_ends.shape[0]))
+    own = {u: train_ends[train_users == u] for u in set(held.users)}
+    out = np.empty((len(trusts), len(held)))
     for k, trust in enumerate(trusts):
         priors = {
             u: destination_prior(
@@ -492,7 +505,7 @@ def end_log_probabilities(
             )
             for u, ends in own.items()
         }  # fmt: skip
-        for i, (origin, end, user) in enumerate(zip(held_origins, held_ends, held_users, strict=True)):
+        for i, (origin, end, user) in enumerate(zip(held.origins, held.ends, held.users, strict=True)):
             prior = priors[user] if length is None else length.apply(priors[user], int(origin))
             out[k, i] = math.log(max(float(prior[int(end)]), 1e-300))
     return out
@@ -501,11 +514,8 @@ def end_log_probabilities(
 def choose_user_trust(
     network: RoadNetwork,
     index: SegmentIndex,
-    train_ends: NDArray[np.int64],
-    train_users: Sequence[Hashable],
-    held_origins: NDArray[np.int64],
-    held_ends: NDArray[np.int64],
-    held_users: Sequence[Hashable],
+    train: TripEnds,
+    held: TripEnds,
     *,
     bandwidth_m: float = KERNEL_M,
     length: TripLengthPrior | None = None,
@@ -513,18 +523,14 @@ def choose_user_trust(
     max_held: int = 2000,
 ) -> tuple[float, dict[float, float]]:
     """How much a driver's own past trip ends should count (``user_trust_trips``, of ``candidates``): the one
-    under which held-out trips' ends are likeliest (``end_log_probabilities``). Drivers who return to places of
+    under which the ``held`` trips' ends are likeliest (``end_log_probabilities``). Drivers who return to places of
     their own (homes, depots) want a small value; taxis, whose passengers choose the ends, ∞. Returns the choice
     and every candidate's mean held-out log-probability; ``USER_TRUST_TRIPS`` when nothing is held out. At most
     ``max_held`` held-out trips, evenly spaced, are scored (each costs a pass over the segments)."""
-    if held_ends.shape[0] == 0 or train_ends.shape[0] == 0:
+    if len(held) == 0 or len(train) == 0:
         return USER_TRUST_TRIPS, {}
-    keep = evenly_spaced(held_ends.shape[0], max_held)
-    held_origins, held_ends, held_users = held_origins[keep], held_ends[keep], [held_users[i] for i in keep]
-    log_p = end_log_probabilities(
-        network, index, train_ends, train_users, held_origins, held_ends, held_users, candidates,
-        bandwidth_m=bandwidth_m, length=length,
-    )  # fmt: skip
+    held = held.subset(evenly_spaced(len(held), max_held))
+    log_p = end_log_probabilities(network, index, train, held, candidates, bandwidth_m=bandwidth_m, length=length)
     scores = {float(trust): float(row.mean()) for trust, row in zip(candidates, log_p, strict=True)}
     return max(scores, key=lambda t: scores[t]), scores
 
@@ -559,15 +565,11 @@ def choose_prior(
     held = held[evenly_spaced(held.shape[0], max_held)]
     if held.shape[0] == 0:
         return PriorChoice()
-    users_arr = np.asarray(users, dtype=object)
-    length = TripLengthPrior(index, origins[kept], ends[kept])  # the training trips': both choices use it
-    bandwidth, by_bandwidth = choose_bandwidth(
-        network, index, origins[kept], ends[kept], origins[held], ends[held], length=length
-    )
-    trust, by_trust = choose_user_trust(
-        network, index, ends[kept], users_arr[kept].tolist(), origins[held], ends[held], users_arr[held].tolist(),
-        bandwidth_m=bandwidth, length=length,
-    )  # fmt: skip
+    trips = TripEnds(origins, ends, list(users))
+    train, held_trips = trips.subset(kept), trips.subset(held)
+    length = TripLengthPrior(index, train.origins, train.ends)  # the training trips': both choices use it
+    bandwidth, by_bandwidth = choose_bandwidth(network, index, train, held_trips, length=length)
+    trust, by_trust = choose_user_trust(network, index, train, held_trips, bandwidth_m=bandwidth, length=length)
     held_out = {f"bandwidth_m={b:g}": v for b, v in by_bandwidth.items()}
     held_out.update({f"trust={t:g}": v for t, v in by_trust.items()})
     return PriorChoice(bandwidth, trust, held_out)

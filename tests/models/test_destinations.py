@@ -8,6 +8,7 @@ from models.maxent.destinations import (
     PopulationPrior,
     PriorChoice,
     SegmentIndex,
+    TripEnds,
     TripLengthPrior,
     choose_bandwidth,
     destination_prior,
@@ -193,7 +194,8 @@ def test_bandwidth_is_chosen_by_held_out_ends(world):
 
     def chosen(ends):
         kept, held = held_out_ends(ends.shape[0])
-        best, scores = choose_bandwidth(network, index, origins[kept], ends[kept], origins[held], ends[held])
+        trips = TripEnds(origins, ends, [None] * ends.shape[0])
+        best, scores = choose_bandwidth(network, index, trips.subset(kept), trips.subset(held))
         assert not scores or scores[best] == max(scores.values())
         return best
 
@@ -370,7 +372,7 @@ def test_the_compiled_posterior_and_pooled_median_agree_with_plain_numpy():
 def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_do_not(world):
     """Drivers who end at three places of their own want their own ends weighed (a small ``user_trust_trips``);
     taxi-like drivers, whose ends fall anywhere, want everyone's (own ends at 80 trips' worth or ∞)."""
-    from models.maxent.destinations import USER_TRUST_CANDIDATES, choose_user_trust
+    from models.maxent.destinations import USER_TRUST_CANDIDATES, TripEnds, choose_user_trust
 
     graph, _, index = world
     network = graph.network
@@ -382,23 +384,21 @@ def test_own_ends_count_where_drivers_return_to_their_places_and_not_where_they_
     def trips(n, habitual):
         us = [users[i % len(users)] for i in range(n)]
         ends = np.array([rng.choice(places_of[u]) if habitual else rng.integers(m) for u in us], dtype=np.int64)
-        return rng.integers(m, size=n).astype(np.int64), ends, us
+        return TripEnds(rng.integers(m, size=n).astype(np.int64), ends, us)
 
     for habitual, expected in ((True, lambda k: k <= 5.0), (False, lambda k: k >= 80.0)):
-        _, ends, us = trips(240, habitual)
-        held_origins, held_ends, held_users = trips(60, habitual)
-        chosen, scores = choose_user_trust(network, index, ends, us, held_origins, held_ends, held_users)
+        train = trips(240, habitual)
+        held = trips(60, habitual)
+        chosen, scores = choose_user_trust(network, index, train, held)
         assert set(scores) == set(USER_TRUST_CANDIDATES) and scores[chosen] == max(scores.values())
         assert expected(chosen), (habitual, chosen, scores)
         # the served default (5 trips' worth) is far from everyone's alone, one way or the other
         assert (scores[5.0] > scores[np.inf] + 0.5) if habitual else (scores[5.0] < scores[np.inf] - 0.05)
     empty = np.zeros(0, dtype=np.int64)
-    assert choose_user_trust(network, index, ends, us, empty, empty, []) == (5.0, {})
+    assert choose_user_trust(network, index, train, TripEnds(empty, empty, [])) == (5.0, {})
     # a bounded share of the held-out trips is scored: 10 of 60, evenly spaced
-    _, few = choose_user_trust(network, index, ends, us, held_origins, held_ends, held_users, max_held=10)
-    _, first_ten = choose_user_trust(
-        network, index, ends, us, held_origins[::6][:10], held_ends[::6][:10], held_users[::6][:10]
-    )
+    _, few = choose_user_trust(network, index, train, held, max_held=10)
+    _, first_ten = choose_user_trust(network, index, train, held.subset(np.arange(0, 60, 6)[:10]))
     assert set(few) == set(USER_TRUST_CANDIDATES) and len(few) == len(first_ten)
 
 
