@@ -258,10 +258,7 @@ def cheapest_to_any(
         floor = min(floor, end_cost[i])
     to_set_from = np.empty(n_landmarks)
     from_set_to = np.empty(n_landmarks)
-    set_bounds(
-        targets, end_cost, target_of >= 0, landmarks, to_set_from,
-        from_set_to,
-    )  # fmt: skip
+    set_bounds(targets, end_cost, target_of >= 0, landmarks, to_set_from, from_set_to)
     size = 0
     for i in range(sources.shape[0]):
         s = sources[i]

@@ -148,10 +148,7 @@ def sums_to_targets(
     no_end_cost = np.zeros(targets.shape[0])
     to_set_from = np.empty(n_landmarks)
     from_set_to = np.empty(n_landmarks)
-    set_bounds(
-        targets, no_end_cost, open_target, landmarks, to_set_from,
-        from_set_to,
-    )  # fmt: skip
+    set_bounds(targets, no_end_cost, open_target, landmarks, to_set_from, from_set_to)
     distance[origin] = 0.0
     sums[origin, :] = 0.0
     size = heap_push(keys, items, 0, 0.0, origin)
@@ -171,10 +168,7 @@ def sums_to_targets(
             open_target[s] = False
             remaining -= 1
             if remaining > 0 and n_landmarks > 0:  # aim at the targets left: re-key what is open
-                set_bounds(
-                    targets, no_end_cost, open_target, landmarks,
-                    to_set_from, from_set_to,
-                )  # fmt: skip
+                set_bounds(targets, no_end_cost, open_target, landmarks, to_set_from, from_set_to)
                 kept = 0
                 for e in range(size):
                     t = items[e]
