@@ -14,6 +14,7 @@ it starts or names segments the network lacks — so instead of
 from __future__ import annotations
 
 import os
+import time
 
 import schemathesis
 from fastapi.testclient import TestClient
@@ -37,7 +38,14 @@ def every_operation_answers_as_documented(world) -> None:  # type: ignore[no-unt
     app = create_app(world.settings())
     failures: list[str] = []
     calls = 0
-    with TestClient(app):  # runs the lifespan: networks preloaded
+    with TestClient(app) as client:  # runs the lifespan: networks preloaded
+        # Ready first: the warm-up thread compiles the kernels on a cold cache while schemathesis imports (and
+        # pytest rewrites) its lazily loaded modules, and CPython 3.11.7 can fail a parse that runs beside another
+        # thread's compilation ("AST constructor recursion depth mismatch", python/cpython#106905).
+        deadline = time.monotonic() + 300
+        while client.get("/readyz").status_code != 200:
+            assert time.monotonic() < deadline, "the served world never became ready"
+            time.sleep(0.2)
         schema = schemathesis.openapi.from_asgi("/openapi.json", app)
         for result in schema.get_all_operations():
             operation = result.ok()
