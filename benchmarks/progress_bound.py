@@ -32,6 +32,7 @@ from benchmarks.common import report, shared_data
 from models.evaluation.predictors import ProgressAwareDestinations
 from models.maxent.destinations import SegmentIndex, point_estimate
 from models.maxent.graph import TurnGraph
+from models.maxent.progress import pulled_guess
 from models.network.features import turn_features
 
 CITIES = {
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> None:
     here = np.hypot(*(car - true).T)
 
     def pulled(share: NDArray[np.float64], mask: NDArray[np.bool_] | slice = slice(None)) -> NDArray[np.float64]:
-        guess = car[mask] + (1.0 - share)[:, None] * (median[mask] - car[mask])
+        guess = pulled_guess(car[mask], median[mask], share)
         return np.hypot(*(guess - true[mask]).T)
 
     # a pull fitted to what a live trip knows, cross-fitted on two halves of the test trips
@@ -176,7 +177,7 @@ def main(argv: list[str] | None = None) -> None:
             ("bound: told the fraction (oracle)", _row([float(t) for t in told])),
         ],
     )
-    served = car + (1.0 - q)[:, None] * (median - car)
+    served = pulled_guess(car, median, q)
     rows = []
     for radius in RADII_M:
         mass = np.array(

@@ -15,13 +15,13 @@ from models.kernels.heap import heap_pop, heap_push
 
 
 class Landmarks(NamedTuple):
-    """The ALT landmark distances a search is bounded by: ``source`` (m, L) d(L, s) from each landmark to every
-    segment, ``target`` (m, L) d(s, L) from every segment to it (L may be 0: no landmark bound), taken under
-    other costs when borrowed (``RoutePlanner.borrow_landmarks``): then α = ``scale`` and φ = ``shift`` (m,)
-    make α·d + φ(s) − φ(g) a bound on the searched costs (their own: α = 1, φ = 0)."""
+    """The ALT landmark distances a search is bounded by: ``from_landmark`` (m, L) d(L, s) from each landmark to
+    every segment, ``to_landmark`` (m, L) d(s, L) from every segment to it (L may be 0: no landmark bound), taken
+    under other costs when borrowed (``RoutePlanner.borrow_landmarks``): then α = ``scale`` and φ = ``shift``
+    (m,) make α·d + φ(s) − φ(g) a bound on the searched costs (their own: α = 1, φ = 0)."""
 
-    source: NDArray[np.float64]
-    target: NDArray[np.float64]
+    from_landmark: NDArray[np.float64]
+    to_landmark: NDArray[np.float64]
     scale: float
     shift: NDArray[np.float64]
 
@@ -114,7 +114,7 @@ def _lower_bound(
     bound = 0.0
     if cost_per_metre > 0.0:
         bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
-    n_landmarks = landmarks.source.shape[1]
+    n_landmarks = from_landmark.shape[1]
     if n_landmarks == 0:
         return bound
     alt = -np.inf
@@ -187,7 +187,7 @@ def bound_to_set(
     max_j (α d(t_j, L) − e_j + φ(t_j)) make ``_lower_bound``'s landmark terms hold for every j at once (a
     minimum, and a maximum, of consistent bounds is consistent); α and φ are the ``landmarks``' scale and shift."""
     from_landmark, to_landmark, landmark_scale, landmark_shift = landmarks
-    n_landmarks = landmarks.source.shape[1]
+    n_landmarks = from_landmark.shape[1]
     if n_landmarks == 0:
         return floor
     alt = -np.inf
@@ -247,7 +247,7 @@ def cheapest_to_any(
     ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
     target, or -1 when none can be reached."""
     m = distance.shape[0]
-    n_landmarks = landmarks.source.shape[1]
+    n_landmarks = landmarks.from_landmark.shape[1]
     keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], sources.shape[0])
     target_of = np.full(m, -1, dtype=np.int64)
     floor = np.inf

@@ -135,7 +135,7 @@ def sums_to_targets(
     Returns the number of segments settled."""
     m = values.shape[0]
     c = values.shape[1]
-    n_landmarks = landmarks.source.shape[1]
+    n_landmarks = landmarks.from_landmark.shape[1]
     keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], 0)
     distance = np.full(m, np.inf)
     sums = np.empty((m, c))

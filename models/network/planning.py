@@ -82,7 +82,7 @@ class RoutePlanner:
         are the lender's)."""
         arrays = [self.turn_cost, self._potential]
         if self._owns_landmarks:
-            arrays += [self._landmarks.source, self._landmarks.target]
+            arrays += [self._landmarks.from_landmark, self._landmarks.to_landmark]
         arrays.append(self._landmarks.shift)  # the shift is its own either way
         shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
@@ -90,7 +90,7 @@ class RoutePlanner:
     @property
     def n_landmarks(self) -> int:
         """How many landmarks bound its searches (own or borrowed; 0: plain Dijkstra)."""
-        return int(self._landmarks.source.shape[1])
+        return int(self._landmarks.from_landmark.shape[1])
 
     def borrow_landmarks(self, lender: RoutePlanner) -> float:
         """Bound this planner's searches by ``lender``'s landmark distances (a planner with landmarks of its own,
