@@ -23,7 +23,7 @@ from app.api.routers import admin, destinations, health, incidents, networks, ro
 from app.api.warm import warm_handlers
 from app.db.engine import database_url, make_engine, session_factory
 from app.memory import keep_freed_memory
-from app.services.predictor import CacheLimits, Predictor
+from app.services.predictor import CacheLimits, Observers, Predictor
 from app.services.warmup import Warmup
 from app.settings import Settings, get_settings
 from app.threads import single_threaded_blas
@@ -82,7 +82,7 @@ def create_app(settings: Settings | None = None) -> ProcabAPI:
         live_memory_mb=settings.live_trips_cache_mb,
         pretouch=pretouch,
     )
-    predictor = Predictor(settings.data_dir, cache_limits, on_cache_lookup=metrics.cache_lookup, on_solve=metrics.solve)
+    predictor = Predictor(settings.data_dir, cache_limits, Observers(metrics.cache_lookup, metrics.solve))
     metrics.watch_caches(predictor.cache_sizes)
     metrics.watch_gc()
     metrics.watch_database(engine)

@@ -12,6 +12,23 @@ K = TypeVar("K")
 V = TypeVar("V")
 
 
+def _ignore_lookup(name: str, hit: bool) -> None:
+    return None
+
+
+def _ignore_solve(kind: str, seconds: float) -> None:
+    return None
+
+
+@dataclass(frozen=True)
+class Observers:
+    """What the serving services report as they work (the process's metrics): each cache lookup (the cache's
+    name, whether it hit) and the time of each solve (its kind, seconds)."""
+
+    cache_lookup: Callable[[str, bool], None] = _ignore_lookup
+    solve: Callable[[str, float], None] = _ignore_solve
+
+
 @dataclass(frozen=True)
 class CacheLimits:
     """How much solver state one API process keeps, and how long a request waits for a network to load (the

@@ -5,7 +5,6 @@ posterior — its top places and best single guess — that predictions and live
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -13,7 +12,7 @@ from numpy.typing import NDArray
 from sqlalchemy.orm import Session
 
 from app.db import queries
-from app.services.cache import LRU
+from app.services.cache import LRU, Observers
 from app.services.registry import Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
 from models.matching.hmm import MatchResult
@@ -123,11 +122,9 @@ class DestinationAnswer:
 class Destinations:
     """The destination prior (cached per network, user and stored trips) and the posterior's answer."""
 
-    def __init__(
-        self,
-        on_cache_lookup: Callable[[str, bool], None] | None = None,
-        on_solve: Callable[[str, float], None] | None = None,
-    ) -> None:
+    def __init__(self, observers: Observers | None = None) -> None:
+        observers = observers or Observers()
+        on_cache_lookup = observers.cache_lookup
         # Each cache holds one version per network and user (and prior choice): a newer trip replaces what the
         # older ones made, so superseded entries do not pile up to the caps as trips keep arriving.
         self._ends: LRU[tuple[int, int], tuple[EndsKey, _HeldEnds]] = LRU(1024, "trip_ends", on_cache_lookup)
@@ -138,7 +135,7 @@ class Destinations:
         self._priors: LRU[tuple[int, int, PriorChoice], tuple[tuple[EndsKey, EndsKey], NDArray[np.float64]]] = LRU(
             1024, "destination_priors", on_cache_lookup, weigh=lambda held: held[1].nbytes, max_bytes=32 * 2**20
         )
-        self._on_solve = on_solve or (lambda kind, seconds: None)
+        self._on_solve = observers.solve
 
     def trip_ends(self, session: Session, network_id: int, user: str | None) -> NDArray[np.int64]:
         """(n, 2) first and last segments of the stored trips of a user (None: everyone's), cached until a

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from itertools import pairwise
@@ -23,7 +23,7 @@ from app.db import queries
 from app.db.tables import Network
 from app.io.traces import TRIP
 from app.matching import trips_to_store
-from app.services.cache import LRU
+from app.services.cache import LRU, Observers
 from app.services.destinations import ETA_PLACES, Destinations, EndingChance, NextTurns
 from app.services.registry import Registry, Resolved, ServedNetwork
 from app.services.times import Duration, ServedTimes
@@ -170,23 +170,27 @@ class LiveTrips:
         self,
         registry: Registry,
         destinations: Destinations,
+        observers: Observers | None = None,
         *,
         capacity: int = 4096,
         memory_mb: float = 1024.0,
-        on_cache_lookup: Callable[[str, bool], None] | None = None,
-        on_solve: Callable[[str, float], None] | None = None,
         idle_s: float = IDLE_S,
     ) -> None:
+        observers = observers or Observers()
         self.registry, self.destinations = registry, destinations
         #: a trip not updated here for this long leaves the cache: one that ended in another process, or went
         #: quiet (its points are stored: it is rebuilt from them if it sends again)
         self.idle_s = idle_s
         self._swept = time.monotonic()
         self._live: LRU[str, LiveState] = LRU(
-            capacity, "live_trip", on_cache_lookup, weigh=lambda state: state.nbytes, max_bytes=int(memory_mb * 2**20)
+            capacity,
+            "live_trip",
+            observers.cache_lookup,
+            weigh=lambda state: state.nbytes,
+            max_bytes=int(memory_mb * 2**20),
         )
         self._locks: LRU[str, threading.Lock] = LRU(capacity, "live_lock")
-        self._on_solve = on_solve or (lambda kind, seconds: None)
+        self._on_solve = observers.solve
 
     @contextmanager
     def lock(self, trip_id: str) -> Iterator[None]:

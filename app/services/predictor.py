@@ -10,17 +10,25 @@ Every cache is in-process and bounded; a miss recomputes, so any API worker can 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
-from app.services.cache import LRU, CacheLimits
+from app.services.cache import LRU, CacheLimits, Observers
 from app.services.destinations import Destinations
 from app.services.live_trips import LiveTrips, LiveUpdate
 from app.services.registry import NoSegmentError, Registry, Resolved, ServedNetwork, ServedWeights
 from app.services.routing import Routing
 
 __all__ = [
-    "LRU", "CacheLimits", "LiveUpdate", "NoSegmentError", "Predictor", "Registry", "Resolved", "ServedNetwork",
+    "LRU",
+    "CacheLimits",
+    "LiveUpdate",
+    "NoSegmentError",
+    "Observers",
+    "Predictor",
+    "Registry",
+    "Resolved",
+    "ServedNetwork",
     "ServedWeights",
 ]  # fmt: skip
 
@@ -32,21 +40,14 @@ class Predictor:
         self,
         data_dir: Path,
         limits: CacheLimits | None = None,
-        *,
-        on_cache_lookup: Callable[[str, bool], None] | None = None,
-        on_solve: Callable[[str, float], None] | None = None,
+        observers: Observers | None = None,
     ) -> None:
-        limits = limits or CacheLimits()
-        self.registry = Registry(data_dir, limits, on_cache_lookup=on_cache_lookup, on_solve=on_solve)
-        self.routing = Routing(self.registry, on_solve)
-        self.destinations = Destinations(on_cache_lookup, on_solve)
+        limits, observers = limits or CacheLimits(), observers or Observers()
+        self.registry = Registry(data_dir, limits, observers)
+        self.routing = Routing(self.registry, observers)
+        self.destinations = Destinations(observers)
         self.live = LiveTrips(
-            self.registry,
-            self.destinations,
-            capacity=limits.trips_capacity,
-            memory_mb=limits.live_memory_mb,
-            on_cache_lookup=on_cache_lookup,
-            on_solve=on_solve,
+            self.registry, self.destinations, observers, capacity=limits.trips_capacity, memory_mb=limits.live_memory_mb
         )
 
     def forget_user(self, weights_ids: Sequence[int], live_trip_ids: Sequence[str]) -> None:

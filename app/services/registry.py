@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import queue
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -37,7 +37,7 @@ from app.db.generation import GenerationCache
 from app.db.tables import Network, TravelTimesRow, Weights
 from app.io.artifacts import decode_travel_times, load_network, read_metadata
 from app.memory import pretouch
-from app.services.cache import LRU, CacheLimits
+from app.services.cache import LRU, CacheLimits, Observers
 from app.services.networks import NetworkPool
 from app.services.times import ServedTimes
 from models.errors import ProcabError
@@ -270,13 +270,11 @@ class Registry:
         self,
         data_dir: Path,
         limits: CacheLimits | None = None,
-        *,
-        on_cache_lookup: Callable[[str, bool], None] | None = None,
-        on_solve: Callable[[str, float], None] | None = None,
+        observers: Observers | None = None,
     ) -> None:
-        limits = limits or CacheLimits()
+        limits, observers = limits or CacheLimits(), observers or Observers()
         self.data_dir = data_dir
-        self._on_lookup = on_cache_lookup or (lambda name, hit: None)
+        self._on_lookup, on_cache_lookup = observers.cache_lookup, observers.cache_lookup
         #: loaded once per version, off the request threads, within ``networks_memory_mb`` (``app.services.networks``)
         self.networks = NetworkPool(
             self._load_network,
@@ -305,7 +303,7 @@ class Registry:
             weigh=lambda row: row.nbytes,
             max_bytes=int(limits.weights_memory_mb * 2**19),
         )
-        self._on_solve = on_solve or (lambda kind, seconds: None)
+        self._on_solve = observers.solve
         self._factorise = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-factorise")
         self._pretouch, self.pretouched = limits.pretouch, 0
         #: lookups from the tables the serving generation watches (keys, weights pointers, travel times, incidents)

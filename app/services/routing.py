@@ -4,11 +4,11 @@ probabilities P(route | origin, goal), and the expected visits of seed Eq. 13)."
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
 
+from app.services.cache import Observers
 from app.services.registry import Registry, Resolved
 from models.matching.endpoints import Endpoint, EndpointRoute, best_route
 from models.maxent.inference import segment_visits
@@ -18,9 +18,9 @@ from models.network.planning import NoRouteError, Route, RoutePlanner
 class Routing:
     """Route requests: the endpoints' choice, the routes and their probabilities, path densities."""
 
-    def __init__(self, registry: Registry, on_solve: Callable[[str, float], None] | None = None) -> None:
+    def __init__(self, registry: Registry, observers: Observers | None = None) -> None:
         self.registry = registry
-        self._on_solve = on_solve or (lambda kind, seconds: None)
+        self._on_solve = (observers or Observers()).solve
 
     def routes(
         self,

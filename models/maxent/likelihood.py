@@ -4,9 +4,7 @@ solves each distinct origin→goal pair needs, expected counts, and log P(ζ | o
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,19 +20,11 @@ from models.maxent.margin import (
     spectral_radius_bound,
 )
 from models.maxent.partition import HUGE, TINY, PartitionSolver
+from models.threads import ForkSafePool
 
 #: Trips per batch of triangular solves (wide enough to amortise, narrow enough to stay in cache).
 BATCH = 32
-_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
-
-
-def _fresh_pool() -> None:
-    """A forked child inherits the pool object but not its threads: give it a new one."""
-    global _POOL
-    _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-fit")
-
-
-os.register_at_fork(after_in_child=_fresh_pool)
+_POOL = ForkSafePool(2, "procab-fit")
 
 
 @dataclass(frozen=True, eq=False)

@@ -21,8 +21,6 @@ runs in log space, exactly, instead.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -34,6 +32,7 @@ from numpy.typing import NDArray
 
 from models import kernels
 from models.errors import DivergentRewardError, NetworkError
+from models.threads import ForkSafePool
 
 #: Linear-domain solutions outside [TINY, HUGE] are recomputed in log space.
 TINY = 1e-280
@@ -213,16 +212,7 @@ _Factor = tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]
 
 #: Below this many segments a solve is too short to be worth a second thread.
 PARALLEL_MIN_SEGMENTS = 50_000
-_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-solve")
-
-
-def _fresh_pool() -> None:
-    """A forked child inherits the pool object but not its threads: give it a new one."""
-    global _POOL
-    _POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="procab-solve")
-
-
-os.register_at_fork(after_in_child=_fresh_pool)
+_POOL = ForkSafePool(2, "procab-solve")
 
 
 def two_thread_rows(

@@ -4,7 +4,7 @@ route sums (``LiveAnswer``) and answers exactly as a server that computes everyt
 from __future__ import annotations
 
 from app.db.tables import Network
-from app.services.predictor import CacheLimits, LiveUpdate, Predictor
+from app.services.predictor import CacheLimits, LiveUpdate, Observers, Predictor
 
 
 def _answer(update: LiveUpdate) -> dict:
@@ -26,7 +26,7 @@ def test_a_car_on_the_same_segment_is_answered_from_the_last_posterior_as_afresh
     stopped = [*half, *([lon, lat, t + 15.0 * i] for i in range(1, 6))]  # waiting at a light: five more points
     trace = [(seq, p[0], p[1], p[2]) for seq, p in enumerate(stopped)]
     solves: list[str] = []
-    kept = Predictor(world.data_dir, on_solve=lambda kind, seconds: solves.append(kind))
+    kept = Predictor(world.data_dir, observers=Observers(solve=lambda kind, seconds: solves.append(kind)))
     with world.factory() as session:
         network = session.get(Network, world.network_id)
         resolved = kept.registry.resolve(session, network, world.user)
