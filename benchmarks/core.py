@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -206,6 +207,17 @@ def learning_figures(graph: TurnGraph, theta: np.ndarray, n_trips: int, rng: np.
     )
 
 
+def _median_call_s(call: Callable[[int], object], arguments: np.ndarray) -> float:
+    """Median seconds of ``call`` over ``arguments[1:]``, after one untimed call on ``arguments[0]``."""
+    call(int(arguments[0]))
+    times = []
+    for argument in arguments[1:]:
+        t0 = time.perf_counter()
+        call(int(argument))
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
 def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: np.random.Generator) -> None:
     network = graph.network
     m = network.n_segments
@@ -213,20 +225,8 @@ def destination_figures(graph: TurnGraph, theta: np.ndarray, queries: int, rng: 
     prior = np.full(m, 1.0 / m)
     tracker = DestinationTracker(solver, prior, origin=0)
     currents = rng.integers(1, m, queries)
-    tracker.update(int(currents[0]))
-    times = []
-    for current in currents[1:]:
-        t0 = time.perf_counter()
-        tracker.update(int(current))
-        times.append(time.perf_counter() - t0)
-    ours = float(np.median(times))
-    tracker.probability(int(currents[0]))
-    probabilities = []
-    for current in currents[1:]:
-        t0 = time.perf_counter()
-        tracker.probability(int(current))
-        probabilities.append(time.perf_counter() - t0)
-    ours_probability = float(np.median(probabilities))
+    ours = _median_call_s(tracker.update, currents)
+    ours_probability = _median_call_s(tracker.probability, currents)
     rewards = graph.rewards(theta)
     matrix = (
         sp.identity(m, format="csc")

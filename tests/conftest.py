@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -92,12 +94,12 @@ def _fresh_postgres(base_url: str) -> tuple[str, object]:
     return url, drop
 
 
-@pytest.fixture(params=BACKENDS)
-def database_url(request, tmp_path):
-    """An empty database of each backend, its own for this test: a SQLite file, and — when
-    ``PROCAB_TEST_PG_URL`` is set (CI sets it) — a fresh PostgreSQL database dropped afterwards."""
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'procab.db'}"
+@contextmanager
+def empty_database(backend: str, folder: Path) -> Iterator[str]:
+    """The URL of an empty database of ``backend``: a SQLite file in ``folder``, or — when ``PROCAB_TEST_PG_URL``
+    is set (CI sets it; the test is skipped otherwise) — a fresh PostgreSQL database, dropped afterwards."""
+    if backend == "sqlite":
+        yield f"sqlite:///{folder / 'procab.db'}"
         return
     base = os.environ.get("PROCAB_TEST_PG_URL")
     if not base:
@@ -107,6 +109,13 @@ def database_url(request, tmp_path):
         yield url
     finally:
         drop()
+
+
+@pytest.fixture(params=BACKENDS)
+def database_url(request, tmp_path):
+    """An empty database of each backend, its own for this test."""
+    with empty_database(request.param, tmp_path) as url:
+        yield url
 
 
 @pytest.fixture

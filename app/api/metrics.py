@@ -25,36 +25,24 @@ LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.0075, 0.01, 0.025, 0.05, 0.1, 0.25, 0
 class Metrics:
     def __init__(self) -> None:
         self.registry = CollectorRegistry()
-        self.requests = Histogram(
-            "procab_request_seconds",
-            "HTTP request latency by route and status",
-            ["method", "route", "status"],
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+        self.requests = self._latency(
+            "procab_request_seconds", "HTTP request latency by route and status", "method", "route", "status"
         )
         self.cache = Counter(
             "procab_cache_lookups_total", "Predictor cache lookups", ["cache", "result"], registry=self.registry
         )
-        self.solves = Histogram(
-            "procab_solve_seconds",
-            "Time in the numerical core: factorise, partition, route, destination",
-            ["kind"],
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+        self.solves = self._latency(
+            "procab_solve_seconds", "Time in the numerical core: factorise, partition, route, destination", "kind"
         )
-        self.stages = Histogram(
+        self.stages = self._latency(
             "procab_stage_seconds",
             "Server-side time per stage of a request: auth (the key and the rate limit), db (each SQL statement)",
-            ["stage"],
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+            "stage",
         )
-        self.gc_pauses = Histogram(
+        self.gc_pauses = self._latency(
             "procab_gc_seconds",
             "Pauses of Python's cyclic garbage collector, by generation (every thread waits for them)",
-            ["generation"],
-            buckets=LATENCY_BUCKETS,
-            registry=self.registry,
+            "generation",
         )
         self.process = Gauge("procab_process", "This API process (one per worker)", ["pid"], registry=self.registry)
         self.process.labels(str(os.getpid())).set(1)
@@ -80,6 +68,10 @@ class Metrics:
             "procab_networks", "Networks of this process: loaded, loading; evicted and refused since start",
             ["state"], registry=self.registry,
         )  # fmt: skip
+
+    def _latency(self, name: str, meaning: str, *labels: str) -> Histogram:
+        """A histogram of seconds in this registry, on the latency buckets."""
+        return Histogram(name, meaning, labels, buckets=LATENCY_BUCKETS, registry=self.registry)
 
     def network_warmed(self, name: str, seconds: float) -> None:
         """A network loaded and warmed at start-up, in ``seconds``."""

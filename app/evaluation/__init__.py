@@ -8,61 +8,32 @@ as ``report.md``, every number in ``metrics.json``, and PNG plots.
 """
 
 from app.evaluation.common import (
-    CALIBRATION_TRIPS,
     DEFAULT_MODELS,
     GENERATORS,
     MODELS,
     POPULATIONS,
     SPLITS,
-    Evaluation,
     EvaluationConfig,
     EvaluationError,
     EvaluationTrip,
-    OnProgress,
-    Say,
 )
-from app.evaluation.data import (
-    labelled,
-    planted_trips,
-    split_trips,
-    trips_from_traces,
-)
-from app.evaluation.report import (
-    TRIVIAL_DESTINATIONS,
-    TRIVIAL_ROUTES,
-    metrics_of,
-    report_markdown,
-    write_plots,
-    write_report,
-)
-from app.evaluation.run import (
-    evaluate,
-    score_durations,
-)
+from app.evaluation.data import labelled, planted_trips, split_trips, trips_from_traces
+from app.evaluation.report import write_report
+from app.evaluation.run import evaluate
 
 __all__ = [
-    "CALIBRATION_TRIPS",
     "DEFAULT_MODELS",
     "GENERATORS",
     "MODELS",
     "POPULATIONS",
     "SPLITS",
-    "TRIVIAL_DESTINATIONS",
-    "TRIVIAL_ROUTES",
-    "Evaluation",
     "EvaluationConfig",
     "EvaluationError",
     "EvaluationTrip",
-    "OnProgress",
-    "Say",
     "evaluate",
     "labelled",
-    "metrics_of",
     "planted_trips",
-    "report_markdown",
-    "score_durations",
     "split_trips",
     "trips_from_traces",
-    "write_plots",
     "write_report",
 ]

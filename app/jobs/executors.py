@@ -1,7 +1,7 @@
 """Where a training job's per-member work runs: a local process pool (default) or a Dask cluster.
 
 The work is any task with ``run(graph)`` (``GraphTask``): the fits (``models.maxent.learning.FitTask``) and the
-held-out scoring of each fitted weights row (``app.jobs.training.ScoreTask``).
+held-out scoring of each fitted weights row (``app.jobs.training.scoring.ScoreTask``).
 
 Either way the turn graph travels once, not per task: local workers are forked after the graph (and its
 solver ordering) is built and share it copy-on-write; on Dask it is scattered to every worker once and the

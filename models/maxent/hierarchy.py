@@ -367,6 +367,22 @@ def fit_hierarchical(
             .theta_
         )
 
+    def level(
+        name: str,
+        members: Mapping[Hashable, NDArray[np.int64]],
+        priors: Mapping[Hashable, NDArray[np.float64]],
+        steps: int | None,
+        fishers: Mapping[Hashable, NDArray[np.float64] | None],
+        at: tuple[float, float],
+    ) -> tuple[dict[Hashable, NDArray[np.float64]], float, dict[float, float]]:
+        """One level below the population: its shrinkage chosen on held-out trips, then its members fitted."""
+        say(f"{name}: choosing shrinkage over {len(members)} {name}", at[0])
+        strength, scores = choose_strength(
+            graph, fits, trips, members, priors, strengths, holdout, rng, max_iter, strength_sample, steps, fishers
+        )
+        say(f"{name}: fitting {len(members)} {name}", at[1])
+        return fit_members(fits, trips, members, priors, strength, max_iter, steps, fishers), strength, scores
+
     group_members = {g: np.nonzero(groups_arr == g)[0] for g in dict.fromkeys(groups_arr.tolist())}
     group_priors = {g: population for g in group_members}
     group_scores: dict[float, float] = {}
@@ -376,15 +392,8 @@ def fit_hierarchical(
     else:
         population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
         group_fishers = {g: population_fisher for g in group_members}
-        say(f"groups: choosing shrinkage over {len(group_members)} groups", 0.2)
-        group_strength, group_scores = choose_strength(
-            graph, fits, trips, group_members, group_priors, strengths, holdout, rng, max_iter,
-            strength_sample, group_steps, group_fishers,
-        )  # fmt: skip
-        say(f"groups: fitting {len(group_members)} groups", 0.3)
-        groups_theta = fit_members(
-            fits, trips, group_members, group_priors, group_strength, max_iter, group_steps, group_fishers
-        )
+        level_fit = level("groups", group_members, group_priors, group_steps, group_fishers, (0.2, 0.3))
+        groups_theta, group_strength, group_scores = level_fit
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
@@ -392,13 +401,9 @@ def fit_hierarchical(
         graph, trips, user_members, user_group, groups_theta, user_parents, user_steps, say
     )
     user_fishers = {u: by_parent.get(parent_of[u]) for u in user_members}
-    say(f"users: choosing shrinkage over {len(user_members)} users", 0.4)
-    user_strength, user_scores = choose_strength(
-        graph, fits, trips, user_members, user_priors, strengths, holdout, rng, max_iter,
-        strength_sample, user_steps, user_fishers,
-    )  # fmt: skip
-    say(f"users: fitting {len(user_members)} users", 0.6)
-    users_theta = fit_members(fits, trips, user_members, user_priors, user_strength, max_iter, user_steps, user_fishers)
+    users_theta, user_strength, user_scores = level(
+        "users", user_members, user_priors, user_steps, user_fishers, (0.4, 0.6)
+    )
     say("fitted", 1.0)
     return HierarchicalWeights(
         population=population,

@@ -45,18 +45,17 @@ def test_geojson_features_with_times():
 def test_unreadable_files_are_clear_errors(tmp_path):
     with pytest.raises(TraceReadError, match="no such file"):
         read_traces(tmp_path / "nothing.gpx", "gpx")
-    broken = tmp_path / "broken.gpx"
+    broken, wrong = tmp_path / "broken.gpx", tmp_path / "wrong.csv"
     broken.write_text("<gpx><trk>")
-    with pytest.raises(TraceReadError, match="GPX"):
-        read_traces(broken, "gpx")
-    with pytest.raises(TraceReadError, match="unknown trace format"):
-        read_traces(broken, "kml")
-    wrong = tmp_path / "wrong.csv"
     wrong.write_text("a,b\n1,2\n")
-    with pytest.raises(TraceReadError, match="lon, lat, time"):
-        read_traces(wrong, "csv")
-    with pytest.raises(TraceReadError, match="Porto"):
-        read_traces(wrong, "porto")
+    for path, fmt, message in (
+        (broken, "gpx", "GPX"),
+        (broken, "kml", "unknown trace format"),
+        (wrong, "csv", "lon, lat, time"),
+        (wrong, "porto", "Porto"),
+    ):
+        with pytest.raises(TraceReadError, match=message):
+            read_traces(path, fmt)
 
 
 @pytest.mark.parametrize(("name", "points"), [("issue-70", 17), ("issue-13", 29)])

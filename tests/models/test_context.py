@@ -3,18 +3,13 @@ import pytest
 
 from models.evaluation.drivers import Driver, simulate_trips
 from models.maxent.context import STRENGTHS, fit_context_weights
-from models.maxent.graph import TurnGraph
 from models.maxent.learning import MaxEntIRL, trip_data, trip_log_likelihoods
-from models.network.features import turn_features
-from models.network.synthetic import synthetic_city
+from tests.models.cities import city_with_driver
 
 
 @pytest.fixture(scope="module")
 def city():
-    network, _ = synthetic_city(900, np.random.default_rng(8))
-    graph = TurnGraph(network, turn_features(network))
-    base = graph.theta_from({"constant": -1.0, "time_min": -1.2, "turn_left": -0.6, "turn_u": -3.0})
-    return graph, base
+    return city_with_driver(8)
 
 
 def _trips(graph, thetas, n, rng):

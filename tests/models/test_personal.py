@@ -9,11 +9,9 @@ from models.evaluation.personal import (
     paired_gain,
     summarise_signal,
 )
-from models.maxent.graph import TurnGraph
 from models.maxent.learning import trip_data
 from models.maxent.margin import MARGIN, spectral_radius_bound
-from models.network.features import turn_features
-from models.network.synthetic import synthetic_city
+from tests.models.cities import city_with_driver
 
 STRENGTHS = (0.0, 4.0, 64.0)
 RESIDUALS = (1.0, 8.0)
@@ -35,10 +33,7 @@ def test_paired_gain_is_the_pooled_mean_with_a_driver_bootstrap():
 
 @pytest.fixture(scope="module")
 def city():
-    network, _ = synthetic_city(900, np.random.default_rng(5))
-    graph = TurnGraph(network, turn_features(network))
-    population = graph.theta_from({"constant": -1.0, "time_min": -1.2, "turn_left": -0.6, "turn_u": -3.0})
-    return graph, population
+    return city_with_driver(5)
 
 
 def _drivers_trips(graph, thetas, rng, n_train=30, n_test=12, rewards_graphs=None):

@@ -35,6 +35,15 @@ OUTAGE_S = 4.0
 NEVER_HANGS_S = 10.0
 
 
+def _shut(*sockets: socket.socket) -> None:
+    """Shut both directions of each socket, ignoring one already closed."""
+    for s in sockets:
+        try:
+            s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+
 class Proxy:
     """A TCP proxy to ``target``; ``cut()`` drops every connection and refuses new ones until ``restore()``."""
 
@@ -74,22 +83,14 @@ class Proxy:
         except OSError:
             pass
         finally:
-            for s in (source, sink):
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
+            _shut(source, sink)
 
     def cut(self) -> None:
         self.up = False
         with self._lock:
             pairs, self._pairs = self._pairs, []
         for pair in pairs:
-            for s in pair:
-                try:
-                    s.shutdown(socket.SHUT_RDWR)
-                except OSError:
-                    pass
+            _shut(*pair)
 
     def restore(self) -> None:
         self.up = True
@@ -221,7 +222,7 @@ def test_a_full_disk_on_sqlite_is_a_503_that_says_so_and_the_database_stays_inta
 
     points = world.timed_points(world.fresh_trips[0])
     with TestClient(app) as client:
-        trip = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        trip = world.start_trip(client)
         with engine.connect() as connection:
             room["pages"] = connection.execute(text("PRAGMA page_count")).scalar() + 1
         engine.dispose()  # the pooled connections go; new ones carry the cap

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -21,7 +20,7 @@ from app.settings import get_settings
 from models.evaluation.drivers import path_polyline, simulate_trips
 from models.maxent.graph import TurnGraph
 from tests.app.seed import seed_drivers
-from tests.conftest import _fresh_postgres
+from tests.conftest import empty_database
 
 FAST = TrainingParameters(strengths=(4.0, 32.0), max_iter=40)
 
@@ -55,6 +54,19 @@ class World:
         line = path_polyline(self.network, np.asarray(segments))
         return [[float(x), float(y), start + spacing_s * i] for i, (x, y) in enumerate(line)]
 
+    def start_trip(self, client, key=None) -> str:
+        """A new live trip of ``user``: its id."""
+        return client.post("/v1/trips", json={"user_id": self.user}, headers=self.headers(key)).json()["trip_id"]
+
+    def post_each_point(self, client, trip_id, points, key=None, k=3):
+        """Each (lon, lat, t) point in a request of its own, as a phone sends them: yields each response."""
+        for seq, (lon, lat, t) in enumerate(points):
+            yield client.post(
+                f"/v1/trips/{trip_id}/points",
+                json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": k},
+                headers=self.headers(key),
+            )
+
 
 def build_world(url: str, data_dir: Path) -> World:
     upgrade(url)
@@ -79,17 +91,8 @@ def build_world(url: str, data_dir: Path) -> World:
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def world(request, tmp_path_factory):
     data_dir = tmp_path_factory.mktemp("world")
-    if request.param == "sqlite":
-        yield build_world(f"sqlite:///{data_dir / 'procab.db'}", data_dir)
-        return
-    base = os.environ.get("PROCAB_TEST_PG_URL")
-    if not base:
-        pytest.skip("PostgreSQL tests need PROCAB_TEST_PG_URL")
-    url, drop = _fresh_postgres(base)
-    try:
+    with empty_database(request.param, data_dir) as url:
         yield build_world(url, data_dir)
-    finally:
-        drop()
 
 
 @pytest.fixture(scope="module")

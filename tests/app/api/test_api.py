@@ -158,17 +158,10 @@ def test_an_unknown_user_is_served_everyones_weights_with_a_marker(world, client
 def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client):
     trip = world.fresh_trips[0]
     points = world.timed_points(trip)
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers(world.client_key)).json()[
-        "trip_id"
-    ]
+    trip_id = world.start_trip(client, world.client_key)
     goal = world.network.geometry(int(trip[-1]))[-1]
     tops = []
-    for seq, (lon, lat, t) in enumerate(points):
-        response = client.post(
-            f"/v1/trips/{trip_id}/points",
-            json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": 3},
-            headers=world.headers(world.client_key),
-        )
+    for response in world.post_each_point(client, trip_id, points, world.client_key):
         assert response.status_code == 200, response.text
         top = response.json()["destinations"]
         assert (response.json()["best_guess"] is None) == (not top)
@@ -215,7 +208,7 @@ def test_a_live_trip_converges_to_its_true_destination_and_is_kept(world, client
 
 
 def test_bad_live_points_are_refused_and_nothing_is_stored(world, client):
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     lon, lat, t = world.timed_points(world.fresh_trips[1])[0]
     good = {"seq": 5, "lon": lon, "lat": lat, "t": t}
     assert (
@@ -273,7 +266,7 @@ def test_match_returns_every_piece_and_why_the_trace_broke(world, client):
     assert body["segments"] == longer["segments"]
     assert all(p["geometry"]["type"] == "LineString" and p["distance_m"] > 0 for p in body["pieces"])
     # A live trip streaming the same points says where it broke, and follows the piece since the break.
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     streamed = [{"seq": i, "lon": x, "lat": y, "t": t} for i, (x, y, t) in enumerate(a + b)]
     live = client.post(f"/v1/trips/{trip_id}/points", json={"points": streamed}, headers=world.headers())
     assert live.status_code == 200, live.text
@@ -351,7 +344,7 @@ def test_authentication_and_authorisation(world, client):
     assert client.get("/v1/admin/weights", headers=world.headers(world.client_key)).status_code == 403
     assert client.get("/v1/admin/weights", headers=world.headers(world.open_key)).status_code == 403
     assert client.get("/v1/admin/weights", headers=world.headers()).status_code == 200
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     stranger_key_view = client.get(f"/v1/trips/{trip_id}", headers=world.headers(world.client_key))
     assert stranger_key_view.status_code == 200  # the trip is this key's user's
     assert client.get("/healthz").status_code == 200
@@ -407,7 +400,7 @@ def test_live_trips_are_not_in_memory_only(world):
     points = world.timed_points(trip)
     half = len(points) // 2
     with TestClient(create_app(world.settings())) as first:
-        trip_id = first.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        trip_id = world.start_trip(first)
         payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(points[:half])]
         first.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers())
     with TestClient(create_app(world.settings())) as second:
@@ -434,7 +427,7 @@ def test_two_servers_taking_turns_on_one_live_trip_answer_as_one_server(world):
     order = list(range(len(points)))
     order[-3], order[-2] = order[-2], order[-3]  # the second-to-last point is sent after the last one
     with TestClient(create_app(world.settings())) as a, TestClient(create_app(world.settings())) as b:
-        trip_id = a.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        trip_id = world.start_trip(a)
         for turn, i in enumerate(order):
             server = (a, b)[turn % 2]
             point = {"seq": i, "lon": points[i][0], "lat": points[i][1], "t": points[i][2]}
@@ -552,7 +545,7 @@ def test_identical_concurrent_retries_store_each_point_once_and_all_succeed(worl
     row."""
     from concurrent.futures import ThreadPoolExecutor
 
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     line = world.timed_points(world.fresh_trips[2])
     points = [(line[i % len(line)][0], line[i % len(line)][1], line[0][2] + 5.0 * i) for i in range(100)]
 
@@ -573,7 +566,7 @@ def test_identical_concurrent_retries_store_each_point_once_and_all_succeed(worl
 
 
 def test_a_repeated_seq_with_other_coordinates_is_a_conflict_and_stores_nothing(world, client):
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     (lon, lat, t), (lon2, lat2, t2) = world.timed_points(world.fresh_trips[1])[:2]
     first = {"seq": 0, "lon": lon, "lat": lat, "t": t}
     assert (

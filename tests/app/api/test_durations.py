@@ -96,7 +96,7 @@ def test_live_trips_give_remaining_times_and_arrivals(world, client):
         _store(world, np.repeat(travel_time_s(world.network)[:, None], bands.n_bands, axis=1))
     trip = world.fresh_trips[1]
     points = world.timed_points(trip, start=MORNING)
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     half = points[: len(points) // 2]
     payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(half)]
     response = client.post(f"/v1/trips/{trip_id}/points", json={"points": payload, "k": 3}, headers=world.headers())

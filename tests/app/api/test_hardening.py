@@ -135,7 +135,7 @@ def test_a_job_whose_worker_died_is_requeued_for_good_and_run(world, client, mon
 
 
 def test_json_types_are_not_coerced(world, client):
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+    trip_id = world.start_trip(client)
     lon, lat, t = world.timed_points(world.fresh_trips[0])[0]
     for bad, field in (
         ({"seq": 0, "lon": lon, "lat": lat, "t": False}, "t"),

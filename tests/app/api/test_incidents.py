@@ -124,7 +124,7 @@ def test_a_closure_shows_in_a_live_trip_at_its_next_answer(world, client):
     # the trip most likely ends at the car, there is no route to close).
     for trip in world.fresh_trips:
         points = world.timed_points(trip)
-        trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers()).json()["trip_id"]
+        trip_id = world.start_trip(client)
         third = points[: len(points) // 3]
         payload = [{"seq": i, "lon": p[0], "lat": p[1], "t": p[2]} for i, p in enumerate(third)]
         first = client.post(f"/v1/trips/{trip_id}/points", json={"points": payload}, headers=world.headers()).json()

@@ -74,16 +74,10 @@ def test_training_stores_the_pull_and_predictions_apply_it(world):
 
 def test_a_live_trip_says_how_likely_it_is_to_end_soon_and_where_it_turns_next(world, client):
     points = world.timed_points(world.fresh_trips[0])
-    trip_id = client.post("/v1/trips", json={"user_id": world.user}, headers=world.headers(world.client_key)).json()[
-        "trip_id"
-    ]
+    trip_id = world.start_trip(client, world.client_key)
     chances = []
-    for seq, (lon, lat, t) in enumerate(points):
-        body = client.post(
-            f"/v1/trips/{trip_id}/points",
-            json={"points": [{"seq": seq, "lon": lon, "lat": lat, "t": t}], "k": 3},
-            headers=world.headers(world.client_key),
-        ).json()
+    for response in world.post_each_point(client, trip_id, points, world.client_key):
+        body = response.json()
         if body["destinations"]:
             assert set(body["ending_soon"]) == {"within_m", "probability"}
             chances.append(body["ending_soon"]["probability"])
