@@ -27,6 +27,8 @@ from models.kernels.posterior import (
 )
 from models.kernels.trees import power_bound, sums_to_targets, tree_feature_sums, tree_path_sums
 from models.kernels.triangular import (
+    Sparse,
+    Triangle,
     backward_gather,
     backward_gather_log,
     backward_gather_many_rows,
@@ -42,7 +44,7 @@ from models.kernels.triangular import (
 from models.kernels.turns import reweighted_costs, trip_expected_features, turn_rewards
 
 __all__ = [
-    "Landmarks", "astar", "backward_gather", "backward_gather_log", "backward_gather_many_rows",
+    "Landmarks", "Sparse", "Triangle", "astar", "backward_gather", "backward_gather_log", "backward_gather_many_rows",
     "backward_gather_rows", "bound_to_set", "cheapest_to_any", "claim_places", "feasible_potential",
     "forward_gather_log", "forward_scatter", "forward_scatter_many", "gather_log", "heap_pop", "heap_push",
     "inherit_labels", "log_positive", "lu_numeric", "one_to_all", "pooled_median", "posterior_probability",

@@ -5,29 +5,47 @@ on road graphs, ``spsolve_triangular`` far more), so the loops that dominate inf
 on plain CSR/CSC arrays; callers in ``models.maxent.partition`` own the meaning. Scatter form (by columns)
 skips the zeros of a sparse right-hand side; gather form (by rows) is faster once the vector is dense.
 
-Conventions: a triangular factor is given *strictly* (no diagonal) as ``(indptr, indices, weight)`` where
-``weight = -entry >= 0``: the factors of an M-matrix have non-positive off-diagonals, so every update adds
-a non-negative term and nothing cancels. ``inv_diag`` holds 1 / diagonal (ones for a unit factor).
+Conventions: a triangular factor (``Triangle``) is given *strictly* (no diagonal) as ``(indptr, indices,
+weight)`` where ``weight = -entry >= 0``: the factors of an M-matrix have non-positive off-diagonals, so every
+update adds a non-negative term and nothing cancels. ``inv_diag`` holds 1 / diagonal (ones for a unit factor).
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
+
+class Sparse(NamedTuple):
+    """A compressed sparse matrix by columns (CSC) or by rows (CSR): ``indptr`` (n + 1,), ``indices`` and
+    ``data`` (nnz,)."""
+
+    indptr: NDArray[np.int64]
+    indices: NDArray[np.int32]
+    data: NDArray[np.float64]
+
+
+class Triangle(NamedTuple):
+    """A triangular factor for the solves: its strict part by columns (CSC, the scatter solves) or by rows (CSR,
+    the gather solves) with ``weight`` (nnz,) = −entry ≥ 0, and ``inv_diag`` (n,) = 1 / its diagonal. The log
+    domain's solves take the same tuple holding log weight and log inv_diag."""
+
+    indptr: NDArray[np.int64]
+    indices: NDArray[np.int32]
+    weight: NDArray[np.float64]
+    inv_diag: NDArray[np.float64]
+
+
 # ---- linear domain, scatter form: column j of the factor updates the entries it touches ----------------
 
 
 @njit(cache=True, nogil=True)
-def forward_scatter(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-) -> None:
+def forward_scatter(t: Triangle, x: NDArray[np.float64]) -> None:
     """In place: solve T y = x for lower-triangular T given by columns (CSC), entries below the diagonal."""
+    indptr, indices, weight, inv_diag = t
     n = x.shape[0]
     for j in range(n):
         xj = x[j] * inv_diag[j]
@@ -38,16 +56,11 @@ def forward_scatter(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def backward_gather(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-) -> None:
+def backward_gather(t: Triangle, x: NDArray[np.float64]) -> None:
     """In place: solve T y = x for upper-triangular T given by rows (CSR), entries right of the diagonal.
     (``backward_gather_rows`` over all rows, without the row list; a row's start is the next row's end, read
     once, which matters on road networks' short rows.)"""
+    indptr, indices, weight, inv_diag = t
     end = indptr[x.shape[0]]
     for i in range(x.shape[0] - 1, -1, -1):
         start = indptr[i]
@@ -59,16 +72,10 @@ def backward_gather(
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def backward_gather_rows(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-    rows: NDArray[np.int64],
-) -> None:
+def backward_gather_rows(t: Triangle, x: NDArray[np.float64], rows: NDArray[np.int64]) -> None:
     """``backward_gather`` over the given rows only, in the given (descending) order: the rows of disjoint
     elimination subtrees can be solved on different threads."""
+    indptr, indices, weight, inv_diag = t
     for r in range(rows.shape[0]):
         i = rows[r]
         total = x[i]
@@ -97,15 +104,8 @@ def inherit_labels(parent: NDArray[np.int64], label: NDArray[np.int64]) -> None:
 
 
 @njit(cache=True, nogil=True, fastmath=True)
-def _gather_row_many(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-    i: int,
-    total: NDArray[np.float64],
-) -> None:
+def _gather_row_many(t: Triangle, x: NDArray[np.float64], i: int, total: NDArray[np.float64]) -> None:
+    indptr, indices, weight, inv_diag = t
     r = x.shape[1]
     for c in range(r):
         total[c] = x[i, c]
@@ -120,15 +120,10 @@ def _gather_row_many(
 
 
 @njit(cache=True, nogil=True)
-def forward_scatter_many(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-) -> None:
+def forward_scatter_many(t: Triangle, x: NDArray[np.float64]) -> None:
     """``forward_scatter`` for ``x`` of shape (n, r), skipping rows that are zero in every column — the
     first triangle of a solve from unit vectors touches only their elimination-tree paths."""
+    indptr, indices, weight, inv_diag = t
     n, r = x.shape
     for j in range(n):
         d = inv_diag[j]
@@ -147,31 +142,19 @@ def forward_scatter_many(
 
 
 @njit(cache=True, nogil=True)
-def backward_gather_many_rows(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    weight: NDArray[np.float64],
-    inv_diag: NDArray[np.float64],
-    x: NDArray[np.float64],
-    rows: NDArray[np.int64],
-) -> None:
+def backward_gather_many_rows(t: Triangle, x: NDArray[np.float64], rows: NDArray[np.int64]) -> None:
     """``backward_gather_many`` over the given rows only, in the given order."""
     total = np.empty(x.shape[1])
     for r in range(rows.shape[0]):
-        _gather_row_many(indptr, indices, weight, inv_diag, x, rows[r], total)
+        _gather_row_many(t, x, rows[r], total)
 
 
 # ---- log domain, gather form: row i of the factor collects from entries already solved ------------------
 
 
 @njit(cache=True, nogil=True)
-def _log_row(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    log_weight: NDArray[np.float64],
-    log_x: NDArray[np.float64],
-    i: int,
-) -> float:
+def _log_row(t: Triangle, log_x: NDArray[np.float64], i: int) -> float:
+    indptr, indices, log_weight = t.indptr, t.indices, t.weight
     top = log_x[i]
     for k in range(indptr[i], indptr[i + 1]):
         v = log_weight[k] + log_x[indices[k]]
@@ -186,31 +169,19 @@ def _log_row(
 
 
 @njit(cache=True, nogil=True)
-def forward_gather_log(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    log_weight: NDArray[np.float64],
-    log_inv_diag: NDArray[np.float64],
-    log_x: NDArray[np.float64],
-) -> None:
+def forward_gather_log(t: Triangle, log_x: NDArray[np.float64]) -> None:
     """In place, in log space: solve T y = x for lower-triangular T given by rows (CSR), strictly lower."""
     n = log_x.shape[0]
     for i in range(n):
-        log_x[i] = _log_row(indptr, indices, log_weight, log_x, i) + log_inv_diag[i]
+        log_x[i] = _log_row(t, log_x, i) + t.inv_diag[i]
 
 
 @njit(cache=True, nogil=True)
-def backward_gather_log(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    log_weight: NDArray[np.float64],
-    log_inv_diag: NDArray[np.float64],
-    log_x: NDArray[np.float64],
-) -> None:
+def backward_gather_log(t: Triangle, log_x: NDArray[np.float64]) -> None:
     """In place, in log space: solve T y = x for upper-triangular T given by rows (CSR), strictly upper."""
     n = log_x.shape[0]
     for i in range(n - 1, -1, -1):
-        log_x[i] = _log_row(indptr, indices, log_weight, log_x, i) + log_inv_diag[i]
+        log_x[i] = _log_row(t, log_x, i) + t.inv_diag[i]
 
 
 # ---- factorisation: the numeric LU of I − M on a fixed symbolic pattern ---------------------------------
@@ -232,26 +203,18 @@ def turn_matrix_data(
 
 
 @njit(cache=True, nogil=True)
-def lu_numeric(
-    a_indptr: NDArray[np.int64],
-    a_indices: NDArray[np.int32],
-    a_data: NDArray[np.float64],
-    l_indptr: NDArray[np.int64],
-    l_indices: NDArray[np.int32],
-    u_indptr: NDArray[np.int64],
-    u_indices: NDArray[np.int32],
-    l_data: NDArray[np.float64],
-    u_data: NDArray[np.float64],
-    diagonal: NDArray[np.float64],
-) -> int:
+def lu_numeric(a: Sparse, lower: Sparse, upper: Sparse, diagonal: NDArray[np.float64]) -> int:
     """LU = A without pivoting on a known pattern (left-looking, one column at a time): A (m, m) in CSC,
     the strict lower pattern of the unit lower factor L and the strict upper pattern of U in CSC (each
-    column's U rows ascending). Fills ``l_data``, ``u_data`` (the strict entries) and ``diagonal`` (U's).
+    column's U rows ascending). Fills ``lower.data``, ``upper.data`` (the strict entries) and ``diagonal`` (U's).
     Returns −1, or the first column whose pivot is not positive and finite (elimination stops there).
 
     Column j: scatter A[:, j]; for each k of U[:, j] in ascending order, U[k, j] is final and
     L[:, k]·U[k, j] is subtracted; what remains is U[j, j] and, divided by it, L[:, j]. The work is
     Σ_j Σ_{k ∈ U[:, j]} nnz(L[:, k]) multiply-adds, with no symbolic analysis per call."""
+    a_indptr, a_indices, a_data = a
+    l_indptr, l_indices, l_data = lower
+    u_indptr, u_indices, u_data = upper
     m = a_indptr.shape[0] - 1
     work = np.zeros(m)
     for j in range(m):

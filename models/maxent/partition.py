@@ -343,15 +343,9 @@ class PartitionSolver:
             upper = np.empty(pattern.u_indices.shape[0])
             diagonal = np.empty(m)
             failed = kernels.lu_numeric(
-                ordering.indptr,
-                ordering.indices,
-                ordering.matrix_data(rewards),
-                pattern.l_indptr,
-                pattern.l_indices,
-                pattern.u_indptr,
-                pattern.u_indices,
-                lower,
-                upper,
+                kernels.Sparse(ordering.indptr, ordering.indices, ordering.matrix_data(rewards)),
+                kernels.Sparse(pattern.l_indptr, pattern.l_indices, lower),
+                kernels.Sparse(pattern.u_indptr, pattern.u_indices, upper),
                 diagonal,
             )
         if failed >= 0:
@@ -364,10 +358,8 @@ class PartitionSolver:
         np.negative(lower, out=lower)
         np.negative(upper, out=upper)
         self._pattern = pattern
-        self._lower_by_col = (pattern.l_indptr, pattern.l_indices, lower)
-        self._upper_by_row = (*pattern.u_by_row, upper[pattern.u_to_row])
-        self._inv_diag = 1.0 / diagonal
-        self._ones = pattern.ones
+        self._lower_by_col = kernels.Triangle(pattern.l_indptr, pattern.l_indices, lower, pattern.ones)
+        self._upper_by_row = kernels.Triangle(*pattern.u_by_row, upper[pattern.u_to_row], 1.0 / diagonal)
         self._descending = pattern.descending
         self._split = pattern.two_thread_split if m >= PARALLEL_MIN_SEGMENTS else None
         self.factor_nnz = int(lower.shape[0] + upper.shape[0] + m)
@@ -381,7 +373,9 @@ class PartitionSolver:
         """Bytes this solver holds of its own (the pattern and ordering are the network's, shared)."""
         own = self._pattern.solver_nbytes
         if "_log_factors" in self.__dict__:
-            own += sum(part[2].nbytes for part in self._log_factors[:4]) + self._log_factors[4].nbytes
+            lower_by_col, _, _, upper_by_row = self._log_factors
+            own += sum(part.weight.nbytes for part in self._log_factors)
+            own += lower_by_col.inv_diag.nbytes + upper_by_row.inv_diag.nbytes
         return int(own)
 
     # -- linear domain -------------------------------------------------------------------------------------
@@ -399,70 +393,60 @@ class PartitionSolver:
         """Solve in the permuted space: (L U) x = b, or (Uᵀ Lᵀ) x = b. The first triangle is applied by
         columns (rows that are zero everywhere are skipped, so unit right-hand sides cost little), the
         second, dense one by rows."""
+        # columns of Uᵀ are U's rows and rows of Lᵀ are L's columns: the transposed solve reads the same arrays
+        lower, upper = self._lower_by_col, self._upper_by_row
+        first, second = (upper, lower) if transpose else (lower, upper)
         if x.ndim == 1:
-            if transpose:
-                kernels.forward_scatter(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
-                self._backward(self._lower_by_col, self._ones, x)  # rows of Lᵀ
-            else:
-                kernels.forward_scatter(*self._lower_by_col, self._ones, x)
-                self._backward(self._upper_by_row, self._inv_diag, x)
-        elif transpose:
-            kernels.forward_scatter_many(*self._upper_by_row, self._inv_diag, x)  # columns of Uᵀ
-            self._backward(self._lower_by_col, self._ones, x)
+            kernels.forward_scatter(first, x)
         else:
-            kernels.forward_scatter_many(*self._lower_by_col, self._ones, x)
-            self._backward(self._upper_by_row, self._inv_diag, x)
+            kernels.forward_scatter_many(first, x)
+        self._backward(second, x)
 
-    def _backward(self, factor: _Factor, inv_diag: NDArray[np.float64], x: NDArray[np.float64]) -> None:
+    def _backward(self, factor: kernels.Triangle, x: NDArray[np.float64]) -> None:
         """The dense backward triangle: on large networks the top of the elimination tree first, then its
         two halves on two threads (numba releases the GIL); otherwise every row, last first."""
         kernel = kernels.backward_gather_rows if x.ndim == 1 else kernels.backward_gather_many_rows
         if self._split is None:
             if x.ndim == 1:
-                kernels.backward_gather(*factor, inv_diag, x)
+                kernels.backward_gather(factor, x)
             else:
-                kernel(*factor, inv_diag, x, self._descending)
+                kernel(factor, x, self._descending)
             return
         top, left, right = self._split
-        kernel(*factor, inv_diag, x, top)
-        other = _POOL.submit(kernel, *factor, inv_diag, x, right)
-        kernel(*factor, inv_diag, x, left)
+        kernel(factor, x, top)
+        other = _POOL.submit(kernel, factor, x, right)
+        kernel(factor, x, left)
         other.result()
 
     # -- log domain ----------------------------------------------------------------------------------------
     @cached_property
-    def _log_factors(self) -> tuple[_Factor, _Factor, _Factor, _Factor, NDArray[np.float64]]:
-        def logs(arrays: _Factor) -> _Factor:
-            indptr, indices, weight = arrays
-            with np.errstate(divide="ignore"):
-                return indptr, indices, np.log(weight)
-
+    def _log_factors(self) -> tuple[kernels.Triangle, kernels.Triangle, kernels.Triangle, kernels.Triangle]:
+        """The factors in the log domain, in all four layouts: L and U, each by columns and by rows."""
         pattern = self._pattern
-        lower = self._lower_by_col[2]
-        lower_by_row = (*pattern.l_by_row, lower[pattern.l_to_row])
-        upper = np.empty_like(self._upper_by_row[2])
-        upper[pattern.u_to_row] = self._upper_by_row[2]
-        upper_by_col = (pattern.u_indptr, pattern.u_indices, upper)
-        return (
-            logs(self._lower_by_col),
-            logs(upper_by_col),
-            logs(lower_by_row),
-            logs(self._upper_by_row),
-            np.log(self._inv_diag),
-        )
+        zeros = np.zeros(self.n_segments)  # log of a unit factor's inverse diagonal
+        log_inv_diag = np.log(self._upper_by_row.inv_diag)
+        lower, upper_by_row = self._lower_by_col.weight, self._upper_by_row.weight
+        upper = np.empty_like(upper_by_row)
+        upper[pattern.u_to_row] = upper_by_row
+        with np.errstate(divide="ignore"):
+            return (
+                kernels.Triangle(pattern.l_indptr, pattern.l_indices, np.log(lower), zeros),
+                kernels.Triangle(pattern.u_indptr, pattern.u_indices, np.log(upper), log_inv_diag),
+                kernels.Triangle(*pattern.l_by_row, np.log(lower[pattern.l_to_row]), zeros),
+                kernels.Triangle(*pattern.u_by_row, np.log(upper_by_row), log_inv_diag),
+            )
 
     def log_solve(self, log_rhs: NDArray[np.float64], *, transpose: bool = False) -> NDArray[np.float64]:
         """log x for a non-negative rhs given as log rhs (m,), exact over any range of magnitudes."""
-        lower_by_col, upper_by_col, lower_by_row, upper_by_row, log_inv_diag = self._log_factors
+        lower_by_col, upper_by_col, lower_by_row, upper_by_row = self._log_factors
         order = self.ordering.order
         log_x = np.ascontiguousarray(log_rhs[order], dtype=np.float64)
-        zeros = np.zeros_like(log_inv_diag)
         if transpose:  # rows of Uᵀ are columns of U; rows of Lᵀ are columns of L
-            kernels.forward_gather_log(*upper_by_col, log_inv_diag, log_x)
-            kernels.backward_gather_log(*lower_by_col, zeros, log_x)
+            kernels.forward_gather_log(upper_by_col, log_x)
+            kernels.backward_gather_log(lower_by_col, log_x)
         else:
-            kernels.forward_gather_log(*lower_by_row, zeros, log_x)
-            kernels.backward_gather_log(*upper_by_row, log_inv_diag, log_x)
+            kernels.forward_gather_log(lower_by_row, log_x)
+            kernels.backward_gather_log(upper_by_row, log_x)
         out = np.empty_like(log_x)
         out[order] = log_x
         return out
@@ -511,10 +495,10 @@ class PartitionSolver:
         position = self.ordering.position
         to_goal = np.zeros(m)
         to_goal[position[goal]] = 1.0
-        kernels.forward_scatter(*self._lower_by_col, self._ones, to_goal)
+        kernels.forward_scatter(self._lower_by_col, to_goal)
         from_origin = np.zeros(m)
         from_origin[position[origin]] = 1.0
-        kernels.forward_scatter(*self._upper_by_row, self._inv_diag, from_origin)
+        kernels.forward_scatter(self._upper_by_row, from_origin)
         z = float(from_origin @ to_goal)
         if TINY <= z <= HUGE:  # not NaN, not underflowed or overflowed (nor 0: unreachable, or too far to tell)
             return float(np.log(z))

@@ -272,14 +272,16 @@ def test_numeric_factorisation_on_the_fixed_pattern_equals_superlu(seed):
     permuted = sp.csc_matrix((ordering.matrix_data(rewards), ordering.indices, ordering.indptr), shape=(m, m))
     factor = spla.splu(permuted, permc_spec="NATURAL", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
     assert np.array_equal(factor.perm_r, np.arange(m))
-    ours_l = sp.csc_matrix((-solver._lower_by_col[2], solver._lower_by_col[1], solver._lower_by_col[0]), (m, m))
-    upper_rows = sp.csr_matrix((-solver._upper_by_row[2], solver._upper_by_row[1], solver._upper_by_row[0]), (m, m))
-    ours_u = upper_rows + sp.diags(1.0 / solver._inv_diag)
+    lower, upper = solver._lower_by_col, solver._upper_by_row
+    ours_l = sp.csc_matrix((-lower.weight, lower.indices, lower.indptr), (m, m))
+    upper_rows = sp.csr_matrix((-upper.weight, upper.indices, upper.indptr), (m, m))
+    ours_u = upper_rows + sp.diags(1.0 / upper.inv_diag)
+    assert np.array_equal(lower.inv_diag, np.ones(m))
     assert abs(ours_l + sp.identity(m) - factor.L).max() < 1e-12
     assert abs(ours_u - factor.U).max() < 1e-12
     # The log domain's copies (by the other orientation) hold the same entries.
-    log_lower_by_col, log_upper_by_col, log_lower_by_row, log_upper_by_row, _ = solver._log_factors
-    for (indptr, indices, log_weight), expected, layout in (
+    log_lower_by_col, log_upper_by_col, log_lower_by_row, log_upper_by_row = solver._log_factors
+    for (indptr, indices, log_weight, _), expected, layout in (
         (log_lower_by_col, -ours_l, sp.csc_matrix),
         (log_lower_by_row, -ours_l, sp.csr_matrix),
         (log_upper_by_col, -upper_rows, sp.csc_matrix),
