@@ -340,3 +340,22 @@ def test_the_next_turns_linear_solve_and_its_log_domain_fallback_agree(square):
         b, stop_b = logged.next_turns(current, targets, rewards[start:end])
         np.testing.assert_allclose(a, b, rtol=1e-10)
         assert stop_a == pytest.approx(stop_b, rel=1e-10)
+
+
+@pytest.mark.parametrize("transpose", [False, True])
+def test_the_two_thread_backward_solve_gives_the_one_thread_answer(monkeypatch, transpose):
+    """Large networks split the dense backward triangle over two threads along the elimination tree: the same
+    solution, for one right-hand side and for several."""
+    from models.maxent import partition
+
+    network, _ = synthetic_city(900, np.random.default_rng(4))
+    ordering = TurnGraphOrdering.for_turns(network.turn_offsets, network.turn_targets)
+    rewards = np.log(np.random.default_rng(5).uniform(0.01, 0.3, network.n_turns))
+    assert ordering.pattern.two_thread_split is not None
+    one = PartitionSolver(ordering, rewards)
+    monkeypatch.setattr(partition, "PARALLEL_MIN_SEGMENTS", 0)
+    two = PartitionSolver(ordering, rewards)
+    assert one._split is None and two._split is not None
+    rhs = np.random.default_rng(6).uniform(0.0, 1.0, (network.n_segments, 3))
+    for b in (rhs[:, 0], rhs):
+        np.testing.assert_allclose(two.solve(b, transpose=transpose), one.solve(b, transpose=transpose), rtol=1e-12)
