@@ -243,7 +243,7 @@ class BoltzmannActions(_LearnedCosts):
         if search is None or search.network is not network:  # one reversed graph per network, not per call
             search = self._searches[id(network)] = ReverseSearch(network)
         values = graph.features.values
-        indptr, indices, data = graph.sparse_features
+        features = graph.sparse_features
         cost = np.maximum(-graph.rewards(theta), LEARNED_COST_FLOOR)
         total, gradient, steps = 0.0, np.zeros(graph.n_features), 0
         best = np.zeros((network.n_segments, graph.n_features))
@@ -253,7 +253,7 @@ class BoltzmannActions(_LearnedCosts):
             order = np.argsort(to_goal, kind="stable")
             order = order[np.isfinite(to_goal[order])]
             best[:] = 0.0
-            kernels.tree_feature_sums(order, next_turn, network.turn_targets, indptr, indices, data, best)
+            kernels.tree_feature_sums(order, next_turn, network.turn_targets, features, best)
             turns = network.path_turns(path)
             for step, taken in enumerate(turns):
                 span = _turn_span(network, int(path[step]))

@@ -12,6 +12,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from models.kernels.heap import heap_pop, heap_push
+from models.kernels.sparse import Sparse
 
 
 class Landmarks(NamedTuple):
@@ -24,6 +25,15 @@ class Landmarks(NamedTuple):
     to_landmark: NDArray[np.float64]
     scale: float
     shift: NDArray[np.float64]
+
+
+class GreatCircle(NamedTuple):
+    """The great-circle bound of a search: each segment's end (m,) in radians, and the least cost per metre of
+    any turn over the segment it enters (0 disables the bound)."""
+
+    lon_rad: NDArray[np.float64]
+    lat_rad: NDArray[np.float64]
+    cost_per_metre: float
 
 
 @njit(cache=True, nogil=True)
@@ -41,17 +51,17 @@ def search_arrays(
 @njit(cache=True, nogil=True)
 def relax(
     s: int,
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    turn_cost: NDArray[np.float64],
+    graph: Sparse,
     distance: NDArray[np.float64],
     settled_flag: NDArray[np.bool_],
     predecessor_turn: NDArray[np.int64],
     improved: NDArray[np.int64],
 ) -> int:
-    """Dijkstra's relaxation of the turns out of settled segment ``s``: a cheaper way into an unsettled segment
-    updates its ``distance`` and ``predecessor_turn`` (the turn into it) and lists it in ``improved`` (room for
-    the out-degree); returns how many were listed, for the caller to push under its own bound."""
+    """Dijkstra's relaxation of the turns out of settled segment ``s`` (``graph``: the turn graph by rows with
+    non-negative costs): a cheaper way into an unsettled segment updates its ``distance`` and
+    ``predecessor_turn`` (the turn into it) and lists it in ``improved`` (room for the out-degree); returns how
+    many were listed, for the caller to push under its own bound."""
+    turn_offsets, turn_targets, turn_cost = graph
     d = distance[s]
     n = 0
     for j in range(turn_offsets[s], turn_offsets[s + 1]):
@@ -66,18 +76,12 @@ def relax(
 
 
 @njit(cache=True, nogil=True)
-def one_to_all(
-    offsets: NDArray[np.int64],
-    targets: NDArray[np.int32],
-    cost: NDArray[np.float64],
-    source: int,
-    distance: NDArray[np.float64],
-) -> None:
-    """Dijkstra from ``source`` over a CSR graph (``offsets`` (m + 1,), ``targets`` (k,), non-negative ``cost``
-    (k,)): ``distance`` (m,) ← the cheapest cost to every vertex (+inf out of reach). Binary heap with lazy
+def one_to_all(graph: Sparse, source: int, distance: NDArray[np.float64]) -> None:
+    """Dijkstra from ``source`` over a graph by rows (``indptr`` (m + 1,), ``indices`` (k,), non-negative costs
+    ``data`` (k,)): ``distance`` (m,) ← the cheapest cost to every vertex (+inf out of reach). Binary heap with lazy
     deletion, without the interpreter lock (scipy's ``dijkstra`` holds it: a landmark build stalled requests)."""
     distance[:] = np.inf
-    keys, items, settled_flag, improved = search_arrays(distance.shape[0], targets.shape[0], 0)
+    keys, items, settled_flag, improved = search_arrays(distance.shape[0], graph.indices.shape[0], 0)
     predecessor_turn = np.empty(distance.shape[0], dtype=np.int64)
     distance[source] = 0.0
     size = heap_push(keys, items, 0, 0.0, source)
@@ -87,7 +91,7 @@ def one_to_all(
         if settled_flag[s]:
             continue  # a stale heap entry
         settled_flag[s] = True
-        for e in range(relax(s, offsets, targets, cost, distance, settled_flag, predecessor_turn, improved)):
+        for e in range(relax(s, graph, distance, settled_flag, predecessor_turn, improved)):
             t = improved[e]
             size = heap_push(keys, items, size, distance[t], t)
 
@@ -99,18 +103,12 @@ def _haversine_rad(lon1: float, lat1: float, lon2: float, lat2: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _lower_bound(
-    s: int,
-    goal: int,
-    end_lon_rad: NDArray[np.float64],
-    end_lat_rad: NDArray[np.float64],
-    cost_per_metre: float,
-    landmarks: Landmarks,
-) -> float:
+def _lower_bound(s: int, goal: int, circle: GreatCircle, landmarks: Landmarks) -> float:
     """An admissible, consistent bound on the cost s→goal: the larger of the great-circle bound and the ALT
     landmark bound α·max_L max(d(L, g) − d(L, s), d(s, L) − d(g, L)) + φ(s) − φ(g) (triangle inequality), the
     ``landmarks``' distances d, their scale α and shift φ (``Landmarks``)."""
     from_landmark, to_landmark, landmark_scale, landmark_shift = landmarks
+    end_lon_rad, end_lat_rad, cost_per_metre = circle
     bound = 0.0
     if cost_per_metre > 0.0:
         bound = cost_per_metre * _haversine_rad(end_lon_rad[s], end_lat_rad[s], end_lon_rad[goal], end_lat_rad[goal])
@@ -130,26 +128,22 @@ def _lower_bound(
 
 @njit(cache=True, nogil=True)
 def astar(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    turn_cost: NDArray[np.float64],
-    end_lon_rad: NDArray[np.float64],
-    end_lat_rad: NDArray[np.float64],
-    cost_per_metre: float,
+    graph: Sparse,
+    circle: GreatCircle,
     landmarks: Landmarks,
     origin: int,
     goal: int,
     distance: NDArray[np.float64],
     predecessor_turn: NDArray[np.int64],
 ) -> int:
-    """A* over the turn graph from ``origin`` to ``goal`` with non-negative ``turn_cost`` (k,).
+    """A* over the turn graph (by rows, non-negative turn costs) from ``origin`` to ``goal``.
 
-    Bounds (see ``_lower_bound``): cost_per_metre × great-circle distance between segment ends, admissible
-    when no turn costs less per metre of the segment it enters (0 disables it), and the ``landmarks``' (L may
+    Bounds (see ``_lower_bound``): the ``circle``'s cost per metre × great-circle distance between segment
+    ends, admissible when no turn costs less per metre of the segment it enters, and the ``landmarks``' (L may
     be 0). ``distance`` (m,) must arrive filled with +inf and ``predecessor_turn`` (m,) with -1; on return
     they hold the search tree. Returns the number of segments settled, or -1 when the goal cannot be reached.
     """
-    keys, items, settled_flag, improved = search_arrays(distance.shape[0], turn_targets.shape[0], 0)
+    keys, items, settled_flag, improved = search_arrays(distance.shape[0], graph.indices.shape[0], 0)
     distance[origin] = 0.0
     size = heap_push(keys, items, 0, 0.0, origin)
     settled = 0
@@ -162,13 +156,9 @@ def astar(
         settled += 1
         if s == goal:
             return settled
-        for e in range(
-            relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, improved)
-        ):
+        for e in range(relax(s, graph, distance, settled_flag, predecessor_turn, improved)):
             t = improved[e]
-            h = _lower_bound(
-                t, goal, end_lon_rad, end_lat_rad, cost_per_metre, landmarks,
-            )  # fmt: skip
+            h = _lower_bound(t, goal, circle, landmarks)
             size = heap_push(keys, items, size, distance[t] + h, t)
     return -1
 
@@ -228,9 +218,7 @@ def set_bounds(
 
 @njit(cache=True, nogil=True)
 def cheapest_to_any(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
-    turn_cost: NDArray[np.float64],
+    graph: Sparse,
     sources: NDArray[np.int64],
     start_cost: NDArray[np.float64],
     targets: NDArray[np.int64],
@@ -239,8 +227,8 @@ def cheapest_to_any(
     distance: NDArray[np.float64],
     predecessor_turn: NDArray[np.int64],
 ) -> int:
-    """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over non-negative
-    ``turn_cost`` (k,), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
+    """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over the turn graph (by
+    rows, non-negative turn costs), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
     guided by the ``landmarks`` (L may be 0: then it is Dijkstra) through ``bound_to_set``;
     it stops once the smallest key in the heap (distance + bound) cannot beat the best total found.
     ``distance`` (m,) must arrive filled with +inf and
@@ -248,7 +236,7 @@ def cheapest_to_any(
     target, or -1 when none can be reached."""
     m = distance.shape[0]
     n_landmarks = landmarks.from_landmark.shape[1]
-    keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], sources.shape[0])
+    keys, items, settled_flag, improved = search_arrays(m, graph.indices.shape[0], sources.shape[0])
     target_of = np.full(m, -1, dtype=np.int64)
     floor = np.inf
     for i in range(targets.shape[0]):
@@ -284,9 +272,7 @@ def cheapest_to_any(
             total = distance[s] + end_cost[target_of[s]]
             if total < best:
                 best, best_index = total, target_of[s]
-        for e in range(
-            relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, predecessor_turn, improved)
-        ):
+        for e in range(relax(s, graph, distance, settled_flag, predecessor_turn, improved)):
             t = improved[e]
             h = bound_to_set(t, floor, to_set_from, from_set_to, landmarks)
             size = heap_push(keys, items, size, distance[t] + h, t)
@@ -294,13 +280,13 @@ def cheapest_to_any(
 
 
 @njit(cache=True, nogil=True)
-def feasible_potential(
-    turn_offsets: NDArray[np.int64], turn_targets: NDArray[np.int32], turn_cost: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], bool]:
-    """(m,) π with c(s→t) + π_s − π_t ≥ 0 on every turn: shortest distances from a virtual source joined to
+def feasible_potential(graph: Sparse) -> tuple[NDArray[np.float64], bool]:
+    """(m,) π with c(s→t) + π_s − π_t ≥ 0 on every turn of the turn graph (by rows, costs of any sign): shortest
+    distances from a virtual source joined to
     every segment at cost 0, by queue-based label correction (Bellman–Ford that only rescans segments whose
     distance fell; on road networks with few negative costs this is a few passes, not m). Returns
     (π, False) if a cycle of negative cost exists (a segment corrected more than m times)."""
+    turn_offsets, turn_targets, turn_cost = graph
     m = turn_offsets.shape[0] - 1
     distance = np.zeros(m)
     queue = np.arange(m, dtype=np.int64)  # a ring buffer holding each segment at most once

@@ -9,6 +9,7 @@ from numpy.typing import NDArray
 
 from models.kernels.heap import heap_pop, heap_push
 from models.kernels.paths import Landmarks, bound_to_set, relax, search_arrays, set_bounds
+from models.kernels.sparse import Sparse
 
 
 @njit(cache=True, nogil=True)
@@ -16,15 +17,14 @@ def tree_feature_sums(
     order: NDArray[np.int64],
     next_turn: NDArray[np.int64],
     turn_targets: NDArray[np.int32],
-    feature_indptr: NDArray[np.int64],
-    feature_indices: NDArray[np.int32],
-    feature_values: NDArray[np.float64],
+    features: Sparse,
     out: NDArray[np.float64],
 ) -> None:
-    """In place: ``out[s]`` (m, d) = the summed features of the best path from s to the goal of a
+    """In place: ``out[s]`` (m, d) = the summed ``features`` (k, d by rows) of the best path from s to the goal of a
     shortest-path tree, where ``next_turn[s]`` is s's turn on that path (−1 at the goal and where the goal
     is out of reach: those rows stay as given, normally 0). ``order`` lists segments by increasing distance
     to the goal, so every turn's target is finished before its source."""
+    feature_indptr, feature_indices, feature_values = features
     for i in range(order.shape[0]):
         s = order[i]
         j = next_turn[s]
@@ -39,9 +39,7 @@ def tree_feature_sums(
 
 @njit(cache=True, nogil=True)
 def power_bound(
-    indptr: NDArray[np.int64],
-    indices: NDArray[np.int32],
-    data: NDArray[np.float64],
+    a: Sparse,
     v: NDArray[np.float64],
     iterations: int,
     tol: float,
@@ -52,6 +50,7 @@ def power_bound(
     ``v`` in place; returns (the least Collatz–Wielandt bound max_s (A v)_s / v_s seen — an upper bound on
     ρ(A) for every v > 0 — and the Rayleigh estimate vᵀAv / vᵀv at the last v). Stops once the bound has not
     fallen by a relative ``tol`` for ``patience`` iterations."""
+    indptr, indices, data = a
     n = v.shape[0]
     product = np.empty(n)
     best = np.inf
@@ -111,10 +110,8 @@ def tree_path_sums(
 
 @njit(cache=True, nogil=True)
 def sums_to_targets(
-    turn_offsets: NDArray[np.int64],
-    turn_targets: NDArray[np.int32],
+    graph: Sparse,
     turn_sources: NDArray[np.int32],
-    turn_cost: NDArray[np.float64],
     origin: int,
     targets: NDArray[np.int64],
     values: NDArray[np.float64],
@@ -123,9 +120,10 @@ def sums_to_targets(
     landmarks: Landmarks,
 ) -> int:
     """In place: ``out[i]`` (q, c) = the sum of ``values`` (m, c) over the segments after ``origin`` on the
-    cheapest route (non-negative ``turn_cost`` (k,)) to ``targets[i]``, from one search that stops once every
-    target is settled. Rows of targets out of reach stay as given (NaN, normally). ``back`` (m,), filled with
-    −1 by the caller: the turn into each settled segment on its cheapest route (the routes themselves).
+    cheapest route (over ``graph``, the turn graph by rows with non-negative costs, whose turn j leaves
+    ``turn_sources[j]``) to ``targets[i]``, from one search that stops once every target is settled. Rows of
+    targets out of reach stay as given (NaN, normally). ``back`` (m,), filled with −1 by the caller: the turn
+    into each settled segment on its cheapest route (the routes themselves).
 
     The search is an A* towards the targets not yet settled (``bound_to_set`` on the ``landmarks``; L = 0
     makes it Dijkstra's): each time a target is settled, the bound is remade for those left and the
@@ -136,7 +134,7 @@ def sums_to_targets(
     m = values.shape[0]
     c = values.shape[1]
     n_landmarks = landmarks.from_landmark.shape[1]
-    keys, items, settled_flag, improved = search_arrays(m, turn_targets.shape[0], 0)
+    keys, items, settled_flag, improved = search_arrays(m, graph.indices.shape[0], 0)
     distance = np.full(m, np.inf)
     sums = np.empty((m, c))
     open_target = np.zeros(m, dtype=np.bool_)
@@ -183,7 +181,7 @@ def sums_to_targets(
                     t = items[e]
                     h = bound_to_set(t, 0.0, to_set_from, from_set_to, landmarks)
                     size = heap_push(keys, items, size, distance[t] + h, t)
-        for e in range(relax(s, turn_offsets, turn_targets, turn_cost, distance, settled_flag, back, improved)):
+        for e in range(relax(s, graph, distance, settled_flag, back, improved)):
             t = improved[e]
             h = bound_to_set(t, 0.0, to_set_from, from_set_to, landmarks)
             size = heap_push(keys, items, size, distance[t] + h, t)

@@ -18,14 +18,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-
-class Sparse(NamedTuple):
-    """A compressed sparse matrix by columns (CSC) or by rows (CSR): ``indptr`` (n + 1,), ``indices`` and
-    ``data`` (nnz,)."""
-
-    indptr: NDArray[np.int64]
-    indices: NDArray[np.int32]
-    data: NDArray[np.float64]
+from models.kernels.sparse import Sparse
 
 
 class Triangle(NamedTuple):

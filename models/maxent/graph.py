@@ -63,13 +63,11 @@ class TurnGraph:
         return TurnGraphOrdering.for_turns(self.network.turn_offsets, self.network.turn_targets)
 
     @cached_property
-    def sparse_features(self) -> tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]:
-        """The feature matrix as CSR arrays (indptr, indices, values): most turns have few non-zeros."""
+    def sparse_features(self) -> kernels.Sparse:
+        """The (k, d) feature matrix by rows (CSR): most turns have few non-zeros."""
         matrix = sp.csr_matrix(self.features.values)
-        return (
-            matrix.indptr.astype(np.int64),
-            matrix.indices.astype(np.int32),
-            matrix.data.astype(np.float64),
+        return kernels.Sparse(
+            matrix.indptr.astype(np.int64), matrix.indices.astype(np.int32), matrix.data.astype(np.float64)
         )
 
     def rewards(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -79,7 +77,7 @@ class TurnGraph:
             raise ValueError(f"theta must have shape ({self.n_features},), got {theta.shape}")
         rewards = np.empty(self.network.n_turns)
         segment_rewards = self.segment_rewards if self.segment_rewards is not None else np.zeros(0)
-        kernels.turn_rewards(*self.sparse_features, theta, self.network.turn_targets, segment_rewards, rewards)
+        kernels.turn_rewards(self.sparse_features, theta, self.network.turn_targets, segment_rewards, rewards)
         return rewards
 
     def solver(self, theta: NDArray[np.float64]) -> PartitionSolver:

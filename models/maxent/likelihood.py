@@ -175,7 +175,7 @@ def trip_statistics(
                 np.ascontiguousarray(backward[:, fine]),
                 1.0 / z[fine],
                 turn_weight,
-                *sparse,
+                sparse,
                 graph.n_features,
             )
             expected[rows[fine]] = counts.T

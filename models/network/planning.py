@@ -52,14 +52,12 @@ class RoutePlanner:
             raise ValueError("turn costs must be finite")
         self.network = network
         self.turn_cost = turn_cost
-        self._end_lon, self._end_lat = network.segment_end_radians
         if turn_cost.size and turn_cost.min() < 0.0:
             # Johnson's reweighting c + π_s − π_t ≥ 0 (clipped at 0 against rounding); no per-metre A* bound.
             self._potential = _johnson_potential(network, turn_cost)
             self._search_cost = np.empty_like(turn_cost)
-            kernels.reweighted_costs(
-                network.turn_offsets, network.turn_targets, turn_cost, self._potential, self._search_cost
-            )
+            graph = kernels.Sparse(network.turn_offsets, network.turn_targets, turn_cost)
+            kernels.reweighted_costs(graph, self._potential, self._search_cost)
             self.cost_per_metre = 0.0
         else:
             self._potential = np.zeros(network.n_segments)
@@ -67,6 +65,7 @@ class RoutePlanner:
             # A* bound: no turn costs less per metre of the segment it enters.
             per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
             self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
+        self._circle = kernels.GreatCircle(*network.segment_end_radians, self.cost_per_metre)
         from_landmark, to_landmark = _landmark_distances(network, self._search_cost, landmarks)
         #: the landmark distances its searches are bounded by, with the scale and shift that make them a bound
         #: on its own costs (``borrow_landmarks``; its own: 1 and 0). One tuple, so that borrowing swaps it whole.
@@ -86,6 +85,10 @@ class RoutePlanner:
         arrays.append(self._landmarks.shift)  # the shift is its own either way
         shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
+
+    def _search_turns(self, cost: NDArray[np.float64]) -> kernels.Sparse:
+        """The turn graph by rows with ``cost`` per turn, as the compiled searches take it."""
+        return kernels.Sparse(self.network.turn_offsets, self.network.turn_targets, cost)
 
     @property
     def n_landmarks(self) -> int:
@@ -168,9 +171,7 @@ class RoutePlanner:
         distance = np.full(m, np.inf)
         predecessor = np.full(m, -1, dtype=np.int64)
         j = kernels.cheapest_to_any(
-            self.network.turn_offsets,
-            self.network.turn_targets,
-            self._search_cost,
+            self._search_turns(self._search_cost),
             sources,
             np.ascontiguousarray(start_costs - self._potential[sources]),
             targets,
@@ -233,8 +234,8 @@ class RoutePlanner:
         back = np.full(m, -1, dtype=np.int64)
         network = self.network
         kernels.sums_to_targets(
-            network.turn_offsets, network.turn_targets, network.turn_sources, self._search_cost, origin, targets,
-            values, out, back, self._landmarks,
+            self._search_turns(self._search_cost), network.turn_sources, origin, targets, values, out, back,
+            self._landmarks,
         )  # fmt: skip
         if goal is None or (goal != origin and back[goal] < 0):
             return out, None
@@ -258,19 +259,8 @@ class RoutePlanner:
         cost = self._search_cost if turn_cost is None else np.ascontiguousarray(turn_cost, dtype=np.float64)
         distance = np.full(m, np.inf)
         predecessor = np.full(m, -1, dtype=np.int64)
-        settled = kernels.astar(
-            self.network.turn_offsets,
-            self.network.turn_targets,
-            cost,
-            self._end_lon,
-            self._end_lat,
-            self.cost_per_metre,
-            self._landmarks,
-            origin,
-            goal,
-            distance,
-            predecessor,
-        )
+        graph = self._search_turns(cost)
+        settled = kernels.astar(graph, self._circle, self._landmarks, origin, goal, distance, predecessor)
         if settled < 0:
             raise NoRouteError(f"no route from segment {origin} to segment {goal}")
         return self._walk_back(origin, goal, predecessor)
@@ -331,16 +321,19 @@ def _landmark_distances(
     turn_cost = np.ascontiguousarray(turn_cost, dtype=np.float64)
     # The reverse graph, for the costs to a landmark: turns grouped by the segment they enter.
     by_target = np.argsort(network.turn_targets, kind="stable")
-    reverse_offsets = np.concatenate([[0], np.cumsum(np.bincount(network.turn_targets, minlength=m))]).astype(np.int64)
-    reverse_targets = np.ascontiguousarray(network.turn_sources[by_target])
-    reverse_cost = np.ascontiguousarray(turn_cost[by_target])
+    reverse = kernels.Sparse(
+        np.concatenate([[0], np.cumsum(np.bincount(network.turn_targets, minlength=m))]).astype(np.int64),
+        np.ascontiguousarray(network.turn_sources[by_target]),
+        np.ascontiguousarray(turn_cost[by_target]),
+    )
+    forward = kernels.Sparse(network.turn_offsets, network.turn_targets, turn_cost)
     chosen = [int(np.argmax(network.length_m))]
     from_landmark, to_landmark = np.empty((count, m)), np.empty((count, m))
     nearest = np.full(m, np.inf)
     for i in range(count):
         landmark = chosen[-1]
-        kernels.one_to_all(network.turn_offsets, network.turn_targets, turn_cost, landmark, from_landmark[i])
-        kernels.one_to_all(reverse_offsets, reverse_targets, reverse_cost, landmark, to_landmark[i])
+        kernels.one_to_all(forward, landmark, from_landmark[i])
+        kernels.one_to_all(reverse, landmark, to_landmark[i])
         nearest = np.minimum(nearest, np.where(np.isfinite(from_landmark[i]), from_landmark[i], 0.0))
         if len(chosen) < count:
             chosen.append(int(np.argmax(nearest)))
@@ -354,7 +347,7 @@ def _johnson_potential(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> 
     """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (distances from a virtual source joined to all; compiled
     label correction: SciPy's Bellman–Ford relaxes every turn m times even without a negative cost)."""
     potential, feasible = kernels.feasible_potential(
-        network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64)
+        kernels.Sparse(network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64))
     )
     if not feasible:
         raise DivergentRewardError("a cycle of turns has negative cost: the route and Z are unbounded")

@@ -124,7 +124,7 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     import scipy.sparse as sp
     from scipy.sparse.csgraph import bellman_ford
 
-    from models.kernels import feasible_potential
+    from models.kernels import Sparse, feasible_potential
     from models.network.synthetic import synthetic_city
 
     rng = np.random.default_rng(4)
@@ -133,7 +133,7 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     shift = rng.normal(0, 300.0, network.n_segments)  # same cycle costs, many negative turns
     cost = base + shift[network.turn_sources] - shift[network.turn_targets]
     assert (cost < 0).mean() > 0.2
-    potential, feasible = feasible_potential(network.turn_offsets, network.turn_targets, cost)
+    potential, feasible = feasible_potential(Sparse(network.turn_offsets, network.turn_targets, cost))
     assert feasible
     reduced = cost + potential[network.turn_sources] - potential[network.turn_targets]
     assert reduced.min() > -1e-6
@@ -144,7 +144,7 @@ def test_the_compiled_potential_matches_bellman_ford_and_makes_every_reduced_cos
     expected = bellman_ford(sp.csr_matrix((weights, (rows, cols)), shape=(m + 1, m + 1)), indices=m)[:m]
     np.testing.assert_allclose(potential, np.minimum(expected, 0.0), atol=1e-6)
     cost[network.turn_offsets[0]] = -1e9  # a negative cycle through the first turn's segments
-    assert not feasible_potential(network.turn_offsets, network.turn_targets, cost)[1]
+    assert not feasible_potential(Sparse(network.turn_offsets, network.turn_targets, cost))[1]
 
 
 def all_pairs_costs(network, cost):
@@ -191,8 +191,8 @@ def settled(planner: RoutePlanner) -> int:
     for origin, goal in np.random.default_rng(5).integers(0, network.n_segments, (30, 2)):
         distance = np.full(network.n_segments, np.inf)
         kernels.cheapest_to_any(
-            network.turn_offsets, network.turn_targets, planner._search_cost, np.array([origin]), np.zeros(1),
-            np.array([goal]), np.zeros(1), planner._landmarks, distance, np.full(network.n_segments, -1),
+            planner._search_turns(planner._search_cost), np.array([origin]), np.zeros(1), np.array([goal]),
+            np.zeros(1), planner._landmarks, distance, np.full(network.n_segments, -1),
         )  # fmt: skip
         total += int(np.isfinite(distance).sum())
     return total
@@ -300,8 +300,9 @@ def test_the_search_towards_targets_settles_fewer_segments_with_landmarks(city):
         settled = []
         for planner in (guided, plain):
             out, back = np.full((5, 1), np.nan), np.full(m, -1, dtype=np.int64)
-            graph = (network.turn_offsets, network.turn_targets, network.turn_sources, planner._search_cost)
-            settled.append(kernels.sums_to_targets(*graph, origin, targets, values, out, back, planner._landmarks))
+            graph, landmarks = planner._search_turns(planner._search_cost), planner._landmarks
+            sources = network.turn_sources
+            settled.append(kernels.sums_to_targets(graph, sources, origin, targets, values, out, back, landmarks))
             np.testing.assert_allclose(out, guided.sums_to(origin, targets, values))
         ratios.append(settled[0] / settled[1])
     assert max(ratios) <= 1.0 and np.median(ratios) < 0.6
@@ -318,7 +319,7 @@ def test_the_compiled_one_to_all_search_gives_scipys_distances(city):
     cut = cost.copy()
     out = np.empty(m)
     for source in np.random.default_rng(6).integers(0, m, 10):
-        kernels.one_to_all(network.turn_offsets, network.turn_targets, cost, int(source), out)
+        kernels.one_to_all(kernels.Sparse(network.turn_offsets, network.turn_targets, cost), int(source), out)
         np.testing.assert_allclose(out, dijkstra(graph, directed=True, indices=source), rtol=1e-12, atol=1e-200)
     # A segment nothing enters any more is out of reach (+inf), as SciPy says.
     entering = network.turn_targets == network.turn_targets[0]
@@ -327,7 +328,7 @@ def test_the_compiled_one_to_all_search_gives_scipys_distances(city):
     cut_graph = sp.csr_matrix((np.maximum(cut, 1e-300), targets, network.turn_offsets), shape=(m, m))
     lonely = int(network.turn_targets[0])
     source = (lonely + 1) % m
-    kernels.one_to_all(network.turn_offsets, targets, cut, source, out)
+    kernels.one_to_all(kernels.Sparse(network.turn_offsets, targets, cut), source, out)
     expected = dijkstra(cut_graph, directed=True, indices=source)
     assert np.isinf(out[lonely]) and np.isinf(expected[lonely])
     np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-200)
