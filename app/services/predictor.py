@@ -36,12 +36,7 @@ __all__ = [
 class Predictor:
     """The services one API process serves with. Thread-safe: FastAPI runs the sync handlers on a thread pool."""
 
-    def __init__(
-        self,
-        data_dir: Path,
-        limits: CacheLimits | None = None,
-        observers: Observers | None = None,
-    ) -> None:
+    def __init__(self, data_dir: Path, limits: CacheLimits | None = None, observers: Observers | None = None) -> None:
         limits, observers = limits or CacheLimits(), observers or Observers()
         self.registry = Registry(data_dir, limits, observers)
         self.routing = Routing(self.registry, observers)

@@ -266,13 +266,7 @@ class Registry:
     """The served networks and weights rows of one API process, and what resolves a request to them.
     Thread-safe: FastAPI runs the sync handlers on a thread pool."""
 
-    def __init__(
-        self,
-        data_dir: Path,
-        limits: CacheLimits | None = None,
-        observers: Observers | None = None,
-    ) -> None:
-        limits, observers = limits or CacheLimits(), observers or Observers()
+    def __init__(self, data_dir: Path, limits: CacheLimits, observers: Observers) -> None:
         self.data_dir = data_dir
         self._on_lookup, on_cache_lookup = observers.cache_lookup, observers.cache_lookup
         #: loaded once per version, off the request threads, within ``networks_memory_mb`` (``app.services.networks``)
