@@ -2,7 +2,9 @@
 ``logs`` (a vectorised log), ``turns`` (sums over turns, rewards), ``heap`` and ``paths`` (shortest paths with
 one heap and one relaxation), ``trees`` (best-path trees, the spectral bound), ``posterior`` (the destination
 posterior and its answers). Callers use ``from models import kernels`` and ``kernels.<name>``; each loop's
-meaning lives with its caller in ``models.maxent``, ``models.network`` or ``models.matching``."""
+meaning lives with its caller in ``models.maxent``, ``models.network`` or ``models.matching``. Kernels take a
+matrix or graph whole, as one named tuple: ``Sparse`` (a CSR/CSC matrix; the turn graph with its costs),
+``Triangle`` (a factor and its inverse diagonal), ``Landmarks`` and ``GreatCircle`` (a search's bounds)."""
 
 from models.kernels.heap import heap_pop, heap_push
 from models.kernels.logs import gather_log, log_positive, unpermute_within

@@ -228,12 +228,11 @@ def cheapest_to_any(
     predecessor_turn: NDArray[np.int64],
 ) -> int:
     """A* from many ``sources`` (r,), each starting at its ``start_cost`` (any sign), over the turn graph (by
-    rows, non-negative turn costs), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets`` (q,),
-    guided by the ``landmarks`` (L may be 0: then it is Dijkstra) through ``bound_to_set``;
-    it stops once the smallest key in the heap (distance + bound) cannot beat the best total found.
-    ``distance`` (m,) must arrive filled with +inf and
-    ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in ``targets`` of the best
-    target, or -1 when none can be reached."""
+    rows, non-negative turn costs), to the cheapest total distance[t] + ``end_cost`` (any sign) over ``targets``
+    (q,), guided by the ``landmarks`` (L may be 0: then it is Dijkstra) through ``bound_to_set``; it stops once
+    the smallest key in the heap (distance + bound) cannot beat the best total found. ``distance`` (m,) must
+    arrive filled with +inf and ``predecessor_turn`` (m,) with -1 (−1 stays at a start). Returns the index in
+    ``targets`` of the best target, or -1 when none can be reached."""
     m = distance.shape[0]
     n_landmarks = landmarks.from_landmark.shape[1]
     keys, items, settled_flag, improved = search_arrays(m, graph.indices.shape[0], sources.shape[0])
@@ -282,10 +281,10 @@ def cheapest_to_any(
 @njit(cache=True, nogil=True)
 def feasible_potential(graph: Sparse) -> tuple[NDArray[np.float64], bool]:
     """(m,) π with c(s→t) + π_s − π_t ≥ 0 on every turn of the turn graph (by rows, costs of any sign): shortest
-    distances from a virtual source joined to
-    every segment at cost 0, by queue-based label correction (Bellman–Ford that only rescans segments whose
-    distance fell; on road networks with few negative costs this is a few passes, not m). Returns
-    (π, False) if a cycle of negative cost exists (a segment corrected more than m times)."""
+    distances from a virtual source joined to every segment at cost 0, by queue-based label correction
+    (Bellman–Ford that only rescans segments whose distance fell; on road networks with few negative costs this
+    is a few passes, not m). Returns (π, False) if a cycle of negative cost exists (a segment corrected more
+    than m times)."""
     turn_offsets, turn_targets, turn_cost = graph
     m = turn_offsets.shape[0] - 1
     distance = np.zeros(m)
