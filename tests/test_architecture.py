@@ -51,8 +51,8 @@ def test_the_slowest_first_schedule_names_test_files_that_exist():
 #: as the pipeline (the numerical core under the service; storage and inputs under the services that use them;
 #: the HTTP API and the CLI on top)
 LAYERS = {
-    "models.errors": 0, "models.threads": 0, "models.kernels": 1, "models.network": 2, "models.matching": 3, "models.timing": 3,
-    "models.maxent": 4, "models.evaluation": 5,
+    "models.errors": 0, "models.threads": 0, "models.kernels": 1, "models.network": 2, "models.matching": 3,
+    "models.timing": 3, "models.maxent": 4, "models.evaluation": 5,
     "app.settings": 10, "app.threads": 10, "app.memory": 10, "app.web": 10,
     "app.db": 11, "app.io": 11, "app.matching": 12, "app.auth": 12, "app.catalog": 12,
     "app.services": 13, "app.jobs": 13, "app.evaluation": 14, "app.api": 15, "app.demo": 16, "app.cli": 17,
