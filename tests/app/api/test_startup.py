@@ -1,5 +1,6 @@
 """What start-up made is frozen out of the cyclic collector's reach once the app is ready (a full collection
-walked ~235,000 objects, ~180 ms, in the middle of a live-trip load), and handed back at shutdown."""
+would walk every object start-up made, pausing every thread, in the middle of requests), and handed back at
+shutdown."""
 
 from __future__ import annotations
 
