@@ -268,7 +268,7 @@ class Registry:
 
     def __init__(self, data_dir: Path, limits: CacheLimits, observers: Observers) -> None:
         self.data_dir = data_dir
-        self._on_lookup, on_cache_lookup = observers.cache_lookup, observers.cache_lookup
+        self._on_lookup = on_cache_lookup = observers.cache_lookup
         #: loaded once per version, off the request threads, within ``networks_memory_mb`` (``app.services.networks``)
         self.networks = NetworkPool(
             self._load_network,
