@@ -66,6 +66,7 @@ class RoutePlanner:
             per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
             self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
         self._circle = kernels.GreatCircle(*network.segment_end_radians, self.cost_per_metre)
+        self._searched = self._search_turns(self._search_cost)  # the graph every search of its own costs takes
         from_landmark, to_landmark = _landmark_distances(network, self._search_cost, landmarks)
         #: the landmark distances its searches are bounded by, with the scale and shift that make them a bound
         #: on its own costs (``borrow_landmarks``; its own: 1 and 0). One tuple, so that borrowing swaps it whole.
@@ -171,7 +172,7 @@ class RoutePlanner:
         distance = np.full(m, np.inf)
         predecessor = np.full(m, -1, dtype=np.int64)
         j = kernels.cheapest_to_any(
-            self._search_turns(self._search_cost),
+            self._searched,
             sources,
             np.ascontiguousarray(start_costs - self._potential[sources]),
             targets,
@@ -234,7 +235,7 @@ class RoutePlanner:
         back = np.full(m, -1, dtype=np.int64)
         network = self.network
         kernels.sums_to_targets(
-            self._search_turns(self._search_cost), network.turn_sources, origin, targets, values, out, back,
+            self._searched, network.turn_sources, origin, targets, values, out, back,
             self._landmarks,
         )  # fmt: skip
         if goal is None or (goal != origin and back[goal] < 0):
@@ -259,7 +260,7 @@ class RoutePlanner:
         cost = self._search_cost if turn_cost is None else np.ascontiguousarray(turn_cost, dtype=np.float64)
         distance = np.full(m, np.inf)
         predecessor = np.full(m, -1, dtype=np.int64)
-        graph = self._search_turns(cost)
+        graph = self._searched if turn_cost is None else self._search_turns(cost)
         settled = kernels.astar(graph, self._circle, self._landmarks, origin, goal, distance, predecessor)
         if settled < 0:
             raise NoRouteError(f"no route from segment {origin} to segment {goal}")
