@@ -235,9 +235,8 @@ class RoutePlanner:
         back = np.full(m, -1, dtype=np.int64)
         network = self.network
         kernels.sums_to_targets(
-            self._searched, network.turn_sources, origin, targets, values, out, back,
-            self._landmarks,
-        )  # fmt: skip
+            self._searched, network.turn_sources, origin, targets, values, out, back, self._landmarks
+        )
         if goal is None or (goal != origin and back[goal] < 0):
             return out, None
         return out, self._walk_back(origin, goal, back)
