@@ -392,9 +392,8 @@ def fit_hierarchical(
     else:
         population_fisher = pooled_fisher(graph, trips, population) if group_steps is not None else None
         group_fishers = {g: population_fisher for g in group_members}
-        groups_theta, group_strength, group_scores = level(
-            "groups", group_members, group_priors, group_steps, group_fishers, (0.2, 0.3)
-        )
+        fitted = level("groups", group_members, group_priors, group_steps, group_fishers, (0.2, 0.3))
+        groups_theta, group_strength, group_scores = fitted
 
     user_members = {u: np.nonzero(users_arr == u)[0] for u in dict.fromkeys(users_arr.tolist())}
     user_group = {u: groups_arr[index[0]] for u, index in user_members.items()}
