@@ -107,6 +107,7 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
         return response.json()
 
     with TestClient(create_app(world.settings())) as probe:  # how big one row is here
+        probe.app.state.procab.warmup.join(120)  # its row is put when warmed: no put after the routes below
         route(probe, users[0])
         cached = (
             probe.app.state.procab.predictor.registry._weights
@@ -116,6 +117,7 @@ def test_the_weights_cache_stays_within_its_memory_cap_and_rebuilds_what_it_drop
     cap_mb = 2.5 * row_bytes / 2**20
     with TestClient(create_app(world.settings(weights_cache_mb=cap_mb))) as client:
         predictor = client.app.state.procab.predictor
+        client.app.state.procab.warmup.join(120)
         first = route(client, users[0])
         for user in users[1:]:
             route(client, user)
