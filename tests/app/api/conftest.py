@@ -98,4 +98,5 @@ def world(request, tmp_path_factory):
 @pytest.fixture(scope="module")
 def client(world):
     with TestClient(create_app(world.settings())) as test_client:
+        test_client.app.state.procab.warmup.join(120)  # its own puts into the caches happen before any test's
         yield test_client
