@@ -28,7 +28,7 @@ from models.kernels.posterior import (
     trip_length_weighted,
     weiszfeld,
 )
-from models.kernels.sparse import Sparse
+from models.kernels.sparse import Sparse, compressed
 from models.kernels.trees import power_bound, sums_to_targets, tree_feature_sums, tree_path_sums
 from models.kernels.triangular import (
     Triangle,
@@ -49,9 +49,9 @@ from models.kernels.turns import reweighted_costs, trip_expected_features, turn_
 __all__ = [
     "GreatCircle", "Landmarks", "Sparse", "Triangle", "astar", "backward_gather", "backward_gather_log",
     "backward_gather_many_rows", "backward_gather_rows", "bound_to_set", "cheapest_to_any", "claim_places",
-    "feasible_potential", "forward_gather_log", "forward_scatter", "forward_scatter_many", "gather_log", "heap_pop",
-    "heap_push", "inherit_labels", "log_positive", "lu_numeric", "one_to_all", "pooled_median", "posterior_probability",
-    "posterior_ratio", "power_bound", "relax", "reweighted_costs", "search_arrays", "set_bounds", "subtree_sizes",
-    "sums_to_targets", "tree_feature_sums", "tree_path_sums", "trip_expected_features", "trip_length_weighted",
-    "turn_matrix_data", "turn_rewards", "unpermute_within", "weiszfeld",
+    "compressed", "feasible_potential", "forward_gather_log", "forward_scatter", "forward_scatter_many", "gather_log",
+    "heap_pop", "heap_push", "inherit_labels", "log_positive", "lu_numeric", "one_to_all", "pooled_median",
+    "posterior_probability", "posterior_ratio", "power_bound", "relax", "reweighted_costs", "search_arrays",
+    "set_bounds", "subtree_sizes", "sums_to_targets", "tree_feature_sums", "tree_path_sums", "trip_expected_features",
+    "trip_length_weighted", "turn_matrix_data", "turn_rewards", "unpermute_within", "weiszfeld",
 ]  # fmt: skip

@@ -65,10 +65,7 @@ class TurnGraph:
     @cached_property
     def sparse_features(self) -> kernels.Sparse:
         """The (k, d) feature matrix by rows (CSR): most turns have few non-zeros."""
-        matrix = sp.csr_matrix(self.features.values)
-        return kernels.Sparse(
-            matrix.indptr.astype(np.int64), matrix.indices.astype(np.int32), matrix.data.astype(np.float64)
-        )
+        return kernels.compressed(sp.csr_matrix(self.features.values))
 
     def rewards(self, theta: NDArray[np.float64]) -> NDArray[np.float64]:
         """(k,) θ·f for every turn (plus the entered segment's residual when the graph carries them)."""

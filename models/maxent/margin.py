@@ -91,7 +91,7 @@ def _power(
     n = matrix.shape[0]
     v = np.ones(n) if start is None or start.shape != (n,) else np.maximum(start, FLOOR)
     bound, estimate = kernels.power_bound(
-        kernels.Sparse(matrix.indptr.astype(np.int64), matrix.indices.astype(np.int32), matrix.data.astype(np.float64)),
+        kernels.compressed(matrix),
         v,
         max(iterations, 1),
         BOUND_TOL,

@@ -201,13 +201,11 @@ class FactorPattern:
     @cached_property
     def two_thread_split(self) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None:
         """The rows of a two-thread backward solve (``two_thread_rows``): they depend on the pattern only."""
-        unused = np.zeros(0)
-        return two_thread_rows(
-            (self.l_indptr, self.l_indices, unused), (*self.u_by_row, unused), self.l_indptr.shape[0] - 1
-        )
+        return two_thread_rows((self.l_indptr, self.l_indices), self.u_by_row, self.l_indptr.shape[0] - 1)
 
 
-_Factor = tuple[NDArray[np.int64], NDArray[np.int32], NDArray[np.float64]]
+#: a factor's pattern: (indptr, indices), by columns or by rows
+_Pattern = tuple[NDArray[np.int64], NDArray[np.int32]]
 
 
 #: Below this many segments a solve is too short to be worth a second thread.
@@ -216,7 +214,7 @@ _POOL = ForkSafePool(2, "procab-solve")
 
 
 def two_thread_rows(
-    lower_by_col: _Factor, upper_by_row: _Factor, n: int, balance: float = 0.55
+    lower_by_col: _Pattern, upper_by_row: _Pattern, n: int, balance: float = 0.55
 ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]] | None:
     """Rows for a two-thread backward solve: (rows first, thread 1's rows, thread 2's rows), each in
     descending order, or None when the factor gives no balanced split.
@@ -227,7 +225,7 @@ def two_thread_rows(
     threads by size. Nested dissection orderings split evenly after their top separators.
     """
     parent = np.full(n, n, dtype=np.int64)
-    for indptr, indices, _ in (lower_by_col, upper_by_row):
+    for indptr, indices in (lower_by_col, upper_by_row):
         has = np.diff(indptr) > 0
         if has.any():
             first = np.minimum.reduceat(indices.astype(np.int64), indptr[:-1][has])

@@ -56,8 +56,7 @@ class RoutePlanner:
             # Johnson's reweighting c + π_s − π_t ≥ 0 (clipped at 0 against rounding); no per-metre A* bound.
             self._potential = _johnson_potential(network, turn_cost)
             self._search_cost = np.empty_like(turn_cost)
-            graph = kernels.Sparse(network.turn_offsets, network.turn_targets, turn_cost)
-            kernels.reweighted_costs(graph, self._potential, self._search_cost)
+            kernels.reweighted_costs(_turn_graph(network, turn_cost), self._potential, self._search_cost)
             self.cost_per_metre = 0.0
         else:
             self._potential = np.zeros(network.n_segments)
@@ -66,7 +65,7 @@ class RoutePlanner:
             per_metre = turn_cost / np.maximum(network.length_m[network.turn_targets], 1e-3)
             self.cost_per_metre = float(max(per_metre.min(), 0.0)) if turn_cost.size else 0.0
         self._circle = kernels.GreatCircle(*network.segment_end_radians, self.cost_per_metre)
-        self._searched = self._search_turns(self._search_cost)  # the graph every search of its own costs takes
+        self._searched = _turn_graph(network, self._search_cost)  # the graph every search of its own costs takes
         from_landmark, to_landmark = _landmark_distances(network, self._search_cost, landmarks)
         #: the landmark distances its searches are bounded by, with the scale and shift that make them a bound
         #: on its own costs (``borrow_landmarks``; its own: 1 and 0). One tuple, so that borrowing swaps it whole.
@@ -86,10 +85,6 @@ class RoutePlanner:
         arrays.append(self._landmarks.shift)  # the shift is its own either way
         shared = self._search_cost is self.turn_cost  # non-negative costs are searched as they are
         return int(sum(a.nbytes for a in arrays) + (0 if shared else self._search_cost.nbytes))
-
-    def _search_turns(self, cost: NDArray[np.float64]) -> kernels.Sparse:
-        """The turn graph by rows with ``cost`` per turn, as the compiled searches take it."""
-        return kernels.Sparse(self.network.turn_offsets, self.network.turn_targets, cost)
 
     @property
     def n_landmarks(self) -> int:
@@ -259,7 +254,7 @@ class RoutePlanner:
         cost = self._search_cost if turn_cost is None else np.ascontiguousarray(turn_cost, dtype=np.float64)
         distance = np.full(m, np.inf)
         predecessor = np.full(m, -1, dtype=np.int64)
-        graph = self._searched if turn_cost is None else self._search_turns(cost)
+        graph = self._searched if turn_cost is None else _turn_graph(self.network, cost)
         settled = kernels.astar(graph, self._circle, self._landmarks, origin, goal, distance, predecessor)
         if settled < 0:
             raise NoRouteError(f"no route from segment {origin} to segment {goal}")
@@ -326,7 +321,7 @@ def _landmark_distances(
         np.ascontiguousarray(network.turn_sources[by_target]),
         np.ascontiguousarray(turn_cost[by_target]),
     )
-    forward = kernels.Sparse(network.turn_offsets, network.turn_targets, turn_cost)
+    forward = _turn_graph(network, turn_cost)
     chosen = [int(np.argmax(network.length_m))]
     from_landmark, to_landmark = np.empty((count, m)), np.empty((count, m))
     nearest = np.full(m, np.inf)
@@ -343,12 +338,15 @@ def _landmark_distances(
     return np.ascontiguousarray(from_landmark[:, usable]), np.ascontiguousarray(to_landmark[:, usable])
 
 
+def _turn_graph(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> kernels.Sparse:
+    """The turn graph by rows with ``turn_cost`` (k,) per turn, as the compiled searches take it."""
+    return kernels.Sparse(network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64))
+
+
 def _johnson_potential(network: RoadNetwork, turn_cost: NDArray[np.float64]) -> NDArray[np.float64]:
     """π with c_{s→t} + π_s − π_t ≥ 0 for every turn (distances from a virtual source joined to all; compiled
     label correction: SciPy's Bellman–Ford relaxes every turn m times even without a negative cost)."""
-    potential, feasible = kernels.feasible_potential(
-        kernels.Sparse(network.turn_offsets, network.turn_targets, np.ascontiguousarray(turn_cost, dtype=np.float64))
-    )
+    potential, feasible = kernels.feasible_potential(_turn_graph(network, turn_cost))
     if not feasible:
         raise DivergentRewardError("a cycle of turns has negative cost: the route and Z are unbounded")
     return np.asarray(potential, dtype=np.float64)

@@ -191,7 +191,7 @@ def settled(planner: RoutePlanner) -> int:
     for origin, goal in np.random.default_rng(5).integers(0, network.n_segments, (30, 2)):
         distance = np.full(network.n_segments, np.inf)
         kernels.cheapest_to_any(
-            planner._search_turns(planner._search_cost), np.array([origin]), np.zeros(1), np.array([goal]),
+            planner._searched, np.array([origin]), np.zeros(1), np.array([goal]),
             np.zeros(1), planner._landmarks, distance, np.full(network.n_segments, -1),
         )  # fmt: skip
         total += int(np.isfinite(distance).sum())
@@ -300,7 +300,7 @@ def test_the_search_towards_targets_settles_fewer_segments_with_landmarks(city):
         settled = []
         for planner in (guided, plain):
             out, back = np.full((5, 1), np.nan), np.full(m, -1, dtype=np.int64)
-            graph, landmarks = planner._search_turns(planner._search_cost), planner._landmarks
+            graph, landmarks = planner._searched, planner._landmarks
             sources = network.turn_sources
             settled.append(kernels.sums_to_targets(graph, sources, origin, targets, values, out, back, landmarks))
             np.testing.assert_allclose(out, guided.sums_to(origin, targets, values))
